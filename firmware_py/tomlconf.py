@@ -1,0 +1,114 @@
+"""Load frozen dataclasses from TOML with strict key and type checking."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+from firmware_py.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file, turning every read or parse failure into a ConfigError."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def from_mapping(cls: type[T], data: dict[str, Any], where: str = "") -> T:
+    """Build dataclass ``cls`` from ``data``; unknown keys and wrong types are ConfigErrors."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{where}.{key}" if where else key
+        if key not in fields:
+            raise ConfigError(f"unknown parameter '{name}'")
+        kwargs[key] = _coerce(hints[key], value, name)
+    try:
+        obj = cls(**kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}" if where else str(exc)) from None
+    return obj
+
+
+def replace(obj: T, overrides: dict[str, Any], where: str = "") -> T:
+    """Return ``obj`` with nested ``overrides`` applied, with the same checks as from_mapping."""
+    merged = _merge(as_dict(obj), overrides)
+    return from_mapping(type(obj), merged, where)
+
+
+def as_dict(obj: Any) -> dict[str, Any]:
+    """A dataclass as a plain nested dict (for TOML/JSON output)."""
+    return dataclasses.asdict(obj)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _coerce(hint: Any, value: Any, name: str) -> Any:
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ConfigError(f"'{name}' must be a table")
+        return from_mapping(hint, value, name)  # type: ignore[arg-type]
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(args[0], value, name)
+    if origin is typing.Literal:
+        allowed = typing.get_args(hint)
+        if value not in allowed:
+            raise ConfigError(f"'{name}' must be one of {', '.join(map(repr, allowed))}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"'{name}' must be a list")
+        (item,) = typing.get_args(hint)[:1]
+        return tuple(_coerce(item, v, name) for v in value)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"'{name}' must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"'{name}' must be finite")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"'{name}' must be an integer, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"'{name}' must be true or false")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"'{name}' must be a string")
+        return value
+    raise ConfigError(f"'{name}': unsupported parameter type {hint!r}")
+
+
+def require(cond: bool, message: str) -> None:
+    """Raise ConfigError(message) unless cond; used by dataclass __post_init__ checks."""
+    if not cond:
+        raise ConfigError(message)

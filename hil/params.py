@@ -1,0 +1,227 @@
+"""Plant parameters of the HIL: motor, Wolfrom gearbox, link, human contact, sensors.
+
+Values marked *thesis* are from seed 000; the others are assumptions chosen to be realistic
+for a small BLDC on a ~222:1 Wolfrom gearbox and a light 0.5 m link.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from firmware_py.iso15066 import body_region
+from firmware_py.tomlconf import from_mapping, load_toml, require
+
+
+def wolfrom_ratio(z_s: int, z_ps: int, z_pa: int, z_ra: int, z_pb: int, z_rb: int) -> float:
+    """Sun-in, ring-Rb-out ratio of the three-stage Wolfrom gearbox (seed 000 eq. 2.1)."""
+    i0 = 1.0 + (z_ra * z_ps) / (z_pa * z_s)
+    iw = 1.0 / (1.0 - (z_pb * z_ra) / (z_pa * z_rb))
+    return i0 * iw
+
+
+@dataclass(frozen=True)
+class Motor:
+    """BLDC with its current loop and sensors."""
+
+    kt: float = 0.07  # N m/A, assumption
+    current_limit: float = 10.0  # A, assumption
+    current_bandwidth_hz: float = 1000.0  # first-order current loop, assumption
+    j_m: float = 2.09e-4  # kg m^2, thesis fig. 2.11 (motor side incl. gear input)
+    pole_pairs: int = 7
+    encoder_cpr: int = 16384  # 14-bit motor encoder
+    current_noise_rms: float = 0.02  # A, current-sensor noise
+    current_lsb: float = 0.01  # A, 12-bit ADC over +-20 A
+    cogging_amplitude: float = 0.0  # N m at the motor, off by default
+    cogging_periods: int = 84  # cogging periods per motor revolution (12 slots, 14 poles)
+
+    def __post_init__(self) -> None:
+        require(self.kt > 0, "motor.kt must be > 0")
+        require(self.current_limit > 0, "motor.current_limit must be > 0")
+        require(self.current_bandwidth_hz > 0, "motor.current_bandwidth_hz must be > 0")
+        require(self.j_m > 0, "motor.j_m must be > 0")
+        require(self.pole_pairs >= 1, "motor.pole_pairs must be >= 1")
+        require(self.encoder_cpr >= 4, "motor.encoder_cpr must be >= 4")
+        require(self.current_noise_rms >= 0, "motor.current_noise_rms must be >= 0")
+        require(self.current_lsb >= 0, "motor.current_lsb must be >= 0")
+        require(self.cogging_amplitude >= 0, "motor.cogging_amplitude must be >= 0")
+        require(self.cogging_periods >= 1, "motor.cogging_periods must be >= 1")
+
+
+@dataclass(frozen=True)
+class Friction:
+    """Motor-side friction, Coulomb + viscous + Stribeck stiction (seed 002 eq. 16)."""
+
+    coulomb: float = 0.0135  # N m at the motor (3.0 N m at the link)
+    viscous: float = 4.0e-5  # N m s/rad at the motor (about 2 N m s/rad at the link)
+    stiction: float = 0.018  # N m at the motor, breakaway (4.0 N m at the link)
+    stribeck_speed: float = 20.0  # rad/s at the motor
+    mesh_loss_forward: float = 0.0  # fraction of transmitted torque lost when driving
+    mesh_loss_backward: float = 0.0  # the same when back-driven
+
+    def __post_init__(self) -> None:
+        require(self.coulomb >= 0, "friction.coulomb must be >= 0")
+        require(self.viscous >= 0, "friction.viscous must be >= 0")
+        require(self.stiction >= self.coulomb, "friction.stiction must be >= friction.coulomb")
+        require(self.stribeck_speed > 0, "friction.stribeck_speed must be > 0")
+        for name in ("mesh_loss_forward", "mesh_loss_backward"):
+            require(0 <= getattr(self, name) < 1, f"friction.{name} must be in [0, 1)")
+
+
+@dataclass(frozen=True)
+class Gearbox:
+    """Wolfrom gearbox: tooth counts (eq. 2.1), stiffness and backlash (eq. 2.4)."""
+
+    z_s: int = 11
+    z_ps: int = 36
+    z_pa: int = 16
+    z_ra: int = 63
+    z_pb: int = 15
+    z_rb: int = 63
+    k_s: float = 1.0e4  # N m/rad, thesis fig. 2.11
+    c_s: float = 1.0  # N m s/rad structural damping of the twist, assumption
+    backlash: float = 2.9e-4  # rad of total play at the output (1 arcmin), assumption
+    friction: Friction = field(default_factory=Friction)
+
+    def __post_init__(self) -> None:
+        for name in ("z_s", "z_ps", "z_pa", "z_ra", "z_pb", "z_rb"):
+            require(getattr(self, name) >= 6, f"gearbox.{name} must be >= 6 teeth")
+        require(
+            self.z_pb * self.z_ra < self.z_pa * self.z_rb,
+            "gearbox tooth counts give no positive Wolfrom ratio (need z_pb*z_ra < z_pa*z_rb)",
+        )
+        require(self.k_s > 0, "gearbox.k_s must be > 0")
+        require(self.c_s >= 0, "gearbox.c_s must be >= 0")
+        require(self.backlash >= 0, "gearbox.backlash must be >= 0")
+
+    @property
+    def ratio(self) -> float:
+        """Total ratio i (eq. 2.1)."""
+        return wolfrom_ratio(self.z_s, self.z_ps, self.z_pa, self.z_ra, self.z_pb, self.z_rb)
+
+
+@dataclass(frozen=True)
+class Link:
+    """The 1-DOF link; angle 0 is horizontal, positive up."""
+
+    mass: float = 1.0  # kg, assumption
+    com: float = 0.25  # m, pivot to centre of mass
+    length: float = 0.5  # m
+    j_l: float = 0.0833  # kg m^2 about the pivot (uniform rod m L^2/3), incl. gear output
+    gravity: float = 9.81
+    load_encoder: bool = True
+    load_encoder_cpr: int = 524288  # 19-bit absolute encoder at the output
+    load_torque_limit: float = 200.0  # N m, the HIL's load-side actuator (characterisation)
+
+    def __post_init__(self) -> None:
+        require(self.mass >= 0, "link.mass must be >= 0")
+        require(self.com >= 0, "link.com must be >= 0")
+        require(self.length > 0, "link.length must be > 0")
+        require(self.j_l > 0, "link.j_l must be > 0")
+        require(self.j_l >= self.mass * self.com**2, "link.j_l is below mass*com^2 (impossible)")
+        require(self.gravity >= 0, "link.gravity must be >= 0")
+        require(self.load_encoder_cpr >= 4, "link.load_encoder_cpr must be >= 4")
+        require(self.load_torque_limit >= 0, "link.load_torque_limit must be >= 0")
+
+
+@dataclass(frozen=True)
+class Contact:
+    """A human body part (or a collision-test device) at the link (ISO/TS 15066 body model).
+
+    ``free``: the body part is a mass m_H behind the region's spring K and damping C
+    (transient contact). ``clamped``: the body part is pinned against a fixed surface
+    (quasi-static contact). ``device``: a fixed collision-test device, the region's spring
+    plus a damping pad with a force sensor. ``none``: no contact.
+    """
+
+    kind: Literal["none", "free", "clamped", "device"] = "none"
+    region: str = "hand_fingers"
+    surface_deg: float = 40.0  # link angle at which contact starts, at start_s
+    lever: float = 0.5  # m, pivot to contact point
+    side: Literal["above", "below"] = "above"  # body above (hit when the link rises) or below
+    speed: float = 0.0  # m/s of the body part towards the link at start_s (free only)
+    zeta: float = 0.4  # human damping ratio, C = 2 zeta sqrt(K m_H)
+    pad_damping: float = 0.0  # N s/m of a device's damping pad; 0 means 2 zeta sqrt(K m_H)
+    start_s: float = 0.0
+    end_s: float = 1.0e9  # the body part is withdrawn at end_s
+
+    def __post_init__(self) -> None:
+        body_region(self.region)  # raises ConfigError on an unknown region
+        require(self.lever > 0, "contact.lever must be > 0")
+        require(self.zeta >= 0, "contact.zeta must be >= 0")
+        require(self.pad_damping >= 0, "contact.pad_damping must be >= 0")
+        require(self.end_s > self.start_s, "contact.end_s must be after contact.start_s")
+
+
+@dataclass(frozen=True)
+class Push:
+    """A person pushing the link with a torque profile (trapezoid) at the output."""
+
+    torque: float = 0.0  # N m, positive opposes positive motion (tau_d of eq. 2.3)
+    start_s: float = 0.0
+    hold_s: float = 0.0
+    ramp_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        require(self.hold_s >= 0, "push.hold_s must be >= 0")
+        require(self.ramp_s > 0, "push.ramp_s must be > 0")
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """Integrator and bus timing."""
+
+    rate_hz: float = 10000.0
+    loop_hz: float = 1000.0
+    seed: int = 1
+    initial_deg: float = 0.0
+    watchdog_ms: float = 20.0
+    lockstep_timeout_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        require(self.loop_hz > 0, "simulation.loop_hz must be > 0")
+        require(self.rate_hz >= 10000.0, "simulation.rate_hz must be >= 10000")
+        ratio = self.rate_hz / self.loop_hz
+        require(abs(ratio - round(ratio)) < 1e-9, "simulation.rate_hz must be a multiple of loop_hz")
+        require(self.watchdog_ms > 0, "simulation.watchdog_ms must be > 0")
+        require(self.lockstep_timeout_s > 0, "simulation.lockstep_timeout_s must be > 0")
+
+    @property
+    def substeps(self) -> int:
+        return round(self.rate_hz / self.loop_hz)
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Everything the HIL simulates; loaded from TOML with ``--plant FILE``."""
+
+    motor: Motor = field(default_factory=Motor)
+    gearbox: Gearbox = field(default_factory=Gearbox)
+    link: Link = field(default_factory=Link)
+    contact: Contact = field(default_factory=Contact)
+    push: Push = field(default_factory=Push)
+    simulation: Simulation = field(default_factory=Simulation)
+
+    @property
+    def reflected_inertia(self) -> float:
+        """J = i^2 J_M + J_L at the load side (seed 000, after eq. 2.4)."""
+        return self.gearbox.ratio**2 * self.motor.j_m + self.link.j_l
+
+    def gravity_torque(self, theta_l: float) -> float:
+        """tau_g of eq. 2.3 for a link angle measured from horizontal."""
+        return self.link.mass * self.link.gravity * self.link.com * math.cos(theta_l)
+
+
+def load_plant(path: str | Path | None = None) -> PlantParams:
+    """The defaults, or the defaults overridden by a plant TOML file."""
+    if path is None:
+        return PlantParams()
+    return from_mapping(PlantParams, load_toml(path), "")
+
+
+def default_plant_toml() -> str:
+    """The shipped, commented plant file (``hil/plant.toml``)."""
+    return resources.files("hil").joinpath("plant.toml").read_text()
