@@ -1,0 +1,102 @@
+"""``jointsense safety``: ISO/TS 15066 transient-contact limits of the configured link.
+
+Sub-subcommands: ``limits`` here; other modules add theirs with :func:`add_action`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+from firmware_py.config import ControllerConfig, load_config
+from firmware_py.iso15066 import (
+    NO_TRANSIENT,
+    LinkGeometry,
+    RegionLimits,
+    all_region_limits,
+    body_region,
+    effective_mass,
+    region_limits,
+)
+
+_actions: argparse._SubParsersAction | None = None
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``safety`` and its ``limits`` action to the top-level subparsers."""
+    global _actions
+    parser = subparsers.add_parser("safety", help="ISO/TS 15066 speed and force limits")
+    _actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    limits = add_action("limits", "maximum contact speed and energy per body region")
+    limits.add_argument("--region", help="one body region (default: all)")
+    limits.add_argument("--payload", type=float, help="payload in kg (overrides the config)")
+    limits.add_argument("--config", metavar="FILE", help="controller TOML file")
+    limits.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    limits.set_defaults(func=run_limits)
+
+
+def add_action(name: str, help: str) -> argparse.ArgumentParser:
+    """A new ``jointsense safety NAME`` parser; the caller adds arguments and ``func``."""
+    if _actions is None:
+        raise RuntimeError("drive.cli.safety.register() must run before add_action()")
+    return _actions.add_parser(name, help=help, description=help)
+
+
+def _config(args: argparse.Namespace) -> ControllerConfig:
+    cfg = load_config(args.config)
+    if args.payload is not None:
+        cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety,
+                                                                  payload=args.payload))
+    return cfg
+
+
+def _fmt(x: float | None, spec: str = ".3f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def _table(rows: dict[str, RegionLimits], geom: LinkGeometry) -> str:
+    head = ("region", "K N/mm", "m_H kg", "mu kg", "v_force m/s", "v_pressure m/s",
+            "v_rel_max m/s", "w_link rad/s", "E J")
+    lines: list[tuple[str, ...]] = [head]
+    for name, lim in rows.items():
+        first = (name, _fmt(lim.k / 1000, "g"), _fmt(lim.m_h, "g"), _fmt(lim.mu))
+        if not lim.transient_permitted:
+            lines.append(first)
+            continue
+        mark = " (F)" if lim.binding == "force" else " (p)"
+        lines.append((*first, _fmt(lim.v_force), _fmt(lim.v_pressure),
+                      _fmt(lim.v_rel_max) + mark, _fmt(lim.v_rel_max / geom.contact_radius),
+                      _fmt(lim.energy)))
+    widths = [max(len(r[c]) for r in lines if c < len(r)) for c in range(len(head))]
+    out = []
+    for r in lines:
+        cells = "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=False))
+        out.append(cells + ("  " + NO_TRANSIENT if len(r) < len(head) else "").rstrip())
+    return "\n".join(line.rstrip() for line in out)
+
+
+def run_limits(args: argparse.Namespace) -> int:
+    """Print the limits of one region or all regions, as a table or as JSON."""
+    cfg = _config(args)
+    geom = LinkGeometry.from_config(cfg)
+    mass = effective_mass(geom)
+    if args.region is not None:
+        rows = {args.region: region_limits(body_region(args.region), geom)}
+    else:
+        rows = all_region_limits(geom)
+    if args.json:
+        print(json.dumps({
+            "inputs": geom.as_dict(),
+            "effective_mass": mass.as_dict(),
+            "regions": {name: lim.as_dict() for name, lim in rows.items()},
+        }, indent=2))
+        return 0
+    print(f"link: M {geom.moving_mass:g} kg, payload {geom.payload:g} kg, "
+          f"r {geom.contact_radius:g} m, A {geom.contact_area_cm2:g} cm^2, "
+          f"J {geom.reflected_inertia:.4g} kg m^2")
+    print(f"effective mass m_R: M/2 + m_L (eq. 3.3) = {mass.iso_eq_3_3:.3f} kg, "
+          f"J/r^2 = {mass.reflected:.3f} kg; used: {mass.used} ({mass.value:.3f} kg, the larger)")
+    print(_table(rows, geom))
+    print("(F) force limit binds, (p) pressure limit binds; w_link = v_rel_max / r")
+    return 0
