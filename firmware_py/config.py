@@ -145,9 +145,10 @@ class FrictionModel:
 class Collision:
     """Collision detection on tau_d hat (threshold with hysteresis) and the reaction."""
 
-    threshold: float = 3.0  # N m at the link
+    threshold: float = 4.0  # N m at the link
     hysteresis: float = 1.0  # N m; released below threshold - hysteresis
     speed_gain: float = 2.0  # N m per rad/s of link speed added to the threshold
+    accel_gain: float = 1.5  # N m per rad/s^2 of reference acceleration, while moving
     reaction: Reaction = "compliant"
     compliant_a_d: float = 0.05  # rad/N m of the compliant impedance
     release_s: float = 0.3  # hold the reaction at least this long
@@ -158,6 +159,7 @@ class Collision:
         require(0 <= self.hysteresis < self.threshold, "collision.hysteresis must be in "
                 "[0, threshold)")
         require(self.speed_gain >= 0, "collision.speed_gain must be >= 0")
+        require(self.accel_gain >= 0, "collision.accel_gain must be >= 0")
         require(self.compliant_a_d > 0, "collision.compliant_a_d must be > 0")
         require(self.release_s >= 0, "collision.release_s must be >= 0")
 

@@ -112,3 +112,32 @@ def require(cond: bool, message: str) -> None:
     """Raise ConfigError(message) unless cond; used by dataclass __post_init__ checks."""
     if not cond:
         raise ConfigError(message)
+
+
+def dumps(data: dict[str, Any]) -> str:
+    """A nested dict of scalars, strings and lists as TOML (the subset this project writes)."""
+    lines: list[str] = []
+    _dump_table(data, [], lines)
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _dump_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_dump_value(x) for x in v) + "]"
+    raise ConfigError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _dump_table(data: dict[str, Any], path: list[str], lines: list[str]) -> None:
+    scalars = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    tables = {k: v for k, v in data.items() if isinstance(v, dict)}
+    if path and scalars:
+        lines.append(f"\n[{'.'.join(path)}]")
+    lines.extend(f"{k} = {_dump_value(v)}" for k, v in scalars.items())
+    for k, v in tables.items():
+        _dump_table(v, [*path, k], lines)

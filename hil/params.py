@@ -185,7 +185,8 @@ class Simulation:
         require(self.loop_hz > 0, "simulation.loop_hz must be > 0")
         require(self.rate_hz >= 10000.0, "simulation.rate_hz must be >= 10000")
         ratio = self.rate_hz / self.loop_hz
-        require(abs(ratio - round(ratio)) < 1e-9, "simulation.rate_hz must be a multiple of loop_hz")
+        require(abs(ratio - round(ratio)) < 1e-9,
+                "simulation.rate_hz must be a multiple of simulation.loop_hz")
         require(self.watchdog_ms > 0, "simulation.watchdog_ms must be > 0")
         require(self.lockstep_timeout_s > 0, "simulation.lockstep_timeout_s must be > 0")
 

@@ -1,0 +1,50 @@
+"""``jointsense hil``: the drive-and-drivetrain simulator as its own process on a bus."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from drive.bus import add_bus_arguments, bus_config, describe, open_bus
+from drive.errors import UsageError
+from firmware_py.tomlconf import as_dict, dumps
+from hil.params import load_plant
+from hil.server import HilDrive, serve
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("hil", help="run the HIL (drive + gearbox + link + human) on a bus",
+                       description=__doc__)
+    add_bus_arguments(p)
+    p.add_argument("--plant", metavar="FILE", help="plant parameters (TOML); default built in")
+    p.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
+    p.add_argument("--realtime", action="store_true", help="wall-clock ticks instead of lockstep")
+    p.add_argument("--node", type=int, default=1, help="drive node id (default 1)")
+    p.add_argument("--start-timeout", type=float, default=30.0,
+                   help="lockstep: seconds to wait for a controller (default 30)")
+    p.add_argument("--print-plant", action="store_true",
+                   help="print the effective plant parameters as TOML and exit")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    plant = load_plant(args.plant)
+    if args.print_plant:
+        sys.stdout.write(dumps(as_dict(plant)))
+        return 0
+    if args.duration <= 0:
+        raise UsageError("--duration must be > 0")
+    config = bus_config(args)
+    if config is None:
+        raise UsageError("name a bus (-i/-c, or python-can's environment/config); "
+                         "'jointsense demo' runs the HIL in-process")
+    bus = open_bus(config)
+    try:
+        hil = HilDrive(bus, plant, node_id=args.node)
+        stats = serve(hil, args.duration, realtime=args.realtime, start_timeout=args.start_timeout)
+    finally:
+        bus.shutdown()
+    stats["bus"] = describe(config)  # type: ignore[assignment]
+    print(json.dumps(stats), file=sys.stderr)
+    return 0

@@ -1,0 +1,45 @@
+"""``jointsense run``: the controller alone on a named bus, against a HIL or a real drive."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from drive.bus import add_bus_arguments, bus_config, describe
+from drive.cli.demo import out_dir
+from drive.errors import UsageError
+from drive.report import plot_signals, print_report, summarise, write_report
+from drive.scenario import SCENARIOS, hold
+from drive.sim import run_controller_on_bus
+from firmware_py.config import load_config
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run the controller loop on a bus", description=__doc__)
+    add_bus_arguments(p)
+    p.add_argument("--config", metavar="FILE", help="controller parameters (TOML)")
+    p.add_argument("--out", type=Path, default=Path("jointsense-out"), help="output folder")
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), help="a named scenario")
+    p.add_argument("--position", type=float, default=30.0,
+                   help="hold scenario: target link angle in deg (default 30)")
+    p.add_argument("--duration", type=float, default=5.0, help="seconds (default 5)")
+    p.add_argument("--start-timeout", type=float, default=10.0,
+                   help="seconds to wait for the drive's first feedback (default 10)")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config)
+    if args.duration <= 0:
+        raise UsageError("--duration must be > 0")
+    scenario = SCENARIOS[args.scenario]() if args.scenario else hold(args.duration, args.position)
+    config = bus_config(args)
+    if config is None:
+        raise UsageError("name a bus (-i socketcan -c can0, or python-can's environment/config)")
+    out = out_dir(args.out)
+    loop, wall = run_controller_on_bus(config, cfg, scenario, out, args.start_timeout)
+    report = summarise(loop, scenario, wall, 0, describe(config), "drive clock")
+    write_report(out, report)
+    plot_signals(out / "signals.csv", out / "plot.png", cfg.model.ratio)
+    print_report(report)
+    return 0

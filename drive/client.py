@@ -1,0 +1,96 @@
+"""Host-side client of one drive: decodes feedback, sends control, set points and telemetry.
+
+It listens only to its drive's Heartbeat, Feedback and FeedbackAux IDs: the HIL's
+ground-truth frames and its own echoed frames (``udp_multicast`` echoes every frame) are
+ignored.
+"""
+
+from __future__ import annotations
+
+import math
+
+import can
+
+from drive.protocol import NodeProtocol
+from firmware_py.step import Command, Feedback
+
+REQUESTS = {"none": 0, "enable": 1, "disable": 2, "clear_fault": 3}
+
+
+class DriveClient:
+    """Codec and frame filter for the drive ``node_id`` on ``bus``."""
+
+    def __init__(self, bus: can.BusABC, node_id: int = 1, use_aux: bool = True) -> None:
+        self.bus = bus
+        self.proto = NodeProtocol(node_id)
+        ids = self.proto.ids
+        self.use_aux = use_aux
+        self.id_fb, self.id_aux, self.id_hb = ids["Feedback"], ids["FeedbackAux"], ids["Heartbeat"]
+        self.rx_ids = frozenset((self.id_fb, self.id_aux, self.id_hb))
+        self.tx_ids = frozenset((ids["DriveControl"], ids["Setpoint"], ids["Telemetry"]))
+        self._m_fb = self.proto.message("Feedback")
+        self._m_aux = self.proto.message("FeedbackAux")
+        self._m_tel = self.proto.message("Telemetry")
+        self.fb = Feedback()
+        self.heartbeat: dict[str, float] = {}
+        self._fb_tick = -1
+        self._aux_tick = -2
+        self.ready_tick = -1  # tick of the last complete feedback handed out
+
+    def accepts(self, frame_id: int) -> bool:
+        """True for the frames this client decodes (never truth, never its own)."""
+        return frame_id in self.rx_ids
+
+    def feed(self, msg: can.Message) -> bool:
+        """Take one received frame; True once a new tick's feedback is complete in ``fb``."""
+        fid = msg.arbitration_id
+        if fid == self.id_fb:
+            sig = self._m_fb.decode(msg.data, decode_choices=False)
+            fb = self.fb
+            fb.motor_angle = float(sig["MotorAngle"])
+            fb.motor_speed = float(sig["MotorSpeed"])
+            fb.iq = float(sig["Iq"])
+            fb.drive_fault = bool(sig["Fault"])
+            self._fb_tick = int(sig["Tick"])
+            if not self.use_aux:
+                fb.load_angle = math.nan
+        elif fid == self.id_aux and self.use_aux:
+            sig = self._m_aux.decode(msg.data, decode_choices=False)
+            self.fb.load_angle = float(sig["LoadAngle"])
+            self.fb.phase_current = float(sig["PhaseCurrent"])
+            self._aux_tick = int(sig["Tick"])
+        elif fid == self.id_hb:
+            self.heartbeat = dict(self.proto.decode("Heartbeat", msg.data))
+            return False
+        else:
+            return False
+        tick = self._fb_tick
+        complete = tick >= 0 and (not self.use_aux or self._aux_tick == tick)
+        if complete and tick != self.ready_tick:
+            self.ready_tick = tick
+            self.fb.tick = tick
+            return True
+        return False
+
+    def _send(self, fid: int, data: bytes) -> can.Message:
+        msg = can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_rx=False)
+        self.bus.send(msg)
+        return msg
+
+    def send_control(self, request: str, watchdog_ms: int = 0) -> can.Message:
+        data = self.proto.encode("DriveControl", {"Request": REQUESTS[request], "Mode": 0,
+                                                  "WatchdogMs": watchdog_ms}, strict=True)
+        return self._send(self.proto.ids["DriveControl"], data)
+
+    def send_setpoint(self, iq_ref: float, counter: int) -> can.Message:
+        return self._send(self.proto.ids["Setpoint"], self.proto.setpoint(iq_ref, counter))
+
+    def send_telemetry(self, cmd: Command, tick: int) -> can.Message:
+        data = self._m_tel.encode({
+            "TorqueEstimate": max(-163.8, min(163.8, cmd.tau_d_hat)),
+            "ControllerMode": cmd.mode, "Collision": int(cmd.collision),
+            "SpeedLimited": int(cmd.speed_limited), "TorqueSaturated": int(cmd.saturated),
+            "ReactionActive": int(cmd.reaction != 0), "Reaction": cmd.reaction,
+            "PositionError": max(-0.3276, min(0.3276, cmd.position_error)), "Tick": tick & 0xFF,
+        }, scaling=True, strict=False)
+        return self._send(self.proto.ids["Telemetry"], data)

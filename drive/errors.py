@@ -1,0 +1,17 @@
+"""Bus and protocol errors, in the project's one exception tree."""
+
+from firmware_py.errors import ConfigError, JointsenseError
+
+__all__ = ["BusError", "ConfigError", "JointsenseError", "ProtocolError", "UsageError"]
+
+
+class BusError(JointsenseError):
+    """The CAN bus cannot be opened or has gone away."""
+
+
+class ProtocolError(JointsenseError):
+    """A frame is missing from the DBC, malformed, or out of range."""
+
+
+class UsageError(JointsenseError):
+    """A command-line argument is out of range or inconsistent."""

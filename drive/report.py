@@ -1,0 +1,100 @@
+"""The run report (``report.json`` and the printed summary) and ``plot.png``."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from drive.loop import ControlLoop
+from drive.scenario import Scenario
+
+
+def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
+              bus: str, clock: str) -> dict[str, Any]:
+    """The figures of one run; truth figures need the HIL's truth frames."""
+    stats = loop.stats
+    sim_s = stats.ticks * loop.dt
+    target = math.radians(scenario.target_deg)
+    final = stats.true_load_angle
+    source = "hil_truth"
+    if math.isnan(final):
+        final, source = loop.cmd.theta_l, "controller_estimate"
+    err = final - target
+    move = abs(target) or 1.0
+    detect = stats.first_collision_tick
+    return {
+        "scenario": scenario.name,
+        "bus": bus,
+        "clock": clock,
+        "final_position_deg": math.degrees(final),
+        "final_position_error_deg": math.degrees(err),
+        "final_position_error_pct_of_move": 100.0 * abs(err) / move,
+        "position_source": source,
+        "peak_contact_force_n": stats.peak_contact_force,
+        "collision_detected_s": detect * loop.dt if detect >= 0 else None,
+        "ticks": stats.ticks,
+        "missed_ticks": missed + stats.lost_ticks,
+        "wall_s": wall_s,
+        "sim_s": sim_s,
+        "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
+    }
+
+
+def print_report(report: dict[str, Any]) -> None:
+    """The short human summary."""
+    det = report["collision_detected_s"]
+    lines = [
+        f"scenario        {report['scenario']} on {report['bus']} ({report['clock']})",
+        f"final position  {report['final_position_deg']:.4f} deg, error "
+        f"{report['final_position_error_deg']:+.4f} deg "
+        f"({report['final_position_error_pct_of_move']:.3f} % of the move)",
+        f"peak contact    {report['peak_contact_force_n']:.1f} N",
+        f"collision       {f'detected at {det:.3f} s' if det is not None else 'none detected'}",
+        f"ticks           {report['ticks']} ({report['missed_ticks']} missed)",
+        f"wall time       {report['wall_s']:.2f} s, real-time factor "
+        f"{report['realtime_factor']:.2f}",
+    ]
+    print("\n".join(lines))
+
+
+def write_report(out_dir: Path, report: dict[str, Any]) -> None:
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+
+
+def plot_signals(csv_path: Path, png_path: Path, ratio: float) -> None:
+    """Angle, torque and contact force against time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    d = np.genfromtxt(csv_path, delimiter=",", names=True)
+    t = d["t"]
+    fig, ax = plt.subplots(3, 1, sharex=True, figsize=(9, 7.5))
+    ax[0].plot(t, np.degrees(d["cmd_ref_pos"]), "--", label="reference")
+    ax[0].plot(t, np.degrees(d["cmd_theta_l"]), label="measured")
+    if np.isfinite(d["true_load_angle"]).any():
+        ax[0].plot(t, np.degrees(d["true_load_angle"]), ":", label="true (HIL)")
+    ax[0].set_ylabel("link angle [deg]")
+    ax[1].plot(t, d["cmd_tau_m"] * ratio, label="motor torque x i")
+    ax[1].plot(t, d["cmd_tau_d_hat"], label="estimated tau_d")
+    if np.isfinite(d["true_tau_d"]).any():
+        ax[1].plot(t, d["true_tau_d_peak"], label="true tau_d (peak per tick)")
+    ax[1].set_ylabel("torque at link [N m]")
+    if np.isfinite(d["true_contact_force"]).any():
+        ax[2].plot(t, d["true_contact_force"], label="contact force (HIL)")
+    col = d["cmd_collision"] > 0
+    if col.any():
+        ax[2].fill_between(t, 0, 1, where=col, transform=ax[2].get_xaxis_transform(),
+                           alpha=0.2, color="red", label="collision detected")
+    ax[2].set_ylabel("force [N]")
+    ax[2].set_xlabel("time [s]")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+        a.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,86 @@
+"""In-process lockstep runner: HIL and controller on one python-can ``virtual`` bus.
+
+This runner owns the clock: it alternates HIL feedback, controller step and HIL integration,
+one tick at a time, so a run is bit-identical every time."""
+
+from __future__ import annotations
+
+import time
+from array import array
+from dataclasses import dataclass
+from pathlib import Path
+
+from drive.bus import open_bus, virtual_pair
+from drive.errors import BusError
+from drive.loop import ControlLoop
+from drive.scenario import Scenario
+from firmware_py.config import ControllerConfig
+from hil.params import PlantParams
+from hil.server import HilDrive
+
+
+@dataclass
+class RunResult:
+    """What a run measured; ``trace`` is the true tau_d at the HIL's internal rate."""
+
+    loop: ControlLoop
+    hil: HilDrive
+    wall_s: float
+    sim_s: float
+    trace: array | None
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario,
+                   out_dir: Path | None = None, trace: bool = False) -> RunResult:
+    """Run ``scenario`` in lockstep; records go to ``out_dir`` when given."""
+    ctl_bus, hil_bus = virtual_pair()
+    hil = HilDrive(hil_bus, plant, cfg.loop.node_id, trace=trace)
+    loop = ControlLoop(ctl_bus, cfg, scenario, out_dir)
+    n_ticks = round(scenario.duration_s * plant.simulation.loop_hz)
+    t0 = time.perf_counter()
+    try:
+        loop.hello()
+        hil.poll(0.0)
+        for _ in range(n_ticks):
+            hil.publish()
+            if not loop.service(0.0):
+                raise BusError(f"controller got no feedback at tick {hil.tick}")
+            hil.poll(0.0)
+            hil.advance()
+        loop.drain()
+    finally:
+        loop.close()
+        ctl_bus.shutdown()
+        hil_bus.shutdown()
+    wall = time.perf_counter() - t0
+    return RunResult(loop=loop, hil=hil, wall_s=wall, sim_s=n_ticks / plant.simulation.loop_hz,
+                     trace=hil.trace)
+
+
+def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Scenario,
+                          out_dir: Path | None, start_timeout: float = 10.0,
+                          tick_timeout: float = 1.0) -> tuple[ControlLoop, float]:
+    """The controller side alone on a named bus (a separate HIL or a real drive).
+
+    The drive owns the clock; the loop ends after ``scenario.duration_s`` of ticks, or raises
+    BusError when feedback stops for ``tick_timeout``. Records are closed on every exit."""
+    bus = open_bus(bus_config)
+    loop = ControlLoop(bus, cfg, scenario, out_dir)
+    n_ticks = round(scenario.duration_s * cfg.loop.rate_hz)
+    t0 = time.perf_counter()
+    try:
+        loop.handshake(start_timeout)
+        t0 = time.perf_counter()
+        while loop.stats.ticks < n_ticks:
+            if not loop.service(tick_timeout):
+                raise BusError(f"feedback stopped after {loop.stats.ticks} ticks")
+        loop.drain()
+        loop.client.send_control("disable")
+    finally:
+        loop.close()
+        bus.shutdown()
+    return loop, time.perf_counter() - t0

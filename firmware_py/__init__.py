@@ -1,0 +1,1 @@
+"""The jointsense controller firmware: a pure, fixed-point-friendly 1 kHz step."""

@@ -1,0 +1,74 @@
+"""Pluggable disturbance observers: each estimates tau_d (load side, eq. 2.3 sign) per tick.
+
+An observer is built once from the configuration (all filter design happens there) and then
+updated in place every tick with the applied, post-saturation motor torque and the encoders.
+Every observer subtracts the gravity and friction estimates it is given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from firmware_py.config import ControllerConfig
+from firmware_py.errors import ConfigError
+
+
+@dataclass(slots=True)
+class ObserverInput:
+    """What an observer sees at a tick."""
+
+    tau_m: float = 0.0  # N m at the motor, applied (K_t * measured i_q)
+    theta_m: float = 0.0  # rad, motor encoder
+    omega_m: float = 0.0  # rad/s, drive speed
+    theta_l: float = float("nan")  # rad, load encoder, nan when absent
+    tau_f: float = 0.0  # N m at the motor, friction estimate
+    tau_g: float = 0.0  # N m at the link, gravity estimate
+
+
+class DisturbanceObserver(Protocol):
+    """The interface every observer implements."""
+
+    name: str
+
+    def init_state(self, inp: ObserverInput) -> Any:
+        """A fresh state, initialised at rest at the given measurement."""
+        ...
+
+    def update(self, s: Any, inp: ObserverInput) -> float:
+        """Advance ``s`` in place by one tick and return tau_d hat at the link (N m)."""
+        ...
+
+
+@dataclass(slots=True)
+class _NoState:
+    pass
+
+
+class NoObserver:
+    """tau_d hat = 0 (pure impedance type 2, no collision detection)."""
+
+    name = "none"
+
+    def init_state(self, inp: ObserverInput) -> _NoState:
+        return _NoState()
+
+    def update(self, s: _NoState, inp: ObserverInput) -> float:
+        return 0.0
+
+
+def make_observer(cfg: ControllerConfig) -> DisturbanceObserver:
+    """The observer named by ``cfg.observer.kind``."""
+    from firmware_py.observers import lpf_dob
+
+    kinds: dict[str, Any] = {"none": NoObserver, "lpf_dob": lpf_dob.LpfDob}
+    try:
+        from firmware_py.observers import registry
+
+        kinds.update(registry.KINDS)
+    except ImportError:
+        pass
+    kind = cfg.observer.kind
+    if kind not in kinds:
+        raise ConfigError(f"observer '{kind}' is not available (one of: {', '.join(kinds)})")
+    return kinds[kind](cfg)

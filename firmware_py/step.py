@@ -1,0 +1,254 @@
+"""The controller step: x[n+1], command = f(x[n], feedback[n], setpoint[n]; config).
+
+moteus-style split: ``Feedback`` (drive status in), ``Setpoint`` (what the user asks),
+``Command`` (what goes to the drive, with the internal signals for logging) and
+``ControllerState``. ``Controller`` holds only constants derived once from the configuration;
+``step`` overwrites caller-owned ``state`` and ``cmd`` in place, reads no clock, does no I/O and
+builds no containers, so the same step runs in the HIL, in the tests and in the real loop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from firmware_py.config import ControllerConfig
+from firmware_py.friction import feedforward_from_config
+from firmware_py.fxmath import CosTable, sat, sign
+from firmware_py.observers import ObserverInput, make_observer
+from firmware_py.safety import live_speed_limit
+
+DISABLED, ENABLED, RUNNING, FAULT = 0, 1, 2, 3
+MODE_NAMES = ("disabled", "enabled", "running", "fault")
+REACTIONS = ("none", "compliant", "float", "stop_hold", "retract")
+FAULT_DRIVE, FAULT_OVERTRAVEL, FAULT_OVERSPEED = 1, 2, 4
+
+
+@dataclass(slots=True)
+class Feedback:
+    """Decoded drive feedback of one tick (physical units)."""
+
+    tick: int = 0
+    motor_angle: float = 0.0  # rad
+    motor_speed: float = 0.0  # rad/s
+    iq: float = 0.0  # A
+    load_angle: float = math.nan  # rad, nan without a load encoder
+    phase_current: float = 0.0  # A
+    drive_fault: bool = False
+
+
+@dataclass(slots=True)
+class Setpoint:
+    """What the user asks for."""
+
+    position: float = 0.0  # rad at the link
+    enable: bool = False
+    run: bool = False
+    clear_fault: bool = False
+
+
+@dataclass(slots=True)
+class Command:
+    """The set point for the drive plus the step's internal signals."""
+
+    iq_ref: float = 0.0
+    mode: int = DISABLED
+    tau_d_hat: float = 0.0  # N m at the link
+    tau_m: float = 0.0  # N m at the motor, from current
+    theta_l: float = 0.0
+    omega_l: float = 0.0
+    ref_pos: float = 0.0
+    ref_vel: float = 0.0
+    ref_acc: float = 0.0
+    tau_ff_fric: float = 0.0  # N m at the motor
+    tau_ff_grav: float = 0.0  # N m at the link
+    position_error: float = 0.0
+    collision: bool = False
+    speed_limited: bool = False
+    saturated: bool = False
+    reaction: int = 0
+    fault: int = 0
+
+
+@dataclass(slots=True)
+class ControllerState:
+    """All state of the controller; only ``Controller.step`` changes it."""
+
+    mode: int = DISABLED
+    ticks: int = 0
+    ref_pos: float = 0.0
+    ref_vel: float = 0.0
+    goal: float = 0.0  # where the reference is heading
+    collision: bool = False
+    reaction: int = 0
+    reaction_ticks: int = 0
+    fault: int = 0
+    enabled_ticks: int = 0  # ticks since enable; detection waits for the observer to settle
+    obs: Any = None
+    obs_ready: bool = False
+
+
+class Controller:
+    """Constants of one configuration, and the step."""
+
+    def __init__(self, cfg: ControllerConfig) -> None:
+        self.cfg = cfg
+        m = cfg.model
+        self.dt = cfg.dt
+        self.ratio = m.ratio
+        self.j = m.j
+        self.kt = m.kt
+        self.mgl = m.gravity_gain
+        self.cos = CosTable()
+        self.friction = feedforward_from_config(cfg.friction)
+        self.observer = make_observer(cfg)
+        self.gains = cfg.impedance.gains(self.j)
+        imp = cfg.impedance
+        soft = type(imp)(type=1, a_d=cfg.collision.compliant_a_d, r_d=imp.r_d, zeta_d=imp.zeta_d)
+        self.soft_gains = soft.gains(self.j)
+        self.speed_limit = live_speed_limit(cfg)  # rad/s at the link, ISO/TS 15066
+        self.v_max = min(cfg.trajectory.max_speed, self.speed_limit)
+        self.a_max = cfg.trajectory.max_accel
+        self.shaper_w = 2.0 * self.a_max / self.v_max  # rad/s, linear region of the shaper
+        self.pos_min = math.radians(cfg.limits.position_min_deg)
+        self.pos_max = math.radians(cfg.limits.position_max_deg)
+        self.overtravel = math.radians(5.0)
+        self.warmup_ticks = round(0.1 * cfg.loop.rate_hz)
+        self.release_ticks = round(cfg.collision.release_s * cfg.loop.rate_hz)
+        self.retract = math.radians(cfg.collision.retract_deg)
+        self.reaction_code = REACTIONS.index(cfg.collision.reaction)
+        self.use_load_encoder = cfg.loop.use_load_encoder
+        self._inp = ObserverInput()
+
+    def initial_state(self) -> ControllerState:
+        return ControllerState()
+
+    def step(self, x: ControllerState, fb: Feedback, sp: Setpoint, cmd: Command) -> None:
+        """One tick: overwrite ``x`` with the next state and ``cmd`` with the command."""
+        ratio = self.ratio
+        theta_m = fb.motor_angle
+        if self.use_load_encoder and fb.load_angle == fb.load_angle:
+            theta_l = fb.load_angle
+        else:
+            theta_l = theta_m / ratio
+        omega_m = fb.motor_speed
+        omega_l = omega_m / ratio
+        tau_m = self.kt * fb.iq  # applied torque from measured current
+        tau_f = self.friction.torque(omega_m)
+        tau_g = self.mgl * self.cos(theta_l)
+
+        inp = self._inp
+        inp.tau_m, inp.theta_m, inp.omega_m = tau_m, theta_m, omega_m
+        inp.theta_l = fb.load_angle
+        inp.tau_f, inp.tau_g = tau_f, tau_g
+        if not x.obs_ready:
+            x.obs = self.observer.init_state(inp)
+            x.obs_ready = True
+        tau_d_hat = self.observer.update(x.obs, inp)
+
+        # state machine: disabled -> enabled (hold) -> running (track); fault latches
+        if fb.drive_fault:
+            x.fault |= FAULT_DRIVE
+        if theta_l < self.pos_min - self.overtravel or theta_l > self.pos_max + self.overtravel:
+            x.fault |= FAULT_OVERTRAVEL
+        if abs(omega_l) > 1.5 * self.speed_limit:
+            x.fault |= FAULT_OVERSPEED
+        if x.fault and sp.clear_fault and not fb.drive_fault:
+            x.fault = 0
+            x.mode = DISABLED
+        if x.fault:
+            x.mode = FAULT
+        elif not sp.enable:
+            x.mode = DISABLED
+        elif x.mode in (DISABLED, FAULT):
+            x.mode = ENABLED
+            x.ref_pos, x.ref_vel, x.goal = theta_l, 0.0, theta_l
+            x.collision, x.reaction, x.reaction_ticks, x.enabled_ticks = False, 0, 0, 0
+        elif sp.run:
+            x.mode = RUNNING
+        else:
+            x.mode = ENABLED
+
+        # collision detection: threshold with hysteresis, raised with speed and acceleration
+        col = self.cfg.collision
+        thr = col.threshold + col.speed_gain * abs(omega_l) + col.accel_gain * self.a_max * (
+            1.0 if x.ref_vel != 0.0 and x.reaction == 0 else 0.0)
+        was = x.collision
+        x.enabled_ticks = x.enabled_ticks + 1 if x.mode in (ENABLED, RUNNING) else 0
+        if x.enabled_ticks <= self.warmup_ticks:
+            x.collision = False
+        elif abs(tau_d_hat) > thr:
+            x.collision = True
+        elif abs(tau_d_hat) < col.threshold - col.hysteresis:
+            x.collision = False
+        if x.mode >= ENABLED and x.mode != FAULT:
+            if x.collision and not was and x.reaction == 0 and self.reaction_code:
+                x.reaction = self.reaction_code
+                x.reaction_ticks = 0
+                x.ref_vel = 0.0
+                x.ref_pos = theta_l
+                x.goal = theta_l - sign(tau_d_hat) * self.retract if x.reaction == 4 else theta_l
+            elif x.reaction:
+                x.reaction_ticks += 1
+                if not x.collision and x.reaction_ticks >= self.release_ticks:
+                    x.reaction = 0
+                    x.ref_pos, x.ref_vel = theta_l, 0.0
+
+        # reference shaping (speed- and acceleration-limited), then the ISO speed supervisor
+        if x.mode == RUNNING and x.reaction == 0:
+            x.goal = sat(sp.position, self.pos_min, self.pos_max)
+        speed_limited = False
+        if x.mode >= ENABLED and x.mode != FAULT:
+            hold_only = x.reaction in (1, 2, 3)
+            if hold_only:
+                ref_acc = -x.ref_vel / self.dt
+                x.ref_vel = 0.0
+            else:
+                # critically damped tracker with acceleration and speed saturation
+                w = self.shaper_w
+                acc = w * w * (x.goal - x.ref_pos) - 2.0 * w * x.ref_vel
+                acc = sat(acc, -self.a_max, self.a_max)
+                vel = sat(x.ref_vel + acc * self.dt, -self.v_max, self.v_max)
+                ref_acc = (vel - x.ref_vel) / self.dt
+                x.ref_vel = vel
+                x.ref_pos += vel * self.dt
+            if abs(omega_l) > self.speed_limit:
+                speed_limited = True
+                x.ref_pos, x.ref_vel, ref_acc = theta_l, 0.0, 0.0
+        else:
+            ref_acc = 0.0
+
+        # impedance law, seed 000 eq. 3.7 (type 1) and 3.8 (type 2)
+        iq_ref = 0.0
+        tau_load = 0.0
+        if x.mode in (ENABLED, RUNNING):
+            j_d, c_d, k_d = self.soft_gains if x.reaction == 1 else self.gains
+            e = x.ref_pos - theta_l
+            de = x.ref_vel - omega_l
+            shaped = self.j / j_d
+            if x.reaction == 2:  # zero-torque float: back-drive assist, seed 000 eq. 2.17
+                tau_load = tau_g - tau_d_hat + ratio * tau_f
+            elif self.cfg.impedance.type == 1 or x.reaction == 1:
+                tau_load = shaped * (j_d * ref_acc + c_d * de + k_d * e - tau_d_hat) + \
+                    ratio * tau_f + tau_g + tau_d_hat
+            else:
+                tau_load = shaped * (j_d * ref_acc + c_d * de + k_d * e) + ratio * tau_f + tau_g
+            iq_ref = tau_load / (ratio * self.kt)
+        lim = self.cfg.limits.current
+        iq_sat = sat(iq_ref, -lim, lim)
+
+        x.ticks += 1
+        cmd.iq_ref = iq_sat
+        cmd.mode = x.mode
+        cmd.tau_d_hat = tau_d_hat
+        cmd.tau_m = tau_m
+        cmd.theta_l, cmd.omega_l = theta_l, omega_l
+        cmd.ref_pos, cmd.ref_vel, cmd.ref_acc = x.ref_pos, x.ref_vel, ref_acc
+        cmd.tau_ff_fric, cmd.tau_ff_grav = tau_f, tau_g
+        cmd.position_error = x.ref_pos - theta_l
+        cmd.collision = x.collision
+        cmd.speed_limited = speed_limited
+        cmd.saturated = iq_sat != iq_ref
+        cmd.reaction = x.reaction
+        cmd.fault = x.fault
