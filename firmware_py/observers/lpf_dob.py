@@ -3,7 +3,8 @@
 Q filters (``observer.q_order``):
 
 - 1: Q(s) = 1 / (tau s + 1);
-- 3: the binomial Q of seed 002 eq. 17, Q(s) = (3 tau s + 1) / ((tau s)^3 + 3 (tau s)^2 + 3 tau s + 1).
+- 3: the binomial Q of seed 002 eq. 17,
+  Q(s) = (3 tau s + 1) / ((tau s)^3 + 3 (tau s)^2 + 3 tau s + 1).
 
 Time constant: this module uses tau = 1 / w_c with w_c = 2 pi ``bandwidth_hz``. Seed 002 prints
 tau = 2 pi / w_c, which for the same number would put the filter 2 pi^2 (about 40x) slower
@@ -68,7 +69,8 @@ class LpfDob:
 
     def init_state(self, inp: ObserverInput) -> LpfDobState:
         u = self.ratio * (inp.tau_m - inp.tau_f) - inp.tau_g
-        return LpfDobState(zq=self.q.memory(u), zd=self.qs.memory(self.j * inp.omega_m / self.ratio))
+        w = self.j * inp.omega_m / self.ratio
+        return LpfDobState(zq=self.q.memory(u), zd=self.qs.memory(w))
 
     def update(self, s: LpfDobState, inp: ObserverInput) -> float:
         u = self.ratio * (inp.tau_m - inp.tau_f) - inp.tau_g  # seed 000 eq. 3.6

@@ -1,0 +1,58 @@
+"""One discrete IIR filter b(z)/a(z), designed once, stepped per tick without allocation.
+
+Transposed direct form II: the filter's memory is an ``array('d')`` owned by the observer's
+state, so the same coefficients serve any number of states (one per controller state).
+"""
+
+from __future__ import annotations
+
+from array import array
+from collections.abc import Sequence
+
+from scipy import signal
+
+
+class Iir:
+    """Coefficients of y = b(z)/a(z) x, normalised to a[0] = 1."""
+
+    __slots__ = ("_a", "_b", "_n", "_zi")
+
+    def __init__(self, b: Sequence[float], a: Sequence[float]) -> None:
+        a0 = float(a[0])
+        n = max(len(a), len(b))
+        bb = [float(v) / a0 for v in b] + [0.0] * (n - len(b))
+        aa = [float(v) / a0 for v in a] + [0.0] * (n - len(a))
+        self._b = array("d", bb)
+        self._a = array("d", aa)
+        self._n = n - 1
+        # memory of the steady state for a unit constant input (zeros if the DC gain is infinite)
+        zi = signal.lfilter_zi(bb, aa) if abs(sum(aa)) > 1e-12 else [0.0] * self._n
+        self._zi = array("d", (float(v) for v in zi))
+
+    @classmethod
+    def bilinear(cls, num: Sequence[float], den: Sequence[float], fs: float) -> Iir:
+        """The bilinear (Tustin) transform of the continuous num(s)/den(s) at rate fs."""
+        b, a = signal.bilinear(num, den, fs=fs)
+        return cls(b, a)
+
+    @property
+    def b(self) -> tuple[float, ...]:
+        return tuple(self._b)
+
+    @property
+    def a(self) -> tuple[float, ...]:
+        return tuple(self._a)
+
+    def memory(self, x0: float = 0.0) -> array:
+        """Fresh filter memory at the steady state of a constant input x0."""
+        return array("d", (v * x0 for v in self._zi))
+
+    def step(self, z: array, x: float) -> float:
+        """Filter one sample x, updating the memory z in place; returns y."""
+        b, a, n = self._b, self._a, self._n
+        y = b[0] * x + (z[0] if n else 0.0)
+        for k in range(n - 1):
+            z[k] = b[k + 1] * x - a[k + 1] * y + z[k + 1]
+        if n:
+            z[n - 1] = b[n] * x - a[n] * y
+        return y
