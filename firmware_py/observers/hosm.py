@@ -1,0 +1,169 @@
+"""HOSM disturbance observer: Luenberger observer + Levant's second-order differentiator.
+
+Seed 000 eq. 2.18 to 2.24 on the rigid load-side model (eq. 3.6), two states x = [theta_L,
+omega_L], u = i tau_M - i tau_f - tau_g, w = tau_d:
+
+    A = [[0, 1], [0, 0]],  B = [0, 1/J],  D = [0, -1/J],  C = [1, 0]
+    L = [2 w_o, w_o^2]  (double pole at -w_o, w_o = 2 pi bandwidth_hz), so in eq. 2.24
+    a1 = -w_o^2, a2 = -2 w_o and eq. 2.23 is w hat = -J (v3 + 2 w_o v2 + w_o^2 v1).
+
+The differentiator (eq. 2.21, lambda1 = 1.1, lambda2 = 1.5, lambda3 = 2) runs on the output
+error e = y - C z. ``M`` bounds |e'''| in rad/s^3, about max|d tau_d/dt| / J: an impact that
+rises by 30 N m in 5 ms on J = 11 kg m^2 needs M near 600 rad/s^3. The measured angle is the
+load encoder, else theta_M / i.
+
+Discretisation
+--------------
+The Luenberger part is linear and is discretised exactly (zero-order hold, scipy.signal.
+cont2discrete) with inputs [u, y]. The differentiator has two forms (``hosm_variant``):
+
+- ``euler``: explicit Euler of eq. 2.21, as seed 000 allows for a small sampling period.
+  At 1 kHz its sign term makes v3 chatter by about lambda1 M h, i.e. J lambda1 M h in the
+  estimate (12 N m for M = 1000 on this plant).
+- ``implicit``: implicit Euler, solved channel by channel. Each channel is
+  sigma+ + h k |sigma+|^p sign(sigma+) = r, with r the explicit prediction; the solution has the
+  sign of r and a magnitude found in closed form or by Newton steps. For the sign channel
+  (p = 0) this is a projection: v3 sticks to v2' when |v3 - v2'| <= h lambda1 M, which removes
+  the chattering of the discontinuous term (Acary, Brogliato; Carvalho Koch, Reichhartinger).
+
+Fractional powers in fixed point
+--------------------------------
+No per-tick ``**``: ``euler`` takes |x|^(2/3) and |x|^(1/2) from ``fxmath.PowTable`` (tables
+uniform in |x|^(1/2) so the steep part near zero keeps its resolution, saturated at a physical
+range derived from the torque bound). ``implicit`` solves the p = 1/2 channel as a quadratic
+in y = |sigma|^(1/2) (one integer square root) and the p = 2/3 channel as the cubic
+y^3 + c y^2 = |r| in y = |sigma|^(1/3), starting from the smaller of the two upper bounds
+|r|^(1/3) (a ``PowTable``) and (|r|/c)^(1/2) (an integer square root), then three Newton
+steps, which decrease monotonically to the root because the cubic is convex for y > 0; each
+step costs one division. The constants M^(1/3), M^(1/2) are computed once at construction.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+from firmware_py.config import ControllerConfig
+from firmware_py.fxmath import PowTable, sat, sign, sqrt_pos
+from firmware_py.observers import ObserverInput
+from firmware_py.observers.lpf_dob import TAU_D_BOUND
+
+LAMBDA1, LAMBDA2, LAMBDA3 = 1.1, 1.5, 2.0  # seed 000 after eq. 2.21
+NEWTON_STEPS = 3
+
+
+@dataclass(slots=True)
+class LevantState:
+    v1: float = 0.0  # f
+    v2: float = 0.0  # f'
+    v3: float = 0.0  # f''
+
+
+class LevantDifferentiator:
+    """Levant's second-order differentiator (seed 000 eq. 2.21) at a fixed sample period.
+
+    ``x_max`` is the range of |v1 - f| the fractional-power tables cover (beyond it the
+    correction saturates); the range of |v2 - v1'| is taken as x_max^(1/3) M^(2/3)."""
+
+    def __init__(self, m: float, dt: float, variant: str, x_max: float) -> None:
+        if variant not in ("euler", "implicit"):
+            raise ValueError(f"unknown HOSM variant '{variant}'")
+        self.implicit = variant == "implicit"
+        self.h = dt
+        self.k3 = LAMBDA3 * m ** (1.0 / 3.0)
+        self.k2 = LAMBDA2 * math.sqrt(m)
+        self.k1 = LAMBDA1 * m
+        x2 = x_max ** (1.0 / 3.0) * m ** (2.0 / 3.0)
+        self.pow23 = PowTable(2.0 / 3.0, x_max)
+        self.pow12 = PowTable(0.5, x2)
+        self.cbrt = PowTable(1.0 / 3.0, x_max)
+        self.c1 = dt * self.k3
+        self.c2 = dt * self.k2
+
+    def step(self, s: LevantState, f: float) -> None:
+        """Advance the estimates of f, f', f'' by one sample of f, in place."""
+        h = self.h
+        if not self.implicit:  # seed 000 eq. 2.21, explicit Euler
+            d1 = -self.k3 * self.pow23(s.v1 - f) + s.v2
+            d2 = -self.k2 * self.pow12(s.v2 - d1) + s.v3
+            d3 = -self.k1 * sign(s.v3 - d2)
+            s.v1 += h * d1
+            s.v2 += h * d2
+            s.v3 += h * d3
+            return
+        # implicit Euler, channel by channel
+        r = s.v1 + h * s.v2 - f
+        a = -r if r < 0.0 else r
+        c = self.c1
+        y = self.cbrt(a)
+        if c > 0.0:
+            y = min(y, sqrt_pos(a / c))
+        for _ in range(NEWTON_STEPS):
+            den = y * (3.0 * y + 2.0 * c)
+            if den <= 0.0:
+                break
+            y -= (y * y * (y + c) - a) / den
+        sigma = sign(r) * y * y * y
+        v1 = f + sigma
+        d1 = (v1 - s.v1) / h
+        r = s.v2 + h * s.v3 - d1
+        a = -r if r < 0.0 else r
+        y = 0.5 * (sqrt_pos(self.c2 * self.c2 + 4.0 * a) - self.c2)
+        v2 = d1 + sign(r) * y * y
+        d2 = (v2 - s.v2) / h
+        r = s.v3 - d2
+        step = h * self.k1
+        v3 = d2 if -step <= r <= step else s.v3 - step * sign(r)
+        s.v1, s.v2, s.v3 = v1, v2, v3
+
+
+@dataclass(slots=True)
+class HosmState:
+    z1: float = 0.0  # Luenberger estimate of theta_L
+    z2: float = 0.0  # Luenberger estimate of omega_L
+    lev: LevantState | None = None
+
+
+class Hosm:
+    """HOSM disturbance observer on the rigid load-side model."""
+
+    name = "hosm"
+
+    def __init__(self, cfg: ControllerConfig) -> None:
+        m = cfg.model
+        ob = cfg.observer
+        self.ratio = m.ratio
+        self.j = m.j
+        wo = 2.0 * math.pi * ob.bandwidth_hz
+        self.l1, self.l2 = 2.0 * wo, wo * wo
+        a = np.array([[-self.l1, 1.0], [-self.l2, 0.0]])  # A - L C
+        b = np.array([[0.0, self.l1], [1.0 / m.j, self.l2]])  # inputs [u, y]
+        ad, bd, _, _, _ = signal.cont2discrete((a, b, np.eye(2), np.zeros((2, 2))), cfg.dt)
+        self.ad = tuple(tuple(float(v) for v in row) for row in ad)
+        self.bd = tuple(tuple(float(v) for v in row) for row in bd)
+        e_max = TAU_D_BOUND / (self.j * self.l2)  # static output error at the torque bound
+        self.diff = LevantDifferentiator(ob.hosm_m, cfg.dt, ob.hosm_variant, e_max)
+        self.v3_bound = 2.0 * TAU_D_BOUND / self.j
+
+    def _y(self, inp: ObserverInput) -> float:
+        return inp.theta_l if inp.theta_l == inp.theta_l else inp.theta_m / self.ratio
+
+    def init_state(self, inp: ObserverInput) -> HosmState:
+        return HosmState(z1=self._y(inp), z2=inp.omega_m / self.ratio, lev=LevantState())
+
+    def update(self, s: HosmState, inp: ObserverInput) -> float:
+        u = self.ratio * (inp.tau_m - inp.tau_f) - inp.tau_g
+        y = self._y(inp)
+        lev = s.lev
+        self.diff.step(lev, y - s.z1)
+        lev.v3 = sat(lev.v3, -self.v3_bound, self.v3_bound)
+        # seed 000 eq. 2.23 with eq. 2.24: a1 = -l2, a2 = -l1, (C A D)^-1 = -J
+        w = -self.j * (lev.v3 + self.l1 * lev.v2 + self.l2 * lev.v1)
+        ad, bd = self.ad, self.bd
+        z1 = ad[0][0] * s.z1 + ad[0][1] * s.z2 + bd[0][0] * u + bd[0][1] * y  # eq. 2.19
+        s.z2 = ad[1][0] * s.z1 + ad[1][1] * s.z2 + bd[1][0] * u + bd[1][1] * y
+        s.z1 = z1
+        return sat(w, -TAU_D_BOUND, TAU_D_BOUND)
