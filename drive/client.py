@@ -30,7 +30,6 @@ class DriveClient:
         self.tx_ids = frozenset((ids["DriveControl"], ids["Setpoint"], ids["Telemetry"]))
         self._m_fb = self.proto.message("Feedback")
         self._m_aux = self.proto.message("FeedbackAux")
-        self._m_tel = self.proto.message("Telemetry")
         self.fb = Feedback()
         self.heartbeat: dict[str, float] = {}
         self._fb_tick = -1
@@ -86,11 +85,11 @@ class DriveClient:
         return self._send(self.proto.ids["Setpoint"], self.proto.setpoint(iq_ref, counter))
 
     def send_telemetry(self, cmd: Command, tick: int) -> can.Message:
-        data = self._m_tel.encode({
-            "TorqueEstimate": max(-163.8, min(163.8, cmd.tau_d_hat)),
+        data = self.proto.encode_saturated("Telemetry", {
+            "TorqueEstimate": cmd.tau_d_hat,
             "ControllerMode": cmd.mode, "Collision": int(cmd.collision),
             "SpeedLimited": int(cmd.speed_limited), "TorqueSaturated": int(cmd.saturated),
             "ReactionActive": int(cmd.reaction != 0), "Reaction": cmd.reaction,
-            "PositionError": max(-0.3276, min(0.3276, cmd.position_error)), "Tick": tick & 0xFF,
-        }, scaling=True, strict=False)
+            "PositionError": cmd.position_error, "Tick": tick & 0xFF,
+        })
         return self._send(self.proto.ids["Telemetry"], data)

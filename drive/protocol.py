@@ -95,6 +95,20 @@ class NodeProtocol:
         except (KeyError, ValueError, cantools.database.EncodeError) as exc:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
 
+    @functools.cached_property
+    def _ranges(self) -> dict[str, tuple[tuple[str, float, float], ...]]:
+        return {m.name: tuple((s.name, float(s.minimum), float(s.maximum)) for s in m.signals
+                              if s.minimum is not None and s.maximum is not None)
+                for m in database().messages}
+
+    def encode_saturated(self, name: str, signals: dict[str, Any]) -> bytes:
+        """Hot-path encode with every value clamped to its DBC range (measurements saturate
+        like a real sensor instead of wrapping or failing)."""
+        for sig, lo, hi in self._ranges[name]:
+            v = signals[sig]
+            signals[sig] = lo if v < lo else hi if v > hi else v
+        return self.message(name).encode(signals, scaling=True, strict=False)
+
     def decode(self, name: str, data: bytes | bytearray) -> dict[str, Any]:
         try:
             return self.message(name).decode(bytes(data), decode_choices=False)  # type: ignore[return-value]

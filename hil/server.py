@@ -53,17 +53,16 @@ class HilDrive:
         self._sensed_tick = -1
         ids = self.proto.ids
         self._id_ctrl, self._id_sp = ids["DriveControl"], ids["Setpoint"]
-        self._msgs = {n: (ids[n], self.proto.message(n)) for n in
-                      ("Feedback", "FeedbackAux", "HilTruth", "HilTruthState", "Heartbeat")}
+        self._ids = ids
 
     @property
     def tick(self) -> int:
         return self.x.tick
 
     def _send(self, name: str, signals: dict[str, float | int]) -> None:
-        fid, msg = self._msgs[name]
-        data = msg.encode(signals, scaling=True, strict=False)
-        self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        data = self.proto.encode_saturated(name, signals)
+        self.bus.send(can.Message(arbitration_id=self._ids[name], data=data,
+                                  is_extended_id=False, is_rx=False))
 
     def publish(self) -> None:
         """Send this tick's feedback (and aux, truth, heartbeat)."""

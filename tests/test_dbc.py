@@ -1,0 +1,135 @@
+"""The DBC loads strictly, round-trips, fits the bus budget, and agrees with the code."""
+
+from __future__ import annotations
+
+import ast
+import math
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+
+import drive
+import hil
+from drive.bus import virtual_pair
+from drive.client import DriveClient
+from drive.protocol import NodeProtocol, bus_load, crc8_j1850, database, dbc_path, frame_bits
+from firmware_py.step import Command
+from hil.params import PlantParams
+from hil.server import HilDrive
+
+
+def test_loads_strictly_from_the_installed_package() -> None:
+    db = cantools.database.load_file(dbc_path(), strict=True)
+    names = {m.name for m in db.messages}
+    assert {"Setpoint", "DriveControl", "Feedback", "FeedbackAux", "Heartbeat", "Telemetry",
+            "HilTruth", "HilTruthState"} <= names
+
+
+@pytest.mark.parametrize("msg", database().messages, ids=lambda m: m.name)
+def test_every_message_round_trips_at_its_range_limits(msg) -> None:
+    for pick in (lambda s: s.minimum, lambda s: s.maximum):
+        values = {s.name: pick(s) for s in msg.signals}
+        decoded = msg.decode(msg.encode(values, strict=True), decode_choices=False)
+        for s in msg.signals:
+            assert decoded[s.name] == pytest.approx(values[s.name], abs=s.scale / 2 + 1e-12)
+
+
+def test_crc8_j1850_check_value() -> None:
+    # the catalogued check value of CRC-8/SAE-J1850 over "123456789"
+    assert crc8_j1850(b"123456789") == 0x4B
+
+
+def test_setpoint_end_to_end_protection_rejects_corruption() -> None:
+    proto = NodeProtocol(1)
+    data = bytearray(proto.setpoint(1.5, 42))
+    assert proto.check_setpoint(data) == (pytest.approx(1.5), 42)
+    data[0] ^= 0x01
+    assert proto.check_setpoint(data) is None
+    # the CRC covers the frame ID: node 2 does not accept node 1's frame
+    assert NodeProtocol(2).check_setpoint(proto.setpoint(1.5, 42)) is None
+
+
+def test_node_addressing_keeps_axes_apart() -> None:
+    ids = [set(NodeProtocol(n).ids.values()) for n in range(1, 32)]
+    for a in range(len(ids)):
+        for b in range(a + 1, len(ids)):
+            assert not ids[a] & ids[b]
+    assert NodeProtocol(1).ids["Setpoint"] == 0x22
+    assert NodeProtocol(5).ids["Setpoint"] == (5 << 5) | 2
+
+
+def test_bus_load_of_one_axis_is_under_40_percent() -> None:
+    # 4-byte set point + 8-byte feedback + 6-byte aux at 1 kHz, telemetry 100 Hz, heartbeat 10 Hz
+    by_hand = (95 + 135 + 115) * 1000 + 135 * 100 + 135 * 10
+    assert frame_bits(8) == 135 and frame_bits(4) == 95 and frame_bits(6) == 115
+    assert bus_load()["total_pct"] == pytest.approx(100 * by_hand / 1e6)
+    assert bus_load()["total_pct"] < 40.0
+
+
+def _signal_names_used_in_code() -> set[str]:
+    """Signal names the code spells out: keys of signal dicts and ``sig["Name"]`` lookups."""
+    used: set[str] = set()
+
+    def signal_like(node: ast.AST | None) -> bool:
+        return (isinstance(node, ast.Constant) and isinstance(node.value, str)
+                and node.value[:1].isupper() and node.value.isidentifier())
+
+    for pkg in (drive, hil):
+        for path in Path(pkg.__file__).parent.rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Dict) and node.keys and all(map(signal_like, node.keys)):
+                    used.update(k.value for k in node.keys)  # type: ignore[union-attr]
+                elif isinstance(node, ast.Subscript) and signal_like(node.slice):
+                    used.add(node.slice.value)  # type: ignore[attr-defined]
+    return used
+
+
+def test_every_name_the_code_uses_is_in_the_dbc() -> None:
+    used = _signal_names_used_in_code()
+    names = {m.name for m in database().messages}
+    signals = {s.name for m in database().messages for s in m.signals}
+    assert {"IqRef", "MotorAngle", "ExternalTorque"} <= used
+    unknown = used - signals - names
+    assert not unknown, f"code uses signal names missing from the DBC: {sorted(unknown)}"
+
+
+def test_frames_the_code_sends_decode_with_every_signal() -> None:
+    """Every frame sent by the HIL and the client decodes strictly with all its signals."""
+    ctl_bus, hil_bus = virtual_pair()
+    try:
+        client = DriveClient(ctl_bus, 1)
+        hil_drive = HilDrive(hil_bus, PlantParams(), 1)
+        client.send_control("enable", 20)
+        client.send_setpoint(0.5, 0)
+        client.send_telemetry(Command(tau_d_hat=3.0, collision=True), 0)
+        hil_drive.publish()
+        seen = set()
+        for bus in (ctl_bus, hil_bus):
+            while (msg := bus.recv(timeout=0.0)) is not None:
+                m = database().get_message_by_frame_id(msg.arbitration_id)
+                sig = m.decode(msg.data, decode_choices=False)
+                assert set(sig) == {s.name for s in m.signals}
+                assert all(math.isfinite(float(v)) for v in sig.values())
+                seen.add(m.name)
+        assert seen == {m.name for m in database().messages}
+    finally:
+        ctl_bus.shutdown()
+        hil_bus.shutdown()
+
+
+def test_client_ignores_truth_and_its_own_frames() -> None:
+    proto = NodeProtocol(1)
+    ctl_bus, other = virtual_pair()
+    try:
+        client = DriveClient(ctl_bus, 1)
+        for name in ("HilTruth", "HilTruthState", "Setpoint", "DriveControl", "Telemetry"):
+            assert not client.accepts(proto.ids[name])
+            data = bytes(proto.message(name).length)
+            frame = can.Message(arbitration_id=proto.ids[name], data=data)
+            assert client.feed(frame) is False
+        assert client.fb.motor_angle == 0.0
+    finally:
+        ctl_bus.shutdown()
+        other.shutdown()

@@ -1,0 +1,181 @@
+"""The lockstep loop over a python-can bus: determinism, truth isolation, watchdog, echo."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import can
+import numpy as np
+import pytest
+
+from drive.bus import virtual_pair
+from drive.cli import main
+from drive.loop import ControlLoop
+from drive.protocol import NodeProtocol
+from drive.record import COMMAND_COLS
+from drive.scenario import demo, hold
+from drive.sim import run_in_process
+from hil.server import FAULT, HilDrive
+
+
+def _digest(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_two_lockstep_demos_write_identical_signals(tmp_path, capsys) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["demo", "--out", str(a)]) == 0
+    assert main(["demo", "--out", str(b)]) == 0
+    assert _digest(a / "signals.csv") == _digest(b / "signals.csv")
+    for name in ("signals.csv", "bus.log", "report.json", "plot.png"):
+        assert (a / name).stat().st_size > 0
+    out = capsys.readouterr().out
+    assert "final position" in out and "real-time factor" in out
+
+
+def test_demo_reaches_and_holds_30_degrees_and_detects_the_hand(plant, cfg) -> None:
+    sc = demo()
+    r = run_in_process(sc.plant_params(plant), cfg, sc)
+    err = math.degrees(r.loop.stats.true_load_angle) - 30.0
+    assert abs(err) < 0.3  # 1 % of the move
+    assert r.loop.stats.peak_contact_force > 10.0  # the hand did strike
+    t_detect = r.loop.stats.first_collision_tick * cfg.dt
+    assert 2.0 <= t_detect < 2.05
+    assert r.hil.status.missed == 0 and r.loop.stats.lost_ticks == 0
+
+
+class _LyingTruthHil(HilDrive):
+    """Sends garbage in every ground-truth frame."""
+
+    def _send(self, name, signals):
+        if name.startswith("HilTruth"):
+            signals = {k: (v if k == "Tick" else -float(v) * 7.0 + 3.0) for k, v in signals.items()}
+            if name == "HilTruth":
+                signals["ContactForce"] = 12.0
+                signals["ContactActive"] = 1
+        super()._send(name, signals)
+
+
+def _commands(hil_cls, plant, cfg, tmp_path):
+    sc = demo()
+    ctl_bus, hil_bus = virtual_pair()
+    hil = hil_cls(hil_bus, sc.plant_params(plant), 1)
+    loop = ControlLoop(ctl_bus, cfg, sc, tmp_path)
+    loop.hello()
+    hil.poll(0.0)
+    for _ in range(2500):
+        hil.publish()
+        assert loop.service(0.0)
+        hil.poll(0.0)
+        hil.advance()
+    loop.close()
+    ctl_bus.shutdown()
+    hil_bus.shutdown()
+    d = np.genfromtxt(tmp_path / "signals.csv", delimiter=",", names=True)
+    return d
+
+
+def test_the_controller_never_reads_the_hil_truth(plant, cfg, tmp_path) -> None:
+    (tmp_path / "honest").mkdir()
+    (tmp_path / "lying").mkdir()
+    honest = _commands(HilDrive, plant, cfg, tmp_path / "honest")
+    lying = _commands(_LyingTruthHil, plant, cfg, tmp_path / "lying")
+    assert not np.array_equal(honest["true_tau_d"], lying["true_tau_d"])  # truth differed
+    for col in COMMAND_COLS:
+        assert np.array_equal(honest[f"cmd_{col}"], lying[f"cmd_{col}"]), col
+
+
+def test_watchdog_latches_a_fault_until_an_explicit_clear(plant) -> None:
+    ctl_bus, hil_bus = virtual_pair()
+    proto = NodeProtocol(1)
+    try:
+        hil = HilDrive(hil_bus, plant, 1)
+        ctrl = lambda req: ctl_bus.send(can.Message(  # noqa: E731
+            arbitration_id=proto.ids["DriveControl"],
+            data=proto.encode("DriveControl", {"Request": req, "Mode": 0, "WatchdogMs": 0}),
+            is_extended_id=False))
+        ctrl(1)
+        hil.poll(0.0)
+        for k in range(5):  # healthy commands
+            hil.publish()
+            ctl_bus.send(can.Message(arbitration_id=proto.ids["Setpoint"],
+                                     data=proto.setpoint(1.0, k), is_extended_id=False))
+            hil.poll(0.0)
+            hil.advance()
+        assert hil.u.torque_on
+        for _ in range(19):  # commands stop: torque stays on until 20 ms have passed
+            hil.publish()
+            hil.poll(0.0)
+            hil.advance()
+        assert hil.status.state != FAULT
+        hil.publish()
+        hil.poll(0.0)
+        hil.advance()
+        assert hil.status.state == FAULT and hil.status.faults & 0x1
+        for _ in range(3):  # valid commands again do not lift it
+            hil.publish()
+            ctl_bus.send(can.Message(arbitration_id=proto.ids["Setpoint"],
+                                     data=proto.setpoint(1.0, hil.tick), is_extended_id=False))
+            hil.poll(0.0)
+            hil.advance()
+            assert hil.status.state == FAULT and not hil.u.torque_on and hil.x.iq == pytest.approx(
+                0.0, abs=1e-3)
+        ctrl(1)  # enabling does not lift it either
+        hil.poll(0.0)
+        assert hil.status.state == FAULT
+        ctrl(3)  # only an explicit clear does
+        hil.poll(0.0)
+        assert hil.status.state != FAULT and hil.status.faults == 0
+    finally:
+        ctl_bus.shutdown()
+        hil_bus.shutdown()
+
+
+def test_corrupted_setpoints_are_not_applied(plant) -> None:
+    ctl_bus, hil_bus = virtual_pair()
+    proto = NodeProtocol(1)
+    try:
+        hil = HilDrive(hil_bus, plant, 1)
+        data = bytearray(proto.setpoint(5.0, 0))
+        data[1] ^= 0x40
+        hil.handle(can.Message(arbitration_id=proto.ids["Setpoint"], data=data))
+        assert hil.pending is None and hil.status.bad_frames == 1
+        # a set point for another tick is not taken for this one
+        hil.handle(can.Message(arbitration_id=proto.ids["Setpoint"], data=proto.setpoint(5.0, 9)))
+        assert hil.pending is None
+    finally:
+        ctl_bus.shutdown()
+        hil_bus.shutdown()
+
+
+def test_loop_ignores_its_own_echo(cfg) -> None:
+    ctl_bus, other = virtual_pair()
+    try:
+        loop = ControlLoop(ctl_bus, cfg, hold(1.0, 10.0))
+        proto = NodeProtocol(1)
+        echo = can.Message(arbitration_id=proto.ids["Setpoint"], data=proto.setpoint(1.0, 0))
+        assert loop.on_frame(echo) is False
+        assert loop.stats.ticks == 0
+    finally:
+        ctl_bus.shutdown()
+        other.shutdown()
+
+
+def test_records_survive_an_interrupt(plant, cfg, tmp_path, monkeypatch) -> None:
+    sc = hold(2.0, 10.0)
+    calls = {"n": 0}
+    original = ControlLoop._tick
+
+    def interrupted(self):
+        calls["n"] += 1
+        if calls["n"] == 700:
+            raise KeyboardInterrupt
+        original(self)
+
+    monkeypatch.setattr(ControlLoop, "_tick", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_in_process(plant, cfg, sc, tmp_path)
+    rows = (tmp_path / "signals.csv").read_text().splitlines()
+    assert len(rows) == 1 + 699  # header + every tick stepped before the interrupt
+    assert (tmp_path / "bus.log").read_text().count("\n") > 699 * 3
