@@ -33,6 +33,11 @@ from firmware_py.fxmath import sat
 from firmware_py.observers import ObserverInput
 from firmware_py.observers.lpf_dob import TAU_D_BOUND
 
+# default torque_rate (N m/s): with the 19-bit load encoder the filter can follow a 10 ms hand
+# impact; from the 14-bit motor encoder alone, a faster filter is noise-dominated
+RATE_LOAD_ENCODER = 2.0e4
+RATE_MOTOR_ONLY = 3.0e3
+
 
 @dataclass(slots=True)
 class FlexKfState:
@@ -45,13 +50,15 @@ class FlexKf:
 
     name = "flex_kf"
 
-    def __init__(self, cfg: ControllerConfig, *, torque_rate: float = 4.0e4,
+    def __init__(self, cfg: ControllerConfig, *, torque_rate: float | None = None,
                  motor_torque_noise: float = 2.0e-3, c_s: float = 0.0,
                  rate_state: bool = False, load_encoder: bool | None = None) -> None:
         m = cfg.model
         i, jm, jl, ks = m.ratio, m.j_m, m.j_l, m.k_s
         self.ratio = i
         self.use_load = cfg.loop.use_load_encoder if load_encoder is None else load_encoder
+        if torque_rate is None:
+            torque_rate = RATE_LOAD_ENCODER if self.use_load else RATE_MOTOR_ONLY
         n = 6 if rate_state else 5
         a = np.zeros((n, n))
         a[0, 1] = 1.0

@@ -9,13 +9,16 @@ omega_L], u = i tau_M - i tau_f - tau_g, w = tau_d:
 
 The differentiator (eq. 2.21, lambda1 = 1.1, lambda2 = 1.5, lambda3 = 2) runs on the output
 error e = y - C z. ``M`` bounds |e'''| in rad/s^3, about max|d tau_d/dt| / J: an impact that
-rises by 30 N m in 5 ms on J = 11 kg m^2 needs M near 600 rad/s^3. The measured angle is the
-load encoder, else theta_M / i.
+rises by 30 N m in 5 ms on J = 11 kg m^2 needs M near 600 rad/s^3. The measured angle is
+theta_M / i: the motor carries 99 % of J, whereas the light link's angle shows the 55 Hz twist
+mode that the rigid model cannot explain (with the load encoder the estimate rang by +-30 N m).
 
 Discretisation
 --------------
-The Luenberger part is linear and is discretised exactly (zero-order hold, scipy.signal.
-cont2discrete) with inputs [u, y]. The differentiator has two forms (``hosm_variant``):
+The Luenberger part is the exact zero-order-hold model (scipy.signal.cont2discrete) with a
+discrete gain that puts the double pole at exp(-w_o h); its error dynamics then do not depend
+on the speed, and eq. 2.23's gain is scaled so that its static gain on those discrete error
+dynamics is exactly one. The differentiator has two forms (``hosm_variant``):
 
 - ``euler``: explicit Euler of eq. 2.21, as seed 000 allows for a small sampling period.
   At 1 kHz its sign term makes v3 chatter by about lambda1 M h, i.e. J lambda1 M h in the
@@ -139,31 +142,37 @@ class Hosm:
         self.j = m.j
         wo = 2.0 * math.pi * ob.bandwidth_hz
         self.l1, self.l2 = 2.0 * wo, wo * wo
-        a = np.array([[-self.l1, 1.0], [-self.l2, 0.0]])  # A - L C
-        b = np.array([[0.0, self.l1], [1.0 / m.j, self.l2]])  # inputs [u, y]
+        a = np.array([[0.0, 1.0], [0.0, 0.0]])
+        b = np.array([[0.0, 0.0], [1.0 / m.j, -1.0 / m.j]])  # inputs [u, w]
         ad, bd, _, _, _ = signal.cont2discrete((a, b, np.eye(2), np.zeros((2, 2))), cfg.dt)
+        # discrete Luenberger gain: double pole at exp(-w_o h), the image of -w_o
+        p = math.exp(-wo * cfg.dt)
+        ld = np.array([2.0 - 2.0 * p, (1.0 - p) ** 2 / cfg.dt])
+        # static error per unit w of the discrete error dynamics, to scale eq. 2.23 exactly
+        phi = ad - np.outer(ld, [1.0, 0.0])
+        e_per_w = float(np.linalg.solve(np.eye(2) - phi, bd[:, 1])[0])
+        self.w_gain = 1.0 / (self.l2 * e_per_w)
         self.ad = tuple(tuple(float(v) for v in row) for row in ad)
-        self.bd = tuple(tuple(float(v) for v in row) for row in bd)
+        self.bu = (float(bd[0, 0]), float(bd[1, 0]))
+        self.ld = (float(ld[0]), float(ld[1]))
         e_max = TAU_D_BOUND / (self.j * self.l2)  # static output error at the torque bound
         self.diff = LevantDifferentiator(ob.hosm_m, cfg.dt, ob.hosm_variant, e_max)
         self.v3_bound = 2.0 * TAU_D_BOUND / self.j
 
-    def _y(self, inp: ObserverInput) -> float:
-        return inp.theta_l if inp.theta_l == inp.theta_l else inp.theta_m / self.ratio
-
     def init_state(self, inp: ObserverInput) -> HosmState:
-        return HosmState(z1=self._y(inp), z2=inp.omega_m / self.ratio, lev=LevantState())
+        i = self.ratio
+        return HosmState(z1=inp.theta_m / i, z2=inp.omega_m / i, lev=LevantState())
 
     def update(self, s: HosmState, inp: ObserverInput) -> float:
         u = self.ratio * (inp.tau_m - inp.tau_f) - inp.tau_g
-        y = self._y(inp)
+        e = inp.theta_m / self.ratio - s.z1
         lev = s.lev
-        self.diff.step(lev, y - s.z1)
+        self.diff.step(lev, e)
         lev.v3 = sat(lev.v3, -self.v3_bound, self.v3_bound)
-        # seed 000 eq. 2.23 with eq. 2.24: a1 = -l2, a2 = -l1, (C A D)^-1 = -J
-        w = -self.j * (lev.v3 + self.l1 * lev.v2 + self.l2 * lev.v1)
-        ad, bd = self.ad, self.bd
-        z1 = ad[0][0] * s.z1 + ad[0][1] * s.z2 + bd[0][0] * u + bd[0][1] * y  # eq. 2.19
-        s.z2 = ad[1][0] * s.z1 + ad[1][1] * s.z2 + bd[1][0] * u + bd[1][1] * y
+        # seed 000 eq. 2.23 with eq. 2.24: a1 = -l2, a2 = -l1, (C A D)^-1 = -J (here w_gain)
+        w = self.w_gain * (lev.v3 + self.l1 * lev.v2 + self.l2 * lev.v1)
+        ad, bu, ld = self.ad, self.bu, self.ld
+        z1 = ad[0][0] * s.z1 + ad[0][1] * s.z2 + bu[0] * u + ld[0] * e  # eq. 2.19
+        s.z2 = ad[1][0] * s.z1 + ad[1][1] * s.z2 + bu[1] * u + ld[1] * e
         s.z1 = z1
         return sat(w, -TAU_D_BOUND, TAU_D_BOUND)

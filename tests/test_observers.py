@@ -1,0 +1,437 @@
+"""Disturbance observers: convergence on the plant, discretisation, HOSM differentiator,
+single-phase torque, and the twist-aware observer against the rigid LPF DOB on an impact."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from array import array
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from firmware_py.config import ControllerConfig
+from firmware_py.errors import ConfigError
+from firmware_py.observers import ObserverInput, make_observer
+from firmware_py.observers.backlash import BacklashTorque
+from firmware_py.observers.flex_kf import FlexKf
+from firmware_py.observers.hosm import LevantDifferentiator, LevantState
+from firmware_py.observers.lpf_dob import LpfDob
+from firmware_py.observers.medob import Medob
+from firmware_py.observers.phase_current import PhaseCurrentTorque
+from hil.params import Contact, Friction, PlantParams
+from hil.plant import SIX_STEP_A, Plant, PlantInput, Sensors
+
+FS = 1000.0
+CFG = ControllerConfig()
+
+
+def cfg_with(kind: str = "lpf_dob", use_load_encoder: bool = True, **observer: object) -> \
+        ControllerConfig:
+    return dataclasses.replace(
+        CFG, observer=dataclasses.replace(CFG.observer, kind=kind, **observer),
+        loop=dataclasses.replace(CFG.loop, use_load_encoder=use_load_encoder))
+
+
+def quiet_plant(fine_encoders: bool = True) -> PlantParams:
+    """No current noise or quantisation, no friction, no backlash, no gravity; with
+    ``fine_encoders`` the encoders resolve 24/26 bits so only the dynamics remain."""
+    p = PlantParams()
+    motor = dataclasses.replace(p.motor, current_noise_rms=0.0, current_lsb=0.0,
+                                encoder_cpr=(1 << 24) if fine_encoders else p.motor.encoder_cpr)
+    link = dataclasses.replace(p.link, gravity=0.0,
+                               load_encoder_cpr=(1 << 26) if fine_encoders else
+                               p.link.load_encoder_cpr)
+    gearbox = dataclasses.replace(p.gearbox, backlash=0.0,
+                                  friction=Friction(coulomb=0.0, viscous=0.0, stiction=0.0))
+    return dataclasses.replace(p, motor=motor, link=link, gearbox=gearbox)
+
+
+def fine_cfg(cfg: ControllerConfig) -> ControllerConfig:
+    """The controller's view of ``quiet_plant``: the same encoder resolution."""
+    return dataclasses.replace(cfg, model=dataclasses.replace(
+        cfg.model, motor_cpr=1 << 24, load_cpr=1 << 26))
+
+
+def feed(inp: ObserverInput, sen: Sensors, tau_g: float, use_load: bool = True) -> None:
+    inp.tau_m = CFG.model.kt * sen.iq
+    inp.theta_m, inp.omega_m = sen.motor_angle, sen.motor_speed
+    inp.theta_l = sen.load_angle if use_load else math.nan
+    inp.tau_f, inp.tau_g = 0.0, tau_g
+
+
+# --- construction -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind, cls", [("lpf_dob", LpfDob), ("medob", Medob),
+                                       ("flex_kf", FlexKf)])
+def test_make_observer_returns_each_kind(kind: str, cls: type) -> None:
+    obs = make_observer(cfg_with(kind))
+    assert isinstance(obs, cls)
+    assert obs.name == kind
+
+
+def test_make_observer_hosm() -> None:
+    assert make_observer(cfg_with("hosm")).name == "hosm"
+
+
+def test_medob_and_backlash_need_the_load_encoder() -> None:
+    with pytest.raises(ConfigError, match="load encoder"):
+        make_observer(cfg_with("medob", use_load_encoder=False))
+    with pytest.raises(ConfigError, match="load encoder"):
+        BacklashTorque(cfg_with(use_load_encoder=False))
+
+
+# --- convergence on the noiseless plant ---------------------------------------------------
+
+T0 = 0.1  # s, disturbance and motor current step on
+TAU_D = 5.0  # N m at the link
+IQ = 0.3  # A: i K_t i_q = 4.67 N m, the link creeps slowly
+
+
+def q_settle(order: int, bandwidth_hz: float, tol: float = 0.02) -> float:
+    """Time the continuous Q takes to settle to tol (s), from scipy, tau = 1/w_c."""
+    wc = 2.0 * math.pi * bandwidth_hz
+    tau = 1.0 / wc
+    num, den = {1: ([1.0], [tau, 1.0]), 2: ([1.0], [tau * tau, 2.0 * tau, 1.0]),
+                3: ([3.0 * tau, 1.0], [tau**3, 3.0 * tau**2, 3.0 * tau, 1.0])}[order]
+    t = np.linspace(0.0, 40.0 / wc, 20001)
+    _, y = signal.step((num, den), T=t)
+    return float(t[np.nonzero(np.abs(y - 1.0) > tol)[0][-1]])
+
+
+def run_step(obs: object, use_load: bool = True, seconds: float = 0.6) -> np.ndarray:
+    plant = Plant(quiet_plant())
+    x = plant.initial_state()
+    sen, inp, u = Sensors(), ObserverInput(), PlantInput(torque_on=True)
+    out = np.zeros(round(seconds * FS))
+    state = None
+    for k in range(out.size):
+        on = k >= round(T0 * FS)
+        u.iq_ref, u.load_torque = (IQ, -TAU_D) if on else (0.0, 0.0)  # tau_d = -load_torque
+        plant.sense(x, sen)
+        feed(inp, sen, 0.0, use_load)
+        if state is None:
+            state = obs.init_state(inp)
+        out[k] = obs.update(state, inp)
+        plant.advance(x, u)
+    return out
+
+
+CONVERGENCE = [
+    # name, config, settle time the bandwidth implies (s), tolerance on the 20 ms mean
+    ("lpf_dob q1", cfg_with("lpf_dob", q_order=1), 5.0 / (2 * math.pi * 20.0), 0.03),
+    ("lpf_dob q3", cfg_with("lpf_dob", q_order=3), q_settle(3, 20.0), 0.03),
+    ("medob q1", cfg_with("medob", q_order=1), q_settle(2, 20.0), 0.03),
+    ("medob q3", cfg_with("medob", q_order=3), q_settle(3, 20.0), 0.03),
+    # HOSM: double Luenberger pole at w_o; the rigid model sees the 55 Hz twist mode, so 10 %
+    ("hosm implicit", cfg_with("hosm", hosm_m=600.0, hosm_variant="implicit"),
+     8.0 / (2 * math.pi * 20.0), 0.10),
+    # explicit Euler at 1 kHz is slower and chatters (M = 30 is its best compromise here)
+    ("hosm euler", cfg_with("hosm", hosm_m=30.0, hosm_variant="euler"), 0.3, 0.10),
+]
+
+
+@pytest.mark.parametrize("name, cfg, settle, tol", CONVERGENCE, ids=[c[0] for c in CONVERGENCE])
+def test_converges_to_a_constant_disturbance(name: str, cfg: ControllerConfig, settle: float,
+                                             tol: float) -> None:
+    est = run_step(make_observer(fine_cfg(cfg)))
+    assert np.all(est[: round(T0 * FS)] == pytest.approx(0.0, abs=1e-6))
+    start = round((T0 + settle) * FS)
+    means = [float(np.mean(est[k:k + 20])) for k in range(start, est.size - 20, 10)]
+    worst = max(abs(m - TAU_D) for m in means)
+    assert worst < tol * TAU_D, f"{name}: 20 ms mean off by {worst:.3f} N m after {settle:.3f} s"
+    early = float(np.mean(est[round(T0 * FS) + 2: round(T0 * FS) + 7]))
+    assert abs(early - TAU_D) > tol * TAU_D  # it had something to converge from
+
+
+@pytest.mark.parametrize("use_load", [True, False])
+def test_flex_kf_converges_within_its_error_poles(use_load: bool) -> None:
+    obs = FlexKf(fine_cfg(cfg_with("flex_kf")), load_encoder=use_load)
+    settle = obs.settle_time()
+    assert settle < 0.2
+    est = run_step(obs, use_load=use_load)
+    start = round((T0 + settle) * FS)
+    means = [float(np.mean(est[k:k + 20])) for k in range(start, est.size - 20, 10)]
+    worst = max(abs(m - TAU_D) for m in means)
+    assert worst < 0.03 * TAU_D, f"20 ms mean off by {worst:.3f} N m after {settle:.3f} s"
+
+
+# --- discretisation against scipy -----------------------------------------------------------
+
+def independent_q(order: int, f_c: float, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear coefficients of Q(s) s^k, written out here independently of the module."""
+    tau = 1.0 / (2.0 * math.pi * f_c)
+    if order == 1:
+        num, den = np.array([1.0]), np.array([tau, 1.0])
+    elif order == 2:
+        num, den = np.array([1.0]), np.array([tau * tau, 2.0 * tau, 1.0])
+    else:
+        num = np.array([3.0 * tau, 1.0])
+        den = np.array([tau**3, 3.0 * tau**2, 3.0 * tau, 1.0])
+    num = np.polymul(num, np.r_[1.0, np.zeros(k)])
+    return signal.bilinear(num, den, fs=FS)
+
+
+def excitation(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    x = np.zeros(n)
+    x[5] = 1.0  # impulse
+    x[50:] += 1.0  # step
+    x[200:] += rng.normal(0.0, 1.0, n - 200)
+    return x
+
+
+@pytest.mark.parametrize("q_order", [1, 3])
+def test_lpf_dob_matches_scipy_bilinear(q_order: int) -> None:
+    cfg = cfg_with("lpf_dob", q_order=q_order, bandwidth_hz=35.0)
+    obs = LpfDob(cfg)
+    n = 400
+    tau_m, omega_m = excitation(n, 1), 30.0 * excitation(n, 2)
+    inp = ObserverInput()
+    s = obs.init_state(inp)
+    got = np.zeros(n)
+    for k in range(n):
+        inp.tau_m, inp.omega_m = float(tau_m[k]), float(omega_m[k])
+        got[k] = obs.update(s, inp)
+    m = cfg.model
+    bq, aq = independent_q(q_order, 35.0, 0)
+    bd, ad = independent_q(q_order, 35.0, 1)
+    want = signal.lfilter(bq, aq, m.ratio * tau_m) - signal.lfilter(bd, ad, m.j * omega_m / m.ratio)
+    want = np.clip(want, -500.0, 500.0)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("q_order, order_used", [(1, 2), (3, 3)])
+def test_medob_and_backlash_match_scipy_bilinear(q_order: int, order_used: int) -> None:
+    cfg = cfg_with("medob", q_order=q_order)
+    m = cfg.model
+    n = 400
+    th_m = 40.0 * excitation(n, 3)
+    th_l = 0.2 * excitation(n, 4)
+    tau_m = excitation(n, 5)
+    obs, bl = Medob(cfg), BacklashTorque(cfg)
+    inp = ObserverInput(theta_l=0.0)
+    s, sb = obs.init_state(inp), bl.init_state(inp)
+    got, got_bl = np.zeros(n), np.zeros(n)
+    for k in range(n):
+        inp.tau_m, inp.theta_m, inp.theta_l = float(tau_m[k]), float(th_m[k]), float(th_l[k])
+        got[k] = obs.update(s, inp)
+        got_bl[k] = bl.update(sb, inp)
+    bq, aq = independent_q(order_used, 20.0, 0)
+    b2, a2 = independent_q(order_used, 20.0, 2)
+    want = signal.lfilter(bq, aq, m.ratio * tau_m) - signal.lfilter(
+        b2, a2, m.ratio * m.j_m * th_m + m.j_l * th_l)
+    want = np.clip(want, -500.0, 500.0)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-7)
+    want_bl = np.clip(signal.lfilter(b2, a2, m.j_l * (th_m / m.ratio - th_l)), -500.0, 500.0)
+    np.testing.assert_allclose(got_bl, want_bl, rtol=1e-9, atol=1e-7)
+
+
+def test_flex_kf_prediction_matches_cont2discrete() -> None:
+    """With the gain zeroed, the filter is the model: compare it to signal.dlsim."""
+    cfg = cfg_with("flex_kf")
+    obs = FlexKf(cfg)
+    m = cfg.model
+    i, jm, jl, ks = m.ratio, m.j_m, m.j_l, m.k_s
+    a = np.array([[0, 1, 0, 0, 0], [-ks / (i * i * jm), 0, ks / (i * jm), 0, 0],
+                  [0, 0, 0, 1, 0], [ks / (i * jl), 0, -ks / jl, 0, -1 / jl], [0] * 5], float)
+    b = np.zeros((5, 2))
+    b[1, 0], b[3, 1] = 1 / jm, -1 / jl
+    sysd = signal.cont2discrete((a, b, np.eye(5), np.zeros((5, 2))), 1.0 / FS)
+    n = 200
+    u = np.c_[0.02 * excitation(n, 6), 0.5 * excitation(n, 7)]
+    x0 = np.array([0.0, 0.0, 0.0, 0.0, 1.5])
+    _, _, want = signal.dlsim(sysd, u, x0=x0)
+    obs.gain = tuple((0.0, 0.0) for _ in range(5))
+    inp = ObserverInput(theta_l=0.0)
+    s = obs.init_state(inp)
+    s.x[4] = 1.5
+    got = np.zeros((n, 5))
+    for k in range(n):
+        got[k] = s.x
+        inp.tau_m, inp.tau_g = float(u[k, 0]), float(u[k, 1])
+        obs.update(s, inp)
+    np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-10)
+
+
+# --- HOSM differentiator -------------------------------------------------------------------
+
+@pytest.mark.parametrize("variant, bounds", [
+    ("implicit", (0.001, 0.01, 0.03)),  # |v1 - f|/A, |v2 - f'|/(A w), |v3 - f''|/(A w^2)
+    ("euler", (0.02, 0.03, 0.08)),
+])
+def test_levant_differentiator_tracks_a_sine(variant: str, bounds: tuple[float, ...]) -> None:
+    amp, w, h = 1.0e-3, 4.0 * math.pi, 1.0e-3
+    d = LevantDifferentiator(2.0 * amp * w**3, h, variant, 1.0)  # M = 2 max|f'''|
+    s = LevantState()
+    err = np.zeros((5000, 3))
+    for k in range(5000):
+        t = k * h
+        d.step(s, amp * math.sin(w * t))
+        err[k] = (s.v1 - amp * math.sin(w * t), s.v2 - amp * w * math.cos(w * t),
+                  s.v3 + amp * w * w * math.sin(w * t))
+    worst = np.max(np.abs(err[2000:]), axis=0) / np.array([amp, amp * w, amp * w * w])
+    assert np.all(worst < np.array(bounds)), worst
+
+
+def test_implicit_hosm_does_not_chatter_on_a_constant_disturbance() -> None:
+    """On an exact rigid plant the implicit form settles exactly; explicit Euler chatters."""
+    spread = {}
+    for variant in ("implicit", "euler"):
+        cfg = cfg_with("hosm", hosm_m=600.0, hosm_variant=variant)
+        obs = make_observer(cfg)
+        j, i = cfg.model.j, cfg.model.ratio
+        th = w = 0.0
+        inp = ObserverInput()
+        s = obs.init_state(inp)
+        est = []
+        for k in range(600):
+            u, tau_d = (4.67, TAU_D) if k >= 100 else (0.0, 0.0)
+            inp.tau_m, inp.theta_m, inp.omega_m = u / i, th * i, w * i
+            est.append(obs.update(s, inp))
+            for _ in range(10):
+                w += 1e-4 * (u - tau_d) / j
+                th += 1e-4 * w
+        tail = np.array(est[300:])
+        spread[variant] = float(np.ptp(tail))
+        assert abs(float(np.mean(tail)) - TAU_D) < 0.05 * TAU_D
+    assert spread["implicit"] < 1e-3
+    assert spread["euler"] > 100.0 * spread["implicit"]
+
+
+# --- single-phase torque ---------------------------------------------------------------------
+
+def six_step(iq: float, n: int, ticks_per_sector: int = 3) -> list[float]:
+    return [SIX_STEP_A[(k // ticks_per_sector) % 6] * iq for k in range(n)]
+
+
+@pytest.mark.parametrize("iq", [2.0, -1.5])
+def test_phase_current_torque_with_half_fill_is_exact_on_six_step(iq: float) -> None:
+    cfg = cfg_with(phase_current_n=18)
+    est = PhaseCurrentTorque(cfg)
+    s = est.init_state()
+    out = [est.update(s, ip, iq) for ip in six_step(iq, 300)]
+    np.testing.assert_allclose(out[200:], cfg.model.kt * iq, rtol=1e-3)
+
+
+def test_phase_current_torque_as_printed_reads_four_thirds_on_six_step() -> None:
+    cfg = cfg_with(phase_current_n=18)
+    est = PhaseCurrentTorque(cfg, fill=0.75)
+    s = est.init_state()
+    out = np.array([est.update(s, ip, 2.0) for ip in six_step(2.0, 600)])
+    tau = cfg.model.kt * 2.0
+    tail = out[312:600]  # 16 whole electrical periods of 18 ticks
+    assert np.mean(tail) == pytest.approx(4.0 / 3.0 * tau, rel=1e-3)
+    assert set(np.round(tail / tau, 3)) == {1.0, 2.0}
+
+
+def test_phase_current_torque_stays_bounded_at_standstill_on_a_dead_sector() -> None:
+    cfg = cfg_with(phase_current_n=5)
+    est = PhaseCurrentTorque(cfg, fill=0.75)
+    s = est.init_state(0.2)
+    out = [est.update(s, 0.0, 1.0) for _ in range(500)]
+    assert max(out) <= cfg.model.kt * cfg.limits.current
+
+
+def test_phase_current_from_the_plant() -> None:
+    p = dataclasses.replace(quiet_plant(fine_encoders=False))
+    plant = Plant(p)
+    x = plant.initial_state()
+    sen, u = Sensors(), PlantInput(torque_on=True, iq_ref=1.0, load_torque=-15.0)
+    cfg = cfg_with(phase_current_n=12)
+    est = PhaseCurrentTorque(cfg)
+    s = est.init_state()
+    out = []
+    for _ in range(400):
+        plant.sense(x, sen)
+        out.append(est.update(s, sen.phase_current, u.iq_ref))
+        plant.advance(x, u)
+    assert np.mean(out[200:]) == pytest.approx(cfg.model.kt * 1.0, rel=0.05)
+
+
+# --- backlash add-on -------------------------------------------------------------------------
+
+def test_backlash_estimate_reads_the_twist_acceleration() -> None:
+    cfg = cfg_with()
+    bl = BacklashTorque(cfg)
+    m = cfg.model
+    amp, w = 1.0e-3, 2.0 * math.pi * 2.0
+    inp = ObserverInput(theta_l=0.0)
+    s = bl.init_state(inp)
+    got, want = [], []
+    for k in range(2000):
+        t = k / FS
+        inp.theta_l = 0.1 * t
+        inp.theta_m = m.ratio * (inp.theta_l + amp * math.sin(w * t))
+        got.append(bl.update(s, inp))
+        want.append(-m.j_l * amp * w * w * math.sin(w * t))
+    # a 2 Hz twist through the 20 Hz Q: the amplitude passes (|Q| = 0.99), delayed by ~11 deg
+    assert np.max(np.abs(got[1000:])) == pytest.approx(np.max(np.abs(want[1000:])), rel=0.03)
+
+
+# --- impact on a free hand: twist-aware vs rigid ------------------------------------------------
+
+def impact_run(observers: dict[str, object], use_load: dict[str, bool]) -> \
+        tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A PD on the motor (with gravity compensation) drives the link at 0.5 rad/s (0.25 m/s at
+    0.5 m) into a free ISO hand at 10 degrees. Realistic current noise and quantisation, 14-bit
+    motor and 19-bit load encoders, backlash; friction off so no friction model enters."""
+    p = PlantParams()
+    p = dataclasses.replace(
+        p, gearbox=dataclasses.replace(p.gearbox, friction=Friction(coulomb=0.0, viscous=0.0,
+                                                                    stiction=0.0)),
+        contact=Contact(kind="free", region="hand_fingers", surface_deg=10.0, lever=0.5))
+    plant = Plant(p)
+    x = plant.initial_state()
+    sen, inp, u = Sensors(), ObserverInput(), PlantInput(torque_on=True)
+    m = CFG.model
+    j_motor = m.j / m.ratio**2
+    wc = 2.0 * math.pi * 20.0
+    kp, kd = j_motor * wc * wc, 2.0 * wc * j_motor
+    ref = vref = 0.0
+    n = 600
+    truth = array("d")
+    est = {name: np.zeros(n) for name in observers}
+    states: dict[str, object] = {}
+    for k in range(n):
+        plant.sense(x, sen)
+        tau_g = p.gravity_torque(sen.load_angle)
+        for name, obs in observers.items():
+            feed(inp, sen, tau_g, use_load[name])
+            if name not in states:
+                states[name] = obs.init_state(inp)
+            est[name][k] = obs.update(states[name], inp)
+        vref = min(0.5, vref + 5.0e-3)
+        ref += vref / FS
+        tau = kp * (m.ratio * ref - sen.motor_angle) + kd * (m.ratio * vref - sen.motor_speed)
+        u.iq_ref = (tau + tau_g / m.ratio) / m.kt
+        plant.advance(x, u, trace=truth)
+    return np.asarray(truth).reshape(n, -1), est
+
+
+def peak_error(truth: np.ndarray, est: np.ndarray) -> tuple[float, float]:
+    """(true peak, relative peak error) over the 60 ticks from the first touch."""
+    touched = np.nonzero(np.abs(truth).max(axis=1) > 0.05)[0]
+    k0 = int(touched[0])
+    true_peak = float(np.max(np.abs(truth[k0:k0 + 60])))
+    est_peak = float(np.max(np.abs(est[k0:k0 + 61])))
+    return true_peak, (est_peak - true_peak) / true_peak
+
+
+def test_twist_aware_observer_beats_the_rigid_dob_on_a_free_hand_impact() -> None:
+    cfg_nl = cfg_with("flex_kf", use_load_encoder=False)
+    observers = {"lpf_dob": make_observer(cfg_with("lpf_dob")),
+                 "flex_kf": make_observer(cfg_with("flex_kf")),
+                 "flex_kf no load encoder": make_observer(cfg_nl)}
+    use_load = {"lpf_dob": False, "flex_kf": True, "flex_kf no load encoder": False}
+    truth, est = impact_run(observers, use_load)
+    res = {name: peak_error(truth, e) for name, e in est.items()}
+    true_peak = res["lpf_dob"][0]
+    assert 10.0 < true_peak < 60.0  # a real hand impact happened
+    report = ", ".join(f"{k}: {100 * v[1]:+.1f} %" for k, v in res.items())
+    print(f"\nfree-hand impact, true peak {true_peak:.2f} N m; peak error {report}")
+    e_lpf, e_kf, e_nl = (abs(res[k][1]) for k in observers)
+    assert e_kf < 0.15, report
+    assert e_kf < 0.5 * e_lpf, report
+    assert e_nl < e_lpf, report
