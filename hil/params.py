@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Literal
 
@@ -221,8 +220,3 @@ def load_plant(path: str | Path | None = None) -> PlantParams:
     if path is None:
         return PlantParams()
     return from_mapping(PlantParams, load_toml(path), "")
-
-
-def default_plant_toml() -> str:
-    """The shipped, commented plant file (``hil/plant.toml``)."""
-    return resources.files("hil").joinpath("plant.toml").read_text()

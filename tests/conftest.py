@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from firmware_py.config import ControllerConfig
@@ -16,3 +18,14 @@ def cfg() -> ControllerConfig:
 @pytest.fixture
 def plant() -> PlantParams:
     return PlantParams()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Under CI a skipped test is a failure: no core path may be skipped there."""
+    if not os.environ.get("CI"):
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter else []
+    if skipped:
+        reporter.write_line(f"CI: {len(skipped)} test(s) skipped; a skip counts as a failure")
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

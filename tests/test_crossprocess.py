@@ -1,0 +1,76 @@
+"""End to end: the HIL as a separate process on a bus shared between processes.
+
+Here that bus is python-can's ``udp_multicast`` inside a loopback-only network namespace made
+for the test (multicast never leaves it, and the bus is opened with hop_limit=0); where the
+kernel has vcan, socketcan on vcan0 is used as well. Under CI a missing namespace or vcan
+capability fails the test instead of skipping it."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+from drive.bus import MULTICAST_CHANNEL
+
+
+def _unavailable(reason: str) -> None:
+    if os.environ.get("CI"):
+        pytest.fail(f"cross-process test cannot run in CI: {reason}")
+    pytest.skip(reason)
+
+
+def _netns(name: str) -> None:
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        _unavailable("needs root and iproute2 for a network namespace")
+    made = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
+    if made.returncode != 0:
+        _unavailable(f"ip netns add failed: {made.stderr.strip()}")
+    subprocess.run(["ip", "netns", "exec", name, "sh", "-c",
+                    "ip link set lo up && ip route add 224.0.0.0/4 dev lo"], check=True)
+
+
+def _demo_in_namespace(ns: str, out: Path) -> dict:
+    cmd = ["ip", "netns", "exec", ns, sys.executable, "-m", "drive.cli", "demo",
+           "-i", "udp_multicast", "-c", MULTICAST_CHANNEL, "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return json.loads((out / "report.json").read_text())
+
+
+def _demo(out: Path) -> dict:
+    """The demo with its HIL in a separate process: socketcan on vcan0 where the kernel has
+    it, else udp_multicast in a namespace made for the test."""
+    if Path("/sys/class/net/vcan0").exists():
+        cmd = [sys.executable, "-m", "drive.cli", "demo", "-i", "socketcan", "-c", "vcan0",
+               "--out", str(out)]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        return json.loads((out / "report.json").read_text())
+    ns = f"jointsense-{uuid.uuid4().hex[:8]}"
+    _netns(ns)
+    try:
+        return _demo_in_namespace(ns, out)
+    finally:
+        subprocess.run(["ip", "netns", "del", ns], check=False)
+
+
+def test_demo_with_the_hil_in_another_process(tmp_path) -> None:
+    report = _demo(tmp_path / "xp")
+    assert report["bus"] in (f"udp_multicast:{MULTICAST_CHANNEL}", "socketcan:vcan0")
+    assert "separate process" in report["clock"]
+    assert report["ticks"] == 5000
+    assert abs(report["final_position_error_deg"]) < 0.3  # within 1 % of the 30 deg move
+    assert report["peak_contact_force_n"] > 10.0
+    # lockstep across processes is the same run as in-process, bit for bit
+    from drive.cli import main
+
+    assert main(["demo", "--out", str(tmp_path / "ip")]) == 0
+    assert (tmp_path / "xp" / "signals.csv").read_bytes() == (
+        tmp_path / "ip" / "signals.csv").read_bytes()
