@@ -1,0 +1,562 @@
+"""Shared machinery of ``jointsense characterise``: the rig, safety limits, raw-data log.
+
+A :class:`Rig` runs a host-side control law once per drive tick. By default it drives the HIL
+in process, lockstep (each tick: HIL feedback, law, set point, HIL integration); on a named
+bus it drives a real drive, paced by the drive's own feedback. Everything above the bus is the
+same code. Every sub-subcommand is a plan of segments; each segment's raw rows go to a CSV as
+they are produced, and ``--resume`` continues after the last complete segment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+from tqdm import tqdm
+
+from drive.bus import add_bus_arguments, bus_config, describe, open_bus, virtual_pair
+from drive.client import DriveClient
+from drive.errors import BusError, ConfigError, UsageError
+from firmware_py.config import ControllerConfig, Model, load_config
+from firmware_py.errors import JointsenseError
+from firmware_py.step import Feedback
+from hil.params import PlantParams, load_plant
+from hil.server import HilDrive
+
+COLUMNS = ("seg", "t", "phase", "w_target", "motor_angle", "motor_speed", "load_angle",
+           "iq_cmd", "iq", "load_torque", "pi", "end")
+FLUSH_EVERY = 500  # rows
+
+
+class LimitExceeded(JointsenseError):
+    """A safety limit tripped; the actuator has been brought to a safe stop."""
+
+
+@dataclass(frozen=True)
+class RigLimits:
+    """Hard limits checked at every tick (load side)."""
+
+    current: float  # A, |iq| command
+    load_speed: float  # rad/s
+    angle_min: float  # rad
+    angle_max: float  # rad
+
+
+@dataclass
+class Tick:
+    """One tick's measurement, in the units the laws use."""
+
+    t: float
+    motor_angle: float
+    motor_speed: float  # rad/s at the motor
+    load_angle: float
+    load_speed: float  # rad/s at the link (motor speed / ratio)
+    iq: float
+
+
+class RawLog:
+    """Incremental CSV of raw rows, one plan per file (its JSON on the first comment line)."""
+
+    def __init__(self, path: Path, sub: str, plan: dict[str, Any], done: set[int],
+                 rows: list[list[str]]) -> None:
+        self.path, self.sub, self.plan, self.done = path, sub, plan, done
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (kept open)
+        self._f.write(f"# jointsense characterise {sub} plan={json.dumps(plan)}\n")
+        self._w = csv.writer(self._f)
+        self._w.writerow(COLUMNS)
+        self._w.writerows(rows)
+        self._f.flush()
+        self._pending = 0
+
+    @classmethod
+    def create(cls, path: Path, sub: str, plan: dict[str, Any]) -> RawLog:
+        return cls(path, sub, plan, set(), [])
+
+    @classmethod
+    def resume(cls, path: Path, sub: str) -> RawLog:
+        """Reopen an interrupted sweep: keep its complete segments, drop a partial last one."""
+        plan, header, rows = read_csv_rows(path, sub)
+        done = {int(float(r[0])) for r in rows if r[-1] == "1"}
+        kept = [r for r in rows if int(float(r[0])) in done]
+        if header != list(COLUMNS):
+            raise ConfigError(f"{path}: unexpected columns (not a characterise CSV)")
+        return cls(path, sub, plan, done, kept)
+
+    def row(self, values: Sequence[float]) -> None:
+        self._w.writerow([f"{v:.9g}" for v in values] + ["0"])
+        self._pending += 1
+        if self._pending >= FLUSH_EVERY:
+            self.flush()
+
+    def end_segment(self, seg: int) -> None:
+        self._w.writerow([seg] + [""] * (len(COLUMNS) - 2) + ["1"])
+        self.done.add(seg)
+        self.flush()
+
+    def flush(self) -> None:
+        self._f.flush()
+        self._pending = 0
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def read_csv_rows(path: Path, sub: str) -> tuple[dict[str, Any], list[str], list[list[str]]]:
+    """Plan, header and rows of a characterise CSV; unreadable or foreign is a ConfigError."""
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            first = f.readline()
+            prefix = f"# jointsense characterise {sub} plan="
+            if not first.startswith(prefix):
+                raise ConfigError(f"{path}: not a 'characterise {sub}' CSV")
+            plan = json.loads(first[len(prefix):])
+            reader = csv.reader(f)
+            header = next(reader, [])
+            rows = [r for r in reader if len(r) == len(COLUMNS)]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})"
+                          ) from None
+    except json.JSONDecodeError:
+        raise ConfigError(f"{path}: damaged plan line") from None
+    return plan, header, rows
+
+
+def load_data(path: Path, sub: str) -> dict[str, np.ndarray]:
+    """The complete segments' rows of a CSV as float columns."""
+    _, _, rows = read_csv_rows(path, sub)
+    done = {int(float(r[0])) for r in rows if r[-1] == "1"}
+    data = np.array([[float(x) for x in r] for r in rows
+                     if r[-1] == "0" and int(float(r[0])) in done], dtype=float)
+    data = data.reshape(-1, len(COLUMNS))
+    return {name: data[:, k] for k, name in enumerate(COLUMNS)}
+
+
+def segments(data: dict[str, np.ndarray]) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    """The rows of each segment, in segment order."""
+    for seg in np.unique(data["seg"]):
+        m = data["seg"] == seg
+        yield int(seg), {k: v[m] for k, v in data.items()}
+
+
+class Rig:
+    """One axis under a host-side law: the in-process HIL (``bus_cfg`` None) or a real drive."""
+
+    def __init__(self, bus_cfg: dict[str, Any] | None, plant: PlantParams,
+                 cfg: ControllerConfig, limits: RigLimits, start_timeout: float = 2.0) -> None:
+        self.model: Model = cfg.model
+        self.limits = limits
+        self.dt = cfg.dt
+        self.start_timeout = start_timeout
+        self.hil: HilDrive | None = None
+        self._hil_bus: can.BusABC | None = None
+        if bus_cfg is None:
+            self.bus, self._hil_bus = virtual_pair()
+            self.hil = HilDrive(self._hil_bus, plant, cfg.loop.node_id)
+        else:
+            self.bus = open_bus(bus_cfg)
+        self.client = DriveClient(self.bus, cfg.loop.node_id, cfg.loop.use_load_encoder)
+        self.watchdog_ms = cfg.loop.watchdog_ms
+        self.log: RawLog | None = None
+        self.seg = 0
+        self.phase = 0
+        self.w_target = 0.0
+        self.pi = 0.0
+        self.load_torque = 0.0
+        self.iq_cmd = 0.0
+        self.ticks = 0
+        self.now = Tick(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self._stopping = False
+
+    # --- bus and clock ---------------------------------------------------------------------
+
+    def _feedback(self, timeout: float) -> Feedback:
+        """Advance the HIL (in process) and wait for the next tick's complete feedback."""
+        if self.hil is not None:
+            self.hil.poll(0.0)
+            self.hil.advance()
+            self.hil.publish()
+            timeout = 0.0
+        deadline = time.monotonic() + timeout
+        while True:
+            msg = self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+            if msg is None:
+                raise BusError(f"no feedback from drive node {self.client.proto.node_id} "
+                               f"within {timeout:g} s")
+            if self.client.feed(msg):
+                return self.client.fb
+
+    def _measure(self, fb: Feedback) -> Tick:
+        ratio = self.model.ratio
+        la = fb.load_angle if math.isfinite(fb.load_angle) else fb.motor_angle / ratio
+        self.now = Tick(self.ticks * self.dt, fb.motor_angle, fb.motor_speed, la,
+                        fb.motor_speed / ratio, fb.iq)
+        return self.now
+
+    def start(self) -> Tick:
+        """Clear faults, enable the drive with its watchdog, return the first measurement."""
+        self.client.send_control("clear_fault", self.watchdog_ms)
+        self.client.send_control("enable", self.watchdog_ms)
+        fb = self._feedback(self.start_timeout)
+        if fb.drive_fault:
+            raise BusError("the drive reports a fault after enable")
+        return self._measure(fb)
+
+    def step(self, iq: float, load_torque: float = 0.0) -> Tick:
+        """Send ``iq`` (A) for this tick, check the limits, return the next tick's measurement.
+
+        ``load_torque`` (N m at the link) drives the HIL's load actuator (HIL only)."""
+        lim = self.limits
+        if not self._stopping and abs(iq) > lim.current:
+            raise LimitExceeded(f"current command {iq:.3g} A exceeds the limit {lim.current:g} A")
+        iq = max(-lim.current, min(lim.current, iq))
+        if load_torque and self.hil is None:
+            raise UsageError("a load-side torque needs the HIL's load actuator (no bus named)")
+        if self.hil is not None:
+            self.hil.u.load_torque = load_torque
+        self.iq_cmd, self.load_torque = iq, load_torque
+        self.client.send_setpoint(iq, self.client.fb.tick)
+        now = self._measure(self._feedback(1.0))
+        self.ticks += 1
+        if self.log is not None and not self._stopping:
+            self.log.row((self.seg, now.t, self.phase, self.w_target, now.motor_angle,
+                          now.motor_speed, now.load_angle, iq, now.iq, load_torque, self.pi))
+        if self._stopping:
+            return now
+        if self.client.fb.drive_fault:
+            raise BusError("the drive reports a fault (watchdog or checksum)")
+        if abs(now.load_speed) > lim.load_speed:
+            raise LimitExceeded(f"link speed {now.load_speed:.3g} rad/s exceeds the limit "
+                                f"{lim.load_speed:g} rad/s")
+        if not lim.angle_min <= now.load_angle <= lim.angle_max:
+            raise LimitExceeded(f"link angle {math.degrees(now.load_angle):.1f} deg is outside "
+                                f"[{math.degrees(lim.angle_min):.0f}, "
+                                f"{math.degrees(lim.angle_max):.0f}] deg")
+        return now
+
+    # --- nominal model ---------------------------------------------------------------------
+
+    def gravity_motor(self, theta_l: float) -> float:
+        """Nominal gravity torque at the motor, m g l cos(theta_L) / i (seed 000 eq. 2.3)."""
+        return self.model.gravity_gain * math.cos(theta_l) / self.model.ratio
+
+    def iq_for(self, tau_motor: float) -> float:
+        return tau_motor / self.model.kt
+
+    # --- safe stop -------------------------------------------------------------------------
+
+    def safe_stop(self, max_s: float = 3.0, ramp_s: float = 0.2) -> None:
+        """Brake to rest with a speed loop (gravity held), then ramp the current to zero."""
+        self._stopping = True
+        try:
+            pi = SpeedPI(self.model, self.dt)
+            n = 0
+            still = 0
+            while n < max_s / self.dt and still < 50:
+                now = self.now
+                tau = self.gravity_motor(now.load_angle) + pi.update(0.0, now.load_speed)
+                self.step(self.iq_for(tau))
+                still = still + 1 if now.motor_speed == 0.0 else 0
+                n += 1
+            start = self.iq_cmd
+            steps = max(1, round(ramp_s / self.dt))
+            for k in range(steps):
+                self.step(start * (1.0 - (k + 1) / steps))
+        finally:
+            self._stopping = False
+
+    def close(self) -> None:
+        """Disable the drive and release the buses."""
+        try:
+            self.client.send_control("disable", self.watchdog_ms)
+        finally:
+            self.bus.shutdown()
+            if self._hil_bus is not None:
+                self._hil_bus.shutdown()
+
+    @contextmanager
+    def session(self) -> Iterator[Rig]:
+        """Enabled drive; a safe stop on any error or Ctrl-C, then disable."""
+        self.start()
+        try:
+            yield self
+        except (KeyboardInterrupt, JointsenseError):
+            if self.log is not None:
+                self.log.flush()
+            with suppress(BusError):  # a bus that is gone cannot be commanded any more
+                self.safe_stop()
+            raise
+        else:
+            self.safe_stop()
+        finally:
+            self.close()
+
+
+class SpeedPI:
+    """PI speed loop on the link speed, torque out at the motor (N m).
+
+    Gains from the nominal load-side inertia J: kp = J w_c, ki = kp w_c / 4 (w_c = 2 pi f)."""
+
+    def __init__(self, model: Model, dt: float, bandwidth_hz: float = 8.0) -> None:
+        wc = 2.0 * math.pi * bandwidth_hz
+        self.kp = model.j * wc / model.ratio
+        self.ki = self.kp * wc / 4.0
+        self.dt = dt
+        self.integral = 0.0
+
+    def update(self, v_ref: float, v: float) -> float:
+        e = v_ref - v
+        self.integral += self.ki * e * self.dt
+        return self.kp * e + self.integral
+
+
+class PositionPID:
+    """Motor-side position loop (cogging, backlash), torque out at the motor (N m).
+
+    Gains from the nominal motor-side inertia J/i^2 for bandwidth f, damping 0.7, ki = kp w/5."""
+
+    def __init__(self, model: Model, dt: float, bandwidth_hz: float = 25.0) -> None:
+        w = 2.0 * math.pi * bandwidth_hz
+        jm = model.j / model.ratio**2
+        self.kp, self.kd = jm * w * w, 2.0 * 0.7 * jm * w
+        self.ki = self.kp * w / 5.0
+        self.dt = dt
+        self.integral = 0.0
+
+    def update(self, th_ref: float, w_ref: float, th: float, w: float) -> float:
+        e = th_ref - th
+        self.integral += self.ki * e * self.dt
+        return self.kp * e + self.kd * (w_ref - w) + self.integral
+
+
+# --- plans, progress, CLI plumbing ---------------------------------------------------------------
+
+
+@dataclass
+class Context:
+    """What a sub-subcommand needs: parsed args, configs, the output folder and the log path."""
+
+    args: argparse.Namespace
+    cfg: ControllerConfig
+    plant: PlantParams
+    bus_cfg: dict[str, Any] | None
+    out: Path
+    sub: str
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    files: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def on_hil(self) -> bool:
+        return self.bus_cfg is None
+
+    def csv_path(self) -> Path:
+        return Path(self.args.resume) if self.args.resume else self.out / f"{self.sub}.csv"
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    """Bus, configuration, limits and output flags shared by every sub-subcommand."""
+    add_bus_arguments(p)
+    p.add_argument("--plant", metavar="FILE", help="HIL plant parameters (TOML; HIL only)")
+    p.add_argument("--config", metavar="FILE", help="controller parameters (TOML): the "
+                   "nominal model, node id, current limit")
+    p.add_argument("--out", type=Path, default=Path("jointsense-out/characterise"),
+                   help="output folder (default jointsense-out/characterise)")
+    p.add_argument("--resume", metavar="CSV", help="continue the interrupted sweep in CSV")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--no-plot", action="store_true", help="do not write the PNG plot")
+    p.add_argument("--max-current", type=float, help="A (default: the config's limits.current)")
+    p.add_argument("--max-speed", type=float, default=3.5,
+                   help="link speed limit, rad/s (default 3.5)")
+    p.add_argument("--angle-range", type=float, nargs=2, default=(-90.0, 90.0),
+                   metavar=("MIN", "MAX"), help="link angle limits, deg (default -90 90)")
+    p.add_argument("--start-timeout", type=float, default=2.0,
+                   help="seconds to wait for the drive's first feedback (default 2)")
+
+
+def context(args: argparse.Namespace, sub: str) -> Context:
+    """Load and check the shared inputs (one-line errors for bad values)."""
+    cfg = load_config(args.config)
+    bus_cfg = bus_config(args)
+    if bus_cfg is not None and args.plant:
+        raise UsageError("--plant describes the HIL; it cannot be used with a named bus")
+    plant = load_plant(args.plant)
+    lo, hi = args.angle_range
+    if not lo < hi:
+        raise UsageError(f"--angle-range: MIN {lo:g} must be below MAX {hi:g}")
+    if args.max_speed <= 0:
+        raise UsageError("--max-speed must be > 0")
+    if args.max_current is not None and args.max_current <= 0:
+        raise UsageError("--max-current must be > 0")
+    if args.resume and not Path(args.resume).is_file():
+        raise ConfigError(f"{args.resume}: no such file")
+    return Context(args, cfg, plant, bus_cfg, args.out, sub)
+
+
+def rig_for(ctx: Context) -> Rig:
+    a = ctx.args
+    limits = RigLimits(current=a.max_current or ctx.cfg.limits.current, load_speed=a.max_speed,
+                       angle_min=math.radians(a.angle_range[0]),
+                       angle_max=math.radians(a.angle_range[1]))
+    return Rig(ctx.bus_cfg, ctx.plant, ctx.cfg, limits, a.start_timeout)
+
+
+SegmentFn = Callable[[Rig, dict[str, Any], int], None]
+
+
+def run_plan(ctx: Context, plan: dict[str, Any], n_segments: Callable[[dict[str, Any]], int],
+             run_segment: SegmentFn) -> tuple[Path, dict[str, Any]]:
+    """Run every not-yet-done segment of ``plan`` with a progress bar; returns (CSV, plan).
+
+    With ``--resume`` the plan stored in the CSV wins over the command-line grid."""
+    path = ctx.csv_path()
+    log = RawLog.resume(path, ctx.sub) if ctx.args.resume else RawLog.create(path, ctx.sub, plan)
+    plan = log.plan
+    total = n_segments(plan)
+    todo = [k for k in range(total) if k not in log.done]
+    t0 = time.perf_counter()
+    rig = rig_for(ctx)
+    rig.log = log
+    try:
+        with rig.session(), tqdm(total=total, initial=total - len(todo), unit="seg",
+                                 desc=f"characterise {ctx.sub}", disable=None,
+                                 leave=False) as bar:
+            for k in todo:
+                rig.seg, rig.phase, rig.w_target, rig.pi = k, 0, 0.0, 0.0
+                run_segment(rig, plan, k)
+                log.end_segment(k)
+                bar.update(1)
+    finally:
+        log.close()
+        ctx.wall_s += time.perf_counter() - t0
+        ctx.sim_s += rig.ticks * rig.dt
+    ctx.files["csv"] = str(path)
+    return path, plan
+
+
+def stroke(rig: Rig, pi: SpeedPI, target: float, speed: float, accel: float,
+           cruise_s: float = math.inf, ff: Callable[[float], float] | None = None) -> None:
+    """Trapezoidal speed-controlled move of the link to ``target`` rad.
+
+    The speed reference rises at ``accel``, cruises at ``speed`` and brakes on the distance
+    left (v = sqrt(2 a d)); after ``cruise_s`` at full speed it brakes early. While cruising,
+    ``rig.w_target`` holds the motor-side plateau speed (0 otherwise), which is what
+    ``steady_plateaus`` keys on. ``ff(v_ref)`` may add a motor-side feedforward torque."""
+    ratio = rig.model.ratio
+    d = 1.0 if target > rig.now.load_angle else -1.0
+    v = 0.0
+    cruised = 0.0
+    while d * (target - rig.now.load_angle) > 0.002:
+        if cruised >= cruise_s:
+            target = rig.now.load_angle + d * v * v / (2.0 * accel)
+            cruise_s = math.inf
+        left = max(d * (target - rig.now.load_angle), 0.0)
+        v_new = min(speed, v + accel * rig.dt, math.sqrt(2.0 * accel * left))
+        cruising = v_new >= speed and v >= speed
+        rig.w_target = d * speed * ratio if cruising else 0.0
+        cruised += rig.dt if cruising else 0.0
+        a_ref = d * (v_new - v) / rig.dt
+        v = v_new
+        speed_tick(rig, pi, d * v, a_ref, ff(d * v) if ff else 0.0)
+    rig.w_target = 0.0
+    hold(rig, pi, 0.2)
+
+
+def hold(rig: Rig, pi: SpeedPI, seconds: float, v_ref: float = 0.0) -> None:
+    """Speed loop at a constant reference for ``seconds``."""
+    for _ in range(round(seconds / rig.dt)):
+        speed_tick(rig, pi, v_ref, 0.0)
+
+
+def speed_tick(rig: Rig, pi: SpeedPI, v_ref: float, a_ref: float, ff: float = 0.0) -> Tick:
+    """One tick of the speed loop: inertia, gravity and friction feedforward plus PI."""
+    now = rig.now
+    m = rig.model
+    corr = pi.update(v_ref, now.load_speed)
+    rig.pi = corr
+    tau = m.j * a_ref / m.ratio + rig.gravity_motor(now.load_angle) + ff + corr
+    return rig.step(rig.iq_for(tau))
+
+
+def torque_motor(rig_model: Model, d: dict[str, np.ndarray]) -> np.ndarray:
+    """Measured motor torque minus nominal gravity, N m at the motor."""
+    g = rig_model.gravity_gain * np.cos(d["load_angle"]) / rig_model.ratio
+    return rig_model.kt * d["iq"] - g
+
+
+def pct(fitted: float, true: float) -> float | None:
+    return 100.0 * (fitted - true) / true if true else None
+
+
+def compare(fitted: dict[str, float], truth: dict[str, float]) -> dict[str, float | None]:
+    """Error in % of each fitted value with a true counterpart."""
+    return {k: pct(fitted[k], v) for k, v in truth.items() if k in fitted}
+
+
+def report(ctx: Context, results: dict[str, Any], truth: dict[str, float] | None,
+           text: Sequence[str]) -> int:
+    """Print the results (text or JSON, with the HIL's truth and the error in %)."""
+    if ctx.args.json:
+        out: dict[str, Any] = {"subcommand": ctx.sub, "bus": describe(ctx.bus_cfg),
+                               "results": results}
+        if ctx.on_hil and truth is not None:
+            flat = {k: v for k, v in results.items() if isinstance(v, int | float)}
+            out["truth"] = truth
+            out["error_pct"] = compare(flat, truth)
+        out["wall_s"] = round(ctx.wall_s, 3)
+        out["sim_s"] = round(ctx.sim_s, 3)
+        out["files"] = ctx.files
+        print(json.dumps(out, indent=2, allow_nan=False, default=_json_default))
+        return 0
+    for line in text:
+        print(line)
+    if ctx.on_hil and truth is not None:
+        flat = {k: v for k, v in results.items() if isinstance(v, int | float)}
+        for k, e in compare(flat, truth).items():
+            if e is not None:
+                print(f"  {k}: fitted {flat[k]:.6g}, HIL true {truth[k]:.6g} ({e:+.2f} %)")
+    print(f"wall {ctx.wall_s:.1f} s for {ctx.sim_s:.1f} s of drive time; files: "
+          + ", ".join(ctx.files.values()))
+    return 0
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"not JSON serialisable: {v!r}")
+
+
+def finite(x: float) -> float | None:
+    """JSON-safe number (inf/nan become null)."""
+    return float(x) if math.isfinite(x) else None
+
+
+def plot(ctx: Context, name: str, draw: Callable[[Any], None]) -> None:
+    """Write ``name``.png in the output folder with ``draw(figure)`` (Agg backend)."""
+    if ctx.args.no_plot:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(9, 6))
+    try:
+        draw(fig)
+        fig.tight_layout()
+        path = ctx.out / f"{name}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=100)
+    finally:
+        plt.close(fig)
+    ctx.files["plot"] = str(path)

@@ -1,0 +1,193 @@
+"""``jointsense characterise friction``: constant-speed strokes, plateaus, fits, results file.
+
+The link runs speed-controlled strokes (PI on the link speed) at a geometric grid of speeds,
+each in both directions, over +-``stroke`` degrees, reversing at the ends (seed 003: 0.1 to
+3 rad/s over +-65 deg). Gravity is compensated with the nominal model: m g l cos(theta_L) / i
+is fed forward and subtracted from the measured motor torque k_t i_q before fitting (the
+symmetric strokes average any model error into an even offset, which the odd fits reject).
+Steady plateaus: ``drive.fits.steady_plateaus`` (its criterion). Fits at the motor side (N m vs
+motor rad/s): Coulomb + viscous, Stribeck (seed 002 eq. 16), quadratic + spring (seed 003
+eq. 3); the model is chosen by ``drive.fits.select_model`` (AIC within 2, fewest parameters).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drive import fits
+from drive.characterise import (
+    Context,
+    Rig,
+    SpeedPI,
+    add_common_arguments,
+    context,
+    finite,
+    load_data,
+    plot,
+    report,
+    rig_for,
+    run_plan,
+    segments,
+    stroke,
+    torque_motor,
+)
+from drive.errors import UsageError
+from firmware_py.friction import feedforward_from_config, write_results
+
+SETTLE_S = 0.2  # plateau settle time after the cruise starts (steady_plateaus settle_s)
+
+
+def register(subs: argparse._SubParsersAction) -> None:
+    p = subs.add_parser("friction", help="friction sweep and fits (results file for the "
+                        "controller)", description=__doc__,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_arguments(p)
+    p.add_argument("--speeds", type=float, nargs=2, default=(0.1, 3.0), metavar=("MIN", "MAX"),
+                   help="link speed range, rad/s (default 0.1 3)")
+    p.add_argument("--n-speeds", type=int, default=10, help="grid points (geometric, default 10)")
+    p.add_argument("--stroke", type=float, default=65.0, help="+-stroke, deg (default 65)")
+    p.add_argument("--cruise", type=float, default=1.5,
+                   help="longest cruise per stroke, s (default 1.5)")
+    p.add_argument("--accel", type=float, default=8.0, help="link accel, rad/s^2 (default 8)")
+    p.add_argument("--results", type=Path, help="results file (default OUT/friction.toml)")
+    p.add_argument("--verify", type=float, metavar="SPEED", default=0.5,
+                   help="link speed of the feedforward check strokes, rad/s (default 0.5; "
+                   "0 skips the check)")
+    p.set_defaults(func=main)
+
+
+def make_plan(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
+    lo, hi = args.speeds
+    if not 0 < lo < hi:
+        raise UsageError(f"--speeds: need 0 < MIN < MAX, got {lo:g} {hi:g}")
+    if hi > args.max_speed:
+        raise UsageError(f"--speeds: MAX {hi:g} rad/s is above --max-speed {args.max_speed:g}")
+    if args.n_speeds < 3:
+        raise UsageError("--n-speeds must be >= 3 (the Stribeck fit needs 6 plateaus)")
+    a_lo, a_hi = args.angle_range
+    if not (args.stroke > 0 and a_lo < -args.stroke and args.stroke < a_hi):
+        raise UsageError(f"--stroke {args.stroke:g} deg must be > 0 and inside --angle-range")
+    if args.cruise <= SETTLE_S or args.accel <= 0:
+        raise UsageError(f"--cruise must be > {SETTLE_S} s and --accel > 0")
+    return {"speeds": [float(v) for v in np.geomspace(lo, hi, args.n_speeds)],
+            "stroke_deg": args.stroke, "cruise_s": args.cruise, "accel": args.accel}
+
+
+def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
+    """Stroke k: speed k // 2, positive on even k; first move back if the room is short."""
+    v = plan["speeds"][k // 2]
+    d = 1.0 if k % 2 == 0 else -1.0
+    end = math.radians(plan["stroke_deg"])
+    accel = plan["accel"]
+    pi = SpeedPI(rig.model, rig.dt)
+    need = v * v / accel + v * plan["cruise_s"]
+    if d * (d * end - rig.now.load_angle) < min(need, 2.0 * end - 0.05):
+        rig.phase = 2
+        stroke(rig, pi, -d * end, min(1.0, plan["speeds"][-1]), accel)
+    rig.phase = 1
+    stroke(rig, pi, d * end, v, accel, plan["cruise_s"])
+
+
+def plateaus(rig_model: Any, data: dict[str, np.ndarray]) -> fits.Plateaus:
+    """Steady plateaus of every stroke, concatenated."""
+    parts = []
+    for _, d in segments(data):
+        m = d["phase"] == 1
+        if m.sum() < 3:
+            continue
+        parts.append(fits.steady_plateaus(d["t"][m], d["motor_speed"][m],
+                                          torque_motor(rig_model, {k: v[m] for k, v in
+                                                                   d.items()}),
+                                          d["w_target"][m], d["motor_angle"][m],
+                                          settle_s=SETTLE_S))
+    if not parts:
+        raise fits.FitError("no steady plateau in the recording")
+    return fits.Plateaus(*(np.concatenate([getattr(p, f.name) for p in parts])
+                           for f in dataclasses.fields(fits.Plateaus)))
+
+
+def verify(ctx: Context, results: Path, speed: float) -> dict[str, float]:
+    """PI correction RMS on cruise, without and with the results file's feedforward."""
+    ff = feedforward_from_config(dataclasses.replace(ctx.cfg.friction, file=str(results)))
+    end = math.radians(ctx.args.stroke)
+    rms: dict[str, float] = {}
+    for name, law in (("without", None), ("with", ff)):
+        rig = rig_for(ctx)
+        corr: list[float] = []
+
+        def ffun(v_ref: float, law: Any = law, rig: Rig = rig, corr: list[float] = corr
+                 ) -> float:
+            if rig.w_target:
+                corr.append(rig.pi)
+            return law.torque(v_ref * rig.model.ratio) if law is not None else 0.0
+
+        with rig.session():
+            pi = SpeedPI(rig.model, rig.dt)
+            stroke(rig, pi, -end, 1.0, ctx.args.accel)
+            for d in (1.0, -1.0):
+                stroke(rig, pi, d * end, speed, ctx.args.accel, ctx.args.cruise, ffun)
+        ctx.sim_s += rig.ticks * rig.dt
+        skip = round(SETTLE_S / rig.dt)
+        rms[name] = float(np.sqrt(np.mean(np.square(corr[skip:])))) / rig.model.kt
+    return {"speed": speed, "pi_rms_a_without": rms["without"], "pi_rms_a_with": rms["with"],
+            "reduction_pct": 100.0 * (1.0 - rms["with"] / rms["without"])}
+
+
+def main(args: argparse.Namespace) -> int:
+    ctx = context(args, "friction")
+    plan = make_plan(args, ctx)
+    path, plan = run_plan(ctx, plan, lambda p: 2 * len(p["speeds"]), run_segment)
+    model = ctx.cfg.model
+    pl = plateaus(model, load_data(path, "friction"))
+    cands = {"coulomb_viscous": fits.fit_coulomb_viscous(pl.w_mean, pl.tau_mean),
+             "stribeck": fits.fit_stribeck(pl.w_mean, pl.tau_mean),
+             "quadratic": fits.fit_quadratic_spring(pl.w_mean, pl.theta_mean, pl.tau_mean)}
+    chosen = cands[fits.select_model(cands)]
+    out = args.results or ctx.out / "friction.toml"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"source": f"jointsense characterise friction ({'HIL' if ctx.on_hil else 'drive'})",
+            "note": "motor side; gravity subtracted with the nominal m g l cos(theta_L)"}
+    write_results(out, chosen.to_params("motor", model.ratio), fits.fit_info(chosen, cands),
+                  meta)
+    ctx.files["results"] = str(out)
+    results: dict[str, Any] = {k: finite(v) for k, v in chosen.params.items()}
+    results.update(model=chosen.model, plateaus=len(pl), side="motor",
+                   stderr={k: finite(v) for k, v in chosen.stderr.items()}, fit=chosen.stats(),
+                   candidates={n: r.stats() for n, r in cands.items()})
+    if args.verify > 0:
+        results["feedforward_check"] = verify(ctx, out, args.verify)
+
+    def draw(fig: Any) -> None:
+        ax = fig.add_subplot(111)
+        ax.errorbar(pl.w_mean, pl.tau_mean, yerr=pl.tau_std, fmt="o", ms=3, label="plateaus")
+        w = np.linspace(pl.w_mean.min(), pl.w_mean.max(), 400)
+        w = w[w != 0]
+        for name, r in cands.items():
+            th = np.full_like(w, float(np.mean(pl.theta_mean)))
+            ax.plot(w, r.predict(w, th), lw=2 if r is chosen else 1,
+                    label=f"{name} (AIC {r.aic:.0f}){' chosen' if r is chosen else ''}")
+        ax.set_xlabel("motor speed, rad/s")
+        ax.set_ylabel("friction torque at the motor, N m")
+        ax.legend()
+        ax.grid(True)
+
+    plot(ctx, "friction", draw)
+    fr = ctx.plant.gearbox.friction
+    truth = {"coulomb": fr.coulomb, "viscous": fr.viscous}
+    if chosen.model == "stribeck":
+        truth.update(stiction=fr.stiction, stribeck_speed=fr.stribeck_speed)
+    text = [f"friction: model {chosen.model} from {len(pl)} plateaus (r2 {chosen.r2:.4f}), "
+            "motor side:"]
+    text += [f"  {k} = {v:.6g} +- {chosen.stderr[k]:.2g}" for k, v in chosen.params.items()]
+    if "feedforward_check" in results:
+        fc = results["feedforward_check"]
+        text.append(f"feedforward check at {fc['speed']:g} rad/s: PI correction RMS "
+                    f"{fc['pi_rms_a_without']:.4f} A without, {fc['pi_rms_a_with']:.4f} A with "
+                    f"({fc['reduction_pct']:.1f} % less)")
+    return report(ctx, results, truth, text)
