@@ -1,0 +1,152 @@
+"""``jointsense characterise stiction``: breakaway torque by a slow torque ramp from rest.
+
+Thesis section 3.4: ramp the torque slowly and take the torque at which the speed starts to
+rise. From the motor side the drive's current is ramped; from the load side (HIL only) the
+HIL's load actuator ramps a torque on the link with the motor unpowered. Gravity is held by
+the nominal m g l cos(theta_L) and subtracted. Onset criterion: ``drive.fits.breakaway`` (the
+speed rises above the noise and keeps rising; the onset is the fitted parabola's start).
+Repetitions alternate direction; the result is the mean and standard deviation per direction.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import numpy as np
+
+from drive import fits
+from drive.characterise import (
+    Rig,
+    SpeedPI,
+    add_common_arguments,
+    context,
+    hold,
+    load_data,
+    plot,
+    report,
+    run_plan,
+    segments,
+    torque_motor,
+)
+from drive.errors import UsageError
+
+QUIET_S = 0.3  # at rest before each ramp (the breakaway noise reference)
+MOVING_TICKS = 30  # consecutive ticks of motion in the ramp's direction that end a ramp
+AFTER_S = 0.1  # ramp continues this long after motion is seen (the onset fit's span)
+
+
+def register(subs: argparse._SubParsersAction) -> None:
+    p = subs.add_parser("stiction", help="breakaway torque by slow torque ramps",
+                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_arguments(p)
+    p.add_argument("--side", choices=("motor", "load"), default="motor",
+                   help="ramp from the motor or from the load side (load: HIL only)")
+    p.add_argument("--reps", type=int, default=3, help="ramps per direction (default 3)")
+    p.add_argument("--rate", type=float, default=0.01,
+                   help="ramp rate, N m/s at the motor (default 0.01)")
+    p.set_defaults(func=main)
+
+
+def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
+    """Ramp k: positive on even k; quiet, ramp until motion, brake to rest."""
+    d = 1.0 if k % 2 == 0 else -1.0
+    load = plan["side"] == "load"
+    ratio = rig.model.ratio
+    rate = plan["rate"]
+
+    def torques(extra: float) -> tuple[float, float]:
+        g = rig.gravity_motor(rig.now.load_angle)
+        if load:  # motor unpowered, the load actuator holds gravity and ramps
+            return 0.0, (g + extra) * ratio
+        return rig.iq_for(g + extra), 0.0
+
+    start = rig.iq_cmd
+    n = round(0.2 / rig.dt)
+    for j in range(n):  # from the last command to the holding torque
+        iq, lt = torques(0.0)
+        f = (j + 1) / n
+        rig.step(start * (1 - f) + iq * f, lt * f)
+    rig.phase = 1
+    for _ in range(round(QUIET_S / rig.dt)):
+        rig.step(*torques(0.0))
+    moving = 0
+    t = 0.0
+    after = -1
+    while after != 0:
+        t += rig.dt
+        now = rig.step(*torques(d * rate * t))
+        moving = moving + 1 if d * now.motor_speed > 0 else 0
+        if after < 0 and moving >= MOVING_TICKS:
+            after = round(AFTER_S / rig.dt)
+        elif after > 0:
+            after -= 1
+    rig.phase = 2
+    pi = SpeedPI(rig.model, rig.dt)
+    pi.integral = d * rate * t
+    hold(rig, pi, 0.6)
+
+
+def breakaways(model: Any, data: dict[str, np.ndarray], side: str) -> list[fits.Breakaway]:
+    """The breakaway of every ramp (motor-side N m, gravity subtracted)."""
+    out = []
+    for _, d in segments(data):
+        m = d["phase"] == 1
+        if side == "load":
+            g = model.gravity_gain * np.cos(d["load_angle"][m])
+            tau = (d["load_torque"][m] - g) / model.ratio
+        else:
+            tau = torque_motor(model, {k: v[m] for k, v in d.items()})
+        out.append(fits.breakaway(d["t"][m], d["motor_speed"][m], tau, quiet_s=QUIET_S,
+                                  min_speed=0.5))
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    ctx = context(args, "stiction")
+    if args.reps < 1:
+        raise UsageError("--reps must be >= 1")
+    if not 0 < args.rate < 1.0:
+        raise UsageError(f"--rate must be in (0, 1) N m/s, got {args.rate:g}")
+    if args.side == "load" and not ctx.on_hil:
+        raise UsageError("--side load needs the HIL's load actuator (no bus named)")
+    plan = {"side": args.side, "reps": args.reps, "rate": args.rate}
+    path, plan = run_plan(ctx, plan, lambda p: 2 * p["reps"], run_segment)
+    model = ctx.cfg.model
+    bas = breakaways(model, load_data(path, "stiction"), plan["side"])
+    pos = np.array([b.tau for b in bas if b.tau > 0])
+    neg = np.array([-b.tau for b in bas if b.tau < 0])
+    both = np.concatenate([pos, neg])
+    results: dict[str, Any] = {
+        "stiction": float(both.mean()), "stiction_std": float(both.std()),
+        "positive_mean": float(pos.mean()) if pos.size else None,
+        "positive_std": float(pos.std()) if pos.size else None,
+        "negative_mean": float(neg.mean()) if neg.size else None,
+        "negative_std": float(neg.std()) if neg.size else None,
+        "stiction_load_side": float(both.mean() * model.ratio), "side": plan["side"],
+        "unit": "N m at the motor", "ramps": len(bas),
+    }
+
+    def draw(fig: Any) -> None:
+        ax = fig.add_subplot(111)
+        for (_, d), b in zip(segments(load_data(path, "stiction")), bas, strict=True):
+            m = d["phase"] == 1
+            t = d["t"][m] - b.t0
+            ax.plot(t, d["motor_speed"][m], lw=0.8)
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax.set_xlabel("time from the fitted onset, s")
+        ax.set_ylabel("motor speed, rad/s")
+        ax.set_title(f"breakaway {results['stiction']:.4g} +- {results['stiction_std']:.2g} "
+                     "N m at the motor")
+        ax.grid(True)
+
+    plot(ctx, "stiction", draw)
+    truth = {"stiction": ctx.plant.gearbox.friction.stiction}
+    text = [f"stiction ({plan['side']} side ramps, {len(bas)}): {results['stiction']:.5g} "
+            f"+- {results['stiction_std']:.2g} N m at the motor "
+            f"({results['stiction_load_side']:.4g} N m at the link)"]
+    if pos.size and neg.size:
+        text.append(f"  positive {pos.mean():.5g} +- {pos.std():.2g}, negative "
+                    f"{neg.mean():.5g} +- {neg.std():.2g}")
+    return report(ctx, results, truth, text)
+
