@@ -255,19 +255,11 @@ class Rig:
 
     # --- safe stop -------------------------------------------------------------------------
 
-    def safe_stop(self, max_s: float = 3.0, ramp_s: float = 0.2) -> None:
-        """Brake to rest with a speed loop (gravity held), then ramp the current to zero."""
+    def safe_stop(self, ramp_s: float = 0.2) -> None:
+        """Brake to rest with the speed loop (gravity held), then ramp the current to zero."""
         self._stopping = True
         try:
-            pi = SpeedPI(self.model, self.dt)
-            n = 0
-            still = 0
-            while n < max_s / self.dt and still < 50:
-                now = self.now
-                tau = self.gravity_motor(now.load_angle) + pi.update(0.0, now.load_speed)
-                self.step(self.iq_for(tau))
-                still = still + 1 if now.motor_speed == 0.0 else 0
-                n += 1
+            brake(self, SpeedPI(self.model, self.dt), 4.0)
             start = self.iq_cmd
             steps = max(1, round(ramp_s / self.dt))
             for k in range(steps):
@@ -470,6 +462,16 @@ def stroke(rig: Rig, pi: SpeedPI, target: float, speed: float, accel: float,
         speed_tick(rig, pi, d * v, a_ref, ff(d * v) if ff else 0.0)
     rig.w_target = 0.0
     hold(rig, pi, 0.2)
+
+
+def brake(rig: Rig, pi: SpeedPI, accel: float, settle_s: float = 0.2) -> None:
+    """Speed reference from the measured link speed down to rest at ``accel``, then hold."""
+    v = rig.now.load_speed
+    d = 1.0 if v > 0 else -1.0
+    for _ in range(math.ceil(abs(v) / (accel * rig.dt))):
+        v = d * max(0.0, d * v - accel * rig.dt)
+        speed_tick(rig, pi, v, -d * accel)
+    hold(rig, pi, settle_s)
 
 
 def hold(rig: Rig, pi: SpeedPI, seconds: float, v_ref: float = 0.0) -> None:

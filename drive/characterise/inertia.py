@@ -1,0 +1,134 @@
+"""``jointsense characterise inertia``: torque steps from a level above stiction, 1/(J s + beta).
+
+Seed 002 (table I): the speed loop brings the link to a steady speed, the drive then holds that
+torque open loop (a level above stiction) and steps it up by ``--step``. ``drive.fits.
+fit_inertia_step`` fits J w' + beta w = tau - tau_c sign(w) to each record in integrated form
+(the two torque levels separate J from tau_c). Motor side: J is J_M + J_L / i^2, the load-side
+inertia is i^2 times that. Gravity: the nominal m g l cos(theta_L) / i is subtracted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+import numpy as np
+from scipy.integrate import cumulative_trapezoid
+
+from drive import fits
+from drive.characterise import (
+    Rig,
+    SpeedPI,
+    add_common_arguments,
+    brake,
+    context,
+    hold,
+    load_data,
+    plot,
+    report,
+    run_plan,
+    segments,
+    stroke,
+    torque_motor,
+)
+from drive.errors import UsageError
+
+ROOM_DEG = 60.0  # the steps start from this far on the other side
+
+
+def register(subs: argparse._SubParsersAction) -> None:
+    p = subs.add_parser("inertia", help="inertia and damping from torque steps",
+                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_arguments(p)
+    p.add_argument("--reps", type=int, default=2, help="steps per direction (default 2)")
+    p.add_argument("--speed", type=float, default=0.3,
+                   help="link speed before the step, rad/s (default 0.3)")
+    p.add_argument("--step", type=float, default=0.01,
+                   help="torque step, N m at the motor (default 0.01)")
+    p.add_argument("--duration", type=float, default=0.8,
+                   help="seconds after the step (default 0.8)")
+    p.set_defaults(func=main)
+
+
+def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
+    """Step k: positive on even k. Back up, speed loop to the level, hold it, step, brake."""
+    d = 1.0 if k % 2 == 0 else -1.0
+    pi = SpeedPI(rig.model, rig.dt)
+    v = plan["speed"]
+    rig.phase = 2
+    stroke(rig, pi, -d * math.radians(ROOM_DEG), 1.0, 4.0)
+    n_ramp = round(v / 2.0 / rig.dt)
+    for j in range(n_ramp):
+        hold(rig, pi, rig.dt, d * v * (j + 1) / n_ramp)
+    hold(rig, pi, 0.3, d * v)
+    levels = []
+    for _ in range(round(0.2 / rig.dt)):
+        hold(rig, pi, rig.dt, d * v)
+        levels.append(rig.iq_cmd)
+    level = float(np.mean(levels))
+    rig.phase, rig.pi = 1, 0.0
+    for _ in range(round(0.2 / rig.dt)):
+        rig.step(level)
+    step = level + d * rig.iq_for(plan["step"])
+    for _ in range(round(plan["duration"] / rig.dt)):
+        now = rig.step(step)
+        if abs(now.load_angle) > math.radians(ROOM_DEG):
+            break
+    rig.phase = 2
+    pi.integral = (level - rig.iq_for(rig.gravity_motor(rig.now.load_angle))) * rig.model.kt
+    brake(rig, pi, 4.0)
+
+
+def main(args: argparse.Namespace) -> int:
+    ctx = context(args, "inertia")
+    if args.reps < 1:
+        raise UsageError("--reps must be >= 1")
+    if not 0 < args.speed <= args.max_speed / 2:
+        raise UsageError(f"--speed must be in (0, {args.max_speed / 2:g}] rad/s")
+    if not 0 < args.step < 1.0 or args.duration <= 0.1:
+        raise UsageError("--step must be in (0, 1) N m and --duration > 0.1 s")
+    plan = {"reps": args.reps, "speed": args.speed, "step": args.step,
+            "duration": args.duration}
+    path, plan = run_plan(ctx, plan, lambda p: 2 * p["reps"], run_segment)
+    model = ctx.cfg.model
+    recs = []
+    for _, d in segments(load_data(path, "inertia")):
+        m = d["phase"] == 1
+        recs.append((d["t"][m], d["motor_speed"][m],
+                     torque_motor(model, {k: v[m] for k, v in d.items()})))
+    steps = [fits.fit_inertia_step(*r) for r in recs]
+    j = np.array([s.params["j"] for s in steps])
+    beta = np.array([s.params["beta"] for s in steps])
+    results: dict[str, Any] = {
+        "j": float(j.mean()), "j_std": float(j.std()), "beta": float(beta.mean()),
+        "beta_std": float(beta.std()), "j_load": float(j.mean() * model.ratio**2),
+        "tau_c": float(np.mean([s.params["tau_c"] for s in steps])), "steps": len(steps),
+        "unit": "motor side: kg m^2, N m s/rad, N m",
+    }
+
+    def draw(fig: Any) -> None:
+        ax = fig.add_subplot(111)
+        for (t, w, tau), s in zip(recs, steps, strict=True):
+            q = s.params
+            sgn = np.sign(np.mean(w))
+            fit = (q["w0"] + (cumulative_trapezoid(tau, t, initial=0.0) - q["tau_c"] * sgn
+                              * (t - t[0]) - q["beta"] * cumulative_trapezoid(w, t, initial=0.0))
+                   / q["j"])  # the integrated model of fit_inertia_step
+            ax.plot(t - t[0], w, lw=0.8)
+            ax.plot(t - t[0], fit, "k:", lw=1)
+        ax.set_xlabel("time from the open-loop level, s")
+        ax.set_ylabel("motor speed, rad/s")
+        ax.set_title(f"J = {results['j']:.4g} kg m^2, beta = {results['beta']:.3g} N m s/rad "
+                     "(motor side)")
+        ax.grid(True)
+
+    plot(ctx, "inertia", draw)
+    p = ctx.plant
+    truth = {"j": p.motor.j_m + p.link.j_l / p.gearbox.ratio**2,
+             "j_load": p.reflected_inertia, "beta": p.gearbox.friction.viscous,
+             "tau_c": p.gearbox.friction.coulomb}
+    text = [f"inertia ({len(steps)} steps): J = {results['j']:.5g} +- {results['j_std']:.2g} "
+            f"kg m^2 at the motor ({results['j_load']:.4g} at the link), beta = "
+            f"{results['beta']:.3g} +- {results['beta_std']:.2g} N m s/rad"]
+    return report(ctx, results, truth, text)
