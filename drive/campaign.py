@@ -1,0 +1,474 @@
+"""The ISO/TS 15066 collision campaign: every permitted region x contact x speed x observer.
+
+Each case is one lockstep HIL run (``drive.sim.run_in_process``) with the collision-test
+instrument of ``hil.instrument``; cases are independent and run on a process pool or on a
+Dask distributed cluster. The report is Markdown with one PNG per case.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import io
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drive.errors import UsageError
+from drive.scenario import Scenario
+from drive.sim import run_in_process
+from firmware_py.config import ControllerConfig
+from firmware_py.errors import ConfigError
+from firmware_py.iso15066 import QUASI_STATIC_AFTER_S, body_regions, link_speed_limit
+from firmware_py.observers import make_observer
+from firmware_py.safety import clamp_speed_limit, clamping_config, live_speed_limit
+from firmware_py.tomlconf import replace
+from hil.instrument import CollisionTestDevice, ForceRecord, decimate_max, force_record, judge
+from hil.params import PlantParams
+
+OBSERVERS = ("lpf_dob", "medob", "hosm", "flex_kf")  # 'none' detects nothing
+CONTACTS = ("free", "device")  # transient impact on a free body part; clamping on the device
+DETECT_MAX_S = 0.5  # seed 000 section 3.2
+RELEASE_MAX_S = 0.5  # seed 000 section 3.2 (thesis requirement)
+RELEASE_LEVEL = 0.1  # released: force stays below 10 % of the quasi-static limit
+BAR_MARGIN_PCT = 10.0
+SPEED_TOL_PCT = 1.0
+OVER_FACTOR = 1.5  # the commanded speed above the limit
+START_DEG = -80.0
+T_MOVE_S = 0.15  # after the controller's 0.1 s warm-up
+CRUISE_S = 0.1  # at full speed before contact
+RECORD_AFTER_S = 0.8  # record this long after the expected contact
+
+
+@dataclass(frozen=True)
+class Case:
+    """One HIL run of the campaign (picklable: plain values only)."""
+
+    id: str
+    region: str
+    contact: str  # "free" or "device"
+    observer: str
+    speed_label: str  # "nominal" or "1.5x limit"
+    commanded: float  # rad/s, trajectory.max_speed
+    nominal: bool  # the configured default speed (the bar applies)
+    draw: int = 0  # 0: nominal plant; >0: a Monte Carlo draw
+    plant: dict[str, Any] = field(default_factory=dict)  # extra plant overrides
+
+
+def campaign_config(base: ControllerConfig) -> ControllerConfig:
+    """The campaign's controller: ``base`` with the retract reaction, held for the record."""
+    col = dataclasses.replace(base.collision, reaction="retract",
+                              release_s=max(base.collision.release_s, RECORD_AFTER_S + 0.2))
+    return dataclasses.replace(base, collision=col)
+
+
+def case_config(base: ControllerConfig, case: Case) -> ControllerConfig:
+    """The controller of one case: its region, observer and commanded speed."""
+    cfg = replace(campaign_config(base), {"safety": {"regions": [case.region]},
+                                          "observer": {"kind": case.observer},
+                                          "trajectory": {"max_speed": case.commanded}})
+    return clamping_config(cfg) if case.contact == "device" else cfg
+
+
+def available_observers(base: ControllerConfig, kinds: Iterable[str] = OBSERVERS) -> list[str]:
+    """The observer kinds ``make_observer`` can build now."""
+    out = []
+    for kind in kinds:
+        try:
+            make_observer(replace(base, {"observer": {"kind": kind}}))
+        except ConfigError:
+            continue
+        out.append(kind)
+    return out
+
+
+def permitted_regions() -> list[str]:
+    """Regions where ISO permits transient contact (not skull/forehead, face)."""
+    return [n for n, r in body_regions().items() if r.transient_permitted]
+
+
+def build_cases(base: ControllerConfig, regions: Iterable[str] | None = None,
+                contacts: Iterable[str] = CONTACTS, observers: Iterable[str] | None = None,
+                monte_carlo: int = 0, seed: int = 1) -> list[Case]:
+    """Regions x contacts x {nominal, 1.5x limit} x observers, then ``monte_carlo`` draws
+    of the plant around nominal for each (seeded, independent of the scheduling)."""
+    if monte_carlo < 0:
+        raise UsageError("--monte-carlo must be >= 0")
+    regions = list(regions) if regions is not None else permitted_regions()
+    observers = list(observers) if observers is not None else available_observers(base)
+    if not observers:
+        raise ConfigError("no observer is available")
+    cases = []
+    for region in regions:
+        for contact in contacts:
+            probe = case_config(base, Case("", region, contact, observers[0], "", 1.0, True))
+            over = OVER_FACTOR * closed_form_limit(probe, contact)
+            speeds = (("nominal", base.trajectory.max_speed, True),
+                      (f"{OVER_FACTOR:g}x limit", over, False))
+            for label, speed, nominal in speeds:
+                for obs in observers:
+                    cid = f"{region}-{contact}-{obs}-{'nom' if nominal else 'over'}"
+                    cases.append(Case(cid, region, contact, obs, label, speed, nominal))
+    rng = np.random.default_rng(seed)
+    out = list(cases)
+    for k in range(1, monte_carlo + 1):
+        for c in cases:
+            out.append(dataclasses.replace(c, id=f"{c.id}-mc{k}", draw=k, plant=draw_plant(rng, k)))
+    return out
+
+
+def draw_plant(rng: np.random.Generator, k: int) -> dict[str, Any]:
+    """Plant overrides around the nominal plant (relative spreads are assumptions)."""
+    p = PlantParams()
+    g, fr, lk = p.gearbox, p.gearbox.friction, p.link
+    f_fric = float(rng.normal(1.0, 0.15))
+    f_link = float(rng.normal(1.0, 0.05))
+    return {
+        "motor": {"kt": p.motor.kt * rng.normal(1.0, 0.03),
+                  "j_m": p.motor.j_m * rng.normal(1.0, 0.05)},
+        "gearbox": {"k_s": g.k_s * rng.normal(1.0, 0.1),
+                    "backlash": g.backlash * rng.uniform(0.5, 1.5),
+                    "friction": {"coulomb": fr.coulomb * f_fric, "stiction": fr.stiction * f_fric,
+                                 "viscous": fr.viscous * rng.normal(1.0, 0.15)}},
+        "link": {"mass": lk.mass * f_link, "j_l": lk.j_l * f_link},  # keeps j_l >= m c^2
+        "contact": {"zeta": p.contact.zeta * rng.uniform(0.75, 1.25)},
+        "simulation": {"seed": p.simulation.seed + k},
+    }
+
+
+def scenario_for(case: Case, cfg: ControllerConfig) -> tuple[Scenario, PlantParams, float]:
+    """The case's scenario (move up from START_DEG into the contact), its plant and the
+    enforced link speed limit."""
+    limit = live_speed_limit(cfg)
+    v = min(cfg.trajectory.max_speed, limit)
+    a = cfg.trajectory.max_accel
+    travel = v * v / (2.0 * a) + v * CRUISE_S + math.radians(2.0)  # accelerate, then cruise
+    t_contact = T_MOVE_S + v / a + CRUISE_S + math.radians(2.0) / v + 0.05
+    device = CollisionTestDevice(region=case.region, surface_deg=START_DEG + math.degrees(travel),
+                                 lever=cfg.safety.contact_radius, kind=case.contact)
+    plant = replace(PlantParams(), {"simulation": {"initial_deg": START_DEG},
+                                    **device.plant_overrides()})
+    if case.plant:
+        plant = replace(plant, case.plant)
+    sc = Scenario(name=case.id, duration_s=round(t_contact + RECORD_AFTER_S, 3),
+                  moves=((T_MOVE_S, cfg.limits.position_max_deg),))
+    return sc, plant, limit
+
+
+def closed_form_limit(cfg: ControllerConfig, contact: str) -> float:
+    """The closed-form link speed limit of a case: v_rel_max / r (eq. 3.1) for a free body
+    part, the clamping limit (eq. 3.1 with mu = m_R) on the device."""
+    return clamp_speed_limit(cfg) if contact == "device" else link_speed_limit(cfg)
+
+
+def _margin(limit: float, value: float) -> float:
+    return (limit - value) / limit * 100.0
+
+
+def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, Any]:
+    """Run one case on the HIL and judge it; a dict of plain values (and the PNG bytes)."""
+    cfg = case_config(base, case)
+    sc, plant, limit = scenario_for(case, cfg)
+    with tempfile.TemporaryDirectory(prefix="jointsense-case-") as tmp:
+        res = run_in_process(plant, cfg, sc, out_dir=Path(tmp), trace=True)
+        sig = np.genfromtxt(Path(tmp) / "signals.csv", delimiter=",", names=True)
+    rec = force_record(res.trace, plant)
+    verdict = judge(rec)
+    reg = body_regions()[case.region]
+    dt = cfg.dt
+    r = cfg.safety.contact_radius
+    closed = closed_form_limit(cfg, case.contact)
+    out: dict[str, Any] = {
+        "id": case.id, "region": case.region, "contact": case.contact, "observer": case.observer,
+        "speed_label": case.speed_label, "commanded_rad_s": case.commanded,
+        "nominal": case.nominal, "draw": case.draw, "limit_rad_s": limit,
+        "closed_form_rad_s": closed, "wall_s": res.wall_s, "sim_s": res.sim_s,
+        "pass_rule": verdict.as_dict(),
+    }
+    start = rec.contact_start_s
+    notes = list(verdict.notes)
+    theta = sig["true_load_angle"]
+    omega = np.gradient(theta, dt)
+    if start is None:
+        notes.append("no contact: the link never reached the device")
+        out.update(impact_speed_rad_s=None, speed_err_pct=None, detect_s=None,
+                   after_detect_n=None, release_s=None)
+    else:
+        k0 = int(start / dt)
+        window = omega[max(k0 - 10, 0):max(k0, 1)]
+        v_imp = float(np.mean(window))  # link speed over the 10 ticks before contact
+        out["impact_speed_rad_s"] = v_imp
+        out["impact_speed_m_s"] = v_imp * r
+        out["speed_err_pct"] = (v_imp / closed - 1.0) * 100.0
+        tick = res.loop.stats.first_collision_tick
+        t_det = tick * dt if tick >= 0 else None
+        out["detect_s"] = None if t_det is None else max(t_det - start, 0.0)
+        if t_det is None:
+            notes.append("collision never detected")
+            out.update(after_detect_n=None, release_s=None)
+        else:
+            out["after_detect_n"] = rec.after(t_det)
+            rel = rec.released_at(t_det, RELEASE_LEVEL * reg.f_quasi_static)
+            out["release_s"] = None if rel is None else rel - t_det
+    out["checks"] = _checks(out, reg.f_quasi_static, verdict.passed)
+    out["margins_pct"] = _margins(out, verdict, reg.f_quasi_static)
+    out["passed"] = all(out["checks"].values())
+    out["notes"] = notes
+    out["png"] = _plot(case, rec, sig, out, closed, r) if png else None
+    return out
+
+
+def _checks(out: dict[str, Any], f_qs: float, pass_rule: bool) -> dict[str, bool]:
+    det, rel, aft = out.get("detect_s"), out.get("release_s"), out.get("after_detect_n")
+    err = out.get("speed_err_pct")
+    checks = {"pass_rule": pass_rule,
+              "speed": err is not None and err <= SPEED_TOL_PCT,
+              "detect": det is not None and det < DETECT_MAX_S}
+    if out["contact"] == "device":
+        checks["after_detect"] = aft is not None and aft <= f_qs
+        checks["release"] = rel is not None and rel <= RELEASE_MAX_S
+    return checks
+
+
+def _margins(out: dict[str, Any], v: Any, f_qs: float) -> dict[str, float | None]:
+    det, rel, aft = out.get("detect_s"), out.get("release_s"), out.get("after_detect_n")
+    v_imp = out.get("impact_speed_rad_s")
+    m = {"peak": v.peak_margin_pct, "quasi_static": v.quasi_static_margin_pct,
+         "energy": v.energy_margin_pct,
+         "speed": None if v_imp is None else _margin(out["closed_form_rad_s"], v_imp),
+         "detect": None if det is None else _margin(DETECT_MAX_S, det)}
+    if out["contact"] == "device":
+        m["after_detect"] = None if aft is None else _margin(f_qs, aft)
+        m["release"] = None if rel is None else _margin(RELEASE_MAX_S, rel)
+    return m
+
+
+def force_margin(row: dict[str, Any]) -> float | None:
+    """The lowest force-limit margin of a row (peak, quasi-static, energy, after detection)."""
+    keys = ("peak", "quasi_static", "energy", "after_detect")
+    vals = [row["margins_pct"].get(k) for k in keys]
+    vals = [x for x in vals if x is not None]
+    return min(vals) if vals else None
+
+
+def _plot(case: Case, rec: ForceRecord, sig: Any, out: dict[str, Any], closed: float,
+          r: float) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    reg = body_regions()[case.region]
+    t, f = decimate_max(rec, 10)
+    fig, (ax, bx) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    ax.plot(t, f, lw=1, label="instrument force")
+    ax.axhline(reg.f_transient, color="r", ls="--", lw=0.8, label="transient limit")
+    ax.axhline(reg.f_quasi_static, color="orange", ls="--", lw=0.8, label="quasi-static limit")
+    if rec.contact_start_s is not None:
+        ax.axvline(rec.contact_start_s + QUASI_STATIC_AFTER_S, color="grey", ls=":", lw=0.8,
+                   label="contact + 0.5 s")
+        if out.get("detect_s") is not None:
+            ax.axvline(rec.contact_start_s + out["detect_s"], color="k", lw=0.8,
+                       label="detection")
+    ax.set_ylabel("force N")
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title(f"{case.id}: {'pass' if out['passed'] else 'FAIL'}", fontsize=9)
+    bx.plot(sig["t"], np.gradient(sig["true_load_angle"], sig["t"]) * r, lw=1,
+            label="contact-point speed")
+    bx.axhline(closed * r, color="r", ls="--", lw=0.8, label="closed-form limit")
+    bx.set_ylabel("m/s")
+    bx.set_xlabel("t s")
+    bx.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=80)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+# --- Execution -------------------------------------------------------------------------------
+
+Progress = Callable[[int, int], None]
+
+
+def run_cases(cases: list[Case], base: ControllerConfig, workers: int | None = None,
+              scheduler: str | None = None, png: bool = True,
+              progress: Progress | None = None) -> list[dict[str, Any]]:
+    """Run every case: on a Dask cluster at ``scheduler``, else on ``workers`` processes."""
+    if scheduler:
+        return _run_dask(cases, base, scheduler, png, progress)
+    n = workers or os.cpu_count() or 1
+    if n < 1:
+        raise UsageError("--workers must be >= 1")
+    if n == 1:
+        rows = []
+        for i, c in enumerate(cases):
+            rows.append(run_case(c, base, png))
+            if progress:
+                progress(i + 1, len(cases))
+        return rows
+    with concurrent.futures.ProcessPoolExecutor(max_workers=n) as pool:
+        futs = {pool.submit(run_case, c, base, png): i for i, c in enumerate(cases)}
+        return _collect(futs, len(cases), concurrent.futures.as_completed(futs), progress)
+
+
+def _collect(futs: dict[Any, int], n: int, done: Iterable[Any],
+             progress: Progress | None) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any] | None] = [None] * n
+    for k, fut in enumerate(done):
+        rows[futs[fut]] = fut.result()
+        if progress:
+            progress(k + 1, n)
+    return [r for r in rows if r is not None]
+
+
+def _run_dask(cases: list[Case], base: ControllerConfig, address: str, png: bool,
+              progress: Progress | None) -> list[dict[str, Any]]:
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise UsageError("--scheduler needs dask[distributed] (pip install "
+                         "'jointsense[cluster]')") from None
+    try:
+        client = Client(address, timeout="5s")
+    except (OSError, TimeoutError) as exc:
+        raise UsageError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    try:
+        futs = {client.submit(run_case, c, base, png, pure=False): i for i, c in
+                enumerate(cases)}
+        return _collect(futs, len(cases), as_completed(list(futs)), progress)
+    finally:
+        client.close()
+
+
+# --- Report ----------------------------------------------------------------------------------
+
+
+def summarise(rows: list[dict[str, Any]], wall_s: float, workers: str) -> dict[str, Any]:
+    """Counts and the issue's bars over the rows."""
+    nominal = [r for r in rows if r["nominal"] and r["draw"] == 0]
+    fm = [force_margin(r) for r in nominal]
+    speed = [abs(r["speed_err_pct"]) for r in rows if r["speed_err_pct"] is not None
+             and r["speed_label"] != "nominal"]
+    det = [r["detect_s"] for r in rows if r["detect_s"] is not None]
+    rel = [r["release_s"] for r in rows if r.get("release_s") is not None]
+    return {
+        "cases": len(rows), "passed": sum(r["passed"] for r in rows), "wall_s": wall_s,
+        "workers": workers,
+        "bars": {
+            "nominal_margin_ge_10pct": bool(fm) and all(m is not None and m >= BAR_MARGIN_PCT
+                                                        for m in fm),
+            "nominal_min_force_margin_pct": min((m for m in fm if m is not None),
+                                                default=None),
+            "speed_limit_within_1pct": bool(speed) and max(speed) <= SPEED_TOL_PCT,
+            "max_speed_err_pct": max(speed, default=None),
+            "detection_lt_0_5s": len(det) == len(rows) and max(det, default=0) < DETECT_MAX_S,
+            "max_detect_s": max(det, default=None),
+            "clamp_release_le_0_5s": all(r["checks"].get("release", True) for r in rows),
+            "max_release_s": max(rel, default=None),
+            "clamp_after_detect_ok": all(r["checks"].get("after_detect", True) for r in rows),
+        },
+    }
+
+
+def _f(x: float | None, spec: str = ".0f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
+    """The Markdown report: the bars, then one table row per case with its PNG."""
+    b = summary["bars"]
+    lines = [
+        "# ISO/TS 15066 collision campaign", "",
+        f"{summary['passed']} of {summary['cases']} cases pass; wall time "
+        f"{summary['wall_s']:.1f} s on {summary['workers']}.", "",
+        "Pass rule (instrument): peak force <= transient limit, force from contact + 0.5 s <= "
+        "quasi-static limit, energy F^2/(2K) <= F_T^2/(2K); and impact speed <= closed-form "
+        f"limit + {SPEED_TOL_PCT:g} %, detection < {DETECT_MAX_S:g} s; clamping (device) also: "
+        "force after detection <= quasi-static limit, released (force < "
+        f"{RELEASE_LEVEL:.0%} of the quasi-static limit) within {RELEASE_MAX_S:g} s. "
+        "Margin = (limit - value) / limit.", "",
+        "| bar | holds | figure |", "|---|---|---|",
+        f"| nominal speed: every case >= {BAR_MARGIN_PCT:g} % force margin | "
+        f"{_yn(b['nominal_margin_ge_10pct'])} | min {_f(b['nominal_min_force_margin_pct'], '.1f')}"
+        " % |",
+        f"| live speed limit = closed form within {SPEED_TOL_PCT:g} % (commanded above it) | "
+        f"{_yn(b['speed_limit_within_1pct'])} | max {_f(b['max_speed_err_pct'], '.2f')} % |",
+        f"| detection < {DETECT_MAX_S:g} s | {_yn(b['detection_lt_0_5s'])} | max "
+        f"{_f(_ms(b['max_detect_s']))} ms |",
+        f"| clamping: force after detection <= quasi-static | "
+        f"{_yn(b['clamp_after_detect_ok'])} | |",
+        f"| clamping: release <= {RELEASE_MAX_S:g} s | {_yn(b['clamp_release_le_0_5s'])} | "
+        f"max {_f(_ms(b['max_release_s']))} ms |", "",
+        "| case | speed | v_cmd rad/s | v_impact / v_lim rad/s | peak N (margin %) | "
+        "after 0.5 s N (margin %) | energy margin % | detect ms | after detection N (margin %)"
+        " | release ms | result |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        p, m = r["pass_rule"], r["margins_pct"]
+        after = ("-" if r["contact"] != "device" or r.get("after_detect_n") is None else
+                 f"{r['after_detect_n']:.0f} ({_f(m.get('after_detect'))})")
+        rel = _f(_ms(r.get("release_s"))) if r["contact"] == "device" else "-"
+        lines.append(
+            f"| [{r['id']}](cases/{r['id']}.png) | {r['speed_label']} | "
+            f"{r['commanded_rad_s']:.3f} | {_f(r.get('impact_speed_rad_s'), '.3f')} / "
+            f"{r['closed_form_rad_s']:.3f} | {p['peak_force']:.0f} ({_f(m['peak'])}) | "
+            f"{p['quasi_static_force']:.0f} ({_f(m['quasi_static'])}) | {_f(m['energy'])} | "
+            f"{_f(_ms(r.get('detect_s')))} | {after} | {rel} | "
+            f"{'pass' if r['passed'] else 'FAIL'} |")
+    fails = [r for r in rows if not r["passed"]]
+    if fails:
+        lines += ["", "## Failures", ""]
+        lines += [f"- {r['id']}: " + ", ".join(k for k, ok in r["checks"].items() if not ok)
+                  + ("; " + "; ".join(r["notes"]) if r["notes"] else "") for r in fails]
+    return "\n".join(lines) + "\n"
+
+
+def _yn(ok: bool) -> str:
+    return "yes" if ok else "**no**"
+
+
+def _ms(s: float | None) -> float | None:
+    return None if s is None else s * 1000.0
+
+
+def write_report(out: Path, rows: list[dict[str, Any]], summary: dict[str, Any]) -> Path:
+    """report.md, campaign.json and cases/<id>.png under ``out``; the report's path."""
+    (out / "cases").mkdir(parents=True, exist_ok=True)
+    for r in rows:
+        if r.get("png"):
+            (out / "cases" / f"{r['id']}.png").write_bytes(r["png"])
+    path = out / "report.md"
+    path.write_text(report_markdown(rows, summary))
+    (out / "campaign.json").write_text(json.dumps(to_json(rows, summary), indent=2))
+    return path
+
+
+def to_json(rows: list[dict[str, Any]], summary: dict[str, Any]) -> dict[str, Any]:
+    """The summary and the rows without the PNG bytes."""
+    return {"summary": summary, "cases": [{k: v for k, v in r.items() if k != "png"}
+                                          for r in rows]}
+
+
+def run_campaign(base: ControllerConfig, out: Path | None, cases: list[Case],
+                 workers: int | None = None, scheduler: str | None = None,
+                 progress: Progress | None = None) -> dict[str, Any]:
+    """Run ``cases`` and write the report under ``out``; the JSON summary."""
+    t0 = time.perf_counter()
+    rows = run_cases(cases, base, workers, scheduler, png=out is not None, progress=progress)
+    wall = time.perf_counter() - t0
+    where = f"Dask scheduler {scheduler}" if scheduler else \
+        f"{workers or os.cpu_count() or 1} processes ({os.cpu_count()} cores)"
+    summary = summarise(rows, wall, where)
+    if out is not None:
+        summary["report"] = str(write_report(out, rows, summary))
+    return to_json(rows, summary)

@@ -1,0 +1,58 @@
+"""``jointsense safety campaign``: every permitted region x contact x speed x observer on the
+HIL, judged by the collision-test instrument; a Markdown report with one PNG per case."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from drive.campaign import build_cases, run_campaign
+from drive.cli.safety import add_action
+from drive.errors import UsageError
+from firmware_py.config import load_config
+
+
+def register() -> None:
+    """Add ``campaign`` to ``jointsense safety`` (after drive.cli.safety.register)."""
+    p = add_action("campaign", "ISO/TS 15066 collision campaign on the HIL, with a report")
+    p.add_argument("--config", metavar="FILE", help="controller TOML file")
+    p.add_argument("--out", type=Path, default=Path("jointsense-campaign"),
+                   help="report folder (default jointsense-campaign)")
+    p.add_argument("--json", action="store_true", help="print the JSON summary and cases")
+    p.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address (tcp://host:8786)")
+    p.add_argument("--monte-carlo", type=int, default=0, metavar="N",
+                   help="N plant draws around nominal per case (default 0)")
+    p.add_argument("--seed", type=int, default=1, help="Monte Carlo seed (default 1)")
+    p.add_argument("--workers", type=int, metavar="N", help="processes (default: all cores)")
+    p.add_argument("--region", action="append", help="only this region (repeatable)")
+    p.add_argument("--observer", action="append", help="only this observer (repeatable)")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Build the cases, run them, write the report, print the bars."""
+    if args.monte_carlo < 0:
+        raise UsageError("--monte-carlo must be >= 0")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError("--workers must be >= 1")
+    base = load_config(args.config)
+    cases = build_cases(base, regions=args.region, observers=args.observer,
+                        monte_carlo=args.monte_carlo, seed=args.seed)
+
+    def progress(done: int, total: int) -> None:
+        if not args.json:
+            print(f"\r{done}/{total} cases", end="", file=sys.stderr, flush=True)
+
+    result = run_campaign(base, args.out, cases, args.workers, args.scheduler, progress)
+    s = result["summary"]
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(file=sys.stderr)
+    print(f"{s['passed']}/{s['cases']} cases pass, {s['wall_s']:.1f} s wall on {s['workers']}")
+    for name, value in s["bars"].items():
+        print(f"  {name}: {value}")
+    print(f"report: {s['report']}")
+    return 0
