@@ -108,8 +108,8 @@ class Observer:
 
     kind: ObserverKind = "lpf_dob"
     bandwidth_hz: float = 20.0
-    q_order: int = 1  # 1: first-order Q; 3: binomial Q of seed 002 eq. 17
-    hosm_m: float = 5.0e4  # bound M on the disturbance effect's second derivative
+    q_order: int = 3  # 1: first-order Q; 3: binomial Q of seed 002 eq. 17
+    hosm_m: float = 600.0  # bound M on |e'''| in rad/s^3, about max d(tau_d)/dt / J
     hosm_variant: Literal["euler", "implicit"] = "implicit"
     phase_current_n: int = 0  # >0: torque from one phase current (eq. 2.25, 2.26), mean of N
 

@@ -17,6 +17,7 @@ from firmware_py.config import ControllerConfig
 from firmware_py.friction import feedforward_from_config
 from firmware_py.fxmath import CosTable, sat, sign
 from firmware_py.observers import ObserverInput, make_observer
+from firmware_py.observers.phase_current import PhaseCurrentTorque
 from firmware_py.safety import live_speed_limit
 
 DISABLED, ENABLED, RUNNING, FAULT = 0, 1, 2, 3
@@ -87,6 +88,7 @@ class ControllerState:
     enabled_ticks: int = 0  # ticks since enable; detection waits for the observer to settle
     obs: Any = None
     obs_ready: bool = False
+    phase: Any = None  # single-phase torque estimator state, when configured
 
 
 class Controller:
@@ -103,6 +105,7 @@ class Controller:
         self.cos = CosTable()
         self.friction = feedforward_from_config(cfg.friction)
         self.observer = make_observer(cfg)
+        self.phase = PhaseCurrentTorque(cfg) if cfg.observer.phase_current_n > 0 else None
         self.gains = cfg.impedance.gains(self.j)
         imp = cfg.impedance
         soft = type(imp)(type=1, a_d=cfg.collision.compliant_a_d, r_d=imp.r_d, zeta_d=imp.zeta_d)
@@ -134,13 +137,18 @@ class Controller:
             theta_l = theta_m / ratio
         omega_m = fb.motor_speed
         omega_l = omega_m / ratio
-        tau_m = self.kt * fb.iq  # applied torque from measured current
+        if self.phase is None:
+            tau_m = self.kt * fb.iq  # applied torque from measured current
+        else:  # from one phase current, seed 000 eq. 2.25, 2.26
+            if x.phase is None:
+                x.phase = self.phase.init_state(self.kt * fb.iq)
+            tau_m = self.phase.update(x.phase, fb.phase_current, fb.iq)
         tau_f = self.friction.torque(omega_m)
         tau_g = self.mgl * self.cos(theta_l)
 
         inp = self._inp
         inp.tau_m, inp.theta_m, inp.omega_m = tau_m, theta_m, omega_m
-        inp.theta_l = fb.load_angle
+        inp.theta_l = fb.load_angle if self.use_load_encoder else math.nan
         inp.tau_f, inp.tau_g = tau_f, tau_g
         if not x.obs_ready:
             x.obs = self.observer.init_state(inp)

@@ -59,15 +59,9 @@ class NoObserver:
 
 def make_observer(cfg: ControllerConfig) -> DisturbanceObserver:
     """The observer named by ``cfg.observer.kind``."""
-    from firmware_py.observers import lpf_dob
+    from firmware_py.observers import lpf_dob, registry
 
-    kinds: dict[str, Any] = {"none": NoObserver, "lpf_dob": lpf_dob.LpfDob}
-    try:
-        from firmware_py.observers import registry
-
-        kinds.update(registry.KINDS)
-    except ImportError:
-        pass
+    kinds: dict[str, Any] = {"none": NoObserver, "lpf_dob": lpf_dob.LpfDob, **registry.KINDS}
     kind = cfg.observer.kind
     if kind not in kinds:
         raise ConfigError(f"observer '{kind}' is not available (one of: {', '.join(kinds)})")
