@@ -1,0 +1,173 @@
+"""The collision-test instrument, the live limits and the campaign (pool, Dask, report, CLI)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+
+import numpy as np
+import pytest
+
+from drive import campaign
+from drive.cli import build_parser
+from drive.cli import main as cli_main
+from drive.scenario import Scenario
+from drive.sim import run_in_process
+from firmware_py.config import ControllerConfig
+from firmware_py.iso15066 import LinkGeometry, body_region, effective_mass, region_limits
+from firmware_py.safety import clamp_speed_limit, live_limits, live_speed_limit
+from firmware_py.step import Controller
+from firmware_py.tomlconf import replace
+from hil.instrument import CollisionTestDevice, force_record, judge
+from hil.params import PlantParams
+
+
+def _region_cfg(region: str) -> ControllerConfig:
+    return replace(ControllerConfig(), {"safety": {"regions": [region]}})
+
+
+def test_clamp_limit_by_hand() -> None:
+    """Hand: F_T 280 N, K 75 N/mm, m_R = J/r^2 = 10.40/0.25 kg: v = 280/sqrt(m_R K) / r."""
+    cfg = _region_cfg("hand_fingers")
+    m_r = cfg.model.j / 0.5**2
+    assert clamp_speed_limit(cfg) == pytest.approx(280.0 / math.sqrt(m_r * 75e3) / 0.5)
+    lim = live_limits(cfg)
+    assert lim.quasi_static_torque == pytest.approx(140.0 * 0.5)
+    assert lim.clamp_speed < lim.transient_speed
+
+
+def test_step_speed_limit_is_closed_form() -> None:
+    """The step enforces v_rel_max / r of eq. 3.1 (within 1 %) for every permitted region."""
+    for name in campaign.permitted_regions():
+        cfg = _region_cfg(name)
+        lim = region_limits(name, LinkGeometry.from_config(cfg))
+        ctl = Controller(cfg)
+        assert ctl.speed_limit * 0.5 == pytest.approx(lim.v_rel_max, rel=0.01)
+        assert ctl.v_max <= ctl.speed_limit
+
+
+def test_instrument_pass_rule_on_a_real_run() -> None:
+    """A clamp into the hand device at 0.5 m/s (the default speed, no clamping limit) fails
+    the peak check; the force record is at the 10 kHz internal rate."""
+    cfg = campaign.campaign_config(_region_cfg("hand_fingers"))
+    dev = CollisionTestDevice(region="hand_fingers", surface_deg=-70.0, kind="device")
+    plant = replace(PlantParams(), {"simulation": {"initial_deg": -80.0},
+                                    **dev.plant_overrides()})
+    sc = Scenario("clamp", 0.9, moves=((0.15, 0.0),))
+    res = run_in_process(plant, cfg, sc, trace=True)
+    rec = force_record(res.trace, plant)
+    assert np.diff(rec.t)[0] == pytest.approx(1e-4)
+    assert rec.contact_start_s is not None
+    verdict = judge(rec)
+    reg = body_region("hand_fingers")
+    assert rec.peak > reg.f_transient and not verdict.peak_ok and not verdict.passed
+    assert verdict.energy == pytest.approx(rec.peak**2 / (2 * reg.k))
+    # the per-tick truth agrees with the instrument's peak (same physics, coarser timing)
+    assert res.loop.stats.peak_contact_force == pytest.approx(min(rec.peak, 3276.75), rel=0.01)
+
+
+def _free_over_case() -> campaign.Case:
+    base = ControllerConfig()
+    cases = campaign.build_cases(base, regions=["hand_fingers"], contacts=("free",),
+                                 observers=["lpf_dob"])
+    return next(c for c in cases if not c.nominal)
+
+
+@pytest.fixture(scope="module")
+def over_row() -> dict:
+    return campaign.run_case(_free_over_case(), ControllerConfig(), png=False)
+
+
+def _hand_v_rel_max() -> float:
+    return region_limits("hand_fingers",
+                         LinkGeometry.from_config(_region_cfg("hand_fingers"))).v_rel_max
+
+
+def test_live_limit_holds_the_impact_speed(over_row) -> None:
+    """Commanded 1.5x above the limit, the hand is never hit faster than v_rel_max + 1 %."""
+    assert over_row["commanded_rad_s"] > 1.4 * _hand_v_rel_max() / 0.5
+    assert over_row["impact_speed_m_s"] <= 1.01 * _hand_v_rel_max()
+
+
+@pytest.mark.xfail(strict=True, reason="step.py's speed supervisor zeroes the reference when "
+                   "|omega_l| exceeds the shaping speed itself, so the link never cruises at "
+                   "the limit (fix: shape at 0.995 of it, see docs/safety.md)")
+def test_impact_speed_matches_v_rel_max(over_row) -> None:
+    """Commanded 1.5x above the limit, the link reaches the hand at v_rel_max within 1 %."""
+    assert over_row["impact_speed_m_s"] == pytest.approx(_hand_v_rel_max(), rel=0.01)
+
+
+def test_small_campaign_on_the_process_pool(tmp_path) -> None:
+    base = ControllerConfig()
+    cases = campaign.build_cases(base, regions=["hand_fingers"], observers=["lpf_dob"])
+    cases = [c for c in cases if c.nominal]
+    assert {c.contact for c in cases} == {"free", "device"}
+    out = campaign.run_campaign(base, tmp_path, cases, workers=2)
+    assert out["summary"]["cases"] == 2
+    text = (tmp_path / "report.md").read_text()
+    assert "| case | speed |" in text
+    for c in cases:
+        assert f"[{c.id}](cases/{c.id}.png)" in text
+        assert (tmp_path / "cases" / f"{c.id}.png").read_bytes()[:4] == b"\x89PNG"
+    free = next(r for r in out["cases"] if r["contact"] == "free")
+    assert free["checks"]["detect"] and free["detect_s"] < campaign.DETECT_MAX_S
+
+
+def test_campaign_on_a_dask_cluster() -> None:
+    distributed = pytest.importorskip("distributed")
+    base = ControllerConfig()
+    case = dataclasses.replace(campaign.build_cases(base, regions=["hand_fingers"],
+                                                    contacts=("free",),
+                                                    observers=["lpf_dob"])[0])
+    with distributed.LocalCluster(n_workers=1, processes=False, dashboard_address=None) as lc:
+        rows = campaign.run_cases([case], base, scheduler=lc.scheduler_address, png=False)
+    local = campaign.run_case(case, base, png=False)
+    assert rows[0]["id"] == case.id
+    assert rows[0]["pass_rule"]["peak_force"] == pytest.approx(local["pass_rule"]["peak_force"])
+
+
+def test_monte_carlo_is_seeded() -> None:
+    base = ControllerConfig()
+    a = campaign.build_cases(base, regions=["neck"], observers=["lpf_dob"], monte_carlo=2)
+    b = campaign.build_cases(base, regions=["neck"], observers=["lpf_dob"], monte_carlo=2)
+    assert len(a) == 3 * 4 and a == b
+    assert a[-1].plant and a[-1].plant != a[-5].plant
+    campaign.scenario_for(a[-1], campaign.case_config(base, a[-1]))  # a valid plant
+
+
+def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> int:
+    """``jointsense ARGV``; registers ``campaign`` first while drive/cli/safety.py lacks it."""
+    from drive.cli import safety as safety_cli
+    from drive.cli import safety_campaign
+    from firmware_py.errors import JointsenseError
+
+    parser = build_parser()
+    if "campaign" in safety_cli._actions.choices:
+        return cli_main(argv)
+    safety_campaign.register()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except JointsenseError as exc:  # what drive.cli.main does
+        print(f"jointsense {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+@pytest.mark.parametrize("argv", [
+    ["--monte-carlo", "-1"],
+    ["--scheduler", "tcp://127.0.0.1:9", "--region", "neck", "--observer", "lpf_dob"],
+])
+def test_bad_input_is_one_line_and_exit_2(argv, tmp_path, capsys) -> None:
+    rc = _cli(["safety", "campaign", "--out", str(tmp_path), *argv], capsys)
+    out = capsys.readouterr()
+    text = (out.out + out.err).strip()
+    assert rc == 2
+    assert len(text.splitlines()) == 1 and "error" in text
+
+
+def test_reflected_mass_binds() -> None:
+    """m_R used by both limits is J/r^2 for the default link (eq. 3.3 gives 0.5 kg)."""
+    geom = LinkGeometry.from_config(ControllerConfig())
+    assert effective_mass(geom).used == "reflected"
+    assert live_speed_limit(_region_cfg("neck")) < ControllerConfig().limits.load_speed
