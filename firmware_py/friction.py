@@ -70,7 +70,6 @@ spring_rate/i^2, theta_0*i.
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import math
 import numbers
 from dataclasses import dataclass, field, fields
@@ -78,7 +77,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from firmware_py.errors import ConfigError
-from firmware_py.tomlconf import from_mapping, load_toml, require
+from firmware_py.tomlconf import dumps, from_mapping, load_toml, require
 
 FrictionKind = Literal["coulomb_viscous", "stribeck", "quadratic"]
 Side = Literal["motor", "load"]
@@ -349,22 +348,6 @@ def load_results(path: str | Path) -> FrictionParams:
     return read_results(path)[0]
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            raise ConfigError("cannot write nan to a results file")
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a valid TOML basic string
-    raise ConfigError(f"cannot write {v!r} to a results file")
-
-
 def _plain(v: Any) -> Any:
     """numpy scalars and nested dicts as plain Python values."""
     if isinstance(v, dict):
@@ -376,15 +359,6 @@ def _plain(v: Any) -> Any:
     if isinstance(v, numbers.Real):
         return float(v)
     return v
-
-
-def _table(name: str, d: dict[str, Any]) -> list[str]:
-    lines = [f"[{name}]"]
-    lines += [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
-    for k, v in d.items():
-        if isinstance(v, dict):
-            lines += ["", *_table(f"{name}.{k}", v)]
-    return lines
 
 
 def write_results(path: str | Path, params: FrictionParams, fit_info: dict[str, Any],
@@ -403,9 +377,7 @@ def write_results(path: str | Path, params: FrictionParams, fit_info: dict[str, 
     fr.update({name: float(getattr(params, name)) for name in _PARAM_NAMES})
     data = {"friction": fr, "fit": info, "meta": meta_d}
     _parse(data)  # refuse to write what could not be loaded
-    lines = ["# jointsense friction characterisation results (firmware_py/friction.py)", ""]
-    lines += _table("friction", fr)
-    if info:
-        lines += ["", *_table("fit", info)]
-    lines += ["", *_table("meta", meta_d), ""]
-    Path(path).write_text("\n".join(lines), encoding="utf-8")
+    if not info:
+        del data["fit"]
+    header = "# jointsense friction characterisation results (firmware_py/friction.py)\n\n"
+    Path(path).write_text(header + dumps(data), encoding="utf-8")
