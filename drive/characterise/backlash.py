@@ -1,0 +1,133 @@
+"""``jointsense characterise backlash``: rotate the input with the output held (thesis method).
+
+On the HIL the output is held by the HIL; on a real drive the user clamps it and says so with
+``--output-clamped``. A motor-side position loop sweeps the motor slowly back and forth,
+reversing when the torque reaches +-``--torque``. Within one sweep direction the friction
+torque tau_f is constant, so the motor torque is tau_f + (K_s/i) (theta_M/i -+ b/2) on the two
+flanks (seed 000 eq. 2.4): the gap is crossed at tau = tau_f, and the two flank lines meet that
+torque i b apart in motor angle (``fit_backlash``), free of friction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+import numpy as np
+
+from drive.characterise import (
+    PositionPID,
+    Rig,
+    add_common_arguments,
+    context,
+    load_data,
+    plot,
+    report,
+    run_plan,
+)
+from drive.errors import UsageError
+
+MARGIN = 0.15  # of --torque: samples this far from the gap's friction torque are on a flank
+REACH = 0.45  # of --torque: flank samples used, up to this far from the gap's torque
+SMOOTH = 25  # samples of the moving mean that sorts samples onto the flanks
+SETTLE_S = 0.2  # s after each reversal left out of the fit
+
+
+def register(subs: argparse._SubParsersAction) -> None:
+    p = subs.add_parser("backlash", help="backlash with the output held",
+                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_arguments(p)
+    p.add_argument("--cycles", type=int, default=3, help="back-and-forth cycles (default 3)")
+    p.add_argument("--torque", type=float, default=0.1,
+                   help="reversal torque, N m at the motor (default 0.1)")
+    p.add_argument("--speed", type=float, default=0.5,
+                   help="motor speed of the sweep, rad/s (default 0.5)")
+    p.add_argument("--output-clamped", action="store_true",
+                   help="on a real drive: the output is mechanically clamped")
+    p.set_defaults(func=main)
+
+
+def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
+    """Cycle k: sweep positive to +torque, then negative to -torque."""
+    if rig.hil is not None:
+        rig.hil.u.hold_output = True
+    pid = PositionPID(rig.model, rig.dt)
+    pid.integral = rig.iq_cmd * rig.model.kt
+    th_ref = rig.now.motor_angle
+    rig.phase = 1
+    for d in (1.0, -1.0):
+        w = d * plan["speed"]
+        rig.w_target = w
+        while d * rig.iq_cmd * rig.model.kt < plan["torque"]:
+            th_ref += w * rig.dt
+            now = rig.now
+            rig.step(rig.iq_for(pid.update(th_ref, w, now.motor_angle, now.motor_speed)))
+
+
+def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float) -> dict[str, float]:
+    """Backlash (rad at the link) and K_s from the quasi-static flank samples.
+
+    Per sweep direction the gap is crossed at the friction torque g, the mode of the torque
+    histogram (the torque stays there while the angle runs through the gap); samples between
+    MARGIN and REACH times ``torque`` above or below g are on the + or - flank. A line
+    theta_M(tau) per flank, evaluated at g, gives the flank's contact angle; the gap between
+    them is i b. The first SETTLE_S after each reversal (stick and release) are left out."""
+    tau = model.kt * d["iq"]
+    sel = np.convolve(tau, np.ones(SMOOTH) / SMOOTH, mode="same")  # selection only
+    s = np.sign(d["w_target"])
+    turn = np.concatenate([[True], s[1:] != s[:-1]])
+    idx = np.arange(s.size)
+    since = idx - np.maximum.accumulate(np.where(turn, idx, 0))
+    ok = ((d["phase"] == 1) & (np.sign(d["motor_speed"]) == s)
+          & (since * np.median(np.diff(d["t"])) > SETTLE_S) & (np.abs(tau) < 0.97 * torque))
+    gaps, slopes = [], []
+    for sd in (1.0, -1.0):
+        k = ok & (s == sd)
+        if k.sum() < 50:
+            raise UsageError("backlash: too few moving samples (raise --torque or --cycles)")
+        counts, edges = np.histogram(tau[k], bins=np.arange(-torque, torque, 0.02 * torque))
+        g = 0.5 * (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1])
+        at = []
+        for lo, hi in ((g + MARGIN * torque, g + REACH * torque),
+                       (g - REACH * torque, g - MARGIN * torque)):
+            kk = k & (sel > lo) & (sel < hi)
+            if kk.sum() < 20:
+                raise UsageError("backlash: too few samples on a flank (raise --torque?)")
+            a, c = np.polyfit(d["motor_angle"][kk], tau[kk], 1)  # the angle is the exact one
+            at.append((g - c) / a)
+            slopes.append(1.0 / a)
+        gaps.append(at[0] - at[1])
+    i = model.ratio
+    return {"backlash": float(np.mean(gaps) / i), "k_s": float(i * i / np.mean(slopes)),
+            "samples": int(ok.sum())}
+
+
+def main(args: argparse.Namespace) -> int:
+    ctx = context(args, "backlash")
+    if not ctx.on_hil and not args.output_clamped:
+        raise UsageError("on a real drive, clamp the output and pass --output-clamped")
+    if args.cycles < 1 or args.torque <= 0 or args.speed <= 0:
+        raise UsageError("--cycles must be >= 1, --torque and --speed > 0")
+    plan = {"cycles": args.cycles, "torque": args.torque, "speed": args.speed}
+    path, plan = run_plan(ctx, plan, lambda p: p["cycles"], run_segment)
+    model = ctx.cfg.model
+    data = load_data(path, "backlash")
+    res: dict[str, Any] = fit_backlash(model, data, plan["torque"])
+    res["backlash_arcmin"] = math.degrees(res["backlash"]) * 60.0
+    res["unit"] = "backlash rad at the link, k_s N m/rad"
+
+    def draw(fig: Any) -> None:
+        ax = fig.add_subplot(111)
+        ax.plot(model.kt * data["iq"], data["motor_angle"] / model.ratio * 1e3, lw=0.6)
+        ax.set_xlabel("motor torque, N m")
+        ax.set_ylabel("motor angle / i, mrad")
+        ax.set_title(f"backlash {res['backlash'] * 1e3:.4g} mrad "
+                     f"({res['backlash_arcmin']:.3g} arcmin), K_s {res['k_s']:.4g} N m/rad")
+        ax.grid(True)
+
+    plot(ctx, "backlash", draw)
+    g = ctx.plant.gearbox
+    text = [f"backlash: {res['backlash']:.4g} rad ({res['backlash_arcmin']:.3g} arcmin) at the "
+            f"link, K_s {res['k_s']:.4g} N m/rad, from {res["samples"]} moving samples"]
+    return report(ctx, res, {"backlash": g.backlash, "k_s": g.k_s}, text)
