@@ -129,5 +129,5 @@ def main(args: argparse.Namespace) -> int:
     plot(ctx, "backlash", draw)
     g = ctx.plant.gearbox
     text = [f"backlash: {res['backlash']:.4g} rad ({res['backlash_arcmin']:.3g} arcmin) at the "
-            f"link, K_s {res['k_s']:.4g} N m/rad, from {res["samples"]} moving samples"]
+            f"link, K_s {res['k_s']:.4g} N m/rad, from {res['samples']} moving samples"]
     return report(ctx, res, {"backlash": g.backlash, "k_s": g.k_s}, text)
