@@ -1,0 +1,113 @@
+"""``jointsense characterise cogging``: a motor-angle torque lookup table (seed 003).
+
+A stiff motor-side position loop turns the motor slowly at constant speed through ``--revs``
+revolutions each way; the torque it needs, less nominal gravity and the mean (friction) of
+each direction, is binned over one motor revolution and the two directions are averaged
+(friction is odd in speed and cancels). The dominant harmonic of the table is reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+import numpy as np
+
+from drive.characterise import (
+    PositionPID,
+    Rig,
+    add_common_arguments,
+    context,
+    load_data,
+    plot,
+    report,
+    run_plan,
+    segments,
+    torque_motor,
+)
+from drive.errors import UsageError
+
+TWO_PI = 2.0 * math.pi
+RAMP_S = 0.5  # speed ramp at the start of a sweep, left out of the table
+
+
+def register(subs: argparse._SubParsersAction) -> None:
+    p = subs.add_parser("cogging", help="cogging torque table over the motor angle",
+                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_arguments(p)
+    p.add_argument("--revs", type=float, default=1.0, help="motor revolutions per direction")
+    p.add_argument("--speed", type=float, default=0.5, help="motor speed, rad/s (default 0.5)")
+    p.add_argument("--bins", type=int, default=1024, help="table entries per revolution")
+    p.set_defaults(func=main)
+
+
+def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
+    """Sweep k: positive on even k, through ``revs`` motor revolutions at constant speed."""
+    d = 1.0 if k % 2 == 0 else -1.0
+    pid = PositionPID(rig.model, rig.dt)
+    pid.integral = rig.gravity_motor(rig.now.load_angle)
+    th_ref = rig.now.motor_angle
+    n_ramp = round(RAMP_S / rig.dt)
+    n = n_ramp + round(plan["revs"] * TWO_PI / plan["speed"] / rig.dt)
+    for j in range(n):
+        w = d * plan["speed"] * min(1.0, j / n_ramp)
+        rig.phase = 1 if j >= n_ramp else 0
+        rig.w_target = w
+        th_ref += w * rig.dt
+        now = rig.now
+        rig.step(rig.iq_for(pid.update(th_ref, w, now.motor_angle, now.motor_speed)))
+
+
+def table(model: Any, data: dict[str, np.ndarray], bins: int) -> np.ndarray:
+    """Cogging torque per motor-angle bin, averaged over the directions (N m at the motor)."""
+    per_dir = []
+    for _, d in segments(data):
+        m = d["phase"] == 1
+        tau = torque_motor(model, {k: v[m] for k, v in d.items()})
+        idx = np.floor((d["motor_angle"][m] % TWO_PI) / TWO_PI * bins).astype(int) % bins
+        r = tau - np.median(tau)
+        s = np.bincount(idx, r, bins)
+        c = np.bincount(idx, None, bins)
+        per_dir.append(np.where(c > 0, s / np.maximum(c, 1), np.nan))
+    t = np.nanmean(np.array(per_dir), axis=0)
+    if np.isnan(t).all():
+        raise UsageError("cogging: no data in the table")
+    good = ~np.isnan(t)
+    x = np.arange(bins)
+    return np.interp(x, x[good], t[good], period=bins)
+
+
+def main(args: argparse.Namespace) -> int:
+    ctx = context(args, "cogging")
+    if args.revs <= 0 or args.speed <= 0 or args.bins < 16:
+        raise UsageError("--revs and --speed must be > 0, --bins >= 16")
+    plan = {"revs": args.revs, "speed": args.speed, "bins": args.bins}
+    path, plan = run_plan(ctx, plan, lambda p: 2, run_segment)
+    tab = table(ctx.cfg.model, load_data(path, "cogging"), plan["bins"])
+    spec = np.fft.rfft(tab)
+    k = int(np.argmax(np.abs(spec[1:]))) + 1
+    amp = float(2.0 * np.abs(spec[k]) / plan["bins"])
+    out = ctx.out / "cogging_table.csv"
+    angles = (np.arange(plan["bins"]) + 0.5) * TWO_PI / plan["bins"]
+    np.savetxt(out, np.column_stack([angles, tab]), delimiter=",",
+               header="motor_angle_rad,torque_nm_at_motor", comments="")
+    ctx.files["table"] = str(out)
+    res = {"cogging_amplitude": amp, "cogging_periods": k, "rms": float(np.std(tab)),
+           "bins": plan["bins"], "unit": "N m at the motor"}
+
+    def draw(fig: Any) -> None:
+        ax = fig.add_subplot(111)
+        ax.plot(angles, tab, lw=0.8)
+        ax.set_xlabel("motor angle, rad")
+        ax.set_ylabel("cogging torque at the motor, N m")
+        ax.set_title(f"dominant: {k} periods/rev, amplitude {amp:.3g} N m")
+        ax.grid(True)
+
+    plot(ctx, "cogging", draw)
+    mo = ctx.plant.motor
+    truth = ({"cogging_amplitude": mo.cogging_amplitude, "cogging_periods": mo.cogging_periods}
+             if mo.cogging_amplitude else None)
+    text = [f"cogging: dominant {k} periods per revolution, amplitude {amp:.4g} N m at the "
+            f"motor, table RMS {res['rms']:.3g} N m ({plan['bins']} bins) in {out}"]
+    return report(ctx, res, truth, text)
