@@ -14,7 +14,7 @@ from pathlib import Path
 import can
 
 from drive.client import DriveClient
-from drive.errors import BusError
+from drive.errors import BusError, ConfigError
 from drive.protocol import NodeProtocol
 from drive.record import BusRecorder, SignalRecorder
 from drive.scenario import Scenario
@@ -40,6 +40,10 @@ class ControlLoop:
         self.cfg = cfg
         self.scenario = scenario
         self.client = DriveClient(bus, cfg.loop.node_id, cfg.loop.use_load_encoder)
+        lo, hi = self.client.proto.signal_range("Setpoint", "IqRef")
+        if not (lo <= -cfg.limits.current and cfg.limits.current <= hi):
+            raise ConfigError(f"limits.current {cfg.limits.current} A is beyond the "
+                              f"Setpoint frame's range {hi} A")
         self.controller = Controller(cfg)
         self.x = self.controller.initial_state()
         self.cmd = Command()

@@ -101,6 +101,13 @@ class NodeProtocol:
                               if s.minimum is not None and s.maximum is not None)
                 for m in database().messages}
 
+    def signal_range(self, name: str, signal: str) -> tuple[float, float]:
+        """(minimum, maximum) of a signal in the DBC."""
+        for sig, lo, hi in self._ranges[name]:
+            if sig == signal:
+                return lo, hi
+        raise ProtocolError(f"signal {name}.{signal} has no range in the DBC")
+
     def encode_saturated(self, name: str, signals: dict[str, Any]) -> bytes:
         """Hot-path encode with every value clamped to its DBC range (measurements saturate
         like a real sensor instead of wrapping or failing)."""

@@ -37,26 +37,28 @@ class RunResult:
 def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario,
                    out_dir: Path | None = None, trace: bool = False) -> RunResult:
     """Run ``scenario`` in lockstep; records go to ``out_dir`` when given."""
-    ctl_bus, hil_bus = virtual_pair()
-    hil = HilDrive(hil_bus, plant, cfg.loop.node_id, trace=trace)
-    loop = ControlLoop(ctl_bus, cfg, scenario, out_dir)
     n_ticks = round(scenario.duration_s * plant.simulation.loop_hz)
-    t0 = time.perf_counter()
+    ctl_bus, hil_bus = virtual_pair()
     try:
-        loop.hello()
-        hil.poll(0.0)
-        for _ in range(n_ticks):
-            hil.publish()
-            if not loop.service(0.0):
-                raise BusError(f"controller got no feedback at tick {hil.tick}")
+        hil = HilDrive(hil_bus, plant, cfg.loop.node_id, trace=trace)
+        loop = ControlLoop(ctl_bus, cfg, scenario, out_dir)
+        t0 = time.perf_counter()
+        try:
+            loop.hello()
             hil.poll(0.0)
-            hil.advance()
-        loop.drain()
+            for _ in range(n_ticks):
+                hil.publish()
+                if not loop.service(0.0):
+                    raise BusError(f"controller got no feedback at tick {hil.tick}")
+                hil.poll(0.0)
+                hil.advance()
+            loop.drain()
+        finally:
+            loop.close()
+        wall = time.perf_counter() - t0
     finally:
-        loop.close()
         ctl_bus.shutdown()
         hil_bus.shutdown()
-    wall = time.perf_counter() - t0
     return RunResult(loop=loop, hil=hil, wall_s=wall, sim_s=n_ticks / plant.simulation.loop_hz,
                      trace=hil.trace)
 
@@ -68,19 +70,21 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Sce
 
     The drive owns the clock; the loop ends after ``scenario.duration_s`` of ticks, or raises
     BusError when feedback stops for ``tick_timeout``. Records are closed on every exit."""
-    bus = open_bus(bus_config)
-    loop = ControlLoop(bus, cfg, scenario, out_dir)
     n_ticks = round(scenario.duration_s * cfg.loop.rate_hz)
-    t0 = time.perf_counter()
+    bus = open_bus(bus_config)
     try:
-        loop.handshake(start_timeout)
-        t0 = time.perf_counter()
-        while loop.stats.ticks < n_ticks:
-            if not loop.service(tick_timeout):
-                raise BusError(f"feedback stopped after {loop.stats.ticks} ticks")
-        loop.drain()
-        loop.client.send_control("disable")
+        loop = ControlLoop(bus, cfg, scenario, out_dir)
+        try:
+            loop.handshake(start_timeout)
+            t0 = time.perf_counter()
+            while loop.stats.ticks < n_ticks:
+                if not loop.service(tick_timeout):
+                    raise BusError(f"feedback stopped after {loop.stats.ticks} ticks")
+            wall = time.perf_counter() - t0
+            loop.drain()
+            loop.client.send_control("disable")
+        finally:
+            loop.close()
     finally:
-        loop.close()
         bus.shutdown()
-    return loop, time.perf_counter() - t0
+    return loop, wall

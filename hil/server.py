@@ -184,7 +184,10 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
                 msg = hil.bus.recv(timeout=max(0.0, deadline - time.perf_counter()))
                 if msg is not None:
                     hil.handle(msg)
-            while time.perf_counter() < deadline:
+            spare = deadline - time.perf_counter() - 2e-4
+            if spare > 0:
+                time.sleep(spare)
+            while time.perf_counter() < deadline:  # the last 0.2 ms by spinning
                 pass
         else:
             waited = 0.0

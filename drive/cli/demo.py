@@ -9,7 +9,7 @@ import tempfile
 from pathlib import Path
 
 from drive.bus import add_bus_arguments, bus_config, describe
-from drive.errors import BusError
+from drive.errors import BusError, UsageError
 from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import demo
 from drive.sim import run_controller_on_bus, run_in_process
@@ -46,6 +46,8 @@ def main(args: argparse.Namespace) -> int:
     plant = scenario.plant_params(load_plant(args.plant))
     out = out_dir(args.out)
     config = bus_config(args)
+    if config is None and args.realtime:
+        raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
     if config is None:
         result = run_in_process(plant, cfg, scenario, out)
         loop, wall, missed, clock = result.loop, result.wall_s, result.hil.status.missed, "lockstep"

@@ -1,0 +1,64 @@
+"""Bad input gets one clear line on stderr and exit status 2, never a traceback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+
+def _run(*args: str, cwd=None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "drive.cli", *args], capture_output=True,
+                          text=True, timeout=120, cwd=cwd)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (("demo", "-c", "can0"), "a channel was given without an interface"),
+    (("demo", "-i", "socketcan", "-c", "nonexistent0"), "cannot open bus socketcan:nonexistent0"),
+    (("run",), "name a bus"),
+    (("hil",), "name a bus"),
+    (("demo", "--plant", "/nonexistent/plant.toml"), "no such file"),
+    (("hil", "-i", "virtual", "--duration", "-1"), "--duration must be > 0"),
+    (("run", "-i", "virtual", "--duration", "0"), "--duration must be > 0"),
+])
+def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path) -> None:
+    done = _run(*args, cwd=tmp_path)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_bad_parameter_files_name_the_key(tmp_path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[impedance]\nzeta = 1\n")
+    done = _run("demo", "--config", str(cfg), "--out", str(tmp_path / "o"))
+    assert done.returncode == 2 and "unknown parameter 'impedance.zeta'" in done.stderr
+    plant = tmp_path / "p.toml"
+    plant.write_text("[link]\nmass = -1.0\n")
+    done = _run("demo", "--plant", str(plant), "--out", str(tmp_path / "o"))
+    assert done.returncode == 2 and "link.mass must be >= 0" in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_print_plant_round_trips_through_plant(tmp_path) -> None:
+    done = _run("hil", "--print-plant")
+    assert done.returncode == 0
+    path = tmp_path / "plant.toml"
+    path.write_text(done.stdout.replace("k_s = 10000.0", "k_s = 12000.0"))
+    from hil.params import load_plant
+
+    assert load_plant(path).gearbox.k_s == 12000.0
+
+
+def test_a_current_limit_beyond_the_frame_range_is_refused(tmp_path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[limits]\ncurrent = 25.0\n")
+    done = _run("demo", "--config", str(cfg), "--out", str(tmp_path / "o"))
+    assert done.returncode == 2 and "beyond the Setpoint frame's range" in done.stderr
+
+
+def test_realtime_without_a_bus_is_refused(tmp_path) -> None:
+    done = _run("demo", "--realtime", cwd=tmp_path)
+    assert done.returncode == 2 and "--realtime needs a named bus" in done.stderr
