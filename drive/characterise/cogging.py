@@ -80,8 +80,9 @@ def table(model: Any, data: dict[str, np.ndarray], bins: int) -> np.ndarray:
 
 def main(args: argparse.Namespace) -> int:
     ctx = context(args, "cogging")
-    if args.revs <= 0 or args.speed <= 0 or args.bins < 16:
-        raise UsageError("--revs and --speed must be > 0, --bins >= 16")
+    if args.revs < 1 or args.speed <= 0 or args.bins < 16:
+        raise UsageError("--revs must be >= 1 (the table spans a revolution), --speed > 0, "
+                         "--bins >= 16")
     plan = {"revs": args.revs, "speed": args.speed, "bins": args.bins}
     path, plan = run_plan(ctx, plan, lambda p: 2, run_segment)
     tab = table(ctx.cfg.model, load_data(path, "cogging"), plan["bins"])

@@ -1,0 +1,162 @@
+"""``jointsense characterise``: recovery of a randomly drawn HIL plant, resume, safety, errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import random
+import time
+from pathlib import Path
+
+import pytest
+
+from drive.characterise import LimitExceeded, Rig, RigLimits, SpeedPI, stroke
+from drive.cli import main
+from firmware_py.config import ControllerConfig
+from firmware_py.friction import load_results
+from hil.params import load_plant
+
+
+def draw_plant(path: Path, seed: int = 7) -> Path:
+    """A non-default plant: friction and inertia drawn at random (seeded)."""
+    r = random.Random(seed)
+    coulomb = 0.0135 * r.uniform(0.75, 1.25)
+    path.write_text(
+        "[motor]\n"
+        f"j_m = {2.09e-4 * r.uniform(0.8, 1.25)!r}\n"
+        "[gearbox.friction]\n"
+        f"coulomb = {coulomb!r}\n"
+        f"viscous = {4.0e-5 * r.uniform(0.7, 1.3)!r}\n"
+        f"stiction = {coulomb * r.uniform(1.2, 1.5)!r}\n"
+        f"stribeck_speed = {r.uniform(15.0, 25.0)!r}\n"
+        "[link]\n"
+        f"j_l = {r.uniform(0.07, 0.1)!r}\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def plant_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return draw_plant(tmp_path_factory.mktemp("plant") / "plant.toml")
+
+
+def run_json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict:
+    assert main(argv) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_plant_draw_is_not_the_default(plant_file: Path) -> None:
+    p = load_plant(plant_file)
+    assert p.gearbox.friction.coulomb != load_plant().gearbox.friction.coulomb
+    assert p.motor.j_m != load_plant().motor.j_m
+
+
+def test_friction_default_grid_recovers_plant_and_closes_the_loop(
+        plant_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    t0 = time.perf_counter()
+    out = run_json(capsys, ["characterise", "friction", "--plant", str(plant_file),
+                            "--out", str(tmp_path), "--json"])
+    wall = time.perf_counter() - t0
+    print(f"default friction sweep + check: {wall:.1f} s wall, {out['sim_s']:.1f} s simulated")
+    assert wall < 60.0
+    err = out["error_pct"]
+    assert abs(err["coulomb"]) < 5.0 and abs(err["viscous"]) < 5.0, err
+    truth = load_plant(plant_file).gearbox.friction
+    fitted = load_results(out["files"]["results"])  # loads straight into the feedforward
+    assert fitted.side == "motor"
+    assert fitted.coulomb == pytest.approx(truth.coulomb, rel=0.05)
+    fc = out["results"]["feedforward_check"]
+    print(f"PI correction RMS {fc['pi_rms_a_without']:.4f} A -> {fc['pi_rms_a_with']:.4f} A")
+    assert fc["reduction_pct"] > 50.0
+    assert Path(out["files"]["plot"]).stat().st_size > 1000
+
+
+@pytest.mark.parametrize("side", ["motor", "load"])
+def test_stiction_within_10_percent(plant_file: Path, tmp_path: Path, side: str,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    out = run_json(capsys, ["characterise", "stiction", "--plant", str(plant_file), "--side",
+                            side, "--reps", "2", "--out", str(tmp_path), "--json", "--no-plot"])
+    assert abs(out["error_pct"]["stiction"]) < 10.0, out
+
+
+def test_inertia_within_5_percent(plant_file: Path, tmp_path: Path,
+                                  capsys: pytest.CaptureFixture[str]) -> None:
+    out = run_json(capsys, ["characterise", "inertia", "--plant", str(plant_file), "--reps",
+                            "1", "--out", str(tmp_path), "--json", "--no-plot"])
+    assert abs(out["error_pct"]["j"]) < 5.0, out
+    assert abs(out["error_pct"]["j_load"]) < 5.0, out
+
+
+def test_backlash_and_cogging_on_the_hil(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    out = run_json(capsys, ["characterise", "backlash", "--cycles", "2", "--out",
+                            str(tmp_path), "--json", "--no-plot"])
+    assert abs(out["error_pct"]["backlash"]) < 15.0, out
+    cog = tmp_path / "cog.toml"
+    cog.write_text("[motor]\ncogging_amplitude = 0.004\n")
+    out = run_json(capsys, ["characterise", "cogging", "--plant", str(cog), "--revs", "1",
+                            "--out", str(tmp_path), "--json", "--no-plot"])
+    assert out["results"]["cogging_periods"] == 84
+    assert abs(out["error_pct"]["cogging_amplitude"]) < 10.0, out
+
+
+def test_resume_continues_an_interrupted_sweep(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    grid = ["--speeds", "0.2", "2", "--n-speeds", "3", "--cruise", "0.8", "--verify", "0",
+            "--no-plot", "--json"]
+    full = run_json(capsys, ["characterise", "friction", "--out", str(tmp_path / "a"), *grid])
+    csv_path = Path(full["files"]["csv"])
+    lines = csv_path.read_text().splitlines()
+    ends = [k for k, line in enumerate(lines) if line.endswith(",1") and ",,," in line]
+    cut = tmp_path / "cut.csv"  # three strokes done, the fourth half-written
+    cut.write_text("\n".join(lines[: ends[2] + 1 + (ends[3] - ends[2]) // 2]) + "\n")
+    resumed = run_json(capsys, ["characterise", "friction", "--out", str(tmp_path / "b"),
+                                "--resume", str(cut), *grid])
+    segs = {int(r[0]) for r in list(csv.reader(cut.open()))[2:]}
+    assert segs == set(range(6))
+    for key in ("coulomb", "viscous"):
+        assert resumed["results"][key] == pytest.approx(full["results"][key], rel=0.02)
+
+
+def test_limit_and_ctrl_c_bring_the_actuator_to_a_safe_stop() -> None:
+    cfg = ControllerConfig()
+    rig = Rig(None, load_plant(), cfg, RigLimits(10.0, 0.5, -1.5, 1.5))
+    with pytest.raises(LimitExceeded, match="link speed"), rig.session():
+        stroke(rig, SpeedPI(rig.model, rig.dt), 1.0, 1.0, 8.0)
+    assert rig.hil is not None
+    assert abs(rig.hil.x.w_l) < 0.01 and rig.iq_cmd == 0.0
+    rig = Rig(None, load_plant(), cfg, RigLimits(10.0, 3.0, -1.5, 1.5))
+    calls = []
+
+    def ctrl_c_mid_stroke(v_ref: float) -> float:
+        calls.append(v_ref)
+        if len(calls) > 400:  # moving at 1 rad/s
+            raise KeyboardInterrupt
+        return 0.0
+
+    with pytest.raises(KeyboardInterrupt), rig.session():
+        stroke(rig, SpeedPI(rig.model, rig.dt), 1.0, 1.0, 8.0, ff=ctrl_c_mid_stroke)
+    assert rig.hil is not None
+    assert abs(rig.hil.x.w_l) < 0.01 and rig.iq_cmd == 0.0
+    assert math.isfinite(rig.now.load_angle)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["friction", "--speeds", "2", "1"], "--speeds"),
+    (["friction", "--speeds", "0.1", "9"], "--max-speed"),
+    (["stiction", "-i", "socketcan", "-c", "nonexistent"], "cannot open bus"),
+    (["inertia", "--resume", "/nonexistent/x.csv"], "no such file"),
+    (["cogging", "--resume", "__RESUME__"], "cannot read"),
+    (["cogging", "--resume", "__TEXT__"], "not a 'characterise cogging' CSV"),
+])
+def test_bad_input_is_one_line_exit_2(argv: list[str], needle: str, tmp_path: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.csv"
+    bad.write_bytes(b"\xff\xfe garbage\n")
+    text = tmp_path / "text.csv"
+    text.write_text("a,b\n1,2\n")
+    names = {"__RESUME__": str(bad), "__TEXT__": str(text)}
+    argv = [names.get(a, a) for a in argv]
+    assert main(["characterise", *argv, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and "\n" not in err and "Traceback" not in err, err
