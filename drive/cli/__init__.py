@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 from firmware_py.errors import JointsenseError
 
-SUBCOMMANDS = ("demo", "run", "hil", "safety")
+SUBCOMMANDS = ("demo", "run", "hil", "safety", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,75 @@
+"""``jointsense bench accuracy``: observer accuracy against the thesis's table 1.1 targets.
+
+Runs four lockstep HIL scenarios per observer (free move, free-hand impact, collision-test
+device impact, static push) on a plant 10 % off the nominal model; see docs/metrics.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from drive.errors import UsageError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("bench", help="benchmarks (accuracy of the observers)",
+                                   description=__doc__)
+    actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    acc = actions.add_parser("accuracy", help="estimation accuracy vs thesis table 1.1",
+                             description=__doc__)
+    acc.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    acc.add_argument("--out", type=Path, metavar="DIR",
+                     help="write bench.json and one PNG per observer into DIR")
+    acc.add_argument("--observers", default=None,
+                     help="comma-separated subset of lpf_dob,medob,hosm,flex_kf (default all)")
+    acc.add_argument("--config", metavar="FILE", help="controller TOML file (base config)")
+    acc.add_argument("--short", action="store_true", help="shorter scenarios (smoke test)")
+    acc.set_defaults(func=run_accuracy)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if hasattr(v, "item"):
+        return _jsonable(v.item())
+    return v
+
+
+def run_accuracy(args: argparse.Namespace) -> int:
+    from drive import bench
+    from firmware_py.config import load_config
+
+    if args.observers is None:
+        observers = bench.OBSERVERS
+    else:
+        observers = tuple(o.strip() for o in args.observers.split(",") if o.strip())
+        bad = [o for o in observers if o not in bench.OBSERVERS]
+        if bad or not observers:
+            raise UsageError(f"--observers: unknown {', '.join(bad) or '(empty)'}; choose from "
+                             f"{','.join(bench.OBSERVERS)}")
+    base = load_config(args.config) if args.config else None
+    result = bench.benchmark(observers, short=args.short, base_cfg=base,
+                             keep=args.out is not None)
+    data = _jsonable(bench.strip_runs(result))
+    if args.out is not None:
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UsageError(f"cannot create --out {args.out}: {exc.strerror}") from None
+        paths = bench.plot(result, args.out)
+        (args.out / "bench.json").write_text(json.dumps(data, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(data, indent=2))
+    else:
+        print(bench.format_table(result))
+        if args.out is not None:
+            print(f"wrote {args.out}/bench.json and {', '.join(p.name for p in paths)}")
+    return 0
