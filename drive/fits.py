@@ -164,12 +164,15 @@ def fit_coulomb_viscous(w: Any, tau: Any) -> FitResult:
     return _linear("coulomb_viscous", ["coulomb", "viscous"], x, tau, [0.0, 0.0])[0]
 
 
-def fit_stribeck(w: Any, tau: Any) -> FitResult:
+def fit_stribeck(w: Any, tau: Any, allow_dip: bool = False) -> FitResult:
     """Seed 002 eq. 16 by nonlinear least squares, started from the Coulomb-viscous fit.
 
     stiction and stribeck_speed are poorly identifiable, so they are bounded: stribeck_speed
     within [0.5 min|w|, max|w|] over the nonzero speeds (outside it the exponential is flat or
-    zero over the data), stiction within [0, 2 max|tau|]. Several starts over stribeck_speed
+    zero over the data), stiction within [coulomb, 2 max|tau|]: a breakaway hump, as the
+    plant model requires (a fit free to dip below Coulomb turns a grid that starts above the
+    Stribeck speed into a spurious low-speed dip). ``allow_dip`` admits stiction below Coulomb,
+    as in seed 002's own identification. Several starts over stribeck_speed
     (log-spaced in that range) guard against local minima; the lowest cost wins.
     """
     w, tau = _arr(w, tau)
@@ -184,27 +187,31 @@ def fit_stribeck(w: Any, tau: Any) -> FitResult:
     sgn = np.sign(w)
 
     def resid(p: np.ndarray) -> np.ndarray:
-        sigma, tc, ts, ws = p
-        return sigma * w + (tc + (ts - tc) * np.exp(-((w / ws) ** 2))) * sgn - tau
+        sigma, tc, hump, ws = p  # stiction = tc + hump, hump >= 0
+        return sigma * w + (tc + hump * np.exp(-((w / ws) ** 2))) * sgn - tau
 
     slow = np.abs(w) <= np.quantile(a, 0.1)
     slow &= w != 0
     ts0 = float(np.mean(np.abs(tau[slow]) - cv.params["viscous"] * np.abs(w[slow])))
-    lower = [0.0, 0.0, 0.0, lo_ws]
+    lower = [0.0, 0.0, -2.0 * tmax if allow_dip else 0.0, lo_ws]
     upper = [np.inf, np.inf, max(2.0 * tmax, 1e-12), hi_ws]
     best = None
     for ws0 in np.geomspace(lo_ws * 1.01, hi_ws * 0.99, 7):
         p0 = np.array([cv.params["viscous"], cv.params["coulomb"],
-                       min(max(ts0, 0.0), upper[2] * 0.999), ws0])
+                       min(max(ts0 - cv.params["coulomb"], lower[2]), upper[2] * 0.999), ws0])
         r = least_squares(resid, p0, bounds=(lower, upper), x_scale="jac",
                           xtol=1e-12, ftol=1e-12, gtol=1e-12)
         if best is None or r.cost < best.cost:
             best = r
     assert best is not None
     res = -best.fun
-    _, se = _cov_stderr(best.jac, float(res @ res), w.size)
+    cov, se = _cov_stderr(best.jac, float(res @ res), w.size)
+    x = best.x.copy()
+    x[2] += x[1]  # back to stiction = coulomb + hump
+    if np.isfinite(se[1]) and np.isfinite(se[2]):
+        se[2] = float(np.sqrt(max(cov[1, 1] + cov[2, 2] + 2.0 * cov[1, 2], 0.0)))
     names = ["viscous", "coulomb", "stiction", "stribeck_speed"]
-    return _goodness("stribeck", names, best.x, se, tau, res)
+    return _goodness("stribeck", names, x, se, tau, res)
 
 
 def fit_quadratic_spring(w: Any, theta: Any, tau: Any, viscous: bool | None = None,

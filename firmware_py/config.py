@@ -152,6 +152,7 @@ class Collision:
     reaction: Reaction = "compliant"
     compliant_a_d: float = 0.05  # rad/N m of the compliant impedance
     release_s: float = 0.3  # hold the reaction at least this long
+    resume: bool = True  # after a release, head for the set point again (else hold there)
     retract_deg: float = 5.0
 
     def __post_init__(self) -> None:

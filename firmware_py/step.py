@@ -81,6 +81,7 @@ class ControllerState:
     ref_pos: float = 0.0
     ref_vel: float = 0.0
     goal: float = 0.0  # where the reference is heading
+    held_setpoint: float = math.nan  # set point ignored after a release until it changes
     collision: bool = False
     reaction: int = 0
     reaction_ticks: int = 0
@@ -111,7 +112,8 @@ class Controller:
         soft = type(imp)(type=1, a_d=cfg.collision.compliant_a_d, r_d=imp.r_d, zeta_d=imp.zeta_d)
         self.soft_gains = soft.gains(self.j)
         self.speed_limit = live_speed_limit(cfg)  # rad/s at the link, ISO/TS 15066
-        self.v_max = min(cfg.trajectory.max_speed, self.speed_limit)
+        # shape just under the limit so that the speed supervisor stays a backstop
+        self.v_max = min(cfg.trajectory.max_speed, 0.995 * self.speed_limit)
         self.a_max = cfg.trajectory.max_accel
         self.shaper_w = 2.0 * self.a_max / self.v_max  # rad/s, linear region of the shaper
         self.pos_min = math.radians(cfg.limits.position_min_deg)
@@ -202,10 +204,13 @@ class Controller:
                 if not x.collision and x.reaction_ticks >= self.release_ticks:
                     x.reaction = 0
                     x.ref_pos, x.ref_vel = theta_l, 0.0
+                    x.goal = theta_l
+                    x.held_setpoint = math.nan if self.cfg.collision.resume else sp.position
 
         # reference shaping (speed- and acceleration-limited), then the ISO speed supervisor
-        if x.mode == RUNNING and x.reaction == 0:
-            x.goal = sat(sp.position, self.pos_min, self.pos_max)
+        if x.mode == RUNNING and x.reaction == 0 and sp.position != x.held_setpoint:
+            x.goal = sat(sp.position, self.pos_min, self.pos_max)  # a new set point resumes
+            x.held_setpoint = math.nan
         speed_limited = False
         if x.mode >= ENABLED and x.mode != FAULT:
             hold_only = x.reaction in (1, 2, 3)

@@ -90,9 +90,6 @@ def test_live_limit_holds_the_impact_speed(over_row) -> None:
     assert over_row["impact_speed_m_s"] <= 1.01 * _hand_v_rel_max()
 
 
-@pytest.mark.xfail(strict=True, reason="step.py's speed supervisor zeroes the reference when "
-                   "|omega_l| exceeds the shaping speed itself, so the link never cruises at "
-                   "the limit (fix: shape at 0.995 of it, see docs/safety.md)")
 def test_impact_speed_matches_v_rel_max(over_row) -> None:
     """Commanded 1.5x above the limit, the link reaches the hand at v_rel_max within 1 %."""
     assert over_row["impact_speed_m_s"] == pytest.approx(_hand_v_rel_max(), rel=0.01)
@@ -115,7 +112,7 @@ def test_small_campaign_on_the_process_pool(tmp_path) -> None:
 
 
 def test_campaign_on_a_dask_cluster() -> None:
-    distributed = pytest.importorskip("distributed")
+    import distributed
     base = ControllerConfig()
     case = dataclasses.replace(campaign.build_cases(base, regions=["hand_fingers"],
                                                     contacts=("free",),

@@ -249,11 +249,22 @@ def test_fit_stribeck_seed002_negative_stribeck():
     w = speeds(30, 5.0, 2000.0)
     p = {"tc": 2.384e-3, "sig": 8.022e-7, "ts": 1.425e-3, "ws": 130.75}
     tau = stribeck(w, **p) + rng.normal(0, 2e-5, w.size)
-    r = fit_stribeck(w, tau)
+    r = fit_stribeck(w, tau, allow_dip=True)
     assert r.params["coulomb"] == pytest.approx(p["tc"], rel=0.02)
     assert r.params["viscous"] == pytest.approx(p["sig"], rel=0.05)
     assert r.params["stiction"] == pytest.approx(p["ts"], rel=0.10)
     assert r.params["stribeck_speed"] == pytest.approx(p["ws"], rel=0.15)
+
+
+def test_fit_stribeck_invents_no_dip_on_a_grid_above_the_stribeck_speed():
+    # a Coulomb-viscous drivetrain measured only well above any Stribeck speed
+    rng = np.random.default_rng(8)
+    w = speeds(8, 44.0, 444.0)
+    tau = 0.0137 * np.sign(w) + 4.4e-5 * w + rng.normal(0, 1e-4, w.size)
+    fits = {"coulomb_viscous": fit_coulomb_viscous(w, tau), "stribeck": fit_stribeck(w, tau)}
+    assert fits["stribeck"].params["stiction"] >= fits["stribeck"].params["coulomb"]
+    chosen = fits[select_model(fits)]
+    assert chosen.params["coulomb"] == pytest.approx(0.0137, rel=0.03)
 
 
 def test_fit_quadratic_spring_recovers_seed003():

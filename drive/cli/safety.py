@@ -34,6 +34,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     limits.add_argument("--config", metavar="FILE", help="controller TOML file")
     limits.add_argument("--json", action="store_true", help="print JSON instead of a table")
     limits.set_defaults(func=run_limits)
+    from drive.cli import safety_campaign  # adds 'safety campaign' through add_action
+
+    safety_campaign.register()
 
 
 def add_action(name: str, help: str) -> argparse.ArgumentParser:
