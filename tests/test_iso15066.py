@@ -273,8 +273,8 @@ def test_add_action() -> None:
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="command")
     drive.cli.safety.register(sub)
-    extra = drive.cli.safety.add_action("campaign", "run a campaign")
+    extra = drive.cli.safety.add_action("probe", "a further action")
     extra.add_argument("--n", type=int)
     extra.set_defaults(func=lambda a: a.n)
-    args = p.parse_args(["safety", "campaign", "--n", "3"])
+    args = p.parse_args(["safety", "probe", "--n", "3"])
     assert args.func(args) == 3
