@@ -147,7 +147,8 @@ def test_converges_to_a_constant_disturbance(name: str, cfg: ControllerConfig, s
 
 @pytest.mark.parametrize("use_load", [True, False])
 def test_flex_kf_converges_within_its_error_poles(use_load: bool) -> None:
-    obs = FlexKf(fine_cfg(cfg_with("flex_kf")), load_encoder=use_load)
+    # the quiet plant has no play: the observer's model says so too
+    obs = FlexKf(fine_cfg(cfg_with("flex_kf")), load_encoder=use_load, backlash=0.0)
     settle = obs.settle_time()
     assert settle < 0.2
     est = run_step(obs, use_load=use_load)
@@ -228,31 +229,144 @@ def test_medob_and_backlash_match_scipy_bilinear(q_order: int, order_used: int) 
     np.testing.assert_allclose(got_bl, want_bl, rtol=1e-9, atol=1e-7)
 
 
-def test_flex_kf_prediction_matches_cont2discrete() -> None:
-    """With the gain zeroed, the filter is the model: compare it to signal.dlsim."""
+@pytest.mark.parametrize("friction_state", [False, True])
+def test_flex_kf_prediction_matches_cont2discrete(friction_state: bool) -> None:
+    """With the gain zeroed and no play, the filter is the model: compare it to signal.dlsim."""
     cfg = cfg_with("flex_kf")
-    obs = FlexKf(cfg)
+    obs = FlexKf(cfg, backlash=0.0, friction_rate=None if friction_state else 0.0)
     m = cfg.model
     i, jm, jl, ks = m.ratio, m.j_m, m.j_l, m.k_s
-    a = np.array([[0, 1, 0, 0, 0], [-ks / (i * i * jm), 0, ks / (i * jm), 0, 0],
-                  [0, 0, 0, 1, 0], [ks / (i * jl), 0, -ks / jl, 0, -1 / jl], [0] * 5], float)
-    b = np.zeros((5, 2))
+    n_x = 6 if friction_state else 5
+    assert obs.n == n_x
+    a = np.zeros((n_x, n_x))
+    a[:5, :5] = [[0, 1, 0, 0, 0], [-ks / (i * i * jm), 0, ks / (i * jm), 0, 0],
+                 [0, 0, 0, 1, 0], [ks / (i * jl), 0, -ks / jl, 0, -1 / jl], [0] * 5]
+    if friction_state:
+        a[1, 5] = -1 / jm  # the friction feedforward's error acts on the motor
+    b = np.zeros((n_x, 2))
     b[1, 0], b[3, 1] = 1 / jm, -1 / jl
-    sysd = signal.cont2discrete((a, b, np.eye(5), np.zeros((5, 2))), 1.0 / FS)
+    sysd = signal.cont2discrete((a, b, np.eye(n_x), np.zeros((n_x, 2))), 1.0 / FS)
     n = 200
     u = np.c_[0.02 * excitation(n, 6), 0.5 * excitation(n, 7)]
-    x0 = np.array([0.0, 0.0, 0.0, 0.0, 1.5])
+    x0 = np.zeros(n_x)
+    x0[4] = 1.5
+    if friction_state:
+        x0[5] = 0.01
     _, _, want = signal.dlsim(sysd, u, x0=x0)
-    obs.gain = tuple((0.0, 0.0) for _ in range(5))
+    obs.gain = tuple((0.0, 0.0) for _ in range(n_x))
     inp = ObserverInput(theta_l=0.0)
     s = obs.init_state(inp)
-    s.x[4] = 1.5
-    got = np.zeros((n, 5))
+    for k in range(n_x):
+        s.x[k] = x0[k]
+    got = np.zeros((n, n_x))
     for k in range(n):
         got[k] = s.x
         inp.tau_m, inp.tau_g = float(u[k, 0]), float(u[k, 1])
         obs.update(s, inp)
     np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-10)
+
+
+def hold_run(obs: FlexKf, plant_params: PlantParams, iq: float, tau_d: float,
+             seconds: float = 0.8) -> np.ndarray:
+    """Constant current and constant tau_d on a noiseless plant; the observer is told
+    tau_f = 0 and the true gravity."""
+    plant = Plant(plant_params)
+    x = plant.initial_state()
+    sen, inp = Sensors(), ObserverInput()
+    u = PlantInput(torque_on=True, iq_ref=iq, load_torque=-tau_d)
+    out = np.zeros(round(seconds * FS))
+    state = None
+    for k in range(out.size):
+        plant.sense(x, sen)
+        feed(inp, sen, plant_params.gravity_torque(x.th_l))
+        if state is None:
+            state = obs.init_state(inp)
+        out[k] = obs.update(state, inp)
+        plant.advance(x, u)
+    return out
+
+
+@pytest.mark.parametrize("backlash", [0.0, None])
+def test_flex_kf_reads_no_torque_from_the_play(backlash: float | None) -> None:
+    """Gravity held through the gearbox's play: the twist is tau_g / K_s plus half the play,
+    and only the first part carries torque. Without the play in its model the filter reads
+    K_s b / 2 (1.45 N m) of phantom disturbance."""
+    base = quiet_plant(fine_encoders=False)
+    p = dataclasses.replace(base, link=dataclasses.replace(base.link, gravity=9.81),
+                            gearbox=dataclasses.replace(base.gearbox,
+                                                        backlash=PlantParams().gearbox.backlash))
+    cfg = cfg_with("flex_kf")
+    iq = p.gravity_torque(0.0) / (p.gearbox.ratio * p.motor.kt)
+    est = hold_run(FlexKf(cfg, backlash=backlash), p, iq, 0.0)
+    bias = float(np.mean(est[200:]))
+    phantom = 0.5 * p.gearbox.backlash * p.gearbox.k_s
+    if backlash is None:  # the nominal play
+        assert abs(bias) < 0.1 * phantom, bias
+    else:
+        assert abs(bias - phantom) < 0.1 * phantom, bias
+
+
+def test_flex_kf_separates_a_friction_error_from_the_disturbance() -> None:
+    """The motor slides against Coulomb friction the observer is not told of (tau_f = 0).
+    With both encoders the filter tells the motor-side torque from the link-side one: its
+    friction state reads the Coulomb torque and tau_d hat the true disturbance."""
+    base = quiet_plant(fine_encoders=False)
+    fr = PlantParams().gearbox.friction
+    p = dataclasses.replace(base, gearbox=dataclasses.replace(
+        base.gearbox, friction=Friction(coulomb=fr.coulomb, viscous=0.0, stiction=fr.coulomb)))
+    obs = FlexKf(cfg_with("flex_kf"), backlash=0.0)
+    assert obs.i_f == 5
+    tau_d = 2.0
+    plant = Plant(p)
+    x = plant.initial_state()
+    sen, inp = Sensors(), ObserverInput()
+    u = PlantInput(torque_on=True, iq_ref=0.5, load_torque=-tau_d)
+    s = None
+    est, fric = [], []
+    for _ in range(800):
+        plant.sense(x, sen)
+        feed(inp, sen, 0.0)
+        s = obs.init_state(inp) if s is None else s
+        est.append(obs.update(s, inp))
+        fric.append(s.x[5])
+        plant.advance(x, u)
+    assert x.w_m > 10.0  # it slid all along
+    offset = p.gearbox.ratio * fr.coulomb  # 3 N m at the link
+    assert abs(float(np.mean(est[400:])) - tau_d) < 0.05 * offset
+    assert abs(float(np.mean(fric[400:])) - fr.coulomb) < 0.1 * fr.coulomb
+
+
+def test_hosm_reads_no_torque_in_free_motion() -> None:
+    """A PD with acceleration feedforward moves the noiseless plant (fine encoders, no friction,
+    no play) at 4 rad/s^2: no disturbance acts. The HOSM must take the torque measured at tick
+    k as the one that acted over the tick before it; with a tick of misalignment its third
+    derivative chain read about 27 N m peaks here."""
+    cfg = fine_cfg(cfg_with("hosm"))
+    obs = make_observer(cfg)
+    plant = Plant(quiet_plant())
+    x = plant.initial_state()
+    sen, inp, u = Sensors(), ObserverInput(), PlantInput(torque_on=True)
+    m = CFG.model
+    j_motor = m.j / m.ratio**2
+    wc = 2.0 * math.pi * 20.0
+    kp, kd = j_motor * wc * wc, 2.0 * wc * j_motor
+    ref = vref = 0.0
+    state = None
+    est = np.zeros(600)
+    for k in range(est.size):
+        plant.sense(x, sen)
+        feed(inp, sen, 0.0)
+        state = obs.init_state(inp) if state is None else state
+        est[k] = obs.update(state, inp)
+        aref = 4.0 if 100 <= k < 225 else 0.0
+        vref += aref / FS
+        ref += vref / FS
+        tau = kp * (m.ratio * ref - sen.motor_angle) + kd * (m.ratio * vref - sen.motor_speed)
+        u.iq_ref = (tau + j_motor * m.ratio * aref) / m.kt
+        plant.advance(x, u)
+    assert x.w_l > 0.4  # it moved
+    assert float(np.max(np.abs(est[50:]))) < 5.0
+    assert float(np.std(est[50:])) < 1.0
 
 
 # --- HOSM differentiator -------------------------------------------------------------------

@@ -3,20 +3,48 @@
 State (seed 000 eq. 2.2 to 2.4 plus the disturbance as a random walk):
 
     x = [theta_M, omega_M, theta_L, omega_L, tau_d]   (+ tau_d' with ``rate_state``)
-    J_M omega_M' = tau_M - tau_f - tau_s / i,   J_L omega_L' = tau_s - tau_d - tau_g
-    tau_s = K_s (theta_M / i - theta_L) + c_s (omega_M / i - omega_L)
-    tau_d' = n_d  (or tau_d'' = n_d with ``rate_state``)
+                                                       (+ tau_fe with the friction state)
+    J_M omega_M' = tau_M - tau_f - tau_fe - tau_s / i,   J_L omega_L' = tau_s - tau_d - tau_g
+    tau_s = K_s (theta_M / i - theta_L - b) + c_s (omega_M / i - omega_L)
+    b = sat(theta_M / i - theta_L, -beta / 2, beta / 2)
+    tau_d' = n_d  (or tau_d'' = n_d with ``rate_state``),   tau_fe' = n_f
 
 Measured: the motor encoder and, when the load encoder is used, the load encoder; the noise of
 each is its quantisation, lsb^2 / 12. Discretised with scipy.signal.cont2discrete (zero-order
-hold on the inputs [tau_M - tau_f, tau_g]); process noise by Van Loan's method; the steady
+hold on the inputs [tau_M - tau_f, tau_g, b]); process noise by Van Loan's method; the steady
 state gain from scipy.linalg.solve_discrete_are at construction. Per tick: one prediction and
-one correction with the fixed gain, in place.
+one correction with the fixed gain, in place. The prediction from tick k-1 to k uses the
+torque measured at tick k: the current loop settles well within a tick, so i_q sampled at k is
+the torque applied over (k-1, k].
+
+Gearbox play (``backlash`` beta, rad of total play at the output; the model's ``backlash`` when
+it has one, else the 1 arcmin of the default gearbox, as ``jointsense characterise backlash``
+measures it). The gearbox transmits no torque while its twist is inside the play (eq. 2.4's
+dead zone), so the spring acts on the twist minus the part b taken up by the play, b computed
+per tick from the estimated twist and fed to the model as a known input. Without it, a joint
+that holds gravity or a push reads K_s beta / 2 = 1.45 N m too much: the twist it measures
+includes half the play, which it took for spring torque (15.6 % error on the 10 N m push).
+
+Friction state (with the load encoder only; ``friction_rate`` N m/s at the motor, default
+100 * stiction, i.e. the friction may swing by its breakaway value within 10 ms, as when the
+motor crosses the feedforward's dead zone; 0 turns it off): tau_fe is the error of the
+friction feedforward tau_f, a motor-side torque. With both encoders the twist tells it apart
+from the link-side tau_d, so a friction error (the feedforward is 0 inside its dead zone, the
+plant's friction differs from the nominal) is not booked as a disturbance. Without the load
+encoder the two are not separately observable and the state is left out.
 
 Tuning, physical: ``torque_rate`` (N m/s) is how fast the disturbance may change (the RMS rate
 of the random walk, the RMS rate of tau_d' with ``rate_state``, in N m/s^2 then), and
 ``motor_torque_noise`` (N m at the motor) the unmodelled motor-side torque (current noise,
 friction and cogging error). A larger ``torque_rate`` follows an impact faster and is noisier.
+``c_s`` (N m s/rad) is the twist's structural damping, 0 by default: the nominal model has none.
+
+Known limit: the free-hand contact is a step of the hand's damper force (C v r, about 21 N m
+at 0.25 m/s) that decays within about 1 ms, while the link's own inertia takes it up. At 1 kHz
+the encoders see only its impulse per tick, and the estimate follows the tick mean of the true
+torque (within about 1 N m on the benchmark), not the 10 kHz peak: the peak error is then set
+by where the spike falls within the tick (12 to 26 % over four sub-tick phases) and, through
+J_L alpha_L, by the nominal link inertia (10 % below the plant on the benchmark).
 """
 
 from __future__ import annotations
@@ -37,6 +65,9 @@ from firmware_py.observers.lpf_dob import TAU_D_BOUND
 # impact; from the 14-bit motor encoder alone, a faster filter is noise-dominated
 RATE_LOAD_ENCODER = 2.0e4
 RATE_MOTOR_ONLY = 3.0e3
+BACKLASH_NOMINAL = 2.9e-4  # rad of total play at the output, when the model does not give it
+FRICTION_RATE_S = 100.0  # friction_rate = this * stiction (N m/s at the motor)
+FRICTION_ERROR_BOUND = 0.1  # N m at the motor, bound of the friction-error state
 
 
 @dataclass(slots=True)
@@ -52,14 +83,22 @@ class FlexKf:
 
     def __init__(self, cfg: ControllerConfig, *, torque_rate: float | None = None,
                  motor_torque_noise: float = 2.0e-3, c_s: float = 0.0,
-                 rate_state: bool = False, load_encoder: bool | None = None) -> None:
+                 rate_state: bool = False, load_encoder: bool | None = None,
+                 backlash: float | None = None, friction_rate: float | None = None) -> None:
         m = cfg.model
         i, jm, jl, ks = m.ratio, m.j_m, m.j_l, m.k_s
         self.ratio = i
         self.use_load = cfg.loop.use_load_encoder if load_encoder is None else load_encoder
         if torque_rate is None:
             torque_rate = RATE_LOAD_ENCODER if self.use_load else RATE_MOTOR_ONLY
-        n = 6 if rate_state else 5
+        if backlash is None:
+            backlash = float(getattr(m, "backlash", BACKLASH_NOMINAL))
+        if friction_rate is None:
+            friction_rate = FRICTION_RATE_S * cfg.friction.stiction if self.use_load else 0.0
+        fric = self.use_load and friction_rate > 0.0
+        n = 5 + (1 if rate_state else 0) + (1 if fric else 0)
+        i_d = 4
+        i_f = n - 1 if fric else -1
         a = np.zeros((n, n))
         a[0, 1] = 1.0
         a[1, 0], a[1, 1] = -ks / (i * i * jm), -c_s / (i * i * jm)
@@ -67,23 +106,29 @@ class FlexKf:
         a[2, 3] = 1.0
         a[3, 0], a[3, 1] = ks / (i * jl), c_s / (i * jl)
         a[3, 2], a[3, 3] = -ks / jl, -c_s / jl
-        a[3, 4] = -1.0 / jl
+        a[3, i_d] = -1.0 / jl
         if rate_state:
-            a[4, 5] = 1.0
-        b = np.zeros((n, 2))
+            a[i_d, 5] = 1.0
+        if fric:
+            a[1, i_f] = -1.0 / jm
+        # inputs: [tau_M - tau_f, tau_g, b], b the part of the twist taken up by the play
+        b = np.zeros((n, 3))
         b[1, 0] = 1.0 / jm
         b[3, 1] = -1.0 / jl
+        b[1, 2], b[3, 2] = ks / (i * jm), -ks / jl
         rows = [0, 2] if self.use_load else [0]
         c = np.zeros((len(rows), n))
         for r, k in enumerate(rows):
             c[r, k] = 1.0
         dt = cfg.dt
-        ad, bd, _, _, _ = signal.cont2discrete((a, b, c, np.zeros((len(rows), 2))), dt)
+        ad, bd, _, _, _ = signal.cont2discrete((a, b, c, np.zeros((len(rows), 3))), dt)
         # noise densities: motor torque (white up to the loop rate) and the disturbance's drive,
         # whose per-tick change has the RMS torque_rate * dt
         qc = np.zeros((n, n))
         qc[1, 1] = (motor_torque_noise / jm) ** 2 * dt
-        qc[n - 1, n - 1] = torque_rate**2 * dt
+        qc[5 if rate_state else i_d, 5 if rate_state else i_d] = torque_rate**2 * dt
+        if fric:
+            qc[i_f, i_f] = friction_rate**2 * dt
         qd = _van_loan(a, qc, dt)
         lsb_m = 2.0 * math.pi / m.motor_cpr
         lsb_l = 2.0 * math.pi / m.load_cpr
@@ -92,6 +137,9 @@ class FlexKf:
         gain = p @ c.T @ np.linalg.inv(c @ p @ c.T + rd)
         self.dt = dt
         self.n = n
+        self.i_f = i_f
+        self.half_bl = 0.5 * backlash
+        self.inv_ratio = 1.0 / i
         self.rows = tuple(rows)
         self.ad = tuple(tuple(float(v) for v in row) for row in ad)
         self.bd = tuple(tuple(float(v) for v in row) for row in bd)
@@ -115,9 +163,13 @@ class FlexKf:
         x, p, n, ad, bd = s.x, s.p, self.n, self.ad, self.bd
         u0 = inp.tau_m - inp.tau_f
         u1 = inp.tau_g
+        # backlash: the twist inside the play carries no torque (the plant's eq. 2.4 dead zone)
+        h = self.half_bl
+        u2 = sat(x[0] * self.inv_ratio - x[2], -h, h)
         for r in range(n):
             row = ad[r]
-            acc = bd[r][0] * u0 + bd[r][1] * u1
+            b = bd[r]
+            acc = b[0] * u0 + b[1] * u1 + b[2] * u2
             for k in range(n):
                 acc += row[k] * x[k]
             p[r] = acc
@@ -128,6 +180,8 @@ class FlexKf:
             g = self.gain[r]
             x[r] = p[r] + g[0] * e0 + (g[1] * e1 if use_l else 0.0)
         x[4] = sat(x[4], -TAU_D_BOUND, TAU_D_BOUND)
+        if self.i_f >= 0:
+            x[self.i_f] = sat(x[self.i_f], -FRICTION_ERROR_BOUND, FRICTION_ERROR_BOUND)
         return x[4]
 
 

@@ -15,6 +15,17 @@ mode that the rigid model cannot explain (with the load encoder the estimate ran
 
 Discretisation
 --------------
+Input timing: the current loop settles well within a tick, so the torque measured at tick k
+(K_t i_q) is what acted over (k-1, k]. The Luenberger time update from k-1 to k therefore uses
+the torque measured at k (with the correction by the output error of tick k-1), and the
+differentiator then runs on the output error of tick k. Using the torque of tick k-1 instead
+put a one-tick misalignment between torque and motion that the third-derivative chain
+amplified at every change of the impedance torque: in free motion on the benchmark plant the
+estimate peaked at about 20 N m at the start and end of the acceleration; it now peaks at
+about 15 N m (the remaining 3 N m rms is the motor encoder's LSB, 1.7 urad at the link, seen
+through J d^2/dt^2 at 1 kHz, plus the inertia error times the acceleration and the stiction
+that the feedforward does not model at standstill).
+
 The Luenberger part is the exact zero-order-hold model (scipy.signal.cont2discrete) with a
 discrete gain that puts the double pole at exp(-w_o h); its error dynamics then do not depend
 on the speed, and eq. 2.23's gain is scaled so that its static gain on those discrete error
@@ -128,6 +139,7 @@ class HosmState:
     z1: float = 0.0  # Luenberger estimate of theta_L
     z2: float = 0.0  # Luenberger estimate of omega_L
     lev: LevantState | None = None
+    e: float = 0.0  # output error of the last tick, for the Luenberger correction
 
 
 class Hosm:
@@ -164,15 +176,18 @@ class Hosm:
         return HosmState(z1=inp.theta_m / i, z2=inp.omega_m / i, lev=LevantState())
 
     def update(self, s: HosmState, inp: ObserverInput) -> float:
+        # time update over the last tick with the torque measured now: the current loop settles
+        # well within a tick, so i_q sampled at tick k is the torque applied over (k-1, k]
         u = self.ratio * (inp.tau_m - inp.tau_f) - inp.tau_g
-        e = inp.theta_m / self.ratio - s.z1
+        ad, bu, ld = self.ad, self.bu, self.ld
+        z1 = ad[0][0] * s.z1 + ad[0][1] * s.z2 + bu[0] * u + ld[0] * s.e  # eq. 2.19
+        s.z2 = ad[1][0] * s.z1 + ad[1][1] * s.z2 + bu[1] * u + ld[1] * s.e
+        s.z1 = z1
+        e = inp.theta_m / self.ratio - z1
+        s.e = e
         lev = s.lev
         self.diff.step(lev, e)
         lev.v3 = sat(lev.v3, -self.v3_bound, self.v3_bound)
         # seed 000 eq. 2.23 with eq. 2.24: a1 = -l2, a2 = -l1, (C A D)^-1 = -J (here w_gain)
         w = self.w_gain * (lev.v3 + self.l1 * lev.v2 + self.l2 * lev.v1)
-        ad, bu, ld = self.ad, self.bu, self.ld
-        z1 = ad[0][0] * s.z1 + ad[0][1] * s.z2 + bu[0] * u + ld[0] * e  # eq. 2.19
-        s.z2 = ad[1][0] * s.z1 + ad[1][1] * s.z2 + bu[1] * u + ld[1] * e
-        s.z1 = z1
         return sat(w, -TAU_D_BOUND, TAU_D_BOUND)
