@@ -207,7 +207,7 @@ def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, 
         v_imp = float(np.mean(window))  # link speed over the 10 ticks before contact
         out["impact_speed_rad_s"] = v_imp
         out["impact_speed_m_s"] = v_imp * r
-        out["speed_err_pct"] = (v_imp / closed - 1.0) * 100.0
+        out["speed_err_pct"] = (v_imp / limit - 1.0) * 100.0  # against the enforced limit
         tick = res.loop.stats.first_collision_tick
         t_det = tick * dt if tick >= 0 else None
         out["detect_s"] = None if t_det is None else max(t_det - start, 0.0)
@@ -228,9 +228,10 @@ def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, 
 
 def _checks(out: dict[str, Any], f_qs: float, pass_rule: bool) -> dict[str, bool]:
     det, rel, aft = out.get("detect_s"), out.get("release_s"), out.get("after_detect_n")
-    err = out.get("speed_err_pct")
+    v_imp = out.get("impact_speed_rad_s")
     checks = {"pass_rule": pass_rule,
-              "speed": err is not None and err <= SPEED_TOL_PCT,
+              "speed": v_imp is not None
+              and v_imp <= out["closed_form_rad_s"] * (1.0 + SPEED_TOL_PCT / 100.0),
               "detect": det is not None and det < DETECT_MAX_S}
     if out["contact"] == "device":
         checks["after_detect"] = aft is not None and aft <= f_qs

@@ -26,6 +26,7 @@ class Model:
     j_m: float = 2.09e-4  # kg m^2, motor side
     ratio: float = 222.1818181818182  # i, eq. 2.1 for the default tooth counts
     k_s: float = 1.0e4  # N m/rad
+    backlash: float = 2.9e-4  # rad of total play at the output (characterise backlash)
     j_l: float = 0.0833  # kg m^2, link about the pivot
     link_mass: float = 1.0  # kg
     link_com: float = 0.25  # m
@@ -37,7 +38,7 @@ class Model:
     def __post_init__(self) -> None:
         for name in ("kt", "j_m", "ratio", "k_s", "j_l", "link_length"):
             require(getattr(self, name) > 0, f"model.{name} must be > 0")
-        for name in ("link_mass", "link_com", "gravity"):
+        for name in ("link_mass", "link_com", "gravity", "backlash"):
             require(getattr(self, name) >= 0, f"model.{name} must be >= 0")
 
     @property
@@ -174,6 +175,9 @@ class Safety:
     contact_area_cm2: float = 1.0
     payload: float = 0.0  # kg
     speed_limit: bool = True
+    speed_margin: float = 0.85  # the live limit is this fraction of the closed-form limit
+    clamping: bool = False  # the regions can be pinned against a fixed surface (mu = m_R)
+    human_zeta: float = 0.4  # damping ratio of the human body model (seed 000 section 3.2)
 
     def __post_init__(self) -> None:
         for r in self.regions:
@@ -181,6 +185,8 @@ class Safety:
         require(self.contact_radius > 0, "safety.contact_radius must be > 0")
         require(self.contact_area_cm2 > 0, "safety.contact_area_cm2 must be > 0")
         require(self.payload >= 0, "safety.payload must be >= 0")
+        require(0 < self.speed_margin <= 1, "safety.speed_margin must be in (0, 1]")
+        require(0 <= self.human_zeta < 5, "safety.human_zeta must be in [0, 5)")
 
 
 @dataclass(frozen=True)

@@ -132,6 +132,18 @@ def effective_mass(geom: LinkGeometry) -> EffectiveMass:
     return EffectiveMass(iso, reflected, "reflected" if reflected > iso else "iso_eq_3_3")
 
 
+def damped_peak_factor(zeta: float) -> float:
+    """Peak contact force of a Kelvin-Voigt contact, per v sqrt(m K), for damping ratio zeta.
+
+    A mass m meeting a spring K and damper C = 2 zeta sqrt(K m) at speed v: the force is
+    F(t) = v sqrt(m K) e^(-zeta w t) sin(w_d t + 2 asin zeta) / sqrt(1 - zeta^2); its maximum
+    is the jump C v at contact for zeta >= 1/2, else
+    exp(-zeta (pi/2 - 3 asin zeta) / sqrt(1 - zeta^2)) (1 for zeta = 0, eq. 3.1)."""
+    if zeta >= 0.5:
+        return 2.0 * zeta
+    return math.exp(-zeta * (0.5 * math.pi - 3.0 * math.asin(zeta)) / math.sqrt(1.0 - zeta**2))
+
+
 def reduced_mass(m_h: float, m_r: float) -> float:
     """Two-body reduced mass mu = 1/(1/m_H + 1/m_R)."""
     if m_h <= 0 or m_r <= 0:
@@ -163,16 +175,28 @@ class RegionLimits:
     energy: float  # J, 1/2 mu v_rel_max^2
     energy_force: float | None  # J, F_T^2 / (2 K)
     reason: str  # why the speed is what it is
+    zeta_eff: float = 0.0  # C / (2 sqrt(K mu)), C = 2 zeta sqrt(K m_H)
+    peak_factor: float = 1.0  # damped_peak_factor(zeta_eff)
+    v_damped: float | None = None  # m/s, eq. 3.1 for the damped contact
+    v_allowed: float = 0.0  # m/s, min(v_rel_max, v_damped): what the controller may reach
+    clamped: bool = False  # body part backed by a fixed surface: mu = m_R
 
     def as_dict(self) -> dict[str, object]:
         return dataclasses.asdict(self)
 
 
-def region_limits(region: BodyRegion | str, geom: LinkGeometry) -> RegionLimits:
-    """Maximum relative speed and energy of a transient contact with ``region``."""
+def region_limits(region: BodyRegion | str, geom: LinkGeometry, zeta: float = 0.4,
+                  clamped: bool = False) -> RegionLimits:
+    """Maximum relative speed and energy of a transient contact with ``region``.
+
+    ``v_rel_max`` is eq. 3.1 (an undamped spring). With the human damping of seed 000
+    section 3.2, C = 2 zeta sqrt(K m_H), the peak force of a heavy body part is the damper's
+    jump C v at contact and exceeds eq. 3.1's; ``v_damped`` bounds that peak too, and
+    ``v_allowed`` is the lower of the two. ``clamped``: the body part is backed by a fixed
+    surface, so mu = m_R (eq. 3.2 with m_H -> infinity)."""
     reg = body_region(region) if isinstance(region, str) else region
     m = effective_mass(geom)
-    mu = reduced_mass(reg.m_h, m.value)
+    mu = m.value if clamped else reduced_mass(reg.m_h, m.value)
     common = dict(
         region=reg.name, transient_permitted=reg.transient_permitted, k=reg.k, m_h=reg.m_h,
         f_quasi_static=reg.f_quasi_static, p_quasi_static=reg.p_quasi_static,
@@ -189,31 +213,39 @@ def region_limits(region: BodyRegion | str, geom: LinkGeometry) -> RegionLimits:
     v_pressure = reg.p_transient * geom.contact_area_cm2 / root  # seed 000 eq. 3.1
     binding = "force" if v_force <= v_pressure else "pressure"
     v = min(v_force, v_pressure)
+    zeta_eff = zeta * math.sqrt(reg.m_h / mu) if not clamped else (
+        reg.damping(zeta) / (2.0 * root))
+    factor = damped_peak_factor(zeta_eff)
+    v_damped = v / factor
     return RegionLimits(
         **common, f_transient=reg.f_transient, p_transient=reg.p_transient,
         v_force=v_force, v_pressure=v_pressure, v_rel_max=v, binding=binding,
         energy=0.5 * mu * v**2,  # seed 000 eq. 3.4, 3.5
         energy_force=reg.f_transient**2 / (2.0 * reg.k),  # EQUATIONS.md section 5
-        reason=f"{binding} limit binds",
+        reason=f"{binding} limit binds" + ("; contact damping binds" if factor > 1 else ""),
+        zeta_eff=zeta_eff, peak_factor=factor, v_damped=v_damped,
+        v_allowed=min(v, v_damped), clamped=clamped,
     )
 
 
-def all_region_limits(geom: LinkGeometry) -> dict[str, RegionLimits]:
+def all_region_limits(geom: LinkGeometry, zeta: float = 0.4,
+                      clamped: bool = False) -> dict[str, RegionLimits]:
     """region_limits for every region of the table, in table order."""
-    return {name: region_limits(reg, geom) for name, reg in body_regions().items()}
+    return {name: region_limits(reg, geom, zeta, clamped) for name, reg in body_regions().items()}
 
 
-def link_speed_limit(cfg: ControllerConfig) -> float:
-    """Load-side speed limit (rad/s): min over cfg.safety.regions of v_rel_max / r."""
+def link_speed_limit(cfg: ControllerConfig, clamped: bool = False) -> float:
+    """Load-side speed limit (rad/s): min over cfg.safety.regions of v_allowed / r, for a free
+    body part or (``clamped``) one backed by a fixed surface; no design margin."""
     if not cfg.safety.regions:
         raise ConfigError("safety.regions is empty: no ISO/TS 15066 speed limit")
     geom = LinkGeometry.from_config(cfg)
     speeds = []
     for name in cfg.safety.regions:
-        lim = region_limits(name, geom)
+        lim = region_limits(name, geom, cfg.safety.human_zeta, clamped)
         if not lim.transient_permitted:
             raise ConfigError(f"region {name} permits no transient contact")
-        speeds.append(lim.v_rel_max / geom.contact_radius)
+        speeds.append(lim.v_allowed / geom.contact_radius)
     return min(speeds)
 
 

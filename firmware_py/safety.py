@@ -3,39 +3,27 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 
 from firmware_py.config import ControllerConfig
-from firmware_py.errors import ConfigError
-from firmware_py.iso15066 import LinkGeometry, body_region, effective_mass, link_speed_limit
+from firmware_py.iso15066 import body_region, link_speed_limit
 
 
 def live_speed_limit(cfg: ControllerConfig) -> float:
-    """Link speed limit in rad/s: v_rel_max of the configured regions at the contact radius,
-    capped by ``limits.load_speed``; unlimited by ISO when ``safety.speed_limit`` is off."""
-    iso = link_speed_limit(cfg) if cfg.safety.speed_limit else math.inf
-    return min(iso, cfg.limits.load_speed)
+    """Link speed limit in rad/s that the step enforces: ``safety.speed_margin`` times the
+    closed-form limit of the configured regions at the contact radius (the clamping one when
+    ``safety.clamping``), capped by ``limits.load_speed``; no ISO limit when
+    ``safety.speed_limit`` is off."""
+    if not cfg.safety.speed_limit:
+        return cfg.limits.load_speed
+    iso = link_speed_limit(cfg, clamped=cfg.safety.clamping)
+    return min(cfg.safety.speed_margin * iso, cfg.limits.load_speed)
 
 
 def clamp_speed_limit(cfg: ControllerConfig) -> float:
-    """Link speed limit (rad/s) for a body part backed by a fixed surface (clamping).
-
-    Eq. 3.1 with m_H -> inf, so mu -> m_R (eq. 3.2): v = min(F_T, p_T A_s) / sqrt(m_R K),
-    the lowest over ``safety.regions``, at the contact radius. Rigid robot: conservative,
-    the drivetrain compliance only lowers the real peak."""
-    if not cfg.safety.regions:
-        raise ConfigError("safety.regions is empty: no ISO/TS 15066 clamping speed limit")
-    geom = LinkGeometry.from_config(cfg)
-    m_r = effective_mass(geom).value
-    speeds = []
-    for name in cfg.safety.regions:
-        reg = body_region(name)
-        if not reg.transient_permitted:
-            raise ConfigError(f"region {name} permits no transient contact")
-        f_max = min(reg.f_transient, reg.p_transient * geom.contact_area_cm2)
-        speeds.append(f_max / math.sqrt(m_r * reg.k) / geom.contact_radius)
-    return min(speeds)
+    """Closed-form link speed limit (rad/s) for a body part backed by a fixed surface:
+    eq. 3.1 with m_H -> infinity, so mu = m_R (eq. 3.2), and the damped contact's peak."""
+    return link_speed_limit(cfg, clamped=True)
 
 
 @dataclass(frozen=True)
@@ -76,7 +64,6 @@ def live_limits(cfg: ControllerConfig) -> LiveLimits:
 
 
 def clamping_config(cfg: ControllerConfig) -> ControllerConfig:
-    """``cfg`` with ``limits.load_speed`` capped at the clamping limit, for a workspace where
-    the configured regions can be pinned against a fixed surface."""
-    cap = min(cfg.limits.load_speed, clamp_speed_limit(cfg))
-    return dataclasses.replace(cfg, limits=dataclasses.replace(cfg.limits, load_speed=cap))
+    """``cfg`` for a workspace where the configured regions can be pinned against a fixed
+    surface: the live limit becomes the clamping one."""
+    return dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, clamping=True))

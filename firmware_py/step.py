@@ -21,6 +21,7 @@ from firmware_py.observers.phase_current import PhaseCurrentTorque
 from firmware_py.safety import live_speed_limit
 
 DISABLED, ENABLED, RUNNING, FAULT = 0, 1, 2, 3
+TAPER_S = 0.02  # s, time constant of the approach to the speed limit
 MODE_NAMES = ("disabled", "enabled", "running", "fault")
 REACTIONS = ("none", "compliant", "float", "stop_hold", "retract")
 FAULT_DRIVE, FAULT_OVERTRAVEL, FAULT_OVERSPEED = 1, 2, 4
@@ -112,8 +113,9 @@ class Controller:
         soft = type(imp)(type=1, a_d=cfg.collision.compliant_a_d, r_d=imp.r_d, zeta_d=imp.zeta_d)
         self.soft_gains = soft.gains(self.j)
         self.speed_limit = live_speed_limit(cfg)  # rad/s at the link, ISO/TS 15066
-        # shape just under the limit so that the speed supervisor stays a backstop
+        # shape just under the limit; the supervisor, a backstop, allows a little more
         self.v_max = min(cfg.trajectory.max_speed, 0.995 * self.speed_limit)
+        self.supervisor_speed = 1.02 * self.speed_limit
         self.a_max = cfg.trajectory.max_accel
         self.shaper_w = 2.0 * self.a_max / self.v_max  # rad/s, linear region of the shaper
         self.pos_min = math.radians(cfg.limits.position_min_deg)
@@ -222,13 +224,20 @@ class Controller:
                 w = self.shaper_w
                 acc = w * w * (x.goal - x.ref_pos) - 2.0 * w * x.ref_vel
                 acc = sat(acc, -self.a_max, self.a_max)
+                # taper the acceleration into the speed limit, so that the two ticks of
+                # actuation delay leave no overshoot above it
+                if acc * x.ref_vel > 0.0:
+                    room = (self.v_max - abs(x.ref_vel)) / TAPER_S
+                    acc = sat(acc, -room, room)
                 vel = sat(x.ref_vel + acc * self.dt, -self.v_max, self.v_max)
                 ref_acc = (vel - x.ref_vel) / self.dt
                 x.ref_vel = vel
                 x.ref_pos += vel * self.dt
-            if abs(omega_l) > self.speed_limit:
+            if abs(omega_l) > self.supervisor_speed:  # backstop: pull the reference back
                 speed_limited = True
-                x.ref_pos, x.ref_vel, ref_acc = theta_l, 0.0, 0.0
+                x.ref_pos = theta_l
+                x.ref_vel = sign(omega_l) * self.v_max * self.speed_limit / abs(omega_l)
+                ref_acc = 0.0
         else:
             ref_acc = 0.0
 

@@ -38,13 +38,18 @@ def test_clamp_limit_by_hand() -> None:
 
 
 def test_step_speed_limit_is_closed_form() -> None:
-    """The step enforces v_rel_max / r of eq. 3.1 (within 1 %) for every permitted region."""
+    """The step enforces speed_margin x v_allowed / r for every permitted region; with no
+    margin, that is eq. 3.1's v_rel_max wherever the contact damping does not bind."""
     for name in campaign.permitted_regions():
         cfg = _region_cfg(name)
         lim = region_limits(name, LinkGeometry.from_config(cfg))
         ctl = Controller(cfg)
-        assert ctl.speed_limit * 0.5 == pytest.approx(lim.v_rel_max, rel=0.01)
+        assert ctl.speed_limit * 0.5 == pytest.approx(cfg.safety.speed_margin * lim.v_allowed,
+                                                      rel=1e-9)
         assert ctl.v_max <= ctl.speed_limit
+        bare = Controller(replace(cfg, {"safety": {"speed_margin": 1.0}}))
+        if lim.peak_factor <= 1.0:
+            assert bare.speed_limit * 0.5 == pytest.approx(lim.v_rel_max, rel=1e-9)
 
 
 def test_instrument_pass_rule_on_a_real_run() -> None:
@@ -79,20 +84,31 @@ def over_row() -> dict:
     return campaign.run_case(_free_over_case(), ControllerConfig(), png=False)
 
 
+@pytest.fixture(scope="module")
+def bare_over_row() -> dict:
+    """The same case with no design margin: the live limit is v_rel_max itself."""
+    bare = replace(ControllerConfig(), {"safety": {"speed_margin": 1.0}})
+    return campaign.run_case(_free_over_case(), bare, png=False)
+
+
 def _hand_v_rel_max() -> float:
     return region_limits("hand_fingers",
                          LinkGeometry.from_config(_region_cfg("hand_fingers"))).v_rel_max
 
 
-def test_live_limit_holds_the_impact_speed(over_row) -> None:
+def test_live_limit_holds_the_impact_speed(over_row, bare_over_row) -> None:
     """Commanded 1.5x above the limit, the hand is never hit faster than v_rel_max + 1 %."""
-    assert over_row["commanded_rad_s"] > 1.4 * _hand_v_rel_max() / 0.5
-    assert over_row["impact_speed_m_s"] <= 1.01 * _hand_v_rel_max()
+    for row in (over_row, bare_over_row):
+        assert row["commanded_rad_s"] > 1.4 * _hand_v_rel_max() / 0.5
+        assert row["impact_speed_m_s"] <= 1.01 * _hand_v_rel_max()
 
 
-def test_impact_speed_matches_v_rel_max(over_row) -> None:
-    """Commanded 1.5x above the limit, the link reaches the hand at v_rel_max within 1 %."""
-    assert over_row["impact_speed_m_s"] == pytest.approx(_hand_v_rel_max(), rel=0.01)
+def test_impact_speed_matches_v_rel_max(over_row, bare_over_row) -> None:
+    """Commanded 1.5x above the limit, the link reaches the hand at the live limit within 1 %:
+    v_rel_max itself with no margin, speed_margin x v_rel_max by default."""
+    assert bare_over_row["impact_speed_m_s"] == pytest.approx(_hand_v_rel_max(), rel=0.01)
+    margin = ControllerConfig().safety.speed_margin
+    assert over_row["impact_speed_m_s"] == pytest.approx(margin * _hand_v_rel_max(), rel=0.01)
 
 
 def test_small_campaign_on_the_process_pool(tmp_path) -> None:

@@ -16,6 +16,7 @@ from firmware_py.config import ControllerConfig, Safety
 from firmware_py.errors import ConfigError, JointsenseError
 from firmware_py.iso15066 import (
     LinkGeometry,
+    damped_peak_factor,
     effective_mass,
     evaluate_force_record,
     link_speed_limit,
@@ -124,13 +125,43 @@ def test_default_config_geometry_and_speed_limit() -> None:
     # hand: mu = 1/(1/0.6 + 1/41.60214) = 0.591470; v = 280/sqrt(0.591470*75000) = 1.329417
     # link speed = 1.329417 / 0.5 = 2.658834 rad/s
     assert link_speed_limit(cfg) == pytest.approx(2.658834, rel=1e-5)
-    # hand + chest: chest v = 240/sqrt(mu*25000), mu = 1/(1/40 + 1/41.60214) = 20.392671
-    # = 240/714.0146 = 0.336128 m/s -> 0.672255 rad/s
+    # hand + chest: chest eq. 3.1 v = 240/sqrt(mu*25000), mu = 1/(1/40 + 1/41.60214)
+    # = 20.392671, = 240/714.0146 = 0.336128 m/s; but the human damper C = 2*0.4*sqrt(25000*40)
+    # = 800 N s/m has zeta_eff = 800/(2*714.0146) = 0.56 >= 0.5, so the peak is the jump C v:
+    # v = 240/800 = 0.3 m/s -> 0.6 rad/s
     both = dataclasses.replace(cfg, safety=Safety(regions=("hand_fingers", "chest")))
-    assert link_speed_limit(both) == pytest.approx(0.672255, rel=1e-5)
+    assert region_limits("chest", geom).v_rel_max == pytest.approx(0.336128, rel=1e-5)
+    assert link_speed_limit(both) == pytest.approx(0.6, rel=1e-5)
     # payload 2 kg adds 2 * 0.5^2 = 0.5 kg m^2
     loaded = dataclasses.replace(cfg, safety=Safety(payload=2.0))
     assert LinkGeometry.from_config(loaded).reflected_inertia == pytest.approx(10.900535, rel=1e-6)
+
+
+def _simulated_peak_factor(zeta: float) -> float:
+    """Peak of K x + C x' over v sqrt(m K) for a unit mass hitting a spring and damper."""
+    m, k, v = 1.0, 1.0e4, 1.0
+    c = 2.0 * zeta * math.sqrt(k * m)
+    dt = 1e-6
+    x, xd, peak = 0.0, v, c * v
+    f = peak
+    while f >= 0.0:  # until the contact force would pull: the bodies separate
+        peak = max(peak, f)
+        xd -= dt * f / m
+        x += dt * xd
+        f = k * x + c * xd
+    return peak / (v * math.sqrt(m * k))
+
+
+@pytest.mark.parametrize("zeta", [0.0, 0.2, 0.4, 0.5, 0.7, 1.2])
+def test_damped_peak_factor_matches_a_simulated_impact(zeta: float) -> None:
+    assert damped_peak_factor(zeta) == pytest.approx(_simulated_peak_factor(zeta), rel=2e-3)
+
+
+def test_damped_peak_factor_by_hand() -> None:
+    assert damped_peak_factor(0.0) == 1.0
+    # zeta 0.4: exp(-0.4 (pi/2 - 3 asin 0.4) / sqrt(0.84)) = exp(-0.4*0.336245/0.916515)
+    assert damped_peak_factor(0.4) == pytest.approx(math.exp(-0.146750), rel=1e-5)
+    assert damped_peak_factor(0.8) == pytest.approx(1.6)  # the jump C v at contact
 
 
 def test_speed_limit_refuses_face() -> None:

@@ -149,6 +149,7 @@ def test_controller_nominal_model_defaults_match_the_default_plant(cfg) -> None:
     m = cfg.model
     assert m.ratio == pytest.approx(p.gearbox.ratio, rel=1e-12)
     assert (m.kt, m.j_m, m.k_s, m.j_l) == (p.motor.kt, p.motor.j_m, p.gearbox.k_s, p.link.j_l)
+    assert m.backlash == p.gearbox.backlash
     assert (m.link_mass, m.link_com, m.gravity) == (p.link.mass, p.link.com, p.link.gravity)
     f = cfg.friction
     pf = p.gearbox.friction

@@ -33,6 +33,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     limits.add_argument("--payload", type=float, help="payload in kg (overrides the config)")
     limits.add_argument("--config", metavar="FILE", help="controller TOML file")
     limits.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    limits.add_argument("--clamped", action="store_true",
+                        help="body part backed by a fixed surface (quasi-static workspace)")
     limits.set_defaults(func=run_limits)
     from drive.cli import safety_campaign  # adds 'safety campaign' through add_action
 
@@ -60,7 +62,7 @@ def _fmt(x: float | None, spec: str = ".3f") -> str:
 
 def _table(rows: dict[str, RegionLimits], geom: LinkGeometry) -> str:
     head = ("region", "K N/mm", "m_H kg", "mu kg", "v_force m/s", "v_pressure m/s",
-            "v_rel_max m/s", "w_link rad/s", "E J")
+            "v_rel_max m/s", "E J", "zeta_eff", "peak x", "v_allowed m/s", "w_link rad/s")
     lines: list[tuple[str, ...]] = [head]
     for name, lim in rows.items():
         first = (name, _fmt(lim.k / 1000, "g"), _fmt(lim.m_h, "g"), _fmt(lim.mu))
@@ -68,9 +70,11 @@ def _table(rows: dict[str, RegionLimits], geom: LinkGeometry) -> str:
             lines.append(first)
             continue
         mark = " (F)" if lim.binding == "force" else " (p)"
+        damped = " (d)" if lim.v_allowed < lim.v_rel_max else ""
         lines.append((*first, _fmt(lim.v_force), _fmt(lim.v_pressure),
-                      _fmt(lim.v_rel_max) + mark, _fmt(lim.v_rel_max / geom.contact_radius),
-                      _fmt(lim.energy)))
+                      _fmt(lim.v_rel_max) + mark, _fmt(lim.energy), _fmt(lim.zeta_eff),
+                      _fmt(lim.peak_factor), _fmt(lim.v_allowed) + damped,
+                      _fmt(lim.v_allowed / geom.contact_radius)))
     widths = [max(len(r[c]) for r in lines if c < len(r)) for c in range(len(head))]
     out = []
     for r in lines:
@@ -84,13 +88,15 @@ def run_limits(args: argparse.Namespace) -> int:
     cfg = _config(args)
     geom = LinkGeometry.from_config(cfg)
     mass = effective_mass(geom)
+    zeta, clamped = cfg.safety.human_zeta, args.clamped
     if args.region is not None:
-        rows = {args.region: region_limits(body_region(args.region), geom)}
+        rows = {args.region: region_limits(body_region(args.region), geom, zeta, clamped)}
     else:
-        rows = all_region_limits(geom)
+        rows = all_region_limits(geom, zeta, clamped)
     if args.json:
         print(json.dumps({
-            "inputs": geom.as_dict(),
+            "inputs": {**geom.as_dict(), "human_zeta": zeta, "clamped": clamped,
+                       "speed_margin": cfg.safety.speed_margin},
             "effective_mass": mass.as_dict(),
             "regions": {name: lim.as_dict() for name, lim in rows.items()},
         }, indent=2))
@@ -100,6 +106,11 @@ def run_limits(args: argparse.Namespace) -> int:
           f"J {geom.reflected_inertia:.4g} kg m^2")
     print(f"effective mass m_R: M/2 + m_L (eq. 3.3) = {mass.iso_eq_3_3:.3f} kg, "
           f"J/r^2 = {mass.reflected:.3f} kg; used: {mass.used} ({mass.value:.3f} kg, the larger)")
+    print(f"contact: {'clamped against a fixed surface (mu = m_R)' if clamped else 'free'}; "
+          f"human damping zeta {zeta:g} (C = 2 zeta sqrt(K m_H))")
     print(_table(rows, geom))
-    print("(F) force limit binds, (p) pressure limit binds; w_link = v_rel_max / r")
+    print("(F) force, (p) pressure limit binds in eq. 3.1; (d) the damped contact's peak "
+          "binds: v_allowed = v_rel_max / peak x")
+    print(f"w_link = v_allowed / r; the controller shapes at {cfg.safety.speed_margin:g} x "
+          "w_link (safety.speed_margin)")
     return 0

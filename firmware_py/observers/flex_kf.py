@@ -17,13 +17,13 @@ one correction with the fixed gain, in place. The prediction from tick k-1 to k 
 torque measured at tick k: the current loop settles well within a tick, so i_q sampled at k is
 the torque applied over (k-1, k].
 
-Gearbox play (``backlash`` beta, rad of total play at the output; the model's ``backlash`` when
-it has one, else the 1 arcmin of the default gearbox, as ``jointsense characterise backlash``
-measures it). The gearbox transmits no torque while its twist is inside the play (eq. 2.4's
-dead zone), so the spring acts on the twist minus the part b taken up by the play, b computed
-per tick from the estimated twist and fed to the model as a known input. Without it, a joint
-that holds gravity or a push reads K_s beta / 2 = 1.45 N m too much: the twist it measures
-includes half the play, which it took for spring torque (15.6 % error on the 10 N m push).
+Gearbox play (``backlash`` beta, rad of total play at the output; ``model.backlash``, as
+``jointsense characterise backlash`` measures it). The gearbox transmits no torque while its
+twist is inside the play (eq. 2.4's dead zone), so the spring acts on the twist minus the part
+b taken up by the play, b computed per tick from the estimated twist and fed to the model as a
+known input. Without it, a joint that holds gravity or a push reads K_s beta / 2 = 1.45 N m too
+much: the twist it measures includes half the play, which it took for spring torque (15.6 %
+error on the 10 N m push).
 
 Friction state (with the load encoder only; ``friction_rate`` N m/s at the motor, default
 100 * stiction, i.e. the friction may swing by its breakaway value within 10 ms, as when the
@@ -65,7 +65,6 @@ from firmware_py.observers.lpf_dob import TAU_D_BOUND
 # impact; from the 14-bit motor encoder alone, a faster filter is noise-dominated
 RATE_LOAD_ENCODER = 2.0e4
 RATE_MOTOR_ONLY = 3.0e3
-BACKLASH_NOMINAL = 2.9e-4  # rad of total play at the output, when the model does not give it
 FRICTION_RATE_S = 100.0  # friction_rate = this * stiction (N m/s at the motor)
 FRICTION_ERROR_BOUND = 0.1  # N m at the motor, bound of the friction-error state
 
@@ -92,7 +91,7 @@ class FlexKf:
         if torque_rate is None:
             torque_rate = RATE_LOAD_ENCODER if self.use_load else RATE_MOTOR_ONLY
         if backlash is None:
-            backlash = float(getattr(m, "backlash", BACKLASH_NOMINAL))
+            backlash = m.backlash
         if friction_rate is None:
             friction_rate = FRICTION_RATE_S * cfg.friction.stiction if self.use_load else 0.0
         fric = self.use_load and friction_rate > 0.0
