@@ -334,11 +334,9 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
                       "short": short}}
 
 
-# per-observer collision settings the benchmark uses (reported in the output); empty = default.
-# hosm: its estimate in the free move (no contact) exceeds the step's speed and acceleration
-# terms by up to 8.8 N m (3 N m rms noise from the motor encoder's LSB through J d^2/dt^2, the
-# inertia error times the acceleration, stiction at standstill); threshold = that + 1 rms.
-COLLISION_TUNING: dict[str, dict[str, Any]] = {"hosm": {"threshold": 12.0}}
+# per-observer collision settings the benchmark overrides (reported in the output); none by
+# default: each observer's detection floor (e.g. hosm's) already sets its threshold.
+COLLISION_TUNING: dict[str, dict[str, Any]] = {}
 
 
 # ---------------------------------------------------------------- output

@@ -108,6 +108,7 @@ class Controller:
         self.friction = feedforward_from_config(cfg.friction)
         self.observer = make_observer(cfg)
         self.phase = PhaseCurrentTorque(cfg) if cfg.observer.phase_current_n > 0 else None
+        self.threshold = max(cfg.collision.threshold, self.observer.detection_floor)
         self.gains = cfg.impedance.gains(self.j)
         imp = cfg.impedance
         soft = type(imp)(type=1, a_d=cfg.collision.compliant_a_d, r_d=imp.r_d, zeta_d=imp.zeta_d)
@@ -184,7 +185,7 @@ class Controller:
 
         # collision detection: threshold with hysteresis, raised with speed and acceleration
         col = self.cfg.collision
-        thr = col.threshold + col.speed_gain * abs(omega_l) + col.accel_gain * self.a_max * (
+        thr = self.threshold + col.speed_gain * abs(omega_l) + col.accel_gain * self.a_max * (
             1.0 if x.ref_vel != 0.0 and x.reaction == 0 else 0.0)
         was = x.collision
         x.enabled_ticks = x.enabled_ticks + 1 if x.mode in (ENABLED, RUNNING) else 0
@@ -192,7 +193,7 @@ class Controller:
             x.collision = False
         elif abs(tau_d_hat) > thr:
             x.collision = True
-        elif abs(tau_d_hat) < col.threshold - col.hysteresis:
+        elif abs(tau_d_hat) < self.threshold - col.hysteresis:
             x.collision = False
         if x.mode >= ENABLED and x.mode != FAULT:
             if x.collision and not was and x.reaction == 0 and self.reaction_code:

@@ -30,6 +30,7 @@ class DisturbanceObserver(Protocol):
     """The interface every observer implements."""
 
     name: str
+    detection_floor: float  # N m: the step never detects collisions below this threshold
 
     def init_state(self, inp: ObserverInput) -> Any:
         """A fresh state, initialised at rest at the given measurement."""
@@ -49,6 +50,7 @@ class NoObserver:
     """tau_d hat = 0 (pure impedance type 2, no collision detection)."""
 
     name = "none"
+    detection_floor = 0.0  # N m, lowest collision threshold its noise allows
 
     def init_state(self, inp: ObserverInput) -> _NoState:
         return _NoState()

@@ -79,6 +79,7 @@ class FlexKf:
     """Steady-state Kalman filter on the four-state flexible joint plus the disturbance."""
 
     name = "flex_kf"
+    detection_floor = 0.0  # N m, lowest collision threshold its noise allows
 
     def __init__(self, cfg: ControllerConfig, *, torque_rate: float | None = None,
                  motor_torque_noise: float = 2.0e-3, c_s: float = 0.0,

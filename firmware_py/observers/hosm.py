@@ -146,6 +146,10 @@ class Hosm:
     """HOSM disturbance observer on the rigid load-side model."""
 
     name = "hosm"
+    # in free motion its estimate exceeds the step's speed and acceleration terms by up to
+    # 8.8 N m (3 N m rms from the motor encoder's LSB through J d^2/dt^2, the inertia error times
+    # the acceleration, stiction at standstill): the floor is that plus one rms
+    detection_floor = 12.0  # N m, lowest collision threshold its noise allows
 
     def __init__(self, cfg: ControllerConfig) -> None:
         m = cfg.model

@@ -57,6 +57,7 @@ class LpfDob:
     """tau_d hat = Q (i tau_M - i tau_f - tau_g) - Q s (J omega_L), bilinear, per tick."""
 
     name = "lpf_dob"
+    detection_floor = 0.0  # N m, lowest collision threshold its noise allows
 
     def __init__(self, cfg: ControllerConfig) -> None:
         m = cfg.model

@@ -42,6 +42,7 @@ class Medob:
     """MEDOB with the motor and load encoders."""
 
     name = "medob"
+    detection_floor = 0.0  # N m, lowest collision threshold its noise allows
 
     def __init__(self, cfg: ControllerConfig) -> None:
         if not cfg.loop.use_load_encoder:
