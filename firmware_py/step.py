@@ -87,6 +87,7 @@ class ControllerState:
     reaction: int = 0
     reaction_ticks: int = 0
     fault: int = 0
+    acc_hold: float = 0.0  # |reference acceleration|, peak-held with a 50 ms decay
     enabled_ticks: int = 0  # ticks since enable; detection waits for the observer to settle
     obs: Any = None
     obs_ready: bool = False
@@ -109,6 +110,10 @@ class Controller:
         self.observer = make_observer(cfg)
         self.phase = PhaseCurrentTorque(cfg) if cfg.observer.phase_current_n > 0 else None
         self.threshold = max(cfg.collision.threshold, self.observer.detection_floor)
+        self.acc_decay = math.exp(-self.dt / 0.05)
+        self.dead_zone = cfg.friction.dead_zone
+        self.inv_dead_zone = 1.0 / cfg.friction.dead_zone if cfg.friction.dead_zone > 0 else 0.0
+        self.stiction_link = self.ratio * self.friction.stiction if cfg.friction.enabled else 0.0
         self.gains = cfg.impedance.gains(self.j)
         imp = cfg.impedance
         soft = type(imp)(type=1, a_d=cfg.collision.compliant_a_d, r_d=imp.r_d, zeta_d=imp.zeta_d)
@@ -183,10 +188,14 @@ class Controller:
         else:
             x.mode = ENABLED
 
-        # collision detection: threshold with hysteresis, raised with speed and acceleration
+        # collision detection: threshold with hysteresis, raised with speed, with the recent
+        # reference acceleration (inertia error) and, while moving, with the friction that the
+        # feedforward's dead zone leaves out (up to the breakaway torque at the link)
         col = self.cfg.collision
-        thr = self.threshold + col.speed_gain * abs(omega_l) + col.accel_gain * self.a_max * (
-            1.0 if x.ref_vel != 0.0 and x.reaction == 0 else 0.0)
+        thr = self.threshold + col.speed_gain * abs(omega_l) + col.accel_gain * x.acc_hold
+        if omega_m != 0.0 or x.ref_vel != 0.0:
+            covered = sat((abs(omega_m) - self.dead_zone) * self.inv_dead_zone, 0.0, 1.0)
+            thr += self.stiction_link * (1.0 - covered)
         was = x.collision
         x.enabled_ticks = x.enabled_ticks + 1 if x.mode in (ENABLED, RUNNING) else 0
         if x.enabled_ticks <= self.warmup_ticks:
@@ -234,6 +243,7 @@ class Controller:
                 ref_acc = (vel - x.ref_vel) / self.dt
                 x.ref_vel = vel
                 x.ref_pos += vel * self.dt
+            x.acc_hold = max(abs(ref_acc), x.acc_hold * self.acc_decay)
             if abs(omega_l) > self.supervisor_speed:  # backstop: pull the reference back
                 speed_limited = True
                 x.ref_pos = theta_l
