@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from array import array
 
 import numpy as np
 import pytest
 from scipy import signal
 
-from firmware_py.config import ControllerConfig
+from firmware_py.config import ControllerConfig, ObserverKind
 from firmware_py.errors import ConfigError
 from firmware_py.observers import ObserverInput, make_observer
 from firmware_py.observers.backlash import BacklashTorque
@@ -20,6 +21,7 @@ from firmware_py.observers.hosm import LevantDifferentiator, LevantState
 from firmware_py.observers.lpf_dob import LpfDob
 from firmware_py.observers.medob import Medob
 from firmware_py.observers.phase_current import PhaseCurrentTorque
+from firmware_py.step import Command, Controller, Feedback, Setpoint
 from hil.params import Contact, Friction, PlantParams
 from hil.plant import SIX_STEP_A, Plant, PlantInput, Sensors
 
@@ -550,3 +552,15 @@ def test_twist_aware_observer_beats_the_rigid_dob_on_a_free_hand_impact() -> Non
     assert e_kf < 0.5 * e_lpf, report
     # without the load encoder the twist is not observable at 1 kHz: no real gain
     assert e_nl < e_lpf + 0.05, report
+
+
+def test_every_configurable_kind_builds_and_steps() -> None:
+    for kind in typing.get_args(ObserverKind):
+        ctl = Controller(dataclasses.replace(
+            ControllerConfig(), observer=dataclasses.replace(ControllerConfig().observer,
+                                                             kind=kind)))
+        x, cmd = ctl.initial_state(), Command()
+        for _ in range(3):
+            ctl.step(x, Feedback(motor_angle=1.0, iq=0.2, load_angle=1.0 / 222.18),
+                     Setpoint(enable=True), cmd)
+        assert math.isfinite(cmd.tau_d_hat), kind

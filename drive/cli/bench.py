@@ -1,4 +1,5 @@
-"""``jointsense bench accuracy``: observer accuracy against the thesis's table 1.1 targets.
+"""``jointsense bench accuracy``: observer accuracy against the thesis's table 1.1 targets;
+``jointsense bench step``: time and memory of the hot paths.
 
 Runs four lockstep HIL scenarios per observer (free move, free-hand impact, collision-test
 device impact, static push) on a plant 10 % off the nominal model; see docs/metrics.md.
@@ -16,7 +17,7 @@ from drive.errors import UsageError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("bench", help="benchmarks (accuracy of the observers)",
+    parser = subparsers.add_parser("bench", help="benchmarks (observer accuracy, step timing)",
                                    description=__doc__)
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     acc = actions.add_parser("accuracy", help="estimation accuracy vs thesis table 1.1",
@@ -29,6 +30,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     acc.add_argument("--config", metavar="FILE", help="controller TOML file (base config)")
     acc.add_argument("--short", action="store_true", help="shorter scenarios (smoke test)")
     acc.set_defaults(func=run_accuracy)
+    step = actions.add_parser("step", help="time and memory of the step, plant and codec",
+                              description="Median time per tick of the controller step (each "
+                              "observer), the HIL plant and the CAN codec; net allocation.")
+    step.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    step.add_argument("--repeats", type=int, default=5, help="repeated runs (default 5)")
+    step.set_defaults(func=run_step)
 
 
 def _jsonable(v: Any) -> Any:
@@ -72,4 +79,29 @@ def run_accuracy(args: argparse.Namespace) -> int:
         print(bench.format_table(result))
         if args.out is not None:
             print(f"wrote {args.out}/bench.json and {', '.join(p.name for p in paths)}")
+    return 0
+
+
+def run_step(args: argparse.Namespace) -> int:
+    from drive import perf
+
+    if args.repeats < 1:
+        raise UsageError("--repeats must be >= 1")
+    out = perf.run_all(args.repeats)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"medians over {args.repeats} runs of the 5000 recorded demo ticks; budget "
+          f"{out['budget_us_per_tick']:.0f} us per tick at 1 kHz")
+    print(f"{'controller step':<24}{'us/tick':>10}{'worst run':>11}{'net bytes':>11}")
+    for kind, r in out["step"].items():
+        print(f"  observer {kind:<15}{r['us_per_tick']:>10.1f}{r['us_per_tick_worst_run']:>11.1f}"
+              f"{r['net_bytes_after_4500_steps']:>11.0f}")
+    p, c, lo = out["plant"], out["codec"], out["loop"]
+    print(f"{'HIL plant tick':<24}{p['us_per_tick']:>10.1f}{p['us_per_tick_worst_run']:>11.1f}"
+          f"   ({p['internal_steps_per_tick']:.0f} internal steps)")
+    print(f"{'Setpoint encode + CRC':<24}{c['setpoint_encode_us']:>10.1f}")
+    print(f"{'Feedback decode':<24}{c['feedback_decode_us']:>10.1f}")
+    print(f"in-process lockstep demo: real-time factor {lo['realtime_factor_median']:.2f} "
+          f"(median of {lo['runs']:.0f})")
     return 0

@@ -52,6 +52,9 @@ class NoObserver:
     name = "none"
     detection_floor = 0.0  # N m, lowest collision threshold its noise allows
 
+    def __init__(self, cfg: ControllerConfig) -> None:
+        del cfg  # nothing to configure
+
     def init_state(self, inp: ObserverInput) -> _NoState:
         return _NoState()
 

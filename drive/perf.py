@@ -1,0 +1,124 @@
+"""Speed and memory of the hot paths: the controller step per observer, the plant, the codec.
+
+Every figure is a median over repeated runs of recorded inputs (``jointsense bench step``)."""
+
+from __future__ import annotations
+
+import math
+import statistics
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drive.protocol import NodeProtocol
+from drive.scenario import demo
+from drive.sim import run_in_process
+from firmware_py.config import ControllerConfig
+from firmware_py.step import Command, Controller, Feedback, Setpoint
+from firmware_py.tomlconf import replace
+from hil.params import PlantParams
+from hil.plant import Plant, PlantInput
+
+OBSERVERS = ("none", "lpf_dob", "medob", "hosm", "flex_kf")
+
+
+def recorded_feedback() -> tuple[list[Feedback], list[Setpoint]]:
+    """The feedback and set points of one lockstep demo (5000 ticks)."""
+    sc = demo()
+    with tempfile.TemporaryDirectory() as tmp:
+        run_in_process(sc.plant_params(PlantParams()), ControllerConfig(), sc, Path(tmp))
+        d = np.genfromtxt(Path(tmp) / "signals.csv", delimiter=",", names=True)
+    fbs = [Feedback(tick=int(r["tick"]) & 0xFF, motor_angle=float(r["motor_angle"]),
+                    motor_speed=float(r["motor_speed"]), iq=float(r["iq"]),
+                    load_angle=float(r["load_angle"]), phase_current=float(r["phase_current"]))
+           for r in d]
+    sps = []
+    for r in d:
+        sp = Setpoint()
+        sc.setpoint(float(r["t"]), sp)
+        sps.append(sp)
+    return fbs, sps
+
+
+def _per_tick_us(fn: Any, n: int, repeats: int) -> tuple[float, float]:
+    """(median, worst) over ``repeats`` of the mean time of one call, in microseconds."""
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        runs.append((time.perf_counter() - t0) / n * 1e6)
+    return statistics.median(runs), max(runs)
+
+
+def step_cost(kind: str, fbs: list[Feedback], sps: list[Setpoint],
+              repeats: int = 5) -> dict[str, float]:
+    """Time and net allocation of the controller step with observer ``kind``."""
+    ctl = Controller(replace(ControllerConfig(), {"observer": {"kind": kind}}))
+    cmd = Command()
+
+    def once() -> None:
+        x = ctl.initial_state()
+        for fb, sp in zip(fbs, sps, strict=True):
+            ctl.step(x, fb, sp, cmd)
+
+    median, worst = _per_tick_us(once, len(fbs), repeats)
+    x = ctl.initial_state()
+    for fb, sp in zip(fbs[:500], sps[:500], strict=True):
+        ctl.step(x, fb, sp, cmd)
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for fb, sp in zip(fbs[500:], sps[500:], strict=True):
+        ctl.step(x, fb, sp, cmd)
+    after = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in after.compare_to(before, "filename") if s.size_diff > 0)
+    return {"us_per_tick": median, "us_per_tick_worst_run": worst,
+            "net_bytes_after_4500_steps": float(grown)}
+
+
+def plant_cost(repeats: int = 5, ticks: int = 2000) -> dict[str, float]:
+    """Time of one HIL tick (``simulation.rate_hz / loop_hz`` internal steps)."""
+    p = PlantParams()
+    plant = Plant(p)
+    u = PlantInput(iq_ref=0.3, torque_on=True)
+
+    def once() -> None:
+        x = plant.initial_state()
+        for _ in range(ticks):
+            plant.advance(x, u)
+
+    median, worst = _per_tick_us(once, ticks, repeats)
+    return {"us_per_tick": median, "us_per_tick_worst_run": worst,
+            "internal_steps_per_tick": float(p.simulation.substeps)}
+
+
+def codec_cost(repeats: int = 5, n: int = 5000) -> dict[str, float]:
+    """Encode a Setpoint (with CRC) and decode a Feedback frame through cantools."""
+    proto = NodeProtocol(1)
+    fb = proto.message("Feedback")
+    data = fb.encode({"MotorAngle": 1.0, "MotorSpeed": 2.0, "Iq": 0.5, "Fault": 0, "Tick": 3})
+    enc, _ = _per_tick_us(lambda: [proto.setpoint(0.5, k & 0xFF) for k in range(n)], n, repeats)
+    dec, _ = _per_tick_us(lambda: [fb.decode(data, decode_choices=False) for _ in range(n)], n,
+                          repeats)
+    return {"setpoint_encode_us": enc, "feedback_decode_us": dec}
+
+
+def loop_rtf(repeats: int = 3) -> dict[str, float]:
+    """Real-time factor of the in-process lockstep demo (HIL + bus + controller)."""
+    sc = demo()
+    plant = sc.plant_params(PlantParams())
+    rtf = [run_in_process(plant, ControllerConfig(), sc).realtime_factor for _ in range(repeats)]
+    return {"realtime_factor_median": statistics.median(rtf), "runs": float(repeats)}
+
+
+def run_all(repeats: int = 5) -> dict[str, Any]:
+    fbs, sps = recorded_feedback()
+    steps = {k: step_cost(k, fbs, sps, repeats) for k in OBSERVERS}
+    out = {"step": steps, "plant": plant_cost(repeats), "codec": codec_cost(repeats),
+           "loop": loop_rtf(max(3, repeats // 2)), "budget_us_per_tick": 1000.0}
+    assert all(math.isfinite(v["us_per_tick"]) for v in steps.values())
+    return out
