@@ -338,6 +338,14 @@ def test_flex_kf_separates_a_friction_error_from_the_disturbance() -> None:
     assert abs(float(np.mean(fric[400:])) - fr.coulomb) < 0.1 * fr.coulomb
 
 
+def motor_pd_gains() -> tuple[float, float]:
+    """A 20 Hz critically damped PD on the motor with the nominal reflected inertia."""
+    m = CFG.model
+    j_motor = m.j / m.ratio**2
+    wc = 2.0 * math.pi * 20.0
+    return j_motor * wc * wc, 2.0 * wc * j_motor
+
+
 def test_hosm_reads_no_torque_in_free_motion() -> None:
     """A PD with acceleration feedforward moves the noiseless plant (fine encoders, no friction,
     no play) at 4 rad/s^2: no disturbance acts. The HOSM must take the torque measured at tick
@@ -349,9 +357,7 @@ def test_hosm_reads_no_torque_in_free_motion() -> None:
     x = plant.initial_state()
     sen, inp, u = Sensors(), ObserverInput(), PlantInput(torque_on=True)
     m = CFG.model
-    j_motor = m.j / m.ratio**2
-    wc = 2.0 * math.pi * 20.0
-    kp, kd = j_motor * wc * wc, 2.0 * wc * j_motor
+    kp, kd = motor_pd_gains()
     ref = vref = 0.0
     state = None
     est = np.zeros(600)
@@ -364,7 +370,7 @@ def test_hosm_reads_no_torque_in_free_motion() -> None:
         vref += aref / FS
         ref += vref / FS
         tau = kp * (m.ratio * ref - sen.motor_angle) + kd * (m.ratio * vref - sen.motor_speed)
-        u.iq_ref = (tau + j_motor * m.ratio * aref) / m.kt
+        u.iq_ref = (tau + m.j / m.ratio * aref) / m.kt
         plant.advance(x, u)
     assert x.w_l > 0.4  # it moved
     assert float(np.max(np.abs(est[50:]))) < 5.0
@@ -502,9 +508,7 @@ def impact_run(observers: dict[str, object], use_load: dict[str, bool]) -> \
     x = plant.initial_state()
     sen, inp, u = Sensors(), ObserverInput(), PlantInput(torque_on=True)
     m = CFG.model
-    j_motor = m.j / m.ratio**2
-    wc = 2.0 * math.pi * 20.0
-    kp, kd = j_motor * wc * wc, 2.0 * wc * j_motor
+    kp, kd = motor_pd_gains()
     ref = vref = 0.0
     n = 600
     truth = array("d")
