@@ -132,7 +132,7 @@ class Controller:
         self.retract = math.radians(cfg.collision.retract_deg)
         self.reaction_code = REACTIONS.index(cfg.collision.reaction)
         self.use_load_encoder = cfg.loop.use_load_encoder
-        self._inp = ObserverInput()
+        self._inp = ObserverInput()  # scratch, fully overwritten every tick before use
 
     def initial_state(self) -> ControllerState:
         return ControllerState()
