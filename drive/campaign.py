@@ -401,7 +401,8 @@ def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
         f"| nominal speed: every case >= {BAR_MARGIN_PCT:g} % force margin | "
         f"{_yn(b['nominal_margin_ge_10pct'])} | min {_f(b['nominal_min_force_margin_pct'], '.1f')}"
         " % |",
-        f"| live speed limit = closed form within {SPEED_TOL_PCT:g} % (commanded above it) | "
+        f"| impact speed = live limit (margin x closed form) within {SPEED_TOL_PCT:g} % "
+        f"(commanded above it) | "
         f"{_yn(b['speed_limit_within_1pct'])} | max {_f(b['max_speed_err_pct'], '.2f')} % |",
         f"| detection < {DETECT_MAX_S:g} s | {_yn(b['detection_lt_0_5s'])} | max "
         f"{_f(_ms(b['max_detect_s']))} ms |",
