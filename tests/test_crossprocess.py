@@ -36,27 +36,27 @@ def _netns(name: str) -> None:
                     "ip link set lo up && ip route add 224.0.0.0/4 dev lo"], check=True)
 
 
-def _demo_in_namespace(ns: str, out: Path) -> dict:
+def _demo_in_namespace(ns: str, out: Path, *extra: str) -> dict:
     cmd = ["ip", "netns", "exec", ns, sys.executable, "-m", "drive.cli", "demo",
-           "-i", "udp_multicast", "-c", MULTICAST_CHANNEL, "--out", str(out)]
+           "-i", "udp_multicast", "-c", MULTICAST_CHANNEL, "--out", str(out), *extra]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     return json.loads((out / "report.json").read_text())
 
 
-def _demo(out: Path) -> dict:
+def _demo(out: Path, *extra: str) -> dict:
     """The demo with its HIL in a separate process: socketcan on vcan0 where the kernel has
     it, else udp_multicast in a namespace made for the test."""
     if Path("/sys/class/net/vcan0").exists():
         cmd = [sys.executable, "-m", "drive.cli", "demo", "-i", "socketcan", "-c", "vcan0",
-               "--out", str(out)]
+               "--out", str(out), *extra]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr
         return json.loads((out / "report.json").read_text())
     ns = f"jointsense-{uuid.uuid4().hex[:8]}"
     _netns(ns)
     try:
-        return _demo_in_namespace(ns, out)
+        return _demo_in_namespace(ns, out, *extra)
     finally:
         subprocess.run(["ip", "netns", "del", ns], check=False)
 
@@ -74,3 +74,12 @@ def test_demo_with_the_hil_in_another_process(tmp_path) -> None:
     assert main(["demo", "--out", str(tmp_path / "ip")]) == 0
     assert (tmp_path / "xp" / "signals.csv").read_bytes() == (
         tmp_path / "ip" / "signals.csv").read_bytes()
+
+
+def test_demo_in_real_time_across_processes(tmp_path) -> None:
+    """Wall-clock ticks: late set points are counted and held, and the loop still holds."""
+    report = _demo(tmp_path / "rt", "--realtime")
+    assert report["clock"].startswith("real time")
+    assert report["sim_s"] == pytest.approx(5.0) and report["wall_s"] > 4.9
+    assert report["missed_ticks"] < 250  # under 5 % of the ticks
+    assert abs(report["final_position_error_deg"]) < 0.3
