@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import can
 
+from drive.errors import BusError
 from drive.protocol import NodeProtocol
 from hil.params import PlantParams
 from hil.plant import Plant, PlantInput, Sensors
@@ -167,13 +168,14 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
     """Run the HIL as its own process until ``duration_s`` of simulated time.
 
     Lockstep: tick k+1 starts only once the set point for tick k has arrived (feedback is
-    re-sent every ``resend_s`` in case a datagram was lost; after ``lockstep_timeout_s`` the
-    tick counts as missed). Real time: ticks follow the wall clock and a late command is
-    counted as missed while the last one is held."""
+    re-sent every ``resend_s`` in case a datagram was lost; with no set point for
+    ``lockstep_timeout_s`` the controller is taken to be gone and the run ends with a
+    BusError). Real time: ticks follow the wall clock and a late command is counted as missed
+    while the last one is held."""
     sim = hil.params.simulation
     n_ticks = round(duration_s * sim.loop_hz)
     if not hil.wait_for_controller(start_timeout):
-        return {"ticks": 0, "missed": 0, "wall_s": 0.0}
+        raise BusError(f"no controller on the bus within {start_timeout:g} s")
     t0 = time.perf_counter()
     period = 1.0 / sim.loop_hz
     for k in range(n_ticks):
@@ -194,7 +196,8 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
             while not hil.poll(resend_s):
                 waited += resend_s
                 if waited >= sim.lockstep_timeout_s:
-                    break
+                    raise BusError(f"no set point for {sim.lockstep_timeout_s:g} s at tick "
+                                   f"{hil.tick}: the controller has stopped")
                 hil.publish()
         hil.advance()
     wall = time.perf_counter() - t0

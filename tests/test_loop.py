@@ -11,6 +11,7 @@ import pytest
 
 from drive.bus import virtual_pair
 from drive.cli import main
+from drive.errors import BusError
 from drive.loop import ControlLoop
 from drive.protocol import NodeProtocol
 from drive.record import COMMAND_COLS
@@ -179,3 +180,24 @@ def test_records_survive_an_interrupt(plant, cfg, tmp_path, monkeypatch) -> None
     rows = (tmp_path / "signals.csv").read_text().splitlines()
     assert len(rows) == 1 + 699  # header + every tick stepped before the interrupt
     assert (tmp_path / "bus.log").read_text().count("\n") > 699 * 3
+
+
+def test_hil_process_ends_when_no_controller_comes_or_it_stops(plant) -> None:
+    from firmware_py.tomlconf import replace as override
+    from hil.server import serve
+
+    quick = override(plant, {"simulation": {"lockstep_timeout_s": 0.05}})
+    ctl_bus, hil_bus = virtual_pair()
+    proto = NodeProtocol(1)
+    try:
+        hil = HilDrive(hil_bus, quick, 1)
+        with pytest.raises(BusError, match="no controller on the bus"):
+            serve(hil, 1.0, start_timeout=0.05)
+        ctl_bus.send(can.Message(arbitration_id=proto.ids["DriveControl"],
+                                 data=proto.encode("DriveControl", {"Request": 1, "Mode": 0,
+                                                                    "WatchdogMs": 0})))
+        with pytest.raises(BusError, match=r"no set point for 0\.05 s at tick 0"):
+            serve(hil, 1.0, start_timeout=0.05, resend_s=0.01)
+    finally:
+        ctl_bus.shutdown()
+        hil_bus.shutdown()
