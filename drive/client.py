@@ -36,6 +36,13 @@ class DriveClient:
         self._aux_tick = -2
         self.ready_tick = -1  # tick of the last complete feedback handed out
 
+    def waiting_for(self) -> str:
+        """What an incomplete tick lacks, for error messages."""
+        if self._fb_tick < 0:
+            return "no Feedback frame"
+        return ("Feedback without FeedbackAux: the drive has no load encoder "
+                "(set loop.use_load_encoder = false)")
+
     def accepts(self, frame_id: int) -> bool:
         """True for the frames this client decodes (never truth, never its own)."""
         return frame_id in self.rx_ids

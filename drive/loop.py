@@ -76,7 +76,8 @@ class ControlLoop:
             self.hello()
             if self.service(resend):
                 return
-        raise BusError(f"no feedback from drive node {self.cfg.loop.node_id} within {timeout} s")
+        raise BusError(f"no complete feedback from drive node {self.cfg.loop.node_id} within "
+                       f"{timeout} s ({self.client.waiting_for()})")
 
     def on_frame(self, msg: can.Message) -> bool:
         """Route one received frame; True when a tick's feedback is complete."""

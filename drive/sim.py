@@ -49,7 +49,7 @@ def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario
             for _ in range(n_ticks):
                 hil.publish()
                 if not loop.service(0.0):
-                    raise BusError(f"controller got no feedback at tick {hil.tick}")
+                    raise BusError(f"tick {hil.tick}: {loop.client.waiting_for()}")
                 hil.poll(0.0)
                 hil.advance()
             loop.drain()
@@ -79,7 +79,8 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Sce
             t0 = time.perf_counter()
             while loop.stats.ticks < n_ticks:
                 if not loop.service(tick_timeout):
-                    raise BusError(f"feedback stopped after {loop.stats.ticks} ticks")
+                    raise BusError(f"feedback stopped after {loop.stats.ticks} ticks "
+                                   f"({loop.client.waiting_for()})")
             wall = time.perf_counter() - t0
             loop.drain()
             loop.client.send_control("disable")

@@ -7,7 +7,7 @@ Defaults match the default plant of ``hil/params.py`` (a test checks this).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -57,7 +57,7 @@ class Limits:
     """Hard limits the step enforces (torque, speed, position)."""
 
     current: float = 10.0  # A, |i_q| command limit
-    load_speed: float = 3.0  # rad/s at the link, speed supervisor trips above 1.25x
+    load_speed: float = 3.0  # rad/s at the link; the step faults above 1.5x its speed limit
     position_min_deg: float = -100.0
     position_max_deg: float = 100.0
 
@@ -113,6 +113,7 @@ class Observer:
     hosm_m: float = 600.0  # bound M on |e'''| in rad/s^3, about max d(tau_d)/dt / J
     hosm_variant: Literal["euler", "implicit"] = "implicit"
     phase_current_n: int = 0  # >0: torque from one phase current (eq. 2.25, 2.26), mean of N
+    backlash_addon: bool = False  # add the backlash torque estimate (eq. 2.16, load encoder)
 
     def __post_init__(self) -> None:
         require(self.bandwidth_hz > 0, "observer.bandwidth_hz must be > 0")
@@ -229,4 +230,8 @@ def load_config(path: str | Path | None = None) -> ControllerConfig:
     """The defaults, or the defaults overridden by a controller TOML file."""
     if path is None:
         return ControllerConfig()
-    return from_mapping(ControllerConfig, load_toml(path), "")
+    cfg = from_mapping(ControllerConfig, load_toml(path), "")
+    file = cfg.friction.file
+    if file and not Path(file).is_absolute():  # a results file next to the config file
+        cfg = replace(cfg, friction=replace(cfg.friction, file=str(Path(path).parent / file)))
+    return cfg

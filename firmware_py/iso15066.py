@@ -213,8 +213,7 @@ def region_limits(region: BodyRegion | str, geom: LinkGeometry, zeta: float = 0.
     v_pressure = reg.p_transient * geom.contact_area_cm2 / root  # seed 000 eq. 3.1
     binding = "force" if v_force <= v_pressure else "pressure"
     v = min(v_force, v_pressure)
-    zeta_eff = zeta * math.sqrt(reg.m_h / mu) if not clamped else (
-        reg.damping(zeta) / (2.0 * root))
+    zeta_eff = reg.damping(zeta) / (2.0 * root)  # zeta sqrt(m_H / mu)
     factor = damped_peak_factor(zeta_eff)
     v_damped = v / factor
     return RegionLimits(

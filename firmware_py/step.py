@@ -17,6 +17,7 @@ from firmware_py.config import ControllerConfig
 from firmware_py.friction import feedforward_from_config
 from firmware_py.fxmath import CosTable, sat, sign
 from firmware_py.observers import ObserverInput, make_observer
+from firmware_py.observers.backlash import BacklashTorque
 from firmware_py.observers.phase_current import PhaseCurrentTorque
 from firmware_py.safety import live_speed_limit
 
@@ -92,6 +93,7 @@ class ControllerState:
     obs: Any = None
     obs_ready: bool = False
     phase: Any = None  # single-phase torque estimator state, when configured
+    bl: Any = None  # backlash add-on state, when configured
 
 
 class Controller:
@@ -109,6 +111,7 @@ class Controller:
         self.friction = feedforward_from_config(cfg.friction)
         self.observer = make_observer(cfg)
         self.phase = PhaseCurrentTorque(cfg) if cfg.observer.phase_current_n > 0 else None
+        self.backlash = BacklashTorque(cfg) if cfg.observer.backlash_addon else None
         self.threshold = max(cfg.collision.threshold, self.observer.detection_floor)
         self.acc_decay = math.exp(-self.dt / 0.05)
         self.dead_zone = cfg.friction.dead_zone
@@ -153,7 +156,8 @@ class Controller:
             if x.phase is None:
                 x.phase = self.phase.init_state(self.kt * fb.iq)
             tau_m = self.phase.update(x.phase, fb.phase_current, fb.iq)
-        tau_f = self.friction.torque(omega_m)
+        # friction feedforward, plus the spring-rate term of a seed 003 eq. 3 fit (0 otherwise)
+        tau_f = self.friction.torque(omega_m) + self.friction.spring_torque(theta_m)
         tau_g = self.mgl * self.cos(theta_l)
 
         inp = self._inp
@@ -162,8 +166,11 @@ class Controller:
         inp.tau_f, inp.tau_g = tau_f, tau_g
         if not x.obs_ready:
             x.obs = self.observer.init_state(inp)
+            x.bl = self.backlash.init_state(inp) if self.backlash is not None else None
             x.obs_ready = True
         tau_d_hat = self.observer.update(x.obs, inp)
+        if self.backlash is not None:  # seed 000 eq. 2.16 add-on
+            tau_d_hat += self.backlash.update(x.bl, inp)
 
         # state machine: disabled -> enabled (hold) -> running (track); fault latches
         if fb.drive_fault:

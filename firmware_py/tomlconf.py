@@ -39,11 +39,7 @@ def from_mapping(cls: type[T], data: dict[str, Any], where: str = "") -> T:
         if key not in fields:
             raise ConfigError(f"unknown parameter '{name}'")
         kwargs[key] = _coerce(hints[key], value, name)
-    try:
-        obj = cls(**kwargs)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: {exc}" if where else str(exc)) from None
-    return obj
+    return cls(**kwargs)  # __post_init__ checks name their own keys
 
 
 def replace(obj: T, overrides: dict[str, Any], where: str = "") -> T:

@@ -105,8 +105,10 @@ class HilDrive:
                 st.state, st.countdown = ENABLED, st.watchdog_ticks
             elif req == REQ_DISABLE and st.state == ENABLED:
                 st.state = DISABLED
-            elif req == REQ_CLEAR and st.state == FAULT:
-                st.state, st.faults = DISABLED, 0
+            elif req == REQ_CLEAR:  # lifts a latched fault and clears the fault bits
+                st.faults = 0
+                if st.state == FAULT:
+                    st.state = DISABLED
         elif fid == self._id_sp:
             checked = self.proto.check_setpoint(msg.data)
             if checked is None:

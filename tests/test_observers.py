@@ -568,3 +568,17 @@ def test_every_configurable_kind_builds_and_steps() -> None:
             ctl.step(x, Feedback(motor_angle=1.0, iq=0.2, load_angle=1.0 / 222.18),
                      Setpoint(enable=True), cmd)
         assert math.isfinite(cmd.tau_d_hat), kind
+
+
+def test_backlash_addon_runs_in_the_step_and_needs_the_load_encoder() -> None:
+    cfg = ControllerConfig()
+    on = dataclasses.replace(cfg, observer=dataclasses.replace(cfg.observer, backlash_addon=True))
+    ctl = Controller(on)
+    x, cmd = ctl.initial_state(), Command()
+    for k in range(5):
+        ctl.step(x, Feedback(motor_angle=1.0 + 1e-3 * k, iq=0.2, load_angle=1.0 / 222.18),
+                 Setpoint(enable=True), cmd)
+    assert math.isfinite(cmd.tau_d_hat) and x.bl is not None
+    blind = dataclasses.replace(on, loop=dataclasses.replace(on.loop, use_load_encoder=False))
+    with pytest.raises(ConfigError):
+        Controller(blind)

@@ -13,6 +13,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
@@ -71,12 +72,19 @@ class RawLog:
                  rows: list[list[str]]) -> None:
         self.path, self.sub, self.plan, self.done = path, sub, plan, done
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (kept open)
-        self._f.write(f"# jointsense characterise {sub} plan={json.dumps(plan)}\n")
+        # the kept rows go to a new file that replaces the old one only once complete, so a
+        # crash while resuming cannot lose the interrupted run
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "w", newline="", encoding="utf-8") as f:
+            f.write(f"# jointsense characterise {sub} plan={json.dumps(plan)}\n")
+            w = csv.writer(f)
+            w.writerow(COLUMNS)
+            w.writerows(rows)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        self._f = open(path, "a", newline="", encoding="utf-8")  # noqa: SIM115 (kept open)
         self._w = csv.writer(self._f)
-        self._w.writerow(COLUMNS)
-        self._w.writerows(rows)
-        self._f.flush()
         self._pending = 0
 
     @classmethod
@@ -87,10 +95,13 @@ class RawLog:
     def resume(cls, path: Path, sub: str) -> RawLog:
         """Reopen an interrupted sweep: keep its complete segments, drop a partial last one."""
         plan, header, rows = read_csv_rows(path, sub)
-        done = {int(float(r[0])) for r in rows if r[-1] == "1"}
-        kept = [r for r in rows if int(float(r[0])) in done]
         if header != list(COLUMNS):
             raise ConfigError(f"{path}: unexpected columns (not a characterise CSV)")
+        try:
+            done = {int(float(r[0])) for r in rows if r[-1] == "1"}
+            kept = [r for r in rows if int(float(r[0])) in done]
+        except ValueError:
+            raise ConfigError(f"{path}: damaged rows (a segment number is not a number)") from None
         return cls(path, sub, plan, done, kept)
 
     def row(self, values: Sequence[float]) -> None:
@@ -413,6 +424,11 @@ def run_plan(ctx: Context, plan: dict[str, Any], n_segments: Callable[[dict[str,
     With ``--resume`` the plan stored in the CSV wins over the command-line grid."""
     path = ctx.csv_path()
     log = RawLog.resume(path, ctx.sub) if ctx.args.resume else RawLog.create(path, ctx.sub, plan)
+    if set(log.plan) != set(plan) or any(
+            isinstance(log.plan[k], str) != isinstance(plan[k], str) for k in plan):
+        log.close()
+        raise ConfigError(f"{path}: its plan does not fit 'characterise {ctx.sub}' "
+                          f"(keys {sorted(log.plan)})")
     plan = log.plan
     total = n_segments(plan)
     todo = [k for k in range(total) if k not in log.done]

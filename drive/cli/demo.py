@@ -90,7 +90,8 @@ def run_with_hil_process(config: dict, plant: PlantParams, cfg, scenario, out: P
                 proc.kill()
                 proc.wait()
         if proc.returncode != 0:
-            raise BusError(f"the HIL process failed: {err.strip().splitlines()[-1:]}")
+            last = err.strip().splitlines()[-1] if err.strip() else f"exit {proc.returncode}"
+            raise BusError(f"the HIL process failed: {last}")
     import json
 
     stats = json.loads(err.strip().splitlines()[-1])

@@ -8,6 +8,7 @@ import sys
 
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus
 from drive.errors import UsageError
+from drive.scenario import SCENARIOS
 from firmware_py.tomlconf import as_dict, dumps
 from hil.params import load_plant
 from hil.server import HilDrive, serve
@@ -18,6 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__)
     add_bus_arguments(p)
     p.add_argument("--plant", metavar="FILE", help="plant parameters (TOML); default built in")
+    p.add_argument("--scenario", choices=sorted(SCENARIOS),
+                   help="apply a scenario's plant set-up (e.g. the demo's hand)")
     p.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
     p.add_argument("--realtime", action="store_true", help="wall-clock ticks instead of lockstep")
     p.add_argument("--node", type=int, default=1, help="drive node id (default 1)")
@@ -30,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     plant = load_plant(args.plant)
+    if args.scenario:
+        plant = SCENARIOS[args.scenario]().plant_params(plant)
     if args.print_plant:
         sys.stdout.write(dumps(as_dict(plant)))
         return 0

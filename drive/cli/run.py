@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", choices=sorted(SCENARIOS), help="a named scenario")
     p.add_argument("--position", type=float, default=30.0,
                    help="hold scenario: target link angle in deg (default 30)")
-    p.add_argument("--duration", type=float, default=5.0, help="seconds (default 5)")
+    p.add_argument("--duration", type=float, default=5.0,
+                   help="hold scenario: seconds (default 5); a named scenario has its own")
     p.add_argument("--start-timeout", type=float, default=10.0,
                    help="seconds to wait for the drive's first feedback (default 10)")
     p.set_defaults(func=main)
@@ -38,7 +39,8 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("name a bus (-i socketcan -c can0, or python-can's environment/config)")
     out = out_dir(args.out)
     loop, wall = run_controller_on_bus(config, cfg, scenario, out, args.start_timeout)
-    report = summarise(loop, scenario, wall, 0, describe(config), "drive clock")
+    missed = int(loop.client.heartbeat.get("MissedCommands", 0))  # as the drive counts them
+    report = summarise(loop, scenario, wall, missed, describe(config), "drive clock")
     write_report(out, report)
     plot_signals(out / "signals.csv", out / "plot.png", cfg.model.ratio)
     print_report(report)

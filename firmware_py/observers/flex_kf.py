@@ -57,6 +57,7 @@ import numpy as np
 from scipy import linalg, signal
 
 from firmware_py.config import ControllerConfig
+from firmware_py.friction import feedforward_from_config
 from firmware_py.fxmath import sat
 from firmware_py.observers import ObserverInput
 from firmware_py.observers.lpf_dob import TAU_D_BOUND
@@ -79,7 +80,9 @@ class FlexKf:
     """Steady-state Kalman filter on the four-state flexible joint plus the disturbance."""
 
     name = "flex_kf"
-    detection_floor = 0.0  # N m, lowest collision threshold its noise allows
+    # N m, lowest collision threshold its noise allows: with the motor encoder alone the
+    # estimate holds with 2.1 N m rms and 8.6 N m peaks (demo, no contact), so peak + 1 rms
+    FLOOR_WITHOUT_LOAD_ENCODER = 11.0
 
     def __init__(self, cfg: ControllerConfig, *, torque_rate: float | None = None,
                  motor_torque_noise: float = 2.0e-3, c_s: float = 0.0,
@@ -89,12 +92,14 @@ class FlexKf:
         i, jm, jl, ks = m.ratio, m.j_m, m.j_l, m.k_s
         self.ratio = i
         self.use_load = cfg.loop.use_load_encoder if load_encoder is None else load_encoder
+        self.detection_floor = 0.0 if self.use_load else self.FLOOR_WITHOUT_LOAD_ENCODER
         if torque_rate is None:
             torque_rate = RATE_LOAD_ENCODER if self.use_load else RATE_MOTOR_ONLY
         if backlash is None:
             backlash = m.backlash
         if friction_rate is None:
-            friction_rate = FRICTION_RATE_S * cfg.friction.stiction if self.use_load else 0.0
+            stiction = feedforward_from_config(cfg.friction).stiction  # the fitted one, if any
+            friction_rate = FRICTION_RATE_S * stiction if self.use_load else 0.0
         fric = self.use_load and friction_rate > 0.0
         n = 5 + (1 if rate_state else 0) + (1 if fric else 0)
         i_d = 4
