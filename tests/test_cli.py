@@ -62,3 +62,34 @@ def test_a_current_limit_beyond_the_frame_range_is_refused(tmp_path) -> None:
 def test_realtime_without_a_bus_is_refused(tmp_path) -> None:
     done = _run("demo", "--realtime", cwd=tmp_path)
     assert done.returncode == 2 and "--realtime needs a named bus" in done.stderr
+
+
+def test_resume_with_a_damaged_csv_is_one_line(tmp_path) -> None:
+    out = tmp_path / "o"
+    done = _run("characterise", "stiction", "--reps", "1", "--out", str(out), "--no-plot")
+    assert done.returncode == 0, done.stderr
+    csv_path = out / "stiction.csv"
+    lines = csv_path.read_text().splitlines()
+    original = csv_path.read_text()
+    lines[2] = "x" + lines[2]  # a segment number that is not a number
+    csv_path.write_text("\n".join(lines) + "\n")
+    done = _run("characterise", "stiction", "--resume", str(csv_path), "--no-plot")
+    assert done.returncode == 2 and "damaged rows" in done.stderr
+    assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    foreign = original.replace('"reps"', '"repeats"', 1)  # a plan of another shape
+    csv_path.write_text(foreign)
+    done = _run("characterise", "stiction", "--resume", str(csv_path), "--no-plot")
+    assert done.returncode == 2 and "plan does not fit" in done.stderr
+    assert csv_path.read_text() == foreign  # a refused resume leaves the file as it was
+
+
+def test_friction_file_is_found_next_to_its_config(tmp_path) -> None:
+    from firmware_py.config import load_config
+    from firmware_py.friction import FrictionParams, feedforward_from_config, write_results
+
+    (tmp_path / "cfg").mkdir()
+    write_results(tmp_path / "cfg" / "friction.toml",
+                  FrictionParams(model="coulomb_viscous", coulomb=0.02, viscous=1e-5), {})
+    (tmp_path / "cfg" / "c.toml").write_text('[friction]\nfile = "friction.toml"\n')
+    cfg = load_config(tmp_path / "cfg" / "c.toml")  # loaded from another working directory
+    assert feedforward_from_config(cfg.friction).coulomb == 0.02

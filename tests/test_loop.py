@@ -201,3 +201,21 @@ def test_hil_process_ends_when_no_controller_comes_or_it_stops(plant) -> None:
     finally:
         ctl_bus.shutdown()
         hil_bus.shutdown()
+
+
+def test_clear_fault_clears_latched_bits_in_any_state(plant) -> None:
+    ctl_bus, hil_bus = virtual_pair()
+    proto = NodeProtocol(1)
+    try:
+        hil = HilDrive(hil_bus, plant, 1)
+        hil.status.state = 1  # enabled
+        bad = bytearray(proto.setpoint(1.0, 0))
+        bad[0] ^= 0x10
+        hil.handle(can.Message(arbitration_id=proto.ids["Setpoint"], data=bad))
+        assert hil.status.faults & 0x2
+        hil.handle(can.Message(arbitration_id=proto.ids["DriveControl"], data=proto.encode(
+            "DriveControl", {"Request": 3, "Mode": 0, "WatchdogMs": 0})))
+        assert hil.status.faults == 0 and hil.status.state == 1
+    finally:
+        ctl_bus.shutdown()
+        hil_bus.shutdown()

@@ -423,12 +423,13 @@ def run_plan(ctx: Context, plan: dict[str, Any], n_segments: Callable[[dict[str,
 
     With ``--resume`` the plan stored in the CSV wins over the command-line grid."""
     path = ctx.csv_path()
+    if ctx.args.resume:  # check the stored plan before the file is touched
+        stored = read_csv_rows(path, ctx.sub)[0]
+        if set(stored) != set(plan) or any(
+                isinstance(stored[k], str) != isinstance(plan[k], str) for k in plan):
+            raise ConfigError(f"{path}: its plan does not fit 'characterise {ctx.sub}' "
+                              f"(keys {sorted(stored)})")
     log = RawLog.resume(path, ctx.sub) if ctx.args.resume else RawLog.create(path, ctx.sub, plan)
-    if set(log.plan) != set(plan) or any(
-            isinstance(log.plan[k], str) != isinstance(plan[k], str) for k in plan):
-        log.close()
-        raise ConfigError(f"{path}: its plan does not fit 'characterise {ctx.sub}' "
-                          f"(keys {sorted(log.plan)})")
     plan = log.plan
     total = n_segments(plan)
     todo = [k for k in range(total) if k not in log.done]
