@@ -27,7 +27,12 @@ from drive.scenario import Scenario
 from drive.sim import run_in_process
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import ConfigError
-from firmware_py.iso15066 import QUASI_STATIC_AFTER_S, body_regions, link_speed_limit
+from firmware_py.iso15066 import (
+    QUASI_STATIC_AFTER_S,
+    body_regions,
+    link_speed_limit,
+    margin_pct,
+)
 from firmware_py.observers import make_observer
 from firmware_py.safety import clamp_speed_limit, clamping_config, live_speed_limit
 from firmware_py.tomlconf import replace
@@ -169,10 +174,6 @@ def closed_form_limit(cfg: ControllerConfig, contact: str) -> float:
     return clamp_speed_limit(cfg) if contact == "device" else link_speed_limit(cfg)
 
 
-def _margin(limit: float, value: float) -> float:
-    return (limit - value) / limit * 100.0
-
-
 def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, Any]:
     """Run one case on the HIL and judge it; a dict of plain values (and the PNG bytes)."""
     cfg = case_config(base, case)
@@ -244,11 +245,11 @@ def _margins(out: dict[str, Any], v: Any, f_qs: float) -> dict[str, float | None
     v_imp = out.get("impact_speed_rad_s")
     m = {"peak": v.peak_margin_pct, "quasi_static": v.quasi_static_margin_pct,
          "energy": v.energy_margin_pct,
-         "speed": None if v_imp is None else _margin(out["closed_form_rad_s"], v_imp),
-         "detect": None if det is None else _margin(DETECT_MAX_S, det)}
+         "speed": None if v_imp is None else margin_pct(out["closed_form_rad_s"], v_imp),
+         "detect": None if det is None else margin_pct(DETECT_MAX_S, det)}
     if out["contact"] == "device":
-        m["after_detect"] = None if aft is None else _margin(f_qs, aft)
-        m["release"] = None if rel is None else _margin(RELEASE_MAX_S, rel)
+        m["after_detect"] = None if aft is None else margin_pct(f_qs, aft)
+        m["release"] = None if rel is None else margin_pct(RELEASE_MAX_S, rel)
     return m
 
 

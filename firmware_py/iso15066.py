@@ -278,7 +278,8 @@ class PassResult:
         return d
 
 
-def _margin(limit: float, value: float) -> float:
+def margin_pct(limit: float, value: float) -> float:
+    """Margin to a limit in %: (limit - value) / limit * 100."""
     return (limit - value) / limit * 100.0
 
 
@@ -326,10 +327,10 @@ def evaluate_force_record(
         e_limit = reg.f_transient**2 / (2.0 * reg.k)  # seed 000 eq. 3.4 at v_rel_max (force)
         peak_limit: float | None = reg.f_transient
         peak_ok = peak <= reg.f_transient
-        peak_margin: float | None = _margin(reg.f_transient, peak)
+        peak_margin: float | None = margin_pct(reg.f_transient, peak)
         e_limit_out: float | None = e_limit
         energy_ok = energy <= e_limit
-        e_margin: float | None = _margin(e_limit, energy)
+        e_margin: float | None = margin_pct(e_limit, energy)
     else:
         peak_limit = e_limit_out = peak_margin = e_margin = None
         peak_ok = energy_ok = not contact
@@ -346,7 +347,7 @@ def evaluate_force_record(
         region=reg.name, passed=peak_ok and qs_ok and energy_ok, contact_start_s=start,
         peak_force=peak, peak_limit=peak_limit, peak_ok=peak_ok, peak_margin_pct=peak_margin,
         quasi_static_force=qs, quasi_static_limit=reg.f_quasi_static, quasi_static_ok=qs_ok,
-        quasi_static_margin_pct=_margin(reg.f_quasi_static, qs), energy=energy,
+        quasi_static_margin_pct=margin_pct(reg.f_quasi_static, qs), energy=energy,
         energy_limit=e_limit_out, energy_ok=energy_ok, energy_margin_pct=e_margin,
         notes=tuple(notes),
     )
