@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from drive.errors import UsageError
+from drive.report import headless_pyplot
 from drive.scenario import Scenario
 from drive.sim import run_in_process
 from firmware_py.config import ControllerConfig
@@ -410,10 +411,7 @@ def format_table(result: dict[str, Any]) -> str:
 def plot(result: dict[str, Any], out: Path) -> list[Path]:
     """One PNG per observer: estimated vs true tau_d over the free-hand impact, the device
     impact and the push (needs ``benchmark(keep=True)``)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = headless_pyplot()
 
     out.mkdir(parents=True, exist_ok=True)
     paths = []

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from drive.errors import UsageError
+from drive.report import headless_pyplot
 from drive.scenario import Scenario
 from drive.sim import run_in_process
 from firmware_py.config import ControllerConfig
@@ -263,10 +264,7 @@ def force_margin(row: dict[str, Any]) -> float | None:
 
 def _plot(case: Case, rec: ForceRecord, sig: Any, out: dict[str, Any], closed: float,
           r: float) -> bytes:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = headless_pyplot()
 
     reg = body_regions()[case.region]
     t, f = decimate_max(rec, 10)

@@ -63,13 +63,21 @@ def write_report(out_dir: Path, report: dict[str, Any]) -> None:
     (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
 
 
-def plot_signals(csv_path: Path, png_path: Path, ratio: float) -> None:
-    """Angle, torque and contact force against time."""
+def headless_pyplot() -> Any:
+    """matplotlib.pyplot on the Agg backend (no screen needed), imported on first use."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_signals(csv_path: Path, png_path: Path, ratio: float) -> None:
+    """Angle, torque and contact force against time."""
     import numpy as np
+
+    plt = headless_pyplot()
 
     d = np.genfromtxt(csv_path, delimiter=",", names=True)
     t = d["t"]

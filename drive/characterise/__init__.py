@@ -28,6 +28,7 @@ from tqdm import tqdm
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus, virtual_pair
 from drive.client import DriveClient
 from drive.errors import BusError, ConfigError, UsageError
+from drive.report import headless_pyplot
 from firmware_py.config import ControllerConfig, Model, load_config
 from firmware_py.errors import JointsenseError
 from firmware_py.step import Feedback
@@ -564,10 +565,7 @@ def plot(ctx: Context, name: str, draw: Callable[[Any], None]) -> None:
     """Write ``name``.png in the output folder with ``draw(figure)`` (Agg backend)."""
     if ctx.args.no_plot:
         return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = headless_pyplot()
 
     fig = plt.figure(figsize=(9, 6))
     try:
