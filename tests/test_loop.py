@@ -19,6 +19,28 @@ from drive.scenario import demo, hold
 from drive.sim import run_in_process
 from hil.server import FAULT, HilDrive
 
+PROTO = NodeProtocol(1)
+
+
+@pytest.fixture
+def buses():
+    """Two ends of a fresh virtual bus (controller, HIL), shut down after the test."""
+    ctl_bus, hil_bus = virtual_pair()
+    yield ctl_bus, hil_bus
+    ctl_bus.shutdown()
+    hil_bus.shutdown()
+
+
+def _control(request: int) -> can.Message:
+    """A DriveControl frame: 1 enable, 2 disable, 3 clear fault."""
+    return can.Message(arbitration_id=PROTO.ids["DriveControl"], is_extended_id=False,
+                       data=PROTO.encode("DriveControl", {"Request": request, "Mode": 0,
+                                                          "WatchdogMs": 0}))
+
+
+def _setpoint(data: bytes) -> can.Message:
+    return can.Message(arbitration_id=PROTO.ids["Setpoint"], data=data, is_extended_id=False)
+
 
 def _digest(path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -87,80 +109,55 @@ def test_the_controller_never_reads_the_hil_truth(plant, cfg, tmp_path) -> None:
         assert np.array_equal(honest[f"cmd_{col}"], lying[f"cmd_{col}"]), col
 
 
-def test_watchdog_latches_a_fault_until_an_explicit_clear(plant) -> None:
-    ctl_bus, hil_bus = virtual_pair()
-    proto = NodeProtocol(1)
-    try:
-        hil = HilDrive(hil_bus, plant, 1)
-        ctrl = lambda req: ctl_bus.send(can.Message(  # noqa: E731
-            arbitration_id=proto.ids["DriveControl"],
-            data=proto.encode("DriveControl", {"Request": req, "Mode": 0, "WatchdogMs": 0}),
-            is_extended_id=False))
-        ctrl(1)
+def test_watchdog_latches_a_fault_until_an_explicit_clear(plant, buses) -> None:
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, plant, 1)
+    ctl_bus.send(_control(1))
+    hil.poll(0.0)
+    for k in range(5):  # healthy commands
+        hil.publish()
+        ctl_bus.send(_setpoint(PROTO.setpoint(1.0, k)))
         hil.poll(0.0)
-        for k in range(5):  # healthy commands
-            hil.publish()
-            ctl_bus.send(can.Message(arbitration_id=proto.ids["Setpoint"],
-                                     data=proto.setpoint(1.0, k), is_extended_id=False))
-            hil.poll(0.0)
-            hil.advance()
-        assert hil.u.torque_on
-        for _ in range(19):  # commands stop: torque stays on until 20 ms have passed
-            hil.publish()
-            hil.poll(0.0)
-            hil.advance()
-        assert hil.status.state != FAULT
+        hil.advance()
+    assert hil.u.torque_on
+    for _ in range(19):  # commands stop: torque stays on until 20 ms have passed
         hil.publish()
         hil.poll(0.0)
         hil.advance()
-        assert hil.status.state == FAULT and hil.status.faults & 0x1
-        for _ in range(3):  # valid commands again do not lift it
-            hil.publish()
-            ctl_bus.send(can.Message(arbitration_id=proto.ids["Setpoint"],
-                                     data=proto.setpoint(1.0, hil.tick), is_extended_id=False))
-            hil.poll(0.0)
-            hil.advance()
-            assert hil.status.state == FAULT and not hil.u.torque_on and hil.x.iq == pytest.approx(
-                0.0, abs=1e-3)
-        ctrl(1)  # enabling does not lift it either
+    assert hil.status.state != FAULT
+    hil.publish()
+    hil.poll(0.0)
+    hil.advance()
+    assert hil.status.state == FAULT and hil.status.faults & 0x1
+    for _ in range(3):  # valid commands again do not lift it
+        hil.publish()
+        ctl_bus.send(_setpoint(PROTO.setpoint(1.0, hil.tick)))
         hil.poll(0.0)
-        assert hil.status.state == FAULT
-        ctrl(3)  # only an explicit clear does
-        hil.poll(0.0)
-        assert hil.status.state != FAULT and hil.status.faults == 0
-    finally:
-        ctl_bus.shutdown()
-        hil_bus.shutdown()
+        hil.advance()
+        assert hil.status.state == FAULT and not hil.u.torque_on and hil.x.iq == pytest.approx(
+            0.0, abs=1e-3)
+    ctl_bus.send(_control(1))  # enabling does not lift it either
+    hil.poll(0.0)
+    assert hil.status.state == FAULT
+    ctl_bus.send(_control(3))  # only an explicit clear does
+    hil.poll(0.0)
+    assert hil.status.state != FAULT and hil.status.faults == 0
+
+def test_corrupted_setpoints_are_not_applied(plant, buses) -> None:
+    hil = HilDrive(buses[1], plant, 1)
+    data = bytearray(PROTO.setpoint(5.0, 0))
+    data[1] ^= 0x40
+    hil.handle(_setpoint(data))
+    assert hil.pending is None and hil.status.bad_frames == 1
+    # a set point for another tick is not taken for this one
+    hil.handle(_setpoint(PROTO.setpoint(5.0, 9)))
+    assert hil.pending is None
 
 
-def test_corrupted_setpoints_are_not_applied(plant) -> None:
-    ctl_bus, hil_bus = virtual_pair()
-    proto = NodeProtocol(1)
-    try:
-        hil = HilDrive(hil_bus, plant, 1)
-        data = bytearray(proto.setpoint(5.0, 0))
-        data[1] ^= 0x40
-        hil.handle(can.Message(arbitration_id=proto.ids["Setpoint"], data=data))
-        assert hil.pending is None and hil.status.bad_frames == 1
-        # a set point for another tick is not taken for this one
-        hil.handle(can.Message(arbitration_id=proto.ids["Setpoint"], data=proto.setpoint(5.0, 9)))
-        assert hil.pending is None
-    finally:
-        ctl_bus.shutdown()
-        hil_bus.shutdown()
-
-
-def test_loop_ignores_its_own_echo(cfg) -> None:
-    ctl_bus, other = virtual_pair()
-    try:
-        loop = ControlLoop(ctl_bus, cfg, hold(1.0, 10.0))
-        proto = NodeProtocol(1)
-        echo = can.Message(arbitration_id=proto.ids["Setpoint"], data=proto.setpoint(1.0, 0))
-        assert loop.on_frame(echo) is False
-        assert loop.stats.ticks == 0
-    finally:
-        ctl_bus.shutdown()
-        other.shutdown()
+def test_loop_ignores_its_own_echo(cfg, buses) -> None:
+    loop = ControlLoop(buses[0], cfg, hold(1.0, 10.0))
+    assert loop.on_frame(_setpoint(PROTO.setpoint(1.0, 0))) is False
+    assert loop.stats.ticks == 0
 
 
 def test_records_survive_an_interrupt(plant, cfg, tmp_path, monkeypatch) -> None:
@@ -182,40 +179,26 @@ def test_records_survive_an_interrupt(plant, cfg, tmp_path, monkeypatch) -> None
     assert (tmp_path / "bus.log").read_text().count("\n") > 699 * 3
 
 
-def test_hil_process_ends_when_no_controller_comes_or_it_stops(plant) -> None:
+def test_hil_process_ends_when_no_controller_comes_or_it_stops(plant, buses) -> None:
     from firmware_py.tomlconf import replace as override
     from hil.server import serve
 
     quick = override(plant, {"simulation": {"lockstep_timeout_s": 0.05}})
-    ctl_bus, hil_bus = virtual_pair()
-    proto = NodeProtocol(1)
-    try:
-        hil = HilDrive(hil_bus, quick, 1)
-        with pytest.raises(BusError, match="no controller on the bus"):
-            serve(hil, 1.0, start_timeout=0.05)
-        ctl_bus.send(can.Message(arbitration_id=proto.ids["DriveControl"],
-                                 data=proto.encode("DriveControl", {"Request": 1, "Mode": 0,
-                                                                    "WatchdogMs": 0})))
-        with pytest.raises(BusError, match=r"no set point for 0\.05 s at tick 0"):
-            serve(hil, 1.0, start_timeout=0.05, resend_s=0.01)
-    finally:
-        ctl_bus.shutdown()
-        hil_bus.shutdown()
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, quick, 1)
+    with pytest.raises(BusError, match="no controller on the bus"):
+        serve(hil, 1.0, start_timeout=0.05)
+    ctl_bus.send(_control(1))
+    with pytest.raises(BusError, match=r"no set point for 0\.05 s at tick 0"):
+        serve(hil, 1.0, start_timeout=0.05, resend_s=0.01)
 
 
-def test_clear_fault_clears_latched_bits_in_any_state(plant) -> None:
-    ctl_bus, hil_bus = virtual_pair()
-    proto = NodeProtocol(1)
-    try:
-        hil = HilDrive(hil_bus, plant, 1)
-        hil.status.state = 1  # enabled
-        bad = bytearray(proto.setpoint(1.0, 0))
-        bad[0] ^= 0x10
-        hil.handle(can.Message(arbitration_id=proto.ids["Setpoint"], data=bad))
-        assert hil.status.faults & 0x2
-        hil.handle(can.Message(arbitration_id=proto.ids["DriveControl"], data=proto.encode(
-            "DriveControl", {"Request": 3, "Mode": 0, "WatchdogMs": 0})))
-        assert hil.status.faults == 0 and hil.status.state == 1
-    finally:
-        ctl_bus.shutdown()
-        hil_bus.shutdown()
+def test_clear_fault_clears_latched_bits_in_any_state(plant, buses) -> None:
+    hil = HilDrive(buses[1], plant, 1)
+    hil.status.state = 1  # enabled
+    bad = bytearray(PROTO.setpoint(1.0, 0))
+    bad[0] ^= 0x10
+    hil.handle(_setpoint(bad))
+    assert hil.status.faults & 0x2
+    hil.handle(_control(3))
+    assert hil.status.faults == 0 and hil.status.state == 1
