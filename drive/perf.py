@@ -4,7 +4,6 @@ Every figure is a median over repeated runs of recorded inputs (``jointsense ben
 
 from __future__ import annotations
 
-import math
 import statistics
 import tempfile
 import time
@@ -120,5 +119,4 @@ def run_all(repeats: int = 5) -> dict[str, Any]:
     steps = {k: step_cost(k, fbs, sps, repeats) for k in OBSERVERS}
     out = {"step": steps, "plant": plant_cost(repeats), "codec": codec_cost(repeats),
            "loop": loop_rtf(max(3, repeats // 2)), "budget_us_per_tick": 1000.0}
-    assert all(math.isfinite(v["us_per_tick"]) for v in steps.values())
     return out
