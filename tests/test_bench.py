@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from drive import bench
 from drive.cli import main
+from drive.tools.bench import accuracy as bench
 
 
 def _half_sine(fs: float, amp: float, dur: float, t0: float = 0.05,

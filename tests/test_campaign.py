@@ -9,11 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-from drive import campaign
 from drive.cli import build_parser
 from drive.cli import main as cli_main
 from drive.scenario import Scenario
 from drive.sim import run_in_process
+from drive.tools import campaign
 from firmware_py.config import ControllerConfig
 from firmware_py.iso15066 import LinkGeometry, body_region, effective_mass, region_limits
 from firmware_py.safety import clamp_speed_limit, live_limits, live_speed_limit

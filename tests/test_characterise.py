@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from drive.characterise import LimitExceeded, Rig, RigLimits, SpeedPI, stroke
 from drive.cli import main
+from drive.tools.characterise import LimitExceeded, Rig, RigLimits, SpeedPI, stroke
 from firmware_py.config import ControllerConfig
 from firmware_py.friction import load_results
 from hil.params import load_plant

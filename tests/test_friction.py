@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from drive.fits import (
+from drive.tools.characterise.fits import (
     FitError,
     breakaway,
     fit_coulomb_viscous,
@@ -310,7 +310,7 @@ def test_select_model_picks_true_model(true):
 
 
 def test_select_model_prefers_simpler_within_margin():
-    from drive.fits import FitResult
+    from drive.tools.characterise.fits import FitResult
 
     def fr(name, k, aic):
         return FitResult(name, {}, {}, 0.9, 0.1, 50, k, aic, 1.0)

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from drive.bench import run
 from drive.scenario import Scenario
+from drive.tools.bench.accuracy import run
 from firmware_py.config import ControllerConfig
 from firmware_py.iso15066 import body_regions
 from firmware_py.tomlconf import replace

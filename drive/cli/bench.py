@@ -51,7 +51,7 @@ def _jsonable(v: Any) -> Any:
 
 
 def run_accuracy(args: argparse.Namespace) -> int:
-    from drive import bench
+    from drive.tools.bench import accuracy as bench
     from firmware_py.config import load_config
 
     if args.observers is None:
@@ -83,7 +83,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
 
 
 def run_step(args: argparse.Namespace) -> int:
-    from drive import perf
+    from drive.tools.bench import step as perf
 
     if args.repeats < 1:
         raise UsageError("--repeats must be >= 1")

@@ -15,4 +15,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description=__doc__)
     subs = p.add_subparsers(dest="sub", metavar="SUB", required=True)
     for name in SUBS:
-        importlib.import_module(f"drive.characterise.{name}").register(subs)
+        importlib.import_module(f"drive.tools.characterise.{name}").register(subs)

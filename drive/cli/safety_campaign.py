@@ -8,9 +8,9 @@ import json
 import sys
 from pathlib import Path
 
-from drive.campaign import build_cases, run_campaign
 from drive.cli.safety import add_action
 from drive.errors import UsageError
+from drive.tools.campaign import build_cases, run_campaign
 from firmware_py.config import load_config
 
 

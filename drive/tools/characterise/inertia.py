@@ -1,7 +1,7 @@
 """``jointsense characterise inertia``: torque steps from a level above stiction, 1/(J s + beta).
 
 Seed 002 (table I): the speed loop brings the link to a steady speed, the drive then holds that
-torque open loop (a level above stiction) and steps it up by ``--step``. ``drive.fits.
+torque open loop (a level above stiction) and steps it up by ``--step``. ``fits.
 fit_inertia_step`` fits J w' + beta w = tau - tau_c sign(w) to each record in integrated form
 (the two torque levels separate J from tau_c). Motor side: J is J_M + J_L / i^2, the load-side
 inertia is i^2 times that. Gravity: the nominal m g l cos(theta_L) / i is subtracted.
@@ -16,13 +16,14 @@ from typing import Any
 import numpy as np
 from scipy.integrate import cumulative_trapezoid
 
-from drive import fits
-from drive.characterise import (
+from drive.errors import UsageError
+from drive.tools.characterise import (
     Rig,
     SpeedPI,
     add_common_arguments,
     brake,
     context,
+    fits,
     hold,
     load_data,
     plot,
@@ -32,7 +33,6 @@ from drive.characterise import (
     stroke,
     torque_motor,
 )
-from drive.errors import UsageError
 
 ROOM_DEG = 60.0  # the steps start from this far on the other side
 

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from drive.characterise import (
+from drive.errors import UsageError
+from drive.tools.characterise import (
     PositionPID,
     Rig,
     add_common_arguments,
@@ -26,7 +27,6 @@ from drive.characterise import (
     segments,
     torque_motor,
 )
-from drive.errors import UsageError
 
 TWO_PI = 2.0 * math.pi
 RAMP_S = 0.5  # speed ramp at the start of a sweep, left out of the table

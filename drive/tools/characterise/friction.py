@@ -5,9 +5,9 @@ each in both directions, over +-``stroke`` degrees, reversing at the ends (seed 
 3 rad/s over +-65 deg). Gravity is compensated with the nominal model: m g l cos(theta_L) / i
 is fed forward and subtracted from the measured motor torque k_t i_q before fitting (the
 symmetric strokes average any model error into an even offset, which the odd fits reject).
-Steady plateaus: ``drive.fits.steady_plateaus`` (its criterion). Fits at the motor side (N m vs
+Steady plateaus: ``fits.steady_plateaus`` (its criterion). Fits at the motor side (N m vs
 motor rad/s): Coulomb + viscous, Stribeck (seed 002 eq. 16), quadratic + spring (seed 003
-eq. 3); the model is chosen by ``drive.fits.select_model`` (AIC within 2, fewest parameters).
+eq. 3); the model is chosen by ``fits.select_model`` (AIC within 2, fewest parameters).
 """
 
 from __future__ import annotations
@@ -20,14 +20,15 @@ from typing import Any
 
 import numpy as np
 
-from drive import fits
-from drive.characterise import (
+from drive.errors import UsageError
+from drive.tools.characterise import (
     Context,
     Rig,
     SpeedPI,
     add_common_arguments,
     context,
     finite,
+    fits,
     load_data,
     plot,
     report,
@@ -37,7 +38,6 @@ from drive.characterise import (
     stroke,
     torque_motor,
 )
-from drive.errors import UsageError
 from firmware_py.friction import feedforward_from_config, write_results
 
 SETTLE_S = 0.2  # plateau settle time after the cruise starts (steady_plateaus settle_s)

@@ -3,7 +3,7 @@
 Thesis section 3.4: ramp the torque slowly and take the torque at which the speed starts to
 rise. From the motor side the drive's current is ramped; from the load side (HIL only) the
 HIL's load actuator ramps a torque on the link with the motor unpowered. Gravity is held by
-the nominal m g l cos(theta_L) and subtracted. Onset criterion: ``drive.fits.breakaway`` (the
+the nominal m g l cos(theta_L) and subtracted. Onset criterion: ``fits.breakaway`` (the
 speed rises above the noise and keeps rising; the onset is the fitted parabola's start).
 Repetitions alternate direction; the result is the mean and standard deviation per direction.
 """
@@ -15,12 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from drive import fits
-from drive.characterise import (
+from drive.errors import UsageError
+from drive.tools.characterise import (
     Rig,
     SpeedPI,
     add_common_arguments,
     context,
+    fits,
     hold,
     load_data,
     plot,
@@ -29,7 +30,6 @@ from drive.characterise import (
     segments,
     torque_motor,
 )
-from drive.errors import UsageError
 
 QUIET_S = 0.3  # at rest before each ramp (the breakaway noise reference)
 MOVING_TICKS = 30  # consecutive ticks of motion in the ramp's direction that end a ramp

@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from drive.characterise import (
+from drive.errors import UsageError
+from drive.tools.characterise import (
     PositionPID,
     Rig,
     add_common_arguments,
@@ -26,7 +27,6 @@ from drive.characterise import (
     report,
     run_plan,
 )
-from drive.errors import UsageError
 
 MARGIN = 0.15  # of --torque: samples this far from the gap's friction torque are on a flank
 REACH = 0.45  # of --torque: flank samples used, up to this far from the gap's torque

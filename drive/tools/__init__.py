@@ -1,0 +1,1 @@
+"""The tools that run on top of the runtime: benchmarks, characterisation, the ISO campaign."""

@@ -1,0 +1,1 @@
+"""Benchmarks (``jointsense bench ...``): each prints figures; tests check correctness."""
