@@ -1,47 +1,35 @@
-"""Host-side client of one drive: decodes feedback, sends control, set points and telemetry.
+"""Host-side client of one drive: a ``DriveProfile`` on a bus.
 
-It listens only to its drive's Heartbeat, Feedback and FeedbackAux IDs: the HIL's
-ground-truth frames and its own echoed frames (``udp_multicast`` echoes every frame) are
-ignored.
+It hands the profile only the frames on the profile's receive IDs: the HIL's ground-truth
+frames and the host's own echoes (``udp_multicast`` echoes every frame) never reach it.
 """
 
 from __future__ import annotations
 
-import math
-
 import can
 
-from drive.protocol import NodeProtocol
+from drive.profiles import make_profile
+from drive.profiles.base import DriveProfile
+from firmware_py.config import ControllerConfig
 from firmware_py.step import Command, Feedback
-
-REQUESTS = {"none": 0, "enable": 1, "disable": 2, "clear_fault": 3}
 
 
 class DriveClient:
-    """Codec and frame filter for the drive ``node_id`` on ``bus``."""
+    """Frame filter and sender for the drive of ``cfg.loop.node_id`` on ``bus``."""
 
-    def __init__(self, bus: can.BusABC, node_id: int = 1, use_aux: bool = True) -> None:
+    def __init__(self, bus: can.BusABC, cfg: ControllerConfig,
+                 profile: DriveProfile | None = None) -> None:
         self.bus = bus
-        self.proto = NodeProtocol(node_id)
-        ids = self.proto.ids
-        self.use_aux = use_aux
-        self.id_fb, self.id_aux, self.id_hb = ids["Feedback"], ids["FeedbackAux"], ids["Heartbeat"]
-        self.rx_ids = frozenset((self.id_fb, self.id_aux, self.id_hb))
-        self.tx_ids = frozenset((ids["DriveControl"], ids["Setpoint"], ids["Telemetry"]))
-        self._m_fb = self.proto.message("Feedback")
-        self._m_aux = self.proto.message("FeedbackAux")
-        self.fb = Feedback()
-        self.heartbeat: dict[str, float] = {}
-        self._fb_tick = -1
-        self._aux_tick = -2
-        self.ready_tick = -1  # tick of the last complete feedback handed out
+        self.profile = profile or make_profile(cfg)
+        self.rx_ids = self.profile.rx_ids
+        self.tx_ids = self.profile.tx_ids
+
+    @property
+    def fb(self) -> Feedback:
+        return self.profile.fb
 
     def waiting_for(self) -> str:
-        """What an incomplete tick lacks, for error messages."""
-        if self._fb_tick < 0:
-            return "no Feedback frame"
-        return ("Feedback without FeedbackAux: the drive has no load encoder "
-                "(set loop.use_load_encoder = false)")
+        return self.profile.waiting_for()
 
     def accepts(self, frame_id: int) -> bool:
         """True for the frames this client decodes (never truth, never its own)."""
@@ -49,54 +37,19 @@ class DriveClient:
 
     def feed(self, msg: can.Message) -> bool:
         """Take one received frame; True once a new tick's feedback is complete in ``fb``."""
-        fid = msg.arbitration_id
-        if fid == self.id_fb:
-            sig = self._m_fb.decode(msg.data, decode_choices=False)
-            fb = self.fb
-            fb.motor_angle = float(sig["MotorAngle"])
-            fb.motor_speed = float(sig["MotorSpeed"])
-            fb.iq = float(sig["Iq"])
-            fb.drive_fault = bool(sig["Fault"])
-            self._fb_tick = int(sig["Tick"])
-            if not self.use_aux:
-                fb.load_angle = math.nan
-        elif fid == self.id_aux and self.use_aux:
-            sig = self._m_aux.decode(msg.data, decode_choices=False)
-            self.fb.load_angle = float(sig["LoadAngle"])
-            self.fb.phase_current = float(sig["PhaseCurrent"])
-            self._aux_tick = int(sig["Tick"])
-        elif fid == self.id_hb:
-            self.heartbeat = dict(self.proto.decode("Heartbeat", msg.data))
-            return False
-        else:
-            return False
-        tick = self._fb_tick
-        complete = tick >= 0 and (not self.use_aux or self._aux_tick == tick)
-        if complete and tick != self.ready_tick:
-            self.ready_tick = tick
-            self.fb.tick = tick
-            return True
-        return False
+        return self.profile.feed(msg)
 
-    def _send(self, fid: int, data: bytes) -> can.Message:
-        msg = can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_rx=False)
-        self.bus.send(msg)
-        return msg
+    def send(self, frames: list[can.Message]) -> list[can.Message]:
+        for msg in frames:
+            self.bus.send(msg)
+        return frames
 
-    def send_control(self, request: str, watchdog_ms: int = 0) -> can.Message:
-        data = self.proto.encode("DriveControl", {"Request": REQUESTS[request], "Mode": 0,
-                                                  "WatchdogMs": watchdog_ms}, strict=True)
-        return self._send(self.proto.ids["DriveControl"], data)
+    def send_control(self, request: str) -> list[can.Message]:
+        """``start``, ``enable``, ``disable``, ``clear_errors`` or ``estop``."""
+        return self.send(getattr(self.profile, request)())
 
-    def send_setpoint(self, iq_ref: float, counter: int) -> can.Message:
-        return self._send(self.proto.ids["Setpoint"], self.proto.setpoint(iq_ref, counter))
+    def send_setpoint(self, iq_ref: float) -> list[can.Message]:
+        return self.send(self.profile.command(iq_ref))
 
-    def send_telemetry(self, cmd: Command, tick: int) -> can.Message:
-        data = self.proto.encode_saturated("Telemetry", {
-            "TorqueEstimate": cmd.tau_d_hat,
-            "ControllerMode": cmd.mode, "Collision": int(cmd.collision),
-            "SpeedLimited": int(cmd.speed_limited), "TorqueSaturated": int(cmd.saturated),
-            "ReactionActive": int(cmd.reaction != 0), "Reaction": cmd.reaction,
-            "PositionError": cmd.position_error, "Tick": tick & 0xFF,
-        })
-        return self._send(self.proto.ids["Telemetry"], data)
+    def send_telemetry(self, cmd: Command) -> list[can.Message]:
+        return self.send(self.profile.telemetry(cmd))

@@ -10,12 +10,14 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import can
 
 from drive.client import DriveClient
 from drive.errors import BusError, ConfigError
-from drive.protocol import NodeProtocol
+from drive.profiles import for_profile
+from drive.protocol import database, truth_ids
 from drive.record import BusRecorder, SignalRecorder
 from drive.scenario import Scenario
 from firmware_py.config import ControllerConfig
@@ -32,18 +34,23 @@ class LoopStats:
 
 
 class ControlLoop:
-    """One axis: DriveClient + Controller step + recording."""
+    """One axis: DriveClient (over the configured drive profile) + Controller step + recording.
+
+    ``scheduler`` paces the set points on the host's clock (profiles whose drive answers each
+    command instead of sending feedback on its own clock); lockstep runs pass None."""
 
     def __init__(self, bus: can.BusABC, cfg: ControllerConfig, scenario: Scenario,
-                 out_dir: Path | None = None) -> None:
+                 out_dir: Path | None = None, scheduler: Any = None) -> None:
+        cfg = for_profile(cfg)
         self.bus = bus
         self.cfg = cfg
         self.scenario = scenario
-        self.client = DriveClient(bus, cfg.loop.node_id, cfg.loop.use_load_encoder)
-        lo, hi = self.client.proto.signal_range("Setpoint", "IqRef")
-        if not (lo <= -cfg.limits.current and cfg.limits.current <= hi):
+        self.client = DriveClient(bus, cfg)
+        self.scheduler = scheduler
+        top = self.client.profile.current_range()
+        if cfg.limits.current > top:
             raise ConfigError(f"limits.current {cfg.limits.current} A is beyond the "
-                              f"Setpoint frame's range {hi} A")
+                              f"{cfg.drive.profile} command frame's range {top:g} A")
         self.controller = Controller(cfg)
         self.x = self.controller.initial_state()
         self.cmd = Command()
@@ -51,9 +58,8 @@ class ControlLoop:
         self.stats = LoopStats()
         self.k = -1  # unwrapped tick
         self.dt = cfg.dt
-        proto = NodeProtocol(cfg.loop.node_id)
-        self._truth = {proto.ids["HilTruth"]: proto.message("HilTruth"),
-                       proto.ids["HilTruthState"]: proto.message("HilTruthState")}
+        self._truth = {fid: database().get_message_by_name(name)
+                       for name, fid in truth_ids(cfg.loop.node_id).items()}
         self.signals = SignalRecorder(out_dir / "signals.csv") if out_dir else None
         self.buslog = BusRecorder(out_dir / "bus.log") if out_dir else None
 
@@ -65,9 +71,18 @@ class ControlLoop:
         if self.buslog is not None:
             self.buslog(msg, self.t)
 
+    def _log_all(self, frames: list[can.Message]) -> None:
+        for msg in frames:
+            self._log(msg)
+
     def hello(self) -> None:
-        """Ask the drive to enable, with the configured watchdog."""
-        self._log(self.client.send_control("enable", self.cfg.loop.watchdog_ms))
+        """Configure the drive and ask it to enable (with the configured watchdog)."""
+        self._log_all(self.client.send_control("start"))
+        self._log_all(self.client.send_control("enable"))
+
+    def goodbye(self) -> None:
+        """Take torque off."""
+        self._log_all(self.client.send_control("disable"))
 
     def handshake(self, timeout: float, resend: float = 0.05) -> None:
         """Say hello until the first feedback arrives (the HIL may start later)."""
@@ -121,9 +136,11 @@ class ControlLoop:
             self.k += step if step else 256
         self.scenario.setpoint(self.t, self.sp)
         self.controller.step(self.x, fb, self.sp, self.cmd)
-        self._log(self.client.send_setpoint(self.cmd.iq_ref, fb.tick))
+        if self.scheduler is not None:
+            self.scheduler.wait()
+        self._log_all(self.client.send_setpoint(self.cmd.iq_ref))
         if self.k % self.cfg.loop.telemetry_every == 0:
-            self._log(self.client.send_telemetry(self.cmd, fb.tick))
+            self._log_all(self.client.send_telemetry(self.cmd))
         if self.cmd.collision and self.stats.first_collision_tick < 0:
             self.stats.first_collision_tick = self.k
         self.stats.ticks += 1

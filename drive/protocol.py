@@ -8,6 +8,7 @@ frame IDs to other nodes: ID = (node_id << 5) | command for drive frames, 0x700 
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any
@@ -57,6 +58,13 @@ def crc8_j1850(data: bytes | bytearray) -> int:
     return crc ^ 0xFF
 
 
+def truth_ids(node_id: int) -> dict[str, int]:
+    """IDs of the HIL's ground-truth frames for ``node_id`` (any profile): 0x700 + n, 0x720 + n
+    with n = node_id mod 32."""
+    return {name: database().get_message_by_name(name).frame_id - DBC_NODE + (node_id & 0x1F)
+            for name in TRUTH_MESSAGES}
+
+
 @dataclass(frozen=True)
 class NodeProtocol:
     """Frame IDs and codecs of the drive with ``node_id``."""
@@ -76,11 +84,9 @@ class NodeProtocol:
     @functools.cached_property
     def ids(self) -> dict[str, int]:
         """Frame ID of every DBC message for this node."""
-        out = {}
+        out = truth_ids(self.node_id)
         for msg in database().messages:
-            if msg.name in TRUTH_MESSAGES:
-                out[msg.name] = msg.frame_id - DBC_NODE + self.node_id
-            else:
+            if msg.name not in TRUTH_MESSAGES:
                 out[msg.name] = (self.node_id << 5) | (msg.frame_id & 0x1F)
         return out
 
@@ -95,26 +101,20 @@ class NodeProtocol:
         except (KeyError, ValueError, cantools.database.EncodeError) as exc:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
 
-    @functools.cached_property
-    def _ranges(self) -> dict[str, tuple[tuple[str, float, float], ...]]:
-        return {m.name: tuple((s.name, float(s.minimum), float(s.maximum)) for s in m.signals
-                              if s.minimum is not None and s.maximum is not None)
-                for m in database().messages}
-
     def signal_range(self, name: str, signal: str) -> tuple[float, float]:
         """(minimum, maximum) of a signal in the DBC."""
-        for sig, lo, hi in self._ranges[name]:
-            if sig == signal:
-                return lo, hi
-        raise ProtocolError(f"signal {name}.{signal} has no range in the DBC")
+        sig = self.message(name).get_signal_by_name(signal)
+        if sig.minimum is None or sig.maximum is None:
+            raise ProtocolError(f"signal {name}.{signal} has no range in the DBC")
+        return float(sig.minimum), float(sig.maximum)
+
+    @functools.cached_property
+    def _saturating(self) -> dict[str, Callable[[dict[str, Any]], bytes]]:
+        return {m.name: saturating_encoder(m) for m in database().messages}
 
     def encode_saturated(self, name: str, signals: dict[str, Any]) -> bytes:
-        """Hot-path encode with every value clamped to its DBC range (measurements saturate
-        like a real sensor instead of wrapping or failing)."""
-        for sig, lo, hi in self._ranges[name]:
-            v = signals[sig]
-            signals[sig] = lo if v < lo else hi if v > hi else v
-        return self.message(name).encode(signals, scaling=True, strict=False)
+        """Hot-path encode with every value clamped to its DBC range."""
+        return self._saturating[name](signals)
 
     def decode(self, name: str, data: bytes | bytearray) -> dict[str, Any]:
         try:
@@ -139,6 +139,21 @@ class NodeProtocol:
     def _setpoint_crc(self, data: bytes | bytearray) -> int:
         fid = self.ids["Setpoint"]
         return crc8_j1850(bytes((fid & 0xFF, fid >> 8)) + bytes(data[:3]))
+
+
+def saturating_encoder(msg: Message) -> Callable[[dict[str, Any]], bytes]:
+    """A hot-path encoder of ``msg`` that clamps every value to its DBC range (measurements
+    saturate like a real sensor instead of wrapping or failing)."""
+    ranges = tuple((s.name, float(s.minimum), float(s.maximum)) for s in msg.signals
+                   if s.minimum is not None and s.maximum is not None)
+
+    def encode(signals: dict[str, Any]) -> bytes:
+        for sig, lo, hi in ranges:
+            v = signals[sig]
+            signals[sig] = lo if v < lo else hi if v > hi else v
+        return msg.encode(signals, scaling=True, strict=False)
+
+    return encode
 
 
 def frame_bits(dlc: int) -> int:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 from array import array
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from drive.bus import open_bus, virtual_pair
@@ -38,6 +38,7 @@ def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario
                    out_dir: Path | None = None, trace: bool = False) -> RunResult:
     """Run ``scenario`` in lockstep; records go to ``out_dir`` when given."""
     n_ticks = round(scenario.duration_s * plant.simulation.loop_hz)
+    plant = replace(plant, drive=replace(plant.drive, profile=cfg.drive.profile))
     ctl_bus, hil_bus = virtual_pair()
     try:
         hil = HilDrive(hil_bus, plant, cfg.loop.node_id, trace=trace)
@@ -48,7 +49,7 @@ def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario
             hil.poll(0.0)
             for _ in range(n_ticks):
                 hil.publish()
-                if not loop.service(0.0):
+                if hil.expects_command and not loop.service(0.0):
                     raise BusError(f"tick {hil.tick}: {loop.client.waiting_for()}")
                 hil.poll(0.0)
                 hil.advance()
@@ -83,7 +84,7 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Sce
                                    f"({loop.client.waiting_for()})")
             wall = time.perf_counter() - t0
             loop.drain()
-            loop.client.send_control("disable")
+            loop.goodbye()
         finally:
             loop.close()
     finally:

@@ -16,6 +16,7 @@ from firmware_py.tomlconf import from_mapping, load_toml, require
 
 ObserverKind = Literal["none", "lpf_dob", "medob", "hosm", "flex_kf"]
 Reaction = Literal["none", "compliant", "float", "stop_hold", "retract"]
+ProfileName = Literal["jointsense", "odrive", "mit"]
 
 
 @dataclass(frozen=True)
@@ -202,9 +203,27 @@ class Loop:
 
     def __post_init__(self) -> None:
         require(self.rate_hz > 0, "loop.rate_hz must be > 0")
-        require(1 <= self.node_id <= 31, "loop.node_id must be in 1..31")
+        require(0 <= self.node_id <= 127, "loop.node_id must be in 0..127 (the drive profile "
+                "narrows it)")
         require(self.telemetry_every >= 1, "loop.telemetry_every must be >= 1")
         require(1 <= self.watchdog_ms <= 255, "loop.watchdog_ms must be in 1..255")
+
+
+@dataclass(frozen=True)
+class Drive:
+    """Which drive protocol the host speaks (``drive/profiles/``); the step never sees it."""
+
+    profile: ProfileName = "jointsense"
+    firmware: Literal["auto", "0.5", "0.6"] = "auto"  # odrive: CAN Simple variant
+    actuator: str = "hil"  # mit: a model of the shipped table (drive/profiles/actuators.toml)
+    actuators_file: str = ""  # mit: a TOML table of more models, same keys as the shipped one
+    gear: float = 1.0  # mit: the actuator's internal ratio (its frames refer to its output)
+    host_id: int = 0  # mit: the CAN ID the actuator replies on
+    watchdog_confirmed: bool = False  # odrive: its watchdog is set on the drive (see README)
+
+    def __post_init__(self) -> None:
+        require(math.isfinite(self.gear) and self.gear > 0, "drive.gear must be > 0")
+        require(0 <= self.host_id <= 0x7FF, "drive.host_id must be an 11-bit CAN ID")
 
 
 @dataclass(frozen=True)
@@ -220,6 +239,7 @@ class ControllerConfig:
     collision: Collision = field(default_factory=Collision)
     safety: Safety = field(default_factory=Safety)
     loop: Loop = field(default_factory=Loop)
+    drive: Drive = field(default_factory=Drive)
 
     @property
     def dt(self) -> float:

@@ -195,6 +195,32 @@ class Simulation:
 
 
 @dataclass(frozen=True)
+class DriveEmulation:
+    """Which drive the HIL is on the bus (``hil/drives/``), and that drive's configuration."""
+
+    profile: Literal["jointsense", "odrive", "mit"] = "jointsense"
+    firmware: Literal["0.5", "0.6"] = "0.6"  # odrive: CAN Simple variant
+    heartbeat_ms: int = 100  # odrive cyclic rates in ms; 0 is off (ODrive's own convention)
+    encoder_ms: int = 1  # ODrive's default is 10: the controller needs 1
+    iq_ms: int = 1  # ODrive's default is off: the controller needs 1
+    torques_ms: int = 0  # 0.6 Get_Torques
+    error_ms: int = 0
+    bus_voltage_ms: int = 0
+    watchdog: bool = True  # odrive: axis.config.enable_watchdog (ODrive's default is off)
+    actuator: str = "hil"  # mit: a model of drive/profiles/actuators.toml
+    gear: float = 1.0  # mit: internal ratio between the plant's motor and the actuator output
+    host_id: int = 0  # mit: the ID replies are sent on
+    bus_voltage: float = 24.0
+
+    def __post_init__(self) -> None:
+        for name in ("heartbeat_ms", "encoder_ms", "iq_ms", "torques_ms", "error_ms",
+                     "bus_voltage_ms"):
+            require(0 <= getattr(self, name) <= 10000, f"drive.{name} must be in 0..10000")
+        require(math.isfinite(self.gear) and self.gear > 0, "drive.gear must be > 0")
+        require(0 <= self.host_id <= 0x7FF, "drive.host_id must be an 11-bit CAN ID")
+
+
+@dataclass(frozen=True)
 class PlantParams:
     """Everything the HIL simulates; loaded from TOML with ``--plant FILE``."""
 
@@ -204,6 +230,7 @@ class PlantParams:
     contact: Contact = field(default_factory=Contact)
     push: Push = field(default_factory=Push)
     simulation: Simulation = field(default_factory=Simulation)
+    drive: DriveEmulation = field(default_factory=DriveEmulation)
 
     @property
     def reflected_inertia(self) -> float:

@@ -1,5 +1,9 @@
 """The HIL on a bus: it is the BLDC drive (state machine, command watchdog, current set
-point) and the drivetrain. It owns the simulation clock, lockstep or real time."""
+point) and the drivetrain. It owns the simulation clock, lockstep or real time.
+
+``HilDrive`` is the profile-neutral drive around the ``Plant``; the frames of each protocol
+are in ``hil/drives/`` (one emulation per drive profile, chosen by ``[drive] profile`` of the
+plant parameters)."""
 
 from __future__ import annotations
 
@@ -10,13 +14,13 @@ from dataclasses import dataclass
 import can
 
 from drive.errors import BusError
-from drive.protocol import NodeProtocol
+from drive.protocol import database, saturating_encoder, truth_ids
+from hil.drives import make_emulation
 from hil.params import PlantParams
 from hil.plant import Plant, PlantInput, Sensors
 
 DISABLED, ENABLED, FAULT = 0, 1, 2
-FAULT_WATCHDOG, FAULT_CHECKSUM = 0x1, 0x2
-REQ_ENABLE, REQ_DISABLE, REQ_CLEAR = 1, 2, 3
+FAULT_WATCHDOG, FAULT_CHECKSUM, FAULT_ESTOP = 0x1, 0x2, 0x40
 
 
 @dataclass(slots=True)
@@ -27,10 +31,12 @@ class DriveStatus:
     faults: int = 0
     watchdog_ticks: int = 20  # configured timeout in ticks
     countdown: int = 20  # ticks left before the watchdog trips
+    watchdog_trips: int = 0
     missed: int = 0  # commands that missed their tick or were invalid
     bad_frames: int = 0
     heartbeat: int = 0
     started: bool = False  # a controller has said hello (lockstep start)
+    fed: bool = False  # the watchdog was fed during this tick
 
 
 class HilDrive:
@@ -41,83 +47,93 @@ class HilDrive:
         self.bus = bus
         self.params = params
         self.plant = Plant(params)
-        self.proto = NodeProtocol(node_id)
+        self.node_id = node_id
         self.x = self.plant.initial_state()
         self.u = PlantInput()
         self.sensors = Sensors()
         self.status = DriveStatus()
-        wd = max(1, round(params.simulation.watchdog_ms * params.simulation.loop_hz / 1000.0))
-        self.status.watchdog_ticks = self.status.countdown = wd
+        self.set_watchdog_ms(params.simulation.watchdog_ms)
         self.pending: float | None = None  # set point received for the current tick
         self.applied = 0.0  # set point acting during the current tick (transport delay)
+        self.latching = True  # a watchdog expiry latches a fault (else: limp until fed)
+        self.expects_command = True  # lockstep: this tick waits for a set point
         self.trace: array | None = array("d") if trace else None
         self._sensed_tick = -1
-        ids = self.proto.ids
-        self._id_ctrl, self._id_sp = ids["DriveControl"], ids["Setpoint"]
-        self._ids = ids
+        truth = truth_ids(node_id)
+        self._id_truth, self._id_truth_state = truth["HilTruth"], truth["HilTruthState"]
+        self.emulation = make_emulation(self)
+        self._truth_msgs = (saturating_encoder(database().get_message_by_name("HilTruth")),
+                            saturating_encoder(database().get_message_by_name("HilTruthState")))
 
     @property
     def tick(self) -> int:
         return self.x.tick
 
-    def _send(self, name: str, signals: dict[str, float | int]) -> None:
-        data = self.proto.encode_saturated(name, signals)
-        self.bus.send(can.Message(arbitration_id=self._ids[name], data=data,
-                                  is_extended_id=False, is_rx=False))
+    # -- what the emulations call -------------------------------------------------------------
+    def set_watchdog_ms(self, ms: float) -> None:
+        st = self.status
+        st.watchdog_ticks = st.countdown = max(
+            1, round(ms * self.params.simulation.loop_hz / 1000.0))
 
+    def send(self, fid: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False,
+                                  is_rx=False))
+
+    def enable(self) -> bool:
+        """Power the stage; refused (False) while a fault is latched."""
+        st = self.status
+        if st.state == DISABLED:
+            st.state, st.countdown = ENABLED, st.watchdog_ticks
+        return st.state == ENABLED
+
+    def disable(self) -> None:
+        if self.status.state == ENABLED:
+            self.status.state = DISABLED
+
+    def clear(self) -> None:
+        """Lift a latched fault and clear the fault bits."""
+        st = self.status
+        st.faults = 0
+        if st.state == FAULT:
+            st.state = DISABLED
+
+    def fault(self, bits: int) -> None:
+        """Latch a fault: torque off until cleared."""
+        self.status.state = FAULT
+        self.status.faults |= bits
+
+    def feed_watchdog(self) -> None:
+        self.status.fed = True
+
+    def set_current(self, iq: float) -> None:
+        """This tick's q-current set point (A); it also feeds the watchdog."""
+        self.pending = iq
+        self.status.fed = True
+
+    def sense(self) -> Sensors:
+        """This tick's measurement (a re-sent tick repeats the same measurement)."""
+        if self._sensed_tick != self.x.tick:
+            self.plant.sense(self.x, self.sensors)
+            self._sensed_tick = self.x.tick
+        return self.sensors
+
+    # -- the runner's interface ---------------------------------------------------------------
     def publish(self) -> None:
-        """Send this tick's feedback (and aux, truth, heartbeat)."""
-        s, x, st = self.sensors, self.x, self.status
-        if self._sensed_tick != x.tick:  # a re-sent tick repeats the same measurement
-            self.plant.sense(x, s)
-            self._sensed_tick = x.tick
+        """Send this tick's drive frames (the emulation's cyclic messages) and the truth."""
+        self.sense()
+        self.expects_command = self.emulation.publish()
+        x = self.x
         tick = x.tick & 0xFF
-        self._send("Feedback", {"MotorAngle": s.motor_angle, "MotorSpeed": s.motor_speed,
-                                "Iq": s.iq, "Fault": 1 if st.state == FAULT else 0,
-                                "Tick": tick})
-        if self.params.link.load_encoder:
-            self._send("FeedbackAux", {"LoadAngle": s.load_angle,
-                                       "PhaseCurrent": s.phase_current, "Tick": tick})
-        self._send("HilTruth", {"ExternalTorque": x.tau_d, "ExternalTorquePeak": x.tau_d_peak,
-                                "ContactForce": x.force_peak,
-                                "ContactActive": 1 if x.contact else 0, "Tick": tick})
-        self._send("HilTruthState", {"LoadAngle": x.th_l,
-                                     "MotorTorque": self.params.motor.kt * x.iq, "Tick": tick})
-        if x.tick % 100 == 0:
-            st.heartbeat = (st.heartbeat + 1) & 0xFF
-            self._send("Heartbeat", {"State": st.state, "FaultBits": st.faults,
-                                     "BusVoltage": 24.0, "Temperature": 35,
-                                     "MissedCommands": st.missed & 0xFFFF,
-                                     "Counter": st.heartbeat})
+        truth, state = self._truth_msgs
+        self.send(self._id_truth, truth({
+            "ExternalTorque": x.tau_d, "ExternalTorquePeak": x.tau_d_peak,
+            "ContactForce": x.force_peak, "ContactActive": 1 if x.contact else 0, "Tick": tick}))
+        self.send(self._id_truth_state, state({
+            "LoadAngle": x.th_l, "MotorTorque": self.params.motor.kt * x.iq, "Tick": tick}))
 
     def handle(self, msg: can.Message) -> None:
-        """Apply one received frame (control or set point); everything else is ignored."""
-        st = self.status
-        fid = msg.arbitration_id
-        if fid == self._id_ctrl:
-            sig = self.proto.decode("DriveControl", msg.data)
-            st.started = True
-            req = int(sig["Request"])
-            if int(sig["WatchdogMs"]):
-                wd = round(int(sig["WatchdogMs"]) * self.params.simulation.loop_hz / 1000.0)
-                st.watchdog_ticks = max(1, wd)
-            if req == REQ_ENABLE and st.state == DISABLED:
-                st.state, st.countdown = ENABLED, st.watchdog_ticks
-            elif req == REQ_DISABLE and st.state == ENABLED:
-                st.state = DISABLED
-            elif req == REQ_CLEAR:  # lifts a latched fault and clears the fault bits
-                st.faults = 0
-                if st.state == FAULT:
-                    st.state = DISABLED
-        elif fid == self._id_sp:
-            checked = self.proto.check_setpoint(msg.data)
-            if checked is None:
-                st.bad_frames += 1
-                st.faults |= FAULT_CHECKSUM if st.state == ENABLED else 0
-                return
-            iq, counter = checked
-            if counter == (self.x.tick & 0xFF):
-                self.pending = iq
+        """Apply one received frame; frames not for this drive are ignored."""
+        self.emulation.handle(msg)
 
     def poll(self, timeout: float) -> bool:
         """Receive frames until this tick's set point has arrived or ``timeout`` passes."""
@@ -135,25 +151,27 @@ class HilDrive:
         st = self.status
         if self.pending is None:
             st.missed += 1
-            if st.state == ENABLED:
-                st.countdown -= 1
-                if st.countdown <= 0:
-                    st.state = FAULT
-                    st.faults |= FAULT_WATCHDOG
-        else:
+        if st.fed:
             st.countdown = st.watchdog_ticks
+        elif st.state == ENABLED and st.countdown > 0:
+            st.countdown -= 1
+            if st.countdown == 0:
+                st.watchdog_trips += 1
+                if self.latching:
+                    self.fault(FAULT_WATCHDOG)
+        st.fed = False
         u = self.u
-        u.torque_on = st.state == ENABLED
+        u.torque_on = st.state == ENABLED and st.countdown > 0
         u.iq_ref = self.applied if u.torque_on else 0.0
         self.plant.advance(self.x, u, self.trace)
         if self.pending is not None:
             self.applied = self.pending
-        elif st.state != ENABLED:
+        elif not u.torque_on:
             self.applied = 0.0
         self.pending = None
 
     def wait_for_controller(self, timeout: float) -> bool:
-        """Lockstep start: wait until a controller has sent a DriveControl frame."""
+        """Lockstep start: wait until a controller has sent a frame to this drive."""
         deadline = time.monotonic() + timeout
         while not self.status.started:
             left = deadline - time.monotonic()
@@ -193,14 +211,18 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
                 time.sleep(spare)
             while time.perf_counter() < deadline:  # the last 0.2 ms by spinning
                 pass
-        else:
+        elif hil.expects_command:
             waited = 0.0
             while not hil.poll(resend_s):
                 waited += resend_s
                 if waited >= sim.lockstep_timeout_s:
                     raise BusError(f"no set point for {sim.lockstep_timeout_s:g} s at tick "
                                    f"{hil.tick}: the controller has stopped")
-                hil.publish()
+                hil.emulation.resend()
+        else:
+            while (msg := hil.bus.recv(timeout=0.0)) is not None:
+                hil.handle(msg)
         hil.advance()
     wall = time.perf_counter() - t0
-    return {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall}
+    return {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall,
+            "watchdog_trips": hil.status.watchdog_trips}

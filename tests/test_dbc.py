@@ -15,6 +15,7 @@ import hil
 from drive.bus import virtual_pair
 from drive.client import DriveClient
 from drive.protocol import NodeProtocol, bus_load, crc8_j1850, database, dbc_path, frame_bits
+from firmware_py.config import ControllerConfig
 from firmware_py.step import Command
 from hil.params import PlantParams
 from hil.server import HilDrive
@@ -99,11 +100,11 @@ def test_frames_the_code_sends_decode_with_every_signal() -> None:
     """Every frame sent by the HIL and the client decodes strictly with all its signals."""
     ctl_bus, hil_bus = virtual_pair()
     try:
-        client = DriveClient(ctl_bus, 1)
+        client = DriveClient(ctl_bus, ControllerConfig())
         hil_drive = HilDrive(hil_bus, PlantParams(), 1)
-        client.send_control("enable", 20)
-        client.send_setpoint(0.5, 0)
-        client.send_telemetry(Command(tau_d_hat=3.0, collision=True), 0)
+        client.send_control("enable")
+        client.send_setpoint(0.5)
+        client.send_telemetry(Command(tau_d_hat=3.0, collision=True))
         hil_drive.publish()
         seen = set()
         for bus in (ctl_bus, hil_bus):
@@ -123,7 +124,7 @@ def test_client_ignores_truth_and_its_own_frames() -> None:
     proto = NodeProtocol(1)
     ctl_bus, other = virtual_pair()
     try:
-        client = DriveClient(ctl_bus, 1)
+        client = DriveClient(ctl_bus, ControllerConfig())
         for name in ("HilTruth", "HilTruthState", "Setpoint", "DriveControl", "Telemetry"):
             assert not client.accepts(proto.ids[name])
             data = bytes(proto.message(name).length)

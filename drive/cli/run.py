@@ -39,7 +39,7 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("name a bus (-i socketcan -c can0, or python-can's environment/config)")
     out = out_dir(args.out)
     loop, wall = run_controller_on_bus(config, cfg, scenario, out, args.start_timeout)
-    missed = int(loop.client.heartbeat.get("MissedCommands", 0))  # as the drive counts them
+    missed = int(loop.client.profile.status.raw.get("MissedCommands", 0))  # drive-counted
     report = summarise(loop, scenario, wall, missed, describe(config), "drive clock")
     write_report(out, report)
     plot_signals(out / "signals.csv", out / "plot.png", cfg.model.ratio)

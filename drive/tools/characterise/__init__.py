@@ -177,8 +177,7 @@ class Rig:
             self.hil = HilDrive(self._hil_bus, plant, cfg.loop.node_id)
         else:
             self.bus = open_bus(bus_cfg)
-        self.client = DriveClient(self.bus, cfg.loop.node_id, cfg.loop.use_load_encoder)
-        self.watchdog_ms = cfg.loop.watchdog_ms
+        self.client = DriveClient(self.bus, cfg)
         self.log: RawLog | None = None
         self.seg = 0
         self.phase = 0
@@ -203,7 +202,7 @@ class Rig:
         while True:
             msg = self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
             if msg is None:
-                raise BusError(f"no feedback from drive node {self.client.proto.node_id} "
+                raise BusError(f"no feedback from drive node {self.client.profile.node_id} "
                                f"within {timeout:g} s")
             if self.client.feed(msg):
                 return self.client.fb
@@ -217,8 +216,9 @@ class Rig:
 
     def start(self) -> Tick:
         """Clear faults, enable the drive with its watchdog, return the first measurement."""
-        self.client.send_control("clear_fault", self.watchdog_ms)
-        self.client.send_control("enable", self.watchdog_ms)
+        self.client.send_control("start")
+        self.client.send_control("clear_errors")
+        self.client.send_control("enable")
         fb = self._feedback(self.start_timeout)
         if fb.drive_fault:
             raise BusError("the drive reports a fault after enable")
@@ -237,7 +237,7 @@ class Rig:
         if self.hil is not None:
             self.hil.u.load_torque = load_torque
         self.iq_cmd, self.load_torque = iq, load_torque
-        self.client.send_setpoint(iq, self.client.fb.tick)
+        self.client.send_setpoint(iq)
         now = self._measure(self._feedback(1.0))
         self.ticks += 1
         if self.log is not None and not self._stopping:
@@ -282,7 +282,7 @@ class Rig:
     def close(self) -> None:
         """Disable the drive and release the buses."""
         try:
-            self.client.send_control("disable", self.watchdog_ms)
+            self.client.send_control("disable")
         finally:
             self.bus.shutdown()
             if self._hil_bus is not None:

@@ -1,0 +1,146 @@
+"""The interface between the loop and a drive protocol.
+
+A ``DriveProfile`` turns received frames into the step's ``Feedback`` (SI units at the motor
+shaft) and the step's current set point into frames, keeps the drive's reported state, and
+states its bus budget. It owns no bus and no clock: ``DriveClient`` sends what it returns.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+import can
+
+from drive.errors import ProtocolError
+from drive.protocol import frame_bits
+from firmware_py.config import ControllerConfig
+from firmware_py.step import Feedback
+
+Clock = Literal["drive", "host"]
+
+
+@dataclass(slots=True)
+class DriveState:
+    """What the drive last said about itself (heartbeat or reply), profile-neutral."""
+
+    state: str = "unknown"  # "disabled", "enabled", "fault" or "unknown"
+    errors: int = 0  # the profile's own error word, 0 when none
+    error_text: str = ""
+    firmware: str = ""
+    heartbeats: int = 0
+    raw: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Cyclic:
+    """One periodic frame of the budget: frames per loop tick, or at a fixed rate."""
+
+    name: str
+    dlc: int
+    per_tick: float = 0.0
+    hz: float = 0.0
+
+
+def message(fid: int, data: bytes = b"", rtr: bool = False, dlc: int | None = None) -> can.Message:
+    """A classic 11-bit frame as the host sends it."""
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_rx=False,
+                       is_remote_frame=rtr, dlc=len(data) if dlc is None else dlc)
+
+
+class DriveProfile(abc.ABC):
+    """One drive protocol for one node."""
+
+    name: ClassVar[str]
+    clock: ClassVar[Clock] = "drive"  # who owns the tick: the drive's feedback, or the host
+    nodes: ClassVar[tuple[int, int]]  # allowed node IDs, inclusive
+    has_load_encoder: ClassVar[bool] = False
+    has_phase_current: ClassVar[bool] = False
+
+    def __init__(self, cfg: ControllerConfig) -> None:
+        node = cfg.loop.node_id
+        lo, hi = self.nodes
+        if not lo <= node <= hi:
+            raise ProtocolError(f"{self.name}: node id {node} is out of range {lo}..{hi}")
+        self.node_id = node
+        self.cfg = cfg
+        self.use_aux = cfg.loop.use_load_encoder and self.has_load_encoder
+        self.fb = Feedback()
+        self.status = DriveState()
+        self.tick = -1  # tick of the last complete feedback
+        self.rejected = 0  # frames on our IDs that could not be decoded
+
+    # -- frame filter -----------------------------------------------------------------------
+    @property
+    @abc.abstractmethod
+    def rx_ids(self) -> frozenset[int]:
+        """The IDs this profile decodes."""
+
+    @property
+    @abc.abstractmethod
+    def tx_ids(self) -> frozenset[int]:
+        """The IDs the host sends (their echoes are dropped)."""
+
+    # -- receive ----------------------------------------------------------------------------
+    @abc.abstractmethod
+    def feed(self, msg: can.Message) -> bool:
+        """Take one frame on ``rx_ids``; True once a new tick's feedback is complete in ``fb``."""
+
+    @abc.abstractmethod
+    def waiting_for(self) -> str:
+        """What an incomplete tick lacks, for error messages."""
+
+    # -- send -------------------------------------------------------------------------------
+    def start(self) -> list[can.Message]:
+        """Frames that configure the drive before it is enabled (mode, limits)."""
+        return []
+
+    @abc.abstractmethod
+    def enable(self) -> list[can.Message]:
+        """Frames that enable torque."""
+
+    @abc.abstractmethod
+    def disable(self) -> list[can.Message]:
+        """Frames that take torque off."""
+
+    @abc.abstractmethod
+    def clear_errors(self) -> list[can.Message]:
+        """Frames that clear latched errors."""
+
+    @abc.abstractmethod
+    def estop(self) -> list[can.Message]:
+        """Frames that stop the drive at once (latched)."""
+
+    @abc.abstractmethod
+    def command(self, iq_ref: float) -> list[can.Message]:
+        """The set point of this tick (q-current in A at the motor) as frames."""
+
+    def current_range(self) -> float:
+        """The largest |q-current| in A that a command frame can carry."""
+        return math.inf
+
+    def telemetry(self, cmd: Any) -> list[can.Message]:
+        """Optional controller telemetry frames for this tick."""
+        return []
+
+    # -- budget -----------------------------------------------------------------------------
+    @abc.abstractmethod
+    def cyclic(self) -> tuple[Cyclic, ...]:
+        """Every periodic frame of a run, per loop tick, both directions."""
+
+    def bus_load(self, rate_hz: float = 1000.0, bitrate: int = 1_000_000) -> dict[str, Any]:
+        """Frames per tick and bus load at ``bitrate`` (worst-case stuffing)."""
+        rows = {}
+        total = 0.0
+        per_tick = 0.0
+        for c in self.cyclic():
+            n = c.per_tick + c.hz / rate_hz
+            bits = frame_bits(c.dlc) * n * rate_hz
+            rows[c.name] = {"dlc": c.dlc, "per_tick": n, "load_pct": 100.0 * bits / bitrate}
+            total += bits
+            per_tick += n
+        return {"profile": self.name, "node": self.node_id, "rate_hz": rate_hz,
+                "bitrate": bitrate, "frames_per_tick": per_tick, "messages": rows,
+                "total_pct": 100.0 * total / bitrate}

@@ -1,0 +1,31 @@
+"""What every drive emulation provides to ``HilDrive``."""
+
+from __future__ import annotations
+
+import abc
+from typing import TYPE_CHECKING
+
+import can
+
+if TYPE_CHECKING:
+    from hil.server import HilDrive
+
+
+class Emulation(abc.ABC):
+    """The frames of one drive protocol around a profile-neutral ``HilDrive``."""
+
+    def __init__(self, hil: HilDrive) -> None:
+        self.hil = hil
+
+    @abc.abstractmethod
+    def publish(self) -> bool:
+        """Send this tick's cyclic frames; True when the host is expected to answer this tick
+        with a set point (lockstep waits for it)."""
+
+    def resend(self) -> None:
+        """Lockstep: repeat this tick's clocking frames (a datagram may have been lost)."""
+        self.publish()
+
+    @abc.abstractmethod
+    def handle(self, msg: can.Message) -> None:
+        """Apply one received frame; frames for other nodes or of no interest are ignored."""
