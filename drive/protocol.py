@@ -24,17 +24,22 @@ CONTROLLER_TX = ("DriveControl", "Setpoint", "Telemetry")
 DRIVE_TX = ("Heartbeat", "Feedback", "FeedbackAux")
 
 
-def dbc_path() -> str:
-    """Path of the shipped DBC file."""
-    return str(resources.files("drive").joinpath("dbc", "jointsense.dbc"))
+def dbc_path(name: str = "jointsense.dbc") -> str:
+    """Path of a shipped DBC file."""
+    return str(resources.files("drive").joinpath("dbc", name))
 
 
 @functools.cache
-def database() -> Database:
-    """The DBC, loaded strictly once."""
-    db = cantools.database.load_file(dbc_path(), strict=True)
+def load_dbc(name: str) -> Database:
+    """A shipped DBC, loaded strictly once."""
+    db = cantools.database.load_file(dbc_path(name), strict=True)
     assert isinstance(db, Database)
     return db
+
+
+def database() -> Database:
+    """The jointsense DBC (the HIL's truth frames live there too)."""
+    return load_dbc("jointsense.dbc")
 
 
 def _crc8_table() -> tuple[int, ...]:

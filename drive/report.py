@@ -9,6 +9,7 @@ from typing import Any
 
 from drive.loop import ControlLoop
 from drive.scenario import Scenario
+from firmware_py.observers import resolved_kind
 
 
 def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
@@ -24,10 +25,15 @@ def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
     err = final - target
     move = abs(target) or 1.0
     detect = stats.first_collision_tick
+    prof = loop.client.profile
     return {
         "scenario": scenario.name,
         "bus": bus,
         "clock": clock,
+        "drive": {"profile": prof.name, "node": prof.node_id, "firmware": prof.status.firmware,
+                  "state": prof.status.state, "errors": prof.status.errors,
+                  "error_text": prof.status.error_text, "rejected_frames": prof.rejected},
+        "observer": resolved_kind(loop.cfg),
         "final_position_deg": math.degrees(final),
         "final_position_error_deg": math.degrees(err),
         "final_position_error_pct_of_move": 100.0 * abs(err) / move,
@@ -47,6 +53,7 @@ def print_report(report: dict[str, Any]) -> None:
     det = report["collision_detected_s"]
     lines = [
         f"scenario        {report['scenario']} on {report['bus']} ({report['clock']})",
+        f"drive           {_drive_line(report['drive'])}, observer {report['observer']}",
         f"final position  {report['final_position_deg']:.4f} deg, error "
         f"{report['final_position_error_deg']:+.4f} deg "
         f"({report['final_position_error_pct_of_move']:.3f} % of the move)",
@@ -57,6 +64,12 @@ def print_report(report: dict[str, Any]) -> None:
         f"{report['realtime_factor']:.2f}",
     ]
     print("\n".join(lines))
+
+
+def _drive_line(d: dict[str, Any]) -> str:
+    fw = f" {d['firmware']}" if d["firmware"] else ""
+    errors = f", errors {d['error_text'] or d['errors']}" if d["errors"] else ""
+    return f"{d['profile']}{fw} node {d['node']}, {d['state']}{errors}"
 
 
 def write_report(out_dir: Path, report: dict[str, Any]) -> None:

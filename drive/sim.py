@@ -13,6 +13,7 @@ from pathlib import Path
 from drive.bus import open_bus, virtual_pair
 from drive.errors import BusError
 from drive.loop import ControlLoop
+from drive.profiles import profile_class
 from drive.scenario import Scenario
 from firmware_py.config import ControllerConfig
 from hil.params import PlantParams
@@ -43,6 +44,7 @@ def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario
     try:
         hil = HilDrive(hil_bus, plant, cfg.loop.node_id, trace=trace)
         loop = ControlLoop(ctl_bus, cfg, scenario, out_dir)
+        loop.client.profile.check_rates = False  # lockstep: the wall clock means nothing
         t0 = time.perf_counter()
         try:
             loop.hello()
@@ -66,17 +68,28 @@ def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario
 
 def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Scenario,
                           out_dir: Path | None, start_timeout: float = 10.0,
-                          tick_timeout: float = 1.0) -> tuple[ControlLoop, float]:
+                          tick_timeout: float = 1.0,
+                          lockstep: bool = False) -> tuple[ControlLoop, float]:
     """The controller side alone on a named bus (a separate HIL or a real drive).
 
-    The drive owns the clock; the loop ends after ``scenario.duration_s`` of ticks, or raises
-    BusError when feedback stops for ``tick_timeout``. Records are closed on every exit."""
+    The drive owns the clock, or, for a host-clocked profile (mit) on a real bus, the loop's
+    tick scheduler does; ``lockstep`` says the peer is a lockstep HIL. The loop ends after
+    ``scenario.duration_s`` of ticks, or raises BusError when feedback stops for
+    ``tick_timeout``. Records are closed on every exit."""
     n_ticks = round(scenario.duration_s * cfg.loop.rate_hz)
     bus = open_bus(bus_config)
     try:
-        loop = ControlLoop(bus, cfg, scenario, out_dir)
+        scheduler = None
+        if not lockstep and profile_class(cfg.drive.profile).clock == "host":
+            from drive.schedule import TickScheduler
+
+            scheduler = TickScheduler(1.0 / cfg.loop.rate_hz)
+        loop = ControlLoop(bus, cfg, scenario, out_dir, scheduler=scheduler)
+        loop.client.profile.check_rates = not lockstep
         try:
             loop.handshake(start_timeout)
+            if scheduler is not None:
+                scheduler.start()
             t0 = time.perf_counter()
             while loop.stats.ticks < n_ticks:
                 if not loop.service(tick_timeout):

@@ -14,7 +14,7 @@ from typing import Literal
 from firmware_py.iso15066 import body_region
 from firmware_py.tomlconf import from_mapping, load_toml, require
 
-ObserverKind = Literal["none", "lpf_dob", "medob", "hosm", "flex_kf"]
+ObserverKind = Literal["auto", "none", "lpf_dob", "medob", "hosm", "flex_kf"]
 Reaction = Literal["none", "compliant", "float", "stop_hold", "retract"]
 ProfileName = Literal["jointsense", "odrive", "mit"]
 
@@ -108,7 +108,7 @@ class Impedance:
 class Observer:
     """Which disturbance observer runs in the step, and its physical tuning."""
 
-    kind: ObserverKind = "flex_kf"  # the twist-aware observer: best in jointsense bench accuracy
+    kind: ObserverKind = "auto"  # flex_kf with the load encoder, lpf_dob without (resolved_kind)
     bandwidth_hz: float = 20.0
     q_order: int = 3  # 1: first-order Q; 3: binomial Q of seed 002 eq. 17
     hosm_m: float = 600.0  # bound M on |e'''| in rad/s^3, about max d(tau_d)/dt / J

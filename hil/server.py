@@ -57,6 +57,7 @@ class HilDrive:
         self.applied = 0.0  # set point acting during the current tick (transport delay)
         self.latching = True  # a watchdog expiry latches a fault (else: limp until fed)
         self.expects_command = True  # lockstep: this tick waits for a set point
+        self.realtime = False  # the HIL ticks on the wall clock (drives that answer at once)
         self.trace: array | None = array("d") if trace else None
         self._sensed_tick = -1
         truth = truth_ids(node_id)

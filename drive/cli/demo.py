@@ -6,14 +6,16 @@ import argparse
 import subprocess
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 from drive.bus import add_bus_arguments, bus_config, describe
 from drive.errors import BusError, UsageError
+from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import demo
 from drive.sim import run_controller_on_bus, run_in_process
-from firmware_py.config import load_config
+from firmware_py.config import ControllerConfig, load_config
 from firmware_py.tomlconf import as_dict, dumps
 from hil.params import PlantParams, load_plant
 
@@ -22,6 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the 5 s demo: move, hold, hand impact, release",
                        description=__doc__)
     add_bus_arguments(p)
+    add_drive_arguments(p)
     p.add_argument("--out", type=Path, default=Path("jointsense-out"),
                    help="output folder (default ./jointsense-out)")
     p.add_argument("--plant", metavar="FILE", help="HIL plant parameters (TOML)")
@@ -40,10 +43,22 @@ def out_dir(path: Path) -> Path:
     return path
 
 
+def with_drive(args: argparse.Namespace, cfg: ControllerConfig,
+               plant: PlantParams) -> tuple[ControllerConfig, PlantParams]:
+    """The controller's drive profile from the flags, and the HIL emulating that same drive."""
+    d = drive_overrides(args, cfg.drive, ("0.5", "0.6"))
+    emu = replace(plant.drive, profile=d.profile, actuator=d.actuator, gear=d.gear,
+                  host_id=d.host_id, firmware=plant.drive.firmware if d.firmware == "auto"
+                  else d.firmware)
+    # the HIL's ODrive has its watchdog set (the step a user does on a real drive)
+    d = replace(d, watchdog_confirmed=d.watchdog_confirmed or emu.watchdog)
+    return replace(cfg, drive=d), replace(plant, drive=emu)
+
+
 def main(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config)
     scenario = demo()
-    plant = scenario.plant_params(load_plant(args.plant))
+    cfg, plant = with_drive(args, load_config(args.config),
+                            scenario.plant_params(load_plant(args.plant)))
     out = out_dir(args.out)
     config = bus_config(args)
     if config is None and args.realtime:
@@ -83,7 +98,8 @@ def run_with_hil_process(config: dict, plant: PlantParams, cfg, scenario, out: P
         cmd = hil_command(config, plant_file, scenario.duration_s, realtime, cfg.loop.node_id)
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
         try:
-            loop, wall = run_controller_on_bus(config, cfg, scenario, out)
+            loop, wall = run_controller_on_bus(config, cfg, scenario, out,
+                                               lockstep=not realtime)
             _, err = proc.communicate(timeout=30)
         finally:
             if proc.poll() is None:

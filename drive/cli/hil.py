@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus
 from drive.errors import UsageError
+from drive.profiles import add_drive_arguments, drive_overrides
 from drive.scenario import SCENARIOS
 from firmware_py.tomlconf import as_dict, dumps
 from hil.params import load_plant
@@ -18,6 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("hil", help="run the HIL (drive + gearbox + link + human) on a bus",
                        description=__doc__)
     add_bus_arguments(p)
+    add_drive_arguments(p, hil=True)
     p.add_argument("--plant", metavar="FILE", help="plant parameters (TOML); default built in")
     p.add_argument("--scenario", choices=sorted(SCENARIOS),
                    help="apply a scenario's plant set-up (e.g. the demo's hand)")
@@ -33,6 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     plant = load_plant(args.plant)
+    plant = replace(plant, drive=drive_overrides(args, plant.drive, ("0.5", "0.6")))
     if args.scenario:
         plant = SCENARIOS[args.scenario]().plant_params(plant)
     if args.print_plant:
@@ -47,6 +51,7 @@ def main(args: argparse.Namespace) -> int:
     bus = open_bus(config)
     try:
         hil = HilDrive(bus, plant, node_id=args.node)
+        hil.realtime = args.realtime
         stats = serve(hil, args.duration, realtime=args.realtime, start_timeout=args.start_timeout)
     finally:
         bus.shutdown()

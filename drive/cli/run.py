@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 from drive.bus import add_bus_arguments, bus_config, describe
 from drive.cli.demo import out_dir
 from drive.errors import UsageError
+from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import SCENARIOS, hold
 from drive.sim import run_controller_on_bus
@@ -17,6 +19,10 @@ from firmware_py.config import load_config
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run the controller loop on a bus", description=__doc__)
     add_bus_arguments(p)
+    add_drive_arguments(p)
+    p.add_argument("--lockstep", action="store_true",
+                   help="the drive is a lockstep HIL: a host-clocked profile (mit) then sends "
+                        "each command as soon as it is computed instead of on the wall clock")
     p.add_argument("--config", metavar="FILE", help="controller parameters (TOML)")
     p.add_argument("--out", type=Path, default=Path("jointsense-out"), help="output folder")
     p.add_argument("--scenario", choices=sorted(SCENARIOS), help="a named scenario")
@@ -31,6 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
+    cfg = replace(cfg, drive=drive_overrides(args, cfg.drive, ("0.5", "0.6")))
     if args.duration <= 0:
         raise UsageError("--duration must be > 0")
     scenario = SCENARIOS[args.scenario]() if args.scenario else hold(args.duration, args.position)
@@ -38,7 +45,8 @@ def main(args: argparse.Namespace) -> int:
     if config is None:
         raise UsageError("name a bus (-i socketcan -c can0, or python-can's environment/config)")
     out = out_dir(args.out)
-    loop, wall = run_controller_on_bus(config, cfg, scenario, out, args.start_timeout)
+    loop, wall = run_controller_on_bus(config, cfg, scenario, out, args.start_timeout,
+                                       lockstep=args.lockstep)
     missed = int(loop.client.profile.status.raw.get("MissedCommands", 0))  # drive-counted
     report = summarise(loop, scenario, wall, missed, describe(config), "drive clock")
     write_report(out, report)

@@ -7,8 +7,10 @@ and ``dbc/odrive-0.6.dbc``) and ``mit`` (the mini-cheetah / CubeMars "MIT mode" 
 
 from __future__ import annotations
 
+import argparse
 import importlib
 from dataclasses import replace
+from typing import Any
 
 from drive.errors import ConfigError
 from drive.profiles.base import DriveProfile
@@ -46,3 +48,31 @@ def for_profile(cfg: ControllerConfig, name: str | None = None) -> ControllerCon
 def make_profile(cfg: ControllerConfig) -> DriveProfile:
     """The configured profile for ``cfg.loop.node_id``."""
     return profile_class(cfg.drive.profile)(cfg)
+
+
+def add_drive_arguments(parser: argparse.ArgumentParser, hil: bool = False) -> None:
+    """``--drive``, ``--firmware``, ``--actuator`` (checked when applied, one line on error)."""
+    where = "the HIL emulates" if hil else "the controller speaks"
+    parser.add_argument("--drive", metavar="PROFILE",
+                        help=f"the drive protocol {where}: {', '.join(PROFILES)} "
+                             "(default: the config's [drive] profile, else jointsense)")
+    parser.add_argument("--firmware", metavar="V", help="odrive: CAN Simple of firmware 0.5 "
+                        "(0.5.6) or 0.6" + ("" if hil else "; default: detected"))
+    parser.add_argument("--actuator", metavar="MODEL",
+                        help="mit: the actuator model (drive/profiles/actuators.toml)")
+
+
+def drive_overrides(args: argparse.Namespace, current: Any, firmwares: tuple[str, ...]) -> Any:
+    """``current`` (a controller or HIL ``[drive]`` table) with the command line's choices."""
+    changes: dict[str, Any] = {}
+    if args.drive is not None:
+        profile_class(args.drive)  # an unknown name is one line
+        changes["profile"] = args.drive
+    if args.firmware is not None:
+        if args.firmware not in firmwares:
+            raise ConfigError(f"unknown firmware '{args.firmware}' (choose from "
+                              f"{', '.join(firmwares)})")
+        changes["firmware"] = args.firmware
+    if args.actuator is not None:
+        changes["actuator"] = args.actuator
+    return replace(current, **changes) if changes else current

@@ -62,12 +62,22 @@ class NoObserver:
         return 0.0
 
 
+def resolved_kind(cfg: ControllerConfig) -> str:
+    """``observer.kind``, with ``auto`` resolved by the sensor set: the twist-aware flex_kf with
+    a load encoder; without one the twist is not observable and the rigid lpf_dob detects
+    earlier (``jointsense bench accuracy``)."""
+    kind = cfg.observer.kind
+    if kind == "auto":
+        return "flex_kf" if cfg.loop.use_load_encoder else "lpf_dob"
+    return kind
+
+
 def make_observer(cfg: ControllerConfig) -> DisturbanceObserver:
     """The observer named by ``cfg.observer.kind``."""
     from firmware_py.observers import lpf_dob, registry
 
     kinds: dict[str, Any] = {"none": NoObserver, "lpf_dob": lpf_dob.LpfDob, **registry.KINDS}
-    kind = cfg.observer.kind
+    kind = resolved_kind(cfg)
     if kind not in kinds:
         raise ConfigError(f"observer '{kind}' is not available (one of: {', '.join(kinds)})")
     return kinds[kind](cfg)
