@@ -2,7 +2,8 @@
 
 from firmware_py.errors import ConfigError, JointsenseError
 
-__all__ = ["BusError", "ConfigError", "JointsenseError", "ProtocolError", "UsageError"]
+__all__ = ["BusError", "ConfigError", "DriveStateError", "JointsenseError", "ProtocolError",
+           "UsageError"]
 
 
 class BusError(JointsenseError):
@@ -15,3 +16,7 @@ class ProtocolError(JointsenseError):
 
 class UsageError(JointsenseError):
     """A command-line argument is out of range or inconsistent."""
+
+
+class DriveStateError(JointsenseError):
+    """The drive is not in the state the run needs (disabled, faulted, wrong mode)."""

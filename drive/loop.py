@@ -15,7 +15,7 @@ from typing import Any
 import can
 
 from drive.client import DriveClient
-from drive.errors import BusError, ConfigError
+from drive.errors import BusError, ConfigError, DriveStateError
 from drive.profiles import for_profile
 from drive.protocol import database, truth_ids
 from drive.record import BusRecorder, SignalRecorder
@@ -47,6 +47,7 @@ class ControlLoop:
         self.scenario = scenario
         self.client = DriveClient(bus, cfg)
         self.scheduler = scheduler
+        self._hb_at_hello = 0
         top = self.client.profile.current_range()
         if cfg.limits.current > top:
             raise ConfigError(f"limits.current {cfg.limits.current} A is beyond the "
@@ -77,6 +78,7 @@ class ControlLoop:
 
     def hello(self) -> None:
         """Configure the drive and ask it to enable (with the configured watchdog)."""
+        self._hb_at_hello = self.client.profile.status.heartbeats
         self._log_all(self.client.send_control("start"))
         self._log_all(self.client.send_control("enable"))
 
@@ -135,6 +137,7 @@ class ControlLoop:
             self.stats.lost_ticks += max(0, step - 1)
             self.k += step if step else 256
         self.scenario.setpoint(self.t, self.sp)
+        self._check_drive_state()
         self.controller.step(self.x, fb, self.sp, self.cmd)
         if self.scheduler is not None:
             self.scheduler.wait()
@@ -146,6 +149,16 @@ class ControlLoop:
         self.stats.ticks += 1
         if self.signals is not None:
             self.signals.tick(self.k, self.t, fb, self.sp, self.cmd)
+
+    def _check_drive_state(self) -> None:
+        """After two reports of its state since hello, the drive must be enabled."""
+        st = self.client.profile.status
+        if st.heartbeats - self._hb_at_hello < 2 or st.state == "enabled":
+            return
+        errors = f" with errors {st.error_text or st.errors}" if st.errors else ""
+        raise DriveStateError(f"{self.client.profile.name} drive node "
+                              f"{self.client.profile.node_id} is {st.state}{errors}: expected "
+                              "enabled (closed-loop torque control)")
 
     def drain(self) -> None:
         """Take the frames still queued (the last tick's truth) without stepping."""

@@ -5,10 +5,13 @@ one tick at a time, so a run is bit-identical every time."""
 
 from __future__ import annotations
 
+import contextlib
 import time
 from array import array
 from dataclasses import dataclass, replace
 from pathlib import Path
+
+import can
 
 from drive.bus import open_bus, virtual_pair
 from drive.errors import BusError
@@ -97,8 +100,9 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Sce
                                    f"({loop.client.waiting_for()})")
             wall = time.perf_counter() - t0
             loop.drain()
-            loop.goodbye()
         finally:
+            with contextlib.suppress(can.CanError):
+                loop.goodbye()  # torque off on every exit
             loop.close()
     finally:
         bus.shutdown()

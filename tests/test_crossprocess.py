@@ -84,3 +84,21 @@ def test_demo_in_real_time_across_processes(tmp_path) -> None:
     # late set points depend on the machine's load; they are counted, and the hold survives
     assert 0 <= report["missed_ticks"] < 2500
     assert abs(report["final_position_error_deg"]) < 0.3
+
+
+@pytest.mark.parametrize("drive", [("odrive", "0.5"), ("odrive", "0.6"), ("mit", None)])
+def test_demo_on_each_drive_profile_across_processes(tmp_path, drive) -> None:
+    """The HIL emulates the bought drive; the controller reaches 30 deg and detects the hand,
+    and the run is the in-process run bit for bit."""
+    profile, fw = drive
+    flags = ["--drive", profile, *(["--firmware", fw] if fw else [])]
+    report = _demo(tmp_path / "xp", *flags)
+    assert report["drive"]["profile"] == profile and report["drive"]["errors"] == 0
+    assert abs(report["final_position_error_deg"]) < 0.3
+    assert report["collision_detected_s"] is not None
+    assert 2.0 <= report["collision_detected_s"] < 2.05
+    from drive.cli import main
+
+    assert main(["demo", "--out", str(tmp_path / "ip"), *flags]) == 0
+    assert (tmp_path / "xp" / "signals.csv").read_bytes() == (
+        tmp_path / "ip" / "signals.csv").read_bytes()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,16 +31,20 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="hold scenario: target link angle in deg (default 30)")
     p.add_argument("--duration", type=float, default=5.0,
                    help="hold scenario: seconds (default 5); a named scenario has its own")
-    p.add_argument("--start-timeout", type=float, default=10.0,
-                   help="seconds to wait for the drive's first feedback (default 10)")
+    p.add_argument("--start-timeout", type=float, default=1.0,
+                   help="seconds to wait for the drive's first feedback (default 1)")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     cfg = replace(cfg, drive=drive_overrides(args, cfg.drive, ("0.5", "0.6")))
-    if args.duration <= 0:
-        raise UsageError("--duration must be > 0")
+    if not args.duration > 0 or not math.isfinite(args.duration):
+        raise UsageError("--duration must be a finite number > 0")
+    if not math.isfinite(args.position):
+        raise UsageError("--position must be a finite angle in deg")
+    if not 0 < args.start_timeout <= 600:
+        raise UsageError("--start-timeout must be in (0, 600] s")
     scenario = SCENARIOS[args.scenario]() if args.scenario else hold(args.duration, args.position)
     config = bus_config(args)
     if config is None:
