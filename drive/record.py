@@ -87,6 +87,7 @@ class BusRecorder:
         """Log ``msg`` stamped with simulated time ``t`` (so lockstep logs are repeatable)."""
         stamped = can.Message(timestamp=t, arbitration_id=msg.arbitration_id, data=msg.data,
                               is_extended_id=msg.is_extended_id, is_rx=msg.is_rx,
+                              is_remote_frame=msg.is_remote_frame, dlc=msg.dlc,
                               channel="can0")
         self._logger.on_message_received(stamped)
 

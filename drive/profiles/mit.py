@@ -152,6 +152,7 @@ class MitProfile(DriveProfile):
         self.foreign = 0  # replies from other actuators on the shared reply ID
         self._p_last = math.nan
         self._turns = 0
+        self._mode = "disabled"  # motor mode as last requested (the reply does not carry it)
         m = cfg.model
         travel = max(abs(cfg.limits.position_min_deg), abs(cfg.limits.position_max_deg))
         need = math.radians(travel) * m.ratio / self.gear
@@ -203,23 +204,25 @@ class MitProfile(DriveProfile):
             st.raw = {"temperature_c": r["Aux"] - 40, "error": r["Error"]}
         else:
             st.raw = {"bus_voltage": r["Aux"]}
-        st.state = "fault" if st.errors else "enabled"
+        st.state = "fault" if st.errors else self._mode
         fb.drive_fault = bool(st.errors)
         self.tick = (self.tick + 1) & 0xFF
         fb.tick = self.tick
         return True
 
     def enable(self) -> list[can.Message]:
+        self._mode = "enabled"
         return [message(self.id_cmd, ENTER)]
 
     def disable(self) -> list[can.Message]:
+        self._mode = "disabled"
         return [message(self.id_cmd, EXIT)]
 
     def clear_errors(self) -> list[can.Message]:
         return []  # the MIT frame has no error state to clear: exit and enter motor mode
 
     def estop(self) -> list[can.Message]:
-        return [message(self.id_cmd, EXIT)]
+        return self.disable()
 
     def command(self, iq_ref: float) -> list[can.Message]:
         t = self.kt * self.gear * iq_ref  # torque at the actuator output

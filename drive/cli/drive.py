@@ -1,0 +1,157 @@
+"""``jointsense drive``: find the drives on a bus, watch them, enable, disable, clear, stop.
+
+``probe`` and ``monitor`` only listen (``probe`` may ask an ODrive for its version, which moves
+nothing). ``monitor --log FILE`` decodes a recorded ``bus.log`` with the same code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import can
+
+from drive.bus import add_bus_arguments, bus_config, open_bus
+from drive.errors import BusError, UsageError
+from drive.profiles import PROFILES, add_drive_arguments, drive_overrides, for_profile, make_profile
+from firmware_py.config import load_config
+
+REQUESTS = {"enable": "enable", "disable": "disable", "clear-errors": "clear_errors",
+            "estop": "estop"}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("drive", help="probe, monitor and switch the drives on a bus",
+                       description=__doc__)
+    actions = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    probe = actions.add_parser("probe", help="list the drives on the bus (no motion)")
+    add_bus_arguments(probe)
+    probe.add_argument("--seconds", type=float, default=1.0, help="listen this long (1)")
+    probe.add_argument("--json", action="store_true", help="print JSON")
+    probe.set_defaults(func=run_probe)
+    mon = actions.add_parser("monitor", help="live view of every drive (or decode a bus.log)")
+    add_bus_arguments(mon)
+    mon.add_argument("--drive", choices=sorted(PROFILES), help="decode only this profile "
+                     "(needed for mit, which has no heartbeat)")
+    mon.add_argument("--log", type=Path, metavar="FILE", help="decode a recorded bus.log")
+    mon.add_argument("--seconds", type=float, default=math.inf,
+                     help="stop after this long (default: until Ctrl-C)")
+    mon.add_argument("--json", action="store_true", help="print the final state as JSON")
+    mon.set_defaults(func=run_monitor)
+    for name in REQUESTS:
+        a = actions.add_parser(name, help=f"{name} one drive, and read its state back")
+        add_bus_arguments(a)
+        add_drive_arguments(a)
+        a.add_argument("--node", type=int, help="node id (default: the config's)")
+        a.add_argument("--config", metavar="FILE", help="controller TOML file")
+        a.add_argument("--timeout", type=float, default=1.0,
+                       help="seconds to wait for the drive's answer (1)")
+        a.set_defaults(func=run_switch, request=REQUESTS[name])
+
+
+def _seconds(value: float, flag: str) -> float:
+    if not (value > 0):  # also refuses nan
+        raise UsageError(f"{flag} must be > 0")
+    return value
+
+
+def _bus(args: argparse.Namespace) -> can.BusABC:
+    config = bus_config(args)
+    if config is None:
+        raise UsageError("name a bus (-i socketcan -c can0, or python-can's environment)")
+    return open_bus(config)
+
+
+def _listen(bus: can.BusABC, view, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        msg = bus.recv(timeout=min(left, 0.1))
+        if msg is not None:
+            view.feed(msg)
+
+
+def run_probe(args: argparse.Namespace) -> int:
+    from drive.tools.inspect import BusView, table
+
+    seconds = _seconds(args.seconds, "--seconds")
+    bus = _bus(args)
+    try:
+        view = BusView()
+        _listen(bus, view, seconds / 2)
+        for v in list(view.nodes.values()):  # ask each ODrive for its version (0.6 answers)
+            if v.profile.name == "odrive":
+                bus.send(v.profile.request("Get_Version"))
+        _listen(bus, view, seconds / 2)
+    finally:
+        bus.shutdown()
+    rows = view.rows()
+    if args.json:
+        print(json.dumps({"nodes": rows, "unknown_frames": view.unknown}, indent=2))
+    else:
+        from rich.console import Console
+
+        Console().print(table(rows, "drives on the bus"))
+        print(f"{len(rows)} drive(s); {view.unknown} frame(s) of no known drive; MIT "
+              "actuators send nothing unprompted and are not listed")
+    return 0
+
+
+def run_monitor(args: argparse.Namespace) -> int:
+    from drive.tools.inspect import BusView, table
+
+    view = BusView(profile=args.drive)
+    if args.log is not None:
+        try:
+            reader = can.LogReader(str(args.log))
+            view.feed_all(reader)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"cannot read {args.log}: {exc}") from None
+    else:
+        seconds = _seconds(args.seconds, "--seconds")
+        bus = _bus(args)
+        try:
+            if args.json or not math.isinf(seconds):
+                _listen(bus, view, seconds)
+            else:
+                from rich.live import Live
+
+                with Live(table([]), refresh_per_second=5) as live:
+                    try:
+                        while True:
+                            _listen(bus, view, 0.2)
+                            live.update(table(view.rows(), "jointsense drive monitor"))
+                    except KeyboardInterrupt:
+                        pass
+        finally:
+            bus.shutdown()
+    if args.json:
+        print(json.dumps({"nodes": view.rows(), "unknown_frames": view.unknown}, indent=2))
+    else:
+        from rich.console import Console
+
+        Console().print(table(view.rows(), str(args.log or "drives")))
+    return 0
+
+
+def run_switch(args: argparse.Namespace) -> int:
+    from drive.tools.inspect import switch
+
+    timeout = _seconds(args.timeout, "--timeout")
+    cfg = load_config(args.config)
+    cfg = replace(cfg, drive=drive_overrides(args, cfg.drive, ("0.5", "0.6")))
+    if args.node is not None:
+        cfg = replace(cfg, loop=replace(cfg.loop, node_id=args.node))
+    profile = make_profile(for_profile(replace(cfg, drive=replace(cfg.drive,
+                                                                  watchdog_confirmed=True))))
+    bus = _bus(args)
+    try:
+        print(switch(bus, profile, args.request, timeout))
+    except can.CanError as exc:
+        raise BusError(f"cannot send on the bus: {exc}") from None
+    finally:
+        bus.shutdown()
+    return 0

@@ -1,0 +1,117 @@
+"""``jointsense drive``: probe, monitor (live and from a bus.log) and the switch commands,
+against HIL drives running on the wall clock in a thread on a shared virtual bus."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import uuid
+from dataclasses import replace
+
+import can
+import pytest
+
+from drive.cli import main
+from hil.params import PlantParams
+from hil.server import HilDrive
+
+
+class FreeRunningDrive(threading.Thread):
+    """A HIL drive ticking at 1 kHz on the wall clock until stopped (no controller needed)."""
+
+    def __init__(self, channel: str, profile: str, node: int, **drive) -> None:
+        super().__init__(daemon=True)
+        p = PlantParams()
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.hil = HilDrive(self.bus, replace(p, drive=replace(p.drive, profile=profile,
+                                                               **drive)), node)
+        self.hil.realtime = True
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        t0 = time.perf_counter()
+        k = 0
+        while not self.stop.is_set():
+            self.hil.publish()
+            while (msg := self.bus.recv(timeout=0.0)) is not None:
+                self.hil.handle(msg)
+            self.hil.advance()
+            k += 1
+            time.sleep(max(0.0, t0 + k * 1e-3 - time.perf_counter()))
+
+    def __enter__(self) -> FreeRunningDrive:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.join()
+        self.bus.shutdown()
+
+
+def _channel() -> str:
+    return f"drive-tools-{uuid.uuid4().hex}"
+
+
+def test_probe_lists_every_drive_without_moving_it(capsys) -> None:
+    ch = _channel()
+    with FreeRunningDrive(ch, "odrive", 3, firmware="0.6") as a, \
+            FreeRunningDrive(ch, "odrive", 4, firmware="0.5") as b, \
+            FreeRunningDrive(ch, "jointsense", 2) as c:
+        assert main(["drive", "probe", "-i", "virtual", "-c", ch, "--json"]) == 0
+        moved = [d.hil.status.state for d in (a, b, c)]
+    nodes = {(n["profile"], n["node"]): n for n in json.loads(capsys.readouterr().out)["nodes"]}
+    assert set(nodes) == {("odrive", 3), ("odrive", 4), ("jointsense", 2)}
+    assert nodes[("odrive", 3)]["firmware"] == "0.6.11"  # from Get_Version
+    assert nodes[("odrive", 4)]["firmware"] == "0.5"  # from the heartbeat layout
+    assert all(n["state"] == "disabled" for n in nodes.values())
+    assert moved == [0, 0, 0]  # every drive still disabled: the probe enabled nothing
+
+
+@pytest.mark.parametrize("profile", ["odrive", "mit"])
+def test_enable_disable_estop_clear_read_back(profile, capsys) -> None:
+    ch = _channel()
+    with FreeRunningDrive(ch, profile, 1, watchdog=False) as d:
+        base = ["-i", "virtual", "-c", ch, "--drive", profile, "--node", "1"]
+        assert main(["drive", "enable", *base]) == 0
+        assert "node 1: enabled" in capsys.readouterr().out
+        assert d.hil.status.state == 1
+        assert main(["drive", "disable", *base]) == 0
+        assert "node 1: disabled" in capsys.readouterr().out
+        assert main(["drive", "estop", *base]) == 0
+        out = capsys.readouterr().out
+        if profile == "odrive":
+            assert "fault, errors ESTOP_REQUESTED" in out
+            assert main(["drive", "enable", *base]) == 2  # refused while latched
+            assert "expected" not in capsys.readouterr().out
+            assert main(["drive", "clear-errors", *base]) == 0
+            assert "node 1: disabled" in capsys.readouterr().out
+
+
+def test_a_drive_that_never_answers_is_named_within_the_timeout(capsys) -> None:
+    ch = _channel()
+    t0 = time.monotonic()
+    assert main(["drive", "enable", "-i", "virtual", "-c", ch, "--drive", "odrive",
+                 "--node", "7", "--timeout", "0.5"]) == 2
+    assert time.monotonic() - t0 < 1.0
+    err = capsys.readouterr().err
+    assert "odrive node 7 sent no state report within 0.5 s after enable" in err
+
+
+def test_monitor_decodes_a_bus_log(tmp_path, capsys) -> None:
+    assert main(["demo", "--drive", "odrive", "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    assert main(["drive", "monitor", "--log", str(tmp_path / "bus.log"), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["nodes"]
+    assert len(rows) == 1 and rows[0]["profile"] == "odrive" and rows[0]["node"] == 1
+    assert rows[0]["rates_hz"]["0x029"] == pytest.approx(1000.0, rel=0.01)  # sim-time stamps
+    assert rows[0]["state"] == "enabled" and rows[0]["errors"] == 0
+
+
+@pytest.mark.parametrize("argv", [["drive", "probe", "--seconds", "nan"],
+                                  ["drive", "monitor", "--log", "/nonexistent/bus.log"],
+                                  ["drive", "enable", "--drive", "odrive"]])
+def test_drive_tools_bad_input(argv, capsys) -> None:
+    assert main(argv) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
