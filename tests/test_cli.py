@@ -20,7 +20,7 @@ def _run(*args: str, cwd=None) -> subprocess.CompletedProcess:
     (("hil",), "name a bus"),
     (("demo", "--plant", "/nonexistent/plant.toml"), "no such file"),
     (("hil", "-i", "virtual", "--duration", "-1"), "--duration must be > 0"),
-    (("run", "-i", "virtual", "--duration", "0"), "--duration must be > 0"),
+    (("run", "-i", "virtual", "--duration", "0"), "--duration must be a finite number > 0"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path) -> None:
     done = _run(*args, cwd=tmp_path)
@@ -56,7 +56,7 @@ def test_a_current_limit_beyond_the_frame_range_is_refused(tmp_path) -> None:
     cfg = tmp_path / "c.toml"
     cfg.write_text("[limits]\ncurrent = 25.0\n")
     done = _run("demo", "--config", str(cfg), "--out", str(tmp_path / "o"))
-    assert done.returncode == 2 and "beyond the Setpoint frame's range" in done.stderr
+    assert done.returncode == 2 and "beyond the jointsense command frame's range" in done.stderr
 
 
 def test_realtime_without_a_bus_is_refused(tmp_path) -> None:

@@ -14,7 +14,15 @@ import drive
 import hil
 from drive.bus import virtual_pair
 from drive.client import DriveClient
-from drive.protocol import NodeProtocol, bus_load, crc8_j1850, database, dbc_path, frame_bits
+from drive.protocol import (
+    NodeProtocol,
+    bus_load,
+    crc8_j1850,
+    database,
+    dbc_path,
+    frame_bits,
+    load_dbc,
+)
 from firmware_py.config import ControllerConfig
 from firmware_py.step import Command
 from hil.params import PlantParams
@@ -89,8 +97,9 @@ def _signal_names_used_in_code() -> set[str]:
 
 def test_every_name_the_code_uses_is_in_the_dbc() -> None:
     used = _signal_names_used_in_code()
-    names = {m.name for m in database().messages}
-    signals = {s.name for m in database().messages for s in m.signals}
+    dbs = [load_dbc(p.name) for p in Path(dbc_path()).parent.glob("*.dbc")]
+    names = {m.name for db in dbs for m in db.messages}
+    signals = {s.name for db in dbs for m in db.messages for s in m.signals}
     assert {"IqRef", "MotorAngle", "ExternalTorque"} <= used
     unknown = used - signals - names
     assert not unknown, f"code uses signal names missing from the DBC: {sorted(unknown)}"

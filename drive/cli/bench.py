@@ -104,4 +104,7 @@ def run_step(args: argparse.Namespace) -> int:
     print(f"{'Feedback decode':<24}{c['feedback_decode_us']:>10.1f}")
     print(f"in-process lockstep demo: real-time factor {lo['realtime_factor_median']:.2f} "
           f"(median of {lo['runs']:.0f})")
+    print(f"{'bus, one axis at 1 kHz':<24}{'frames/tick':>12}{'load @ 1 Mbit/s':>17}")
+    for name, b in out["bus_load"].items():
+        print(f"  {name:<22}{b['frames_per_tick']:>12.2f}{b['total_pct']:>15.1f} %")
     return 0

@@ -57,7 +57,7 @@ ESTOP_ERROR = {"0.5": 0x4000, "0.6": 0x2000000}
 AXIS_STATES = {0: "UNDEFINED", 1: "IDLE", 2: "STARTUP_SEQUENCE", 3: "FULL_CALIBRATION_SEQUENCE",
                4: "MOTOR_CALIBRATION", 6: "ENCODER_INDEX_SEARCH",
                7: "ENCODER_OFFSET_CALIBRATION", 8: "CLOSED_LOOP_CONTROL"}
-CMD = {"Get_Version": 0x00, "Heartbeat": 0x01, "Estop": 0x02, "Errors": 0x03,
+CMD = {"Get_Version": 0x00, "Heartbeat": 0x01, "Estop": 0x02, "Get_Error": 0x03,
        "Set_Axis_State": 0x07, "Get_Encoder_Estimates": 0x09, "Set_Controller_Mode": 0x0B,
        "Set_Input_Torque": 0x0E, "Set_Limits": 0x0F, "Get_Iq": 0x14,
        "Get_Bus_Voltage_Current": 0x17, "Clear_Errors": 0x18, "Get_Torques": 0x1C}
@@ -68,6 +68,11 @@ def odrive_dbc(firmware: str):
     if firmware not in FIRMWARES:
         raise ProtocolError(f"unknown ODrive firmware '{firmware}' (choose 0.5 or 0.6)")
     return load_dbc(f"odrive-{firmware}.dbc")
+
+
+def dbc_name(name: str, firmware: str) -> str:
+    """The DBC name of a command: 0x03 is Get_Motor_Error on 0.5.6, Get_Error on 0.6."""
+    return "Get_Motor_Error" if name == "Get_Error" and firmware == "0.5" else name
 
 
 def error_text(firmware: str, word: int) -> str:
@@ -98,7 +103,7 @@ class ODriveProfile(DriveProfile):
         self.version_answered = False
         n = self.node_id << 5
         self.ids = {name: n | cmd for name, cmd in CMD.items()}
-        rx = ("Get_Version", "Heartbeat", "Errors", "Get_Encoder_Estimates", "Get_Iq",
+        rx = ("Get_Version", "Heartbeat", "Get_Error", "Get_Encoder_Estimates", "Get_Iq",
               "Get_Bus_Voltage_Current", "Get_Torques")
         tx = ("Estop", "Set_Axis_State", "Set_Controller_Mode", "Set_Input_Torque", "Set_Limits",
               "Clear_Errors")
@@ -156,9 +161,8 @@ class ODriveProfile(DriveProfile):
                 self.firmware = self.firmware or "0.6"
                 self.status.firmware = (f"{v['Fw_Version_Major']}.{v['Fw_Version_Minor']}."
                                         f"{v['Fw_Version_Revision']}")
-        elif fid == self.ids["Errors"]:
-            name = "Get_Error" if self.fw == "0.6" else "Get_Motor_Error"
-            sig = self._decode(name, data)
+        elif fid == self.ids["Get_Error"]:
+            sig = self._decode(dbc_name("Get_Error", self.fw), data)
             if sig is not None:
                 self.status.raw.update(sig)
         elif fid == self.ids["Get_Iq"]:
@@ -235,8 +239,7 @@ class ODriveProfile(DriveProfile):
 
     # -- commands ---------------------------------------------------------------------------
     def _frame(self, name: str, signals: dict | None = None) -> can.Message:
-        dbc_name = {"Errors": "Get_Error"}.get(name, name)
-        msg = odrive_dbc(self.fw).get_message_by_name(dbc_name)
+        msg = odrive_dbc(self.fw).get_message_by_name(dbc_name(name, self.fw))
         data = msg.encode(signals or {}, strict=True) if msg.signals else b""
         return message(self.ids[name], data)
 

@@ -18,6 +18,7 @@ from drive.profiles.odrive import (
     IDLE,
     TORQUE_CONTROL,
     WATCHDOG_ERROR,
+    dbc_name,
     odrive_dbc,
 )
 from drive.protocol import saturating_encoder
@@ -49,7 +50,7 @@ class ODriveDrive(Emulation):
         loop_hz = hil.params.simulation.loop_hz
         self.every = {name: round(ms * loop_hz / 1000.0) for name, ms in (
             ("Heartbeat", d.heartbeat_ms), ("Get_Iq", d.iq_ms),
-            ("Get_Torques", d.torques_ms if self.fw == "0.6" else 0), ("Errors", d.error_ms),
+            ("Get_Torques", d.torques_ms if self.fw == "0.6" else 0), ("Get_Error", d.error_ms),
             ("Get_Bus_Voltage_Current", d.bus_voltage_ms),
             ("Get_Encoder_Estimates", d.encoder_ms))}  # the clocking frame goes last
         self.watchdog = d.watchdog
@@ -88,7 +89,7 @@ class ODriveDrive(Emulation):
         if name == "Get_Bus_Voltage_Current":
             return {"Bus_Voltage": hil.params.drive.bus_voltage,
                     "Bus_Current": self.kt * s.iq * s.motor_speed / hil.params.drive.bus_voltage}
-        if name == "Errors":
+        if name == "Get_Error":
             if self.fw == "0.6":
                 return {"Active_Errors": self.axis_error(), "Disarm_Reason": self.axis_error()}
             return {"Motor_Error": 0}
@@ -97,9 +98,7 @@ class ODriveDrive(Emulation):
         raise KeyError(name)
 
     def _send(self, name: str) -> None:
-        dbc_name = {"Errors": "Get_Error" if self.fw == "0.6" else "Get_Motor_Error"}.get(
-            name, name)
-        self.hil.send(self.ids[name], self.enc[dbc_name](self._signals(name)))
+        self.hil.send(self.ids[name], self.enc[dbc_name(name, self.fw)](self._signals(name)))
 
     def publish(self) -> bool:
         tick = self.hil.x.tick
@@ -124,8 +123,7 @@ class ODriveDrive(Emulation):
         hil, st = self.hil, self.hil.status
         st.started = True
         hil.feed_watchdog()  # any frame to the node feeds ODrive's watchdog
-        if msg.is_remote_frame or (msg.dlc == 0 and (name.startswith("Get_")
-                                                     or name == "Errors")):
+        if msg.is_remote_frame or (msg.dlc == 0 and name.startswith("Get_")):
             answers = name in self.every or (name == "Get_Version" and self.fw == "0.6")
             if answers:  # a request: answered once, whatever its cyclic rate
                 self._send(name)
@@ -161,8 +159,7 @@ class ODriveDrive(Emulation):
             hil.set_current(max(-lim, min(lim, iq)))  # ODrive limits the torque it applies
 
     def _decode(self, name: str, data: bytes | bytearray) -> dict:
-        dbc_name = {"Errors": "Get_Error"}.get(name, name)
-        m = self.db.get_message_by_name(dbc_name)
+        m = self.db.get_message_by_name(dbc_name(name, self.fw))
         if len(data) != m.length:
             raise ValueError(f"{name}: DLC {len(data)}")
         return m.decode(bytes(data), decode_choices=False) if m.signals else {}

@@ -4,6 +4,7 @@ Every figure is a median over repeated runs of recorded inputs (``jointsense ben
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import tempfile
 import time
@@ -13,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from drive.profiles import PROFILES, for_profile, make_profile
 from drive.protocol import NodeProtocol
 from drive.scenario import demo
 from drive.sim import run_in_process
@@ -114,9 +116,21 @@ def loop_rtf(repeats: int = 3) -> dict[str, float]:
     return {"realtime_factor_median": statistics.median(rtf), "runs": float(repeats)}
 
 
+def profile_bus_load(rate_hz: float = 1000.0) -> dict[str, dict[str, Any]]:
+    """Frames per tick and bus load at 1 Mbit/s of every drive profile, one axis."""
+    base = ControllerConfig()
+    out = {}
+    for name in PROFILES:
+        d = dataclasses.replace(base.drive, profile=name, watchdog_confirmed=True)
+        cfg = for_profile(dataclasses.replace(base, drive=d))
+        out[name] = make_profile(cfg).bus_load(rate_hz)
+    return out
+
+
 def run_all(repeats: int = 5) -> dict[str, Any]:
     fbs, sps = recorded_feedback()
     steps = {k: step_cost(k, fbs, sps, repeats) for k in OBSERVERS}
     out = {"step": steps, "plant": plant_cost(repeats), "codec": codec_cost(repeats),
-           "loop": loop_rtf(max(3, repeats // 2)), "budget_us_per_tick": 1000.0}
+           "loop": loop_rtf(max(3, repeats // 2)), "budget_us_per_tick": 1000.0,
+           "bus_load": profile_bus_load()}
     return out
