@@ -3,7 +3,7 @@
 from firmware_py.errors import ConfigError, JointsenseError
 
 __all__ = ["BusError", "ConfigError", "DriveStateError", "JointsenseError", "ProtocolError",
-           "UsageError"]
+           "Terminated", "UsageError"]
 
 
 class BusError(JointsenseError):
@@ -20,3 +20,7 @@ class UsageError(JointsenseError):
 
 class DriveStateError(JointsenseError):
     """The drive is not in the state the run needs (disabled, faulted, wrong mode)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process was so that every record is closed on the way out."""

@@ -2,26 +2,33 @@
 
 The loop never reads a clock to decide anything: each tick is triggered by a feedback frame
 from the drive (or the HIL), which owns the clock. HIL truth frames are routed to the
-recorder only; the controller never sees them.
+recorder only; the controller never sees them. No frame raises out of the receive path: what
+cannot be decoded is counted. A fault (refused frames, implausible feedback, a drive that is
+not enabled or reports a fault, lost feedback, a non-finite command) sends ``disable`` at once,
+is recorded with its reason, and ends the stepping: the run is then a faulted run.
 """
 
 from __future__ import annotations
 
+import contextlib
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import can
+import cantools
 
 from drive.client import DriveClient
-from drive.errors import BusError, ConfigError, DriveStateError
+from drive.errors import BusError, ConfigError, ProtocolError
+from drive.guard import FeedbackGuard, GuardState
 from drive.profiles import for_profile
 from drive.protocol import database, truth_ids
 from drive.record import BusRecorder, SignalRecorder
 from drive.scenario import Scenario
 from firmware_py.config import ControllerConfig
-from firmware_py.step import Command, Controller, Setpoint
+from firmware_py.step import FAULT, Command, Controller, Setpoint
 
 
 @dataclass
@@ -31,6 +38,16 @@ class LoopStats:
     first_collision_tick: int = -1
     peak_contact_force: float = 0.0  # N, from the HIL truth frames
     true_load_angle: float = float("nan")  # rad, last HIL truth
+    undecodable: int = 0  # datagrams or frames no decoder could take (foreign, short, garbage)
+    missing_ticks: int = 0  # consecutive drive ticks without complete feedback (in-process)
+    fault_tick: int = -1
+
+
+@dataclass(frozen=True)
+class FaultRecord:
+    tick: int
+    t: float
+    reason: str
 
 
 class ControlLoop:
@@ -48,11 +65,17 @@ class ControlLoop:
         self.client = DriveClient(bus, cfg)
         self.scheduler = scheduler
         self._hb_at_hello = 0
+        self._iq_sent = 0.0
         top = self.client.profile.current_range()
         if cfg.limits.current > top:
             raise ConfigError(f"limits.current {cfg.limits.current} A is beyond the "
                               f"{cfg.drive.profile} command frame's range {top:g} A")
         self.controller = Controller(cfg)
+        self.guard = FeedbackGuard(cfg, self.client.profile.use_aux)
+        self.guard_state = GuardState()
+        self.faults: list[FaultRecord] = []
+        self.stopped = ""  # "SIGINT" or "SIGTERM" when the run was stopped from outside
+        self.loss_ticks = max(2, round(cfg.loop.feedback_timeout_ms * cfg.loop.rate_hz / 1e3))
         self.x = self.controller.initial_state()
         self.cmd = Command()
         self.sp = Setpoint()
@@ -96,17 +119,43 @@ class ControlLoop:
         raise BusError(f"no complete feedback from drive node {self.cfg.loop.node_id} within "
                        f"{timeout} s ({self.client.waiting_for()})")
 
+    @property
+    def faulted(self) -> bool:
+        return bool(self.faults)
+
+    def fault(self, reason: str) -> None:
+        """Record a fault and take torque off at once (only the first one stops the drive)."""
+        self.faults.append(FaultRecord(self.k, self.t, reason))
+        if len(self.faults) == 1:
+            self.stats.fault_tick = self.k
+            self.cmd.iq_ref = 0.0
+            with contextlib.suppress(can.CanError):
+                self.goodbye()
+
     def on_frame(self, msg: can.Message) -> bool:
-        """Route one received frame; True when a tick's feedback is complete."""
+        """Route one received frame; True when a tick's feedback is complete. Never raises on
+        a frame's content."""
         fid = msg.arbitration_id
         if fid in self.client.tx_ids:  # our own echo
             return False
         self._log(msg)
+        prof = self.client.profile
         if self.client.accepts(fid):
-            return self.client.feed(msg)
+            try:
+                done = self.client.feed(msg)
+            except ProtocolError as exc:  # the profile's own verdict (rates, state)
+                if not self.faulted:
+                    self.fault(str(exc))
+                return False
+            except (ValueError, KeyError, IndexError, cantools.database.DecodeError):
+                self.stats.undecodable += 1
+                return False
+            if prof.fault_reason and not self.faulted:
+                self.fault(prof.fault_reason)
+            return done
         truth = self._truth.get(fid)
-        if truth is not None:
-            sig = truth.decode(msg.data, decode_choices=False)
+        if truth is not None and len(msg.data) == truth.length:
+            sig = truth.decode(bytes(msg.data), decode_choices=False)
             if truth.name == "HilTruth":
                 self.stats.peak_contact_force = max(self.stats.peak_contact_force,
                                                     float(sig["ContactForce"]))
@@ -120,7 +169,12 @@ class ControlLoop:
         """Receive until a tick's feedback is complete, then step and reply; False on timeout."""
         deadline = time.monotonic() + timeout
         while True:
-            msg = self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+            left = max(0.0, deadline - time.monotonic())
+            try:
+                msg = self.bus.recv(timeout=left)
+            except can.CanOperationError:  # e.g. a foreign datagram on the multicast port
+                self.stats.undecodable += 1
+                continue
             if msg is None:
                 return False
             if self.on_frame(msg):
@@ -128,41 +182,77 @@ class ControlLoop:
         self._tick()
         return True
 
+    def missed(self) -> None:
+        """A drive tick passed without complete feedback (in-process runner)."""
+        self.stats.missing_ticks += 1
+        if self.stats.missing_ticks >= self.loss_ticks and not self.faulted:
+            self.fault(self.lost_reason(self.stats.missing_ticks / self.cfg.loop.rate_hz))
+
+    def lost_reason(self, seconds: float) -> str:
+        return (f"feedback lost: {self.client.profile.name} node "
+                f"{self.client.profile.node_id} sent no complete feedback for "
+                f"{1e3 * seconds:.0f} ms ({self.client.waiting_for()})")
+
     def _tick(self) -> None:
         fb = self.client.fb
+        gap = 1
         if self.k < 0:
             self.k = fb.tick
         else:
             step = (fb.tick - self.k) & 0xFF
             self.stats.lost_ticks += max(0, step - 1)
-            self.k += step if step else 256
+            gap = step if step else 256
+            self.k += gap
+        self.stats.missing_ticks = 0
         self.scenario.setpoint(self.t, self.sp)
-        self._check_drive_state()
-        self.controller.step(self.x, fb, self.sp, self.cmd)
-        if self.scheduler is not None:
-            self.scheduler.wait()
-        self._log_all(self.client.send_setpoint(self.cmd.iq_ref))
-        if self.k % self.cfg.loop.telemetry_every == 0:
-            self._log_all(self.client.send_telemetry(self.cmd))
+        if not self.faulted:
+            enabled = self.client.profile.status.state != "disabled"
+            why = (self._check_drive_state()
+                   or self.guard.check(self.guard_state, fb, self._iq_sent, enabled, gap))
+            if fb.drive_fault and not why:
+                st = self.client.profile.status
+                why = f"the drive reports a fault ({st.error_text or st.errors or 'fault bit'})"
+            if why:
+                self.fault(why)
+        if not self.faulted:
+            self.controller.step(self.x, fb, self.sp, self.cmd)
+            if not math.isfinite(self.cmd.iq_ref):
+                self.fault("the step's current command is not finite: safe stop")
+        if not self.faulted:
+            if self.scheduler is not None:
+                self.scheduler.wait()
+            self._log_all(self.client.send_setpoint(self.cmd.iq_ref))
+            self._iq_sent = self.cmd.iq_ref
+            if self.k % self.cfg.loop.telemetry_every == 0:
+                self._log_all(self.client.send_telemetry(self.cmd))
+        else:
+            self.cmd.iq_ref = 0.0
+            self.cmd.mode = FAULT
         if self.cmd.collision and self.stats.first_collision_tick < 0:
             self.stats.first_collision_tick = self.k
         self.stats.ticks += 1
         if self.signals is not None:
             self.signals.tick(self.k, self.t, fb, self.sp, self.cmd)
 
-    def _check_drive_state(self) -> None:
+    def _check_drive_state(self) -> str:
         """After two reports of its state since hello, the drive must be enabled."""
         st = self.client.profile.status
         if st.heartbeats - self._hb_at_hello < 2 or st.state == "enabled":
-            return
+            return ""
         errors = f" with errors {st.error_text or st.errors}" if st.errors else ""
-        raise DriveStateError(f"{self.client.profile.name} drive node "
-                              f"{self.client.profile.node_id} is {st.state}{errors}: expected "
-                              "enabled (closed-loop torque control)")
+        return (f"{self.client.profile.name} drive node {self.client.profile.node_id} is "
+                f"{st.state}{errors}: expected enabled (closed-loop torque control)")
 
     def drain(self) -> None:
         """Take the frames still queued (the last tick's truth) without stepping."""
-        while (msg := self.bus.recv(timeout=0.0)) is not None:
+        while True:
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanOperationError:
+                self.stats.undecodable += 1
+                continue
+            if msg is None:
+                return
             self.on_frame(msg)
 
     def close(self) -> None:

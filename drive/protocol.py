@@ -22,6 +22,8 @@ DBC_NODE = 1
 TRUTH_MESSAGES = ("HilTruth", "HilTruthState")
 CONTROLLER_TX = ("DriveControl", "Setpoint", "Telemetry")
 DRIVE_TX = ("Heartbeat", "Feedback", "FeedbackAux")
+E2E_MESSAGES = ("Heartbeat", "DriveControl", "Setpoint", "Feedback", "FeedbackAux")
+COUNTER_MASK = 0xF  # E2E counters are 4 bits (AUTOSAR E2E profile 1 layout)
 
 
 def dbc_path(name: str = "jointsense.dbc") -> str:
@@ -127,23 +129,31 @@ class NodeProtocol:
         except (ValueError, cantools.database.DecodeError) as exc:
             raise ProtocolError(f"cannot decode {name}: {exc}") from None
 
+    def seal(self, name: str, data: bytes | bytearray) -> bytes:
+        """``data`` with its last byte set to the E2E checksum (CRC-8 over the ID and the rest)."""
+        out = bytearray(data)
+        out[-1] = self._crc(name, out)
+        return bytes(out)
+
+    def verify(self, name: str, data: bytes | bytearray) -> bool:
+        """True when ``data`` has the message's length and a valid E2E checksum."""
+        return len(data) == self.message(name).length and data[-1] == self._crc(name, data)
+
+    def _crc(self, name: str, data: bytes | bytearray) -> int:
+        fid = self.ids[name]
+        return crc8_j1850(bytes((fid & 0xFF, fid >> 8)) + bytes(data[:-1]))
+
     def setpoint(self, iq_ref: float, counter: int) -> bytes:
         """The Setpoint frame with its rolling counter and CRC (end-to-end protection)."""
-        data = bytearray(self.encode("Setpoint", {"IqRef": iq_ref, "Counter": counter & 0xFF,
-                                                  "Checksum": 0}))
-        data[3] = self._setpoint_crc(data)
-        return bytes(data)
+        return self.seal("Setpoint", self.encode("Setpoint", {
+            "IqRef": iq_ref, "Counter": counter & COUNTER_MASK, "Checksum": 0}))
 
     def check_setpoint(self, data: bytes | bytearray) -> tuple[float, int] | None:
         """(IqRef, Counter) of a Setpoint frame, or None when its length or CRC is wrong."""
-        if len(data) != 4 or data[3] != self._setpoint_crc(data):
+        if not self.verify("Setpoint", data):
             return None
         sig = self.decode("Setpoint", data)
         return float(sig["IqRef"]), int(sig["Counter"])
-
-    def _setpoint_crc(self, data: bytes | bytearray) -> int:
-        fid = self.ids["Setpoint"]
-        return crc8_j1850(bytes((fid & 0xFF, fid >> 8)) + bytes(data[:3]))
 
 
 def saturating_encoder(msg: Message) -> Callable[[dict[str, Any]], bytes]:
@@ -164,23 +174,3 @@ def saturating_encoder(msg: Message) -> Callable[[dict[str, Any]], bytes]:
 def frame_bits(dlc: int) -> int:
     """Worst-case bits of a classic CAN frame with an 11-bit ID, stuffing and 3-bit IFS."""
     return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
-
-
-def bus_load(bitrate: int = 1_000_000, include_truth: bool = False,
-             telemetry_every_ms: int | None = None) -> dict[str, Any]:
-    """Bus load of one axis from the DBC's cycle times, worst-case bit stuffing."""
-    rows = {}
-    total = 0.0
-    for msg in database().messages:
-        if msg.name in TRUTH_MESSAGES and not include_truth:
-            continue
-        cycle = msg.cycle_time
-        if msg.name == "Telemetry" and telemetry_every_ms:
-            cycle = telemetry_every_ms
-        if not cycle:
-            continue
-        bits_per_s = frame_bits(msg.length) * 1000.0 / cycle
-        rows[msg.name] = {"dlc": msg.length, "cycle_ms": cycle, "bits": frame_bits(msg.length),
-                          "load_pct": 100.0 * bits_per_s / bitrate}
-        total += bits_per_s
-    return {"bitrate": bitrate, "messages": rows, "total_pct": 100.0 * total / bitrate}

@@ -11,9 +11,23 @@ from drive.loop import ControlLoop
 from drive.scenario import Scenario
 from firmware_py.observers import resolved_kind
 
+EXIT_CODES = {"clean": 0, "faulted": 3, "watchdog": 4, "SIGINT": 130, "SIGTERM": 143}
+
+
+def outcome(loop: ControlLoop, watchdog_trips: int) -> tuple[str, str]:
+    """(result, one-line reason): a fault, a stop from outside, a tripped drive watchdog."""
+    if loop.stopped:
+        return loop.stopped, f"stopped by {loop.stopped}; torque off, records complete"
+    if loop.faulted:
+        f = loop.faults[0]
+        return "faulted", f"FAULTED at {f.t:.3f} s: {f.reason}; disable sent"
+    if watchdog_trips:
+        return "watchdog", f"the drive's command watchdog tripped {watchdog_trips} time(s)"
+    return "clean", "clean run"
+
 
 def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
-              bus: str, clock: str) -> dict[str, Any]:
+              bus: str, clock: str, watchdog_trips: int = 0) -> dict[str, Any]:
     """The figures of one run; truth figures need the HIL's truth frames."""
     stats = loop.stats
     sim_s = stats.ticks * loop.dt
@@ -26,7 +40,16 @@ def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
     move = abs(target) or 1.0
     detect = stats.first_collision_tick
     prof = loop.client.profile
+    result, why = outcome(loop, watchdog_trips)
     return {
+        "result": result,
+        "result_text": why,
+        "exit_code": EXIT_CODES[result],
+        "faults": [{"tick": f.tick, "t": f.t, "reason": f.reason} for f in loop.faults],
+        "watchdog_trips": watchdog_trips,
+        "rejected": {"frames": prof.rejected, "by_reason": dict(getattr(prof, "rejections", {})),
+                     "undecodable": stats.undecodable,
+                     "drive_refused_commands": getattr(prof, "drive_rejections", 0)},
         "scenario": scenario.name,
         "bus": bus,
         "clock": clock,
@@ -52,6 +75,7 @@ def print_report(report: dict[str, Any]) -> None:
     """The short human summary."""
     det = report["collision_detected_s"]
     lines = [
+        f"result          {report['result_text']}",
         f"scenario        {report['scenario']} on {report['bus']} ({report['clock']})",
         f"drive           {_drive_line(report['drive'])}, observer {report['observer']}",
         f"final position  {report['final_position_deg']:.4f} deg, error "
@@ -61,8 +85,12 @@ def print_report(report: dict[str, Any]) -> None:
         f"collision       {f'detected at {det:.3f} s' if det is not None else 'none detected'}",
         f"ticks           {report['ticks']} ({report['missed_ticks']} missed)",
         f"wall time       {report['wall_s']:.2f} s, real-time factor "
-        f"{report['realtime_factor']:.2f}",
+        f"{report['realtime_factor'] or 0.0:.2f}",
     ]
+    rej = report["rejected"]
+    if rej["frames"] or rej["undecodable"] or rej["drive_refused_commands"]:
+        lines.append(f"refused frames  {rej['frames']} by the controller, {rej['undecodable']} "
+                     f"undecodable, {rej['drive_refused_commands']} reported by the drive")
     print("\n".join(lines))
 
 

@@ -14,13 +14,15 @@ from pathlib import Path
 import can
 
 from drive.bus import open_bus, virtual_pair
-from drive.errors import BusError
+from drive.errors import Terminated
 from drive.loop import ControlLoop
 from drive.profiles import profile_class
 from drive.scenario import Scenario
 from firmware_py.config import ControllerConfig
 from hil.params import PlantParams
 from hil.server import HilDrive
+
+POST_FAULT_TICKS = 50  # ticks still recorded after a fault: the safe state being reached
 
 
 @dataclass
@@ -44,6 +46,7 @@ def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario
     n_ticks = round(scenario.duration_s * plant.simulation.loop_hz)
     plant = replace(plant, drive=replace(plant.drive, profile=cfg.drive.profile))
     ctl_bus, hil_bus = virtual_pair()
+    ticks = 0
     try:
         hil = HilDrive(hil_bus, plant, cfg.loop.node_id, trace=trace)
         loop = ControlLoop(ctl_bus, cfg, scenario, out_dir)
@@ -52,20 +55,26 @@ def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario
         try:
             loop.hello()
             hil.poll(0.0)
-            for _ in range(n_ticks):
+            for ticks in range(1, n_ticks + 1):  # noqa: B007 - ticks is the count run
                 hil.publish()
                 if hil.expects_command and not loop.service(0.0):
-                    raise BusError(f"tick {hil.tick}: {loop.client.waiting_for()}")
+                    loop.missed()
                 hil.poll(0.0)
                 hil.advance()
+                if loop.faulted and loop.k - loop.stats.fault_tick >= POST_FAULT_TICKS:
+                    break
             loop.drain()
+        except KeyboardInterrupt as exc:
+            loop.stopped = stop_name(exc)
         finally:
+            with contextlib.suppress(can.CanError):
+                loop.goodbye()
             loop.close()
         wall = time.perf_counter() - t0
     finally:
         ctl_bus.shutdown()
         hil_bus.shutdown()
-    return RunResult(loop=loop, hil=hil, wall_s=wall, sim_s=n_ticks / plant.simulation.loop_hz,
+    return RunResult(loop=loop, hil=hil, wall_s=wall, sim_s=ticks / plant.simulation.loop_hz,
                      trace=hil.trace)
 
 
@@ -77,10 +86,13 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Sce
 
     The drive owns the clock, or, for a host-clocked profile (mit) on a real bus, the loop's
     tick scheduler does; ``lockstep`` says the peer is a lockstep HIL. The loop ends after
-    ``scenario.duration_s`` of ticks, or raises BusError when feedback stops for
-    ``tick_timeout``. Records are closed on every exit."""
+    ``scenario.duration_s`` of ticks; feedback that stops for ``loop.feedback_timeout_ms``
+    (``tick_timeout`` in lockstep, where the wall clock is not the drive's) is a fault, and
+    a fault ends it ``POST_FAULT_TICKS`` later. Torque goes off and records are closed on
+    every exit, Ctrl-C and SIGTERM included."""
     n_ticks = round(scenario.duration_s * cfg.loop.rate_hz)
     bus = open_bus(bus_config)
+    wall = 0.0
     try:
         scheduler = None
         if not lockstep and profile_class(cfg.drive.profile).clock == "host":
@@ -89,21 +101,33 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Sce
             scheduler = TickScheduler(1.0 / cfg.loop.rate_hz)
         loop = ControlLoop(bus, cfg, scenario, out_dir, scheduler=scheduler)
         loop.client.profile.check_rates = not lockstep
+        timeout = tick_timeout if lockstep else loop.cfg.loop.feedback_timeout_ms / 1e3
+        t0 = time.perf_counter()
         try:
             loop.handshake(start_timeout)
             if scheduler is not None:
                 scheduler.start()
             t0 = time.perf_counter()
             while loop.stats.ticks < n_ticks:
-                if not loop.service(tick_timeout):
-                    raise BusError(f"feedback stopped after {loop.stats.ticks} ticks "
-                                   f"({loop.client.waiting_for()})")
-            wall = time.perf_counter() - t0
+                if not loop.service(timeout):
+                    if not loop.faulted:
+                        loop.fault(loop.lost_reason(timeout))
+                    break
+                if loop.faulted and loop.k - loop.stats.fault_tick >= POST_FAULT_TICKS:
+                    break
             loop.drain()
+        except KeyboardInterrupt as exc:
+            loop.stopped = stop_name(exc)
         finally:
+            wall = time.perf_counter() - t0
             with contextlib.suppress(can.CanError):
                 loop.goodbye()  # torque off on every exit
             loop.close()
     finally:
         bus.shutdown()
     return loop, wall
+
+
+def stop_name(exc: BaseException) -> str:
+    """SIGTERM or SIGINT, from the interrupt that stopped a run."""
+    return "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"

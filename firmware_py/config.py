@@ -200,6 +200,8 @@ class Loop:
     telemetry_every: int = 10
     use_load_encoder: bool = True
     watchdog_ms: int = 20
+    feedback_timeout_ms: float = 5.0  # no complete feedback for this long is a fault
+    e2e_max_rejected: int = 3  # refused frames in a row (CRC, duplicate, replay) that fault
 
     def __post_init__(self) -> None:
         require(self.rate_hz > 0, "loop.rate_hz must be > 0")
@@ -207,6 +209,10 @@ class Loop:
                 "narrows it)")
         require(self.telemetry_every >= 1, "loop.telemetry_every must be >= 1")
         require(1 <= self.watchdog_ms <= 255, "loop.watchdog_ms must be in 1..255")
+        require(100 <= self.rate_hz <= 10000, "loop.rate_hz must be in 100..10000 Hz")
+        require(2000.0 / self.rate_hz <= self.feedback_timeout_ms <= 1000.0,
+                "loop.feedback_timeout_ms must be 2 ticks to 1000 ms")
+        require(1 <= self.e2e_max_rejected <= 100, "loop.e2e_max_rejected must be in 1..100")
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,8 @@ from hil.params import PlantParams
 from hil.plant import Plant, PlantInput, Sensors
 
 DISABLED, ENABLED, FAULT = 0, 1, 2
-FAULT_WATCHDOG, FAULT_CHECKSUM, FAULT_ESTOP = 0x1, 0x2, 0x40
+FAULT_WATCHDOG, FAULT_CHECKSUM, FAULT_COUNTER, FAULT_RANGE = 0x1, 0x2, 0x20, 0x40
+FAULT_RESET, FAULT_ESTOP = 0x80, 0x100
 
 
 @dataclass(slots=True)

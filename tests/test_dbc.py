@@ -14,9 +14,10 @@ import drive
 import hil
 from drive.bus import virtual_pair
 from drive.client import DriveClient
+from drive.profiles import make_profile
 from drive.protocol import (
+    E2E_MESSAGES,
     NodeProtocol,
-    bus_load,
     crc8_j1850,
     database,
     dbc_path,
@@ -52,12 +53,30 @@ def test_crc8_j1850_check_value() -> None:
 
 def test_setpoint_end_to_end_protection_rejects_corruption() -> None:
     proto = NodeProtocol(1)
-    data = bytearray(proto.setpoint(1.5, 42))
-    assert proto.check_setpoint(data) == (pytest.approx(1.5), 42)
+    data = bytearray(proto.setpoint(1.5, 10))
+    assert proto.check_setpoint(data) == (pytest.approx(1.5), 10)
     data[0] ^= 0x01
     assert proto.check_setpoint(data) is None
     # the CRC covers the frame ID: node 2 does not accept node 1's frame
-    assert NodeProtocol(2).check_setpoint(proto.setpoint(1.5, 42)) is None
+    assert NodeProtocol(2).check_setpoint(proto.setpoint(1.5, 10)) is None
+
+
+@pytest.mark.parametrize("name", E2E_MESSAGES)
+def test_every_e2e_frame_detects_any_single_and_double_bit_error(name) -> None:
+    proto = NodeProtocol(1)
+    msg = proto.message(name)
+    assert msg.signals[-1].name == "Checksum" and msg.signals[-1].start == 8 * msg.length - 8
+    assert any(s.name == "Counter" and s.length == 4 for s in msg.signals)
+    good = proto.seal(name, bytes(range(1, msg.length + 1)))
+    assert proto.verify(name, good) and not proto.verify(name, good[:-1])
+    bits = 8 * msg.length
+    for i in range(bits):
+        for j in range(i, bits):
+            bad = bytearray(good)
+            bad[i // 8] ^= 1 << (i % 8)
+            if j != i:
+                bad[j // 8] ^= 1 << (j % 8)
+            assert not proto.verify(name, bad)
 
 
 def test_node_addressing_keeps_axes_apart() -> None:
@@ -70,11 +89,16 @@ def test_node_addressing_keeps_axes_apart() -> None:
 
 
 def test_bus_load_of_one_axis_is_under_40_percent() -> None:
-    # 4-byte set point + 8-byte feedback + 6-byte aux at 1 kHz, telemetry 100 Hz, heartbeat 10 Hz
-    by_hand = (95 + 135 + 115) * 1000 + 135 * 100 + 135 * 10
-    assert frame_bits(8) == 135 and frame_bits(4) == 95 and frame_bits(6) == 115
-    assert bus_load()["total_pct"] == pytest.approx(100 * by_hand / 1e6)
-    assert bus_load()["total_pct"] < 40.0
+    # 4-byte set point + 8-byte feedback + 7-byte aux at 1 kHz, telemetry 100 Hz, heartbeat 10 Hz
+    by_hand = (95 + 135 + 125) * 1000 + 135 * 100 + 135 * 10
+    assert frame_bits(8) == 135 and frame_bits(4) == 95 and frame_bits(7) == 125
+    load = make_profile(ControllerConfig()).bus_load()
+    assert load["total_pct"] == pytest.approx(100 * by_hand / 1e6)
+    assert load["total_pct"] < 40.0
+    # the profile's budget is the DBC's cycle times
+    for name, row in load["messages"].items():
+        cycle_ms = database().get_message_by_name(name).cycle_time
+        assert row["per_tick"] == pytest.approx(1.0 / cycle_ms)
 
 
 def _signal_names_used_in_code() -> set[str]:

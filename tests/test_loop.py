@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 
 import can
@@ -31,11 +32,15 @@ def buses():
     hil_bus.shutdown()
 
 
+_CONTROL_COUNTER = itertools.count(1)
+
+
 def _control(request: int) -> can.Message:
-    """A DriveControl frame: 1 enable, 2 disable, 3 clear fault."""
+    """A DriveControl frame (1 enable, 2 disable, 3 clear fault), the next counter, sealed."""
+    data = PROTO.encode("DriveControl", {"Request": request, "Mode": 0, "WatchdogMs": 0,
+                                         "Counter": next(_CONTROL_COUNTER) & 0xF, "Checksum": 0})
     return can.Message(arbitration_id=PROTO.ids["DriveControl"], is_extended_id=False,
-                       data=PROTO.encode("DriveControl", {"Request": request, "Mode": 0,
-                                                          "WatchdogMs": 0}))
+                       data=PROTO.seal("DriveControl", data))
 
 
 def _setpoint(data: bytes) -> can.Message:
@@ -172,8 +177,8 @@ def test_records_survive_an_interrupt(plant, cfg, tmp_path, monkeypatch) -> None
         original(self)
 
     monkeypatch.setattr(ControlLoop, "_tick", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        run_in_process(plant, cfg, sc, tmp_path)
+    result = run_in_process(plant, cfg, sc, tmp_path)
+    assert result.loop.stopped == "SIGINT"
     rows = (tmp_path / "signals.csv").read_text().splitlines()
     assert len(rows) == 1 + 699  # header + every tick stepped before the interrupt
     assert (tmp_path / "bus.log").read_text().count("\n") > 699 * 3

@@ -13,7 +13,7 @@ import pytest
 from drive.bus import virtual_pair
 from drive.cli import main
 from drive.client import DriveClient
-from drive.errors import ConfigError, DriveStateError, ProtocolError
+from drive.errors import ConfigError, ProtocolError
 from drive.profiles import PROFILES, for_profile, make_profile
 from drive.profiles.mit import ENTER, MitCodec, actuators, to_float, to_uint
 from drive.profiles.odrive import (
@@ -291,27 +291,19 @@ def test_torque_refused_when_not_closed_loop() -> None:
         p.close()
 
 
-def test_a_drive_in_the_wrong_state_stops_the_run() -> None:
-    """The host refuses to go on when the drive reports it is not enabled."""
-    plant = _plant("odrive")
-    cfg = _cfg("odrive")
-    bad = replace(cfg, drive=replace(cfg.drive, profile="odrive"))
+def test_a_drive_in_the_wrong_state_faults_the_run(monkeypatch) -> None:
+    """The host stops when the drive reports it is not enabled: a faulted run, disable sent."""
     from drive.loop import ControlLoop
 
-    class NoEnable(ControlLoop):
-        def hello(self) -> None:
-            self._hb_at_hello = self.client.profile.status.heartbeats
-            self._log_all(self.client.send_control("start"))  # never enable
+    def start_only(self) -> None:
+        self._hb_at_hello = self.client.profile.status.heartbeats
+        self._log_all(self.client.send_control("start"))  # never enable
 
-    import drive.sim as sim
-
-    orig = sim.ControlLoop
-    sim.ControlLoop = NoEnable
-    try:
-        with pytest.raises(DriveStateError, match="node 1 is disabled: expected enabled"):
-            run_in_process(plant, bad, hold(1.0, 10.0))
-    finally:
-        sim.ControlLoop = orig
+    monkeypatch.setattr(ControlLoop, "hello", start_only)
+    res = run_in_process(_plant("odrive"), _cfg("odrive"), hold(1.0, 10.0))
+    assert res.loop.faulted
+    assert "odrive drive node 1 is disabled: expected enabled" in res.loop.faults[0].reason
+    assert res.loop.faults[0].t <= 0.25  # two heartbeats, 100 ms apart
 
 
 def test_too_slow_encoder_rate_is_a_clear_error() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import tempfile
@@ -65,16 +66,26 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
     if config is None:
         result = run_in_process(plant, cfg, scenario, out)
-        loop, wall, missed, clock = result.loop, result.wall_s, result.hil.status.missed, "lockstep"
+        loop, wall, clock = result.loop, result.wall_s, "lockstep"
+        missed, trips = result.hil.status.missed, result.hil.status.watchdog_trips
     else:
-        loop, wall, missed, clock = run_with_hil_process(config, plant, cfg, scenario, out,
-                                                         args.realtime)
-    report = summarise(loop, scenario, wall, missed, describe(config), clock)
+        loop, wall, missed, clock, trips = run_with_hil_process(config, plant, cfg, scenario,
+                                                                out, args.realtime)
+    return finish(out, loop, scenario, wall, missed, describe(config), clock, trips,
+                  cfg.model.ratio)
+
+
+def finish(out: Path, loop, scenario, wall: float, missed: int, bus: str, clock: str,
+           trips: int, ratio: float) -> int:
+    """Write the report and the plot, print the summary; the run's exit code."""
+    report = summarise(loop, scenario, wall, missed, bus, clock, trips)
     write_report(out, report)
-    plot_signals(out / "signals.csv", out / "plot.png", cfg.model.ratio)
+    if loop.stats.ticks:
+        plot_signals(out / "signals.csv", out / "plot.png", ratio)
     print_report(report)
-    print(f"wrote {out}/signals.csv, bus.log, report.json, plot.png")
-    return 0
+    print(f"wrote {out}/signals.csv, bus.log, report.json" + (", plot.png" if loop.stats.ticks
+                                                              else ""))
+    return int(report["exit_code"])
 
 
 def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
@@ -91,25 +102,28 @@ def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
 
 def run_with_hil_process(config: dict, plant: PlantParams, cfg, scenario, out: Path,
                          realtime: bool):
-    """Start ``jointsense hil`` as a separate process on the bus, then run the controller."""
+    """Start ``jointsense hil`` as a separate process on the bus, then run the controller.
+
+    A run the controller ended early (a fault, SIGINT, SIGTERM) stops the HIL too."""
     with tempfile.TemporaryDirectory() as tmp:
         plant_file = Path(tmp) / "plant.toml"
         plant_file.write_text(dumps(as_dict(plant)))
         cmd = hil_command(config, plant_file, scenario.duration_s, realtime, cfg.loop.node_id)
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+        err = ""
         try:
             loop, wall = run_controller_on_bus(config, cfg, scenario, out,
                                                lockstep=not realtime)
-            _, err = proc.communicate(timeout=30)
+            if not (loop.faulted or loop.stopped):
+                _, err = proc.communicate(timeout=30)
         finally:
             if proc.poll() is None:
-                proc.kill()
+                proc.terminate()
                 proc.wait()
-        if proc.returncode != 0:
+        if not (loop.faulted or loop.stopped) and proc.returncode != 0:
             last = err.strip().splitlines()[-1] if err.strip() else f"exit {proc.returncode}"
             raise BusError(f"the HIL process failed: {last}")
-    import json
-
-    stats = json.loads(err.strip().splitlines()[-1])
+    stats = json.loads(err.strip().splitlines()[-1]) if err.strip() else {}
     clock = "real time" if realtime else "lockstep"
-    return loop, wall, int(stats["missed"]), f"{clock}, HIL in a separate process"
+    return (loop, wall, int(stats.get("missed", 0)), f"{clock}, HIL in a separate process",
+            int(stats.get("watchdog_trips", 0)))

@@ -8,10 +8,9 @@ from dataclasses import replace
 from pathlib import Path
 
 from drive.bus import add_bus_arguments, bus_config, describe
-from drive.cli.demo import out_dir
+from drive.cli.demo import finish, out_dir
 from drive.errors import UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
-from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import SCENARIOS, hold
 from drive.sim import run_controller_on_bus
 from firmware_py.config import load_config
@@ -52,9 +51,8 @@ def main(args: argparse.Namespace) -> int:
     out = out_dir(args.out)
     loop, wall = run_controller_on_bus(config, cfg, scenario, out, args.start_timeout,
                                        lockstep=args.lockstep)
-    missed = int(loop.client.profile.status.raw.get("MissedCommands", 0))  # drive-counted
-    report = summarise(loop, scenario, wall, missed, describe(config), "drive clock")
-    write_report(out, report)
-    plot_signals(out / "signals.csv", out / "plot.png", cfg.model.ratio)
-    print_report(report)
-    return 0
+    st = loop.client.profile.status
+    missed = int(st.raw.get("MissedCommands", 0))  # as the drive counts them
+    trips = 1 if st.errors & 1 and loop.client.profile.name == "jointsense" else 0
+    return finish(out, loop, scenario, wall, missed, describe(config), "drive clock", trips,
+                  cfg.model.ratio)

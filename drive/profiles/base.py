@@ -72,6 +72,7 @@ class DriveProfile(abc.ABC):
         self.tick = -1  # tick of the last complete feedback
         self.rejected = 0  # frames on our IDs that could not be decoded
         self.check_rates = True  # judge cyclic rates on the wall clock (not in lockstep)
+        self.fault_reason = ""  # a protocol-level fault the loop must act on
 
     # -- frame filter -----------------------------------------------------------------------
     @property

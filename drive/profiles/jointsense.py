@@ -7,14 +7,41 @@ import math
 
 import can
 
+from drive.errors import ProtocolError
 from drive.profiles.base import Cyclic, DriveProfile, message
-from drive.protocol import NodeProtocol
+from drive.protocol import COUNTER_MASK, NodeProtocol
 from firmware_py.config import ControllerConfig
 
 REQUESTS = {"none": 0, "enable": 1, "disable": 2, "clear_fault": 3}
 STATES = ("disabled", "enabled", "fault")
 FAULT_BITS = ("command watchdog", "bad checksum", "over-current", "over-temperature",
-              "under-voltage", "counter jump")
+              "under-voltage", "counter jump", "command out of range", "drive reset")
+
+
+class E2EReceiver:
+    """The receiving end of one counter + CRC stream: only the next counter is taken.
+
+    A repeated counter is a duplicate (same bytes) or a conflict (other bytes: a forged or
+    babbling frame); a counter up to 8 behind is a replay or a reordered frame; a counter 2 to
+    8 ahead is taken and ``gap`` says how many frames were lost."""
+
+    def __init__(self) -> None:
+        self.last = -1
+        self.last_data = b""
+        self.gap = 0
+
+    def check(self, counter: int, data: bytes) -> str:
+        if self.last >= 0:
+            step = (counter - self.last) & COUNTER_MASK
+            if step == 0:
+                return "duplicate" if data == self.last_data else "conflict"
+            if step > 8:
+                return "stale (replayed or reordered)"
+            self.gap = step - 1
+        else:
+            self.gap = 0
+        self.last, self.last_data = counter, data
+        return "ok"
 
 
 class JointsenseProfile(DriveProfile):
@@ -32,9 +59,17 @@ class JointsenseProfile(DriveProfile):
         self._tx = frozenset((ids["DriveControl"], ids["Setpoint"], ids["Telemetry"]))
         self._m_fb = self.proto.message("Feedback")
         self._m_aux = self.proto.message("FeedbackAux")
-        self._fb_tick = -1
-        self._aux_tick = -2
+        self._fb_counter = -1
+        self._aux_counter = -2
+        self._done = -1
         self.watchdog_ms = cfg.loop.watchdog_ms
+        self.max_rejected = cfg.loop.e2e_max_rejected
+        self._streams = {n: E2EReceiver() for n in ("Feedback", "FeedbackAux", "Heartbeat")}
+        self._row = dict.fromkeys(self._streams, 0)
+        self.rejections: dict[str, int] = {}
+        self.drive_rejections = 0  # feedbacks in which the drive said it refused a command
+        self.lost = 0  # feedback ticks never received (counter gaps)
+        self._ctl_counter = 0
 
     @property
     def rx_ids(self) -> frozenset[int]:
@@ -45,30 +80,68 @@ class JointsenseProfile(DriveProfile):
         return self._tx
 
     def waiting_for(self) -> str:
-        if self._fb_tick < 0:
+        if self._fb_counter < 0:
             return "no Feedback frame"
         return ("Feedback without FeedbackAux: the drive has no load encoder "
                 "(set loop.use_load_encoder = false)")
 
+    def _reject(self, name: str, why: str) -> None:
+        self.rejected += 1
+        key = f"{name}: {why}"
+        self.rejections[key] = self.rejections.get(key, 0) + 1
+
+    def _e2e(self, name: str, data: bytes | bytearray) -> dict | None:
+        """The signals of an E2E-protected frame, or None when it is refused (and counted)."""
+        if not self.proto.verify(name, data):
+            self._reject(name, "length or checksum")
+            self._in_row(name)
+            return None
+        sig = self.proto.decode(name, data)
+        verdict = self._streams[name].check(int(sig["Counter"]), bytes(data))
+        if verdict == "conflict":
+            self.fault_reason = (f"{name} of tick {int(sig['Counter'])} came twice with "
+                                 "different content (a forged or babbling frame)")
+        if verdict != "ok":
+            self._reject(name, verdict)
+            self._in_row(name)
+            return None
+        self._row[name] = 0
+        return sig
+
+    def _in_row(self, name: str) -> None:
+        self._row[name] += 1
+        if self._row[name] >= self.max_rejected and not self.fault_reason:
+            self.fault_reason = (f"{self._row[name]} {name} frames in a row refused "
+                                 f"({', '.join(k for k in self.rejections if k.startswith(name))})")
+
     def feed(self, msg: can.Message) -> bool:
         fid = msg.arbitration_id
         if fid == self.id_fb:
-            sig = self._m_fb.decode(msg.data, decode_choices=False)
+            sig = self._e2e("Feedback", msg.data)
+            if sig is None:
+                return False
             fb = self.fb
             fb.motor_angle = float(sig["MotorAngle"])
             fb.motor_speed = float(sig["MotorSpeed"])
             fb.iq = float(sig["Iq"])
             fb.drive_fault = bool(sig["Fault"])
-            self._fb_tick = int(sig["Tick"])
+            if sig["Rejected"]:
+                self.drive_rejections += 1
+            self._fb_counter = int(sig["Counter"])
+            self.lost += self._streams["Feedback"].gap
             if not self.use_aux:
                 fb.load_angle = math.nan
         elif fid == self.id_aux and self.use_aux:
-            sig = self._m_aux.decode(msg.data, decode_choices=False)
+            sig = self._e2e("FeedbackAux", msg.data)
+            if sig is None:
+                return False
             self.fb.load_angle = float(sig["LoadAngle"])
             self.fb.phase_current = float(sig["PhaseCurrent"])
-            self._aux_tick = int(sig["Tick"])
+            self._aux_counter = int(sig["Counter"])
         elif fid == self.id_hb:
-            sig = self.proto.decode("Heartbeat", msg.data)
+            sig = self._e2e("Heartbeat", msg.data)
+            if sig is None:
+                return False
             st = self.status
             st.raw = dict(sig)
             st.heartbeats += 1
@@ -79,18 +152,23 @@ class JointsenseProfile(DriveProfile):
             return False
         else:
             return False
-        tick = self._fb_tick
-        complete = tick >= 0 and (not self.use_aux or self._aux_tick == tick)
-        if complete and tick != self.tick:
-            self.tick = tick
-            self.fb.tick = tick
+        counter = self._fb_counter
+        complete = counter >= 0 and (not self.use_aux or self._aux_counter == counter)
+        if complete and self._done != counter:
+            self._done = counter
+            # an 8-bit tick for the loop, unwrapped from the 4-bit counter (same value mod 16)
+            gap = self._streams["Feedback"].gap
+            self.tick = counter if self.tick < 0 else (self.tick + 1 + gap) & 0xFF
+            self.fb.tick = self.tick
             return True
         return False
 
     def _control(self, request: str) -> list[can.Message]:
-        data = self.proto.encode("DriveControl", {"Request": REQUESTS[request], "Mode": 0,
-                                                  "WatchdogMs": self.watchdog_ms}, strict=True)
-        return [message(self.proto.ids["DriveControl"], data)]
+        self._ctl_counter = (self._ctl_counter + 1) & COUNTER_MASK
+        data = self.proto.encode("DriveControl", {
+            "Request": REQUESTS[request], "Mode": 0, "WatchdogMs": self.watchdog_ms,
+            "Counter": self._ctl_counter, "Checksum": 0}, strict=True)
+        return [message(self.proto.ids["DriveControl"], self.proto.seal("DriveControl", data))]
 
     def enable(self) -> list[can.Message]:
         return self._control("enable")
@@ -105,6 +183,8 @@ class JointsenseProfile(DriveProfile):
         return self._control("disable")
 
     def command(self, iq_ref: float) -> list[can.Message]:
+        if not math.isfinite(iq_ref):
+            raise ProtocolError("jointsense: non-finite current set point")
         return [message(self.proto.ids["Setpoint"], self.proto.setpoint(iq_ref, self.fb.tick))]
 
     def current_range(self) -> float:

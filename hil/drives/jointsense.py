@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import can
 
-from drive.errors import ProtocolError
-from drive.protocol import NodeProtocol
+from drive.protocol import COUNTER_MASK, NodeProtocol
 from hil.drives.base import Emulation
-from hil.server import ENABLED, FAULT, FAULT_CHECKSUM
+from hil.server import ENABLED, FAULT, FAULT_CHECKSUM, FAULT_COUNTER, FAULT_RANGE
 
 REQ_ENABLE, REQ_DISABLE, REQ_CLEAR = 1, 2, 3
 
@@ -21,37 +20,60 @@ class JointsenseDrive(Emulation):
         self._id_ctrl, self._id_sp = ids["DriveControl"], ids["Setpoint"]
         self._id_fb, self._id_aux, self._id_hb = ids["Feedback"], ids["FeedbackAux"], ids[
             "Heartbeat"]
+        self._ctl_counter = -1  # the last DriveControl counter taken
+        self.rejected = False  # a command was refused since the last feedback
+
+    def _send(self, fid: int, name: str, signals: dict) -> None:
+        signals["Checksum"] = 0
+        self.hil.send(fid, self.proto.seal(name, self.proto.encode_saturated(name, signals)))
 
     def publish(self) -> bool:
-        hil, enc = self.hil, self.proto.encode_saturated
+        hil = self.hil
         s, x, st = hil.sensors, hil.x, hil.status
-        tick = x.tick & 0xFF
-        hil.send(self._id_fb, enc("Feedback", {
+        counter = x.tick & COUNTER_MASK
+        self._send(self._id_fb, "Feedback", {
             "MotorAngle": s.motor_angle, "MotorSpeed": s.motor_speed, "Iq": s.iq,
-            "Fault": 1 if st.state == FAULT else 0, "Tick": tick}))
+            "Fault": 1 if st.state == FAULT else 0, "Rejected": 1 if self.rejected else 0,
+            "Counter": counter})
+        self.rejected = False
         if hil.params.link.load_encoder:
-            hil.send(self._id_aux, enc("FeedbackAux", {
-                "LoadAngle": s.load_angle, "PhaseCurrent": s.phase_current, "Tick": tick}))
+            self._send(self._id_aux, "FeedbackAux", {
+                "LoadAngle": s.load_angle, "PhaseCurrent": s.phase_current, "Counter": counter})
         if x.tick % 100 == 0:
-            st.heartbeat = (st.heartbeat + 1) & 0xFF
-            hil.send(self._id_hb, enc("Heartbeat", {
+            st.heartbeat = (st.heartbeat + 1) & COUNTER_MASK
+            self._send(self._id_hb, "Heartbeat", {
                 "State": st.state, "FaultBits": st.faults,
                 "BusVoltage": hil.params.drive.bus_voltage, "Temperature": 35,
-                "MissedCommands": st.missed & 0xFFFF, "Counter": st.heartbeat}))
+                "MissedCommands": st.missed & 0xFF, "Counter": st.heartbeat})
         return True
 
     def resend(self) -> None:
         self.publish()
 
+    def _refuse(self, bits: int = 0) -> None:
+        st = self.hil.status
+        st.bad_frames += 1
+        st.missed += 1
+        self.rejected = True
+        if st.state == ENABLED:
+            st.faults |= bits
+
     def handle(self, msg: can.Message) -> None:
         hil, st = self.hil, self.hil.status
         fid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_remote_frame:
+            return
         if fid == self._id_ctrl:
-            try:
-                sig = self.proto.decode("DriveControl", msg.data)
-            except ProtocolError:
-                st.bad_frames += 1
+            if not self.proto.verify("DriveControl", msg.data):
+                self._refuse(FAULT_CHECKSUM)
                 return
+            sig = self.proto.decode("DriveControl", msg.data)
+            counter = int(sig["Counter"])
+            if self._ctl_counter >= 0 and not 1 <= (
+                    (counter - self._ctl_counter) & COUNTER_MASK) <= 3:
+                self._refuse(FAULT_COUNTER)  # a replayed or stale control frame
+                return
+            self._ctl_counter = counter
             st.started = True
             req = int(sig["Request"])
             if int(sig["WatchdogMs"]):
@@ -65,9 +87,14 @@ class JointsenseDrive(Emulation):
         elif fid == self._id_sp:
             checked = self.proto.check_setpoint(msg.data)
             if checked is None:
-                st.bad_frames += 1
-                st.faults |= FAULT_CHECKSUM if st.state == ENABLED else 0
+                self._refuse(FAULT_CHECKSUM)
                 return
             iq, counter = checked
-            if counter == (hil.x.tick & 0xFF):
-                hil.set_current(iq)
+            if counter != (hil.x.tick & COUNTER_MASK):
+                self._refuse(FAULT_COUNTER)  # a stale, replayed or early set point
+                return
+            if abs(iq) > hil.params.motor.current_limit:
+                self._refuse()
+                hil.fault(FAULT_RANGE)  # refused and latched, never clamped into use
+                return
+            hil.set_current(iq)
