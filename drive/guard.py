@@ -3,7 +3,8 @@
 Three physical checks, each a fault when violated (``docs/faults.md`` gives the rules):
 
 - an encoder jump: a motor or load angle that moved farther in one tick than the joint can
-  (``SPEED_FACTOR`` times the link speed limit, at the motor through the ratio);
+  (``SPEED_FACTOR`` times the link speed limit, at the motor through the ratio), or a motor
+  angle whose change disagrees with the drive's own speed by more than ``SPEED_TOL`` of that;
 - encoders that disagree: the motor angle through the ratio and the load angle differ, from
   their offset at the first tick, by more than half the backlash plus the twist of the largest
   torque the drive can apply (ratio K_t i_max / k_s), with ``TWIST_MARGIN``;
@@ -24,6 +25,7 @@ from firmware_py.config import ControllerConfig
 from firmware_py.step import Feedback
 
 SPEED_FACTOR = 3.0  # times the link speed limit (the step itself faults at 1.5x)
+SPEED_TOL = 0.1  # of the largest physical step: the angle's change against the reported speed
 TWIST_MARGIN = 2.0
 CURRENT_TOL_A = 1.0
 CURRENT_TOL_REL = 0.3
@@ -52,6 +54,8 @@ class FeedbackGuard:
         self.max_motor_step = self.max_load_step * m.ratio
         self.max_twist = TWIST_MARGIN * (0.5 * m.backlash + m.ratio * m.kt * lim.current / m.k_s)
         self.alpha = 1.0 - math.exp(-2.0 * math.pi * CURRENT_BANDWIDTH_HZ * dt)
+        self.dt = dt
+        self.speed_tol = SPEED_TOL * self.max_motor_step
 
     def check(self, s: GuardState, fb: Feedback, iq_sent: float, enabled: bool,
               ticks: int = 1) -> str:
@@ -63,10 +67,13 @@ class FeedbackGuard:
                 return f"non-finite {name} in the feedback"
         why = ""
         if s.motor_angle == s.motor_angle:
-            step = abs(fb.motor_angle - s.motor_angle)
-            if step > self.max_motor_step * ticks:
-                why = (f"motor encoder jumped {step:.3g} rad in {ticks} tick(s) (at most "
+            moved = fb.motor_angle - s.motor_angle
+            if abs(moved) > self.max_motor_step * ticks:
+                why = (f"motor encoder jumped {abs(moved):.3g} rad in {ticks} tick(s) (at most "
                        f"{self.max_motor_step * ticks:.3g} rad is physical)")
+            elif abs(moved - fb.motor_speed * self.dt * ticks) > self.speed_tol * ticks:
+                why = (f"motor angle moved {moved:.3g} rad in {ticks} tick(s) while the drive "
+                       f"reports {fb.motor_speed:.3g} rad/s (an encoder jump)")
         if self.use_load and not why:
             la = fb.load_angle
             if not math.isfinite(la):

@@ -39,6 +39,7 @@ class LoopStats:
     peak_contact_force: float = 0.0  # N, from the HIL truth frames
     true_load_angle: float = float("nan")  # rad, last HIL truth
     undecodable: int = 0  # datagrams or frames no decoder could take (foreign, short, garbage)
+    foreign: int = 0  # frames on IDs that are neither the drive's nor the HIL's
     missing_ticks: int = 0  # consecutive drive ticks without complete feedback (in-process)
     fault_tick: int = -1
 
@@ -123,11 +124,13 @@ class ControlLoop:
     def faulted(self) -> bool:
         return bool(self.faults)
 
-    def fault(self, reason: str) -> None:
-        """Record a fault and take torque off at once (only the first one stops the drive)."""
-        self.faults.append(FaultRecord(self.k, self.t, reason))
+    def fault(self, reason: str, late_ticks: int = 0) -> None:
+        """Record a fault and take torque off at once (only the first one stops the drive);
+        ``late_ticks`` are the drive ticks since the last complete feedback."""
+        k = self.k + late_ticks
+        self.faults.append(FaultRecord(k, max(k, 0) * self.dt, reason))
         if len(self.faults) == 1:
-            self.stats.fault_tick = self.k
+            self.stats.fault_tick = k
             self.cmd.iq_ref = 0.0
             with contextlib.suppress(can.CanError):
                 self.goodbye()
@@ -154,7 +157,9 @@ class ControlLoop:
                 self.fault(prof.fault_reason)
             return done
         truth = self._truth.get(fid)
-        if truth is not None and len(msg.data) == truth.length:
+        if truth is None:
+            self.stats.foreign += 1  # neither our drive's nor the HIL's: counted, not used
+        elif len(msg.data) == truth.length:
             sig = truth.decode(bytes(msg.data), decode_choices=False)
             if truth.name == "HilTruth":
                 self.stats.peak_contact_force = max(self.stats.peak_contact_force,
@@ -186,7 +191,8 @@ class ControlLoop:
         """A drive tick passed without complete feedback (in-process runner)."""
         self.stats.missing_ticks += 1
         if self.stats.missing_ticks >= self.loss_ticks and not self.faulted:
-            self.fault(self.lost_reason(self.stats.missing_ticks / self.cfg.loop.rate_hz))
+            self.fault(self.lost_reason(self.stats.missing_ticks / self.cfg.loop.rate_hz),
+                       self.stats.missing_ticks)
 
     def lost_reason(self, seconds: float) -> str:
         return (f"feedback lost: {self.client.profile.name} node "

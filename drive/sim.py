@@ -14,7 +14,7 @@ from pathlib import Path
 import can
 
 from drive.bus import open_bus, virtual_pair
-from drive.errors import Terminated
+from drive.errors import ConfigError, Terminated
 from drive.loop import ControlLoop
 from drive.profiles import profile_class
 from drive.scenario import Scenario
@@ -45,6 +45,12 @@ def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario
     """Run ``scenario`` in lockstep; records go to ``out_dir`` when given."""
     n_ticks = round(scenario.duration_s * plant.simulation.loop_hz)
     plant = replace(plant, drive=replace(plant.drive, profile=cfg.drive.profile))
+    if cfg.limits.current > plant.motor.current_limit:
+        raise ConfigError(f"limits.current {cfg.limits.current:g} A is above the drive's own "
+                          f"limit {plant.motor.current_limit:g} A (motor.current_limit)")
+    if abs(cfg.loop.rate_hz - plant.simulation.loop_hz) > 1e-9:
+        raise ConfigError(f"loop.rate_hz {cfg.loop.rate_hz:g} differs from the drive's "
+                          f"simulation.loop_hz {plant.simulation.loop_hz:g}")
     ctl_bus, hil_bus = virtual_pair()
     ticks = 0
     try:

@@ -41,6 +41,18 @@ class Model:
             require(getattr(self, name) > 0, f"model.{name} must be > 0")
         for name in ("link_mass", "link_com", "gravity", "backlash"):
             require(getattr(self, name) >= 0, f"model.{name} must be >= 0")
+        # physical ranges: outside them the loop's gains and limits lose their meaning
+        require(1.0 <= self.ratio <= 10000.0, "model.ratio must be in 1..10000")
+        require(self.kt <= 10.0, "model.kt must be <= 10 N m/A")
+        require(self.j_m <= 1.0 and self.j_l <= 1000.0, "model.j_m must be <= 1 kg m^2 and "
+                "model.j_l <= 1000 kg m^2")
+        require(self.k_s <= 1e9, "model.k_s must be <= 1e9 N m/rad")
+        require(self.backlash <= 0.1, "model.backlash must be <= 0.1 rad")
+        require(self.gravity <= 20.0, "model.gravity must be <= 20 m/s^2")
+        require(self.link_mass <= 1000.0 and self.link_com <= 10.0 and self.link_length <= 10.0,
+                "model.link_mass must be <= 1000 kg and link_com, link_length <= 10 m")
+        require(self.motor_cpr >= 4 and self.load_cpr >= 4, "model.motor_cpr and load_cpr "
+                "must be >= 4")
 
     @property
     def j(self) -> float:
@@ -63,10 +75,11 @@ class Limits:
     position_max_deg: float = 100.0
 
     def __post_init__(self) -> None:
-        require(self.current > 0, "limits.current must be > 0")
-        require(self.load_speed > 0, "limits.load_speed must be > 0")
-        require(self.position_min_deg < self.position_max_deg, "limits.position_min_deg must be "
-                "below limits.position_max_deg")
+        require(0 < self.current <= 1000.0, "limits.current must be in (0, 1000] A")
+        require(0 < self.load_speed <= 100.0, "limits.load_speed must be in (0, 100] rad/s")
+        require(-360.0 <= self.position_min_deg < self.position_max_deg <= 360.0,
+                "limits.position_min_deg must be below limits.position_max_deg, both within "
+                "+-360 deg")
 
 
 @dataclass(frozen=True)
@@ -166,6 +179,8 @@ class Collision:
         require(self.accel_gain >= 0, "collision.accel_gain must be >= 0")
         require(self.compliant_a_d > 0, "collision.compliant_a_d must be > 0")
         require(self.release_s >= 0, "collision.release_s must be >= 0")
+        require(0 < self.retract_deg <= 90.0, "collision.retract_deg must be in (0, 90] deg: "
+                "the retraction is always away from the contact")
 
 
 @dataclass(frozen=True)
@@ -246,6 +261,12 @@ class ControllerConfig:
     safety: Safety = field(default_factory=Safety)
     loop: Loop = field(default_factory=Loop)
     drive: Drive = field(default_factory=Drive)
+
+    def __post_init__(self) -> None:
+        nyquist = self.loop.rate_hz / 2.0
+        require(self.observer.bandwidth_hz < nyquist, f"observer.bandwidth_hz "
+                f"{self.observer.bandwidth_hz:g} must be below the loop's Nyquist frequency "
+                f"{nyquist:g} Hz")
 
     @property
     def dt(self) -> float:

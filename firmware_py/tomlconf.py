@@ -131,6 +131,8 @@ def _dump_value(v: Any) -> str:
         return json.dumps(v)  # a JSON string is a valid TOML basic string
     if isinstance(v, list | tuple):
         return "[" + ", ".join(_dump_value(x) for x in v) + "]"
+    if isinstance(v, dict):  # an inline table (inside an array of tables)
+        return "{" + ", ".join(f"{k} = {_dump_value(x)}" for k, x in v.items()) + "}"
     raise ConfigError(f"cannot write {type(v).__name__} to TOML")
 
 

@@ -13,6 +13,7 @@ from typing import Literal
 
 from firmware_py.iso15066 import body_region
 from firmware_py.tomlconf import from_mapping, load_toml, require
+from hil.faults import Injection
 
 
 def wolfrom_ratio(z_s: int, z_ps: int, z_pa: int, z_ra: int, z_pb: int, z_rb: int) -> float:
@@ -186,7 +187,10 @@ class Simulation:
         ratio = self.rate_hz / self.loop_hz
         require(abs(ratio - round(ratio)) < 1e-9,
                 "simulation.rate_hz must be a multiple of simulation.loop_hz")
-        require(self.watchdog_ms > 0, "simulation.watchdog_ms must be > 0")
+        require(0 < self.watchdog_ms <= 255, "simulation.watchdog_ms must be in (0, 255]")
+        require(-180.0 <= self.initial_deg <= 180.0, "simulation.initial_deg must be within "
+                "+-180 deg")
+        require(self.loop_hz <= 10000.0, "simulation.loop_hz must be <= 10000")
         require(self.lockstep_timeout_s > 0, "simulation.lockstep_timeout_s must be > 0")
 
     @property
@@ -231,6 +235,7 @@ class PlantParams:
     push: Push = field(default_factory=Push)
     simulation: Simulation = field(default_factory=Simulation)
     drive: DriveEmulation = field(default_factory=DriveEmulation)
+    faults: tuple[Injection, ...] = ()  # [[faults]] tables: injected faults (hil/faults.py)
 
     @property
     def reflected_inertia(self) -> float:

@@ -12,15 +12,18 @@ from array import array
 from dataclasses import dataclass
 
 import can
+import cantools
 
 from drive.errors import BusError
 from drive.protocol import database, saturating_encoder, truth_ids
 from hil.drives import make_emulation
+from hil.faults import Injector
 from hil.params import PlantParams
 from hil.plant import Plant, PlantInput, Sensors
 
 DISABLED, ENABLED, FAULT = 0, 1, 2
-FAULT_WATCHDOG, FAULT_CHECKSUM, FAULT_COUNTER, FAULT_RANGE = 0x1, 0x2, 0x20, 0x40
+FAULT_WATCHDOG, FAULT_CHECKSUM, FAULT_OVERCURRENT = 0x1, 0x2, 0x4
+FAULT_COUNTER, FAULT_RANGE = 0x20, 0x40
 FAULT_RESET, FAULT_ESTOP = 0x80, 0x100
 
 
@@ -64,6 +67,11 @@ class HilDrive:
         truth = truth_ids(node_id)
         self._id_truth, self._id_truth_state = truth["HilTruth"], truth["HilTruthState"]
         self.emulation = make_emulation(self)
+        faults = params.faults
+        self.injector = Injector(faults, params.simulation.loop_hz) if faults else None
+        self.deaf = False  # the controller is gone (an injected kill): nothing more is heard
+        self.torque_off_tick = -1  # first tick the stage was off after having been on
+        self.last_command_tick = -1
         self._truth_msgs = (saturating_encoder(database().get_message_by_name("HilTruth")),
                             saturating_encoder(database().get_message_by_name("HilTruthState")))
 
@@ -77,9 +85,26 @@ class HilDrive:
         st.watchdog_ticks = st.countdown = max(
             1, round(ms * self.params.simulation.loop_hz / 1000.0))
 
-    def send(self, fid: int, data: bytes) -> None:
+    def send(self, fid: int, data: bytes, feedback: bool = True) -> None:
+        """Send one of the drive's frames (through the fault injector, when there is one)."""
+        if self.injector is None:
+            self._send(fid, data)
+            return
+        for fid2, data2 in self.injector.outgoing(self, fid, data, feedback):
+            self._send(fid2, data2)
+
+    def _send(self, fid: int, data: bytes) -> None:
         self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False,
                                   is_rx=False))
+
+    def reset(self) -> None:
+        """The drive reboots: disabled, with the reset bit, its counters from zero."""
+        st = self.status
+        st.state = DISABLED
+        st.faults |= FAULT_RESET
+        self.pending = None
+        self.applied = 0.0
+        self.emulation.reset()
 
     def enable(self) -> bool:
         """Power the stage; refused (False) while a fault is latched."""
@@ -111,11 +136,14 @@ class HilDrive:
         """This tick's q-current set point (A); it also feeds the watchdog."""
         self.pending = iq
         self.status.fed = True
+        self.last_command_tick = self.x.tick
 
     def sense(self) -> Sensors:
         """This tick's measurement (a re-sent tick repeats the same measurement)."""
         if self._sensed_tick != self.x.tick:
             self.plant.sense(self.x, self.sensors)
+            if self.injector is not None:
+                self.injector.sensors(self, self.sensors)
             self._sensed_tick = self.x.tick
         return self.sensors
 
@@ -123,34 +151,54 @@ class HilDrive:
     def publish(self) -> None:
         """Send this tick's drive frames (the emulation's cyclic messages) and the truth."""
         self.sense()
+        if self.injector is not None:
+            self.injector.third_party(self)
         self.expects_command = self.emulation.publish()
         x = self.x
         tick = x.tick & 0xFF
         truth, state = self._truth_msgs
-        self.send(self._id_truth, truth({
+        self._send(self._id_truth, truth({
             "ExternalTorque": x.tau_d, "ExternalTorquePeak": x.tau_d_peak,
             "ContactForce": x.force_peak, "ContactActive": 1 if x.contact else 0, "Tick": tick}))
-        self.send(self._id_truth_state, state({
+        self._send(self._id_truth_state, state({
             "LoadAngle": x.th_l, "MotorTorque": self.params.motor.kt * x.iq, "Tick": tick}))
 
     def handle(self, msg: can.Message) -> None:
-        """Apply one received frame; frames not for this drive are ignored."""
-        self.emulation.handle(msg)
+        """Apply one received frame; frames not for this drive are ignored. No content of a
+        frame raises: what the emulation cannot take is counted."""
+        if self.deaf:
+            return
+        try:
+            self.emulation.handle(msg)
+        except (ValueError, KeyError, IndexError, cantools.database.DecodeError):
+            self.status.bad_frames += 1
 
     def poll(self, timeout: float) -> bool:
         """Receive frames until this tick's set point has arrived or ``timeout`` passes."""
         deadline = time.monotonic() + timeout
         while self.pending is None:
-            left = deadline - time.monotonic()
-            msg = self.bus.recv(timeout=max(0.0, left))
+            msg = self.recv(max(0.0, deadline - time.monotonic()))
             if msg is None:
                 return False
             self.handle(msg)
         return True
 
+    def recv(self, timeout: float) -> can.Message | None:
+        """One frame; a datagram the interface cannot unpack is counted, never raised."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+            except can.CanOperationError:
+                self.status.bad_frames += 1
+
     def advance(self) -> None:
         """Run the watchdog, then integrate one tick with the set point of the previous tick."""
         st = self.status
+        if self.injector is not None and not self.injector.drive(self):
+            self.deaf = True
+            self.pending = None
+            st.fed = False
         if self.pending is None:
             st.missed += 1
         if st.fed:
@@ -163,7 +211,10 @@ class HilDrive:
                     self.fault(FAULT_WATCHDOG)
         st.fed = False
         u = self.u
+        was_on = u.torque_on
         u.torque_on = st.state == ENABLED and st.countdown > 0
+        if was_on and not u.torque_on and self.torque_off_tick < 0:
+            self.torque_off_tick = self.x.tick
         u.iq_ref = self.applied if u.torque_on else 0.0
         self.plant.advance(self.x, u, self.trace)
         if self.pending is not None:
@@ -179,7 +230,7 @@ class HilDrive:
             left = deadline - time.monotonic()
             if left <= 0:
                 return False
-            msg = self.bus.recv(timeout=min(left, 0.1))
+            msg = self.recv(min(left, 0.1))
             if msg is not None:
                 self.handle(msg)
         return True
@@ -205,7 +256,7 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
         if realtime:
             deadline = t0 + (k + 1) * period
             while hil.pending is None and time.perf_counter() < deadline:
-                msg = hil.bus.recv(timeout=max(0.0, deadline - time.perf_counter()))
+                msg = hil.recv(max(0.0, deadline - time.perf_counter()))
                 if msg is not None:
                     hil.handle(msg)
             spare = deadline - time.perf_counter() - 2e-4
@@ -222,9 +273,13 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
                                    f"{hil.tick}: the controller has stopped")
                 hil.emulation.resend()
         else:
-            while (msg := hil.bus.recv(timeout=0.0)) is not None:
+            while (msg := hil.recv(0.0)) is not None:
                 hil.handle(msg)
         hil.advance()
     wall = time.perf_counter() - t0
+    off = hil.torque_off_tick
+    after = (1e3 * (off - hil.last_command_tick) / sim.loop_hz
+             if off >= 0 and hil.last_command_tick >= 0 else None)
     return {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall,
-            "watchdog_trips": hil.status.watchdog_trips}
+            "watchdog_trips": hil.status.watchdog_trips, "bad_frames": hil.status.bad_frames,
+            "torque_off_after_last_command_ms": after}

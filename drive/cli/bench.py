@@ -1,5 +1,6 @@
 """``jointsense bench accuracy``: observer accuracy against the thesis's table 1.1 targets;
-``jointsense bench step``: time and memory of the hot paths.
+``jointsense bench step``: time and memory of the hot paths; ``jointsense bench faults``: the
+fault matrix.
 
 Runs four lockstep HIL scenarios per observer (free move, free-hand impact, collision-test
 device impact, static push) on a plant 10 % off the nominal model; see docs/metrics.md.
@@ -36,6 +37,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     step.add_argument("--json", action="store_true", help="print JSON instead of a table")
     step.add_argument("--repeats", type=int, default=5, help="repeated runs (default 5)")
     step.set_defaults(func=run_step)
+    faults = actions.add_parser("faults", help="every injected fault type against the demo",
+                                description="Every fault type of hil/faults.py against the "
+                                "demo: detected, detection time, acted on, crash, records, exit "
+                                "code, safe state (docs/faults.md).")
+    faults.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    faults.add_argument("--out", type=Path, metavar="DIR", help="write faults.json and "
+                        "faults.md into DIR")
+    faults.add_argument("--short", action="store_true", help="a few types (the CI matrix)")
+    faults.add_argument("--no-cross", action="store_true",
+                        help="skip the cross-process cases (kills, flood, foreign datagram)")
+    faults.add_argument("--workers", type=int, default=None, help="process pool size")
+    faults.set_defaults(func=run_faults)
 
 
 def _jsonable(v: Any) -> Any:
@@ -108,3 +121,20 @@ def run_step(args: argparse.Namespace) -> int:
     for name, b in out["bus_load"].items():
         print(f"  {name:<22}{b['frames_per_tick']:>12.2f}{b['total_pct']:>15.1f} %")
     return 0
+
+
+def run_faults(args: argparse.Namespace) -> int:
+    from drive.tools.bench import faults
+
+    if args.workers is not None and args.workers < 1:
+        raise UsageError("--workers must be >= 1")
+    result = faults.run_all(short=args.short, workers=args.workers, cross=not args.no_cross)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "faults.json").write_text(json.dumps(_jsonable(result), indent=2) + "\n")
+        (args.out / "faults.md").write_text(faults.markdown(result))
+    if args.json:
+        print(json.dumps(_jsonable(result), indent=2))
+    else:
+        print(faults.markdown(result))
+    return 0 if result["passed"] else 1

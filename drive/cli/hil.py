@@ -12,6 +12,7 @@ from drive.errors import UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.scenario import SCENARIOS
 from firmware_py.tomlconf import as_dict, dumps
+from hil.faults import parse
 from hil.params import load_plant
 from hil.server import HilDrive, serve
 
@@ -21,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__)
     add_bus_arguments(p)
     add_drive_arguments(p, hil=True)
+    p.add_argument("--inject", action="append", default=[], metavar="SPEC",
+                   help="inject a fault: TYPE@START[:DURATION][,value=V][,rate=R][,seed=S] "
+                        "(repeatable; types in hil/faults.py)")
     p.add_argument("--plant", metavar="FILE", help="plant parameters (TOML); default built in")
     p.add_argument("--scenario", choices=sorted(SCENARIOS),
                    help="apply a scenario's plant set-up (e.g. the demo's hand)")
@@ -37,6 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def main(args: argparse.Namespace) -> int:
     plant = load_plant(args.plant)
     plant = replace(plant, drive=drive_overrides(args, plant.drive, ("0.5", "0.6")))
+    if args.inject:
+        plant = replace(plant, faults=plant.faults + tuple(parse(s) for s in args.inject))
     if args.scenario:
         plant = SCENARIOS[args.scenario]().plant_params(plant)
     if args.print_plant:

@@ -68,6 +68,7 @@ class JointsenseProfile(DriveProfile):
         self._row = dict.fromkeys(self._streams, 0)
         self.rejections: dict[str, int] = {}
         self.drive_rejections = 0  # feedbacks in which the drive said it refused a command
+        self._refused_row = 0
         self.lost = 0  # feedback ticks never received (counter gaps)
         self._ctl_counter = 0
 
@@ -82,8 +83,12 @@ class JointsenseProfile(DriveProfile):
     def waiting_for(self) -> str:
         if self._fb_counter < 0:
             return "no Feedback frame"
-        return ("Feedback without FeedbackAux: the drive has no load encoder "
-                "(set loop.use_load_encoder = false)")
+        if self._fb_counter == self._done:
+            return f"no Feedback frame after counter {self._done}"
+        if self._aux_counter < 0:
+            return ("Feedback without FeedbackAux: the drive has no load encoder "
+                    "(set loop.use_load_encoder = false)")
+        return f"Feedback {self._fb_counter} without its FeedbackAux"
 
     def _reject(self, name: str, why: str) -> None:
         self.rejected += 1
@@ -127,6 +132,12 @@ class JointsenseProfile(DriveProfile):
             fb.drive_fault = bool(sig["Fault"])
             if sig["Rejected"]:
                 self.drive_rejections += 1
+                self._refused_row += 1
+                if self._refused_row >= self.max_rejected and not self.fault_reason:
+                    self.fault_reason = (f"the drive refused our commands {self._refused_row} "
+                                         "ticks in a row (late, corrupt or forged set points)")
+            else:
+                self._refused_row = 0
             self._fb_counter = int(sig["Counter"])
             self.lost += self._streams["Feedback"].gap
             if not self.use_aux:

@@ -29,3 +29,16 @@ class Emulation(abc.ABC):
     @abc.abstractmethod
     def handle(self, msg: can.Message) -> None:
         """Apply one received frame; frames for other nodes or of no interest are ignored."""
+
+    @abc.abstractmethod
+    def fault_ids(self) -> dict:
+        """IDs for fault injection: ``feedback`` (list), ``setpoint``, ``control``."""
+
+    def forge(self, tick: int) -> list[tuple[int, bytes]]:
+        """A stranger's plausible-looking feedback for ``tick`` (only where frames can be
+        sealed: a protocol without a checksum needs no forging to be fooled)."""
+        return []
+
+    @abc.abstractmethod
+    def reset(self) -> None:
+        """The drive rebooted: protocol counters and modes start again."""

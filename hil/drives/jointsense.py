@@ -3,6 +3,8 @@ a heartbeat every 100 ticks, and a latching command watchdog."""
 
 from __future__ import annotations
 
+import math
+
 import can
 
 from drive.protocol import COUNTER_MASK, NodeProtocol
@@ -21,16 +23,41 @@ class JointsenseDrive(Emulation):
         self._id_fb, self._id_aux, self._id_hb = ids["Feedback"], ids["FeedbackAux"], ids[
             "Heartbeat"]
         self._ctl_counter = -1  # the last DriveControl counter taken
+        self.tick0 = 0  # the tick the drive (re)started at: its counters count from there
         self.rejected = False  # a command was refused since the last feedback
 
     def _send(self, fid: int, name: str, signals: dict) -> None:
         signals["Checksum"] = 0
-        self.hil.send(fid, self.proto.seal(name, self.proto.encode_saturated(name, signals)))
+        self.hil.send(fid, self.proto.seal(name, self.proto.encode_saturated(name, signals)),
+                      feedback=name != "Heartbeat")
+
+    def fault_ids(self) -> dict:
+        return {"feedback": [self._id_fb, self._id_aux], "setpoint": self._id_sp,
+                "control": self._id_ctrl}
+
+    def forge(self, tick: int) -> list[tuple[int, bytes]]:
+        """Feedback + FeedbackAux for ``tick``, sealed, with the link 2 deg off."""
+        s, enc = self.hil.sensors, self.proto.encode_saturated
+        shift = math.radians(2.0)
+        counter = (tick - self.tick0) & COUNTER_MASK
+        fb = enc("Feedback", {"MotorAngle": s.motor_angle + shift * self.hil.plant.ratio,
+                              "MotorSpeed": s.motor_speed, "Iq": s.iq, "Fault": 0,
+                              "Rejected": 0, "Counter": counter, "Checksum": 0})
+        aux = enc("FeedbackAux", {"LoadAngle": s.load_angle + shift,
+                                  "PhaseCurrent": s.phase_current, "Counter": counter,
+                                  "Checksum": 0})
+        return [(self._id_fb, self.proto.seal("Feedback", fb)),
+                (self._id_aux, self.proto.seal("FeedbackAux", aux))]
+
+    def reset(self) -> None:
+        self.tick0 = self.hil.x.tick
+        self._ctl_counter = -1
+        self.hil.status.heartbeat = 0
 
     def publish(self) -> bool:
         hil = self.hil
         s, x, st = hil.sensors, hil.x, hil.status
-        counter = x.tick & COUNTER_MASK
+        counter = (x.tick - self.tick0) & COUNTER_MASK
         self._send(self._id_fb, "Feedback", {
             "MotorAngle": s.motor_angle, "MotorSpeed": s.motor_speed, "Iq": s.iq,
             "Fault": 1 if st.state == FAULT else 0, "Rejected": 1 if self.rejected else 0,
@@ -90,7 +117,7 @@ class JointsenseDrive(Emulation):
                 self._refuse(FAULT_CHECKSUM)
                 return
             iq, counter = checked
-            if counter != (hil.x.tick & COUNTER_MASK):
+            if counter != ((hil.x.tick - self.tick0) & COUNTER_MASK):
                 self._refuse(FAULT_COUNTER)  # a stale, replayed or early set point
                 return
             if abs(iq) > hil.params.motor.current_limit:

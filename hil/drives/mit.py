@@ -51,6 +51,14 @@ class MitDrive(Emulation):
     def resend(self) -> None:
         self._reply()
 
+    def reset(self) -> None:
+        self.zero = 0.0
+        self.due = False
+
+    def fault_ids(self) -> dict:
+        return {"feedback": [self.host_id], "setpoint": self.hil.node_id,
+                "control": self.hil.node_id}
+
     def handle(self, msg: can.Message) -> None:
         hil = self.hil
         if msg.arbitration_id != hil.node_id or msg.is_extended_id:

@@ -116,6 +116,15 @@ class ODriveDrive(Emulation):
         self._send("Get_Encoder_Estimates")
 
     # -- what the drive takes ---------------------------------------------------------------
+    def reset(self) -> None:
+        self.own_errors = 0
+        self.control_mode = 3  # it boots in position control again
+        self.current_limit = self.hil.params.motor.current_limit
+
+    def fault_ids(self) -> dict:
+        return {"feedback": [self.ids["Get_Encoder_Estimates"], self.ids["Get_Iq"]],
+                "setpoint": self.ids["Set_Input_Torque"], "control": self.ids["Set_Axis_State"]}
+
     def handle(self, msg: can.Message) -> None:
         name = self.by_id.get(msg.arbitration_id)
         if name is None or msg.is_extended_id:
