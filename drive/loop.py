@@ -20,6 +20,7 @@ from typing import Any
 import can
 import cantools
 
+from drive import interrupt
 from drive.client import DriveClient
 from drive.errors import BusError, ConfigError, ProtocolError
 from drive.guard import FeedbackGuard, GuardState
@@ -184,7 +185,8 @@ class ControlLoop:
                 return False
             if self.on_frame(msg):
                 break
-        self._tick()
+        with interrupt.atomic():
+            self._tick()
         return True
 
     def missed(self) -> None:

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
-import threading
 from collections.abc import Sequence
 
+from drive import interrupt
 from drive.errors import Terminated
 from firmware_py.errors import JointsenseError
 
@@ -33,11 +32,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: every JointsenseError becomes one line on stderr and exit status 2."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    previous = signal.getsignal(signal.SIGTERM)
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _terminate)  # SIGTERM unwinds like Ctrl-C
     try:
-        return int(args.func(args) or 0)
+        with interrupt.handled():  # SIGTERM unwinds like Ctrl-C, never inside a tick
+            return int(args.func(args) or 0)
     except JointsenseError as exc:
         print(f"jointsense {args.command}: error: {exc}", file=sys.stderr)
         return 2
@@ -48,13 +45,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # the reader went away (e.g. | head): not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    finally:
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, previous)
-
-
-def _terminate(signum: int, frame: object) -> None:
-    raise Terminated()
 
 
 if __name__ == "__main__":

@@ -85,7 +85,10 @@ class MitDrive(Emulation):
             tau = (c["Kp"] * (c["Position"] - p) + c["Kd"] * (c["Velocity"] - s.motor_speed
                                                                 / self.gear) + c["Torque"])
             iq = tau / (self.kt * self.gear)
-            hil.set_current(iq if math.isfinite(iq) else 0.0)
+            if math.isfinite(iq) and abs(iq) <= hil.params.motor.current_limit:
+                hil.set_current(iq)
+            else:  # refused, never clamped into use; the timeout then makes it limp
+                hil.status.bad_frames += 1
             self.due = True
         if hil.realtime:  # on the wall clock a real actuator answers at once
             self._reply()

@@ -3,7 +3,8 @@
 IDLE <-> CLOSED_LOOP_CONTROL; torque only in closed loop and in torque control; errors latch
 until Clear_Errors; Estop and watchdog expiry go to IDLE with their error; cyclic messages at
 their configured rates (``[drive]`` of the plant, in ms, 0 = off); RTR and DLC-0 requests of a
-Get_ message are answered at once; torque = K_t i_q, limited by Set_Limits' current."""
+Get_ message are answered at once; torque = K_t i_q. A torque beyond Set_Limits' current is
+refused with an error (the project's rule for every drive; a real ODrive clamps it)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from drive.profiles.odrive import (
     CMD,
     ESTOP_ERROR,
     IDLE,
+    RANGE_ERROR,
     TORQUE_CONTROL,
     WATCHDOG_ERROR,
     dbc_name,
@@ -23,7 +25,7 @@ from drive.profiles.odrive import (
 )
 from drive.protocol import saturating_encoder
 from hil.drives.base import Emulation
-from hil.server import ENABLED, FAULT_ESTOP, FAULT_WATCHDOG
+from hil.server import ENABLED, FAULT_ESTOP, FAULT_RANGE, FAULT_WATCHDOG
 
 TWO_PI = 2.0 * math.pi
 TRUTH_BASE = 0x700  # the HIL's truth frames sit at 0x700 and up
@@ -67,6 +69,8 @@ class ODriveDrive(Emulation):
             word |= WATCHDOG_ERROR[self.fw]
         if faults & FAULT_ESTOP:
             word |= ESTOP_ERROR[self.fw]
+        if faults & FAULT_RANGE:
+            word |= RANGE_ERROR[self.fw]
         return word
 
     def _signals(self, name: str) -> dict:
@@ -161,11 +165,13 @@ class ODriveDrive(Emulation):
                                      hil.params.motor.current_limit)
         elif name == "Set_Input_Torque":
             iq = float(sig["Input_Torque"]) / self.kt
-            if not (st.state == ENABLED and self.control_mode == TORQUE_CONTROL
-                    and math.isfinite(iq)):
-                iq = 0.0
-            lim = self.current_limit
-            hil.set_current(max(-lim, min(lim, iq)))  # ODrive limits the torque it applies
+            if not math.isfinite(iq) or abs(iq) > self.current_limit:
+                st.bad_frames += 1
+                hil.fault(FAULT_RANGE)  # refused and latched, never clamped into use
+                return
+            if not (st.state == ENABLED and self.control_mode == TORQUE_CONTROL):
+                iq = 0.0  # torque only in closed-loop torque control
+            hil.set_current(iq)
 
     def _decode(self, name: str, data: bytes | bytearray) -> dict:
         m = self.db.get_message_by_name(dbc_name(name, self.fw))

@@ -1,0 +1,57 @@
+"""SIGINT and SIGTERM that never tear a tick in half.
+
+The handlers raise ``KeyboardInterrupt`` (``Terminated`` for SIGTERM) where the process is,
+except inside a tick of the control loop (``atomic``): there the request waits for the tick's
+end, so that a tick's command, records and counters are always all written or all absent.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+
+from drive.errors import Terminated
+
+_state = {"atomic": False, "pending": 0}
+
+
+def _raise(signum: int) -> None:
+    raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+def _handler(signum: int, frame: object) -> None:
+    if _state["atomic"]:
+        _state["pending"] = signum
+        return
+    _raise(signum)
+
+
+@contextlib.contextmanager
+def atomic() -> Iterator[None]:
+    """A region no signal interrupts; a signal that came during it is raised at its end."""
+    _state["atomic"] = True
+    try:
+        yield
+    finally:
+        _state["atomic"] = False
+    signum, _state["pending"] = _state["pending"], 0
+    if signum:
+        _raise(signum)
+
+
+@contextlib.contextmanager
+def handled() -> Iterator[None]:
+    """Install the handlers for the duration (main thread only; elsewhere a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in old:
+        signal.signal(s, _handler)
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -1,0 +1,294 @@
+"""Faults and hostile frames: nothing corrupt is acted on, no frame crashes a process, every
+fault is surfaced (a faulted run sends disable, keeps its records and exits non-zero)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import can
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from drive.bus import virtual_pair
+from drive.cli import main
+from drive.guard import FeedbackGuard, GuardState
+from drive.loop import ControlLoop
+from drive.profiles import for_profile, make_profile
+from drive.profiles.jointsense import E2EReceiver
+from drive.protocol import NodeProtocol
+from drive.scenario import demo, hold
+from drive.sim import run_in_process
+from drive.tools.bench import faults as bench_faults
+from firmware_py.config import ControllerConfig
+from firmware_py.step import Feedback
+from hil.faults import parse
+from hil.params import PlantParams
+from hil.server import ENABLED, FAULT, HilDrive
+
+PROTO = NodeProtocol(1)
+
+
+def _frame(fid: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+
+
+def test_e2e_receiver_takes_only_the_next_counter() -> None:
+    r = E2EReceiver()
+    assert r.check(5, b"a") == "ok"
+    assert r.check(5, b"a") == "duplicate"
+    assert r.check(5, b"b") == "conflict"  # the same tick with other content: forged
+    assert r.check(0, b"c").startswith("stale")  # 5 behind: a replay
+    assert r.check(6, b"d") == "ok" and r.gap == 0
+    assert r.check(9, b"e") == "ok" and r.gap == 2  # two lost
+    assert r.check(1, b"f") == "ok" and r.gap == 7  # wraps at 16
+
+
+def test_drive_refuses_an_out_of_range_setpoint_and_never_clamps_it(plant) -> None:
+    ctl, bus = virtual_pair()
+    try:
+        hil = HilDrive(bus, plant, 1)
+        hil.enable()
+        hil.handle(_frame(PROTO.ids["Setpoint"], PROTO.setpoint(19.0, 0)))  # valid CRC, 19 A
+        assert hil.pending is None and hil.status.state == FAULT
+        assert hil.status.faults & 0x40  # command out of range
+        hil.publish()
+        fb = None
+        while (m := ctl.recv(timeout=0.0)) is not None:
+            if m.arbitration_id == PROTO.ids["Feedback"]:
+                fb = PROTO.decode("Feedback", m.data)
+        assert fb is not None and fb["Fault"] == 1 and fb["Rejected"] == 1
+        hil.advance()
+        assert hil.applied == 0.0 and not hil.u.torque_on
+    finally:
+        ctl.shutdown()
+        bus.shutdown()
+
+
+def test_drive_control_needs_checksum_and_next_counter(plant) -> None:
+    hil = HilDrive(virtual_pair()[1], plant, 1)
+    for garbage in (b"\x01\x00", b"\x01\x00\x00\x00", bytes(4)):
+        hil.handle(_frame(PROTO.ids["DriveControl"], garbage))
+    assert hil.status.state == 0 and hil.status.bad_frames == 3
+
+    def control(req: int, counter: int) -> can.Message:
+        data = PROTO.encode("DriveControl", {"Request": req, "Mode": 0, "WatchdogMs": 0,
+                                             "Counter": counter, "Checksum": 0})
+        return _frame(PROTO.ids["DriveControl"], PROTO.seal("DriveControl", data))
+
+    hil.handle(control(1, 4))
+    assert hil.status.state == ENABLED
+    hil.handle(control(2, 4))  # a replay of counter 4: refused
+    assert hil.status.state == ENABLED
+    hil.handle(control(2, 5))
+    assert hil.status.state == 0
+
+
+def test_guard_rules() -> None:
+    cfg = ControllerConfig()
+    g = FeedbackGuard(cfg, use_load=True)
+    s = GuardState()
+    fb = Feedback(motor_angle=10.0, motor_speed=0.0, iq=0.0, load_angle=10.0 / cfg.model.ratio)
+    assert g.check(s, fb, 0.0, True) == ""
+    fb.motor_angle += 3.0  # 3 rad in 1 ms at the motor: 3000 rad/s
+    assert "motor encoder jumped" in g.check(s, fb, 0.0, True)
+    s = GuardState()
+    fb = Feedback(motor_angle=10.0, load_angle=10.0 / cfg.model.ratio)
+    g.check(s, fb, 0.0, True)
+    fb.load_angle += 0.01  # 10 mrad per tick: 10 rad/s at the link
+    assert "load encoder jumped" in g.check(s, fb, 0.0, True)
+    s = GuardState()
+    fb = Feedback(motor_angle=10.0, load_angle=10.0 / cfg.model.ratio)
+    g.check(s, fb, 0.0, True)
+    for _ in range(40):  # the load creeps away from the motor at 1 mrad per tick
+        fb.load_angle += 0.001
+        why = g.check(s, fb, 0.0, True)
+        if why:
+            break
+    assert "encoders disagree" in why
+    s = GuardState()
+    fb = Feedback(motor_angle=0.0, load_angle=0.0, iq=0.0)
+    results = [g.check(s, fb, 5.0, True) for _ in range(30)]  # 5 A asked, 0 A measured
+    assert results[5] == "" and "does not follow" in results[-1]
+    assert "non-finite" in g.check(GuardState(), Feedback(motor_angle=math.nan), 0.0, True)
+
+
+@pytest.mark.parametrize("spec, reason", [
+    ("drop@0.3:0.02", "feedback lost"),
+    ("forge@0.3", "motor encoder jumped"),
+    ("setpoint_forge@0.3:0.05,value=30", "the drive reports a fault"),
+    ("jump@0.3,value=0.5", "an encoder jump"),
+    ("stuck_load@0.3:0.5", "encoders disagree"),
+    ("current_offset@0.3:0.5,value=3", "does not follow"),
+    ("delay@0.3:0.01,value=3", "refused our commands"),
+])
+def test_injected_faults_fault_the_run_and_send_disable(spec, reason, tmp_path) -> None:
+    sc = demo()
+    plant = replace(sc.plant_params(PlantParams()), faults=(parse(spec),))
+    res = run_in_process(plant, ControllerConfig(), sc, tmp_path)
+    assert res.loop.faulted and reason in res.loop.faults[0].reason
+    fault_t = res.loop.faults[0].t
+    assert 0.3 <= fault_t < 0.35
+    # disable went out on the tick of the fault, and the drive's stage went off
+    log = can.LogReader(str(tmp_path / "bus.log"))
+    disables = [m.timestamp for m in log if m.arbitration_id == PROTO.ids["DriveControl"]
+                and PROTO.decode("DriveControl", m.data)["Request"] == 2]
+    assert disables and min(abs(t - fault_t) for t in disables) <= 0.006
+    assert res.hil.torque_off_tick >= 0
+    rows = (tmp_path / "signals.csv").read_text().count("\n") - 1
+    assert rows == res.loop.stats.ticks
+
+
+def test_feedback_loss_is_a_fault_within_5_ms() -> None:
+    sc = demo()
+    plant = replace(sc.plant_params(PlantParams()), faults=(parse("kill_hil@0.3"),))
+    res = run_in_process(plant, ControllerConfig(), sc)
+    f = res.loop.faults[0]
+    assert f.reason.startswith("feedback lost: jointsense node 1 sent no complete feedback")
+    assert f.tick - 300 <= 5  # the drive's last feedback was tick 299
+
+
+def test_short_fault_matrix_passes() -> None:
+    """The CI matrix: every type in it detected, nothing acted on, complete, non-zero exits."""
+    result = bench_faults.run_all(short=True, workers=2, cross=False)
+    misses = [r for r in result["faults"] if not bench_faults._passes(r)]
+    assert not misses, misses
+    by_type = {r["type"]: r for r in result["faults"]}
+    assert by_type["replay"]["detected"] and not by_type["replay"]["faulted"]
+    assert by_type["kill_controller"]["safe_state_s"] <= 0.020  # the drive's 20 ms watchdog
+
+
+def test_a_faulted_demo_exits_non_zero_with_its_report(tmp_path, capsys) -> None:
+    plant = tmp_path / "plant.toml"
+    plant.write_text('faults = [{kind = "jump", start_s = 0.3, value = 0.5}]\n')
+    out = tmp_path / "out"
+    assert main(["demo", "--plant", str(plant), "--out", str(out)]) == 3
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("result          FAULTED at 0.300 s: motor angle moved")
+    report = json.loads((out / "report.json").read_text())
+    assert report["result"] == "faulted" and report["exit_code"] == 3
+    assert report["faults"][0]["reason"].startswith("motor angle moved")
+    rows = (out / "signals.csv").read_text().count("\n") - 1
+    assert rows == report["ticks"]
+
+
+def _wait_for_rows(path, rows: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and path.read_text().count("\n") > rows:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{path} did not reach {rows} rows")
+
+
+@pytest.mark.parametrize("sig, code, name", [(15, 143, "SIGTERM"), (2, 130, "SIGINT")])
+def test_signals_disable_flush_and_report(tmp_path, sig, code, name) -> None:
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "drive.cli", "demo", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_rows(out / "signals.csv", 400, 60.0)  # it has started stepping
+        os.kill(proc.pid, sig)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == code, stderr
+    assert "Traceback" not in stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["result"] == name and report["exit_code"] == code
+    assert stdout.splitlines()[0].startswith(f"result          stopped by {name}")
+    rows = (out / "signals.csv").read_text().count("\n") - 1
+    assert rows == report["ticks"] and 0 < rows < 5000
+    log = list(can.LogReader(str(out / "bus.log")))
+    last_ctl = [m for m in log if m.arbitration_id == PROTO.ids["DriveControl"]][-1]
+    assert PROTO.decode("DriveControl", last_ctl.data)["Request"] == 2  # disable sent
+
+
+@pytest.mark.parametrize("toml, message", [
+    ("[model]\nratio = 1e-9\n", "model.ratio must be in 1..10000"),
+    ("[loop]\nrate_hz = 1e9\n", "loop.rate_hz must be in 100..10000 Hz"),
+    ("[collision]\nretract_deg = -5.0\n", "collision.retract_deg must be in (0, 90]"),
+    ("[observer]\nbandwidth_hz = 600.0\n", "below the loop's Nyquist frequency 500 Hz"),
+    ("[limits]\ncurrent = 12.0\n", "above the drive's own limit 10 A"),
+    ("[limits]\nposition_max_deg = 400.0\n", "within +-360 deg"),
+    ("[limits]\nload_speed = 1e6\n", "limits.load_speed must be in (0, 100]"),
+])
+def test_unsafe_configurations_are_refused(toml, message, tmp_path, capsys) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(toml)
+    assert main(["demo", "--config", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+
+
+def test_an_impossible_initial_angle_is_refused(tmp_path, capsys) -> None:
+    p = tmp_path / "p.toml"
+    p.write_text("[simulation]\ninitial_deg = 1e6\n")
+    assert main(["demo", "--plant", str(p), "--out", str(tmp_path / "o")]) == 2
+    assert "simulation.initial_deg must be within +-180 deg" in capsys.readouterr().err
+
+
+frames = st.builds(lambda fid, data, rtr: can.Message(arbitration_id=fid, data=data,
+                                                      is_extended_id=False, is_remote_frame=rtr,
+                                                      dlc=len(data)),
+                   st.one_of(st.integers(0, 0x7FF), st.sampled_from(
+                       [0x20, 0x21, 0x22, 0x23, 0x24, 0x25, 0x29, 0x34, 0x3C, 0x00, 0x01,
+                        0x701, 0x721])),
+                   st.binary(max_size=8), st.booleans())
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(frames, max_size=20))
+def test_no_frame_raises_out_of_any_profile(msgs) -> None:
+    for name in ("jointsense", "odrive", "mit"):
+        base = ControllerConfig()
+        prof = make_profile(for_profile(replace(base, drive=replace(
+            base.drive, profile=name, watchdog_confirmed=True))))
+        prof.check_rates = False
+        for m in msgs:
+            if m.arbitration_id in prof.rx_ids:
+                try:
+                    prof.feed(m)
+                except Exception as exc:  # the only exception a profile may raise is its verdict
+                    from drive.errors import ProtocolError
+
+                    assert isinstance(exc, ProtocolError)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(frames, max_size=30))
+def test_random_frames_never_change_the_drives_command(msgs) -> None:
+    """Without one valid, sealed, current set point, the emulated drives apply nothing."""
+    for name in ("jointsense", "odrive", "mit"):
+        p = PlantParams()
+        hil = HilDrive(virtual_pair()[1], replace(p, drive=replace(p.drive, profile=name)), 1)
+        hil.status.state = ENABLED
+        for m in msgs:
+            hil.handle(m)
+        if name == "jointsense":  # only a sealed set point with the right counter moves it
+            assert hil.pending is None or any(
+                PROTO.check_setpoint(m.data) is not None for m in msgs)
+        hil.advance()
+        assert math.isfinite(hil.applied) and abs(hil.applied) <= p.motor.current_limit
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                 HealthCheck.function_scoped_fixture])
+@given(st.lists(frames, max_size=30))
+def test_the_receive_path_never_raises(msgs) -> None:
+    ctl, other = virtual_pair()
+    try:
+        loop = ControlLoop(ctl, ControllerConfig(), hold(1.0, 0.0))
+        for m in msgs:
+            loop.on_frame(m)  # never raises, whatever the frame
+        assert loop.stats.ticks == 0 or not loop.faulted or loop.faults
+    finally:
+        ctl.shutdown()
+        other.shutdown()
