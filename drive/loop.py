@@ -19,7 +19,7 @@ from drive.protocol import NodeProtocol
 from drive.record import BusRecorder, SignalRecorder
 from drive.scenario import Scenario
 from firmware_py.config import ControllerConfig
-from firmware_py.step import Command, Controller, Setpoint
+from firmware_py.step import Command, Setpoint, make_controller
 
 
 @dataclass
@@ -44,7 +44,7 @@ class ControlLoop:
         if not (lo <= -cfg.limits.current and cfg.limits.current <= hi):
             raise ConfigError(f"limits.current {cfg.limits.current} A is beyond the "
                               f"Setpoint frame's range {hi} A")
-        self.controller = Controller(cfg)
+        self.controller = make_controller(cfg)
         self.x = self.controller.initial_state()
         self.cmd = Command()
         self.sp = Setpoint()

@@ -16,6 +16,7 @@ from firmware_py.tomlconf import from_mapping, load_toml, require
 
 ObserverKind = Literal["none", "lpf_dob", "medob", "hosm", "flex_kf"]
 Reaction = Literal["none", "compliant", "float", "stop_hold", "retract"]
+Arithmetic = Literal["float", "fixed"]
 
 
 @dataclass(frozen=True)
@@ -199,12 +200,15 @@ class Loop:
     telemetry_every: int = 10
     use_load_encoder: bool = True
     watchdog_ms: int = 20
+    arithmetic: Arithmetic = "float"  # "fixed": the integer twin of the step (firmware_py.fixed)
 
     def __post_init__(self) -> None:
         require(self.rate_hz > 0, "loop.rate_hz must be > 0")
         require(1 <= self.node_id <= 31, "loop.node_id must be in 1..31")
         require(self.telemetry_every >= 1, "loop.telemetry_every must be >= 1")
         require(1 <= self.watchdog_ms <= 255, "loop.watchdog_ms must be in 1..255")
+        require(self.arithmetic in ("float", "fixed"), "loop.arithmetic must be 'float' or "
+                "'fixed'")
 
 
 @dataclass(frozen=True)

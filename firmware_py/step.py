@@ -292,3 +292,12 @@ class Controller:
         cmd.saturated = iq_sat != iq_ref
         cmd.reaction = x.reaction
         cmd.fault = x.fault
+
+
+def make_controller(cfg: ControllerConfig) -> Any:
+    """The step ``cfg.loop.arithmetic`` names: ``Controller``, or its fixed-point twin."""
+    if cfg.loop.arithmetic == "fixed":
+        from firmware_py.fixed import FixedController
+
+        return FixedController(cfg)
+    return Controller(cfg)

@@ -1,0 +1,201 @@
+"""Fixed-point twins of the friction feedforward and of the lpf_dob and flex_kf observers.
+
+Each is built from its float counterpart (the design, filter coefficients and Kalman gain come
+from there) and only its per-tick arithmetic is integer. Formats: ``firmware_py.fixed.q``.
+"""
+
+from __future__ import annotations
+
+from array import array
+from dataclasses import dataclass, field
+
+from firmware_py.config import ControllerConfig
+from firmware_py.errors import ConfigError
+from firmware_py.fixed.lut import ExpNegSqLut
+from firmware_py.fixed.q import (
+    ANG_L,
+    ANG_M,
+    MOM_L,
+    SPD_L,
+    SPD_M,
+    TQ_L,
+    TQ_M,
+    UNIT,
+    Alu,
+    acc_terms,
+    clamp,
+    gain,
+    shr,
+    word,
+)
+from firmware_py.friction import FrictionFeedforward
+from firmware_py.observers.flex_kf import FRICTION_ERROR_BOUND, FlexKf
+from firmware_py.observers.iir import Iir
+from firmware_py.observers.lpf_dob import TAU_D_BOUND, LpfDob
+
+IIR_EXTRA = 16  # extra fraction bits of the 64-bit filter memories
+
+
+@dataclass(slots=True)
+class FixedInput:
+    """What an observer sees at a tick, as words (``ObserverInput`` in fixed point)."""
+
+    tau_m: int = 0  # TQ_M
+    theta_m: int = 0  # ANG_M
+    omega_m: int = 0  # SPD_M
+    theta_l: int = 0  # ANG_L, valid when has_l
+    has_l: bool = False
+    tau_f: int = 0  # TQ_M
+    tau_g: int = 0  # TQ_L
+
+
+class FixedFriction:
+    """``FrictionFeedforward.torque`` + ``spring_torque``: SPD_M, ANG_M in, TQ_M out."""
+
+    def __init__(self, ff: FrictionFeedforward) -> None:
+        self.enabled = ff.enabled
+        self.stribeck = ff.model == "stribeck"
+        self.dead_zone = word(ff.dead_zone, SPD_M)
+        self.blend_end = word(2.0 * ff.dead_zone, SPD_M)
+        self.coulomb = word(ff.coulomb, TQ_M)
+        self.delta = word(ff.stiction - ff.coulomb, TQ_M)
+        self.exp = ExpNegSqLut(1.0 / ff.stribeck_speed, SPD_M.frac)
+        self.viscous = gain(ff.viscous, SPD_M.frac, TQ_M.frac)
+        self.quadratic = gain(ff.quadratic, SPD_M.frac, TQ_M.frac)
+        self.inv_dz = gain(1.0 / ff.dead_zone if ff.dead_zone > 0 else 0.0, SPD_M.frac,
+                           UNIT.frac)
+        self.spring = gain(ff.spring_rate, ANG_M.frac, TQ_M.frac)
+        self.theta_0 = word(ff.theta_0, ANG_M)
+
+    def torque(self, alu: Alu, omega_m: int, theta_m: int) -> int:
+        """Friction feedforward at the motor (seed 002 eq. 16, seed 003 eq. 3, dead-zone blend
+        of seed 000 sec. 2.4.3), plus the spring-rate term."""
+        if not self.enabled:
+            return 0
+        spring = alu.mulg(self.spring, alu.sub(theta_m, self.theta_0)) if self.spring.c else 0
+        a = -omega_m if omega_m < 0 else omega_m
+        if a <= self.dead_zone:
+            return spring
+        level = self.coulomb
+        if self.stribeck:
+            level = alu.add(level, alu.mul(self.delta, self.exp(alu, a), UNIT.frac))
+        slope = alu.add(alu.mulg(self.viscous, a),
+                        alu.mul(alu.mulg(self.quadratic, a), a, SPD_M.frac))
+        mag = alu.add(level, slope)
+        if a < self.blend_end:
+            mag = alu.mul(mag, alu.mulg(self.inv_dz, a - self.dead_zone), UNIT.frac)
+        return alu.add(mag if omega_m > 0 else -mag, spring)
+
+
+class FixedIir:
+    """``Iir`` in transposed direct form II: 32-bit input and output, 64-bit memories with
+    ``IIR_EXTRA`` more fraction bits than the output."""
+
+    def __init__(self, iir: Iir, q_in: int, q_out: int) -> None:
+        qz = q_out + IIR_EXTRA
+        self.n = len(iir.b) - 1
+        self.b = tuple(gain(v, q_in, qz) for v in iir.b)
+        self.a = tuple(gain(v, q_out, qz) for v in iir.a)
+        self.zi = tuple(gain(v, q_in, qz) for v in iir.memory(1.0))
+
+    def memory(self, x0: int) -> array:
+        """Memories at the steady state of the constant input word x0."""
+        return array("q", (shr(g.c * x0, g.s) for g in self.zi))
+
+    def step(self, alu: Alu, z: array, x: int) -> int:
+        b, a, n = self.b, self.a, self.n
+        y = alu.sat32(shr(alu.acc64(shr(b[0].c * x, b[0].s) + (z[0] if n else 0)), IIR_EXTRA))
+        for k in range(n):
+            nxt = z[k + 1] if k + 1 < n else 0
+            z[k] = alu.acc64(shr(b[k + 1].c * x, b[k + 1].s) - shr(a[k + 1].c * y, a[k + 1].s)
+                             + nxt)
+        return y
+
+
+@dataclass(slots=True)
+class FixedLpfDobState:
+    zq: array = field(default_factory=lambda: array("q"))
+    zd: array = field(default_factory=lambda: array("q"))
+
+
+class FixedLpfDob:
+    """``LpfDob`` (seed 000 eq. 3.6): tau_d hat = Q u - Q s (J omega_L), in TQ_L."""
+
+    def __init__(self, cfg: ControllerConfig) -> None:
+        f = LpfDob(cfg)
+        self.name, self.detection_floor = f.name, f.detection_floor
+        self.ratio = gain(f.ratio, TQ_M.frac, TQ_L.frac)
+        self.momentum = gain(f.j / f.ratio, SPD_M.frac, MOM_L.frac)
+        self.q = FixedIir(f.q, TQ_L.frac, TQ_L.frac)
+        self.qs = FixedIir(f.qs, MOM_L.frac, TQ_L.frac)
+        self.bound = word(TAU_D_BOUND, TQ_L)
+
+    def _u(self, alu: Alu, inp: FixedInput) -> int:
+        return alu.sub(alu.mulg(self.ratio, alu.sub(inp.tau_m, inp.tau_f)), inp.tau_g)
+
+    def init_state(self, alu: Alu, inp: FixedInput) -> FixedLpfDobState:
+        return FixedLpfDobState(zq=self.q.memory(self._u(alu, inp)),
+                                zd=self.qs.memory(alu.mulg(self.momentum, inp.omega_m)))
+
+    def update(self, alu: Alu, s: FixedLpfDobState, inp: FixedInput) -> int:
+        y = self.q.step(alu, s.zq, self._u(alu, inp))
+        v = self.qs.step(alu, s.zd, alu.mulg(self.momentum, inp.omega_m))
+        return clamp(alu.sub(y, v), -self.bound, self.bound)
+
+
+@dataclass(slots=True)
+class FixedFlexKfState:
+    x: array = field(default_factory=lambda: array("i"))
+    p: array = field(default_factory=lambda: array("i"))
+
+
+class FixedFlexKf:
+    """``FlexKf``'s prediction and fixed-gain correction (seed 000 eq. 2.2 to 2.4) on
+    32-bit states: theta_M ANG_M, omega_M SPD_M, theta_L ANG_L, omega_L SPD_L, tau_d TQ_L and,
+    with the friction state, tau_fe TQ_M; inputs [tau_M - tau_f TQ_M, tau_g TQ_L, b ANG_L]."""
+
+    def __init__(self, cfg: ControllerConfig) -> None:
+        f = FlexKf(cfg)
+        fmt = [ANG_M.frac, SPD_M.frac, ANG_L.frac, SPD_L.frac, TQ_L.frac]
+        if f.n == 6 and f.i_f == 5:
+            fmt.append(TQ_M.frac)
+        elif f.n != 5:
+            raise ConfigError("fixed point: flex_kf with a rate state is not available")
+        self.name, self.detection_floor = f.name, f.detection_floor
+        self.n, self.i_f = f.n, f.i_f
+        self.use_l = len(f.rows) == 2
+        ufmt = (TQ_M.frac, TQ_L.frac, ANG_L.frac)
+        self.ad = tuple(tuple(gain(v, fmt[k], fmt[r]) for k, v in enumerate(row))
+                        for r, row in enumerate(f.ad))
+        self.bd = tuple(tuple(gain(v, ufmt[j], fmt[r]) for j, v in enumerate(row))
+                        for r, row in enumerate(f.bd))
+        self.k_m = tuple(gain(g[0], ANG_M.frac, fmt[r]) for r, g in enumerate(f.gain))
+        self.k_l = tuple(gain(g[1], ANG_L.frac, fmt[r]) if self.use_l else gain(0.0, 0, 0)
+                         for r, g in enumerate(f.gain))
+        self.half_bl = word(f.half_bl, ANG_L)
+        self.inv_ratio = gain(f.inv_ratio, ANG_M.frac, ANG_L.frac)
+        self.bound = word(TAU_D_BOUND, TQ_L)
+        self.fric_bound = word(FRICTION_ERROR_BOUND, TQ_M)
+
+    def init_state(self, alu: Alu, inp: FixedInput) -> FixedFlexKfState:
+        x = array("i", [0] * self.n)
+        x[0] = inp.theta_m
+        x[2] = inp.theta_l if inp.has_l else alu.mulg(self.inv_ratio, inp.theta_m)
+        return FixedFlexKfState(x=x, p=array("i", [0] * self.n))
+
+    def update(self, alu: Alu, s: FixedFlexKfState, inp: FixedInput) -> int:
+        x, p = s.x, s.p
+        u = (alu.sub(inp.tau_m, inp.tau_f), inp.tau_g,
+             clamp(alu.sub(alu.mulg(self.inv_ratio, x[0]), x[2]), -self.half_bl, self.half_bl))
+        for r in range(self.n):  # x- = Ad x + Bd u
+            p[r] = alu.sat32(acc_terms(alu, self.ad[r], x) + acc_terms(alu, self.bd[r], u))
+        e0 = alu.sub(inp.theta_m, p[0])
+        use_l = self.use_l and inp.has_l
+        e1 = alu.sub(inp.theta_l, p[2]) if use_l else 0
+        for r in range(self.n):  # x = x- + K (y - C x-)
+            km, kl = self.k_m[r], self.k_l[r]
+            x[r] = alu.sat32(p[r] + shr(km.c * e0, km.s) + (shr(kl.c * e1, kl.s) if use_l else 0))
+        x[4] = clamp(x[4], -self.bound, self.bound)
+        if self.i_f >= 0:
+            x[self.i_f] = clamp(x[self.i_f], -self.fric_bound, self.fric_bound)
+        return x[4]
