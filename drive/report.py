@@ -12,8 +12,9 @@ from drive.scenario import Scenario
 
 
 def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
-              bus: str, clock: str) -> dict[str, Any]:
-    """The figures of one run; truth figures need the HIL's truth frames."""
+              bus: str, clock: str, timing: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The figures of one run; truth figures need the HIL's truth frames. ``timing``: the
+    late-tick statistics of a host-owned clock (``TickScheduler.stats``), in real time."""
     stats = loop.stats
     sim_s = stats.ticks * loop.dt
     target = math.radians(scenario.target_deg)
@@ -39,7 +40,13 @@ def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
         "wall_s": wall_s,
         "sim_s": sim_s,
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
+        "late_ticks": _finite(timing) if timing else None,
     }
+
+
+def _finite(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
+            for k, v in d.items()}
 
 
 def print_report(report: dict[str, Any]) -> None:
@@ -56,6 +63,11 @@ def print_report(report: dict[str, Any]) -> None:
         f"wall time       {report['wall_s']:.2f} s, real-time factor "
         f"{report['realtime_factor']:.2f}",
     ]
+    late = report.get("late_ticks")
+    if late:
+        lines.append(f"tick timing     {late['on_time_pct']:.2f} % on time, late p50 "
+                     f"{late['late_p50_us']:.0f} us, p99 {late['late_p99_us']:.0f} us, max "
+                     f"{late['late_max_us']:.0f} us, {late['missed']} missed (HIL clock)")
     print("\n".join(lines))
 
 

@@ -11,6 +11,7 @@ import can
 
 from drive.errors import BusError
 from drive.protocol import NodeProtocol
+from drive.schedule import TickScheduler
 from hil.params import PlantParams
 from hil.plant import Plant, PlantInput, Sensors
 
@@ -166,7 +167,7 @@ class HilDrive:
 
 
 def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
-          start_timeout: float = 30.0, resend_s: float = 0.02) -> dict[str, float]:
+          start_timeout: float = 30.0, resend_s: float = 0.02) -> dict:
     """Run the HIL as its own process until ``duration_s`` of simulated time.
 
     Lockstep: tick k+1 starts only once the set point for tick k has arrived (feedback is
@@ -179,20 +180,16 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
     if not hil.wait_for_controller(start_timeout):
         raise BusError(f"no controller on the bus within {start_timeout:g} s")
     t0 = time.perf_counter()
-    period = 1.0 / sim.loop_hz
-    for k in range(n_ticks):
+    sched = TickScheduler(1.0 / sim.loop_hz)
+    sched.start()
+    for _ in range(n_ticks):
         hil.publish()
         if realtime:
-            deadline = t0 + (k + 1) * period
-            while hil.pending is None and time.perf_counter() < deadline:
-                msg = hil.bus.recv(timeout=max(0.0, deadline - time.perf_counter()))
+            while hil.pending is None and (left := sched.remaining()) > 0:
+                msg = hil.bus.recv(timeout=left)
                 if msg is not None:
                     hil.handle(msg)
-            spare = deadline - time.perf_counter() - 2e-4
-            if spare > 0:
-                time.sleep(spare)
-            while time.perf_counter() < deadline:  # the last 0.2 ms by spinning
-                pass
+            sched.wait()  # sleep, then spin to the deadline
         else:
             waited = 0.0
             while not hil.poll(resend_s):
@@ -203,4 +200,7 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
                 hil.publish()
         hil.advance()
     wall = time.perf_counter() - t0
-    return {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall}
+    out: dict = {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall}
+    if realtime:
+        out["timing"] = sched.stats()
+    return out

@@ -36,6 +36,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     step.add_argument("--json", action="store_true", help="print JSON instead of a table")
     step.add_argument("--repeats", type=int, default=5, help="repeated runs (default 5)")
     step.set_defaults(func=run_step)
+    fx = actions.add_parser("fixedpoint", help="fixed-point step against the float step",
+                            description="Shadow runs (both steps on the same feedback) of the "
+                            "demo and the accuracy scenarios: deviation of iq_ref and tau_d_hat "
+                            "in % of full scale, overflows, saturations, detection tick; and the "
+                            "accuracy scenarios with the fixed step driving the plant.")
+    fx.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    fx.add_argument("--seeds", type=int, default=1,
+                    help="plant noise seeds per variant (default 1)")
+    fx.add_argument("--short", action="store_true", help="shorter scenarios (smoke test)")
+    fx.set_defaults(func=run_fixedpoint)
 
 
 def _jsonable(v: Any) -> Any:
@@ -104,4 +114,14 @@ def run_step(args: argparse.Namespace) -> int:
     print(f"{'Feedback decode':<24}{c['feedback_decode_us']:>10.1f}")
     print(f"in-process lockstep demo: real-time factor {lo['realtime_factor_median']:.2f} "
           f"(median of {lo['runs']:.0f})")
+    return 0
+
+
+def run_fixedpoint(args: argparse.Namespace) -> int:
+    from drive.tools.bench import fixedpoint
+
+    if args.seeds < 1:
+        raise UsageError("--seeds must be >= 1")
+    out = fixedpoint.run_all(args.seeds, args.short)
+    print(json.dumps(_jsonable(out), indent=2) if args.json else fixedpoint.format_table(out))
     return 0

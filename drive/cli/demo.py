@@ -12,6 +12,7 @@ from drive.bus import add_bus_arguments, bus_config, describe
 from drive.errors import BusError, UsageError
 from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import demo
+from drive.schedule import add_realtime_arguments, realtime_request
 from drive.sim import run_controller_on_bus, run_in_process
 from firmware_py.config import load_config
 from firmware_py.tomlconf import as_dict, dumps
@@ -28,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help="controller parameters (TOML)")
     p.add_argument("--realtime", action="store_true",
                    help="with a named bus: the HIL ticks on the wall clock")
+    add_realtime_arguments(p)
     p.set_defaults(func=main)
 
 
@@ -48,13 +50,18 @@ def main(args: argparse.Namespace) -> int:
     config = bus_config(args)
     if config is None and args.realtime:
         raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
+    rt = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
+    rt += [] if args.cpus is None else ["--cpus", ",".join(map(str, sorted(args.cpus)))]
+    if rt:
+        print(f"jointsense demo: controller: {realtime_request(args)}")
+    timing = None
     if config is None:
         result = run_in_process(plant, cfg, scenario, out)
         loop, wall, missed, clock = result.loop, result.wall_s, result.hil.status.missed, "lockstep"
     else:
-        loop, wall, missed, clock = run_with_hil_process(config, plant, cfg, scenario, out,
-                                                         args.realtime)
-    report = summarise(loop, scenario, wall, missed, describe(config), clock)
+        loop, wall, missed, clock, timing = run_with_hil_process(config, plant, cfg, scenario,
+                                                                 out, args.realtime, rt)
+    report = summarise(loop, scenario, wall, missed, describe(config), clock, timing)
     write_report(out, report)
     plot_signals(out / "signals.csv", out / "plot.png", cfg.model.ratio)
     print_report(report)
@@ -63,7 +70,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
-                node: int) -> list[str]:
+                node: int, extra: list[str] | None = None) -> list[str]:
     """The ``jointsense hil`` command line for the same bus."""
     cmd = [sys.executable, "-m", "drive.cli", "hil", "-i", str(config["interface"]),
            "--plant", str(plant_file), "--duration", str(duration), "--node", str(node)]
@@ -71,16 +78,17 @@ def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
         cmd += ["-c", str(config["channel"])]
     if config.get("bitrate"):
         cmd += ["-b", str(config["bitrate"])]
-    return cmd + (["--realtime"] if realtime else [])
+    return cmd + (["--realtime"] if realtime else []) + (extra or [])
 
 
 def run_with_hil_process(config: dict, plant: PlantParams, cfg, scenario, out: Path,
-                         realtime: bool):
+                         realtime: bool, extra: list[str] | None = None):
     """Start ``jointsense hil`` as a separate process on the bus, then run the controller."""
     with tempfile.TemporaryDirectory() as tmp:
         plant_file = Path(tmp) / "plant.toml"
         plant_file.write_text(dumps(as_dict(plant)))
-        cmd = hil_command(config, plant_file, scenario.duration_s, realtime, cfg.loop.node_id)
+        cmd = hil_command(config, plant_file, scenario.duration_s, realtime, cfg.loop.node_id,
+                          extra)
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
         try:
             loop, wall = run_controller_on_bus(config, cfg, scenario, out)
@@ -96,4 +104,5 @@ def run_with_hil_process(config: dict, plant: PlantParams, cfg, scenario, out: P
 
     stats = json.loads(err.strip().splitlines()[-1])
     clock = "real time" if realtime else "lockstep"
-    return loop, wall, int(stats["missed"]), f"{clock}, HIL in a separate process"
+    return (loop, wall, int(stats["missed"]), f"{clock}, HIL in a separate process",
+            stats.get("timing"))

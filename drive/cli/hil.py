@@ -9,6 +9,7 @@ import sys
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus
 from drive.errors import UsageError
 from drive.scenario import SCENARIOS
+from drive.schedule import add_realtime_arguments, realtime_request
 from firmware_py.tomlconf import as_dict, dumps
 from hil.params import load_plant
 from hil.server import HilDrive, serve
@@ -24,6 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
     p.add_argument("--realtime", action="store_true", help="wall-clock ticks instead of lockstep")
     p.add_argument("--node", type=int, default=1, help="drive node id (default 1)")
+    add_realtime_arguments(p)
     p.add_argument("--start-timeout", type=float, default=30.0,
                    help="lockstep: seconds to wait for a controller (default 30)")
     p.add_argument("--print-plant", action="store_true",
@@ -44,6 +46,8 @@ def main(args: argparse.Namespace) -> int:
     if config is None:
         raise UsageError("name a bus (-i/-c, or python-can's environment/config); "
                          "'jointsense demo' runs the HIL in-process")
+    if args.rt_priority is not None or args.cpus is not None:
+        print(f"jointsense hil: {realtime_request(args)}", file=sys.stderr)
     bus = open_bus(config)
     try:
         hil = HilDrive(bus, plant, node_id=args.node)

@@ -15,6 +15,7 @@ from firmware_py.fixed.lut import ExpNegSqLut
 from firmware_py.fixed.q import (
     ANG_L,
     ANG_M,
+    KF_ANG_M,
     MOM_L,
     SPD_L,
     SPD_M,
@@ -34,6 +35,8 @@ from firmware_py.observers.iir import Iir
 from firmware_py.observers.lpf_dob import TAU_D_BOUND, LpfDob
 
 IIR_EXTRA = 16  # extra fraction bits of the 64-bit filter memories
+KF_EXTRA = 16  # extra fraction bits of flex_kf's 64-bit prediction and innovation
+M_SHIFT = KF_ANG_M.frac - ANG_M.frac
 
 
 @dataclass(slots=True)
@@ -123,7 +126,7 @@ class FixedLpfDob:
 
     def __init__(self, cfg: ControllerConfig) -> None:
         f = LpfDob(cfg)
-        self.name, self.detection_floor = f.name, f.detection_floor
+        self.name = f.name
         self.ratio = gain(f.ratio, TQ_M.frac, TQ_L.frac)
         self.momentum = gain(f.j / f.ratio, SPD_M.frac, MOM_L.frac)
         self.q = FixedIir(f.q, TQ_L.frac, TQ_L.frac)
@@ -145,23 +148,23 @@ class FixedLpfDob:
 
 @dataclass(slots=True)
 class FixedFlexKfState:
-    x: array = field(default_factory=lambda: array("i"))
-    p: array = field(default_factory=lambda: array("i"))
+    x: array = field(default_factory=lambda: array("i"))  # 32-bit states
+    p: array = field(default_factory=lambda: array("q"))  # 64-bit prediction scratch
 
 
 class FixedFlexKf:
     """``FlexKf``'s prediction and fixed-gain correction (seed 000 eq. 2.2 to 2.4) on
-    32-bit states: theta_M ANG_M, omega_M SPD_M, theta_L ANG_L, omega_L SPD_L, tau_d TQ_L and,
+    32-bit states: theta_M KF_ANG_M, omega_M SPD_M, theta_L ANG_L, omega_L SPD_L, tau_d TQ_L and,
     with the friction state, tau_fe TQ_M; inputs [tau_M - tau_f TQ_M, tau_g TQ_L, b ANG_L]."""
 
     def __init__(self, cfg: ControllerConfig) -> None:
         f = FlexKf(cfg)
-        fmt = [ANG_M.frac, SPD_M.frac, ANG_L.frac, SPD_L.frac, TQ_L.frac]
+        fmt = [KF_ANG_M.frac, SPD_M.frac, ANG_L.frac, SPD_L.frac, TQ_L.frac]
         if f.n == 6 and f.i_f == 5:
             fmt.append(TQ_M.frac)
         elif f.n != 5:
             raise ConfigError("fixed point: flex_kf with a rate state is not available")
-        self.name, self.detection_floor = f.name, f.detection_floor
+        self.name = f.name
         self.n, self.i_f = f.n, f.i_f
         self.use_l = len(f.rows) == 2
         ufmt = (TQ_M.frac, TQ_L.frac, ANG_L.frac)
@@ -169,32 +172,35 @@ class FixedFlexKf:
                         for r, row in enumerate(f.ad))
         self.bd = tuple(tuple(gain(v, ufmt[j], fmt[r]) for j, v in enumerate(row))
                         for r, row in enumerate(f.bd))
-        self.k_m = tuple(gain(g[0], ANG_M.frac, fmt[r]) for r, g in enumerate(f.gain))
+        self.k_m = tuple(gain(g[0], KF_ANG_M.frac, fmt[r]) for r, g in enumerate(f.gain))
         self.k_l = tuple(gain(g[1], ANG_L.frac, fmt[r]) if self.use_l else gain(0.0, 0, 0)
                          for r, g in enumerate(f.gain))
         self.half_bl = word(f.half_bl, ANG_L)
-        self.inv_ratio = gain(f.inv_ratio, ANG_M.frac, ANG_L.frac)
+        self.inv_ratio = gain(f.inv_ratio, KF_ANG_M.frac, ANG_L.frac)
+        self.inv_ratio_in = gain(f.inv_ratio, ANG_M.frac, ANG_L.frac)
         self.bound = word(TAU_D_BOUND, TQ_L)
         self.fric_bound = word(FRICTION_ERROR_BOUND, TQ_M)
 
     def init_state(self, alu: Alu, inp: FixedInput) -> FixedFlexKfState:
         x = array("i", [0] * self.n)
-        x[0] = inp.theta_m
-        x[2] = inp.theta_l if inp.has_l else alu.mulg(self.inv_ratio, inp.theta_m)
-        return FixedFlexKfState(x=x, p=array("i", [0] * self.n))
+        x[0] = alu.sat32(inp.theta_m << M_SHIFT)
+        x[2] = inp.theta_l if inp.has_l else alu.mulg(self.inv_ratio_in, inp.theta_m)
+        return FixedFlexKfState(x=x, p=array("q", [0] * self.n))
 
     def update(self, alu: Alu, s: FixedFlexKfState, inp: FixedInput) -> int:
-        x, p = s.x, s.p
+        x, p, ext = s.x, s.p, KF_EXTRA
         u = (alu.sub(inp.tau_m, inp.tau_f), inp.tau_g,
              clamp(alu.sub(alu.mulg(self.inv_ratio, x[0]), x[2]), -self.half_bl, self.half_bl))
-        for r in range(self.n):  # x- = Ad x + Bd u
-            p[r] = alu.sat32(acc_terms(alu, self.ad[r], x) + acc_terms(alu, self.bd[r], u))
-        e0 = alu.sub(inp.theta_m, p[0])
+        for r in range(self.n):  # x- = Ad x + Bd u, kept with KF_EXTRA more bits
+            p[r] = alu.acc64(acc_terms(alu, self.ad[r], x, ext)
+                             + acc_terms(alu, self.bd[r], u, ext))
+        e0 = alu.acc64((inp.theta_m << (ext + M_SHIFT)) - p[0])
         use_l = self.use_l and inp.has_l
-        e1 = alu.sub(inp.theta_l, p[2]) if use_l else 0
-        for r in range(self.n):  # x = x- + K (y - C x-)
+        e1 = alu.acc64((inp.theta_l << ext) - p[2]) if use_l else 0
+        for r in range(self.n):  # x = x- + K (y - C x-), rounded once into the 32-bit state
             km, kl = self.k_m[r], self.k_l[r]
-            x[r] = alu.sat32(p[r] + shr(km.c * e0, km.s) + (shr(kl.c * e1, kl.s) if use_l else 0))
+            acc = p[r] + shr(km.c * e0, km.s) + (shr(kl.c * e1, kl.s) if use_l else 0)
+            x[r] = alu.sat32(shr(alu.acc64(acc), ext))
         x[4] = clamp(x[4], -self.bound, self.bound)
         if self.i_f >= 0:
             x[self.i_f] = clamp(x[self.i_f], -self.fric_bound, self.fric_bound)

@@ -142,6 +142,9 @@ def to_float(w: int, frac: int) -> float:
 # --- the format of every signal (docs/fixed-point.md lists ranges and resolutions) ---------
 
 ANG_M = QFormat("motor angle", 17, "rad")  # +-16384 rad: the whole Feedback.MotorAngle range
+# flex_kf's motor angle: +-2048 rad, beyond the overtravel fault (|theta_L| < 105 deg, i.e.
+# 407 rad at the motor); an offset beyond it saturates and is counted
+KF_ANG_M = QFormat("motor angle (flex_kf state)", 20, "rad")
 SPD_M = QFormat("motor speed", 19, "rad/s")  # +-4096 rad/s
 ANG_L = QFormat("link angle", 28, "rad")  # +-8 rad
 SPD_L = QFormat("link speed", 25, "rad/s")  # +-64 rad/s
@@ -151,7 +154,7 @@ TQ_M = QFormat("motor torque", 28, "N m")  # +-8 N m (tau_m, tau_f, the friction
 MOM_L = QFormat("link momentum", 21, "N m s")  # +-1024 N m s (J omega_L of lpf_dob)
 CUR = QFormat("current", 24, "A")  # +-128 A
 UNIT = QFormat("dimensionless", ONE_FRAC, "")  # +-2 (cos, blends)
-FORMATS = (ANG_M, SPD_M, ANG_L, SPD_L, ACC_L, TQ_L, TQ_M, MOM_L, CUR, UNIT)
+FORMATS = (ANG_M, KF_ANG_M, SPD_M, ANG_L, SPD_L, ACC_L, TQ_L, TQ_M, MOM_L, CUR, UNIT)
 
 
 def word(v: float, fmt: QFormat) -> int:
@@ -163,9 +166,10 @@ def word(v: float, fmt: QFormat) -> int:
     return w
 
 
-def acc_terms(alu: Alu, gains: tuple[Gain, ...], xs) -> int:
-    """sum_k gains[k] * xs[k] in a 64-bit accumulator (each product rounded to the output)."""
+def acc_terms(alu: Alu, gains: tuple[Gain, ...], xs, extra: int = 0) -> int:
+    """sum_k gains[k] * xs[k] in a 64-bit accumulator, with ``extra`` more fraction bits than
+    the output (each product rounded once to that)."""
     acc = 0
     for g, x in zip(gains, xs, strict=True):
-        acc += shr(g.c * x, g.s)
+        acc += shr(g.c * x, g.s - extra) if g.s >= extra else (g.c * x) << (extra - g.s)
     return alu.acc64(acc)

@@ -118,7 +118,6 @@ class FixedState:
 
 class _NoObserver:
     name = "none"
-    detection_floor = 0.0
 
     def init_state(self, alu: Alu, inp: FixedInput) -> None:
         return None

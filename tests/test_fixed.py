@@ -1,0 +1,212 @@
+"""The fixed-point twin of the step: integer-only hot path, formats, accuracy vs the float step."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+import firmware_py.fixed as fixed_pkg
+from drive.cli import main
+from drive.tools.bench.fixedpoint import shadow_demo
+from firmware_py.config import ControllerConfig
+from firmware_py.errors import ConfigError
+from firmware_py.fixed import FixedController
+from firmware_py.fixed.lut import CosLut, ExpNegSqLut, PowLut
+from firmware_py.fixed.q import ANG_L, SPD_M, Alu, gain, shr, to_word
+from firmware_py.fixed.step import (
+    FixedCommand,
+    FixedCore,
+    FixedFeedback,
+    FixedSetpoint,
+    FixedState,
+)
+from firmware_py.friction import exp_neg_sq
+from firmware_py.fxmath import PowTable
+from firmware_py.step import Command, Controller, Feedback, Setpoint, make_controller
+from firmware_py.tomlconf import replace
+
+FIXED_DIR = str(Path(fixed_pkg.__file__).parent)
+
+
+def _floats_in(obj, seen: set[int]) -> list[str]:
+    """Paths of every float reachable from ``obj``'s attributes (constants and state)."""
+    if id(obj) in seen:
+        return []
+    seen.add(id(obj))
+    if isinstance(obj, float):
+        return ["."]
+    if isinstance(obj, bool | int | str | type(None)):
+        return []
+    if isinstance(obj, dict):
+        items = list(obj.items())
+    elif isinstance(obj, list | tuple):
+        items = list(enumerate(obj))
+    elif hasattr(obj, "typecode"):  # array.array: its type code says it all
+        return [] if obj.typecode in "bBhHiIlLqQ" else ["array"]
+    else:
+        names = list(getattr(obj, "__dict__", {})) + [
+            n for c in type(obj).__mro__ for n in getattr(c, "__slots__", ())]
+        items = [(n, getattr(obj, n)) for n in names if hasattr(obj, n)]
+    out = []
+    for k, v in items:
+        out += [f"{k}{p}" for p in _floats_in(v, seen)]
+    return out
+
+
+def _trace_floats(fn, *args) -> int:
+    """Run fn(*args) with opcode tracing; count the opcodes of package code that see a float
+    in a local variable or return one."""
+    hits = {"n": 0, "where": set()}
+
+    def local(frame, event, arg):
+        if event == "opcode":
+            for name, v in frame.f_locals.items():
+                if isinstance(v, float):
+                    hits["n"] += 1
+                    hits["where"].add(f"{frame.f_code.co_name}:{name}")
+        elif event == "return" and isinstance(arg, float):
+            hits["n"] += 1
+            hits["where"].add(f"{frame.f_code.co_name}:return")
+        return local
+
+    def global_(frame, event, arg):
+        if frame.f_code.co_filename.startswith(FIXED_DIR):
+            frame.f_trace_opcodes = True
+            return local
+        return None
+
+    sys.settrace(global_)
+    try:
+        fn(*args)
+    finally:
+        sys.settrace(None)
+    assert not hits["where"], sorted(hits["where"])
+    return hits["n"]
+
+
+def _recorded_ticks(cfg: ControllerConfig, n: int):
+    """Feedback and set points of the first ``n`` ticks of the lockstep demo under ``cfg``."""
+    return shadow_demo(cfg, ticks=n, keep_inputs=True).inputs
+
+
+@pytest.mark.parametrize("kind", ["lpf_dob", "flex_kf"])
+def test_the_fixed_step_has_no_float_in_its_hot_path(kind) -> None:
+    cfg = replace(ControllerConfig(), {"observer": {"kind": kind},
+                                       "impedance": {"type": 1, "r_d": 2.0}})
+    core = FixedController(cfg).core
+    assert _floats_in(core.__dict__, set()) == []  # every constant of the core is an int
+    a = core.alu
+    words = [((to_word(f.motor_angle, 17, a), to_word(f.motor_speed, 19, a),
+               to_word(f.iq, 24, a), to_word(f.load_angle, 28, a)),
+              (to_word(s.position, 28, a), s.enable, s.run, s.clear_fault))
+             for f, s in _recorded_ticks(cfg, 2060)]  # through the hand impact at 2.0 s
+    fb, sp, cmd = FixedFeedback(has_l=True), FixedSetpoint(), FixedCommand()
+    x = FixedState()
+    seen = []
+
+    def run(lo: int, hi: int) -> None:
+        for (fb.theta_m, fb.omega_m, fb.iq, fb.theta_l), (
+                sp.position, sp.enable, sp.run, sp.clear_fault) in words[lo:hi]:
+            core.step(x, fb, sp, cmd)
+            seen.append(cmd.collision)
+
+    assert _trace_floats(run, 0, 40) == 0  # start-up: observer initialisation, enable
+    run(40, 1990)
+    assert _trace_floats(run, 1990, 2060) == 0  # the impact and its detection
+    assert any(seen[1990:]) and not any(seen[:1990])
+    assert _floats_in(x, set()) == [] and _floats_in(cmd, set()) == []
+    assert core.alu.overflows == 0
+
+
+def test_the_hot_path_code_has_no_float_literal() -> None:
+    from firmware_py.fixed import lut, observers, q
+
+    hot = [FixedCore.step, observers.FixedFriction.torque, observers.FixedIir.step,
+           observers.FixedLpfDob.update, observers.FixedLpfDob._u, observers.FixedFlexKf.update,
+           lut.CosLut.__call__, lut.ExpNegSqLut.__call__, lut.PowLut.__call__, lut._interp,
+           q.shr, q.clamp, q.acc_terms, *(getattr(q.Alu, n) for n in
+                                           ("sat32", "acc64", "add", "sub", "mulg", "mul"))]
+    for fn in hot:
+        codes = [fn.__code__]
+        while codes:
+            code = codes.pop()
+            assert not [c for c in code.co_consts if isinstance(c, float)], fn.__qualname__
+            codes += [c for c in code.co_consts if hasattr(c, "co_consts")]
+
+
+def test_a_float_in_the_core_would_be_caught() -> None:
+    core = FixedCore(ControllerConfig())
+    core.threshold = 4.0  # a float constant sneaks in
+
+    def leaky() -> None:
+        t = core.threshold * 2
+        del t
+
+    leaky.__code__ = leaky.__code__.replace(co_filename=FIXED_DIR + "/fake.py")
+    with pytest.raises(AssertionError, match="leaky:t"):
+        _trace_floats(leaky)
+    assert _floats_in(core.__dict__, set()) == ["threshold."]
+
+
+def test_gains_keep_thirty_bits_and_saturate() -> None:
+    for k in (1e-9, 3.3e-4, 0.999, 1.0, 222.18, 1.2e4):
+        g = gain(k, 20, 24)
+        assert 2**30 <= abs(g.c) < 2**31
+        x = 123456789
+        assert shr(g.c * x, g.s) == pytest.approx(k * x * 16, rel=2e-9, abs=1)
+    alu = Alu()
+    assert alu.add(2**31 - 10, 100) == 2**31 - 1 and alu.overflows == 1
+    assert alu.mul(-(2**30), 2**30, 20) == -(2**31) and alu.overflows == 2
+    assert to_word(1e9, 28, alu) == 2**31 - 1 and alu.saturations == 1
+    with pytest.raises(ConfigError, match="beyond a 32-bit word"):
+        gain(1e12, 0, 20)
+
+
+def test_tables_match_the_float_helpers() -> None:
+    alu = Alu()
+    cos = CosLut(ANG_L.frac)
+    assert max(abs(cos(alu, to_word(t / 100, 28, alu)) / 2**30 - math.cos(t / 100))
+               for t in range(-700, 700)) < 5e-6
+    e = ExpNegSqLut(1 / 20.0, SPD_M.frac)
+    assert max(abs(e(alu, to_word(w / 10, 19, alu)) / 2**30 - exp_neg_sq(w / 200))
+               for w in range(0, 700)) < 1e-6
+    p, ref = PowLut(0.5, 100.0, 20, 20), PowTable(0.5, 100.0)
+    assert max(abs(p(alu, to_word(v / 100, 20, alu)) / 2**20 - ref(v / 100))
+               for v in range(-12000, 12000, 7)) < 1e-5
+    assert alu.overflows == 0
+
+
+@pytest.mark.parametrize("kind,imp", [("lpf_dob", 2), ("flex_kf", 1), ("flex_kf", 2)])
+def test_the_twin_follows_the_float_step_on_the_same_feedback(kind, imp) -> None:
+    cfg = replace(ControllerConfig(), {"observer": {"kind": kind},
+                                               "impedance": {"type": imp, "r_d": 1.5}})
+    r = shadow_demo(cfg, ticks=2100)
+    assert r.max_pct["iq_ref"] < 0.5 and r.max_pct["tau_d_hat"] < 0.5
+    assert r.max_pct["iq_ref"] > 0.0  # they are two different arithmetics
+    assert r.detect_float is not None and r.detect_float == r.detect_fixed
+    assert r.overflows == 0
+
+
+def test_arithmetic_selects_the_step_and_refuses_what_it_lacks() -> None:
+    base = ControllerConfig()
+    assert isinstance(make_controller(base), Controller)
+    fixed = replace(base, {"loop": {"arithmetic": "fixed"}})
+    ctl = make_controller(fixed)
+    assert isinstance(ctl, FixedController)
+    x, cmd = ctl.initial_state(), Command()
+    ctl.step(x, Feedback(motor_angle=math.nan), Setpoint(enable=True), cmd)
+    assert cmd.fault and cmd.iq_ref == 0.0  # non-finite input: a safe stop
+    with pytest.raises(ConfigError, match="observer 'hosm' is not available"):
+        make_controller(replace(fixed, {"observer": {"kind": "hosm"}}))
+    with pytest.raises(ConfigError, match=r"loop\.arithmetic"):
+        replace(base, {"loop": {"arithmetic": "double"}})
+
+
+def test_the_demo_runs_on_the_fixed_step(tmp_path, capsys) -> None:
+    conf = tmp_path / "c.toml"
+    conf.write_text('[loop]\narithmetic = "fixed"\n')
+    assert main(["demo", "--config", str(conf), "--out", str(tmp_path / "o")]) == 0
+    assert "detected at 2.0" in capsys.readouterr().out

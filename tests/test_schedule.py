@@ -1,0 +1,88 @@
+"""The tick scheduler's deadline arithmetic on a fake clock, and the real-time request."""
+
+from __future__ import annotations
+
+import os
+import random
+
+import pytest
+
+from drive.errors import UsageError
+from drive.schedule import TickScheduler, set_realtime
+
+
+class FakeClock:
+    """Time advances 20 us per reading and by what sleep asks plus a seeded oversleep."""
+
+    def __init__(self, oversleep_s: float = 0.0, seed: int = 1) -> None:
+        self.t = 1234.5678  # an offset like perf_counter's
+        self.over = oversleep_s
+        self.rng = random.Random(seed)
+
+    def clock(self) -> float:
+        self.t += 2e-5
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s + (self.rng.uniform(0.0, self.over) if self.over else 0.0)
+
+
+def test_no_drift_over_a_million_ticks() -> None:
+    fake = FakeClock(oversleep_s=1.5e-4)  # oversleep below the spin margin
+    period = 1e-3
+    sched = TickScheduler(period, clock=fake.clock, sleep=fake.sleep, spin_s=2e-4)
+    sched.start()
+    t0 = fake.t
+    worst = 0.0
+    for _ in range(1_000_000):
+        worst = max(worst, sched.wait())
+    # the millionth deadline is exactly t0 + 1e6 periods, and every wake-up was on time
+    assert sched.deadline(1_000_000) == pytest.approx(t0 + 1000.0, abs=1e-9)
+    assert fake.t - (t0 + 1000.0) < 2.1e-5
+    assert worst < 2.1e-5
+    st = sched.stats()
+    assert st["on_time_pct"] == 100.0 and st["missed"] == 0 and st["ticks"] == 1_000_000
+
+
+def test_late_ticks_are_counted_and_do_not_shift_the_grid() -> None:
+    fake = FakeClock()
+    sched = TickScheduler(1e-3, clock=fake.clock, sleep=fake.sleep)
+    sched.start()
+    t0 = fake.t
+    for k in range(1, 101):
+        if k in (10, 50):
+            fake.t += 2.5e-3  # a stall: this tick wakes 1.5 ms late, the next ones on time
+        late = sched.wait()
+        assert late >= 0.0
+        if k in (10, 50):
+            assert late > 1e-3
+        elif k not in (11, 12, 51, 52):
+            assert late < 2.1e-5
+    assert fake.t == pytest.approx(t0 + 0.1, abs=2.1e-5)
+    st = sched.stats()
+    # the stalled ticks are missed (a period late), the ones after them late but caught up
+    assert st["missed"] == 2 and st["late"] == 4
+    assert st["on_time_pct"] == pytest.approx(96.0)
+    assert st["late_max_us"] > 1000.0 and st["late_p50_us"] < 21.0
+
+
+@pytest.mark.parametrize("bad", [0.0, -1e-3, float("nan"), float("inf")])
+def test_bad_periods_are_refused(bad) -> None:
+    with pytest.raises(UsageError, match="period"):
+        TickScheduler(bad)
+
+
+def test_realtime_request_refuses_bad_values_and_explains_refusals(monkeypatch) -> None:
+    with pytest.raises(UsageError, match=r"--rt-priority must be in 1\.\.99"):
+        set_realtime(0, None)
+    with pytest.raises(UsageError, match="--cpus"):
+        set_realtime(None, {999})
+
+    def refuse(*args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    msg = set_realtime(10, {0})
+    assert "SCHED_FIFO not allowed here" in msg and "CPU affinity not allowed" in msg
+    assert set_realtime(None, None) == "normal scheduler"
