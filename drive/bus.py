@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import time
 import uuid
+from queue import Empty, SimpleQueue
 from typing import Any
 
 import can
@@ -51,11 +53,44 @@ def open_bus(config: dict[str, Any]) -> can.BusABC:
         raise BusError(f"cannot open bus {name}: {exc}") from None
 
 
+class PairBus(can.BusABC):
+    """One end of an in-process pair of buses, as python-can's ``virtual`` bus behaves for
+    two ends (the receiver gets is_rx, the channel and the arrival time; no echo) but without
+    its deep copy: the receiver gets a new header over the sender's payload. A frame is not
+    to be changed once sent."""
+
+    def __init__(self, channel: str, inbox: SimpleQueue, outbox: SimpleQueue,
+                 **kwargs: Any) -> None:
+        self.channel_info = f"in-process pair {channel}"
+        self._channel = channel
+        self._inbox = inbox
+        self._outbox = outbox
+        super().__init__(channel=channel, **kwargs)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._is_shutdown:
+            raise can.CanOperationError("Cannot operate on a closed bus")
+        self._outbox.put(can.Message(
+            timestamp=time.time(), arbitration_id=msg.arbitration_id,
+            is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+            is_error_frame=msg.is_error_frame, channel=self._channel, dlc=msg.dlc,
+            data=msg.data, is_fd=msg.is_fd, is_rx=True, bitrate_switch=msg.bitrate_switch,
+            error_state_indicator=msg.error_state_indicator))
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        try:
+            if timeout is not None and timeout <= 0:
+                return self._inbox.get_nowait(), False
+            return self._inbox.get(timeout=timeout), False
+        except Empty:
+            return None, False
+
+
 def virtual_pair() -> tuple[can.BusABC, can.BusABC]:
-    """Two ends of a fresh in-process virtual bus (controller, HIL)."""
+    """Two ends of a fresh in-process bus (controller, HIL)."""
     channel = f"jointsense-{uuid.uuid4().hex}"
-    return (can.Bus(interface="virtual", channel=channel),
-            can.Bus(interface="virtual", channel=channel))
+    a, b = SimpleQueue(), SimpleQueue()
+    return PairBus(channel, a, b), PairBus(channel, b, a)
 
 
 def describe(config: dict[str, Any] | None) -> str:

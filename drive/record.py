@@ -1,14 +1,16 @@
-"""Recording: one CSV row per tick, written as it goes, and the raw bus in a python-can log.
+"""Recording: one CSV row per tick, and the raw bus in a python-can log.
 
-Rows are flushed every ``flush_every`` ticks and on close, so an abort or Ctrl-C loses at most
-the rows not yet flushed by the OS, never the file."""
+Rows are kept as binary doubles (an ``array('d')``) and formatted in blocks of ``flush_every``
+rows, then flushed; the last block on close, which the loop runs on every exit (Ctrl-C, a
+fault), so nothing stepped is lost. Integer and flag columns are written as integers, the
+others with ``repr`` (exact round trip), NaN as an empty field."""
 
 from __future__ import annotations
 
-import csv
 import math
+from array import array
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 import can
 
@@ -22,57 +24,66 @@ TRUTH_COLS = ("true_load_angle", "true_motor_torque", "true_tau_d", "true_tau_d_
               "true_contact_force", "true_contact")
 COLUMNS = ("tick", "t", "sp_position", *FEEDBACK_COLS,
            *(f"cmd_{c}" for c in COMMAND_COLS), *TRUTH_COLS)
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, bool):
-        return "1" if v else "0"
-    if isinstance(v, float):
-        return "" if math.isnan(v) else repr(v)
-    return str(v)
+INT_COLUMNS = frozenset(("tick", "drive_fault", "cmd_mode", "cmd_collision",
+                         "cmd_speed_limited", "cmd_saturated", "cmd_reaction", "cmd_fault"))
+_EOL = "\r\n"  # the csv module's line ending, as the file always had
 
 
 class SignalRecorder:
     """signals.csv; the truth of a tick is filled in when its frames arrive."""
 
-    def __init__(self, path: Path, flush_every: int = 200) -> None:
+    def __init__(self, path: Path, flush_every: int = 500) -> None:
         self._f: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
-        self._w = csv.writer(self._f)
-        self._w.writerow(COLUMNS)
-        self._pending: list[Any] | None = None
+        self._f.write(",".join(COLUMNS) + _EOL)
+        self._n = len(COLUMNS)
+        self._ints = frozenset(i for i, c in enumerate(COLUMNS) if c in INT_COLUMNS)
+        self._truth_base = self._n - len(TRUTH_COLS)
+        self._no_truth = array("d", [math.nan] * len(TRUTH_COLS))
+        self._buf = array("d")
+        self._buffered = 0
         self._pending_tick = -1
         self._flush_every = flush_every
         self.rows = 0
 
     def tick(self, tick: int, t: float, fb: Feedback, sp: Setpoint, cmd: Command) -> None:
-        """Stage the row of ``tick`` (written once the next tick starts, or on close)."""
-        self._write_pending()
-        row: list[Any] = [tick, t, sp.position]
-        row.extend(getattr(fb, c) for c in FEEDBACK_COLS)
-        row.extend(getattr(cmd, c) for c in COMMAND_COLS)
-        row.extend([math.nan] * len(TRUTH_COLS))
-        self._pending = row
+        """Stage the row of ``tick``; it takes truth until the next tick starts."""
+        if self._buffered >= self._flush_every:
+            self._write()
+        buf = self._buf
+        buf.append(tick)
+        buf.append(t)
+        buf.append(sp.position)
+        buf.extend([getattr(fb, c) for c in FEEDBACK_COLS])
+        buf.extend([getattr(cmd, c) for c in COMMAND_COLS])
+        buf.extend(self._no_truth)
+        self._buffered += 1
         self._pending_tick = tick & 0xFF
 
     def truth(self, tick8: int, values: dict[str, float]) -> None:
         """Attach HIL truth (decoded HilTruth / HilTruthState signals) to the staged row."""
-        if self._pending is None or tick8 != self._pending_tick:
+        if not self._buffered or tick8 != self._pending_tick:
             return
-        base = len(COLUMNS) - len(TRUTH_COLS)
+        base = len(self._buf) - self._n + self._truth_base
         for i, name in enumerate(TRUTH_COLS):
             if name in values:
-                self._pending[base + i] = values[name]
+                self._buf[base + i] = values[name]
 
-    def _write_pending(self) -> None:
-        if self._pending is not None:
-            self._w.writerow([_fmt(v) for v in self._pending])
-            self._pending = None
-            self.rows += 1
-            if self.rows % self._flush_every == 0:
-                self._f.flush()
+    def _write(self) -> None:
+        """Format the buffered rows, write and flush them."""
+        if not self._buffered:
+            return
+        n, buf = self._n, self._buf
+        cols = [[str(int(v)) for v in buf[i::n]] if i in self._ints
+                else [repr(v) if v == v else "" for v in buf[i::n]] for i in range(n)]
+        self._f.write(_EOL.join(map(",".join, zip(*cols, strict=True))) + _EOL)
+        self._f.flush()
+        self.rows += self._buffered
+        self._buffered = 0
+        self._pending_tick = -1
+        del buf[:]
 
     def close(self) -> None:
-        self._write_pending()
+        self._write()
         self._f.close()
 
 

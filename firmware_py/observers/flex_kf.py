@@ -10,12 +10,12 @@ State (seed 000 eq. 2.2 to 2.4 plus the disturbance as a random walk):
     tau_d' = n_d  (or tau_d'' = n_d with ``rate_state``),   tau_fe' = n_f
 
 Measured: the motor encoder and, when the load encoder is used, the load encoder; the noise of
-each is its quantisation, lsb^2 / 12. Discretised with scipy.signal.cont2discrete (zero-order
-hold on the inputs [tau_M - tau_f, tau_g, b]); process noise by Van Loan's method; the steady
-state gain from scipy.linalg.solve_discrete_are at construction. Per tick: one prediction and
-one correction with the fixed gain, in place. The prediction from tick k-1 to k uses the
-torque measured at tick k: the current loop settles well within a tick, so i_q sampled at k is
-the torque applied over (k-1, k].
+each is its quantisation, lsb^2 / 12. Discretised by ``zoh`` (scipy.signal.cont2discrete's
+zero-order hold, on the inputs [tau_M - tau_f, tau_g, b]); process noise by Van Loan's
+method; the steady state gain from scipy.linalg.solve_discrete_are at construction. Per tick:
+one prediction and one correction with the fixed gain, in place. The prediction from tick k-1
+to k uses the torque measured at tick k: the current loop settles well within a tick, so i_q
+sampled at k is the torque applied over (k-1, k].
 
 Gearbox play (``backlash`` beta, rad of total play at the output; ``model.backlash``, as
 ``jointsense characterise backlash`` measures it). The gearbox transmits no torque while its
@@ -54,7 +54,6 @@ from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import linalg, signal
 
 from firmware_py.config import ControllerConfig
 from firmware_py.friction import feedforward_from_config
@@ -126,7 +125,7 @@ class FlexKf:
         for r, k in enumerate(rows):
             c[r, k] = 1.0
         dt = cfg.dt
-        ad, bd, _, _, _ = signal.cont2discrete((a, b, c, np.zeros((len(rows), 3))), dt)
+        ad, bd = zoh(a, b, dt)
         # noise densities: motor torque (white up to the loop rate) and the disturbance's drive,
         # whose per-tick change has the RMS torque_rate * dt
         qc = np.zeros((n, n))
@@ -138,6 +137,8 @@ class FlexKf:
         lsb_m = 2.0 * math.pi / m.motor_cpr
         lsb_l = 2.0 * math.pi / m.load_cpr
         rd = np.diag([lsb_m**2 / 12.0, lsb_l**2 / 12.0][: len(rows)])
+        from scipy import linalg  # design only; scipy.linalg alone, not scipy.signal
+
         p = linalg.solve_discrete_are(ad.T, c.T, qd, rd)
         gain = p @ c.T @ np.linalg.inv(c @ p @ c.T + rd)
         self.dt = dt
@@ -190,8 +191,22 @@ class FlexKf:
         return x[4]
 
 
+def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold (Ad, Bd): the one matrix exponential scipy.signal.cont2discrete's
+    'zoh' method takes, without importing scipy.signal."""
+    from scipy import linalg
+
+    n, m = b.shape
+    em = np.zeros((n + m, n + m))
+    em[:n, :n], em[:n, n:] = a, b
+    ms = linalg.expm(dt * em)[:n, :]
+    return ms[:, :n], ms[:, n:]
+
+
 def _van_loan(a: np.ndarray, qc: np.ndarray, dt: float) -> np.ndarray:
     """Discrete process noise of x' = A x + w, w white with density qc (Van Loan's method)."""
+    from scipy import linalg
+
     n = a.shape[0]
     big = np.zeros((2 * n, 2 * n))
     big[:n, :n] = -a

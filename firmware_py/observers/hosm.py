@@ -58,7 +58,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from firmware_py.config import ControllerConfig
 from firmware_py.fxmath import PowTable, sat, sign, sqrt_pos
@@ -160,6 +159,8 @@ class Hosm:
         self.l1, self.l2 = 2.0 * wo, wo * wo
         a = np.array([[0.0, 1.0], [0.0, 0.0]])
         b = np.array([[0.0, 0.0], [1.0 / m.j, -1.0 / m.j]])  # inputs [u, w]
+        from scipy import signal  # design only, imported when the observer is built
+
         ad, bd, _, _, _ = signal.cont2discrete((a, b, np.eye(2), np.zeros((2, 2))), cfg.dt)
         # discrete Luenberger gain: double pole at exp(-w_o h), the image of -w_o
         p = math.exp(-wo * cfg.dt)

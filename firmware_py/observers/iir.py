@@ -9,8 +9,6 @@ from __future__ import annotations
 from array import array
 from collections.abc import Sequence
 
-from scipy import signal
-
 
 class Iir:
     """Coefficients of y = b(z)/a(z) x, normalised to a[0] = 1."""
@@ -26,12 +24,16 @@ class Iir:
         self._a = array("d", aa)
         self._n = n - 1
         # memory of the steady state for a unit constant input (zeros if the DC gain is infinite)
+        from scipy import signal  # design only, imported when a filter is built
+
         zi = signal.lfilter_zi(bb, aa) if abs(sum(aa)) > 1e-12 else [0.0] * self._n
         self._zi = array("d", (float(v) for v in zi))
 
     @classmethod
     def bilinear(cls, num: Sequence[float], den: Sequence[float], fs: float) -> Iir:
         """The bilinear (Tustin) transform of the continuous num(s)/den(s) at rate fs."""
+        from scipy import signal
+
         b, a = signal.bilinear(num, den, fs=fs)
         return cls(b, a)
 

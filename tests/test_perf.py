@@ -1,0 +1,82 @@
+"""The fast lockstep path: the in-process bus, binary-buffered records, lazy imports."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import can
+import numpy as np
+import pytest
+
+from drive.bus import virtual_pair
+from drive.loop import ControlLoop
+from drive.record import COLUMNS
+from drive.scenario import hold
+from drive.sim import run_in_process
+
+
+def test_the_pair_delivers_without_copying_the_payload_or_echoing() -> None:
+    a, b = virtual_pair()
+    try:
+        sent = can.Message(arbitration_id=0x23, data=b"\x01\x02\x03", is_extended_id=False,
+                           is_rx=False)
+        a.send(sent)
+        got = b.recv(timeout=0.0)
+        assert got is not sent and got.data is sent.data  # a new header, the same payload
+        assert got.is_rx and not sent.is_rx
+        assert (got.arbitration_id, bytes(got.data), got.dlc) == (0x23, b"\x01\x02\x03", 3)
+        assert a.recv(timeout=0.0) is None  # no echo to the sender
+        assert b.recv(timeout=0.0) is None
+        b.send(can.Message(arbitration_id=0x40, data=b"", is_extended_id=False))
+        assert a.recv(timeout=1.0).arbitration_id == 0x40
+    finally:
+        a.shutdown()
+        b.shutdown()
+    with pytest.raises(can.CanOperationError):
+        a.send(sent)
+
+
+def test_records_survive_a_fault_mid_block(plant, cfg, tmp_path, monkeypatch) -> None:
+    original = ControlLoop._tick
+    calls = {"n": 0}
+
+    def faulty(self):
+        calls["n"] += 1
+        if calls["n"] == 1234:  # past two flushed blocks, in the middle of the third
+            raise RuntimeError("drive exploded")
+        original(self)
+
+    monkeypatch.setattr(ControlLoop, "_tick", faulty)
+    with pytest.raises(RuntimeError, match="exploded"):
+        run_in_process(plant, cfg, hold(2.0, 10.0), tmp_path)
+    lines = (tmp_path / "signals.csv").read_text().splitlines()
+    assert lines[0].split(",") == list(COLUMNS)
+    d = np.genfromtxt(tmp_path / "signals.csv", delimiter=",", names=True)
+    assert d.size == 1233 and np.array_equal(d["tick"], np.arange(1233))
+    row = lines[-1].split(",")
+    assert row[0] == "1232" and "." not in row[COLUMNS.index("cmd_mode")]  # ints as ints
+    assert np.isfinite(d["true_load_angle"]).all()  # truth reached every row, the last too
+
+
+def test_demo_imports_no_scipy_signal_nor_matplotlib_before_it_plots(tmp_path) -> None:
+    code = textwrap.dedent(f"""
+        import sys
+        import drive.cli.demo as demo
+        from drive.cli import main
+        seen = []
+        plot = demo.plot_signals
+        def spy(*args):
+            seen.extend(m for m in ("scipy.signal", "scipy.stats", "matplotlib")
+                        if m in sys.modules)
+            plot(*args)
+        demo.plot_signals = spy
+        assert main(["demo", "--out", {str(tmp_path)!r}]) == 0
+        assert "matplotlib" in sys.modules  # it did plot
+        print("LOADED", seen)
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "LOADED []" in done.stdout
