@@ -200,7 +200,8 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
                 hil.publish()
         hil.advance()
     wall = time.perf_counter() - t0
-    out: dict = {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall}
+    out: dict = {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall,
+                 "watchdog_tripped": bool(hil.status.faults & FAULT_WATCHDOG)}
     if realtime:
         out["timing"] = sched.stats()
     return out

@@ -46,6 +46,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="plant noise seeds per variant (default 1)")
     fx.add_argument("--short", action="store_true", help="shorter scenarios (smoke test)")
     fx.set_defaults(func=run_fixedpoint)
+    lp = actions.add_parser("loop", help="loop speed, overhead, real-time timing, bus load",
+                            description="Step and plant time per tick, loop overhead, lockstep "
+                            "real-time factor in and across processes, real time at 1 and 2 kHz "
+                            "across processes (root and ip netns), bus load.")
+    lp.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    lp.add_argument("--seconds", type=float, default=60.0,
+                    help="real-time runs: seconds each (default 60)")
+    lp.add_argument("--rate", type=int, default=None, metavar="HZ",
+                    help="real-time run at this rate only (default 1000 and 2000)")
+    lp.add_argument("--repeats", type=int, default=3, help="lockstep runs per median (default 3)")
+    lp.set_defaults(func=run_loop)
 
 
 def _jsonable(v: Any) -> Any:
@@ -124,4 +135,18 @@ def run_fixedpoint(args: argparse.Namespace) -> int:
         raise UsageError("--seeds must be >= 1")
     out = fixedpoint.run_all(args.seeds, args.short)
     print(json.dumps(_jsonable(out), indent=2) if args.json else fixedpoint.format_table(out))
+    return 0
+
+
+def run_loop(args: argparse.Namespace) -> int:
+    from drive.tools.bench import loop
+
+    if not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise UsageError("--seconds must be a finite number > 0")
+    if args.rate is not None and not 1 <= args.rate <= 10000:
+        raise UsageError("--rate must be in 1..10000 Hz")
+    if args.repeats < 1:
+        raise UsageError("--repeats must be >= 1")
+    out = loop.run_all(args.seconds, args.rate, args.repeats)
+    print(json.dumps(_jsonable(out), indent=2) if args.json else loop.format_table(out))
     return 0
