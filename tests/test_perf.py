@@ -80,3 +80,35 @@ def test_demo_imports_no_scipy_signal_nor_matplotlib_before_it_plots(tmp_path) -
                           timeout=300)
     assert done.returncode == 0, done.stderr
     assert "LOADED []" in done.stdout
+
+
+@pytest.mark.parametrize("argv", [["bench", "loop", "--seconds", "nan"],
+                                  ["bench", "loop", "--seconds", "0"],
+                                  ["bench", "loop", "--rate", "0"],
+                                  ["bench", "loop", "--repeats", "0"],
+                                  ["bench", "fixedpoint", "--seeds", "0"]])
+def test_bench_flags_out_of_range_are_one_line_errors(argv, capsys) -> None:
+    from drive.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "error:" in err
+
+
+def test_bench_loop_json_has_the_issue_keys_and_says_why_it_skips(monkeypatch) -> None:
+    from drive.tools.bench import loop
+
+    dist = {"median": 1.0, "p99": 2.0, "max": 3.0, "n": 1}
+    monkeypatch.setattr(loop, "step_timing", lambda: {"none": dist})
+    monkeypatch.setattr(loop, "plant_timing", lambda: {"sticking": {**dist, "moving_pct": 0.0}})
+    monkeypatch.setattr(loop, "overhead", lambda tmp: dist)
+    monkeypatch.setattr(loop, "rtf_in_process", lambda n: {"demo": 9.0, "campaign_case": 8.0,
+                                                           "campaign_case_id": "c"})
+    monkeypatch.setattr(loop, "netns_unavailable", lambda: "needs root for a network namespace")
+    out = loop.run_all(1.0, None, 1)
+    assert out["lockstep_rtf"]["in_process"] == 9.0 and out["lockstep_rtf"]["cross_process"] is None
+    assert set(out["realtime"]) == {"1000", "2000"} and out["overhead_us"]["p99"] == 2.0
+    assert out["bus_load"]["jointsense"]["2000"] == pytest.approx(
+        2 * out["bus_load"]["jointsense"]["1000"])
+    text = loop.format_table(out)
+    assert "real time 1000 Hz: skipped (needs root for a network namespace)" in text

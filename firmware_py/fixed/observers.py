@@ -35,7 +35,8 @@ from firmware_py.observers.iir import Iir
 from firmware_py.observers.lpf_dob import TAU_D_BOUND, LpfDob
 
 IIR_EXTRA = 16  # extra fraction bits of the 64-bit filter memories
-KF_EXTRA = 16  # extra fraction bits of flex_kf's 64-bit prediction and innovation
+KF_EXTRA = 16  # extra fraction bits of flex_kf's 64-bit prediction accumulators
+INNOV_EXTRA = 8  # extra fraction bits of its 32-bit innovations (motor +-8 rad, load +-31 mrad)
 M_SHIFT = KF_ANG_M.frac - ANG_M.frac
 
 
@@ -172,8 +173,9 @@ class FixedFlexKf:
                         for r, row in enumerate(f.ad))
         self.bd = tuple(tuple(gain(v, ufmt[j], fmt[r]) for j, v in enumerate(row))
                         for r, row in enumerate(f.bd))
-        self.k_m = tuple(gain(g[0], KF_ANG_M.frac, fmt[r]) for r, g in enumerate(f.gain))
-        self.k_l = tuple(gain(g[1], ANG_L.frac, fmt[r]) if self.use_l else gain(0.0, 0, 0)
+        qe_m, qe_l = KF_ANG_M.frac + INNOV_EXTRA, ANG_L.frac + INNOV_EXTRA
+        self.k_m = tuple(gain(g[0], qe_m, fmt[r] + KF_EXTRA) for r, g in enumerate(f.gain))
+        self.k_l = tuple(gain(g[1], qe_l, fmt[r] + KF_EXTRA) if self.use_l else gain(0.0, 0, 0)
                          for r, g in enumerate(f.gain))
         self.half_bl = word(f.half_bl, ANG_L)
         self.inv_ratio = gain(f.inv_ratio, KF_ANG_M.frac, ANG_L.frac)
@@ -194,9 +196,10 @@ class FixedFlexKf:
         for r in range(self.n):  # x- = Ad x + Bd u, kept with KF_EXTRA more bits
             p[r] = alu.acc64(acc_terms(alu, self.ad[r], x, ext)
                              + acc_terms(alu, self.bd[r], u, ext))
-        e0 = alu.acc64((inp.theta_m << (ext + M_SHIFT)) - p[0])
+        cut = ext - INNOV_EXTRA  # the innovations as 32-bit words
+        e0 = alu.sat32(shr((inp.theta_m << (ext + M_SHIFT)) - p[0], cut))
         use_l = self.use_l and inp.has_l
-        e1 = alu.acc64((inp.theta_l << ext) - p[2]) if use_l else 0
+        e1 = alu.sat32(shr((inp.theta_l << ext) - p[2], cut)) if use_l else 0
         for r in range(self.n):  # x = x- + K (y - C x-), rounded once into the 32-bit state
             km, kl = self.k_m[r], self.k_l[r]
             acc = p[r] + shr(km.c * e0, km.s) + (shr(kl.c * e1, kl.s) if use_l else 0)
