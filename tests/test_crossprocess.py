@@ -84,3 +84,6 @@ def test_demo_in_real_time_across_processes(tmp_path) -> None:
     # late set points depend on the machine's load; they are counted, and the hold survives
     assert 0 <= report["missed_ticks"] < 2500
     assert abs(report["final_position_error_deg"]) < 0.3
+    late = report["late_ticks"]  # the HIL's own tick timing (TickScheduler)
+    assert late["ticks"] == 5000 and 0.0 <= late["on_time_pct"] <= 100.0
+    assert late["late_max_us"] >= late["late_p99_us"] >= late["late_p50_us"] >= 0.0
