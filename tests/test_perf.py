@@ -112,3 +112,25 @@ def test_bench_loop_json_has_the_issue_keys_and_says_why_it_skips(monkeypatch) -
         2 * out["bus_load"]["jointsense"]["1000"])
     text = loop.format_table(out)
     assert "real time 1000 Hz: skipped (needs root for a network namespace)" in text
+
+
+def test_report_carries_the_late_tick_statistics(plant, cfg, capsys) -> None:
+    from drive.report import print_report, summarise
+    from drive.schedule import TickScheduler
+
+    sc = hold(0.2, 5.0)
+    r = run_in_process(plant, cfg, sc)
+    t = {"now": 0.0}
+    sched = TickScheduler(1e-3, clock=lambda: t["now"], sleep=lambda s: t.update(now=t["now"] + s),
+                          spin_s=0.0)
+    sched.start()
+    for k in range(200):
+        if k == 100:
+            t["now"] += 2.5e-3  # one stall
+        sched.wait()
+    report = summarise(r.loop, sc, r.wall_s, 0, "x", "real time", sched.stats())
+    late = report["late_ticks"]
+    assert late["ticks"] == 200 and late["missed"] == 1 and late["on_time_pct"] < 100.0
+    print_report(report)
+    assert "tick timing" in capsys.readouterr().out
+    assert summarise(r.loop, sc, r.wall_s, 0, "x", "lockstep")["late_ticks"] is None
