@@ -29,7 +29,7 @@ from drive.protocol import database, truth_ids
 from drive.record import BusRecorder, SignalRecorder
 from drive.scenario import Scenario
 from firmware_py.config import ControllerConfig
-from firmware_py.step import FAULT, Command, Controller, Setpoint
+from firmware_py.step import FAULT, Command, Setpoint, make_controller
 
 
 @dataclass
@@ -72,7 +72,7 @@ class ControlLoop:
         if cfg.limits.current > top:
             raise ConfigError(f"limits.current {cfg.limits.current} A is beyond the "
                               f"{cfg.drive.profile} command frame's range {top:g} A")
-        self.controller = Controller(cfg)
+        self.controller = make_controller(cfg)
         self.guard = FeedbackGuard(cfg, self.client.profile.use_aux)
         self.guard_state = GuardState()
         self.faults: list[FaultRecord] = []

@@ -17,6 +17,7 @@ from firmware_py.tomlconf import from_mapping, load_toml, require
 ObserverKind = Literal["auto", "none", "lpf_dob", "medob", "hosm", "flex_kf"]
 Reaction = Literal["none", "compliant", "float", "stop_hold", "retract"]
 ProfileName = Literal["jointsense", "odrive", "mit"]
+Arithmetic = Literal["float", "fixed"]
 
 
 @dataclass(frozen=True)
@@ -217,6 +218,7 @@ class Loop:
     watchdog_ms: int = 20
     feedback_timeout_ms: float = 5.0  # no complete feedback for this long is a fault
     e2e_max_rejected: int = 3  # refused frames in a row (CRC, duplicate, replay) that fault
+    arithmetic: Arithmetic = "float"  # "fixed": the integer twin of the step (firmware_py.fixed)
 
     def __post_init__(self) -> None:
         require(self.rate_hz > 0, "loop.rate_hz must be > 0")
@@ -228,6 +230,8 @@ class Loop:
         require(2000.0 / self.rate_hz <= self.feedback_timeout_ms <= 1000.0,
                 "loop.feedback_timeout_ms must be 2 ticks to 1000 ms")
         require(1 <= self.e2e_max_rejected <= 100, "loop.e2e_max_rejected must be in 1..100")
+        require(self.arithmetic in ("float", "fixed"), "loop.arithmetic must be 'float' or "
+                "'fixed'")
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ import cantools
 
 from drive.errors import BusError
 from drive.protocol import database, saturating_encoder, truth_ids
+from drive.schedule import TickScheduler
 from hil.drives import make_emulation
 from hil.faults import Injector
 from hil.params import PlantParams
@@ -237,7 +238,7 @@ class HilDrive:
 
 
 def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
-          start_timeout: float = 30.0, resend_s: float = 0.02) -> dict[str, float]:
+          start_timeout: float = 30.0, resend_s: float = 0.02) -> dict:
     """Run the HIL as its own process until ``duration_s`` of simulated time.
 
     Lockstep: tick k+1 starts only once the set point for tick k has arrived (feedback is
@@ -250,20 +251,16 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
     if not hil.wait_for_controller(start_timeout):
         raise BusError(f"no controller on the bus within {start_timeout:g} s")
     t0 = time.perf_counter()
-    period = 1.0 / sim.loop_hz
-    for k in range(n_ticks):
+    sched = TickScheduler(1.0 / sim.loop_hz)
+    sched.start()
+    for _ in range(n_ticks):
         hil.publish()
         if realtime:
-            deadline = t0 + (k + 1) * period
-            while hil.pending is None and time.perf_counter() < deadline:
-                msg = hil.recv(max(0.0, deadline - time.perf_counter()))
+            while hil.pending is None and (left := sched.remaining()) > 0:
+                msg = hil.recv(left)
                 if msg is not None:
                     hil.handle(msg)
-            spare = deadline - time.perf_counter() - 2e-4
-            if spare > 0:
-                time.sleep(spare)
-            while time.perf_counter() < deadline:  # the last 0.2 ms by spinning
-                pass
+            sched.wait()  # sleep, then spin to the deadline
         elif hil.expects_command:
             waited = 0.0
             while not hil.poll(resend_s):
@@ -280,6 +277,10 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
     off = hil.torque_off_tick
     after = (1e3 * (off - hil.last_command_tick) / sim.loop_hz
              if off >= 0 and hil.last_command_tick >= 0 else None)
-    return {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall,
-            "watchdog_trips": hil.status.watchdog_trips, "bad_frames": hil.status.bad_frames,
-            "torque_off_after_last_command_ms": after}
+    out: dict = {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall,
+                 "watchdog_trips": hil.status.watchdog_trips,
+                 "watchdog_tripped": hil.status.watchdog_trips > 0,
+                 "bad_frames": hil.status.bad_frames, "torque_off_after_last_command_ms": after}
+    if realtime:
+        out["timing"] = sched.stats()
+    return out

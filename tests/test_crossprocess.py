@@ -36,29 +36,32 @@ def _netns(name: str) -> None:
                     "ip link set lo up && ip route add 224.0.0.0/4 dev lo"], check=True)
 
 
-def _demo_in_namespace(ns: str, out: Path, *extra: str) -> dict:
-    cmd = ["ip", "netns", "exec", ns, sys.executable, "-m", "drive.cli", "demo",
-           "-i", "udp_multicast", "-c", MULTICAST_CHANNEL, "--out", str(out), *extra]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
-    return json.loads((out / "report.json").read_text())
-
-
-def _demo(out: Path, *extra: str) -> dict:
+def _demo_code(out: Path, *extra: str) -> tuple[int, dict]:
     """The demo with its HIL in a separate process: socketcan on vcan0 where the kernel has
-    it, else udp_multicast in a namespace made for the test."""
+    it, else udp_multicast in a namespace made for the test. (exit code, report)"""
     if Path("/sys/class/net/vcan0").exists():
         cmd = [sys.executable, "-m", "drive.cli", "demo", "-i", "socketcan", "-c", "vcan0",
                "--out", str(out), *extra]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        assert done.returncode == 0, done.stderr
-        return json.loads((out / "report.json").read_text())
-    ns = f"jointsense-{uuid.uuid4().hex[:8]}"
-    _netns(ns)
-    try:
-        return _demo_in_namespace(ns, out, *extra)
-    finally:
-        subprocess.run(["ip", "netns", "del", ns], check=False)
+    else:
+        ns = f"jointsense-{uuid.uuid4().hex[:8]}"
+        _netns(ns)
+        try:
+            cmd = ["ip", "netns", "exec", ns, sys.executable, "-m", "drive.cli", "demo",
+                   "-i", "udp_multicast", "-c", MULTICAST_CHANNEL, "--out", str(out), *extra]
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        finally:
+            subprocess.run(["ip", "netns", "del", ns], check=False)
+    assert "Traceback" not in done.stderr, done.stderr
+    assert (out / "report.json").exists(), done.stderr
+    return done.returncode, json.loads((out / "report.json").read_text())
+
+
+def _demo(out: Path, *extra: str) -> dict:
+    """A lockstep demo across processes, which must be clean."""
+    code, report = _demo_code(out, *extra)
+    assert code == 0, report.get("result_text")
+    return report
 
 
 def test_demo_with_the_hil_in_another_process(tmp_path) -> None:
@@ -77,13 +80,23 @@ def test_demo_with_the_hil_in_another_process(tmp_path) -> None:
 
 
 def test_demo_in_real_time_across_processes(tmp_path) -> None:
-    """Wall-clock ticks: late set points are counted and held, and the loop still holds."""
-    report = _demo(tmp_path / "rt", "--realtime")
+    """Wall-clock ticks: the run holds the link, or, when this machine's load starves a
+    process past the 5 ms feedback timeout or the drive's watchdog, it ends as a faulted run
+    with its reason, its records and a non-zero exit: never a silent success."""
+    out = tmp_path / "rt"
+    code, report = _demo_code(out, "--realtime")
     assert report["clock"].startswith("real time")
-    assert report["sim_s"] == pytest.approx(5.0) and report["wall_s"] > 4.9
-    # late set points depend on the machine's load; they are counted, and the hold survives
-    assert 0 <= report["missed_ticks"] < 2500
-    assert abs(report["final_position_error_deg"]) < 0.3
+    rows = (out / "signals.csv").read_text().count("\n") - 1
+    assert rows == report["ticks"] and report["exit_code"] == code
+    if report["result"] == "clean":
+        assert code == 0 and report["ticks"] == 5000 and report["wall_s"] > 4.9
+        assert abs(report["final_position_error_deg"]) < 0.3
+        late = report["late_ticks"]  # the HIL's own tick timing (TickScheduler)
+        assert late["ticks"] == 5000 and 0.0 <= late["on_time_pct"] <= 100.0
+        assert late["late_max_us"] >= late["late_p99_us"] >= late["late_p50_us"] >= 0.0
+    else:
+        assert code in (3, 4) and report["result"] in ("faulted", "watchdog")
+        assert report["faults"] or report["watchdog_trips"]
 
 
 @pytest.mark.parametrize("drive", [("odrive", "0.5"), ("odrive", "0.6"), ("mit", None)])

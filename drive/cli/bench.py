@@ -49,6 +49,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="skip the cross-process cases (kills, flood, foreign datagram)")
     faults.add_argument("--workers", type=int, default=None, help="process pool size")
     faults.set_defaults(func=run_faults)
+    fx = actions.add_parser("fixedpoint", help="fixed-point step against the float step",
+                            description="Shadow runs (both steps on the same feedback) of the "
+                            "demo and the accuracy scenarios: deviation of iq_ref and tau_d_hat "
+                            "in % of full scale, overflows, saturations, detection tick; and the "
+                            "accuracy scenarios with the fixed step driving the plant.")
+    fx.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    fx.add_argument("--seeds", type=int, default=1,
+                    help="plant noise seeds per variant (default 1)")
+    fx.add_argument("--short", action="store_true", help="shorter scenarios (smoke test)")
+    fx.set_defaults(func=run_fixedpoint)
+    lp = actions.add_parser("loop", help="loop speed, overhead, real-time timing, bus load",
+                            description="Step and plant time per tick, loop overhead, lockstep "
+                            "real-time factor in and across processes, real time at 1 and 2 kHz "
+                            "across processes (root and ip netns), bus load.")
+    lp.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    lp.add_argument("--seconds", type=float, default=60.0,
+                    help="real-time runs: seconds each (default 60)")
+    lp.add_argument("--rate", type=int, default=None, metavar="HZ",
+                    help="real-time run at this rate only (default 1000 and 2000)")
+    lp.add_argument("--repeats", type=int, default=3, help="lockstep runs per median (default 3)")
+    lp.set_defaults(func=run_loop)
 
 
 def _jsonable(v: Any) -> Any:
@@ -138,3 +159,25 @@ def run_faults(args: argparse.Namespace) -> int:
     else:
         print(faults.markdown(result))
     return 0 if result["passed"] else 1
+def run_fixedpoint(args: argparse.Namespace) -> int:
+    from drive.tools.bench import fixedpoint
+
+    if args.seeds < 1:
+        raise UsageError("--seeds must be >= 1")
+    out = fixedpoint.run_all(args.seeds, args.short)
+    print(json.dumps(_jsonable(out), indent=2) if args.json else fixedpoint.format_table(out))
+    return 0
+
+
+def run_loop(args: argparse.Namespace) -> int:
+    from drive.tools.bench import loop
+
+    if not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise UsageError("--seconds must be a finite number > 0")
+    if args.rate is not None and not 1 <= args.rate <= 10000:
+        raise UsageError("--rate must be in 1..10000 Hz")
+    if args.repeats < 1:
+        raise UsageError("--repeats must be >= 1")
+    out = loop.run_all(args.seconds, args.rate, args.repeats)
+    print(json.dumps(_jsonable(out), indent=2) if args.json else loop.format_table(out))
+    return 0

@@ -15,6 +15,7 @@ from drive.errors import BusError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import demo
+from drive.schedule import add_realtime_arguments, realtime_request
 from drive.sim import run_controller_on_bus, run_in_process
 from firmware_py.config import ControllerConfig, load_config
 from firmware_py.tomlconf import as_dict, dumps
@@ -32,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help="controller parameters (TOML)")
     p.add_argument("--realtime", action="store_true",
                    help="with a named bus: the HIL ticks on the wall clock")
+    add_realtime_arguments(p)
     p.set_defaults(func=main)
 
 
@@ -64,21 +66,26 @@ def main(args: argparse.Namespace) -> int:
     config = bus_config(args)
     if config is None and args.realtime:
         raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
+    rt = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
+    rt += [] if args.cpus is None else ["--cpus", ",".join(map(str, sorted(args.cpus)))]
+    if rt:
+        print(f"jointsense demo: controller: {realtime_request(args)}")
+    timing = None
     if config is None:
         result = run_in_process(plant, cfg, scenario, out)
         loop, wall, clock = result.loop, result.wall_s, "lockstep"
         missed, trips = result.hil.status.missed, result.hil.status.watchdog_trips
     else:
-        loop, wall, missed, clock, trips = run_with_hil_process(config, plant, cfg, scenario,
-                                                                out, args.realtime)
+        loop, wall, missed, clock, trips, timing = run_with_hil_process(
+            config, plant, cfg, scenario, out, args.realtime, rt)
     return finish(out, loop, scenario, wall, missed, describe(config), clock, trips,
-                  cfg.model.ratio)
+                  cfg.model.ratio, timing)
 
 
 def finish(out: Path, loop, scenario, wall: float, missed: int, bus: str, clock: str,
-           trips: int, ratio: float) -> int:
+           trips: int, ratio: float, timing: dict | None = None) -> int:
     """Write the report and the plot, print the summary; the run's exit code."""
-    report = summarise(loop, scenario, wall, missed, bus, clock, trips)
+    report = summarise(loop, scenario, wall, missed, bus, clock, trips, timing)
     write_report(out, report)
     if loop.stats.ticks:
         plot_signals(out / "signals.csv", out / "plot.png", ratio)
@@ -89,7 +96,7 @@ def finish(out: Path, loop, scenario, wall: float, missed: int, bus: str, clock:
 
 
 def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
-                node: int) -> list[str]:
+                node: int, extra: list[str] | None = None) -> list[str]:
     """The ``jointsense hil`` command line for the same bus."""
     cmd = [sys.executable, "-m", "drive.cli", "hil", "-i", str(config["interface"]),
            "--plant", str(plant_file), "--duration", str(duration), "--node", str(node)]
@@ -97,18 +104,19 @@ def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
         cmd += ["-c", str(config["channel"])]
     if config.get("bitrate"):
         cmd += ["-b", str(config["bitrate"])]
-    return cmd + (["--realtime"] if realtime else [])
+    return cmd + (["--realtime"] if realtime else []) + (extra or [])
 
 
 def run_with_hil_process(config: dict, plant: PlantParams, cfg, scenario, out: Path,
-                         realtime: bool):
+                         realtime: bool, extra: list[str] | None = None):
     """Start ``jointsense hil`` as a separate process on the bus, then run the controller.
 
     A run the controller ended early (a fault, SIGINT, SIGTERM) stops the HIL too."""
     with tempfile.TemporaryDirectory() as tmp:
         plant_file = Path(tmp) / "plant.toml"
         plant_file.write_text(dumps(as_dict(plant)))
-        cmd = hil_command(config, plant_file, scenario.duration_s, realtime, cfg.loop.node_id)
+        cmd = hil_command(config, plant_file, scenario.duration_s, realtime, cfg.loop.node_id,
+                          extra)
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
         err = ""
         try:
@@ -126,4 +134,4 @@ def run_with_hil_process(config: dict, plant: PlantParams, cfg, scenario, out: P
     stats = json.loads(err.strip().splitlines()[-1]) if err.strip() else {}
     clock = "real time" if realtime else "lockstep"
     return (loop, wall, int(stats.get("missed", 0)), f"{clock}, HIL in a separate process",
-            int(stats.get("watchdog_trips", 0)))
+            int(stats.get("watchdog_trips", 0)), stats.get("timing"))
