@@ -115,3 +115,21 @@ def test_demo_on_each_drive_profile_across_processes(tmp_path, drive) -> None:
     assert main(["demo", "--out", str(tmp_path / "ip"), *flags]) == 0
     assert (tmp_path / "xp" / "signals.csv").read_bytes() == (
         tmp_path / "ip" / "signals.csv").read_bytes()
+
+
+@pytest.mark.parametrize("kind", ["kill_hil", "kill_controller", "foreign_datagram"])
+def test_killed_peers_and_foreign_datagrams_across_processes(kind) -> None:
+    """Two processes in real time in a namespace: a killed HIL faults the controller (loss),
+    a killed controller has the drive's torque off within its 20 ms watchdog, and a foreign
+    UDP datagram on the bus port crashes neither process."""
+    from drive.tools.bench.faults import _passes, crossprocess_case
+
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        _unavailable("needs root and iproute2 for a network namespace")
+    rec = crossprocess_case(kind)
+    assert not rec["crashed"] and rec["records_complete"], rec
+    assert rec["detected"] and _passes(rec), rec
+    if kind == "kill_hil":
+        assert rec["exit_code"] == 3 and rec["fault"].startswith("feedback lost")
+    if kind == "kill_controller":
+        assert rec["safe_state_s"] <= 0.020
