@@ -25,7 +25,7 @@ from drive.client import DriveClient
 from drive.errors import BusError, ConfigError, ProtocolError
 from drive.guard import FeedbackGuard, GuardState
 from drive.profiles import for_profile
-from drive.protocol import database, truth_ids
+from drive.protocol import codec, database, truth_ids
 from drive.record import BusRecorder, SignalRecorder
 from drive.scenario import Scenario
 from firmware_py.config import ControllerConfig
@@ -161,7 +161,7 @@ class ControlLoop:
         if truth is None:
             self.stats.foreign += 1  # neither our drive's nor the HIL's: counted, not used
         elif len(msg.data) == truth.length:
-            sig = truth.decode(bytes(msg.data), decode_choices=False)
+            sig = codec(truth).decode(bytes(msg.data))
             if truth.name == "HilTruth":
                 self.stats.peak_contact_force = max(self.stats.peak_contact_force,
                                                     float(sig["ContactForce"]))

@@ -16,6 +16,7 @@ from typing import Any
 import cantools
 from cantools.database.can import Database, Message
 
+from drive.codec import Codec, compile_message
 from drive.errors import ProtocolError
 
 DBC_NODE = 1
@@ -102,10 +103,13 @@ class NodeProtocol:
         return {v: k for k, v in self.ids.items()}
 
     def encode(self, name: str, signals: dict[str, Any], strict: bool = False) -> bytes:
-        """Encode; ``strict`` range-checks (at the boundary), the hot path skips it."""
+        """Encode; ``strict`` range-checks through cantools (at the boundary), the hot path
+        uses the precompiled codec (bit-identical, tests/test_codec.py)."""
         try:
-            return self.message(name).encode(signals, scaling=True, strict=strict)
-        except (KeyError, ValueError, cantools.database.EncodeError) as exc:
+            if strict:
+                return self.message(name).encode(signals, scaling=True, strict=True)
+            return codec(self.message(name)).encode(signals)
+        except (KeyError, ValueError, OverflowError, cantools.database.EncodeError) as exc:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
 
     def signal_range(self, name: str, signal: str) -> tuple[float, float]:
@@ -125,7 +129,7 @@ class NodeProtocol:
 
     def decode(self, name: str, data: bytes | bytearray) -> dict[str, Any]:
         try:
-            return self.message(name).decode(bytes(data), decode_choices=False)  # type: ignore[return-value]
+            return codec(self.message(name)).decode(bytes(data))
         except (ValueError, cantools.database.DecodeError) as exc:
             raise ProtocolError(f"cannot decode {name}: {exc}") from None
 
@@ -156,17 +160,25 @@ class NodeProtocol:
         return float(sig["IqRef"]), int(sig["Counter"])
 
 
+@functools.cache
+def codec(msg: Message) -> Codec:
+    """The precompiled codec of ``msg`` (``drive/codec.py``), built once."""
+    return compile_message(msg)
+
+
 def saturating_encoder(msg: Message) -> Callable[[dict[str, Any]], bytes]:
     """A hot-path encoder of ``msg`` that clamps every value to its DBC range (measurements
     saturate like a real sensor instead of wrapping or failing)."""
     ranges = tuple((s.name, float(s.minimum), float(s.maximum)) for s in msg.signals
                    if s.minimum is not None and s.maximum is not None)
 
+    fast = codec(msg).encode
+
     def encode(signals: dict[str, Any]) -> bytes:
         for sig, lo, hi in ranges:
             v = signals[sig]
             signals[sig] = lo if v < lo else hi if v > hi else v
-        return msg.encode(signals, scaling=True, strict=False)
+        return fast(signals)
 
     return encode
 

@@ -57,8 +57,6 @@ class JointsenseProfile(DriveProfile):
         self.id_fb, self.id_aux, self.id_hb = ids["Feedback"], ids["FeedbackAux"], ids["Heartbeat"]
         self._rx = frozenset((self.id_fb, self.id_aux, self.id_hb))
         self._tx = frozenset((ids["DriveControl"], ids["Setpoint"], ids["Telemetry"]))
-        self._m_fb = self.proto.message("Feedback")
-        self._m_aux = self.proto.message("FeedbackAux")
         self._fb_counter = -1
         self._aux_counter = -2
         self._done = -1

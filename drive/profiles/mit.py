@@ -20,7 +20,7 @@ import can
 
 from drive.errors import ConfigError, ProtocolError
 from drive.profiles.base import Cyclic, DriveProfile, message
-from drive.protocol import load_dbc
+from drive.protocol import codec, load_dbc
 from firmware_py.config import ControllerConfig
 
 ENTER = bytes.fromhex("FFFFFFFFFFFFFFFC")
@@ -93,8 +93,8 @@ class MitCodec:
     def __init__(self, act: Actuator) -> None:
         db = load_dbc("mit.dbc")
         self.act = act
-        self.cmd = db.get_message_by_name("Command")
-        self.reply = db.get_message_by_name("Reply")
+        self.cmd = codec(db.get_message_by_name("Command"))
+        self.reply = codec(db.get_message_by_name("Reply"))
 
     def pack_command(self, p: float, v: float, kp: float, kd: float, t: float) -> bytes:
         a = self.act

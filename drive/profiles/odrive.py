@@ -19,7 +19,7 @@ import can
 
 from drive.errors import ProtocolError
 from drive.profiles.base import Cyclic, DriveProfile, message
-from drive.protocol import load_dbc
+from drive.protocol import codec, load_dbc
 from firmware_py.config import ControllerConfig
 
 TWO_PI = 2.0 * math.pi
@@ -140,7 +140,7 @@ class ODriveProfile(DriveProfile):
         if len(data) != msg.length:
             self.rejected += 1
             return None
-        return msg.decode(bytes(data), decode_choices=False)  # type: ignore[return-value]
+        return codec(msg).decode(bytes(data))
 
     def waiting_for(self) -> str:
         if self._enc_frames == 0:

@@ -23,7 +23,7 @@ from drive.profiles.odrive import (
     dbc_name,
     odrive_dbc,
 )
-from drive.protocol import saturating_encoder
+from drive.protocol import codec, saturating_encoder
 from hil.drives.base import Emulation
 from hil.server import ENABLED, FAULT_ESTOP, FAULT_RANGE, FAULT_WATCHDOG
 
@@ -177,4 +177,4 @@ class ODriveDrive(Emulation):
         m = self.db.get_message_by_name(dbc_name(name, self.fw))
         if len(data) != m.length:
             raise ValueError(f"{name}: DLC {len(data)}")
-        return m.decode(bytes(data), decode_choices=False) if m.signals else {}
+        return codec(m).decode(bytes(data)) if m.signals else {}
