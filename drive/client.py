@@ -20,26 +20,34 @@ REQUESTS = {"none": 0, "enable": 1, "disable": 2, "clear_fault": 3}
 class DriveClient:
     """Codec and frame filter for the drive ``node_id`` on ``bus``."""
 
-    def __init__(self, bus: can.BusABC, node_id: int = 1, use_aux: bool = True) -> None:
+    def __init__(self, bus: can.BusABC, node_id: int = 1, use_aux: bool = True,
+                 use_sensor: bool = False) -> None:
         self.bus = bus
         self.proto = NodeProtocol(node_id)
         ids = self.proto.ids
         self.use_aux = use_aux
         self.id_fb, self.id_aux, self.id_hb = ids["Feedback"], ids["FeedbackAux"], ids["Heartbeat"]
-        self.rx_ids = frozenset((self.id_fb, self.id_aux, self.id_hb))
+        self.use_sensor = use_sensor  # a torque loop needs the SensorTorque frame too
+        self.id_sensor = ids["SensorTorque"]
+        self.rx_ids = frozenset((self.id_fb, self.id_aux, self.id_hb, self.id_sensor))
         self.tx_ids = frozenset((ids["DriveControl"], ids["Setpoint"], ids["Telemetry"]))
         self._m_fb = self.proto.message("Feedback")
         self._m_aux = self.proto.message("FeedbackAux")
+        self._m_sensor = self.proto.message("SensorTorque")
         self.fb = Feedback()
         self.heartbeat: dict[str, float] = {}
         self._fb_tick = -1
         self._aux_tick = -2
+        self._sensor_tick = -2
         self.ready_tick = -1  # tick of the last complete feedback handed out
 
     def waiting_for(self) -> str:
         """What an incomplete tick lacks, for error messages."""
         if self._fb_tick < 0:
             return "no Feedback frame"
+        if self.use_sensor and self._sensor_tick != self._fb_tick:
+            return ("Feedback without SensorTorque: the drive has no torque sensor "
+                    "(the configured controller needs one)")
         return ("Feedback without FeedbackAux: the drive has no load encoder "
                 "(set loop.use_load_encoder = false)")
 
@@ -65,13 +73,18 @@ class DriveClient:
             self.fb.load_angle = float(sig["LoadAngle"])
             self.fb.phase_current = float(sig["PhaseCurrent"])
             self._aux_tick = int(sig["Tick"])
+        elif fid == self.id_sensor and self.use_sensor:
+            sig = self._m_sensor.decode(msg.data, decode_choices=False)
+            self.fb.sensor_torque = float(sig["Torque"])
+            self._sensor_tick = int(sig["Tick"])
         elif fid == self.id_hb:
             self.heartbeat = dict(self.proto.decode("Heartbeat", msg.data))
             return False
         else:
             return False
         tick = self._fb_tick
-        complete = tick >= 0 and (not self.use_aux or self._aux_tick == tick)
+        complete = (tick >= 0 and (not self.use_aux or self._aux_tick == tick)
+                    and (not self.use_sensor or self._sensor_tick == tick))
         if complete and tick != self.ready_tick:
             self.ready_tick = tick
             self.fb.tick = tick

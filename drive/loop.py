@@ -39,7 +39,9 @@ class ControlLoop:
         self.bus = bus
         self.cfg = cfg
         self.scenario = scenario
-        self.client = DriveClient(bus, cfg.loop.node_id, cfg.loop.use_load_encoder)
+        ctl = cfg.controller
+        self.client = DriveClient(bus, cfg.loop.node_id, cfg.loop.use_load_encoder,
+                                  ctl.kind != "impedance" and ctl.torque_source == "sensor")
         lo, hi = self.client.proto.signal_range("Setpoint", "IqRef")
         if not (lo <= -cfg.limits.current and cfg.limits.current <= hi):
             raise ConfigError(f"limits.current {cfg.limits.current} A is beyond the "

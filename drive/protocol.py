@@ -20,7 +20,7 @@ from drive.errors import ProtocolError
 DBC_NODE = 1
 TRUTH_MESSAGES = ("HilTruth", "HilTruthState")
 CONTROLLER_TX = ("DriveControl", "Setpoint", "Telemetry")
-DRIVE_TX = ("Heartbeat", "Feedback", "FeedbackAux")
+DRIVE_TX = ("Heartbeat", "Feedback", "FeedbackAux", "SensorTorque")
 
 
 def dbc_path() -> str:
@@ -147,12 +147,17 @@ def frame_bits(dlc: int) -> int:
 
 
 def bus_load(bitrate: int = 1_000_000, include_truth: bool = False,
-             telemetry_every_ms: int | None = None) -> dict[str, Any]:
-    """Bus load of one axis from the DBC's cycle times, worst-case bit stuffing."""
+             telemetry_every_ms: int | None = None, include_sensor: bool = False,
+             include_aux: bool = True) -> dict[str, Any]:
+    """Bus load of one axis from the DBC's cycle times, worst-case bit stuffing; the optional
+    frames (FeedbackAux, SensorTorque) as the drive's sensors make it send them."""
     rows = {}
     total = 0.0
     for msg in database().messages:
         if msg.name in TRUTH_MESSAGES and not include_truth:
+            continue
+        if (msg.name == "SensorTorque" and not include_sensor) or (
+                msg.name == "FeedbackAux" and not include_aux):
             continue
         cycle = msg.cycle_time
         if msg.name == "Telemetry" and telemetry_every_ms:

@@ -15,6 +15,8 @@ from firmware_py.iso15066 import body_region
 from firmware_py.tomlconf import from_mapping, load_toml, require
 
 ObserverKind = Literal["none", "lpf_dob", "medob", "hosm", "flex_kf"]
+ControllerKind = Literal["impedance", "joint_torque_pd", "joint_torque_i", "dob_torque",
+                         "filtered_pid"]
 Reaction = Literal["none", "compliant", "float", "stop_hold", "retract"]
 
 
@@ -26,6 +28,7 @@ class Model:
     j_m: float = 2.09e-4  # kg m^2, motor side
     ratio: float = 222.1818181818182  # i, eq. 2.1 for the default tooth counts
     k_s: float = 1.0e4  # N m/rad
+    c_s: float = 1.0  # N m s/rad across the twist (the torque loops' checks and analyze)
     backlash: float = 2.9e-4  # rad of total play at the output (characterise backlash)
     j_l: float = 0.0833  # kg m^2, link about the pivot
     link_mass: float = 1.0  # kg
@@ -38,7 +41,7 @@ class Model:
     def __post_init__(self) -> None:
         for name in ("kt", "j_m", "ratio", "k_s", "j_l", "link_length"):
             require(getattr(self, name) > 0, f"model.{name} must be > 0")
-        for name in ("link_mass", "link_com", "gravity", "backlash"):
+        for name in ("link_mass", "link_com", "gravity", "backlash", "c_s"):
             require(getattr(self, name) >= 0, f"model.{name} must be >= 0")
 
     @property
@@ -130,15 +133,19 @@ class FrictionModel:
     replace the ones here."""
 
     file: str = ""
+    model: Literal["stribeck", "quadratic"] = "stribeck"  # quadratic: seed 003 eq. 3
     coulomb: float = 0.0135  # N m at the motor
     viscous: float = 4.0e-5  # N m s/rad at the motor
     stiction: float = 0.018  # N m at the motor
     stribeck_speed: float = 20.0  # rad/s at the motor
     dead_zone: float = 2.0  # rad/s at the motor: no friction torque below this speed
     enabled: bool = True
+    quadratic: float = 0.0  # N m s^2/rad^2 (c_v of seed 003 eq. 3), model "quadratic" only
+    spring_rate: float = 0.0  # N m/rad (c_e), model "quadratic" only
+    theta_0: float = 0.0  # rad at the motor
 
     def __post_init__(self) -> None:
-        for name in ("coulomb", "viscous", "stiction", "dead_zone"):
+        for name in ("coulomb", "viscous", "stiction", "dead_zone", "quadratic", "spring_rate"):
             require(getattr(self, name) >= 0, f"friction.{name} must be >= 0")
         require(self.stribeck_speed > 0, "friction.stribeck_speed must be > 0")
 
@@ -191,6 +198,61 @@ class Safety:
 
 
 @dataclass(frozen=True)
+class TorqueController:
+    """Which law drives the motor (``[controller]``): the sensorless impedance controller, or a
+    joint-torque loop under a position impedance (seeds 001 to 003).
+
+    ``torque_source``: ``sensor`` reads the SensorTorque frame (a series torque sensor);
+    ``spring`` computes k_s (theta_m / i - theta_l) from both encoders (a series spring)."""
+
+    kind: ControllerKind = "impedance"
+    torque_source: Literal["sensor", "spring"] = "sensor"
+    zero_torque: bool = False  # the torque demand is 0: transparency (seed 002 section IV-C)
+    first_resonance_hz: float = 0.0  # first unmodelled resonance (seed 001 section 2.6)
+    sensor_delay_s: float = 0.0  # measurement dead time on top of the loop's own delay
+    # joint_torque_pd (seed 001 eq. 11) and joint_torque_i (eq. 19)
+    kp: float = 0.0
+    kv: float = 0.0  # s
+    ki: float = 0.0  # 1/s
+    # dob_torque (seed 002): nominal geared motor, Q filter, outer PID, stated uncertainty
+    q_cutoff_hz: float = 15.0
+    pid_kp: float = 0.716  # N m at the motor per N m of torque error
+    pid_ki: float = 2.073
+    pid_kd: float = 0.0085
+    derivative_filter_hz: float = 100.0  # first-order roll-off of the D term
+    dob_j_m: float = 1.85e-6  # kg m^2, J_M of table I
+    dob_beta: float = 1.37e-6  # N m s/rad, the compromise beta_M of section IV-B.2
+    dob_beta_range: tuple[float, ...] = (8.022e-7, 5.5e-6)  # the actual beta_M lies in here
+    dob_inertia_uncertainty: float = 0.0  # the actual J_M lies within J_M (1 +- this)
+    # filtered_pid (seed 003 eq. 13, 14): open-loop unit (xi, omega), target (xi_t, omega_t)
+    xi: float = 0.11
+    omega_hz: float = 25.2
+    xi_t: float = 0.7071067811865476
+    omega_t_hz: float = 14.0
+
+    def __post_init__(self) -> None:
+        for name in ("first_resonance_hz", "sensor_delay_s", "kp", "kv", "ki",
+                     "dob_inertia_uncertainty"):
+            require(getattr(self, name) >= 0, f"controller.{name} must be >= 0")
+        for name in ("q_cutoff_hz", "derivative_filter_hz", "dob_j_m", "dob_beta", "xi",
+                     "omega_hz", "xi_t", "omega_t_hz"):
+            require(getattr(self, name) > 0, f"controller.{name} must be > 0")
+        for name in ("pid_kp", "pid_ki", "pid_kd"):
+            require(getattr(self, name) >= 0, f"controller.{name} must be >= 0")
+        lo_hi = self.dob_beta_range
+        require(len(lo_hi) == 2 and 0 < lo_hi[0] <= lo_hi[1],
+                "controller.dob_beta_range must be [min, max] with 0 < min <= max")
+        require(self.dob_inertia_uncertainty < 1, "controller.dob_inertia_uncertainty must be < 1")
+        if self.kind == "joint_torque_pd":
+            require(self.kp > 0, "controller.kp must be > 0 for joint_torque_pd")
+        if self.kind == "joint_torque_i":
+            require(self.ki > 0, "controller.ki must be > 0 for joint_torque_i")
+        if self.kind in ("joint_torque_pd", "joint_torque_i"):
+            require(self.first_resonance_hz > 0, f"controller.first_resonance_hz must be > 0 "
+                    f"for {self.kind} (the section 2.6 check needs it)")
+
+
+@dataclass(frozen=True)
 class Loop:
     """Bus addressing and loop timing."""
 
@@ -220,6 +282,13 @@ class ControllerConfig:
     collision: Collision = field(default_factory=Collision)
     safety: Safety = field(default_factory=Safety)
     loop: Loop = field(default_factory=Loop)
+    controller: TorqueController = field(default_factory=TorqueController)
+
+    def __post_init__(self) -> None:
+        c = self.controller
+        if c.kind != "impedance" and c.torque_source == "spring":
+            require(self.loop.use_load_encoder, f"controller.kind = '{c.kind}' with "
+                    "torque_source = 'spring' needs the load encoder (loop.use_load_encoder)")
 
     @property
     def dt(self) -> float:

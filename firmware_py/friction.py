@@ -230,9 +230,11 @@ def feedforward_from_config(model_cfg: Any, base_dir: str | Path | None = None
             path = Path(base_dir) / path
         params = load_results(path)
     else:
-        params = FrictionParams(model="stribeck", coulomb=model_cfg.coulomb,
+        params = FrictionParams(model=model_cfg.model, coulomb=model_cfg.coulomb,
                                 viscous=model_cfg.viscous, stiction=model_cfg.stiction,
-                                stribeck_speed=model_cfg.stribeck_speed)
+                                stribeck_speed=model_cfg.stribeck_speed,
+                                quadratic=model_cfg.quadratic,
+                                spring_rate=model_cfg.spring_rate, theta_0=model_cfg.theta_0)
     return FrictionFeedforward.from_params(params, dead_zone=model_cfg.dead_zone,
                                            enabled=model_cfg.enabled)
 

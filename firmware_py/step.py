@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from firmware_py.config import ControllerConfig
+from firmware_py.controllers import TorqueInput, make_torque_loop
 from firmware_py.friction import feedforward_from_config
 from firmware_py.fxmath import CosTable, sat, sign
 from firmware_py.observers import ObserverInput, make_observer
@@ -22,10 +23,11 @@ from firmware_py.observers.phase_current import PhaseCurrentTorque
 from firmware_py.safety import live_speed_limit
 
 DISABLED, ENABLED, RUNNING, FAULT = 0, 1, 2, 3
+INF = math.inf
 TAPER_S = 0.02  # s, time constant of the approach to the speed limit
 MODE_NAMES = ("disabled", "enabled", "running", "fault")
 REACTIONS = ("none", "compliant", "float", "stop_hold", "retract")
-FAULT_DRIVE, FAULT_OVERTRAVEL, FAULT_OVERSPEED = 1, 2, 4
+FAULT_DRIVE, FAULT_OVERTRAVEL, FAULT_OVERSPEED, FAULT_TORQUE = 1, 2, 4, 8
 
 
 @dataclass(slots=True)
@@ -38,6 +40,7 @@ class Feedback:
     iq: float = 0.0  # A
     load_angle: float = math.nan  # rad, nan without a load encoder
     phase_current: float = 0.0  # A
+    sensor_torque: float = math.nan  # N m, series torque sensor, nan without one
     drive_fault: bool = False
 
 
@@ -66,6 +69,8 @@ class Command:
     ref_acc: float = 0.0
     tau_ff_fric: float = 0.0  # N m at the motor
     tau_ff_grav: float = 0.0  # N m at the link
+    tau_des: float = math.nan  # N m, a torque loop's demand (nan under impedance control)
+    tau_meas: float = math.nan  # N m, the torque that loop measures
     position_error: float = 0.0
     collision: bool = False
     speed_limited: bool = False
@@ -94,6 +99,8 @@ class ControllerState:
     obs_ready: bool = False
     phase: Any = None  # single-phase torque estimator state, when configured
     bl: Any = None  # backlash add-on state, when configured
+    tl: Any = None  # torque-loop state, when configured
+    tl_out: float = 0.0  # the torque loop's i*tau_M demand, N m at the link
 
 
 class Controller:
@@ -136,9 +143,20 @@ class Controller:
         self.reaction_code = REACTIONS.index(cfg.collision.reaction)
         self.use_load_encoder = cfg.loop.use_load_encoder
         self._inp = ObserverInput()  # scratch, fully overwritten every tick before use
+        # the law is chosen once here: None is the sensorless impedance law below
+        self.torque_loop = make_torque_loop(cfg)
+        ctl = cfg.controller
+        self.zero_torque = ctl.zero_torque
+        self.spring_source = ctl.torque_source == "spring"
+        self.k_s = m.k_s
+        self.j_l = m.j_l
+        self._tin = TorqueInput()  # scratch, fully overwritten every tick before use
 
     def initial_state(self) -> ControllerState:
-        return ControllerState()
+        x = ControllerState()
+        if self.torque_loop is not None:
+            x.tl = self.torque_loop.init_state()
+        return x
 
     def step(self, x: ControllerState, fb: Feedback, sp: Setpoint, cmd: Command) -> None:
         """One tick: overwrite ``x`` with the next state and ``cmd`` with the command."""
@@ -259,10 +277,17 @@ class Controller:
         else:
             ref_acc = 0.0
 
+        tau_des = tau_meas = math.nan
+        if self.torque_loop is not None:
+            self._torque_law(x, fb, theta_m, theta_l, omega_l, omega_m, tau_m, tau_f, tau_g,
+                             ref_acc)
+            tau_des, tau_meas = self._tin.tau_des, self._tin.tau_meas
         # impedance law, seed 000 eq. 3.7 (type 1) and 3.8 (type 2)
         iq_ref = 0.0
         tau_load = 0.0
-        if x.mode in (ENABLED, RUNNING):
+        if self.torque_loop is not None:
+            iq_ref = x.tl_out / (ratio * self.kt) if x.mode in (ENABLED, RUNNING) else 0.0
+        elif x.mode in (ENABLED, RUNNING):
             j_d, c_d, k_d = self.soft_gains if x.reaction == 1 else self.gains
             e = x.ref_pos - theta_l
             de = x.ref_vel - omega_l
@@ -286,9 +311,41 @@ class Controller:
         cmd.theta_l, cmd.omega_l = theta_l, omega_l
         cmd.ref_pos, cmd.ref_vel, cmd.ref_acc = x.ref_pos, x.ref_vel, ref_acc
         cmd.tau_ff_fric, cmd.tau_ff_grav = tau_f, tau_g
+        cmd.tau_des, cmd.tau_meas = tau_des, tau_meas
         cmd.position_error = x.ref_pos - theta_l
         cmd.collision = x.collision
         cmd.speed_limited = speed_limited
         cmd.saturated = iq_sat != iq_ref
         cmd.reaction = x.reaction
         cmd.fault = x.fault
+
+    def _torque_law(self, x: ControllerState, fb: Feedback, theta_m: float, theta_l: float,
+                    omega_l: float, omega_m: float, tau_m: float, tau_f: float, tau_g: float,
+                    ref_acc: float) -> None:
+        """A torque loop under the position impedance: the demand is the impedance's torque at
+        the link (0 in zero-torque mode, gravity alone while floating); a non-finite measured
+        torque is a safe stop."""
+        tin = self._tin
+        if self.spring_source:  # series spring from both encoders, seed 002 eq. 6
+            tau_meas = self.k_s * (theta_m / self.ratio - fb.load_angle)
+        else:
+            tau_meas = fb.sensor_torque
+        if not -INF < tau_meas < INF:
+            x.fault |= FAULT_TORQUE
+            x.mode = FAULT
+            tau_meas = 0.0
+        if self.zero_torque:
+            tau_des = 0.0
+        elif x.reaction == 2:
+            tau_des = tau_g
+        else:
+            _, c_d, k_d = self.soft_gains if x.reaction == 1 else self.gains
+            tau_des = (k_d * (x.ref_pos - theta_l) + c_d * (x.ref_vel - omega_l)
+                       + self.j_l * ref_acc + tau_g)
+        tin.tau_des, tin.tau_meas, tin.tau_m = tau_des, tau_meas, tau_m
+        tin.omega_m, tin.tau_f = omega_m, tau_f
+        if x.mode in (ENABLED, RUNNING):
+            x.tl_out = self.torque_loop.update(x.tl, tin)
+        else:
+            self.torque_loop.reset(x.tl, tin)
+            x.tl_out = 0.0

@@ -36,6 +36,9 @@ class Motor:
     current_lsb: float = 0.01  # A, 12-bit ADC over +-20 A
     cogging_amplitude: float = 0.0  # N m at the motor, off by default
     cogging_periods: int = 84  # cogging periods per motor revolution (12 slots, 14 poles)
+    # N m at the motor over one cogging period (equally spaced, periodic linear interpolation),
+    # added to the sinusoid; the lookup-table form of seed 003 section III-A
+    cogging_table: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         require(self.kt > 0, "motor.kt must be > 0")
@@ -48,6 +51,7 @@ class Motor:
         require(self.current_lsb >= 0, "motor.current_lsb must be >= 0")
         require(self.cogging_amplitude >= 0, "motor.cogging_amplitude must be >= 0")
         require(self.cogging_periods >= 1, "motor.cogging_periods must be >= 1")
+        require(len(self.cogging_table) != 1, "motor.cogging_table needs 0 or >= 2 entries")
 
 
 @dataclass(frozen=True)
@@ -60,11 +64,18 @@ class Friction:
     stribeck_speed: float = 20.0  # rad/s at the motor
     mesh_loss_forward: float = 0.0  # fraction of transmitted torque lost when driving
     mesh_loss_backward: float = 0.0  # the same when back-driven
+    # seed 003 eq. 3: c_v |w| w and the spring rate c_e (theta_m - theta_0) at the motor
+    quadratic: float = 0.0  # N m s^2/rad^2 (c_v)
+    spring_rate: float = 0.0  # N m/rad (c_e)
+    theta_0: float = 0.0  # rad at the motor
 
     def __post_init__(self) -> None:
         require(self.coulomb >= 0, "friction.coulomb must be >= 0")
         require(self.viscous >= 0, "friction.viscous must be >= 0")
-        require(self.stiction >= self.coulomb, "friction.stiction must be >= friction.coulomb")
+        # seed 002's identified stiction (1.4e-3) is below its Coulomb level (2.4e-3)
+        require(self.stiction >= 0, "friction.stiction must be >= 0")
+        require(self.quadratic >= 0, "friction.quadratic must be >= 0")
+        require(self.spring_rate >= 0, "friction.spring_rate must be >= 0")
         require(self.stribeck_speed > 0, "friction.stribeck_speed must be > 0")
         for name in ("mesh_loss_forward", "mesh_loss_backward"):
             require(0 <= getattr(self, name) < 1, f"friction.{name} must be in [0, 1)")
@@ -84,8 +95,10 @@ class Gearbox:
     c_s: float = 1.0  # N m s/rad structural damping of the twist, assumption
     backlash: float = 2.9e-4  # rad of total play at the output (1 arcmin), assumption
     friction: Friction = field(default_factory=Friction)
+    fixed_ratio: float = 0.0  # > 0: the ratio of a non-Wolfrom drive (seeds 001 to 003)
 
     def __post_init__(self) -> None:
+        require(self.fixed_ratio >= 0, "gearbox.fixed_ratio must be >= 0 (0: from the teeth)")
         for name in ("z_s", "z_ps", "z_pa", "z_ra", "z_pb", "z_rb"):
             require(getattr(self, name) >= 6, f"gearbox.{name} must be >= 6 teeth")
         require(
@@ -98,7 +111,9 @@ class Gearbox:
 
     @property
     def ratio(self) -> float:
-        """Total ratio i (eq. 2.1)."""
+        """Total ratio i (eq. 2.1), or ``fixed_ratio`` when set."""
+        if self.fixed_ratio > 0:
+            return self.fixed_ratio
         return wolfrom_ratio(self.z_s, self.z_ps, self.z_pa, self.z_ra, self.z_pb, self.z_rb)
 
 
@@ -170,6 +185,44 @@ class Push:
 
 
 @dataclass(frozen=True)
+class TorqueSensor:
+    """A torque sensor in series between gearbox and link (seed 001 section 2): it reads the
+    twist torque (the gearbox spring k_s is then the sensor's stiffness), sent as SensorTorque."""
+
+    present: bool = False
+    noise_rms: float = 0.0  # N m
+    lsb: float = 0.005  # N m, the SensorTorque frame's resolution
+
+    def __post_init__(self) -> None:
+        require(self.noise_rms >= 0, "torque_sensor.noise_rms must be >= 0")
+        require(self.lsb >= 0, "torque_sensor.lsb must be >= 0")
+
+
+@dataclass(frozen=True)
+class Subject:
+    """A human subject at the output (seed 002): inertia j_s moving the output along a sine
+    through its own joint stiffness and damping (the subject's motion is exogenous)."""
+
+    j_s: float = 0.0  # kg m^2 added to the link inertia
+    amplitude_deg: float = 0.0  # of the subject's intended motion about the start angle
+    frequency_hz: float = 0.5
+    stiffness: float = 1.0  # N m/rad of the subject's joint
+    damping: float = 0.05  # N m s/rad
+    start_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        require(self.j_s >= 0, "subject.j_s must be >= 0")
+        require(self.amplitude_deg >= 0, "subject.amplitude_deg must be >= 0")
+        require(self.frequency_hz > 0, "subject.frequency_hz must be > 0")
+        require(self.stiffness >= 0, "subject.stiffness must be >= 0")
+        require(self.damping >= 0, "subject.damping must be >= 0")
+
+    @property
+    def moving(self) -> bool:
+        return self.amplitude_deg > 0 and (self.stiffness > 0 or self.damping > 0)
+
+
+@dataclass(frozen=True)
 class Simulation:
     """Integrator and bus timing."""
 
@@ -203,12 +256,14 @@ class PlantParams:
     link: Link = field(default_factory=Link)
     contact: Contact = field(default_factory=Contact)
     push: Push = field(default_factory=Push)
+    torque_sensor: TorqueSensor = field(default_factory=TorqueSensor)
+    subject: Subject = field(default_factory=Subject)
     simulation: Simulation = field(default_factory=Simulation)
 
     @property
     def reflected_inertia(self) -> float:
         """J = i^2 J_M + J_L at the load side (seed 000, after eq. 2.4)."""
-        return self.gearbox.ratio**2 * self.motor.j_m + self.link.j_l
+        return self.gearbox.ratio**2 * self.motor.j_m + self.link.j_l + self.subject.j_s
 
     def gravity_torque(self, theta_l: float) -> float:
         """tau_g of eq. 2.3 for a link angle measured from horizontal."""

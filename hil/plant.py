@@ -65,6 +65,7 @@ class Sensors:
     iq: float = 0.0  # A, noisy and quantised
     load_angle: float = 0.0  # rad, quantised
     phase_current: float = 0.0  # A, phase A, noisy and quantised
+    sensor_torque: float = float("nan")  # N m, series torque sensor; nan without one
 
 
 class Plant:
@@ -84,6 +85,31 @@ class Plant:
         pad = c.pad_damping if (c.kind == "device" and c.pad_damping > 0) else 0.0
         self.c_h = pad or region.damping(c.zeta)
         self.side = 1.0 if c.side == "above" else -1.0
+        tab = m.cogging_table
+        self.cog_table = (*tab, tab[0]) if tab else ()  # closed for interpolation
+        self.cog_scale = len(tab) * m.cogging_periods / TWO_PI  # table index per motor rad
+        self.th_start = math.radians(sim.initial_deg)
+
+    def cogging(self, th_m: float) -> float:
+        """Cogging torque at the motor: the sinusoid plus the table (seed 003 section III-A)."""
+        mo = self.params.motor
+        tau = mo.cogging_amplitude * math.sin(mo.cogging_periods * th_m)
+        if self.cog_table:
+            u = (th_m * self.cog_scale) % (len(self.cog_table) - 1)
+            k = int(u)
+            tau += self.cog_table[k] + (u - k) * (self.cog_table[k + 1] - self.cog_table[k])
+        return tau
+
+    def subject_torque(self, t: float, th_l: float, w_l: float) -> float:
+        """The subject's torque moving the output along its intended sine (seed 002)."""
+        sb = self.params.subject
+        if not sb.moving or t < sb.start_s:
+            return 0.0
+        ph = TWO_PI * sb.frequency_hz * (t - sb.start_s)
+        a = math.radians(sb.amplitude_deg)
+        ref = self.th_start + a * math.sin(ph)
+        return sb.stiffness * (ref - th_l) + sb.damping * (a * TWO_PI * sb.frequency_hz
+                                                           * math.cos(ph) - w_l)
 
     def initial_state(self) -> PlantState:
         """The plant at rest at ``simulation.initial_deg``, with gravity taken by the twist."""
@@ -119,7 +145,9 @@ class Plant:
         p = self.params
         mo, gb, fr, lk, co = p.motor, p.gearbox, p.gearbox.friction, p.link, p.contact
         dt, ratio = self.dt, self.ratio
-        jm, jl, ks, cs = mo.j_m, lk.j_l, gb.k_s, gb.c_s
+        jm, jl, ks, cs = mo.j_m, lk.j_l + p.subject.j_s, gb.k_s, gb.c_s
+        subject = p.subject.moving
+        cogging = mo.cogging_amplitude or self.cog_table
         half_bl = 0.5 * gb.backlash
         mgl = lk.mass * lk.gravity * lk.com
         iq_ref = max(-mo.current_limit, min(mo.current_limit, u.iq_ref)) if u.torque_on else 0.0
@@ -157,6 +185,8 @@ class Plant:
                     v_h += dt * side * f / self.m_h
                     x_h += dt * v_h
             tau_d = side * f * lever + self.push_torque(t) - u.load_torque
+            if subject:
+                tau_d -= self.subject_torque(t, th_l, w_l)
             if f > fpeak:
                 fpeak = f
             if f > 0.0:
@@ -171,8 +201,10 @@ class Plant:
             coul = fr.coulomb + loss * abs(tau_trans)
             stic = fr.stiction + loss * abs(tau_trans)
             tau_net = tau_m - tau_trans
-            if mo.cogging_amplitude:
-                tau_net -= mo.cogging_amplitude * math.sin(mo.cogging_periods * th_m)
+            if cogging:
+                tau_net -= self.cogging(th_m)
+            if fr.spring_rate:  # the transmission's spring rate, seed 003 eq. 3
+                tau_net -= fr.spring_rate * (th_m - fr.theta_0)
             if w_m == 0.0:
                 tau_fr = tau_net if abs(tau_net) <= stic else math.copysign(stic, tau_net)
                 w_m += dt * (tau_net - tau_fr) / jm
@@ -180,6 +212,8 @@ class Plant:
                 sgn = 1.0 if w_m > 0.0 else -1.0
                 r = w_m / fr.stribeck_speed
                 tau_fr = fr.viscous * w_m + sgn * (coul + (stic - coul) * math.exp(-r * r))
+                if fr.quadratic:  # c_v |w| w, seed 003 eq. 3
+                    tau_fr += fr.quadratic * abs(w_m) * w_m
                 w_new = w_m + dt * (tau_net - tau_fr) / jm
                 if w_new * w_m < 0.0:  # friction cannot reverse the motion: stick this step
                     tau_fr = tau_net + jm * w_m / dt
@@ -215,6 +249,10 @@ class Plant:
         sector = min(5, int(theta_e / (math.pi / 3.0)))
         noise = x.rng.gauss(0.0, mo.current_noise_rms) if mo.current_noise_rms else 0.0
         out.phase_current = _quantise(SIX_STEP_A[sector] * x.iq + noise, mo.current_lsb)
+        ts = self.params.torque_sensor
+        if ts.present:  # series sensor reads the twist torque, seed 001 section 2
+            noise = x.rng.gauss(0.0, ts.noise_rms) if ts.noise_rms else 0.0
+            out.sensor_torque = _quantise(x.tau_s + noise, ts.lsb)
 
 
 def _quantise(value: float, lsb: float) -> float:

@@ -78,6 +78,8 @@ class HilDrive:
         if self.params.link.load_encoder:
             self._send("FeedbackAux", {"LoadAngle": s.load_angle,
                                        "PhaseCurrent": s.phase_current, "Tick": tick})
+        if self.params.torque_sensor.present:
+            self._send("SensorTorque", {"Torque": s.sensor_torque, "Tick": tick})
         self._send("HilTruth", {"ExternalTorque": x.tau_d, "ExternalTorquePeak": x.tau_d_peak,
                                 "ContactForce": x.force_peak,
                                 "ContactActive": 1 if x.contact else 0, "Tick": tick})

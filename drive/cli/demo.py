@@ -14,8 +14,11 @@ from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import demo
 from drive.sim import run_controller_on_bus, run_in_process
 from firmware_py.config import load_config
+from firmware_py.controllers import sensors_missing
+from firmware_py.errors import ConfigError
 from firmware_py.tomlconf import as_dict, dumps
 from hil.params import PlantParams, load_plant
+from hil.presets import PRESETS, preset
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,8 +27,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_bus_arguments(p)
     p.add_argument("--out", type=Path, default=Path("jointsense-out"),
                    help="output folder (default ./jointsense-out)")
-    p.add_argument("--plant", metavar="FILE", help="HIL plant parameters (TOML)")
-    p.add_argument("--config", metavar="FILE", help="controller parameters (TOML)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--plant", metavar="FILE", help="HIL plant parameters (TOML)")
+    src.add_argument("--preset", choices=sorted(PRESETS),
+                     help="a seed paper's joint and its controller (see hil/presets.py)")
+    p.add_argument("--config", metavar="FILE",
+                   help="controller parameters (TOML); default built in or the preset's")
     p.add_argument("--realtime", action="store_true",
                    help="with a named bus: the HIL ticks on the wall clock")
     p.set_defaults(func=main)
@@ -41,9 +48,13 @@ def out_dir(path: Path) -> Path:
 
 
 def main(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config)
+    chosen = preset(args.preset) if args.preset else None
+    cfg = chosen.controller_config() if chosen and not args.config else load_config(args.config)
     scenario = demo()
-    plant = scenario.plant_params(load_plant(args.plant))
+    plant = scenario.plant_params(chosen.plant_params() if chosen else load_plant(args.plant))
+    missing = sensors_missing(cfg, plant.torque_sensor.present, plant.link.load_encoder)
+    if missing:
+        raise ConfigError(missing)
     out = out_dir(args.out)
     config = bus_config(args)
     if config is None and args.realtime:

@@ -11,6 +11,7 @@ from drive.errors import UsageError
 from drive.scenario import SCENARIOS
 from firmware_py.tomlconf import as_dict, dumps
 from hil.params import load_plant
+from hil.presets import PRESETS, preset
 from hil.server import HilDrive, serve
 
 
@@ -18,7 +19,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("hil", help="run the HIL (drive + gearbox + link + human) on a bus",
                        description=__doc__)
     add_bus_arguments(p)
-    p.add_argument("--plant", metavar="FILE", help="plant parameters (TOML); default built in")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--plant", metavar="FILE", help="plant parameters (TOML); default built in")
+    src.add_argument("--preset", choices=sorted(PRESETS),
+                     help="a seed paper's joint (see hil/presets.py)")
     p.add_argument("--scenario", choices=sorted(SCENARIOS),
                    help="apply a scenario's plant set-up (e.g. the demo's hand)")
     p.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
@@ -32,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    plant = load_plant(args.plant)
+    plant = preset(args.preset).plant_params() if args.preset else load_plant(args.plant)
     if args.scenario:
         plant = SCENARIOS[args.scenario]().plant_params(plant)
     if args.print_plant:

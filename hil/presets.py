@@ -1,0 +1,153 @@
+"""Plant presets of the seed papers' joints, each with a controller configuration that fits it.
+
+``artisan`` and ``puma``: seed 001 table 2, a torque sensor in series between gearbox and
+link (its stiffness is the twist spring k_s), torque feedback by eq. 19 and eq. 11.
+``rsea``: seed 002, a 132:1 geared motor driving a 3.49 N m/rad torsional spring through a
+Bowden cable (taken as rigid), the spring torque from both encoders, a human subject J_s at the
+output, DOB torque mode in zero-torque mode. ``rdht``: seed 003's elbow unit (j = 2), the
+second-order unit of eq. 9 (xi = 0.11, w = 25.2 Hz) as a motor inertia on the transmission
+spring with the damping to ground that gives eq. 9 exactly, the eq. 3 friction and spring
+rate, a cogging table, pressure-sensed torque, the filtered PID of eq. 13, 14.
+
+Values not in the seeds are marked *assumption* in the comments below.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from drive.errors import UsageError
+from firmware_py.config import ControllerConfig
+from firmware_py.tomlconf import replace
+from hil.params import PlantParams
+
+# seed 003: the elbow's unit. J_m (motor, cylinders, pulleys) is an *assumption*; k_m follows
+# from w^2 = k_m / J_m and the damping from xi = c_m / (2 J_m w) (eq. 9)
+RDHT_J_M = 1.2e-3
+RDHT_W = 2 * math.pi * 25.2
+RDHT_XI = 0.11
+RDHT_COGGING = (0.0, 0.012, 0.02, 0.012, 0.0, -0.012, -0.02, -0.012)  # N m, *assumption*
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A joint of a seed paper: plant overrides and the controller overrides that fit it."""
+
+    name: str
+    seed: str
+    plant: dict[str, Any]
+    config: dict[str, Any]
+
+    def plant_params(self) -> PlantParams:
+        return replace(PlantParams(), self.plant)
+
+    def controller_config(self) -> ControllerConfig:
+        return replace(ControllerConfig(), self.config)
+
+
+def _seed001(name: str, n: float, j_m: float, j_l: float, k_s: float, c_s: float,
+             mass: float, com: float, kt: float, fric: dict[str, float],
+             controller: dict[str, Any], a_d: float) -> Preset:
+    model = {"kt": kt, "j_m": j_m, "ratio": n, "k_s": k_s, "c_s": c_s, "backlash": 0.0,
+             "j_l": j_l, "link_mass": mass, "link_com": com}
+    return Preset(
+        name=name, seed="001",
+        plant={"motor": {"j_m": j_m, "kt": kt, "current_limit": 20.0},
+               "gearbox": {"fixed_ratio": n, "k_s": k_s, "c_s": c_s, "backlash": 0.0,
+                           "friction": fric},
+               "link": {"j_l": j_l, "mass": mass, "com": com, "load_encoder": False},
+               "torque_sensor": {"present": True, "noise_rms": 0.01},
+               "simulation": {"rate_hz": 20000.0}},
+        config={"model": model, "limits": {"current": 20.0},
+                "loop": {"use_load_encoder": False},
+                "observer": {"kind": "lpf_dob"}, "friction": {"enabled": False},
+                "impedance": {"a_d": a_d},
+                "collision": {"threshold": 3.0, "speed_gain": 0.5, "accel_gain": 0.3},
+                "controller": controller})
+
+
+PRESETS: dict[str, Preset] = {
+    # ARTISAN prototype link: the motor counterbalances the link (mass 0); c_s gives the
+    # sensor mode about 4 % damping (*assumption*, the seed neglects damping); kt *assumption*.
+    # eq. 19 with K_I = 2 pi 30 Hz (the 30 Hz disturbance-rejection band of section 2.8);
+    # 230 Hz is the prototype's measured first resonance (section 2.4).
+    "artisan": _seed001("artisan", 6.0, 0.000755, 0.23, 452000.0, 10.0, 0.0, 0.0, 0.1,
+                        {}, {"kind": "joint_torque_i", "ki": 2 * math.pi * 30.0,
+                             "first_resonance_hz": 230.0}, a_d=0.01),
+    # PUMA 560 link 3: the paper's K_p = 19 (f_c about 100 Hz at 500 Hz sampling, section 2.7)
+    # is unstable here with the link free (one tick of delay plus the hold at 1 kHz: the check
+    # refuses it), so K_p = 9, K_v = 0.025 s, D roll-off 400 Hz (f_c 78 Hz, pole radius 0.80).
+    # Link mass, friction, kt, c_s and the 350 Hz first unmodelled resonance: *assumptions*.
+    "puma": _seed001("puma", 53.7, 0.000288, 0.336, 16000.0, 11.5, 1.5, 0.2, 0.26,
+                     {"coulomb": 0.05, "stiction": 0.06, "viscous": 1.0e-4},
+                     {"kind": "joint_torque_pd", "kp": 9.0, "kv": 0.025,
+                      "derivative_filter_hz": 400.0, "first_resonance_hz": 350.0}, a_d=0.005),
+    # seed 002: Maxon EC-max 30 on a 132:1 gearbox (kt, current limit *assumptions* from the
+    # motor class), motor encoder 1000 counts/rev, subject-side encoder 1250 counts/rev.
+    # The spring torque is k (theta_m / N - theta_s): the joint-side pulley angle comes from
+    # the motor encoder through the rigid cable. The subject: J_s = 2e-5 kg m^2 (the paper's
+    # critical value), moving +-30 deg at 0.5 Hz through a 1 N m/rad joint (*assumption*).
+    "rsea": Preset(
+        name="rsea", seed="002",
+        plant={"motor": {"j_m": 1.85e-6, "kt": 0.0259, "current_limit": 6.0,
+                         "encoder_cpr": 1000, "current_noise_rms": 0.005, "current_lsb": 0.001},
+               "gearbox": {"fixed_ratio": 132.0, "k_s": 3.49, "c_s": 0.0, "backlash": 0.0,
+                           "friction": {"coulomb": 2.384e-3, "stiction": 1.425e-3,
+                                        "viscous": 8.022e-7, "stribeck_speed": 130.75}},
+               "link": {"j_l": 1.0e-6, "mass": 0.0, "com": 0.0, "length": 0.25,
+                        "load_encoder_cpr": 1250},
+               "subject": {"j_s": 2.0e-5, "amplitude_deg": 30.0, "frequency_hz": 0.5,
+                           "stiffness": 1.0, "damping": 0.05}},
+        config={"model": {"kt": 0.0259, "j_m": 1.85e-6, "ratio": 132.0, "k_s": 3.49,
+                          "c_s": 0.0, "backlash": 0.0, "j_l": 2.1e-5, "link_mass": 0.0,
+                          "link_com": 0.0, "link_length": 0.25, "motor_cpr": 1000,
+                          "load_cpr": 1250},
+                "limits": {"current": 6.0, "load_speed": 8.0},
+                "trajectory": {"max_speed": 2.0, "max_accel": 20.0},
+                "observer": {"kind": "none"}, "friction": {"enabled": False},
+                "safety": {"speed_limit": False},
+                "controller": {"kind": "dob_torque", "torque_source": "spring",
+                               "zero_torque": True}}),
+    # seed 003 elbow: direct drive (ratio 1), the eq. 9 unit, eq. 3 friction and spring rate
+    # (the elbow's fit), pressure-sensed T_r (noise *assumption*), 20-bit motor encoder;
+    # the link (0.32 m, 0.5 kg) is an *assumption*. Target xi_t = sqrt(2)/2, w_t2 = 14 Hz.
+    "rdht": Preset(
+        name="rdht", seed="003",
+        plant={"motor": {"j_m": RDHT_J_M, "kt": 0.5, "current_limit": 20.0,
+                         "encoder_cpr": 1 << 20, "cogging_periods": 48,
+                         "cogging_table": list(RDHT_COGGING)},
+               "gearbox": {"fixed_ratio": 1.0, "k_s": RDHT_J_M * RDHT_W**2, "c_s": 0.0,
+                           "backlash": 0.0,
+                           "friction": {"coulomb": 0.28, "stiction": 0.28,
+                                        "viscous": 2 * RDHT_XI * RDHT_W * RDHT_J_M,
+                                        "quadratic": 0.21, "spring_rate": 0.28,
+                                        "theta_0": 0.047, "stribeck_speed": 0.05}},
+               "link": {"j_l": 0.02, "mass": 0.5, "com": 0.16, "length": 0.32,
+                        "load_encoder": False},
+               "torque_sensor": {"present": True, "noise_rms": 0.01},
+               "simulation": {"rate_hz": 20000.0}},
+        config={"model": {"kt": 0.5, "j_m": RDHT_J_M, "ratio": 1.0,
+                          "k_s": RDHT_J_M * RDHT_W**2, "c_s": 0.0, "backlash": 0.0,
+                          "j_l": 0.02, "link_mass": 0.5, "link_com": 0.16,
+                          "link_length": 0.32, "motor_cpr": 1 << 20},
+                "limits": {"current": 20.0},
+                "loop": {"use_load_encoder": False},
+                "observer": {"kind": "lpf_dob"},
+                "friction": {"model": "quadratic", "coulomb": 0.28, "viscous": 0.0,
+                             "stiction": 0.0, "quadratic": 0.21, "spring_rate": 0.28,
+                             "theta_0": 0.047, "dead_zone": 0.05},
+                "impedance": {"a_d": 0.05},
+                "collision": {"threshold": 1.0, "hysteresis": 0.3, "speed_gain": 0.2,
+                              "accel_gain": 0.05},
+                "controller": {"kind": "filtered_pid", "xi": RDHT_XI, "omega_hz": 25.2,
+                               "xi_t": math.sqrt(2) / 2, "omega_t_hz": 14.0}}),
+}
+
+
+def preset(name: str) -> Preset:
+    """The preset ``name``, or a UsageError naming the ones there are."""
+    if name not in PRESETS:
+        raise UsageError(f"no preset '{name}' (one of: {', '.join(PRESETS)})")
+    return PRESETS[name]
