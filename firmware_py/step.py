@@ -101,6 +101,7 @@ class ControllerState:
     bl: Any = None  # backlash add-on state, when configured
     tl: Any = None  # torque-loop state, when configured
     tl_out: float = 0.0  # the torque loop's i*tau_M demand, N m at the link
+    tl_running: bool = False
 
 
 class Controller:
@@ -345,7 +346,10 @@ class Controller:
         tin.tau_des, tin.tau_meas, tin.tau_m = tau_des, tau_meas, tau_m
         tin.omega_m, tin.tau_f = omega_m, tau_f
         if x.mode in (ENABLED, RUNNING):
+            if not x.tl_running:  # the loop starts at rest at the present measurement
+                self.torque_loop.reset(x.tl, tin)
+                x.tl_running = True
             x.tl_out = self.torque_loop.update(x.tl, tin)
         else:
-            self.torque_loop.reset(x.tl, tin)
+            x.tl_running = False
             x.tl_out = 0.0

@@ -62,7 +62,10 @@ def _seed001(name: str, n: float, j_m: float, j_l: float, k_s: float, c_s: float
                "simulation": {"rate_hz": 20000.0}},
         config={"model": model, "limits": {"current": 20.0},
                 "loop": {"use_load_encoder": False},
-                "observer": {"kind": "lpf_dob"}, "friction": {"enabled": False},
+                "observer": {"kind": "lpf_dob"},
+                "friction": {"coulomb": fric.get("coulomb", 0.0135),
+                             "stiction": fric.get("stiction", 0.018),
+                             "viscous": fric.get("viscous", 4.0e-5)},
                 "impedance": {"a_d": a_d},
                 "collision": {"threshold": 3.0, "speed_gain": 0.5, "accel_gain": 0.3},
                 "controller": controller})
@@ -83,7 +86,7 @@ PRESETS: dict[str, Preset] = {
     "puma": _seed001("puma", 53.7, 0.000288, 0.336, 16000.0, 11.5, 1.5, 0.2, 0.26,
                      {"coulomb": 0.05, "stiction": 0.06, "viscous": 1.0e-4},
                      {"kind": "joint_torque_pd", "kp": 9.0, "kv": 0.025,
-                      "derivative_filter_hz": 400.0, "first_resonance_hz": 350.0}, a_d=0.005),
+                      "derivative_filter_hz": 400.0, "first_resonance_hz": 350.0}, a_d=0.05),
     # seed 002: Maxon EC-max 30 on a 132:1 gearbox (kt, current limit *assumptions* from the
     # motor class), motor encoder 1000 counts/rev, subject-side encoder 1250 counts/rev.
     # The spring torque is k (theta_m / N - theta_s): the joint-side pulley angle comes from
@@ -137,7 +140,7 @@ PRESETS: dict[str, Preset] = {
                 "observer": {"kind": "lpf_dob"},
                 "friction": {"model": "quadratic", "coulomb": 0.28, "viscous": 0.0,
                              "stiction": 0.0, "quadratic": 0.21, "spring_rate": 0.28,
-                             "theta_0": 0.047, "dead_zone": 0.05},
+                             "theta_0": 0.047, "dead_zone": 1.0},
                 "impedance": {"a_d": 0.05},
                 "collision": {"threshold": 1.0, "hysteresis": 0.3, "speed_gain": 0.2,
                               "accel_gain": 0.05},

@@ -34,7 +34,7 @@ class TorqueInput:
     tau_meas: float = 0.0  # N m, sensed (sensor) or computed (spring) torque
     tau_m: float = 0.0  # N m at the motor, applied (K_t * measured i_q)
     omega_m: float = 0.0  # rad/s at the motor
-    tau_f: float = 0.0  # N m at the motor, friction and spring-rate precompensation
+    tau_f: float = 0.0  # N m at the motor, friction and spring-rate model (seed 003 eq. 3)
 
 
 class TorqueLoop(Protocol):
@@ -47,12 +47,19 @@ class TorqueLoop(Protocol):
         ...
 
     def reset(self, s: Any, inp: TorqueInput) -> None:
-        """Bring ``s`` back to rest in place (called while the drive is not running)."""
+        """Bring ``s`` to rest at the present measurement, in place (when the loop starts)."""
         ...
 
     def update(self, s: Any, inp: TorqueInput) -> float:
         """Advance ``s`` in place by one tick; returns i*tau_M demand (N m at the link)."""
         ...
+
+
+def rest_memory(z: Any, unit: Any, x0: float) -> None:
+    """Overwrite filter memory ``z`` with its steady state under a constant input x0, from the
+    unit-input memory ``unit`` (``Iir.memory(1.0)``), without allocating."""
+    for k in range(len(z)):
+        z[k] = unit[k] * x0
 
 
 def loop_dead_time(cfg: ControllerConfig) -> float:

@@ -27,7 +27,7 @@ import numpy as np
 from scipy import signal
 
 from firmware_py.config import ControllerConfig
-from firmware_py.controllers import TorqueInput, check_stable, discrete_stable
+from firmware_py.controllers import TorqueInput, check_stable, discrete_stable, rest_memory
 from firmware_py.errors import ConfigError
 from firmware_py.observers.iir import Iir
 from firmware_py.observers.lpf_dob import q_filter
@@ -85,7 +85,8 @@ class DobTorque:
         self.q = Iir.bilinear(num, den, fs)
         self.qv = Iir.bilinear(np.polymul(num, [c.dob_j_m, c.dob_beta]).tolist(), den, fs)
         self.deriv = Iir.bilinear([1.0, 0.0], [self.tau_f, 1.0], fs)
-        self._q_unit = self.q.memory(1.0)
+        self._q_unit, self._qv_unit = self.q.memory(1.0), self.qv.memory(1.0)
+        self._d_unit = self.deriv.memory(1.0)
         self.hinf, self.hinf_hz = dob_robustness(cfg)
         if not self.hinf < 1.0:
             raise ConfigError(f"controller.kind = 'dob_torque': ||Delta Q||_inf = "
@@ -113,13 +114,9 @@ class DobTorque:
         return DobState(zq=self.q.memory(), zv=self.qv.memory(), zd=self.deriv.memory())
 
     def reset(self, s: DobState, inp: TorqueInput) -> None:
-        v = inp.tau_m - inp.tau_meas * self.inv_ratio
-        unit = self._q_unit  # the Q memory at rest under a constant input v
-        for k in range(len(s.zq)):
-            s.zq[k] = unit[k] * v
-        for z in (s.zv, s.zd):
-            for k in range(len(z)):
-                z[k] = 0.0
+        rest_memory(s.zq, self._q_unit, inp.tau_m - inp.tau_meas * self.inv_ratio)
+        rest_memory(s.zv, self._qv_unit, inp.omega_m)
+        rest_memory(s.zd, self._d_unit, inp.tau_des - inp.tau_meas)
         s.integral = 0.0
 
     def update(self, s: DobState, inp: TorqueInput) -> float:
@@ -128,5 +125,5 @@ class DobTorque:
         e = inp.tau_des - inp.tau_meas
         s.integral += e * self.dt
         u = (self.kp * e + self.ki * s.integral + self.kd * self.deriv.step(s.zd, e)
-             - d_hat + inp.tau_f)
+             - d_hat)
         return self.ratio * u

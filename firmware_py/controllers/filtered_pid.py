@@ -21,7 +21,7 @@ from array import array
 from dataclasses import dataclass, field
 
 from firmware_py.config import ControllerConfig
-from firmware_py.controllers import TorqueInput, check_stable, discrete_stable
+from firmware_py.controllers import TorqueInput, check_stable, discrete_stable, rest_memory
 from firmware_py.observers.iir import Iir
 
 
@@ -55,6 +55,7 @@ class FilteredPid:
         self.gains = pole_placement(c.xi, self.w, c.xi_t, 2.0 * math.pi * c.omega_t_hz)
         num, den = self.feedback_tf()
         self.c = Iir.bilinear(num, den, cfg.loop.rate_hz)
+        self._unit = self.c.memory(1.0)
         r = discrete_stable(self.plant_tfs()["eq9_unit"], (num, den), cfg.loop.rate_hz)
         check_stable(self.name, r, "on the eq. 9 unit")
 
@@ -74,8 +75,7 @@ class FilteredPid:
         return PidState(z=self.c.memory())
 
     def reset(self, s: PidState, inp: TorqueInput) -> None:
-        for k in range(len(s.z)):
-            s.z[k] = 0.0
+        rest_memory(s.z, self._unit, 0.0)  # C has an integrator: start from zero error
 
     def update(self, s: PidState, inp: TorqueInput) -> float:
         t_a = self.c.step(s.z, inp.tau_des - inp.tau_meas)  # eq. 13

@@ -24,6 +24,7 @@ from firmware_py.controllers import (
     check_stable,
     discrete_stable,
     loop_dead_time,
+    rest_memory,
     series_spring_tf,
     two_mass,
 )
@@ -74,9 +75,10 @@ class JointTorquePd:
 
     def __init__(self, cfg: ControllerConfig) -> None:
         c = cfg.controller
-        self.kp, self.kv, self.ratio = c.kp, c.kv, cfg.model.ratio
+        self.kp, self.kv = c.kp, c.kv
         self.tau_f = 1.0 / (2.0 * math.pi * c.derivative_filter_hz)
         self.deriv = Iir.bilinear([1.0, 0.0], [self.tau_f, 1.0], cfg.loop.rate_hz)
+        self._d_unit = self.deriv.memory(1.0)
         tm = two_mass(cfg)
         w_free = 2 * math.pi * tm["f0_free_hz"] * math.sqrt(1.0 + tm["k0_free"] * c.kp)
         w_fixed = 2 * math.pi * tm["f0_fixed_hz"] * math.sqrt(1.0 + c.kp)
@@ -100,15 +102,11 @@ class JointTorquePd:
         return PdState(zd=self.deriv.memory())
 
     def reset(self, s: PdState, inp: TorqueInput) -> None:
-        z = s.zd
-        for k in range(len(z)):
-            z[k] = 0.0
-        self.deriv.step(z, inp.tau_meas)  # the derivative starts from the present torque
+        rest_memory(s.zd, self._d_unit, inp.tau_meas)
 
     def update(self, s: PdState, inp: TorqueInput) -> float:
         d = self.deriv.step(s.zd, inp.tau_meas)
-        return (inp.tau_des - self.kp * (inp.tau_meas - inp.tau_des) - self.kv * d
-                + self.ratio * inp.tau_f)  # eq. 11
+        return inp.tau_des - self.kp * (inp.tau_meas - inp.tau_des) - self.kv * d  # eq. 11
 
 
 @dataclass(slots=True)
@@ -123,7 +121,7 @@ class JointTorqueI:
 
     def __init__(self, cfg: ControllerConfig) -> None:
         c = cfg.controller
-        self.ki, self.ratio, self.dt = c.ki, cfg.model.ratio, cfg.dt
+        self.ki, self.dt = c.ki, cfg.dt
         self.f_c = c.ki / (2.0 * math.pi)  # disturbance rejected below K_I / 2 pi
         _refuse_failed_rules(cfg, self.f_c)
         _check_free_and_fixed(self.name, cfg, self.feedback_tf())
@@ -148,4 +146,4 @@ class JointTorqueI:
 
     def update(self, s: IState, inp: TorqueInput) -> float:
         s.integral += (inp.tau_meas - inp.tau_des) * self.dt
-        return inp.tau_des - self.ki * s.integral + self.ratio * inp.tau_f  # eq. 19
+        return inp.tau_des - self.ki * s.integral  # eq. 19
