@@ -90,8 +90,9 @@ PRESETS: dict[str, Preset] = {
     # seed 002: Maxon EC-max 30 on a 132:1 gearbox (kt, current limit *assumptions* from the
     # motor class), motor encoder 1000 counts/rev, subject-side encoder 1250 counts/rev.
     # The spring torque is k (theta_m / N - theta_s): the joint-side pulley angle comes from
-    # the motor encoder through the rigid cable. The subject: J_s = 2e-5 kg m^2 (the paper's
-    # critical value), moving +-30 deg at 0.5 Hz through a 1 N m/rad joint (*assumption*).
+    # the motor encoder through the rigid cable. The subject: J_s = 3.3e-3 kg m^2 (the paper's
+    # estimate for a macaque forearm; 2e-5 is its critical value), moving +-30 deg at 0.5 Hz
+    # through a 1 N m/rad joint (*assumption*).
     "rsea": Preset(
         name="rsea", seed="002",
         plant={"motor": {"j_m": 1.85e-6, "kt": 0.0259, "current_limit": 6.0,
@@ -101,10 +102,10 @@ PRESETS: dict[str, Preset] = {
                                         "viscous": 8.022e-7, "stribeck_speed": 130.75}},
                "link": {"j_l": 1.0e-6, "mass": 0.0, "com": 0.0, "length": 0.25,
                         "load_encoder_cpr": 1250},
-               "subject": {"j_s": 2.0e-5, "amplitude_deg": 30.0, "frequency_hz": 0.5,
+               "subject": {"j_s": 3.3e-3, "amplitude_deg": 30.0, "frequency_hz": 0.5,
                            "stiffness": 1.0, "damping": 0.05}},
         config={"model": {"kt": 0.0259, "j_m": 1.85e-6, "ratio": 132.0, "k_s": 3.49,
-                          "c_s": 0.0, "backlash": 0.0, "j_l": 2.1e-5, "link_mass": 0.0,
+                          "c_s": 0.0, "backlash": 0.0, "j_l": 3.3e-3, "link_mass": 0.0,
                           "link_com": 0.0, "link_length": 0.25, "motor_cpr": 1000,
                           "load_cpr": 1250},
                 "limits": {"current": 6.0, "load_speed": 8.0},
