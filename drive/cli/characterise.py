@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-SUBS = ("stiction", "friction", "inertia", "backlash", "cogging")
+SUBS = ("stiction", "friction", "inertia", "backlash", "cogging", "chirp")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

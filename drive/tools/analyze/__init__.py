@@ -1,9 +1,10 @@
 """``jointsense analyze``: frequency-domain analysis of a plant and its configured controller
 with python-control.
 
-The plant's linear model comes from the plant parameters (two inertias on the twist spring
-k_s with damping c_s, the motor's viscous friction to ground reflected, i^2 beta; the subject
-inertia added to the link): seed 001 eq. 6 to 9, seed 003 eq. 9. Loops are analysed in
+The plant's linear model comes from the plant parameters (the drive's first-order current
+loop; two inertias on the twist spring k_s with damping c_s, the motor's viscous friction to
+ground reflected, i^2 beta; the subject inertia added to the link; Coulomb friction and
+cogging, nonlinear, are left out): seed 001 eq. 6 to 9, seed 003 eq. 9. Loops are analysed in
 discrete time at the loop rate: the plant by zero-order hold, the controller by the bilinear
 transform (as the step implements it) and one tick of delay (the set point acts one tick after
 its feedback), so margins include the sample-and-hold delay.
@@ -40,8 +41,14 @@ from hil.params import PlantParams
 N_FREQ = 3000
 
 
-def plant_model(p: PlantParams, fixed: bool) -> control.StateSpace:
-    """From i*tau_M (N m at the link) to the twist torque; the link fixed or free."""
+def current_loop(p: PlantParams) -> control.TransferFunction:
+    """The drive's first-order current loop (``motor.current_bandwidth_hz``)."""
+    w = 2 * math.pi * p.motor.current_bandwidth_hz
+    return control.tf([w], [1.0, w])
+
+
+def mechanics(p: PlantParams, fixed: bool) -> control.StateSpace:
+    """From the applied i*tau_M (N m at the link) to the twist torque; link fixed or free."""
     jm = p.gearbox.ratio**2 * p.motor.j_m
     cg = p.gearbox.ratio**2 * p.gearbox.friction.viscous
     k, c = p.gearbox.k_s, p.gearbox.c_s
@@ -56,16 +63,21 @@ def plant_model(p: PlantParams, fixed: bool) -> control.StateSpace:
     return control.ss(a, [[0.0], [1.0 / jm], [0.0], [0.0]], [[k, c, -k, -c]], [[0.0]])
 
 
+def plant_model(p: PlantParams, fixed: bool) -> control.StateSpace:
+    """From the commanded i*tau_M to the twist torque, through the current loop."""
+    return mechanics(p, fixed) * current_loop(p)
+
+
 def position_law_plant(p: PlantParams, cfg: ControllerConfig) -> control.StateSpace:
     """The type 2 impedance law (seed 000 eq. 3.8) times the two-mass plant, as the step runs
     it: stiffness on the measured link angle (load encoder, else theta_M / i), damping on the
     motor speed / i; from i*tau_M to the law's output."""
-    full = plant_model(p, fixed=False)
+    full = mechanics(p, fixed=False)
     j_d, c_d, k_d = cfg.impedance.gains(cfg.model.j)
     r_d = cfg.model.j / j_d
     pos = [0.0, 0.0, 1.0, 0.0] if cfg.loop.use_load_encoder else [1.0, 0.0, 0.0, 0.0]
     row = [r_d * (k_d * pos[i] + c_d * (1.0 if i == 1 else 0.0)) for i in range(4)]
-    return control.ss(full.A, full.B, [row], [[0.0]])
+    return control.ss(full.A, full.B, [row], [[0.0]]) * current_loop(p)
 
 
 def open_loop(p: PlantParams) -> dict[str, float]:
