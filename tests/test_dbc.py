@@ -133,3 +133,10 @@ def test_client_ignores_truth_and_its_own_frames() -> None:
     finally:
         ctl_bus.shutdown()
         other.shutdown()
+
+
+def test_bus_load_with_the_torque_sensor_frame() -> None:
+    """SensorTorque (4 bytes, 1 kHz) is sent only by a drive with a sensor; the seed 001
+    joints have no load encoder, so their axis stays under 40 % too."""
+    assert bus_load(include_sensor=True)["messages"]["SensorTorque"]["bits"] == frame_bits(4)
+    assert bus_load(include_sensor=True, include_aux=False)["total_pct"] < 40.0

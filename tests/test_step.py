@@ -104,3 +104,41 @@ def test_overtravel_faults(cfg) -> None:
     cmd = Command()
     ctl.step(x, _fb(cfg.limits.position_max_deg + 6.0), Setpoint(enable=True), cmd)
     assert cmd.mode == FAULT and cmd.fault
+
+
+@pytest.mark.parametrize("name", ["artisan", "puma", "rsea", "rdht"])
+def test_torque_loops_are_pure_and_allocation_free(name, monkeypatch) -> None:
+    """Each seed controller, dispatched once at configuration, steps without a clock and
+    without net allocation; a non-finite measured torque is a safe stop."""
+    from firmware_py.step import FAULT_TORQUE
+    from hil.presets import PRESETS
+
+    cfg = PRESETS[name].controller_config()
+    ctl = Controller(cfg)
+    assert ctl.torque_loop is not None and ctl.torque_loop.name == cfg.controller.kind
+    ratio = cfg.model.ratio
+    fb = Feedback(motor_angle=0.1 * ratio, iq=0.1, load_angle=0.099, sensor_torque=0.2)
+    x, cmd = ctl.initial_state(), Command()
+    sp = Setpoint(position=0.2, enable=True, run=True)
+    for k in range(200):
+        fb.sensor_torque = 0.2 + 1e-3 * (k % 5)
+        ctl.step(x, fb, sp, cmd)
+    for clock in ("time", "monotonic", "perf_counter"):
+        monkeypatch.setattr(time, clock, lambda: pytest.fail("the step read a clock"))
+    x1, x2, c1, c2 = copy.deepcopy(x), copy.deepcopy(x), Command(), Command()
+    ctl.step(x1, fb, sp, c1)
+    ctl.step(x2, fb, sp, c2)
+    assert c1 == c2 and x1 == x2 and c1.iq_ref != 0.0 and math.isfinite(c1.tau_meas)
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for k in range(2000):
+        fb.motor_angle += 1e-4 * (k % 7 - 3)
+        fb.sensor_torque = 0.2 + 1e-3 * (k % 5)
+        ctl.step(x, fb, sp, cmd)
+    after = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in after.compare_to(before, "filename") if s.size_diff > 0)
+    assert grown < 2048
+    fb.sensor_torque = fb.load_angle = math.nan
+    ctl.step(x, fb, sp, cmd)
+    assert cmd.mode == FAULT and cmd.fault & FAULT_TORQUE and cmd.iq_ref == 0.0

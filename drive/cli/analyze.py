@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +62,6 @@ def main(args: argparse.Namespace) -> int:
             elif key != "cases":
                 shown = f"{value:.4g}" if isinstance(value, float) else value
                 print(f"{key:40s} {shown}")
-    for path in written:
-        print(f"wrote {path}")
+    for path in written:  # on stderr with --json, so that stdout stays one JSON document
+        print(f"wrote {path}", file=sys.stderr if args.json else sys.stdout)
     return 0

@@ -101,13 +101,14 @@ def _mag(sys: Any, f: np.ndarray) -> np.ndarray:
                              sys(2j * np.pi * f))).ravel()
 
 
-def _bandwidth(mag: np.ndarray, f: np.ndarray) -> float:
-    """First frequency where |T| falls 3 dB below its low-frequency value (nan if never)."""
+def bandwidth_3db(mag: np.ndarray, f: np.ndarray) -> float:
+    """First frequency where |T| falls 3 dB below its low-frequency value; when it never does
+    below the grid's top (0.49 x the loop rate), that top, a lower bound (``bandwidth_limited``)."""
     below = np.nonzero(mag < mag[0] / math.sqrt(2.0))[0]
-    return float(f[below[0]]) if len(below) else math.nan
+    return float(f[below[0]]) if len(below) else float(f[-1])
 
 
-def _resonance(mag: np.ndarray, f: np.ndarray) -> float:
+def resonance_peak(mag: np.ndarray, f: np.ndarray) -> float:
     """Frequency of the closed-loop peak, when it rises 0.5 dB above the low-frequency value."""
     k = int(np.argmax(mag))
     return float(f[k]) if mag[k] > mag[0] * 10 ** (0.5 / 20) else math.nan
@@ -149,7 +150,7 @@ def torque_loop_analysis(p: PlantParams, cfg: ControllerConfig) -> dict[str, Any
         mag = _mag(t_cl, f)
         gm, pm = _margins(lg)
         cases["link_fixed" if fixed else "link_free"] = {
-            "bandwidth_hz": _bandwidth(mag, f), "resonance_hz": _resonance(mag, f),
+            "bandwidth_hz": bandwidth_3db(mag, f), "resonance_hz": resonance_peak(mag, f),
             "gain_margin_db": gm, "phase_margin_deg": pm,
             # a free link's drift (|z| = 1, untouched by torque feedback) is not instability
             "stable": bool(np.all(np.abs(control.poles(t_cl)) < 1.0 + 1e-9)),
@@ -194,8 +195,8 @@ def impedance_analysis(p: PlantParams, cfg: ControllerConfig) -> dict[str, Any]:
     gm, pm = _margins(lg)
     t_est = control.c2d(est, dt, "tustin")
     t_pos = control.feedback(lg, 1)
-    return {"bandwidth_hz": _bandwidth(mag, f), "resonance_hz": _resonance(mag, f),
-            "f_c_hz": _bandwidth(mag, f), "gain_margin_db": gm, "phase_margin_deg": pm,
+    return {"bandwidth_hz": bandwidth_3db(mag, f), "resonance_hz": resonance_peak(mag, f),
+            "f_c_hz": bandwidth_3db(mag, f), "gain_margin_db": gm, "phase_margin_deg": pm,
             "stable": bool(np.all(np.abs(control.poles(t_pos)) < 1.0)),
             "decoupling_band_hz": None,
             "_figures": {"estimate": {"_t": t_est, "_l": lg}}}
@@ -208,6 +209,7 @@ def analyze(p: PlantParams, cfg: ControllerConfig) -> dict[str, Any]:
                            "dead_time_s": loop_dead_time(cfg), **open_loop(p)}
     res.update(impedance_analysis(p, cfg) if kind == "impedance"
                else torque_loop_analysis(p, cfg))
+    res["bandwidth_limited"] = res["bandwidth_hz"] >= 0.49 * cfg.loop.rate_hz * 0.999
     res["dob_robustness_hinf"] = dob_robustness(cfg)[0] if kind == "dob_torque" else None
     f_c = res["f_c_hz"]
     rules = [{"rule": n, "value": v, "limit": lim, "passed": ok}

@@ -23,6 +23,7 @@ import numpy as np
 from scipy import optimize, signal
 
 from drive.errors import ConfigError, UsageError
+from drive.tools.analyze import analyze, bandwidth_3db, resonance_peak
 from drive.tools.characterise import (
     Rig,
     add_common_arguments,
@@ -104,11 +105,6 @@ def _model(x: np.ndarray, s: np.ndarray, dead: float) -> np.ndarray:
     return k * (tz * s + 1) * w * w / (s * s + 2 * z * w * s + w * w) * np.exp(-s * dead)
 
 
-def _bandwidth(f: np.ndarray, mag: np.ndarray) -> float:
-    below = np.nonzero(mag < mag[0] / math.sqrt(2.0))[0]
-    return float(f[below[0]]) if len(below) else math.nan
-
-
 def fit_frf(t_des: np.ndarray, t_meas: np.ndarray, fs: float, dead: float,
             f0: float, f1: float, bins: int = 150) -> dict[str, Any]:
     """FRF of the sweep: the spectra of the whole record (a chirp is deterministic), averaged
@@ -145,15 +141,12 @@ def fit_frf(t_des: np.ndarray, t_meas: np.ndarray, fs: float, dead: float,
                 best = r
     fg = np.logspace(math.log10(f0 / 10), math.log10(0.49 * fs), 3000)
     mag = np.abs(h)
-    k = int(np.argmax(mag))
-    return {"f": fr, "h": h, "x": best.x, "bandwidth_hz": _bandwidth(fr, mag),
-            "resonance_hz": float(fr[k]) if mag[k] > mag[0] * 10 ** (0.5 / 20) else math.nan,
+    return {"f": fr, "h": h, "x": best.x, "bandwidth_hz": bandwidth_3db(mag, fr),
+            "resonance_hz": resonance_peak(mag, fr),
             "fit_f": fg, "fit_mag": np.abs(_model(best.x, 2j * np.pi * fg, dead))}
 
 
 def main(args: argparse.Namespace) -> int:
-    from drive.tools.analyze import analyze
-
     ctx = context(args, "chirp")
     if args.preset:
         if ctx.bus_cfg is not None:
