@@ -218,3 +218,14 @@ def test_every_preset_runs_the_demo_in_process(name, tmp_path) -> None:
     assert report["ticks"] == 5000 and report["missed_ticks"] == 0
     if name != "rsea":  # rsea runs in zero-torque mode: the subject, not the set point, leads
         assert abs(report["final_position_error_deg"]) < 2.0
+
+
+def test_a_sensor_preset_across_processes_is_the_in_process_run(tmp_path) -> None:
+    """artisan's SensorTorque frames cross the bus: the same run as in-process, bit for bit."""
+    from test_crossprocess import _demo
+
+    report = _demo(tmp_path / "xp", "--preset", "artisan")
+    assert "separate process" in report["clock"] and report["ticks"] == 5000
+    assert main(["demo", "--preset", "artisan", "--out", str(tmp_path / "ip")]) == 0
+    assert (tmp_path / "xp" / "signals.csv").read_bytes() == (
+        tmp_path / "ip" / "signals.csv").read_bytes()
