@@ -80,12 +80,13 @@ PRESETS: dict[str, Preset] = {
                         {}, {"kind": "joint_torque_i", "ki": 2 * math.pi * 30.0,
                              "first_resonance_hz": 230.0}, a_d=0.01),
     # PUMA 560 link 3: the paper's K_p = 19 (f_c about 100 Hz at 500 Hz sampling, section 2.7)
-    # is unstable here with the link free (one tick of delay plus the hold at 1 kHz: the check
-    # refuses it), so K_p = 9, K_v = 0.025 s, D roll-off 400 Hz (f_c 78 Hz, pole radius 0.80).
+    # is unstable here with the link free (one tick of delay, the hold and the current loop
+    # at 1 kHz: the check refuses it); K_p = 5, K_v = 0.015 s, D roll-off 400 Hz give f_c 64 Hz
+    # with 7 dB and 24 deg of margin (jointsense analyze --preset puma).
     # Link mass, friction, kt, c_s and the 350 Hz first unmodelled resonance: *assumptions*.
     "puma": _seed001("puma", 53.7, 0.000288, 0.336, 16000.0, 11.5, 1.5, 0.2, 0.26,
                      {"coulomb": 0.05, "stiction": 0.06, "viscous": 1.0e-4},
-                     {"kind": "joint_torque_pd", "kp": 9.0, "kv": 0.025,
+                     {"kind": "joint_torque_pd", "kp": 5.0, "kv": 0.015,
                       "derivative_filter_hz": 400.0, "first_resonance_hz": 350.0}, a_d=0.05),
     # seed 002: Maxon EC-max 30 on a 132:1 gearbox (kt, current limit *assumptions* from the
     # motor class), motor encoder 1000 counts/rev, subject-side encoder 1250 counts/rev.
