@@ -229,3 +229,27 @@ def test_a_sensor_preset_across_processes_is_the_in_process_run(tmp_path) -> Non
     assert main(["demo", "--preset", "artisan", "--out", str(tmp_path / "ip")]) == 0
     assert (tmp_path / "xp" / "signals.csv").read_bytes() == (
         tmp_path / "ip" / "signals.csv").read_bytes()
+
+
+@pytest.mark.parametrize("draw", [0, 1])
+def test_chirp_agrees_with_analyze_on_random_plants(draw, tmp_path, capsys) -> None:
+    """puma's controller on seeded draws of the plant (k_s, J_m, J_l, c_s each within -20 %
+    to +25 %, another noise seed): the prediction for the drawn plant holds within 10 %."""
+    from firmware_py.tomlconf import as_dict, dumps
+
+    rng = np.random.default_rng(draw)
+    pr = PRESETS["puma"]
+    base = pr.plant_params()
+    k = rng.uniform(0.8, 1.25, 4)
+    plant = replace(base, {"gearbox": {"k_s": base.gearbox.k_s * k[0],
+                                       "c_s": base.gearbox.c_s * k[3]},
+                           "motor": {"j_m": base.motor.j_m * k[1]},
+                           "link": {"j_l": base.link.j_l * k[2]},
+                           "simulation": {"seed": 10 + draw}})
+    (tmp_path / "plant.toml").write_text(dumps(as_dict(plant)))
+    (tmp_path / "cfg.toml").write_text(dumps(as_dict(pr.controller_config())))
+    assert main(["characterise", "chirp", "--plant", str(tmp_path / "plant.toml"), "--config",
+                 str(tmp_path / "cfg.toml"), "--json", "--no-plot", "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["results"]["saturated_pct"] < 0.5
+    assert abs(out["error_pct"]["bandwidth_hz"]) < 10.0
