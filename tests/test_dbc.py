@@ -16,7 +16,7 @@ from drive.bus import virtual_pair
 from drive.client import DriveClient
 from drive.protocol import NodeProtocol, bus_load, crc8_j1850, database, dbc_path, frame_bits
 from firmware_py.step import Command
-from hil.params import PlantParams
+from hil.params import PlantParams, TorqueSensor
 from hil.server import HilDrive
 
 
@@ -100,7 +100,8 @@ def test_frames_the_code_sends_decode_with_every_signal() -> None:
     ctl_bus, hil_bus = virtual_pair()
     try:
         client = DriveClient(ctl_bus, 1)
-        hil_drive = HilDrive(hil_bus, PlantParams(), 1)
+        sensed = PlantParams(torque_sensor=TorqueSensor(present=True))  # sends SensorTorque too
+        hil_drive = HilDrive(hil_bus, sensed, 1)
         client.send_control("enable", 20)
         client.send_setpoint(0.5, 0)
         client.send_telemetry(Command(tau_d_hat=3.0, collision=True), 0)

@@ -6,9 +6,9 @@ tick with the torque demand and the measured torque. It returns the motor torque
 reflected to the link, i*tau_M (N m). ``[controller] kind = "impedance"`` (the default) builds
 no loop: the step runs its sensorless impedance law unchanged.
 
-Every loop also exposes its linear model for ``jointsense analyze``: ``controller_tf()``, the
-continuous controller from torque error to i*tau_M as (num, den), and ``plant_tf(fixed)``, the
-continuous plant from i*tau_M to the measured torque.
+Every loop also exposes its linear law for ``jointsense analyze``, continuous (num, den):
+``feedback_tf()`` on the measured torque and ``forward_tf()`` on the demand, so that
+i*tau_M = F(s) T_des - C(s) T_meas.
 """
 
 from __future__ import annotations
@@ -22,8 +22,6 @@ from scipy import signal
 
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import ConfigError
-
-TORQUE_KINDS = ("joint_torque_pd", "joint_torque_i", "dob_torque", "filtered_pid")
 
 
 @dataclass(slots=True)

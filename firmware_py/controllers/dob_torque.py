@@ -93,13 +93,9 @@ class DobTorque:
                               f"{self.hinf:.3g} >= 1 at {self.hinf_hz:.3g} Hz for beta_M in "
                               f"{list(c.dob_beta_range)} (seed 002 eq. 15): the DOB loop is not "
                               "robustly stable; lower controller.q_cutoff_hz or move dob_beta")
-        self.plant = _motor_on_spring(m.ratio, m.k_s, c.dob_j_m, c.dob_beta)
-        check_stable(self.name, discrete_stable(self.plant, self.feedback_tf(), fs),
+        g_n = _motor_on_spring(m.ratio, m.k_s, c.dob_j_m, c.dob_beta)
+        check_stable(self.name, discrete_stable(g_n, self.feedback_tf(), fs),
                      "of the outer PID on the nominal G_n")
-
-    def plant_tfs(self) -> dict[str, tuple[list[float], ...]]:
-        """The nominal G_n (the DOB makes the motor behave like it below the Q cutoff)."""
-        return {"nominal": self.plant}
 
     def feedback_tf(self) -> tuple[list[float], list[float]]:
         """The outer PID from torque error to i*tau_M (N times the paper's u)."""

@@ -56,13 +56,13 @@ class FilteredPid:
         num, den = self.feedback_tf()
         self.c = Iir.bilinear(num, den, cfg.loop.rate_hz)
         self._unit = self.c.memory(1.0)
-        r = discrete_stable(self.plant_tfs()["eq9_unit"], (num, den), cfg.loop.rate_hz)
+        r = discrete_stable(self.unit_tf(), (num, den), cfg.loop.rate_hz)
         check_stable(self.name, r, "on the eq. 9 unit")
 
-    def plant_tfs(self) -> dict[str, tuple[list[float], list[float]]]:
+    def unit_tf(self) -> tuple[list[float], list[float]]:
         """Eq. 9's P(s) from T_a to T_r."""
         w = self.w
-        return {"eq9_unit": ([w * w], [1.0, 2.0 * self.xi * w, w * w])}
+        return [w * w], [1.0, 2.0 * self.xi * w, w * w]
 
     def feedback_tf(self) -> tuple[list[float], list[float]]:
         g = self.gains

@@ -59,10 +59,6 @@ def _check_free_and_fixed(name: str, cfg: ControllerConfig,
         check_stable(name, r, "with the link " + ("fixed" if fixed else "free"))
 
 
-def _plant_tfs(cfg: ControllerConfig) -> dict[str, tuple[list[float], list[float]]]:
-    return {"link_free": series_spring_tf(cfg, False), "link_fixed": series_spring_tf(cfg, True)}
-
-
 @dataclass(slots=True)
 class PdState:
     zd: array = field(default_factory=lambda: array("d"))  # derivative filter memory
@@ -85,10 +81,6 @@ class JointTorquePd:
         self.f_c = max(w_free, w_fixed) / (2 * math.pi)  # eq. 15
         _refuse_failed_rules(cfg, self.f_c)
         _check_free_and_fixed(self.name, cfg, self.feedback_tf())
-        self.cfg = cfg
-
-    def plant_tfs(self) -> dict[str, tuple[list[float], list[float]]]:
-        return _plant_tfs(self.cfg)
 
     def feedback_tf(self) -> tuple[list[float], list[float]]:
         """C(s) on the measured torque: K_p + K_v s / (tau_f s + 1)."""
@@ -125,10 +117,6 @@ class JointTorqueI:
         self.f_c = c.ki / (2.0 * math.pi)  # disturbance rejected below K_I / 2 pi
         _refuse_failed_rules(cfg, self.f_c)
         _check_free_and_fixed(self.name, cfg, self.feedback_tf())
-        self.cfg = cfg
-
-    def plant_tfs(self) -> dict[str, tuple[list[float], list[float]]]:
-        return _plant_tfs(self.cfg)
 
     def feedback_tf(self) -> tuple[list[float], list[float]]:
         """C(s) on the measured torque: K_I / s."""
