@@ -188,12 +188,13 @@ def impedance_analysis(p: PlantParams, cfg: ControllerConfig) -> dict[str, Any]:
     f = _freqs(fs)
     w_r = 2 * math.pi * open_loop(p)["f0_free_hz"]
     q = control.tf(*q_filter(cfg.observer.q_order, cfg.observer.bandwidth_hz))
-    est = q * control.tf([w_r**2], [1.0, 0.0, w_r**2])
+    feel = control.tf([w_r**2], [1.0, 0.0, w_r**2])  # what the motor side feels, eq. 2.9
+    est = q * feel
     mag = _mag(est, f)
     p_d = control.c2d(position_law_plant(p, cfg), dt, "zoh")
     lg = p_d * control.tf([1.0], [1.0, 0.0], dt)
     gm, pm = _margins(lg)
-    t_est = control.c2d(est, dt, "tustin")
+    t_est = control.c2d(q, dt, "tustin") * control.c2d(feel, dt, "tustin")  # well conditioned
     t_pos = control.feedback(lg, 1)
     return {"bandwidth_hz": bandwidth_3db(mag, f), "resonance_hz": resonance_peak(mag, f),
             "f_c_hz": bandwidth_3db(mag, f), "gain_margin_db": gm, "phase_margin_deg": pm,
