@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import can
@@ -26,7 +27,8 @@ from drive.protocol import (
 )
 from firmware_py.config import ControllerConfig
 from firmware_py.step import Command
-from hil.params import PlantParams
+from hil.params import PlantParams, TorqueSensor
+from hil.presets import preset
 from hil.server import HilDrive
 
 
@@ -133,8 +135,9 @@ def test_frames_the_code_sends_decode_with_every_signal() -> None:
     """Every frame sent by the HIL and the client decodes strictly with all its signals."""
     ctl_bus, hil_bus = virtual_pair()
     try:
-        client = DriveClient(ctl_bus, ControllerConfig())
-        hil_drive = HilDrive(hil_bus, PlantParams(), 1)
+        client = DriveClient(ctl_bus, preset("puma").controller_config())  # needs the sensor
+        sensed = PlantParams(torque_sensor=TorqueSensor(present=True))  # sends SensorTorque too
+        hil_drive = HilDrive(hil_bus, sensed, 1)
         client.send_control("enable")
         client.send_setpoint(0.5)
         client.send_telemetry(Command(tau_d_hat=3.0, collision=True))
@@ -167,3 +170,14 @@ def test_client_ignores_truth_and_its_own_frames() -> None:
     finally:
         ctl_bus.shutdown()
         other.shutdown()
+
+
+def test_bus_load_with_the_torque_sensor_frame() -> None:
+    """SensorTorque (4 bytes, 1 kHz) is sent only by a drive with a sensor; the seed 001
+    joints have no load encoder, so their axis stays under 40 % too."""
+    base = preset("puma").controller_config()
+    load = make_profile(base).bus_load()
+    assert load["messages"]["SensorTorque"]["per_tick"] == 1.0
+    assert "SensorTorque" not in make_profile(ControllerConfig()).bus_load()["messages"]
+    no_aux = replace(base, loop=replace(base.loop, use_load_encoder=False))
+    assert make_profile(no_aux).bus_load()["total_pct"] < 40.0

@@ -433,11 +433,14 @@ def test_bad_drive_input_is_one_line_and_exit_2(argv, message, capsys, tmp_path)
 
 def test_a_current_limit_beyond_the_frame_is_refused(tmp_path, capsys) -> None:
     cfg = tmp_path / "c.toml"
+    strong = tmp_path / "p.toml"
+    strong.write_text("[motor]\ncurrent_limit = 30.0\n")  # the drive would take it
     cfg.write_text("[limits]\ncurrent = 19.0\n[drive]\nprofile = \"mit\"\n")
-    assert main(["demo", "--config", str(cfg), "--out", str(tmp_path)]) == 2
+    argv = ["demo", "--config", str(cfg), "--plant", str(strong), "--out", str(tmp_path)]
+    assert main(argv) == 2
     assert "beyond the mit command frame's range" in capsys.readouterr().err
     cfg.write_text("[limits]\ncurrent = 25.0\n")  # the jointsense Setpoint carries 20 A
-    assert main(["demo", "--config", str(cfg), "--out", str(tmp_path)]) == 2
+    assert main(argv) == 2
     assert "beyond the jointsense command frame's range 20 A" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="is the actuator's own ID"):
         make_profile(_cfg("mit", host_id=1))

@@ -11,7 +11,7 @@ from drive import interrupt
 from drive.errors import Terminated
 from firmware_py.errors import JointsenseError
 
-SUBCOMMANDS = ("demo", "run", "hil", "drive", "safety", "characterise", "bench")
+SUBCOMMANDS = ("demo", "run", "hil", "drive", "safety", "characterise", "bench", "analyze")
 
 
 def build_parser() -> argparse.ArgumentParser:

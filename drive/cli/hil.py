@@ -15,6 +15,7 @@ from drive.schedule import add_realtime_arguments, realtime_request
 from firmware_py.tomlconf import as_dict, dumps
 from hil.faults import parse
 from hil.params import load_plant
+from hil.presets import PRESETS, preset
 from hil.server import HilDrive, serve
 
 
@@ -26,7 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--inject", action="append", default=[], metavar="SPEC",
                    help="inject a fault: TYPE@START[:DURATION][,value=V][,rate=R][,seed=S] "
                         "(repeatable; types in hil/faults.py)")
-    p.add_argument("--plant", metavar="FILE", help="plant parameters (TOML); default built in")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--plant", metavar="FILE", help="plant parameters (TOML); default built in")
+    src.add_argument("--preset", choices=sorted(PRESETS),
+                     help="a seed paper's joint (see hil/presets.py)")
     p.add_argument("--scenario", choices=sorted(SCENARIOS),
                    help="apply a scenario's plant set-up (e.g. the demo's hand)")
     p.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
@@ -41,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    plant = load_plant(args.plant)
+    plant = preset(args.preset).plant_params() if args.preset else load_plant(args.plant)
     plant = replace(plant, drive=drive_overrides(args, plant.drive, ("0.5", "0.6")))
     if args.inject:
         plant = replace(plant, faults=plant.faults + tuple(parse(s) for s in args.inject))

@@ -13,7 +13,7 @@ from dataclasses import replace
 from typing import Any
 
 from drive.errors import ConfigError
-from drive.profiles.base import DriveProfile
+from drive.profiles.base import DriveProfile, needs_torque_sensor
 from firmware_py.config import ControllerConfig
 
 PROFILES = {"jointsense": "drive.profiles.jointsense:JointsenseProfile",
@@ -39,6 +39,9 @@ def for_profile(cfg: ControllerConfig, name: str | None = None) -> ControllerCon
     cls = profile_class(cfg.drive.profile)
     if cfg.loop.use_load_encoder and not cls.has_load_encoder:
         cfg = replace(cfg, loop=replace(cfg.loop, use_load_encoder=False))
+    if needs_torque_sensor(cfg) and not cls.has_torque_sensor:
+        raise ConfigError(f"controller '{cfg.controller.kind}' closes its loop on a torque "
+                          f"sensor, which the {cls.name} profile does not carry")
     if cfg.observer.phase_current_n and not cls.has_phase_current:
         raise ConfigError(f"observer.phase_current_n needs the phase current, which the "
                           f"{cls.name} profile does not carry")

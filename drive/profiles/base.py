@@ -44,6 +44,12 @@ class Cyclic:
     hz: float = 0.0
 
 
+def needs_torque_sensor(cfg: ControllerConfig) -> bool:
+    """True when the configured controller closes its loop on a series torque sensor."""
+    c = cfg.controller
+    return c.kind != "impedance" and c.torque_source == "sensor"
+
+
 def message(fid: int, data: bytes = b"", rtr: bool = False, dlc: int | None = None) -> can.Message:
     """A classic 11-bit frame as the host sends it."""
     return can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_rx=False,
@@ -58,6 +64,7 @@ class DriveProfile(abc.ABC):
     nodes: ClassVar[tuple[int, int]]  # allowed node IDs, inclusive
     has_load_encoder: ClassVar[bool] = False
     has_phase_current: ClassVar[bool] = False
+    has_torque_sensor: ClassVar[bool] = False
 
     def __init__(self, cfg: ControllerConfig) -> None:
         node = cfg.loop.node_id
@@ -67,6 +74,7 @@ class DriveProfile(abc.ABC):
         self.node_id = node
         self.cfg = cfg
         self.use_aux = cfg.loop.use_load_encoder and self.has_load_encoder
+        self.use_sensor = needs_torque_sensor(cfg) and self.has_torque_sensor
         self.fb = Feedback()
         self.status = DriveState()
         self.tick = -1  # tick of the last complete feedback

@@ -49,20 +49,24 @@ class JointsenseProfile(DriveProfile):
     nodes = (1, 31)
     has_load_encoder = True
     has_phase_current = True
+    has_torque_sensor = True
 
     def __init__(self, cfg: ControllerConfig) -> None:
         super().__init__(cfg)
         self.proto = NodeProtocol(self.node_id)
         ids = self.proto.ids
         self.id_fb, self.id_aux, self.id_hb = ids["Feedback"], ids["FeedbackAux"], ids["Heartbeat"]
-        self._rx = frozenset((self.id_fb, self.id_aux, self.id_hb))
+        self.id_sensor = ids["SensorTorque"]
+        self._rx = frozenset((self.id_fb, self.id_aux, self.id_hb, self.id_sensor))
         self._tx = frozenset((ids["DriveControl"], ids["Setpoint"], ids["Telemetry"]))
         self._fb_counter = -1
         self._aux_counter = -2
+        self._sensor_counter = -2
         self._done = -1
         self.watchdog_ms = cfg.loop.watchdog_ms
         self.max_rejected = cfg.loop.e2e_max_rejected
-        self._streams = {n: E2EReceiver() for n in ("Feedback", "FeedbackAux", "Heartbeat")}
+        self._streams = {n: E2EReceiver() for n in ("Feedback", "FeedbackAux", "Heartbeat",
+                                                     "SensorTorque")}
         self._row = dict.fromkeys(self._streams, 0)
         self.rejections: dict[str, int] = {}
         self.drive_rejections = 0  # feedbacks in which the drive said it refused a command
@@ -83,6 +87,9 @@ class JointsenseProfile(DriveProfile):
             return "no Feedback frame"
         if self._fb_counter == self._done:
             return f"no Feedback frame after counter {self._done}"
+        if self.use_sensor and self._sensor_counter != self._fb_counter:
+            return ("Feedback without SensorTorque: the drive has no torque sensor "
+                    "(the configured controller needs one)")
         if self._aux_counter < 0:
             return ("Feedback without FeedbackAux: the drive has no load encoder "
                     "(set loop.use_load_encoder = false)")
@@ -147,6 +154,12 @@ class JointsenseProfile(DriveProfile):
             self.fb.load_angle = float(sig["LoadAngle"])
             self.fb.phase_current = float(sig["PhaseCurrent"])
             self._aux_counter = int(sig["Counter"])
+        elif fid == self.id_sensor and self.use_sensor:
+            sig = self._e2e("SensorTorque", msg.data)
+            if sig is None:
+                return False
+            self.fb.sensor_torque = float(sig["Torque"])
+            self._sensor_counter = int(sig["Counter"])
         elif fid == self.id_hb:
             sig = self._e2e("Heartbeat", msg.data)
             if sig is None:
@@ -162,7 +175,8 @@ class JointsenseProfile(DriveProfile):
         else:
             return False
         counter = self._fb_counter
-        complete = counter >= 0 and (not self.use_aux or self._aux_counter == counter)
+        complete = (counter >= 0 and (not self.use_aux or self._aux_counter == counter)
+                    and (not self.use_sensor or self._sensor_counter == counter))
         if complete and self._done != counter:
             self._done = counter
             # an 8-bit tick for the loop, unwrapped from the 4-bit counter (same value mod 16)
@@ -216,6 +230,8 @@ class JointsenseProfile(DriveProfile):
                 Cyclic("Feedback", db.message("Feedback").length, 1.0)]
         if self.use_aux:
             rows.append(Cyclic("FeedbackAux", db.message("FeedbackAux").length, 1.0))
+        if self.use_sensor:
+            rows.append(Cyclic("SensorTorque", db.message("SensorTorque").length, 1.0))
         rows += [Cyclic("Telemetry", db.message("Telemetry").length,
                         1.0 / self.cfg.loop.telemetry_every),
                  Cyclic("Heartbeat", db.message("Heartbeat").length, hz=10.0)]

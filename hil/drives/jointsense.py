@@ -22,6 +22,7 @@ class JointsenseDrive(Emulation):
         self._id_ctrl, self._id_sp = ids["DriveControl"], ids["Setpoint"]
         self._id_fb, self._id_aux, self._id_hb = ids["Feedback"], ids["FeedbackAux"], ids[
             "Heartbeat"]
+        self._id_sensor = ids["SensorTorque"]
         self._ctl_counter = -1  # the last DriveControl counter taken
         self.tick0 = 0  # the tick the drive (re)started at: its counters count from there
         self.rejected = False  # a command was refused since the last feedback
@@ -32,7 +33,7 @@ class JointsenseDrive(Emulation):
                       feedback=name != "Heartbeat")
 
     def fault_ids(self) -> dict:
-        return {"feedback": [self._id_fb, self._id_aux], "setpoint": self._id_sp,
+        return {"feedback": [self._id_fb, self._id_aux, self._id_sensor], "setpoint": self._id_sp,
                 "control": self._id_ctrl}
 
     def forge(self, tick: int) -> list[tuple[int, bytes]]:
@@ -66,6 +67,9 @@ class JointsenseDrive(Emulation):
         if hil.params.link.load_encoder:
             self._send(self._id_aux, "FeedbackAux", {
                 "LoadAngle": s.load_angle, "PhaseCurrent": s.phase_current, "Counter": counter})
+        if hil.params.torque_sensor.present:
+            self._send(self._id_sensor, "SensorTorque", {"Torque": s.sensor_torque,
+                                                         "Counter": counter})
         if x.tick % 100 == 0:
             st.heartbeat = (st.heartbeat + 1) & COUNTER_MASK
             self._send(self._id_hb, "Heartbeat", {
