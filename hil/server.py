@@ -73,6 +73,7 @@ class HilDrive:
         self.deaf = False  # the controller is gone (an injected kill): nothing more is heard
         self.torque_off_tick = -1  # first tick the stage was off after having been on
         self.last_command_tick = -1
+        self.last_off_tick = -1  # the last tick the stage went off
         self._truth_msgs = (saturating_encoder(database().get_message_by_name("HilTruth")),
                             saturating_encoder(database().get_message_by_name("HilTruthState")))
 
@@ -214,8 +215,10 @@ class HilDrive:
         u = self.u
         was_on = u.torque_on
         u.torque_on = st.state == ENABLED and st.countdown > 0
-        if was_on and not u.torque_on and self.torque_off_tick < 0:
-            self.torque_off_tick = self.x.tick
+        if was_on and not u.torque_on:
+            self.last_off_tick = self.x.tick
+            if self.torque_off_tick < 0:
+                self.torque_off_tick = self.x.tick
         u.iq_ref = self.applied if u.torque_on else 0.0
         self.plant.advance(self.x, u, self.trace)
         if self.pending is not None:
@@ -238,7 +241,7 @@ class HilDrive:
 
 
 def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
-          start_timeout: float = 30.0, resend_s: float = 0.02) -> dict:
+          start_timeout: float = 30.0, resend_s: float = 0.25) -> dict:
     """Run the HIL as its own process until ``duration_s`` of simulated time.
 
     Lockstep: tick k+1 starts only once the set point for tick k has arrived (feedback is
@@ -274,9 +277,10 @@ def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
                 hil.handle(msg)
         hil.advance()
     wall = time.perf_counter() - t0
-    off = hil.torque_off_tick
-    after = (1e3 * (off - hil.last_command_tick) / sim.loop_hz
-             if off >= 0 and hil.last_command_tick >= 0 else None)
+    # the controller's last set point to the stage off (0 when it was off already)
+    after = None
+    if hil.last_command_tick >= 0 and not hil.u.torque_on:
+        after = 1e3 * max(0, hil.last_off_tick - hil.last_command_tick) / sim.loop_hz
     out: dict = {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall,
                  "watchdog_trips": hil.status.watchdog_trips,
                  "watchdog_tripped": hil.status.watchdog_trips > 0,

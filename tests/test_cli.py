@@ -55,7 +55,9 @@ def test_print_plant_round_trips_through_plant(tmp_path) -> None:
 def test_a_current_limit_beyond_the_frame_range_is_refused(tmp_path) -> None:
     cfg = tmp_path / "c.toml"
     cfg.write_text("[limits]\ncurrent = 25.0\n")
-    done = _run("demo", "--config", str(cfg), "--out", str(tmp_path / "o"))
+    strong = tmp_path / "p.toml"
+    strong.write_text("[motor]\ncurrent_limit = 30.0\n")  # the drive would take 25 A
+    done = _run("demo", "--config", str(cfg), "--plant", str(strong), "--out", str(tmp_path / "o"))
     assert done.returncode == 2 and "beyond the jointsense command frame's range" in done.stderr
 
 

@@ -74,9 +74,11 @@ def _physical(sig) -> st.SearchStrategy:
     if sig.conversion.is_float:
         return st.floats(width=sig.length, allow_nan=False) | st.integers(-(10**6), 10**6)
     lo, hi = sorted(sig.conversion.raw_to_scaled(r, False) for r in _field(sig))
+    ints = st.integers(math.floor(lo) - 2, math.ceil(hi) + 2)
+    if sig.length > 52:  # a 64-bit integer field: its ends are not floats
+        return ints
     span = hi - lo
-    return (st.floats(lo, hi) | st.floats(lo - span, hi + span)
-            | st.integers(math.floor(lo) - 2, math.ceil(hi) + 2))
+    return st.floats(lo, hi) | st.floats(lo - span, hi + span) | ints
 
 
 @pytest.mark.parametrize("msg", [m for _, m in MESSAGES], ids=IDS)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import abc
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import can
 
@@ -22,9 +22,13 @@ class Emulation(abc.ABC):
         """Send this tick's cyclic frames; True when the host is expected to answer this tick
         with a set point (lockstep waits for it)."""
 
+    repeats_safely: ClassVar[bool] = False  # its frames carry a counter
+
     def resend(self) -> None:
-        """Lockstep: repeat this tick's clocking frames (a datagram may have been lost)."""
-        self.publish()
+        """Lockstep: repeat this tick's frames, a datagram may have been lost. Only a protocol
+        with a counter can: without one a repeat is taken for the next tick."""
+        if self.repeats_safely:
+            self.publish()
 
     @abc.abstractmethod
     def handle(self, msg: can.Message) -> None:

@@ -15,6 +15,8 @@ REQ_ENABLE, REQ_DISABLE, REQ_CLEAR = 1, 2, 3
 
 
 class JointsenseDrive(Emulation):
+    repeats_safely = True
+
     def __init__(self, hil) -> None:
         super().__init__(hil)
         self.proto = NodeProtocol(hil.node_id)
@@ -77,9 +79,6 @@ class JointsenseDrive(Emulation):
                 "BusVoltage": hil.params.drive.bus_voltage, "Temperature": 35,
                 "MissedCommands": st.missed & 0xFF, "Counter": st.heartbeat})
         return True
-
-    def resend(self) -> None:
-        self.publish()
 
     def _refuse(self, bits: int = 0) -> None:
         st = self.hil.status

@@ -48,9 +48,6 @@ class MitDrive(Emulation):
             return True
         return False
 
-    def resend(self) -> None:
-        self._reply()
-
     def reset(self) -> None:
         self.zero = 0.0
         self.due = False

@@ -115,10 +115,6 @@ class ODriveDrive(Emulation):
                 clocked |= name == "Get_Encoder_Estimates"
         return clocked
 
-    def resend(self) -> None:
-        self._send("Get_Iq")
-        self._send("Get_Encoder_Estimates")
-
     # -- what the drive takes ---------------------------------------------------------------
     def reset(self) -> None:
         self.own_errors = 0

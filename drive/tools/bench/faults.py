@@ -159,7 +159,7 @@ def _netns_ready() -> str:
     return ""
 
 
-def crossprocess_case(kind: str, seconds: float = 1.5, at_s: float = 0.8) -> dict[str, Any]:
+def crossprocess_case(kind: str, seconds: float = 3.0, at_s: float = 0.3) -> dict[str, Any]:
     """HIL and controller as two processes in real time, in a namespace of their own."""
     rec: dict[str, Any] = {"type": kind, "setting": f"{kind} at {at_s:g} s", "where":
                            "cross-process"}
@@ -191,7 +191,8 @@ def _crossprocess(ns: str, kind: str, seconds: float, at_s: float, rec: dict) ->
                                 "20", "--duration", str(seconds), "--start-timeout", "20",
                                 "--out", str(out)], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
-        time.sleep(1.0 + at_s)  # start-up, then the fault at about at_s into the run
+        _wait_until_stepping(out / "signals.csv", ctl, 120.0)
+        time.sleep(at_s)  # the fault at about at_s into the run
         if kind == "kill_hil":
             hil.send_signal(signal.SIGKILL)
         elif kind == "kill_controller":
@@ -207,6 +208,7 @@ def _crossprocess(ns: str, kind: str, seconds: float, at_s: float, rec: dict) ->
     hil_stats = _last_json(hil_err)
     rec.update(
         crashed="Traceback" in ctl_err or "Traceback" in hil_err,
+        stderr=[t.strip().splitlines()[-1] for t in (ctl_err, hil_err) if t.strip()],
         exit_code=ctl.returncode, hil_exit_code=hil.returncode,
         records_complete=bool(report) and rows == report.get("ticks", -2),
     )
@@ -224,6 +226,16 @@ def _crossprocess(ns: str, kind: str, seconds: float, at_s: float, rec: dict) ->
                    fault=faults[0]["reason"] if faults else "",
                    detect_s=loss_s if faults else None, safe_state_s=loss_s if faults else None)
     return rec
+
+
+def _wait_until_stepping(csv: Path, proc: subprocess.Popen, timeout: float) -> None:
+    """Until the controller has recorded its first block of ticks (start-up varies with the
+    machine's load), or has ended."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        if csv.exists() and csv.stat().st_size > 0:
+            return
+        time.sleep(0.05)
 
 
 def _stranger(ns: str, kind: str) -> None:
