@@ -27,7 +27,7 @@ def outcome(loop: ControlLoop, watchdog_trips: int) -> tuple[str, str]:
 
 
 def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
-              bus: str, clock: str, watchdog_trips: int = 0,
+              bus: str, clock: str, *, watchdog_trips: int = 0,
               timing: dict[str, Any] | None = None) -> dict[str, Any]:
     """The figures of one run; truth figures need the HIL's truth frames. ``timing``: the
     late-tick statistics of a host-owned clock (``TickScheduler.stats``), in real time."""

@@ -76,13 +76,10 @@ def test_demo_reaches_and_holds_30_degrees_and_detects_the_hand(plant, cfg) -> N
 class _LyingTruthHil(HilDrive):
     """Sends garbage in every ground-truth frame."""
 
-    def _send(self, name, signals):
-        if name.startswith("HilTruth"):
-            signals = {k: (v if k == "Tick" else -float(v) * 7.0 + 3.0) for k, v in signals.items()}
-            if name == "HilTruth":
-                signals["ContactForce"] = 12.0
-                signals["ContactActive"] = 1
-        super()._send(name, signals)
+    def _send(self, fid, data):
+        if fid in (self._id_truth, self._id_truth_state):  # all but the Tick byte garbled
+            data = bytes(b ^ 0xA5 for b in data[:7]) + data[7:]
+        super()._send(fid, data)
 
 
 def _commands(hil_cls, plant, cfg, tmp_path):

@@ -128,7 +128,7 @@ def test_report_carries_the_late_tick_statistics(plant, cfg, capsys) -> None:
         if k == 100:
             t["now"] += 2.5e-3  # one stall
         sched.wait()
-    report = summarise(r.loop, sc, r.wall_s, 0, "x", "real time", sched.stats())
+    report = summarise(r.loop, sc, r.wall_s, 0, "x", "real time", timing=sched.stats())
     late = report["late_ticks"]
     assert late["ticks"] == 200 and late["missed"] == 1 and late["on_time_pct"] < 100.0
     print_report(report)

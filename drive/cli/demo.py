@@ -97,7 +97,8 @@ def main(args: argparse.Namespace) -> int:
 def finish(out: Path, loop, scenario, wall: float, missed: int, bus: str, clock: str,
            trips: int, ratio: float, timing: dict | None = None) -> int:
     """Write the report and the plot, print the summary; the run's exit code."""
-    report = summarise(loop, scenario, wall, missed, bus, clock, trips, timing)
+    report = summarise(loop, scenario, wall, missed, bus, clock, watchdog_trips=trips,
+                       timing=timing)
     write_report(out, report)
     if loop.stats.ticks:
         plot_signals(out / "signals.csv", out / "plot.png", ratio)

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
-from scipy import signal
 
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import ConfigError
@@ -81,6 +80,8 @@ def discrete_stable(plant: tuple[list[float], list[float]],
                     ctrl: tuple[list[float], list[float]], fs: float, delay: int = 1) -> float:
     """Largest closed-loop pole radius of ctrl(z) * z^-delay * P_zoh(z) in unity feedback
     (stable when < 1): the plant by zero-order hold, the controller by the bilinear transform."""
+    from scipy import signal  # a design-time import: the step never needs it
+
     pb, pa, _ = signal.cont2discrete((plant[0], plant[1]), 1.0 / fs, method="zoh")
     cb, ca = signal.bilinear(ctrl[0], ctrl[1], fs=fs)
     pb = np.trim_zeros(np.atleast_1d(np.squeeze(pb)), "f")

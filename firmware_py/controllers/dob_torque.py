@@ -24,7 +24,6 @@ from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import signal
 
 from firmware_py.config import ControllerConfig
 from firmware_py.controllers import TorqueInput, check_stable, discrete_stable, rest_memory
@@ -40,6 +39,8 @@ def _motor_on_spring(n: float, k: float, j: float, beta: float) -> tuple[list[fl
 
 def dob_robustness(cfg: ControllerConfig) -> tuple[float, float]:
     """(||Delta Q||_inf, frequency in Hz where it peaks) over the stated uncertainty."""
+    from scipy import signal  # a design-time import: the step never needs it
+
     c, m = cfg.controller, cfg.model
     fs = cfg.loop.rate_hz
     num, den = q_filter(3, c.q_cutoff_hz)

@@ -37,6 +37,7 @@ from firmware_py.fixed.q import (
     to_word,
     word,
 )
+from firmware_py.observers import resolved_kind
 from firmware_py.step import (
     DISABLED,
     ENABLED,
@@ -147,7 +148,7 @@ class FixedCore:
     """The integer step: constants are words and Gains, derived once from a float Controller."""
 
     def __init__(self, cfg: ControllerConfig) -> None:
-        kind = cfg.observer.kind
+        kind = resolved_kind(cfg)
         if kind not in OBSERVERS:
             raise ConfigError(f"fixed point: observer '{kind}' is not available (one of: "
                               f"{', '.join(OBSERVERS)})")

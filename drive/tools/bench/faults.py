@@ -86,7 +86,7 @@ def run_case(kind: str, spec: str) -> dict[str, Any]:
             return rec
         loop, hil = res.loop, res.hil
         report = summarise(loop, sc, res.wall_s, hil.status.missed, "virtual", "lockstep",
-                           hil.status.watchdog_trips)
+                           watchdog_trips=hil.status.watchdog_trips)
         write_report(out, report)
         rows = (out / "signals.csv").read_text().count("\n") - 1
         complete = rows == loop.stats.ticks and (out / "bus.log").stat().st_size > 0

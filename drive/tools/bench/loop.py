@@ -26,10 +26,9 @@ from typing import Any
 
 from drive.bus import MULTICAST_CHANNEL
 from drive.loop import ControlLoop
-from drive.protocol import bus_load
 from drive.scenario import demo
 from drive.sim import run_in_process
-from drive.tools.bench.step import OBSERVERS, recorded_feedback
+from drive.tools.bench.step import OBSERVERS, profile_bus_load, recorded_feedback
 from firmware_py.config import ControllerConfig
 from firmware_py.step import Command, Controller
 from firmware_py.tomlconf import as_dict, dumps, replace
@@ -222,8 +221,9 @@ def run_all(seconds: float = 60.0, rate_hz: int | None = None, repeats: int = 3
                 out["lockstep_rtf"]["cross_process"] = rtf_cross_process(ns, repeats, tmp)
                 for r in rates:
                     out["realtime"][str(r)] = realtime(ns, r, seconds, tmp)
-    out["bus_load"] = {"jointsense": {str(r): bus_load(telemetry_every_ms=10)["total_pct"]
-                                      * r / 1000.0 for r in (1000, 2000)}}
+    loads = {r: profile_bus_load(r) for r in (1000, 2000)}
+    out["bus_load"] = {name: {str(r): loads[r][name]["total_pct"] for r in loads}
+                       for name in loads[1000]}
     return out
 
 

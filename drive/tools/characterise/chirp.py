@@ -20,10 +20,8 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy import optimize, signal
 
 from drive.errors import ConfigError, UsageError
-from drive.tools.analyze import analyze, bandwidth_3db, resonance_peak
 from drive.tools.characterise import (
     Rig,
     add_common_arguments,
@@ -60,6 +58,7 @@ def register(subs: argparse._SubParsersAction) -> None:
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     """The sweep: the torque loop closed on the held link, the demand a log chirp."""
+    from scipy import signal  # imported where used: the CLI loads this module at start
     del k
     loop = plan["_loop"]
     cfg = plan["_cfg"]
@@ -110,6 +109,9 @@ def fit_frf(t_des: np.ndarray, t_meas: np.ndarray, fs: float, dead: float,
     """FRF of the sweep: the spectra of the whole record (a chirp is deterministic), averaged
     in log-spaced bins as sum(Y U*) / sum(|U|^2), its -3 dB bandwidth and peak; and the model
     fitted on the complex log of the FRF (magnitude in dB and phase weighted alike)."""
+    from scipy import optimize
+
+    from drive.tools.analyze import bandwidth_3db, resonance_peak
     n = len(t_des)
     f = np.fft.rfftfreq(n, 1.0 / fs)
     u, y = np.fft.rfft(t_des), np.fft.rfft(t_meas)
@@ -147,6 +149,7 @@ def fit_frf(t_des: np.ndarray, t_meas: np.ndarray, fs: float, dead: float,
 
 
 def main(args: argparse.Namespace) -> int:
+    from drive.tools.analyze import analyze
     ctx = context(args, "chirp")
     if args.preset:
         if ctx.bus_cfg is not None:
