@@ -7,6 +7,7 @@ Defaults match the default plant of ``hil/params.py`` (a test checks this).
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -15,6 +16,7 @@ from firmware_py.iso15066 import body_region
 from firmware_py.tomlconf import from_mapping, load_toml, require
 
 ObserverKind = Literal["none", "lpf_dob", "medob", "hosm", "flex_kf"]
+OBSERVER_KINDS: tuple[str, ...] = typing.get_args(ObserverKind)
 Reaction = Literal["none", "compliant", "float", "stop_hold", "retract"]
 
 
@@ -144,6 +146,33 @@ class FrictionModel:
 
 
 @dataclass(frozen=True)
+class Cogging:
+    """Cogging torque the motor must supply to hold its angle theta_M (N m at the motor).
+
+    amplitude * sin(periods * theta_M + phase), or, when ``table`` is given, that table of
+    values evenly spaced over one motor revolution (entry k at theta_M = 2 pi k / len) instead.
+    Identified by ``jointsense characterise cogging`` (seed 003: a table over the motor angle).
+    """
+
+    amplitude: float = 0.0  # N m at the motor
+    periods: int = 1  # per motor revolution
+    phase: float = 0.0  # rad
+    table: tuple[float, ...] = ()  # N m at the motor over one revolution
+
+    def __post_init__(self) -> None:
+        require(self.amplitude >= 0, "cogging.amplitude must be >= 0")
+        require(self.periods >= 1, "cogging.periods must be >= 1")
+        require(len(self.table) == 0 or len(self.table) >= 4,
+                "cogging.table needs at least 4 entries (or none)")
+        require(all(abs(v) < 1.0 for v in self.table),
+                "cogging.table entries must be below 1 N m in magnitude")
+
+    @property
+    def active(self) -> bool:
+        return self.amplitude > 0 or any(self.table)
+
+
+@dataclass(frozen=True)
 class Collision:
     """Collision detection on tau_d hat (threshold with hysteresis) and the reaction."""
 
@@ -156,9 +185,16 @@ class Collision:
     release_s: float = 0.3  # hold the reaction at least this long
     resume: bool = True  # after a release, head for the set point again (else hold there)
     retract_deg: float = 5.0
+    # per-observer detection floor, N m at the link (``jointsense commission``); an entry for
+    # the configured observer replaces that observer's built-in floor
+    floors: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         require(self.threshold > 0, "collision.threshold must be > 0")
+        for kind, floor in self.floors.items():
+            require(kind in OBSERVER_KINDS, f"collision.floors: unknown observer '{kind}' "
+                    f"(one of {', '.join(OBSERVER_KINDS)})")
+            require(floor > 0, f"collision.floors.{kind} must be > 0")
         require(0 <= self.hysteresis < self.threshold, "collision.hysteresis must be in "
                 "[0, threshold)")
         require(self.speed_gain >= 0, "collision.speed_gain must be >= 0")
@@ -218,6 +254,7 @@ class ControllerConfig:
     observer: Observer = field(default_factory=Observer)
     friction: FrictionModel = field(default_factory=FrictionModel)
     collision: Collision = field(default_factory=Collision)
+    cogging: Cogging = field(default_factory=Cogging)
     safety: Safety = field(default_factory=Safety)
     loop: Loop = field(default_factory=Loop)
 

@@ -29,7 +29,7 @@ from drive.bus import add_bus_arguments, bus_config, describe, open_bus, virtual
 from drive.client import DriveClient
 from drive.errors import BusError, ConfigError, UsageError
 from drive.report import headless_pyplot
-from firmware_py.config import ControllerConfig, Model, load_config
+from firmware_py.config import Cogging, ControllerConfig, Model, load_config
 from firmware_py.errors import JointsenseError
 from firmware_py.step import Feedback
 from hil.params import PlantParams, load_plant
@@ -38,10 +38,55 @@ from hil.server import HilDrive
 COLUMNS = ("seg", "t", "phase", "w_target", "motor_angle", "motor_speed", "load_angle",
            "iq_cmd", "iq", "load_torque", "pi", "end")
 FLUSH_EVERY = 500  # rows
+TWO_PI = 2.0 * math.pi
 
 
 class LimitExceeded(JointsenseError):
     """A safety limit tripped; the actuator has been brought to a safe stop."""
+
+
+class Implausible(JointsenseError):
+    """A result that cannot be right (negative, too uncertain, a poor fit, out of range)."""
+
+
+def check_plausible(name: str, value: float, stderr: float | None = None, *,
+                    lo: float = 0.0, hi: float = math.inf, rel_se: float = 0.1,
+                    r2: float | None = None, r2_min: float = 0.9) -> float:
+    """``value`` if plausible, else Implausible with a one-line reason.
+
+    Implausible: not finite, outside (lo, hi] (physical range; lo = 0 refuses negative and
+    zero), a standard error above ``rel_se`` of the value, or a fit with R^2 below ``r2_min``."""
+    if not math.isfinite(value):
+        raise Implausible(f"{name}: not a finite number ({value})")
+    if not lo < value <= hi:
+        raise Implausible(f"{name} = {value:.4g} is outside the physical range "
+                          f"({lo:.3g}, {hi:.3g}]")
+    if stderr is not None and not (math.isfinite(stderr) and stderr <= rel_se * abs(value)):
+        raise Implausible(f"{name} = {value:.4g}: standard error {stderr:.2g} is above "
+                          f"{100 * rel_se:.0f} % of the value")
+    if r2 is not None and not r2 >= r2_min:
+        raise Implausible(f"{name}: the fit does not explain the data (R^2 {r2:.3f} < "
+                          f"{r2_min:g})")
+    return value
+
+
+def check_finite_args(args: argparse.Namespace) -> None:
+    """Refuse a non-finite number in any flag (nan and inf parse as floats)."""
+    for key, v in vars(args).items():
+        vals = v if isinstance(v, list | tuple) else [v]
+        if any(isinstance(x, float) and not math.isfinite(x) for x in vals):
+            raise UsageError(f"--{key.replace('_', '-')}: must be a finite number, got "
+                             + " ".join(f"{x:g}" for x in vals))
+
+
+def cogging_torque(cog: Cogging, theta_m: Any) -> Any:
+    """Cogging torque the motor supplies at motor angle ``theta_m`` (``Cogging``'s model)."""
+    th = np.asarray(theta_m, dtype=float)
+    if cog.table:
+        tab = np.asarray(cog.table)
+        x = (th % TWO_PI) / TWO_PI * tab.size
+        return np.interp(x, np.arange(tab.size + 1), np.append(tab, tab[0]))
+    return cog.amplitude * np.sin(cog.periods * th + cog.phase)
 
 
 @dataclass(frozen=True)
@@ -167,6 +212,7 @@ class Rig:
     def __init__(self, bus_cfg: dict[str, Any] | None, plant: PlantParams,
                  cfg: ControllerConfig, limits: RigLimits, start_timeout: float = 2.0) -> None:
         self.model: Model = cfg.model
+        self.cogging = cfg.cogging
         self.limits = limits
         self.dt = cfg.dt
         self.start_timeout = start_timeout
@@ -178,6 +224,8 @@ class Rig:
         else:
             self.bus = open_bus(bus_cfg)
         self.client = DriveClient(self.bus, cfg.loop.node_id, cfg.loop.use_load_encoder)
+        lo, hi = self.client.proto.signal_range("Feedback", "MotorSpeed")
+        self.speed_field = min(-lo, hi) * 0.999  # at or past this the field is saturated
         self.watchdog_ms = cfg.loop.watchdog_ms
         self.log: RawLog | None = None
         self.seg = 0
@@ -229,6 +277,11 @@ class Rig:
 
         ``load_torque`` (N m at the link) drives the HIL's load actuator (HIL only)."""
         lim = self.limits
+        if not (math.isfinite(iq) and math.isfinite(load_torque)):
+            if not self._stopping:  # a law's nan or inf is a safe stop, never a command
+                raise LimitExceeded(f"the control law gave a non-finite command ({iq} A, "
+                                    f"{load_torque} N m)")
+            iq, load_torque = 0.0, 0.0
         if not self._stopping and abs(iq) > lim.current:
             raise LimitExceeded(f"current command {iq:.3g} A exceeds the limit {lim.current:g} A")
         iq = max(-lim.current, min(lim.current, iq))
@@ -247,6 +300,9 @@ class Rig:
             return now
         if self.client.fb.drive_fault:
             raise BusError("the drive reports a fault (watchdog or checksum)")
+        if abs(now.motor_speed) >= self.speed_field:
+            raise LimitExceeded(f"motor speed {now.motor_speed:.4g} rad/s is at the feedback "
+                                "frame's limit (saturated)")
         if abs(now.load_speed) > lim.load_speed:
             raise LimitExceeded(f"link speed {now.load_speed:.3g} rad/s exceeds the limit "
                                 f"{lim.load_speed:g} rad/s")
@@ -261,6 +317,10 @@ class Rig:
     def gravity_motor(self, theta_l: float) -> float:
         """Nominal gravity torque at the motor, m g l cos(theta_L) / i (seed 000 eq. 2.3)."""
         return self.model.gravity_gain * math.cos(theta_l) / self.model.ratio
+
+    def cogging_motor(self, theta_m: float) -> float:
+        """The configured cogging torque at the motor (0 without a [cogging] table)."""
+        return float(cogging_torque(self.cogging, theta_m)) if self.cogging.active else 0.0
 
     def iq_for(self, tau_motor: float) -> float:
         return tau_motor / self.model.kt
@@ -390,6 +450,7 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
 
 def context(args: argparse.Namespace, sub: str) -> Context:
     """Load and check the shared inputs (one-line errors for bad values)."""
+    check_finite_args(args)
     cfg = load_config(args.config)
     bus_cfg = bus_config(args)
     if bus_cfg is not None and args.plant:
@@ -504,14 +565,17 @@ def speed_tick(rig: Rig, pi: SpeedPI, v_ref: float, a_ref: float, ff: float = 0.
     m = rig.model
     corr = pi.update(v_ref, now.load_speed)
     rig.pi = corr
-    tau = m.j * a_ref / m.ratio + rig.gravity_motor(now.load_angle) + ff + corr
+    tau = (m.j * a_ref / m.ratio + rig.gravity_motor(now.load_angle)
+           + rig.cogging_motor(now.motor_angle) + ff + corr)
     return rig.step(rig.iq_for(tau))
 
 
-def torque_motor(rig_model: Model, d: dict[str, np.ndarray]) -> np.ndarray:
-    """Measured motor torque minus nominal gravity, N m at the motor."""
+def torque_motor(rig_model: Model, d: dict[str, np.ndarray], cog: Cogging | None = None
+                 ) -> np.ndarray:
+    """Measured motor torque minus nominal gravity (and ``cog``'s cogging), N m at the motor."""
     g = rig_model.gravity_gain * np.cos(d["load_angle"]) / rig_model.ratio
-    return rig_model.kt * d["iq"] - g
+    tau = rig_model.kt * d["iq"] - g
+    return tau - cogging_torque(cog, d["motor_angle"]) if cog is not None and cog.active else tau
 
 
 def pct(fitted: float, true: float) -> float | None:

@@ -215,24 +215,29 @@ def fit_stribeck(w: Any, tau: Any, allow_dip: bool = False) -> FitResult:
 
 
 def fit_quadratic_spring(w: Any, theta: Any, tau: Any, viscous: bool | None = None,
-                         theta_0: float | None = None) -> FitResult:
+                         theta_0: float | None = None, spring: bool = True) -> FitResult:
     """Seed 003 eq. 3: tau = c_v|w|w + c_e(theta - theta_0) + c_u sign(w) [+ sigma w].
 
     Solved as a linear problem in (c_v, c_e, b, c_u[, sigma]) with b = -c_e theta_0, so
     theta_0 = -b/c_e (standard error by the delta method; theta_0 = 0 with an infinite error
     when c_e = 0). ``theta_0`` given fixes it instead. ``viscous``: True/False forces the linear
     viscous term in or out; None (default) keeps it only if it lowers the AIC by more than
-    AIC_MARGIN (= 2), i.e. only if it helps.
+    AIC_MARGIN (= 2), i.e. only if it helps. ``spring=False`` leaves the spring term (and its
+    constant) out: the fit of odd-decomposed data, where a position term cannot appear.
     """
     w, theta, tau = _arr(w, theta, tau)
     if viscous is None:
-        without = fit_quadratic_spring(w, theta, tau, viscous=False, theta_0=theta_0)
-        with_v = fit_quadratic_spring(w, theta, tau, viscous=True, theta_0=theta_0)
+        without = fit_quadratic_spring(w, theta, tau, False, theta_0, spring)
+        with_v = fit_quadratic_spring(w, theta, tau, True, theta_0, spring)
         return with_v if with_v.aic < without.aic - AIC_MARGIN else without
-    cols = [np.abs(w) * w, theta if theta_0 is None else theta - theta_0]
-    names = ["quadratic", "spring_rate"]
-    lower = [0.0, 0.0]
-    if theta_0 is None:
+    cols = [np.abs(w) * w]
+    names = ["quadratic"]
+    lower = [0.0]
+    if spring:
+        cols.append(theta if theta_0 is None else theta - theta_0)
+        names.append("spring_rate")
+        lower.append(0.0)
+    if spring and theta_0 is None:
         cols.append(np.ones_like(w))
         names.append("_b")
         lower.append(-np.inf)
@@ -246,7 +251,10 @@ def fit_quadratic_spring(w: Any, theta: Any, tau: Any, viscous: bool | None = No
     r, cov = _linear("quadratic", names, np.column_stack(cols), tau, lower)
     params = dict(r.params)
     stderr = dict(r.stderr)
-    if theta_0 is None:
+    if not spring:
+        params.update(spring_rate=0.0, theta_0=0.0)
+        stderr.update(spring_rate=0.0, theta_0=0.0)
+    elif theta_0 is None:
         b = params.pop("_b")
         se_b = stderr.pop("_b")
         ce = params["spring_rate"]
@@ -284,6 +292,33 @@ def select_model(results: Mapping[str, FitResult] | Iterable[FitResult]) -> str:
     best = min(r.aic for r in rs)
     ok = [r for r in rs if r.aic <= best + AIC_MARGIN]
     return min(ok, key=lambda r: (r.k, r.aic)).model
+
+
+def odd_part(pl: Plateaus) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[float]]:
+    """Odd/even decomposition of bidirectional plateaus: (w, tau_odd, tau_even, dropped).
+
+    Per commanded speed |w_target|, the n-weighted mean speed and torque of each direction;
+    tau_odd = (tau(+w) - tau(-w)) / 2 is friction alone (any offset even in w, such as a
+    gravity-model error over symmetric strokes, cancels), tau_even = (tau(+w) + tau(-w)) / 2
+    is that offset. w > 0 is the mean of the two speeds' magnitudes. A speed with a plateau in
+    only one direction is dropped (its |w_target| listed in ``dropped``)."""
+    w_out, odd, even, dropped = [], [], [], []
+    for a in np.unique(np.abs(pl.w_target)):
+        side = []
+        for sgn in (1.0, -1.0):
+            m = pl.w_target == sgn * a
+            if not m.any():
+                break
+            wt = pl.n[m] / pl.n[m].sum()
+            side.append((float(wt @ pl.w_mean[m]), float(wt @ pl.tau_mean[m])))
+        if len(side) < 2:
+            dropped.append(float(a))
+            continue
+        (wp, tp), (wn, tn) = side
+        w_out.append(0.5 * (wp - wn))
+        odd.append(0.5 * (tp - tn))
+        even.append(0.5 * (tp + tn))
+    return np.array(w_out), np.array(odd), np.array(even), dropped
 
 
 # --- stroke recordings -------------------------------------------------------------------------

@@ -2,12 +2,16 @@
 
 The link runs speed-controlled strokes (PI on the link speed) at a geometric grid of speeds,
 each in both directions, over +-``stroke`` degrees, reversing at the ends (seed 003: 0.1 to
-3 rad/s over +-65 deg). Gravity is compensated with the nominal model: m g l cos(theta_L) / i
-is fed forward and subtracted from the measured motor torque k_t i_q before fitting (the
-symmetric strokes average any model error into an even offset, which the odd fits reject).
-Steady plateaus: ``fits.steady_plateaus`` (its criterion). Fits at the motor side (N m vs
-motor rad/s): Coulomb + viscous, Stribeck (seed 002 eq. 16), quadratic + spring (seed 003
-eq. 3); the model is chosen by ``fits.select_model`` (AIC within 2, fewest parameters).
+3 rad/s over +-65 deg). Gravity is compensated with the configured model: m g l cos(theta_L) / i
+(and the [cogging] table, if any) is fed forward and subtracted from the measured motor
+torque k_t i_q. Steady plateaus: ``fits.steady_plateaus`` (its criterion). The fits see only
+the odd part of the plateaus (``fits.odd_part``: (tau(+w) - tau(-w)) / 2 per speed), so an
+error of the gravity model, even in w over the symmetric strokes, cannot enter a fit nor its
+model selection; the even part is reported. Fits at the motor side (N m vs motor rad/s):
+Coulomb + viscous, Stribeck (seed 002 eq. 16), quadratic (seed 003 eq. 3 without its spring
+term, which the odd part cannot hold); the model is chosen by ``fits.select_model`` (AIC
+within 2, fewest parameters). Implausible results (negative, a standard error above 10 %,
+R^2 below 0.98) stop with a one-line reason before anything is written.
 """
 
 from __future__ import annotations
@@ -23,9 +27,11 @@ import numpy as np
 from drive.errors import UsageError
 from drive.tools.characterise import (
     Context,
+    Implausible,
     Rig,
     SpeedPI,
     add_common_arguments,
+    check_plausible,
     context,
     finite,
     fits,
@@ -94,7 +100,7 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     stroke(rig, pi, d * end, v, accel, plan["cruise_s"])
 
 
-def plateaus(rig_model: Any, data: dict[str, np.ndarray]) -> fits.Plateaus:
+def plateaus(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None) -> fits.Plateaus:
     """Steady plateaus of every stroke, concatenated."""
     parts = []
     for _, d in segments(data):
@@ -103,7 +109,7 @@ def plateaus(rig_model: Any, data: dict[str, np.ndarray]) -> fits.Plateaus:
             continue
         parts.append(fits.steady_plateaus(d["t"][m], d["motor_speed"][m],
                                           torque_motor(rig_model, {k: v[m] for k, v in
-                                                                   d.items()}),
+                                                                   d.items()}, cog),
                                           d["w_target"][m], d["motor_angle"][m],
                                           settle_s=SETTLE_S))
     if not parts:
@@ -144,20 +150,30 @@ def main(args: argparse.Namespace) -> int:
     plan = make_plan(args, ctx)
     path, plan = run_plan(ctx, plan, lambda p: 2 * len(p["speeds"]), run_segment)
     model = ctx.cfg.model
-    pl = plateaus(model, load_data(path, "friction"))
-    cands = {"coulomb_viscous": fits.fit_coulomb_viscous(pl.w_mean, pl.tau_mean),
-             "stribeck": fits.fit_stribeck(pl.w_mean, pl.tau_mean),
-             "quadratic": fits.fit_quadratic_spring(pl.w_mean, pl.theta_mean, pl.tau_mean)}
+    pl = plateaus(model, load_data(path, "friction"), ctx.cfg.cogging)
+    w, tau, even, dropped = fits.odd_part(pl)
+    if w.size < 3:
+        raise Implausible(f"friction: only {w.size} speeds have a plateau in both directions")
+    cands = {"coulomb_viscous": fits.fit_coulomb_viscous(w, tau),
+             "quadratic": fits.fit_quadratic_spring(w, np.zeros_like(w), tau, spring=False)}
+    if w.size >= 6:
+        cands["stribeck"] = fits.fit_stribeck(w, tau)
     chosen = cands[fits.select_model(cands)]
+    check_plausible("friction.coulomb", chosen.params["coulomb"], chosen.stderr["coulomb"],
+                    hi=1.0, r2=chosen.r2, r2_min=0.98)
+    if chosen.params["viscous"] > 0:
+        check_plausible("friction.viscous", chosen.params["viscous"], chosen.stderr["viscous"],
+                        hi=1.0, rel_se=0.25)
     out = args.results or ctx.out / "friction.toml"
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"source": f"jointsense characterise friction ({'HIL' if ctx.on_hil else 'drive'})",
-            "note": "motor side; gravity subtracted with the nominal m g l cos(theta_L)"}
+            "note": "motor side; odd part; configured gravity m g l cos(theta_L) subtracted"}
     write_results(out, chosen.to_params("motor", model.ratio), fits.fit_info(chosen, cands),
                   meta)
     ctx.files["results"] = str(out)
     results: dict[str, Any] = {k: finite(v) for k, v in chosen.params.items()}
-    results.update(model=chosen.model, plateaus=len(pl), side="motor",
+    results.update(model=chosen.model, plateaus=len(pl), speeds=int(w.size), side="motor",
+                   even_offset=float(np.mean(even)), dropped_speeds=dropped,
                    stderr={k: finite(v) for k, v in chosen.stderr.items()}, fit=chosen.stats(),
                    candidates={n: r.stats() for n, r in cands.items()})
     if args.verify > 0:
@@ -166,11 +182,10 @@ def main(args: argparse.Namespace) -> int:
     def draw(fig: Any) -> None:
         ax = fig.add_subplot(111)
         ax.errorbar(pl.w_mean, pl.tau_mean, yerr=pl.tau_std, fmt="o", ms=3, label="plateaus")
-        w = np.linspace(pl.w_mean.min(), pl.w_mean.max(), 400)
-        w = w[w != 0]
+        ax.plot(w, tau, "ks", ms=4, label="odd part (fitted)")
+        ws = np.linspace(w.min(), w.max(), 400)
         for name, r in cands.items():
-            th = np.full_like(w, float(np.mean(pl.theta_mean)))
-            ax.plot(w, r.predict(w, th), lw=2 if r is chosen else 1,
+            ax.plot(ws, r.predict(ws, np.zeros_like(ws)), lw=2 if r is chosen else 1,
                     label=f"{name} (AIC {r.aic:.0f}){' chosen' if r is chosen else ''}")
         ax.set_xlabel("motor speed, rad/s")
         ax.set_ylabel("friction torque at the motor, N m")
@@ -182,8 +197,10 @@ def main(args: argparse.Namespace) -> int:
     truth = {"coulomb": fr.coulomb, "viscous": fr.viscous}
     if chosen.model == "stribeck":
         truth.update(stiction=fr.stiction, stribeck_speed=fr.stribeck_speed)
-    text = [f"friction: model {chosen.model} from {len(pl)} plateaus (r2 {chosen.r2:.4f}), "
-            "motor side:"]
+    text = [f"friction: model {chosen.model} from the odd part of {len(pl)} plateaus at "
+            f"{w.size} speeds (r2 {chosen.r2:.4f}), motor side:"]
+    if dropped:
+        text.append(f"  dropped speeds (a plateau in one direction only): {dropped}")
     text += [f"  {k} = {v:.6g} +- {chosen.stderr[k]:.2g}" for k, v in chosen.params.items()]
     if "feedforward_check" in results:
         fc = results["feedforward_check"]
