@@ -9,7 +9,7 @@ from collections.abc import Sequence
 
 from firmware_py.errors import JointsenseError
 
-SUBCOMMANDS = ("demo", "run", "hil", "safety", "characterise", "bench")
+SUBCOMMANDS = ("demo", "run", "hil", "safety", "characterise", "commission", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

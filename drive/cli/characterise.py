@@ -1,4 +1,4 @@
-"""``jointsense characterise SUB``: stiction, friction, inertia, backlash and cogging runs,
+"""``jointsense characterise SUB``: gravity, stiction, friction, inertia, backlash and cogging runs,
 on the in-process HIL by default or on a named bus (``-i socketcan -c can0``)."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-SUBS = ("stiction", "friction", "inertia", "backlash", "cogging")
+SUBS = ("gravity", "stiction", "friction", "inertia", "backlash", "cogging")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

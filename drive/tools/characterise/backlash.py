@@ -21,6 +21,8 @@ from drive.tools.characterise import (
     PositionPID,
     Rig,
     add_common_arguments,
+    check_plausible,
+    cogging_torque,
     context,
     load_data,
     plot,
@@ -59,13 +61,16 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     for d in (1.0, -1.0):
         w = d * plan["speed"]
         rig.w_target = w
-        while d * rig.iq_cmd * rig.model.kt < plan["torque"]:
+        while d * (rig.iq_cmd * rig.model.kt - rig.cogging_motor(rig.now.motor_angle)) < \
+                plan["torque"]:
             th_ref += w * rig.dt
             now = rig.now
-            rig.step(rig.iq_for(pid.update(th_ref, w, now.motor_angle, now.motor_speed)))
+            tau = pid.update(th_ref, w, now.motor_angle, now.motor_speed)
+            rig.step(rig.iq_for(tau + rig.cogging_motor(now.motor_angle)))
 
 
-def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float) -> dict[str, float]:
+def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any = None
+                 ) -> dict[str, float]:
     """Backlash (rad at the link) and K_s from the quasi-static flank samples.
 
     Per sweep direction the gap is crossed at the friction torque g, the mode of the torque
@@ -74,6 +79,8 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float) -> dict[st
     theta_M(tau) per flank, evaluated at g, gives the flank's contact angle; the gap between
     them is i b. The first SETTLE_S after each reversal (stick and release) are left out."""
     tau = model.kt * d["iq"]
+    if cog is not None and cog.active:
+        tau = tau - cogging_torque(cog, d["motor_angle"])
     sel = np.convolve(tau, np.ones(SMOOTH) / SMOOTH, mode="same")  # selection only
     s = np.sign(d["w_target"])
     turn = np.concatenate([[True], s[1:] != s[:-1]])
@@ -81,7 +88,7 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float) -> dict[st
     since = idx - np.maximum.accumulate(np.where(turn, idx, 0))
     ok = ((d["phase"] == 1) & (np.sign(d["motor_speed"]) == s)
           & (since * np.median(np.diff(d["t"])) > SETTLE_S) & (np.abs(tau) < 0.97 * torque))
-    gaps, slopes = [], []
+    gaps, slopes, r2s = [], [], []
     for sd in (1.0, -1.0):
         k = ok & (s == sd)
         if k.sum() < 50:
@@ -95,11 +102,14 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float) -> dict[st
             if kk.sum() < 20:
                 raise UsageError("backlash: too few samples on a flank (raise --torque?)")
             a, c = np.polyfit(d["motor_angle"][kk], tau[kk], 1)  # the angle is the exact one
+            res = tau[kk] - (a * d["motor_angle"][kk] + c)
+            r2s.append(1.0 - float(res @ res) / max(float(np.var(tau[kk]) * kk.sum()), 1e-300))
             at.append((g - c) / a)
             slopes.append(1.0 / a)
         gaps.append(at[0] - at[1])
     i = model.ratio
     return {"backlash": float(np.mean(gaps) / i), "k_s": float(i * i / np.mean(slopes)),
+            "backlash_std": float(np.std(gaps) / i), "flank_r2_min": float(min(r2s)),
             "samples": int(ok.sum())}
 
 
@@ -113,7 +123,11 @@ def main(args: argparse.Namespace) -> int:
     path, plan = run_plan(ctx, plan, lambda p: p["cycles"], run_segment)
     model = ctx.cfg.model
     data = load_data(path, "backlash")
-    res: dict[str, Any] = fit_backlash(model, data, plan["torque"])
+    res: dict[str, Any] = fit_backlash(model, data, plan["torque"], ctx.cfg.cogging)
+    n_gaps = 2 * plan["cycles"]
+    check_plausible("backlash", res["backlash"], res["backlash_std"] / math.sqrt(n_gaps),
+                    lo=0.0, hi=0.05, rel_se=0.2)
+    check_plausible("k_s", res["k_s"], lo=0.0, hi=1e7)
     res["backlash_arcmin"] = math.degrees(res["backlash"]) * 60.0
     res["unit"] = "backlash rad at the link, k_s N m/rad"
 

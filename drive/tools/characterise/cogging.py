@@ -3,7 +3,9 @@
 A stiff motor-side position loop turns the motor slowly at constant speed through ``--revs``
 revolutions each way; the torque it needs, less nominal gravity and the mean (friction) of
 each direction, is binned over one motor revolution and the two directions are averaged
-(friction is odd in speed and cancels). The dominant harmonic of the table is reported.
+(friction is odd in speed and cancels). The dominant harmonic of the table is reported as
+amplitude * sin(periods * theta_M + phase) (the keys of the controller's [cogging] table),
+fitted by least squares on the table at that harmonic.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 
 from drive.errors import UsageError
 from drive.tools.characterise import (
+    Implausible,
     PositionPID,
     Rig,
     add_common_arguments,
@@ -88,13 +91,18 @@ def main(args: argparse.Namespace) -> int:
     tab = table(ctx.cfg.model, load_data(path, "cogging"), plan["bins"])
     spec = np.fft.rfft(tab)
     k = int(np.argmax(np.abs(spec[1:]))) + 1
-    amp = float(2.0 * np.abs(spec[k]) / plan["bins"])
-    out = ctx.out / "cogging_table.csv"
     angles = (np.arange(plan["bins"]) + 0.5) * TWO_PI / plan["bins"]
+    x = np.column_stack([np.sin(k * angles), np.cos(k * angles)])
+    (sa, ca), *_ = np.linalg.lstsq(x, tab, rcond=None)
+    amp, phase = float(np.hypot(sa, ca)), float(np.arctan2(ca, sa))
+    if not (math.isfinite(amp) and amp < 1.0):
+        raise Implausible(f"cogging: amplitude {amp:.3g} N m is not plausible")
+    out = ctx.out / "cogging_table.csv"
     np.savetxt(out, np.column_stack([angles, tab]), delimiter=",",
                header="motor_angle_rad,torque_nm_at_motor", comments="")
     ctx.files["table"] = str(out)
-    res = {"cogging_amplitude": amp, "cogging_periods": k, "rms": float(np.std(tab)),
+    res = {"cogging_amplitude": amp, "cogging_periods": k, "cogging_phase": phase,
+           "rms": float(np.std(tab)), "rms_beyond_harmonic": float(np.std(tab - x @ (sa, ca))),
            "bins": plan["bins"], "unit": "N m at the motor"}
 
     def draw(fig: Any) -> None:

@@ -4,7 +4,9 @@ Seed 002 (table I): the speed loop brings the link to a steady speed, the drive 
 torque open loop (a level above stiction) and steps it up by ``--step``. ``fits.
 fit_inertia_step`` fits J w' + beta w = tau - tau_c sign(w) to each record in integrated form
 (the two torque levels separate J from tau_c). Motor side: J is J_M + J_L / i^2, the load-side
-inertia is i^2 times that. Gravity: the nominal m g l cos(theta_L) / i is subtracted.
+inertia is i^2 times that. Gravity: the configured m g l cos(theta_L) / i (and [cogging]) is
+subtracted. A step whose fit fails is dropped with a note; a negative J or damping, or a J
+whose spread over the steps is above 5 % (standard error), is refused.
 """
 
 from __future__ import annotations
@@ -18,10 +20,12 @@ from scipy.integrate import cumulative_trapezoid
 
 from drive.errors import UsageError
 from drive.tools.characterise import (
+    Implausible,
     Rig,
     SpeedPI,
     add_common_arguments,
     brake,
+    check_plausible,
     context,
     fits,
     hold,
@@ -96,16 +100,28 @@ def main(args: argparse.Namespace) -> int:
     for _, d in segments(load_data(path, "inertia")):
         m = d["phase"] == 1
         recs.append((d["t"][m], d["motor_speed"][m],
-                     torque_motor(model, {k: v[m] for k, v in d.items()})))
-    steps = [fits.fit_inertia_step(*r) for r in recs]
+                     torque_motor(model, {k: v[m] for k, v in d.items()}, ctx.cfg.cogging)))
+    steps, kept, notes = [], [], []
+    for k, r in enumerate(recs):
+        try:
+            steps.append(fits.fit_inertia_step(*r))
+            kept.append(r)
+        except fits.FitError as exc:
+            notes.append(f"step {k} dropped: {exc}")
+    if not steps:
+        raise Implausible("inertia: no step could be fitted (" + "; ".join(notes) + ")")
+    recs = kept
     j = np.array([s.params["j"] for s in steps])
     beta = np.array([s.params["beta"] for s in steps])
     results: dict[str, Any] = {
         "j": float(j.mean()), "j_std": float(j.std()), "beta": float(beta.mean()),
         "beta_std": float(beta.std()), "j_load": float(j.mean() * model.ratio**2),
         "tau_c": float(np.mean([s.params["tau_c"] for s in steps])), "steps": len(steps),
-        "unit": "motor side: kg m^2, N m s/rad, N m",
+        "unit": "motor side: kg m^2, N m s/rad, N m", "notes": notes,
     }
+    check_plausible("inertia J", results["j"], results["j_std"] / math.sqrt(j.size)
+                    if j.size > 1 else None, hi=1.0, rel_se=0.05)
+    check_plausible("damping beta", results["beta"], lo=-1e-300, hi=1.0)
 
     def draw(fig: Any) -> None:
         ax = fig.add_subplot(111)

@@ -6,20 +6,30 @@ HIL's load actuator ramps a torque on the link with the motor unpowered. Gravity
 the nominal m g l cos(theta_L) and subtracted. Onset criterion: ``fits.breakaway`` (the
 speed rises above the noise and keeps rising; the onset is the fitted parabola's start).
 Repetitions alternate direction; the result is the mean and standard deviation per direction.
+The mean over both directions cancels a gravity-model error (it adds to one direction's
+breakaway what it takes from the other). ``--angle`` first moves the link to an angle where
+gravity is small (near vertical), so that a joint whose gravity at the motor exceeds its
+stiction does not sag before the ramp; the configured [cogging] is fed forward and subtracted,
+so the ramp reads stiction, not stiction plus the cogging. A ramp whose onset cannot be found
+is dropped with a note; the run fails only if no ramp in a direction remains.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Any
 
 import numpy as np
 
 from drive.errors import UsageError
 from drive.tools.characterise import (
+    Implausible,
     Rig,
     SpeedPI,
     add_common_arguments,
+    check_plausible,
+    cogging_torque,
     context,
     fits,
     hold,
@@ -28,6 +38,7 @@ from drive.tools.characterise import (
     report,
     run_plan,
     segments,
+    stroke,
     torque_motor,
 )
 
@@ -45,6 +56,8 @@ def register(subs: argparse._SubParsersAction) -> None:
     p.add_argument("--reps", type=int, default=3, help="ramps per direction (default 3)")
     p.add_argument("--rate", type=float, default=0.01,
                    help="ramp rate, N m/s at the motor (default 0.01)")
+    p.add_argument("--angle", type=float, default=None,
+                   help="link angle of the ramps, deg (default: where the link is)")
     p.set_defaults(func=main)
 
 
@@ -55,8 +68,12 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     ratio = rig.model.ratio
     rate = plan["rate"]
 
+    if plan.get("angle_deg") is not None and k == 0:
+        rig.phase = 2
+        stroke(rig, SpeedPI(rig.model, rig.dt), math.radians(plan["angle_deg"]), 0.5, 4.0)
+
     def torques(extra: float) -> tuple[float, float]:
-        g = rig.gravity_motor(rig.now.load_angle)
+        g = rig.gravity_motor(rig.now.load_angle) + rig.cogging_motor(rig.now.motor_angle)
         if load:  # motor unpowered, the load actuator holds gravity and ramps
             return 0.0, (g + extra) * ratio
         return rig.iq_for(g + extra), 0.0
@@ -87,19 +104,29 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     hold(rig, pi, 0.6)
 
 
-def breakaways(model: Any, data: dict[str, np.ndarray], side: str) -> list[fits.Breakaway]:
-    """The breakaway of every ramp (motor-side N m, gravity subtracted)."""
-    out = []
-    for _, d in segments(data):
+def breakaways(model: Any, data: dict[str, np.ndarray], side: str, cog: Any = None
+               ) -> tuple[list[fits.Breakaway | None], list[str]]:
+    """The breakaway of every ramp (motor-side N m, gravity and cogging subtracted), None for
+    a ramp whose onset cannot be found, and the notes on those."""
+    out: list[fits.Breakaway | None] = []
+    notes = []
+    for seg, d in segments(data):
         m = d["phase"] == 1
+        dm = {k: v[m] for k, v in d.items()}
         if side == "load":
-            g = model.gravity_gain * np.cos(d["load_angle"][m])
-            tau = (d["load_torque"][m] - g) / model.ratio
+            g = model.gravity_gain * np.cos(dm["load_angle"])
+            tau = (dm["load_torque"] - g) / model.ratio
+            if cog is not None and cog.active:
+                tau = tau - cogging_torque(cog, dm["motor_angle"])
         else:
-            tau = torque_motor(model, {k: v[m] for k, v in d.items()})
-        out.append(fits.breakaway(d["t"][m], d["motor_speed"][m], tau, quiet_s=QUIET_S,
-                                  min_speed=0.5))
-    return out
+            tau = torque_motor(model, dm, cog)
+        try:
+            out.append(fits.breakaway(dm["t"], dm["motor_speed"], tau, quiet_s=QUIET_S,
+                                      min_speed=0.5))
+        except fits.FitError as exc:
+            out.append(None)
+            notes.append(f"ramp {seg} dropped: {exc}")
+    return out, notes
 
 
 def main(args: argparse.Namespace) -> int:
@@ -110,26 +137,39 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError(f"--rate must be in (0, 1) N m/s, got {args.rate:g}")
     if args.side == "load" and not ctx.on_hil:
         raise UsageError("--side load needs the HIL's load actuator (no bus named)")
-    plan = {"side": args.side, "reps": args.reps, "rate": args.rate}
+    if args.angle is not None and not args.angle_range[0] < args.angle < args.angle_range[1]:
+        raise UsageError(f"--angle {args.angle:g} deg is outside --angle-range")
+    plan = {"side": args.side, "reps": args.reps, "rate": args.rate, "angle_deg": args.angle}
     path, plan = run_plan(ctx, plan, lambda p: 2 * p["reps"], run_segment)
     model = ctx.cfg.model
-    bas = breakaways(model, load_data(path, "stiction"), plan["side"])
+    found, notes = breakaways(model, load_data(path, "stiction"), plan["side"], ctx.cfg.cogging)
+    bas = [b for b in found if b is not None]
     pos = np.array([b.tau for b in bas if b.tau > 0])
     neg = np.array([-b.tau for b in bas if b.tau < 0])
+    if not (pos.size and neg.size):
+        raise Implausible("stiction: no breakaway found in "
+                          f"{'the positive' if not pos.size else 'the negative'} direction ("
+                          + "; ".join(notes) + ")")
+    # equal weight per direction, so that a gravity-model error cancels
     both = np.concatenate([pos, neg])
+    mean = 0.5 * (pos.mean() + neg.mean())
+    check_plausible("stiction", float(mean), float(both.std() / math.sqrt(both.size)), hi=1.0,
+                    rel_se=0.1)
     results: dict[str, Any] = {
-        "stiction": float(both.mean()), "stiction_std": float(both.std()),
+        "stiction": float(mean), "stiction_std": float(both.std()), "notes": notes,
         "positive_mean": float(pos.mean()) if pos.size else None,
         "positive_std": float(pos.std()) if pos.size else None,
         "negative_mean": float(neg.mean()) if neg.size else None,
         "negative_std": float(neg.std()) if neg.size else None,
-        "stiction_load_side": float(both.mean() * model.ratio), "side": plan["side"],
+        "stiction_load_side": float(mean * model.ratio), "side": plan["side"],
         "unit": "N m at the motor", "ramps": len(bas),
     }
 
     def draw(fig: Any) -> None:
         ax = fig.add_subplot(111)
-        for (_, d), b in zip(segments(load_data(path, "stiction")), bas, strict=True):
+        for (_, d), b in zip(segments(load_data(path, "stiction")), found, strict=True):
+            if b is None:
+                continue
             m = d["phase"] == 1
             t = d["t"][m] - b.t0
             ax.plot(t, d["motor_speed"][m], lw=0.8)

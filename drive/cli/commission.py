@@ -1,0 +1,56 @@
+"""``jointsense commission``: identify an unknown joint and write the model the controller
+loads (gravity, cogging, friction, stiction, inertia, backlash, detection floors)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from drive.bus import add_bus_arguments, bus_config
+from drive.errors import UsageError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("commission", help="identify a joint step by step, write "
+                              "model.toml and a report", description=__doc__)
+    add_bus_arguments(p)
+    p.add_argument("--plant", metavar="FILE", help="HIL plant parameters (TOML; HIL only)")
+    p.add_argument("--config", metavar="FILE", help="base controller config (TOML)")
+    p.add_argument("--out", type=Path, default=Path("jointsense-out/commission"),
+                   help="output folder (default jointsense-out/commission); rerun to resume")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-plot", action="store_true", help="no PNG per step")
+    p.add_argument("--floors-seconds", type=float, default=4.5,
+                   help="length of the free motion that sets the detection floors (default 4.5)")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    from drive.tools.commission import Commissioning, commission
+    from firmware_py.config import load_config
+
+    if not (math.isfinite(args.floors_seconds) and args.floors_seconds > 1.5):
+        raise UsageError("--floors-seconds must be a finite number > 1.5")
+    bus_cfg = bus_config(args)
+    if bus_cfg is not None and args.plant:
+        raise UsageError("--plant describes the HIL; it cannot be used with a named bus")
+    bus_argv = []
+    if bus_cfg is not None:
+        bus_argv = ["-i", str(bus_cfg["interface"])]
+        if bus_cfg.get("channel") is not None:
+            bus_argv += ["-c", str(bus_cfg["channel"])]
+    c = Commissioning(out=args.out, base=load_config(args.config), plant_file=args.plant,
+                      bus_argv=bus_argv, no_plot=args.no_plot, floors_s=args.floors_seconds)
+    summary = commission(c)
+    if args.json:
+        print(json.dumps(summary, indent=2, allow_nan=False))
+        return 0
+    print(f"commissioned: {summary['files']['model']} (report {summary['files']['report']})")
+    for k, v in summary["identified"].items():
+        err = summary.get("error_pct", {}).get(k)
+        print(f"  {k:<10} {v:.6g}" + (f"   (HIL truth {err:+.2f} %)" if err is not None else ""))
+    print("  floors: " + ", ".join(f"{k} {v:.3g} N m" for k, v in summary["floors"].items()))
+    print(f"wall {summary['wall_s']['total']:.1f} s")
+    return 0

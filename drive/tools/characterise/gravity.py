@@ -1,0 +1,151 @@
+"""``jointsense characterise gravity``: m g l_c, the angle offset and the sign, by a slow
+bidirectional sweep.
+
+The speed loop drives the link at a constant slow speed up and then down over
++-``--sweep`` degrees. While cruising, the motor torque is gravity plus a friction torque that
+is constant per direction (seed 000 eq. 2.3, 2.2 at constant speed); the fit
+
+    k_t i_q - cogging = a cos(theta_L) + b sin(theta_L) + c_up [up] + c_down [down]
+
+(linear least squares) takes the friction as one constant per direction, so that neither the
+nominal model's gravity nor its friction enters. With tau_g = m g l_c cos(theta_L + theta_0):
+m g l_c = i sqrt(a^2 + b^2), theta_0 = atan2(-b, a), and the sign of a says which way gravity
+pulls. (c_up - c_down) / 2 is the friction at the sweep speed, their mean an even offset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+import numpy as np
+
+from drive.errors import UsageError
+from drive.tools.characterise import (
+    Implausible,
+    Rig,
+    SpeedPI,
+    add_common_arguments,
+    check_plausible,
+    cogging_torque,
+    context,
+    load_data,
+    plot,
+    report,
+    run_plan,
+    stroke,
+)
+from drive.tools.characterise.fits import _cov_stderr
+
+SETTLE_S = 0.3  # s of cruise left out after the cruise starts
+MAX_OFFSET_DEG = 10.0  # a larger angle offset means a mis-zeroed load encoder: refused
+
+
+def register(subs: argparse._SubParsersAction) -> None:
+    p = subs.add_parser("gravity", help="gravity torque, angle offset and sign by a slow "
+                        "bidirectional sweep", description=__doc__,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_arguments(p)
+    p.add_argument("--sweep", type=float, default=75.0, help="+-sweep, deg (default 75)")
+    p.add_argument("--speed", type=float, default=0.3,
+                   help="link speed of the sweep, rad/s (default 0.3)")
+    p.add_argument("--cycles", type=int, default=1, help="up-and-down sweeps (default 1)")
+    p.set_defaults(func=main)
+
+
+def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
+    """Sweep k: up on even k, down on odd k; the first one starts from the low end."""
+    d = 1.0 if k % 2 == 0 else -1.0
+    end = math.radians(plan["sweep_deg"])
+    pi = SpeedPI(rig.model, rig.dt)
+    if d * (d * end - rig.now.load_angle) < 1.5 * end:
+        rig.phase = 2
+        stroke(rig, pi, -d * end, 1.0, 4.0)
+    rig.phase = 1
+    stroke(rig, pi, d * end, plan["speed"], 4.0)
+
+
+def fit_gravity(model: Any, cog: Any, data: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The fit of the module docstring on the cruising samples (after SETTLE_S)."""
+    w = data["w_target"]
+    on = (data["phase"] == 1) & (w != 0)
+    change = np.concatenate([[True], w[1:] != w[:-1]])
+    t_change = np.maximum.accumulate(np.where(change, data["t"], -np.inf))
+    m = on & (data["t"] - t_change >= SETTLE_S)
+    if m.sum() < 200 or not ((w[m] > 0).any() and (w[m] < 0).any()):
+        raise Implausible("gravity: too few cruising samples in both directions (widen "
+                          "--sweep or lower --speed)")
+    th = data["load_angle"][m]
+    tau = model.kt * data["iq"][m]
+    if cog.active:
+        tau = tau - cogging_torque(cog, data["motor_angle"][m])
+    up = (w[m] > 0).astype(float)
+    x = np.column_stack([np.cos(th), np.sin(th), up, 1.0 - up])
+    coef, *_ = np.linalg.lstsq(x, tau, rcond=None)
+    resid = tau - x @ coef
+    cov, se = _cov_stderr(x, float(resid @ resid), tau.size)
+    a, b, c_up, c_dn = (float(v) for v in coef)
+    i = model.ratio
+    h = math.hypot(a, b)
+    grad = np.array([a / h, b / h, 0.0, 0.0]) * i
+    se_mgl = float(math.sqrt(max(grad @ cov @ grad, 0.0)))
+    tss = float(((tau - tau.mean()) ** 2).sum())
+    return {"mgl": i * h, "mgl_se": se_mgl, "offset": math.atan2(-b, a),
+            "sign": 1 if a >= 0 else -1, "friction_at_speed": 0.5 * (c_up - c_dn),
+            "even_offset": 0.5 * (c_up + c_dn), "r2": 1.0 - float(resid @ resid) / tss
+            if tss > 0 else 0.0, "rmse": float(np.sqrt(np.mean(resid**2))),
+            "samples": int(m.sum()), "se": [float(v) for v in se]}
+
+
+def main(args: argparse.Namespace) -> int:
+    ctx = context(args, "gravity")
+    a_lo, a_hi = args.angle_range
+    if not (args.sweep > 0 and a_lo < -args.sweep and args.sweep < a_hi):
+        raise UsageError(f"--sweep {args.sweep:g} deg must be > 0 and inside --angle-range")
+    if not 0 < args.speed <= args.max_speed / 2 or args.cycles < 1:
+        raise UsageError(f"--speed must be in (0, {args.max_speed / 2:g}] rad/s and "
+                         "--cycles >= 1")
+    plan = {"sweep_deg": args.sweep, "speed": args.speed, "cycles": args.cycles}
+    path, plan = run_plan(ctx, plan, lambda p: 2 * p["cycles"], run_segment)
+    model = ctx.cfg.model
+    data = load_data(path, "gravity")
+    g = fit_gravity(model, ctx.cfg.cogging, data)
+    if g["sign"] < 0:
+        raise Implausible("gravity pulls the link the wrong way (negative m g l_c): check the "
+                          "load encoder's direction and zero")
+    check_plausible("gravity m g l_c", g["mgl"], g["mgl_se"], hi=200.0, rel_se=0.01,
+                    r2=g["r2"], r2_min=0.95)
+    if abs(math.degrees(g["offset"])) > MAX_OFFSET_DEG:
+        raise Implausible(f"gravity: angle offset {math.degrees(g['offset']):.1f} deg is above "
+                          f"{MAX_OFFSET_DEG:g} deg: re-zero the load encoder (0 = horizontal)")
+    link_mass = g["mgl"] / (model.gravity * model.link_com) if model.link_com > 0 else 0.0
+    res: dict[str, Any] = {"gravity_gain": g["mgl"], "gravity_gain_stderr": g["mgl_se"],
+                           "offset_deg": math.degrees(g["offset"]), "sign": g["sign"],
+                           "link_mass": link_mass, "link_com": model.link_com,
+                           "gravity": model.gravity, "friction_at_speed": g["friction_at_speed"],
+                           "even_offset": g["even_offset"], "r2": g["r2"], "rmse": g["rmse"],
+                           "samples": g["samples"], "unit": "m g l_c in N m at the link"}
+
+    def draw(fig: Any) -> None:
+        ax = fig.add_subplot(111)
+        on = data["phase"] == 1
+        th = data["load_angle"][on]
+        ax.plot(np.degrees(th), model.kt * data["iq"][on] * model.ratio, ",", alpha=0.5,
+                label="k_t i_q i (sweeps)")
+        ts = np.linspace(th.min(), th.max(), 200)
+        ax.plot(np.degrees(ts), g["mgl"] * np.cos(ts + g["offset"]), "k", lw=1.5,
+                label="fitted gravity")
+        ax.set_xlabel("link angle, deg")
+        ax.set_ylabel("torque at the link, N m")
+        ax.set_title(f"m g l_c = {g['mgl']:.4g} N m, offset {res['offset_deg']:.2f} deg")
+        ax.legend()
+        ax.grid(True)
+
+    plot(ctx, "gravity", draw)
+    p = ctx.plant
+    truth = {"gravity_gain": p.link.mass * p.link.gravity * p.link.com}
+    text = [f"gravity: m g l_c = {g['mgl']:.5g} +- {g['mgl_se']:.2g} N m at the link, offset "
+            f"{res['offset_deg']:.3f} deg (r2 {g['r2']:.4f}, {g['samples']} samples); link_mass "
+            f"{link_mass:.4g} kg at link_com {model.link_com:g} m"]
+    return report(ctx, res, truth, text)

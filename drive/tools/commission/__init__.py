@@ -1,0 +1,312 @@
+"""``jointsense commission``: identify an unknown joint step by step and write ``model.toml``.
+
+Steps, in order, each run as its ``jointsense characterise`` subcommand with the model the
+earlier steps found as its ``--config`` (so no step depends on the nominal model's gravity,
+friction or inertia):
+
+1. ``gravity``: m g l_c, offset and sign by a slow bidirectional sweep (friction-free fit);
+2. ``cogging``: early, so that the later steps feed it forward and subtract it;
+3. ``friction``: Coulomb and viscous from the odd part of bidirectional plateaus;
+4. ``stiction``: ramps from both directions near vertical, where gravity is small;
+5. ``inertia``: torque steps (J at the motor and damping);
+6. ``backlash``: output held, reversal torque scaled to the identified stiction;
+7. ``floors``: collision-detection floors from a free motion (``floors.calibrate_floors``).
+
+Each step's result goes to ``OUT/<step>/result.json``; a step with a result is not run again
+(resume), an interrupted step resumes from its CSV. A step that refuses (implausible result)
+stops the run with a one-line reason; ``model.toml`` is only written when every step passed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drive.errors import ConfigError
+from firmware_py.config import ControllerConfig, load_config
+from firmware_py.errors import JointsenseError
+from firmware_py.tomlconf import as_dict, dumps, from_mapping
+from hil.params import PlantParams, load_plant
+
+STEPS = ("gravity", "cogging", "friction", "stiction", "inertia", "backlash", "floors")
+COGGING_SNR = 2.0  # a harmonic below this many times the table's other content is no cogging
+
+
+class StepRefused(JointsenseError):
+    """A commissioning step refused its result; nothing was written to model.toml."""
+
+
+@dataclass
+class Commissioning:
+    """Inputs of one commissioning run and what the steps found so far."""
+
+    out: Path
+    base: ControllerConfig
+    plant_file: str | None = None
+    bus_argv: list[str] = field(default_factory=list)
+    no_plot: bool = False
+    floors_s: float = 4.5
+    model: dict[str, Any] = field(default_factory=dict)  # the config being built, as a dict
+    results: dict[str, dict[str, Any]] = field(default_factory=dict)
+    stderr: dict[str, float] = field(default_factory=dict)  # standard error per written key
+    wall: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.model = as_dict(self.base)
+
+    def config(self) -> ControllerConfig:
+        return from_mapping(ControllerConfig, self.model, "")
+
+    def config_file(self) -> Path:
+        """The model so far, as a config file for the next step."""
+        path = self.out / "work" / "model_so_far.toml"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(dumps(self.model), encoding="utf-8")
+        return path
+
+
+def _sub_argv(c: Commissioning, step: str) -> list[str]:
+    """The characterise command line of one step."""
+    cfg = c.config()
+    folder = c.out / step
+    argv = ["characterise", step, "--config", str(c.config_file()), "--out", str(folder),
+            "--json", *c.bus_argv]
+    if c.plant_file:
+        argv += ["--plant", c.plant_file]
+    if c.no_plot:
+        argv.append("--no-plot")
+    csv = folder / f"{step}.csv"
+    if csv.is_file():
+        argv += ["--resume", str(csv)]
+    fr = cfg.friction
+    if step == "friction":
+        argv += ["--verify", "0"]
+    elif step == "stiction":
+        # a ramp reaches 1.8x Coulomb within about 3 s; near vertical gravity is small
+        rate = min(0.5, max(0.01, 1.8 * fr.coulomb / 3.0))
+        argv += ["--angle", "80", "--reps", "2", "--rate", repr(rate)]
+    elif step == "backlash":
+        argv += ["--torque", repr(max(0.1, 3.0 * fr.stiction))]
+    return argv
+
+
+def _run_sub(argv: list[str]) -> dict[str, Any]:
+    """Run one characterise subcommand in process; its JSON output."""
+    from drive.cli import build_parser
+
+    args = build_parser().parse_args(argv)
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        args.func(args)
+    return json.loads(buf.getvalue())
+
+
+def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
+    """Fold one step's result into the model being built."""
+    r = out["results"]
+    m, fr = c.model["model"], c.model["friction"]
+    if step == "gravity":
+        m["link_mass"] = r["link_mass"]
+        c.stderr["model.link_mass"] = r["gravity_gain_stderr"] / (m["gravity"] * m["link_com"])
+    elif step == "cogging":
+        noise = r["rms_beyond_harmonic"]
+        if r["cogging_amplitude"] > COGGING_SNR * noise:
+            c.model["cogging"] = {"amplitude": r["cogging_amplitude"],
+                                  "periods": int(r["cogging_periods"]),
+                                  "phase": r["cogging_phase"], "table": []}
+            c.stderr["cogging.amplitude"] = noise / math.sqrt(r["bins"] / 2.0)
+    elif step == "friction":
+        fr["file"] = ""
+        for key in ("coulomb", "viscous"):
+            fr[key] = r[key]
+            c.stderr[f"friction.{key}"] = r["stderr"][key]
+        if r["model"] == "stribeck":
+            fr["stribeck_speed"] = r["stribeck_speed"]
+            c.stderr["friction.stribeck_speed"] = r["stderr"]["stribeck_speed"]
+    elif step == "stiction":
+        fr["stiction"] = r["stiction"]
+        c.stderr["friction.stiction"] = r["stiction_std"] / math.sqrt(max(r["ramps"], 1))
+    elif step == "inertia":
+        j_l = m["link_mass"] * m["link_length"] ** 2 / 3.0  # uniform rod about its end
+        m["j_l"] = max(j_l, m["link_mass"] * m["link_com"] ** 2)
+        m["j_m"] = r["j"] - m["j_l"] / m["ratio"] ** 2
+        c.stderr["model.j_m"] = r["j_std"] / math.sqrt(max(r["steps"], 1))
+    elif step == "backlash":
+        m["backlash"], m["k_s"] = r["backlash"], r["k_s"]
+
+
+def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
+    """One step (or its stored result); raises StepRefused with the step's one-line reason."""
+    stored = c.out / step / "result.json"
+    if stored.is_file():
+        try:
+            out = json.loads(stored.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            raise ConfigError(f"{stored}: damaged step result (delete it to rerun)") from None
+    else:
+        t0 = time.perf_counter()
+        try:
+            if step == "floors":
+                from drive.tools.commission.floors import calibrate_floors
+
+                if c.bus_argv:
+                    raise StepRefused("floors: the free motion runs on the in-process HIL "
+                                      "only; calibrate on the drive with the HIL model")
+                out = {"results": calibrate_floors(c.config(), plant, seconds=c.floors_s)}
+            else:
+                out = _run_sub(_sub_argv(c, step))
+        except JointsenseError as exc:
+            raise StepRefused(f"step {step}: {exc}") from None
+        c.wall[step] = time.perf_counter() - t0
+        out["wall_s"] = c.wall[step]
+        stored.parent.mkdir(parents=True, exist_ok=True)
+        stored.write_text(json.dumps(out, indent=2, allow_nan=False), encoding="utf-8")
+    c.wall.setdefault(step, out.get("wall_s", 0.0))
+    if step == "floors":
+        c.model["collision"]["floors"] = dict(out["results"])
+    else:
+        _apply(c, step, out)
+    c.config()  # the model so far must still be a valid controller config
+    c.results[step] = out
+    return out
+
+
+def commission(c: Commissioning) -> dict[str, Any]:
+    """Every step in order; writes model.toml, report.md; returns the summary."""
+    plant = load_plant(c.plant_file)
+    c.out.mkdir(parents=True, exist_ok=True)
+    for step in STEPS:
+        run_step(c, step, plant)
+    model_path = c.out / "model.toml"
+    text = model_toml(c.model, c.stderr)
+    load_config_text(text, model_path)
+    model_path.write_text(text, encoding="utf-8")
+    summary = summarise(c, plant)
+    summary["files"] = {"model": str(model_path), "report": str(c.out / "report.md")}
+    (c.out / "report.md").write_text(report_md(c, summary), encoding="utf-8")
+    return summary
+
+
+def load_config_text(text: str, path: Path) -> ControllerConfig:
+    """Check that ``text`` loads as a controller config (written next to ``path`` first)."""
+    tmp = path.with_name(path.name + ".check")
+    tmp.write_text(text, encoding="utf-8")
+    try:
+        return load_config(tmp)
+    finally:
+        tmp.unlink()
+
+
+# --- model.toml ------------------------------------------------------------------------------
+
+WRITTEN = {"model": ("j_m", "j_l", "k_s", "backlash", "link_mass", "link_com", "link_length",
+                     "gravity", "kt", "ratio"),
+           "friction": ("coulomb", "viscous", "stiction", "stribeck_speed", "dead_zone"),
+           "cogging": ("amplitude", "periods", "phase", "table")}
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ConfigError("model.toml: a non-finite value cannot be written")
+        return repr(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    return json.dumps(v) if isinstance(v, str) else repr(v)
+
+
+def model_toml(model: dict[str, Any], stderr: dict[str, float]) -> str:
+    """[model], [friction], [cogging], [collision.floors] with each value's standard error as a
+    comment (the config loader ignores comments; ``--config`` loads the file)."""
+    lines = ["# jointsense commission: identified joint model (load with --config)"]
+    for table, keys in WRITTEN.items():
+        if table not in model:
+            continue
+        lines.append(f"\n[{table}]")
+        for k in keys:
+            v = model[table].get(k)
+            if v is None:
+                continue
+            se = stderr.get(f"{table}.{k}")
+            note = ""
+            if se is not None and isinstance(v, float) and v:
+                note = f"  # +- {se:.2g} ({100 * se / abs(v):.2g} %)"
+            lines.append(f"{k} = {_value(v)}{note}")
+    floors = model.get("collision", {}).get("floors", {})
+    if floors:
+        lines.append("\n[collision.floors]  # N m at the link: max|tau_d_hat| + 3 rms, free "
+                     "motion (docs/commissioning.md)")
+        lines += [f"{k} = {_value(float(v))}" for k, v in floors.items()]
+    return "\n".join(lines) + "\n"
+
+
+# --- summary and report ----------------------------------------------------------------------
+
+
+def identified(model: dict[str, Any]) -> dict[str, float]:
+    """The commissioned values compared by the benchmark (motor side, N m, rad, kg m^2)."""
+    m, fr, cog = model["model"], model["friction"], model.get("cogging", {})
+    return {"coulomb": fr["coulomb"], "viscous": fr["viscous"], "stiction": fr["stiction"],
+            "inertia": m["j_m"] + m["j_l"] / m["ratio"] ** 2,
+            "gravity": m["link_mass"] * m["gravity"] * m["link_com"],
+            "backlash": m["backlash"], "k_s": m["k_s"],
+            "cogging": float(cog.get("amplitude", 0.0))}
+
+
+def truth_of(p: PlantParams) -> dict[str, float]:
+    """The HIL plant's true values of ``identified``'s keys."""
+    fr = p.gearbox.friction
+    return {"coulomb": fr.coulomb, "viscous": fr.viscous, "stiction": fr.stiction,
+            "inertia": p.motor.j_m + p.link.j_l / p.gearbox.ratio**2,
+            "gravity": p.link.mass * p.link.gravity * p.link.com,
+            "backlash": p.gearbox.backlash, "k_s": p.gearbox.k_s,
+            "cogging": p.motor.cogging_amplitude}
+
+
+def summarise(c: Commissioning, plant: PlantParams) -> dict[str, Any]:
+    ident = identified(c.model)
+    out: dict[str, Any] = {"identified": ident, "stderr": c.stderr,
+                           "floors": c.model["collision"].get("floors", {}),
+                           "wall_s": {**c.wall, "total": sum(c.wall.values())},
+                           "notes": {s: r["results"].get("notes", []) for s, r in c.results.items()
+                                     if isinstance(r.get("results"), dict)
+                                     and r["results"].get("notes")}}
+    if not c.bus_argv:
+        truth = truth_of(plant)
+        out["truth"] = truth
+        out["error_pct"] = {k: 100.0 * (ident[k] - v) / v if v else None
+                            for k, v in truth.items()}
+    return out
+
+
+def report_md(c: Commissioning, summary: dict[str, Any]) -> str:
+    """The Markdown report: one section and PNG per step."""
+    lines = ["# Commissioning report", "",
+             f"Model: `{summary['files']['model']}` (load with `--config`).", "",
+             "| value | identified | std. error |", "|---|---|---|"]
+    for k, v in summary["identified"].items():
+        lines.append(f"| {k} | {v:.6g} | |")
+    for key, se in c.stderr.items():
+        lines.append(f"| {key} (std. error) | | {se:.3g} |")
+    if "error_pct" in summary:
+        lines += ["", "HIL truth (error in %): " + ", ".join(
+            f"{k} {e:+.2f} %" for k, e in summary["error_pct"].items() if e is not None)]
+    for step in STEPS:
+        r = c.results.get(step, {})
+        lines += ["", f"## {step}", "", f"wall {c.wall.get(step, 0.0):.1f} s"]
+        res = r.get("results", {})
+        for note in res.get("notes", []) if isinstance(res, dict) else []:
+            lines.append(f"- note: {note}")
+        png = c.out / step / f"{step}.png"
+        if png.is_file():
+            lines.append(f"![{step}]({step}/{step}.png)")
+        lines.append("```json\n" + json.dumps(res, indent=1, default=str) + "\n```")
+    return "\n".join(lines) + "\n"
