@@ -20,6 +20,7 @@ stops the run with a one-line reason; ``model.toml`` is only written when every 
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import json
 import math
@@ -163,16 +164,21 @@ def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
                 out = _run_sub(_sub_argv(c, step))
         except JointsenseError as exc:
             raise StepRefused(f"step {step}: {exc}") from None
-        c.wall[step] = time.perf_counter() - t0
-        out["wall_s"] = c.wall[step]
-        stored.parent.mkdir(parents=True, exist_ok=True)
-        stored.write_text(json.dumps(out, indent=2, allow_nan=False), encoding="utf-8")
-    c.wall.setdefault(step, out.get("wall_s", 0.0))
+        out["wall_s"] = time.perf_counter() - t0
+    before = copy.deepcopy((c.model, c.stderr))
     if step == "floors":
         c.model["collision"]["floors"] = dict(out["results"])
     else:
         _apply(c, step, out)
-    c.config()  # the model so far must still be a valid controller config
+    try:
+        c.config()  # the model so far must still be a valid controller config
+    except JointsenseError as exc:
+        c.model, c.stderr = before
+        raise StepRefused(f"step {step}: {exc}") from None
+    if not stored.is_file():  # stored only once it is known to be usable
+        stored.parent.mkdir(parents=True, exist_ok=True)
+        stored.write_text(json.dumps(out, indent=2, allow_nan=False), encoding="utf-8")
+    c.wall[step] = out.get("wall_s", 0.0)
     c.results[step] = out
     return out
 
