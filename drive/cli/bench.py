@@ -1,5 +1,6 @@
 """``jointsense bench accuracy``: observer accuracy against the thesis's table 1.1 targets;
-``jointsense bench step``: time and memory of the hot paths.
+``jointsense bench step``: time and memory of the hot paths; ``jointsense bench commission``:
+identification error over randomly drawn plants.
 
 Runs four lockstep HIL scenarios per observer (free move, free-hand impact, collision-test
 device impact, static push) on a plant 10 % off the nominal model; see docs/metrics.md.
@@ -36,6 +37,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     step.add_argument("--json", action="store_true", help="print JSON instead of a table")
     step.add_argument("--repeats", type=int, default=5, help="repeated runs (default 5)")
     step.set_defaults(func=run_step)
+    com = actions.add_parser("commission", help="commission randomly drawn plants, error per "
+                             "parameter", description="Draws N HIL plants (documented "
+                             "distributions), commissions each, prints per parameter the error "
+                             "median, p95 and worst, refusals and the fraction within the bar.")
+    com.add_argument("--plants", type=int, default=30, help="plants to draw (default 30)")
+    com.add_argument("--seed", type=int, default=1, help="draw seed (default 1)")
+    com.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    com.add_argument("--workers", type=int, help="processes (default: the CPU count)")
+    com.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address")
+    com.add_argument("--keep", type=Path, metavar="DIR",
+                     help="keep each plant's commissioning folder (reports, PNGs) in DIR")
+    com.set_defaults(func=run_commission)
 
 
 def _jsonable(v: Any) -> Any:
@@ -79,6 +92,20 @@ def run_accuracy(args: argparse.Namespace) -> int:
         print(bench.format_table(result))
         if args.out is not None:
             print(f"wrote {args.out}/bench.json and {', '.join(p.name for p in paths)}")
+    return 0
+
+
+def run_commission(args: argparse.Namespace) -> int:
+    from drive.tools.commission import bench as cb
+
+    if args.plants < 1 or (args.workers is not None and args.workers < 1):
+        raise UsageError("--plants and --workers must be >= 1")
+    res = cb.run(args.plants, args.seed, workers=args.workers, scheduler=args.scheduler,
+                 keep=args.keep)
+    if args.json:
+        print(json.dumps(_jsonable(res), indent=2))
+    else:
+        print(cb.format_table(res))
     return 0
 
 

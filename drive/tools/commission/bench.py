@@ -1,0 +1,182 @@
+"""``jointsense bench commission``: commission N randomly drawn HIL plants, error per parameter.
+
+Plant distribution (uniform, seeded; factors of the default plant unless stated):
+Coulomb and viscous 0.4x to 3x; stiction/Coulomb 1.05 to 1.8; Stribeck speed 5 to 50 rad/s;
+j_m 0.5x to 1.5x; link mass 0.4 to 2.5 kg and length 0.3 to 0.7 m (a uniform rod: l_c = L/2,
+j_l = m L^2 / 3, so j_l and gravity follow; draws with gravity outside 0.3x to 2x the default's
+are drawn again); backlash 0.2x to 4x; k_s 0.4x to 2.5x; cogging 0 to 40 % of Coulomb at 24 to
+96 periods per revolution; sensor noise as the default plant.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import os
+import random
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from drive.errors import UsageError
+from drive.tools.campaign import _collect
+from firmware_py.config import ControllerConfig
+from firmware_py.errors import JointsenseError
+from hil.params import PlantParams
+
+BAR_PCT = {"coulomb": 5.0, "viscous": 5.0, "stiction": 10.0, "inertia": 5.0, "gravity": 3.0,
+           "backlash": 10.0, "k_s": 10.0, "cogging": 10.0}
+COGGING_MIN_FRACTION = 0.02  # cogging below this fraction of Coulomb is not scored
+
+
+def draw_plant(rng: random.Random) -> dict[str, Any]:
+    """One plant (the TOML tables) from the module's distribution."""
+    d = PlantParams()
+    fr = d.gearbox.friction
+    mgl0 = d.link.mass * d.link.gravity * d.link.com
+    while True:
+        mass, length = rng.uniform(0.4, 2.5), rng.uniform(0.3, 0.7)
+        if 0.3 <= mass * d.link.gravity * length / 2 / mgl0 <= 2.0:
+            break
+    coulomb = fr.coulomb * rng.uniform(0.4, 3.0)
+    return {
+        "motor": {"j_m": d.motor.j_m * rng.uniform(0.5, 1.5),
+                  "cogging_amplitude": coulomb * rng.uniform(0.0, 0.4),
+                  "cogging_periods": rng.randint(24, 96)},
+        "gearbox": {"backlash": d.gearbox.backlash * rng.uniform(0.2, 4.0),
+                    "k_s": d.gearbox.k_s * rng.uniform(0.4, 2.5),
+                    "friction": {"coulomb": coulomb,
+                                 "viscous": fr.viscous * rng.uniform(0.4, 3.0),
+                                 "stiction": coulomb * rng.uniform(1.05, 1.8),
+                                 "stribeck_speed": rng.uniform(5.0, 50.0)}},
+        "link": {"mass": mass, "length": length, "com": length / 2,
+                 "j_l": mass * length**2 / 3},
+    }
+
+
+def plant_toml(tables: dict[str, Any]) -> str:
+    from firmware_py.tomlconf import dumps
+
+    return dumps(tables)
+
+
+def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
+                   keep: Path | None = None) -> dict[str, Any]:
+    """Commission one drawn plant; the errors in %, or the refusal's reason."""
+    from drive.tools.commission import Commissioning, commission, identified, truth_of
+    from firmware_py.tomlconf import from_mapping
+
+    plant = from_mapping(PlantParams, tables, "")
+    truth = truth_of(plant)
+    row: dict[str, Any] = {"plant": index, "truth": truth,
+                           "gravity_over_stiction": truth["gravity"] / plant.gearbox.ratio
+                           / truth["stiction"],
+                           "cogging_over_coulomb": truth["cogging"] / truth["coulomb"]}
+    with tempfile.TemporaryDirectory(prefix="jointsense-commission-") as d:
+        out = keep / f"plant{index:03d}" if keep else Path(d)
+        out.mkdir(parents=True, exist_ok=True)
+        pf = out / "plant.toml"
+        pf.write_text(plant_toml(tables), encoding="utf-8")
+        c = Commissioning(out=out, base=base, plant_file=str(pf), no_plot=keep is None)
+        t0 = time.perf_counter()
+        try:
+            commission(c)
+            row["refused"] = None
+        except JointsenseError as exc:
+            row["refused"] = str(exc)
+        row["wall_s"] = time.perf_counter() - t0
+        ident = identified(c.model)
+        done = set(c.results)
+    step_of = {"coulomb": "friction", "viscous": "friction", "stiction": "stiction",
+               "inertia": "inertia", "gravity": "gravity", "backlash": "backlash",
+               "k_s": "backlash", "cogging": "cogging"}
+    row["error_pct"] = {k: (100.0 * (ident[k] - v) / v if step_of[k] in done and v else None)
+                        for k, v in truth.items()}
+    if truth["cogging"] < COGGING_MIN_FRACTION * truth["coulomb"]:
+        row["error_pct"]["cogging"] = None  # too small to score
+    return row
+
+
+def run(n: int, seed: int, base: ControllerConfig | None = None, workers: int | None = None,
+        scheduler: str | None = None, keep: Path | None = None) -> dict[str, Any]:
+    """Draw and commission ``n`` plants (process pool, or a Dask cluster at ``scheduler``)."""
+    if n < 1:
+        raise UsageError("--plants must be >= 1")
+    rng = random.Random(seed)
+    draws = [draw_plant(rng) for _ in range(n)]
+    base = base or ControllerConfig()
+    t0 = time.perf_counter()
+    if scheduler:
+        rows = _run_dask(draws, base, scheduler, keep)
+    else:
+        w = max(1, min(workers or os.cpu_count() or 1, n))
+        with concurrent.futures.ProcessPoolExecutor(max_workers=w) as pool:
+            futs = {pool.submit(commission_one, i, t, base, keep): i
+                    for i, t in enumerate(draws)}
+            rows = _collect(futs, n, concurrent.futures.as_completed(futs), None)
+    return summarise(rows, seed, time.perf_counter() - t0)
+
+
+def _run_dask(draws: list[dict[str, Any]], base: ControllerConfig, address: str,
+              keep: Path | None) -> list[dict[str, Any]]:
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise UsageError("--scheduler needs dask[distributed] (pip install "
+                         "'jointsense[cluster]')") from None
+    try:
+        client = Client(address, timeout="5s")
+    except (OSError, TimeoutError) as exc:
+        raise UsageError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    try:
+        futs = {client.submit(commission_one, i, t, base, keep, pure=False): i
+                for i, t in enumerate(draws)}
+        return _collect(futs, len(draws), as_completed(list(futs)), None)
+    finally:
+        client.close()
+
+
+def _pct(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    return s[min(len(s) - 1, max(0, round(q * (len(s) - 1))))]
+
+
+def summarise(rows: list[dict[str, Any]], seed: int, wall_s: float) -> dict[str, Any]:
+    """Per parameter: median, p95 and worst |error|, refusals, within bar, silently wrong."""
+    params: dict[str, Any] = {}
+    for k, bar in BAR_PCT.items():
+        errs = [abs(r["error_pct"][k]) for r in rows if r["error_pct"].get(k) is not None]
+        scored = [r for r in rows if r["error_pct"].get(k) is not None or r["refused"]]
+        within = sum(e <= bar for e in errs)
+        params[k] = {
+            "bar_pct": bar, "scored": len(errs),
+            "median_pct": statistics.median(errs) if errs else None,
+            "p95_pct": _pct(errs, 0.95) if errs else None, "worst_pct": max(errs, default=None),
+            "refused": sum(1 for r in rows if r["refused"] and r["error_pct"].get(k) is None),
+            "within_bar_fraction": within / len(scored) if scored else None,
+            "silently_wrong": sum(e > 2 * bar for e in errs)}
+    walls = [r["wall_s"] for r in rows]
+    return {"plants": len(rows), "seed": seed, "wall_s": wall_s,
+            "commission_wall_s_median": statistics.median(walls) if walls else None,
+            "refusals": [{"plant": r["plant"], "reason": r["refused"]} for r in rows
+                         if r["refused"]],
+            "params": params, "rows": rows}
+
+
+def format_table(res: dict[str, Any]) -> str:
+    lines = [f"{res['plants']} plants (seed {res['seed']}), wall {res['wall_s']:.0f} s, "
+             f"commission median {res['commission_wall_s_median']:.0f} s per plant",
+             f"{'parameter':<10}{'bar %':>7}{'median %':>10}{'p95 %':>8}{'worst %':>9}"
+             f"{'refused':>9}{'in bar':>8}{'silent':>8}"]
+
+    def f(v: float | None) -> str:
+        return "-" if v is None else f"{v:.2f}"
+
+    for k, p in res["params"].items():
+        frac = "-" if p["within_bar_fraction"] is None else f"{100 * p['within_bar_fraction']:.0f}%"
+        lines.append(f"{k:<10}{p['bar_pct']:>7g}{f(p['median_pct']):>10}{f(p['p95_pct']):>8}"
+                     f"{f(p['worst_pct']):>9}{p['refused']:>9}{frac:>8}{p['silently_wrong']:>8}")
+    for r in res["refusals"]:
+        lines.append(f"  plant {r['plant']} refused: {r['reason']}")
+    return "\n".join(lines)
