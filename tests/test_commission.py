@@ -1,0 +1,233 @@
+"""``jointsense commission`` and the robustness of ``characterise``: non-finite flags, law
+outputs and saturated feedback, odd/even fits, plausibility, config tables, floors, and a
+seeded small draw of unknown plants (one with strong cogging, one with gravity above
+stiction)."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drive.cli import main
+from drive.protocol import NodeProtocol
+from drive.tools import characterise as ch
+from drive.tools.characterise import fits
+from drive.tools.characterise.gravity import fit_gravity
+from drive.tools.commission import bench, model_toml
+from drive.tools.commission.floors import K_RMS, residual_floor
+from firmware_py.config import ControllerConfig, Model, load_config
+from firmware_py.errors import ConfigError
+from firmware_py.step import Controller
+from firmware_py.tomlconf import from_mapping
+from hil.params import load_plant
+
+SUBS = ("gravity", "stiction", "friction", "inertia", "backlash", "cogging")
+FLAGS = {  # each subcommand's own float flags (the common ones are tested for every one)
+    "gravity": ["--sweep", "--speed"], "stiction": ["--rate", "--angle"],
+    "friction": ["--cruise", "--accel", "--verify"], "inertia": ["--speed", "--step",
+                                                                 "--duration"],
+    "backlash": ["--torque", "--speed"], "cogging": ["--revs", "--speed"]}
+CASES = [(s, f, v) for s in SUBS for f in ["--max-speed", "--max-current", "--start-timeout",
+                                           *FLAGS[s]] for v in ("nan", "inf")]
+
+
+@pytest.fixture
+def no_rig(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Building a rig (and so commanding any current) fails the test."""
+    def refuse(*a: object, **k: object) -> None:
+        raise AssertionError("a rig was built: a current could have been commanded")
+    monkeypatch.setattr(ch.Rig, "__init__", refuse)
+
+
+@pytest.mark.parametrize("sub, flag, value", CASES)
+def test_non_finite_flag_is_one_line_exit_2_and_never_current(
+        sub: str, flag: str, value: str, tmp_path: Path, no_rig: None,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["characterise", sub, flag, value, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "finite" in err and "\n" not in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("argv", [["--angle-range", "nan", "90"], ["--speeds", "0.1", "inf"]])
+def test_non_finite_pair_flags(argv: list[str], tmp_path: Path, no_rig: None,
+                               capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["characterise", "friction", *argv, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "finite" in err and "\n" not in err, err
+
+
+def test_commission_refuses_a_non_finite_flag(tmp_path: Path, no_rig: None,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["commission", "--floors-seconds", "nan", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "finite" in err and "\n" not in err, err
+    assert not (tmp_path / "model.toml").exists()
+
+
+def _rig(limits: ch.RigLimits | None = None) -> ch.Rig:
+    return ch.Rig(None, load_plant(), ControllerConfig(),
+                  limits or ch.RigLimits(10.0, 3.0, -1.5, 1.5))
+
+
+def test_a_non_finite_law_output_is_a_safe_stop_never_a_command() -> None:
+    for bad in (math.nan, math.inf, -math.inf):
+        rig = _rig()
+        sent: list[float] = []
+        send = rig.client.send_setpoint
+        rig.client.send_setpoint = (  # type: ignore[method-assign]
+            lambda iq, tick, sent=sent, send=send: (sent.append(iq), send(iq, tick))[1])
+        with pytest.raises(ch.LimitExceeded, match="non-finite"), rig.session():
+            for _ in range(50):
+                ch.hold(rig, ch.SpeedPI(rig.model, rig.dt), rig.dt)
+            rig.step(bad)
+        assert sent and all(math.isfinite(v) and abs(v) <= 10.0 for v in sent)
+        assert rig.iq_cmd == 0.0 and rig.hil is not None and abs(rig.hil.x.w_l) < 0.01
+
+
+def test_speed_at_the_feedback_field_limit_is_a_limit_trip() -> None:
+    rig = _rig(ch.RigLimits(10.0, 1e3, -1.5, 1.5))  # the link-speed limit alone never trips
+    rig.speed_field = 20.0  # as if the frame saturated at 20 rad/s of motor speed
+    with pytest.raises(ch.LimitExceeded, match="saturated"), rig.session():
+        for _ in range(2000):
+            rig.step(2.0)
+
+
+def test_feedback_speed_field_covers_the_overspeed_fault() -> None:
+    lo, hi = NodeProtocol(1).signal_range("Feedback", "MotorSpeed")
+    cfg = ControllerConfig()
+    overspeed = 1.5 * cfg.limits.load_speed * cfg.model.ratio  # the step faults above this
+    assert min(-lo, hi) > overspeed and NodeProtocol(1).message("Feedback").length == 8
+
+
+def test_plausibility_refusals_name_their_reason() -> None:
+    with pytest.raises(ch.Implausible, match="outside the physical range"):
+        ch.check_plausible("backlash", -6.1e-3)
+    with pytest.raises(ch.Implausible, match="standard error"):
+        ch.check_plausible("j", 1.0, 0.2)
+    with pytest.raises(ch.Implausible, match="R\\^2"):
+        ch.check_plausible("k_s", 1e4, 1.0, r2=0.5)
+    with pytest.raises(ch.Implausible, match="finite"):
+        ch.check_plausible("beta", math.nan)
+    assert ch.check_plausible("k_s", 1e4, 10.0, r2=0.99) == 1e4
+
+
+def test_odd_part_is_blind_to_an_offset_and_selection_is_not_fooled() -> None:
+    w = np.geomspace(20.0, 600.0, 10)
+    coulomb, viscous = 0.02, 5e-5
+    tau = np.concatenate([coulomb + viscous * w, -(coulomb + viscous * w)]) + 0.011  # offset
+    tau += np.random.default_rng(3).normal(0.0, 2e-5, tau.size)
+    ww = np.concatenate([w, -w])
+    n = np.full(ww.size, 100)
+    pl = fits.Plateaus(ww, ww, n * 0.0, tau, n * 0.0, n * np.nan, n, n * 0.0, n * 0.0)
+    w_odd, odd, even, dropped = fits.odd_part(pl)
+    assert not dropped and np.allclose(even, 0.011, atol=1e-4)
+    cands = {"coulomb_viscous": fits.fit_coulomb_viscous(w_odd, odd),
+             "quadratic": fits.fit_quadratic_spring(w_odd, 0 * w_odd, odd, spring=False),
+             "stribeck": fits.fit_stribeck(w_odd, odd)}
+    chosen = cands[fits.select_model(cands)]
+    assert chosen.params.get("spring_rate", 0.0) == 0.0  # no offset turned into a spring term
+    assert chosen.params["coulomb"] == pytest.approx(coulomb, rel=0.01)
+    assert chosen.params["viscous"] == pytest.approx(viscous, rel=0.01)
+    one_sided = fits.Plateaus(*(np.asarray(getattr(pl, f))[:-1] for f in (
+        "w_target", "w_mean", "w_std", "tau_mean", "tau_std", "theta_mean", "n", "t_start",
+        "t_end")))
+    assert fits.odd_part(one_sided)[3] == [600.0]
+
+
+def test_gravity_fit_recovers_mgl_and_offset_free_of_friction() -> None:
+    model = Model()
+    th = np.concatenate([np.linspace(-1.2, 1.2, 3000), np.linspace(1.2, -1.2, 3000)])
+    w_target = np.concatenate([np.full(3000, 60.0), np.full(3000, -60.0)])
+    mgl, off, fric = 6.0, math.radians(2.0), 0.03
+    tau = mgl * np.cos(th + off) / model.ratio + np.sign(w_target) * fric
+    rng = np.random.default_rng(1)
+    data = {"t": np.arange(th.size) * 1e-3, "phase": np.ones(th.size), "w_target": w_target,
+            "load_angle": th, "motor_angle": th * model.ratio,
+            "iq": (tau + rng.normal(0, 1e-3, th.size)) / model.kt}
+    g = fit_gravity(model, ControllerConfig().cogging, data)
+    assert g["mgl"] == pytest.approx(mgl, rel=0.01)
+    assert math.degrees(g["offset"]) == pytest.approx(2.0, abs=0.2)
+    assert g["friction_at_speed"] == pytest.approx(fric, rel=0.02) and g["sign"] == 1
+
+
+def test_cogging_table_and_floors_in_the_config(tmp_path: Path) -> None:
+    c = from_mapping(ControllerConfig, {"observer": {"kind": "hosm"},
+                                        "collision": {"floors": {"hosm": 3.0}},
+                                        "cogging": {"amplitude": 0.002, "periods": 84}})
+    assert Controller(c).threshold == 4.0  # max(threshold 4, floor 3): no longer hosm 12 N m
+    assert Controller(from_mapping(ControllerConfig, {"observer": {"kind": "hosm"}})
+                      ).threshold == 12.0
+    th = np.linspace(0, 2 * math.pi, 7)
+    assert np.allclose(ch.cogging_torque(c.cogging, th), 0.002 * np.sin(84 * th))
+    tab = from_mapping(ControllerConfig, {"cogging": {"table": [0.0, 1e-3, 0.0, -1e-3]}})
+    assert ch.cogging_torque(tab.cogging, math.pi / 4) == pytest.approx(5e-4)
+    for bad in ({"collision": {"floors": {"nope": 1.0}}}, {"collision": {"floors": {"hosm": 0}}},
+                {"collision": {"floors": 3}}, {"cogging": {"amplitude": -1.0}},
+                {"cogging": {"periods": 0}}, {"cogging": {"table": [0.1, 0.2]}}):
+        with pytest.raises(ConfigError):
+            from_mapping(ControllerConfig, bad)
+
+
+def test_model_toml_is_loadable_and_refuses_non_finite(tmp_path: Path) -> None:
+    from firmware_py.tomlconf import as_dict
+
+    m = as_dict(ControllerConfig())
+    m["cogging"] = {"amplitude": 0.003, "periods": 60, "phase": 0.1, "table": []}
+    m["collision"]["floors"] = {"flex_kf": 5.5}
+    path = tmp_path / "model.toml"
+    path.write_text(model_toml(m, {"friction.coulomb": 1e-4}))
+    cfg = load_config(path)
+    assert cfg.cogging.periods == 60 and cfg.collision.floors == {"flex_kf": 5.5}
+    assert "+- 0.0001" in path.read_text()
+    m["model"]["k_s"] = math.nan
+    with pytest.raises(ConfigError):
+        model_toml(m, {})
+
+
+def test_floor_rule() -> None:
+    x = np.array([1.0, -2.0, 1.0, 0.0])
+    assert residual_floor(x) == pytest.approx(2.0 + K_RMS * math.sqrt(1.5))
+    with pytest.raises(ConfigError):
+        residual_floor(np.array([1.0, math.nan]))
+
+
+def _ci_plants() -> list[dict]:
+    """Two seeded draws, forced to the hard cases: strong cogging; gravity above stiction."""
+    import random
+
+    rng = random.Random(11)
+    a, b = bench.draw_plant(rng), bench.draw_plant(rng)
+    fa = a["gearbox"]["friction"]
+    a["motor"].update(cogging_amplitude=0.4 * fa["coulomb"], cogging_periods=96)
+    b["link"].update(mass=2.0, length=0.6, com=0.3, j_l=2.0 * 0.36 / 3)
+    fb = b["gearbox"]["friction"]
+    b["motor"]["cogging_amplitude"] = 0.1 * fb["coulomb"]
+    return [a, b]
+
+
+def test_commission_a_seeded_small_draw(tmp_path: Path) -> None:
+    plants = _ci_plants()
+    base = ControllerConfig()
+    with concurrent.futures.ProcessPoolExecutor(max_workers=2) as pool:
+        rows = list(pool.map(bench.commission_one, range(2), plants, [base] * 2,
+                             [tmp_path] * 2))
+    strong, heavy = rows
+    assert strong["cogging_over_coulomb"] >= 0.39
+    assert heavy["gravity_over_stiction"] > 1.0
+    for r in rows:
+        assert r["refused"] is None, r
+        for k, bar in bench.BAR_PCT.items():
+            e = r["error_pct"][k]
+            assert e is not None and abs(e) <= bar, (r["plant"], k, e)
+        assert r["wall_s"] < 240.0
+    cfg = load_config(tmp_path / "plant000" / "model.toml")
+    assert cfg.cogging.periods == 96 and set(cfg.collision.floors) == {
+        "lpf_dob", "medob", "hosm", "flex_kf"}
+    assert Controller(cfg).threshold == max(cfg.collision.threshold,
+                                            cfg.collision.floors[cfg.observer.kind])
+    report = (tmp_path / "plant001" / "report.md").read_text()
+    assert "## gravity" in report and "gravity/gravity.png" in report
