@@ -100,8 +100,13 @@ def run_commission(args: argparse.Namespace) -> int:
 
     if args.plants < 1 or (args.workers is not None and args.workers < 1):
         raise UsageError("--plants and --workers must be >= 1")
+    import sys
+
+    def progress(done: int, total: int) -> None:
+        print(f"bench commission: {done}/{total} plants", file=sys.stderr, flush=True)
+
     res = cb.run(args.plants, args.seed, workers=args.workers, scheduler=args.scheduler,
-                 keep=args.keep)
+                 keep=args.keep, progress=progress)
     if args.json:
         print(json.dumps(_jsonable(res), indent=2))
     else:

@@ -154,8 +154,9 @@ def main(args: argparse.Namespace) -> int:
     w, tau, even, dropped = fits.odd_part(pl)
     if w.size < 3:
         raise Implausible(f"friction: only {w.size} speeds have a plateau in both directions")
-    cands = {"coulomb_viscous": fits.fit_coulomb_viscous(w, tau),
-             "quadratic": fits.fit_quadratic_spring(w, np.zeros_like(w), tau, spring=False)}
+    cands = {"coulomb_viscous": fits.fit_coulomb_viscous(w, tau)}
+    if w.size >= 4:  # with its optional viscous term it has 3 parameters
+        cands["quadratic"] = fits.fit_quadratic_spring(w, np.zeros_like(w), tau, spring=False)
     if w.size >= 6:
         cands["stribeck"] = fits.fit_stribeck(w, tau)
     chosen = cands[fits.select_model(cands)]

@@ -36,7 +36,7 @@ from firmware_py.tomlconf import as_dict, dumps, from_mapping
 from hil.params import PlantParams, load_plant
 
 STEPS = ("gravity", "cogging", "friction", "stiction", "inertia", "backlash", "floors")
-COGGING_SNR = 2.0  # a harmonic below this many times the table's other content is no cogging
+COGGING_SNR = 5.0  # a harmonic below this many standard errors is noise, not cogging
 
 
 class StepRefused(JointsenseError):
@@ -116,12 +116,12 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
         m["link_mass"] = r["link_mass"]
         c.stderr["model.link_mass"] = r["gravity_gain_stderr"] / (m["gravity"] * m["link_com"])
     elif step == "cogging":
-        noise = r["rms_beyond_harmonic"]
-        if r["cogging_amplitude"] > COGGING_SNR * noise:
+        se = r["rms_beyond_harmonic"] * math.sqrt(2.0 / r["bins"])  # of one harmonic's fit
+        if r["cogging_amplitude"] > COGGING_SNR * se:
             c.model["cogging"] = {"amplitude": r["cogging_amplitude"],
                                   "periods": int(r["cogging_periods"]),
                                   "phase": r["cogging_phase"], "table": []}
-            c.stderr["cogging.amplitude"] = noise / math.sqrt(r["bins"] / 2.0)
+            c.stderr["cogging.amplitude"] = se
     elif step == "friction":
         fr["file"] = ""
         for key in ("coulomb", "viscous"):

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from drive.errors import UsageError
-from drive.tools.campaign import _collect
+from drive.tools.campaign import Progress, _collect
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import JointsenseError
 from hil.params import PlantParams
@@ -99,7 +99,8 @@ def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
 
 
 def run(n: int, seed: int, base: ControllerConfig | None = None, workers: int | None = None,
-        scheduler: str | None = None, keep: Path | None = None) -> dict[str, Any]:
+        scheduler: str | None = None, keep: Path | None = None,
+        progress: Progress | None = None) -> dict[str, Any]:
     """Draw and commission ``n`` plants (process pool, or a Dask cluster at ``scheduler``)."""
     if n < 1:
         raise UsageError("--plants must be >= 1")
@@ -108,18 +109,18 @@ def run(n: int, seed: int, base: ControllerConfig | None = None, workers: int | 
     base = base or ControllerConfig()
     t0 = time.perf_counter()
     if scheduler:
-        rows = _run_dask(draws, base, scheduler, keep)
+        rows = _run_dask(draws, base, scheduler, keep, progress)
     else:
         w = max(1, min(workers or os.cpu_count() or 1, n))
         with concurrent.futures.ProcessPoolExecutor(max_workers=w) as pool:
             futs = {pool.submit(commission_one, i, t, base, keep): i
                     for i, t in enumerate(draws)}
-            rows = _collect(futs, n, concurrent.futures.as_completed(futs), None)
+            rows = _collect(futs, n, concurrent.futures.as_completed(futs), progress)
     return summarise(rows, seed, time.perf_counter() - t0)
 
 
 def _run_dask(draws: list[dict[str, Any]], base: ControllerConfig, address: str,
-              keep: Path | None) -> list[dict[str, Any]]:
+              keep: Path | None, progress: Progress | None) -> list[dict[str, Any]]:
     try:
         from distributed import Client, as_completed
     except ImportError:
@@ -132,7 +133,7 @@ def _run_dask(draws: list[dict[str, Any]], base: ControllerConfig, address: str,
     try:
         futs = {client.submit(commission_one, i, t, base, keep, pure=False): i
                 for i, t in enumerate(draws)}
-        return _collect(futs, len(draws), as_completed(list(futs)), None)
+        return _collect(futs, len(draws), as_completed(list(futs)), progress)
     finally:
         client.close()
 
