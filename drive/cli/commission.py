@@ -22,6 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="output folder (default jointsense-out/commission); rerun to resume")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-plot", action="store_true", help="no PNG per step")
+    p.add_argument("--output-clamped", action="store_true",
+                   help="on a real drive: the output is clamped for the backlash step")
     p.add_argument("--floors-seconds", type=float, default=4.5,
                    help="length of the free motion that sets the detection floors (default 4.5)")
     p.set_defaults(func=main)
@@ -42,7 +44,8 @@ def main(args: argparse.Namespace) -> int:
         if bus_cfg.get("channel") is not None:
             bus_argv += ["-c", str(bus_cfg["channel"])]
     c = Commissioning(out=args.out, base=load_config(args.config), plant_file=args.plant,
-                      bus_argv=bus_argv, no_plot=args.no_plot, floors_s=args.floors_seconds)
+                      bus_argv=bus_argv, no_plot=args.no_plot, floors_s=args.floors_seconds,
+                      output_clamped=args.output_clamped)
     summary = commission(c)
     if args.json:
         print(json.dumps(summary, indent=2, allow_nan=False))

@@ -124,8 +124,7 @@ def main(args: argparse.Namespace) -> int:
     model = ctx.cfg.model
     data = load_data(path, "backlash")
     res: dict[str, Any] = fit_backlash(model, data, plan["torque"], ctx.cfg.cogging)
-    n_gaps = 2 * plan["cycles"]
-    check_plausible("backlash", res["backlash"], res["backlash_std"] / math.sqrt(n_gaps),
+    check_plausible("backlash", res["backlash"], res["backlash_std"],  # = the mean's se (n = 2)
                     lo=0.0, hi=0.05, rel_se=0.2)
     check_plausible("k_s", res["k_s"], lo=0.0, hi=1e7)
     res["backlash_arcmin"] = math.degrees(res["backlash"]) * 60.0

@@ -52,6 +52,7 @@ class Commissioning:
     plant_file: str | None = None
     bus_argv: list[str] = field(default_factory=list)
     no_plot: bool = False
+    output_clamped: bool = False  # on a real drive: the output is clamped for the backlash step
     floors_s: float = 4.5
     model: dict[str, Any] = field(default_factory=dict)  # the config being built, as a dict
     results: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -94,6 +95,8 @@ def _sub_argv(c: Commissioning, step: str) -> list[str]:
         argv += ["--angle", "80", "--reps", "2", "--rate", repr(rate)]
     elif step == "backlash":
         argv += ["--torque", repr(max(0.1, 3.0 * fr.stiction))]
+        if c.output_clamped:
+            argv.append("--output-clamped")
     return argv
 
 
@@ -140,6 +143,7 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
         c.stderr["model.j_m"] = r["j_std"] / math.sqrt(max(r["steps"], 1))
     elif step == "backlash":
         m["backlash"], m["k_s"] = r["backlash"], r["k_s"]
+        c.stderr["model.backlash"] = r["backlash_std"]  # of the mean of the two directions
 
 
 def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
