@@ -203,9 +203,9 @@ def _ci_plants() -> list[dict]:
     a, b = bench.draw_plant(rng), bench.draw_plant(rng)
     fa = a["gearbox"]["friction"]
     a["motor"].update(cogging_amplitude=0.4 * fa["coulomb"], cogging_periods=96)
-    b["link"].update(mass=2.0, length=0.6, com=0.3, j_l=2.0 * 0.36 / 3)
-    fb = b["gearbox"]["friction"]
-    b["motor"]["cogging_amplitude"] = 0.1 * fb["coulomb"]
+    b["link"].update(mass=2.0, length=0.6, com=0.3, j_l=2.0 * 0.36 / 3)  # 5.9 N m of gravity
+    b["gearbox"]["friction"].update(coulomb=0.012, stiction=0.016)  # 0.0265 N m at the motor
+    b["motor"]["cogging_amplitude"] = 0.1 * 0.012
     return [a, b]
 
 
@@ -216,7 +216,7 @@ def test_commission_a_seeded_small_draw(tmp_path: Path) -> None:
         rows = list(pool.map(bench.commission_one, range(2), plants, [base] * 2,
                              [tmp_path] * 2))
     strong, heavy = rows
-    assert strong["cogging_over_coulomb"] >= 0.39
+    assert strong["cogging_over_coulomb"] >= 0.39 and strong["truth"]["cogging"] > 0.01
     assert heavy["gravity_over_stiction"] > 1.0
     for r in rows:
         assert r["refused"] is None, r

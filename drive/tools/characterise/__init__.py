@@ -79,14 +79,23 @@ def check_finite_args(args: argparse.Namespace) -> None:
                              + " ".join(f"{x:g}" for x in vals))
 
 
-def cogging_torque(cog: Cogging, theta_m: Any) -> Any:
-    """Cogging torque the motor supplies at motor angle ``theta_m`` (``Cogging``'s model)."""
+COGGING_MAX_HZ = 50.0  # cogging faster than this (a tenth of the 1 kHz Nyquist) is left out
+
+
+def cogging_torque(cog: Cogging, theta_m: Any, omega_m: Any = 0.0) -> Any:
+    """Cogging torque the motor supplies at motor angle ``theta_m`` (``Cogging``'s model).
+
+    Zero where the cogging frequency |omega_m| periods / (2 pi) is above COGGING_MAX_HZ: a
+    1 kHz sample of a faster ripple aliases to a slow torque the motor never felt (the ripple
+    itself averages out over the motion)."""
     th = np.asarray(theta_m, dtype=float)
+    periods = len(cog.table) if cog.table else cog.periods
+    slow = np.abs(np.asarray(omega_m, dtype=float)) * periods <= TWO_PI * COGGING_MAX_HZ
     if cog.table:
         tab = np.asarray(cog.table)
         x = (th % TWO_PI) / TWO_PI * tab.size
-        return np.interp(x, np.arange(tab.size + 1), np.append(tab, tab[0]))
-    return cog.amplitude * np.sin(cog.periods * th + cog.phase)
+        return slow * np.interp(x, np.arange(tab.size + 1), np.append(tab, tab[0]))
+    return slow * cog.amplitude * np.sin(cog.periods * th + cog.phase)
 
 
 @dataclass(frozen=True)
@@ -318,9 +327,11 @@ class Rig:
         """Nominal gravity torque at the motor, m g l cos(theta_L) / i (seed 000 eq. 2.3)."""
         return self.model.gravity_gain * math.cos(theta_l) / self.model.ratio
 
-    def cogging_motor(self, theta_m: float) -> float:
-        """The configured cogging torque at the motor (0 without a [cogging] table)."""
-        return float(cogging_torque(self.cogging, theta_m)) if self.cogging.active else 0.0
+    def cogging_motor(self) -> float:
+        """The configured cogging torque at the motor now (0 without a [cogging] table)."""
+        if not self.cogging.active:
+            return 0.0
+        return float(cogging_torque(self.cogging, self.now.motor_angle, self.now.motor_speed))
 
     def iq_for(self, tau_motor: float) -> float:
         return tau_motor / self.model.kt
@@ -566,7 +577,7 @@ def speed_tick(rig: Rig, pi: SpeedPI, v_ref: float, a_ref: float, ff: float = 0.
     corr = pi.update(v_ref, now.load_speed)
     rig.pi = corr
     tau = (m.j * a_ref / m.ratio + rig.gravity_motor(now.load_angle)
-           + rig.cogging_motor(now.motor_angle) + ff + corr)
+           + rig.cogging_motor() + ff + corr)
     return rig.step(rig.iq_for(tau))
 
 
@@ -575,7 +586,9 @@ def torque_motor(rig_model: Model, d: dict[str, np.ndarray], cog: Cogging | None
     """Measured motor torque minus nominal gravity (and ``cog``'s cogging), N m at the motor."""
     g = rig_model.gravity_gain * np.cos(d["load_angle"]) / rig_model.ratio
     tau = rig_model.kt * d["iq"] - g
-    return tau - cogging_torque(cog, d["motor_angle"]) if cog is not None and cog.active else tau
+    if cog is None or not cog.active:
+        return tau
+    return tau - cogging_torque(cog, d["motor_angle"], d["motor_speed"])
 
 
 def pct(fitted: float, true: float) -> float | None:

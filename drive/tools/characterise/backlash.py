@@ -61,12 +61,12 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     for d in (1.0, -1.0):
         w = d * plan["speed"]
         rig.w_target = w
-        while d * (rig.iq_cmd * rig.model.kt - rig.cogging_motor(rig.now.motor_angle)) < \
+        while d * (rig.iq_cmd * rig.model.kt - rig.cogging_motor()) < \
                 plan["torque"]:
             th_ref += w * rig.dt
             now = rig.now
             tau = pid.update(th_ref, w, now.motor_angle, now.motor_speed)
-            rig.step(rig.iq_for(tau + rig.cogging_motor(now.motor_angle)))
+            rig.step(rig.iq_for(tau + rig.cogging_motor()))
 
 
 def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any = None
@@ -80,7 +80,7 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any =
     them is i b. The first SETTLE_S after each reversal (stick and release) are left out."""
     tau = model.kt * d["iq"]
     if cog is not None and cog.active:
-        tau = tau - cogging_torque(cog, d["motor_angle"])
+        tau = tau - cogging_torque(cog, d["motor_angle"], d["motor_speed"])
     sel = np.convolve(tau, np.ones(SMOOTH) / SMOOTH, mode="same")  # selection only
     s = np.sign(d["w_target"])
     turn = np.concatenate([[True], s[1:] != s[:-1]])

@@ -79,7 +79,7 @@ def fit_gravity(model: Any, cog: Any, data: dict[str, np.ndarray]) -> dict[str, 
     th = data["load_angle"][m]
     tau = model.kt * data["iq"][m]
     if cog.active:
-        tau = tau - cogging_torque(cog, data["motor_angle"][m])
+        tau = tau - cogging_torque(cog, data["motor_angle"][m], data["motor_speed"][m])
     up = (w[m] > 0).astype(float)
     x = np.column_stack([np.cos(th), np.sin(th), up, 1.0 - up])
     coef, *_ = np.linalg.lstsq(x, tau, rcond=None)

@@ -73,7 +73,7 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
         stroke(rig, SpeedPI(rig.model, rig.dt), math.radians(plan["angle_deg"]), 0.5, 4.0)
 
     def torques(extra: float) -> tuple[float, float]:
-        g = rig.gravity_motor(rig.now.load_angle) + rig.cogging_motor(rig.now.motor_angle)
+        g = rig.gravity_motor(rig.now.load_angle) + rig.cogging_motor()
         if load:  # motor unpowered, the load actuator holds gravity and ramps
             return 0.0, (g + extra) * ratio
         return rig.iq_for(g + extra), 0.0
@@ -117,7 +117,7 @@ def breakaways(model: Any, data: dict[str, np.ndarray], side: str, cog: Any = No
             g = model.gravity_gain * np.cos(dm["load_angle"])
             tau = (dm["load_torque"] - g) / model.ratio
             if cog is not None and cog.active:
-                tau = tau - cogging_torque(cog, dm["motor_angle"])
+                tau = tau - cogging_torque(cog, dm["motor_angle"], dm["motor_speed"])
         else:
             tau = torque_motor(model, dm, cog)
         try:
