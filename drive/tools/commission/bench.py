@@ -11,6 +11,7 @@ are drawn again); backlash 0.2x to 4x; k_s 0.4x to 2.5x; cogging 0 to 40 % of Co
 from __future__ import annotations
 
 import concurrent.futures
+import json
 import os
 import random
 import statistics
@@ -95,6 +96,8 @@ def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
                         for k, v in truth.items()}
     if truth["cogging"] < COGGING_MIN_FRACTION * truth["coulomb"]:
         row["error_pct"]["cogging"] = None  # too small to score
+    if keep:  # each row as it completes, so an interrupted benchmark keeps its plants
+        (keep / f"plant{index:03d}" / "row.json").write_text(json.dumps(row, indent=1))
     return row
 
 
