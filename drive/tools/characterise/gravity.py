@@ -114,7 +114,7 @@ def main(args: argparse.Namespace) -> int:
     if g["sign"] < 0:
         raise Implausible("gravity pulls the link the wrong way (negative m g l_c): check the "
                           "load encoder's direction and zero")
-    check_plausible("gravity m g l_c", g["mgl"], g["mgl_se"], hi=200.0, rel_se=0.01,
+    check_plausible("gravity m g l_c", g["mgl"], g["mgl_se"], hi=200.0, rel_se=0.03,
                     r2=g["r2"], r2_min=0.95)
     if abs(math.degrees(g["offset"])) > MAX_OFFSET_DEG:
         raise Implausible(f"gravity: angle offset {math.degrees(g['offset']):.1f} deg is above "

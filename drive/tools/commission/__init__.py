@@ -88,7 +88,8 @@ def _sub_argv(c: Commissioning, step: str) -> list[str]:
         argv += ["--resume", str(csv)]
     fr = cfg.friction
     if step == "friction":
-        argv += ["--verify", "0"]
+        # half the default acceleration: a heavy, high-friction joint stays within its current
+        argv += ["--verify", "0", "--accel", "4"]
     elif step == "stiction":
         # a ramp reaches 1.8x Coulomb within about 3 s; near vertical gravity is small
         rate = min(0.5, max(0.01, 1.8 * fr.coulomb / 3.0))
