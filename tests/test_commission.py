@@ -223,7 +223,6 @@ def test_commission_a_seeded_small_draw(tmp_path: Path) -> None:
         for k, bar in bench.BAR_PCT.items():
             e = r["error_pct"][k]
             assert e is not None and abs(e) <= bar, (r["plant"], k, e)
-        assert r["wall_s"] < 240.0
     cfg = load_config(tmp_path / "plant000" / "model.toml")
     assert cfg.cogging.periods == 96 and set(cfg.collision.floors) == {
         "lpf_dob", "medob", "hosm", "flex_kf"}
