@@ -17,7 +17,7 @@ from firmware_py.config import ControllerConfig
 from firmware_py.controllers import TorqueInput, make_torque_loop
 from firmware_py.friction import feedforward_from_config
 from firmware_py.fxmath import CosTable, sat, sign
-from firmware_py.observers import ObserverInput, make_observer
+from firmware_py.observers import ObserverInput, make_observer, resolved_kind
 from firmware_py.observers.backlash import BacklashTorque
 from firmware_py.observers.phase_current import PhaseCurrentTorque
 from firmware_py.safety import live_speed_limit
@@ -120,7 +120,8 @@ class Controller:
         self.observer = make_observer(cfg)
         self.phase = PhaseCurrentTorque(cfg) if cfg.observer.phase_current_n > 0 else None
         self.backlash = BacklashTorque(cfg) if cfg.observer.backlash_addon else None
-        self.threshold = max(cfg.collision.threshold, self.observer.detection_floor)
+        floor = cfg.collision.floors.get(resolved_kind(cfg), self.observer.detection_floor)
+        self.threshold = max(cfg.collision.threshold, floor)
         self.acc_decay = math.exp(-self.dt / 0.05)
         self.dead_zone = cfg.friction.dead_zone
         self.inv_dead_zone = 1.0 / cfg.friction.dead_zone if cfg.friction.dead_zone > 0 else 0.0

@@ -11,7 +11,8 @@ from drive import interrupt
 from drive.errors import Terminated
 from firmware_py.errors import JointsenseError
 
-SUBCOMMANDS = ("demo", "run", "hil", "drive", "safety", "characterise", "bench", "analyze")
+SUBCOMMANDS = ("demo", "run", "hil", "drive", "safety", "characterise", "commission", "bench",
+               "analyze")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -131,6 +131,10 @@ class DriveProfile(abc.ABC):
         """The largest |q-current| in A that a command frame can carry."""
         return math.inf
 
+    def speed_range(self) -> float:
+        """The largest |motor speed| in rad/s the feedback can carry (it saturates there)."""
+        return math.inf
+
     def telemetry(self, cmd: Any) -> list[can.Message]:
         """Optional controller telemetry frames for this tick."""
         return []

@@ -210,6 +210,10 @@ class JointsenseProfile(DriveProfile):
             raise ProtocolError("jointsense: non-finite current set point")
         return [message(self.proto.ids["Setpoint"], self.proto.setpoint(iq_ref, self.fb.tick))]
 
+    def speed_range(self) -> float:
+        lo, hi = self.proto.signal_range("Feedback", "MotorSpeed")
+        return min(-lo, hi)
+
     def current_range(self) -> float:
         lo, hi = self.proto.signal_range("Setpoint", "IqRef")
         return min(-lo, hi)

@@ -228,6 +228,9 @@ class MitProfile(DriveProfile):
         t = self.kt * self.gear * iq_ref  # torque at the actuator output
         return [message(self.id_cmd, self.codec.pack_command(0.0, 0.0, 0.0, 0.0, t))]
 
+    def speed_range(self) -> float:
+        return self.act.v_max * self.gear
+
     def current_range(self) -> float:
         return self.act.t_max / (self.kt * self.gear)
 

@@ -279,6 +279,10 @@ class ODriveProfile(DriveProfile):
             raise ProtocolError(f"odrive node {self.node_id}: non-finite torque set point")
         return [self._frame("Set_Input_Torque", {"Input_Torque": torque})]
 
+    def speed_range(self) -> float:
+        sig = odrive_dbc(self.fw).get_message_by_name("Get_Encoder_Estimates").signals[1]
+        return TWO_PI * min(-sig.minimum, sig.maximum)
+
     def current_range(self) -> float:
         sig = odrive_dbc(self.fw).get_message_by_name("Set_Input_Torque").signals[0]
         return min(-sig.minimum, sig.maximum) / self.kt
