@@ -149,13 +149,13 @@ class ControlLoop:
                 done = self.client.feed(msg)
             except ProtocolError as exc:  # the profile's own verdict (rates, state)
                 if not self.faulted:
-                    self.fault(str(exc))
+                    self.fault(str(exc), 1 + self.stats.missing_ticks)  # at the tick arriving
                 return False
             except (ValueError, KeyError, IndexError, cantools.database.DecodeError):
                 self.stats.undecodable += 1
                 return False
             if prof.fault_reason and not self.faulted:
-                self.fault(prof.fault_reason)
+                self.fault(prof.fault_reason, 1 + self.stats.missing_ticks)
             return done
         truth = self._truth.get(fid)
         if truth is None:

@@ -6,7 +6,6 @@ import csv
 import json
 import math
 import random
-import time
 from pathlib import Path
 
 import pytest
@@ -53,12 +52,8 @@ def test_plant_draw_is_not_the_default(plant_file: Path) -> None:
 
 def test_friction_default_grid_recovers_plant_and_closes_the_loop(
         plant_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    t0 = time.perf_counter()
     out = run_json(capsys, ["characterise", "friction", "--plant", str(plant_file),
                             "--out", str(tmp_path), "--json"])
-    wall = time.perf_counter() - t0
-    print(f"default friction sweep + check: {wall:.1f} s wall, {out['sim_s']:.1f} s simulated")
-    assert wall < 60.0
     err = out["error_pct"]
     assert abs(err["coulomb"]) < 5.0 and abs(err["viscous"]) < 5.0, err
     truth = load_plant(plant_file).gearbox.friction

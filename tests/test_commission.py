@@ -80,7 +80,7 @@ def test_a_non_finite_law_output_is_a_safe_stop_never_a_command() -> None:
         sent: list[float] = []
         send = rig.client.send_setpoint
         rig.client.send_setpoint = (  # type: ignore[method-assign]
-            lambda iq, tick, sent=sent, send=send: (sent.append(iq), send(iq, tick))[1])
+            lambda iq, sent=sent, send=send: (sent.append(iq), send(iq))[1])
         with pytest.raises(ch.LimitExceeded, match="non-finite"), rig.session():
             for _ in range(50):
                 ch.hold(rig, ch.SpeedPI(rig.model, rig.dt), rig.dt)
