@@ -7,6 +7,7 @@ Defaults match the default plant of ``hil/params.py`` (a test checks this).
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -15,6 +16,7 @@ from firmware_py.iso15066 import body_region
 from firmware_py.tomlconf import from_mapping, load_toml, require
 
 ObserverKind = Literal["none", "lpf_dob", "medob", "hosm", "flex_kf"]
+OBSERVER_KINDS = typing.get_args(ObserverKind)
 Reaction = Literal["none", "compliant", "float", "stop_hold", "retract"]
 
 
@@ -156,8 +158,16 @@ class Collision:
     release_s: float = 0.3  # hold the reaction at least this long
     resume: bool = True  # after a release, head for the set point again (else hold there)
     retract_deg: float = 5.0
+    # N m per observer kind, replacing the observer's own detection floor (a calibration,
+    # drive/tools/commission/floors.py); empty: the observers' floors
+    floors: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        for kind, floor in self.floors.items():
+            require(kind in OBSERVER_KINDS, f"collision.floors: unknown observer '{kind}' (one "
+                    f"of: {', '.join(OBSERVER_KINDS)})")
+            require(math.isfinite(floor) and floor >= 0,
+                    f"collision.floors.{kind} must be finite and >= 0")
         require(self.threshold > 0, "collision.threshold must be > 0")
         require(0 <= self.hysteresis < self.threshold, "collision.hysteresis must be in "
                 "[0, threshold)")

@@ -253,29 +253,40 @@ def link_speed_limit(cfg: ControllerConfig, clamped: bool = False) -> float:
 
 @dataclass(frozen=True)
 class PassResult:
-    """A force record judged against one region: peak, quasi-static and energy checks."""
+    """A force record judged against one region: transient (peak) and quasi-static checks,
+    each against the lower of the force limit and the pressure limit times the contact area;
+    the energy is information only."""
 
     region: str
     passed: bool
     contact_start_s: float | None
+    area_cm2: float  # A_s, the contact area the pressure limits are multiplied by
     peak_force: float  # N
-    peak_limit: float | None  # N, transient limit
+    peak_limit: float | None  # N, min(F_T, p_T A_s)
+    peak_binding: str | None  # "force" or "pressure": which one gives peak_limit
     peak_ok: bool
-    peak_margin_pct: float | None
+    peak_margin_pct: float | None  # against peak_limit
     quasi_static_force: float  # N, max over t >= start + 0.5 s
-    quasi_static_limit: float  # N
+    quasi_static_limit: float  # N, min(F_qs, p_qs A_s)
+    quasi_static_binding: str  # "force" or "pressure"
     quasi_static_ok: bool
-    quasi_static_margin_pct: float
-    energy: float  # J, F_peak^2 / (2 K)
-    energy_limit: float | None  # J, F_T^2 / (2 K)
-    energy_ok: bool
-    energy_margin_pct: float | None
+    quasi_static_margin_pct: float  # against quasi_static_limit
+    energy: float  # J, F_peak^2 / (2 K), information
+    energy_limit: float | None  # J, F_T^2 / (2 K), information
+    energy_margin_pct: float | None  # information: the same ranking as the force margin
     notes: tuple[str, ...]
 
     def as_dict(self) -> dict[str, object]:
         d = dataclasses.asdict(self)
         d["notes"] = list(self.notes)
         return d
+
+
+def binding_limit(force: float, pressure: float, area_cm2: float) -> tuple[float, str]:
+    """The lower of a force limit (N) and a pressure limit (N/cm^2) times the area, and which
+    one it is (ISO/TS 15066 Annex A: both apply)."""
+    p_force = pressure * area_cm2
+    return (force, "force") if force <= p_force else (p_force, "pressure")
 
 
 def margin_pct(limit: float, value: float) -> float:
@@ -287,15 +298,19 @@ def evaluate_force_record(
     t: npt.ArrayLike,
     f: npt.ArrayLike,
     region: BodyRegion | str,
+    area_cm2: float,
     contact_start_s: float | None = None,
 ) -> PassResult:
-    """Judge a test-device force record (t in s, f in N) against ``region``'s limits.
+    """Judge a test-device force record (t in s, f in N) against ``region``'s limits, with
+    the pressure limits taken over the contact area ``area_cm2``.
 
     Contact starts at ``contact_start_s`` or, if not given, at the first sample with f > 0.
     Quasi-static force is the max over t >= start + 0.5 s. Limits are maximum permissible
     values: a force equal to the limit passes. No contact at all passes with 100 % margins.
     """
     reg = body_region(region) if isinstance(region, str) else region
+    if not (math.isfinite(area_cm2) and area_cm2 > 0):
+        raise ConfigError("force record: the contact area must be finite and > 0")
     t_arr = np.asarray(t, dtype=float)
     f_arr = np.asarray(f, dtype=float)
     if t_arr.ndim != 1 or t_arr.shape != f_arr.shape:
@@ -320,34 +335,35 @@ def evaluate_force_record(
     qs = max(float(f_arr[late].max()), 0.0) if late.any() else 0.0
     if contact and not late.any():
         notes.append("record ends before contact start + 0.5 s: quasi-static phase not seen")
-    qs_ok = qs <= reg.f_quasi_static
+    qs_limit, qs_by = binding_limit(reg.f_quasi_static, reg.p_quasi_static, area_cm2)
+    qs_ok = qs <= qs_limit
     energy = peak**2 / (2.0 * reg.k)  # EQUATIONS.md section 5
 
+    peak_by: str | None = None
     if reg.transient_permitted:
-        e_limit = reg.f_transient**2 / (2.0 * reg.k)  # seed 000 eq. 3.4 at v_rel_max (force)
-        peak_limit: float | None = reg.f_transient
-        peak_ok = peak <= reg.f_transient
-        peak_margin: float | None = margin_pct(reg.f_transient, peak)
-        e_limit_out: float | None = e_limit
-        energy_ok = energy <= e_limit
+        peak_limit, peak_by = binding_limit(reg.f_transient, reg.p_transient, area_cm2)
+        peak_ok = peak <= peak_limit
+        peak_margin: float | None = margin_pct(peak_limit, peak)
+        e_limit: float | None = reg.f_transient**2 / (2.0 * reg.k)  # eq. 3.4 at v_rel_max
         e_margin: float | None = margin_pct(e_limit, energy)
     else:
-        peak_limit = e_limit_out = peak_margin = e_margin = None
-        peak_ok = energy_ok = not contact
+        peak_limit = e_limit = peak_margin = e_margin = None
+        peak_ok = not contact
         if contact:
             notes.append(f"{reg.name}: {NO_TRANSIENT}")
         else:
             peak_margin = e_margin = 100.0
-    if not peak_ok and reg.transient_permitted:
-        notes.append(f"peak force {peak:.1f} N above the transient limit {reg.f_transient:g} N")
+    if not peak_ok and peak_limit is not None:
+        notes.append(f"peak force {peak:.1f} N above the transient {peak_by} limit "
+                     f"{peak_limit:g} N")
     if not qs_ok:
-        notes.append(f"force after 0.5 s {qs:.1f} N above the quasi-static limit "
-                     f"{reg.f_quasi_static:g} N")
+        notes.append(f"force after 0.5 s {qs:.1f} N above the quasi-static {qs_by} limit "
+                     f"{qs_limit:g} N")
     return PassResult(
-        region=reg.name, passed=peak_ok and qs_ok and energy_ok, contact_start_s=start,
-        peak_force=peak, peak_limit=peak_limit, peak_ok=peak_ok, peak_margin_pct=peak_margin,
-        quasi_static_force=qs, quasi_static_limit=reg.f_quasi_static, quasi_static_ok=qs_ok,
-        quasi_static_margin_pct=margin_pct(reg.f_quasi_static, qs), energy=energy,
-        energy_limit=e_limit_out, energy_ok=energy_ok, energy_margin_pct=e_margin,
-        notes=tuple(notes),
+        region=reg.name, passed=peak_ok and qs_ok, contact_start_s=start, area_cm2=area_cm2,
+        peak_force=peak, peak_limit=peak_limit, peak_binding=peak_by, peak_ok=peak_ok,
+        peak_margin_pct=peak_margin, quasi_static_force=qs, quasi_static_limit=qs_limit,
+        quasi_static_binding=qs_by, quasi_static_ok=qs_ok,
+        quasi_static_margin_pct=margin_pct(qs_limit, qs), energy=energy,
+        energy_limit=e_limit, energy_margin_pct=e_margin, notes=tuple(notes),
     )

@@ -112,7 +112,8 @@ class Controller:
         self.observer = make_observer(cfg)
         self.phase = PhaseCurrentTorque(cfg) if cfg.observer.phase_current_n > 0 else None
         self.backlash = BacklashTorque(cfg) if cfg.observer.backlash_addon else None
-        self.threshold = max(cfg.collision.threshold, self.observer.detection_floor)
+        floor = cfg.collision.floors.get(cfg.observer.kind, self.observer.detection_floor)
+        self.threshold = max(cfg.collision.threshold, floor)
         self.acc_decay = math.exp(-self.dt / 0.05)
         self.dead_zone = cfg.friction.dead_zone
         self.inv_dead_zone = 1.0 / cfg.friction.dead_zone if cfg.friction.dead_zone > 0 else 0.0

@@ -79,6 +79,12 @@ def _coerce(hint: Any, value: Any, name: str) -> Any:
         if value not in allowed:
             raise ConfigError(f"'{name}' must be one of {', '.join(map(repr, allowed))}")
         return value
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"'{name}' must be a table")
+        key_hint, item = typing.get_args(hint)
+        return {_coerce(key_hint, k, name): _coerce(item, v, f"{name}.{k}")
+                for k, v in value.items()}
     if origin is tuple:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"'{name}' must be a list")

@@ -26,7 +26,7 @@ from hil.params import PlantParams
 class ForceRecord:
     """Force against time at the instrument's sensor (internal rate)."""
 
-    t: npt.NDArray[np.float64]  # s, end of each internal step
+    t: npt.NDArray[np.float64]  # s, n / rate: the time of the state sample n is computed from
     f: npt.NDArray[np.float64]  # N, >= 0
     region: str
     contact_start_s: float | None  # first sample with f > 0
@@ -79,16 +79,16 @@ def force_record(trace: array | npt.ArrayLike, plant: PlantParams) -> ForceRecor
     tau = np.asarray(trace, dtype=float)
     side = 1.0 if co.side == "above" else -1.0
     f = np.maximum(side * tau / co.lever, 0.0)  # tau_d = side F lever, hil/plant.py
-    t = (np.arange(tau.size) + 1) / plant.simulation.rate_hz
+    t = np.arange(tau.size) / plant.simulation.rate_hz  # docs/metrics.md, "Timestamps"
     touching = np.flatnonzero(f > 0)
     start = float(t[touching[0]]) if touching.size else None
     return ForceRecord(t=t, f=f, region=co.region, contact_start_s=start)
 
 
-def judge(rec: ForceRecord) -> PassResult:
+def judge(rec: ForceRecord, area_cm2: float) -> PassResult:
     """The device pass rule: peak under the transient limit, force from 0.5 s after contact
-    under the quasi-static limit, and the energy F^2/(2K) (EQUATIONS.md section 5)."""
-    return evaluate_force_record(rec.t, rec.f, rec.region, rec.contact_start_s)
+    under the quasi-static limit, each the lower of force and pressure x ``area_cm2``."""
+    return evaluate_force_record(rec.t, rec.f, rec.region, area_cm2, rec.contact_start_s)
 
 
 def decimate_max(rec: ForceRecord, factor: int) -> tuple[npt.NDArray[np.float64],
@@ -97,5 +97,5 @@ def decimate_max(rec: ForceRecord, factor: int) -> tuple[npt.NDArray[np.float64]
     n = rec.f.size // factor * factor
     if factor <= 1 or n == 0:
         return rec.t, rec.f
-    return rec.t[factor - 1:n:factor], rec.f[:n].reshape(-1, factor).max(axis=1)
+    return rec.t[:n:factor], rec.f[:n].reshape(-1, factor).max(axis=1)
 

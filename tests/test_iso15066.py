@@ -16,6 +16,7 @@ from firmware_py.config import ControllerConfig, Safety
 from firmware_py.errors import ConfigError, JointsenseError
 from firmware_py.iso15066 import (
     LinkGeometry,
+    body_region,
     damped_peak_factor,
     effective_mass,
     evaluate_force_record,
@@ -181,7 +182,7 @@ def half_sine(peak: float, start: float = 0.0, width: float = 0.05) -> np.ndarra
 
 
 def test_half_sine_impact_passes() -> None:
-    res = evaluate_force_record(T, half_sine(200.0), "hand_fingers")
+    res = evaluate_force_record(T, half_sine(200.0), "hand_fingers", 1.0)
     assert res.passed
     assert res.contact_start_s == pytest.approx(0.001)
     assert res.peak_force == pytest.approx(200.0, rel=1e-6)
@@ -195,50 +196,68 @@ def test_half_sine_impact_passes() -> None:
 
 
 def test_impact_peak_fails() -> None:
-    res = evaluate_force_record(T, half_sine(300.0), "hand_fingers")
+    res = evaluate_force_record(T, half_sine(300.0), "hand_fingers", 1.0)
     assert not res.passed
-    assert not res.peak_ok and not res.energy_ok and res.quasi_static_ok
+    assert not res.peak_ok and res.quasi_static_ok and res.peak_binding == "force"
     assert res.peak_margin_pct == pytest.approx(-7.142857, rel=1e-5)  # (280-300)/280
 
 
 def test_clamp_after_half_second_fails() -> None:
     clamp = np.where(T >= 0.05, 150.0, 0.0)
-    res = evaluate_force_record(T, np.maximum(half_sine(250.0), clamp), "hand_fingers")
-    assert res.peak_ok and res.energy_ok
+    res = evaluate_force_record(T, np.maximum(half_sine(250.0), clamp), "hand_fingers", 1.0)
+    assert res.peak_ok
     assert not res.quasi_static_ok and not res.passed
     assert res.quasi_static_force == pytest.approx(150.0)
     assert res.quasi_static_margin_pct == pytest.approx(-7.142857, rel=1e-5)  # (140-150)/140
     # a 130 N clamp passes
     res_ok = evaluate_force_record(T, np.maximum(half_sine(250.0), clamp * 130 / 150),
-                                   "hand_fingers")
+                                   "hand_fingers", 1.0)
     assert res_ok.passed
+
+
+def test_pressure_fails_what_force_alone_passes() -> None:
+    """back_shoulders over 1 cm^2: p_T A = 320 N binds below F_T = 420 N, and p_qs A = 160 N
+    below F_qs = 210 N; 350 N passes the force limit and fails the verdict."""
+    res = evaluate_force_record(T, half_sine(350.0), "back_shoulders", 1.0)
+    assert 350.0 < body_region("back_shoulders").f_transient
+    assert not res.passed and not res.peak_ok and res.peak_binding == "pressure"
+    assert res.peak_limit == pytest.approx(320.0)
+    assert res.peak_margin_pct == pytest.approx((320 - 350) / 320 * 100)
+    assert res.energy_margin_pct > 0  # the energy form agrees with the force limit: info only
+    # over 2 cm^2 the pressure limit is 640 N and the force limit binds: the same record passes
+    wide = evaluate_force_record(T, half_sine(350.0), "back_shoulders", 2.0)
+    assert wide.passed and wide.peak_binding == "force"
+    clamp = np.where(T >= 0.05, 180.0, 0.0)  # under F_qs 210 N, over p_qs A 160 N
+    res = evaluate_force_record(T, clamp, "back_shoulders", 1.0)
+    assert not res.quasi_static_ok and res.quasi_static_binding == "pressure"
+    assert res.quasi_static_limit == pytest.approx(160.0)
 
 
 def test_contact_start_moves_the_quasi_static_window() -> None:
     # impact at 0.2 s, then 150 N from 0.3 s to 0.6 s only
     f = np.maximum(half_sine(200.0, start=0.2), np.where((T >= 0.3) & (T < 0.6), 150.0, 0.0))
-    assert evaluate_force_record(T, f, "hand_fingers").passed  # window starts at ~0.7 s
-    early = evaluate_force_record(T, f, "hand_fingers", contact_start_s=0.0)
+    assert evaluate_force_record(T, f, "hand_fingers", 1.0).passed  # window starts at ~0.7 s
+    early = evaluate_force_record(T, f, "hand_fingers", 1.0, contact_start_s=0.0)
     assert not early.passed and early.quasi_static_force == pytest.approx(150.0)
 
 
 def test_no_contact_and_empty_records_pass() -> None:
     for t, f in (([], []), (T, np.zeros_like(T))):
-        res = evaluate_force_record(t, f, "hand_fingers")
+        res = evaluate_force_record(t, f, "hand_fingers", 1.0)
         assert res.passed
         assert res.peak_margin_pct == res.quasi_static_margin_pct == res.energy_margin_pct == 100.0
-    assert evaluate_force_record([], [], "face").passed
+    assert evaluate_force_record([], [], "face", 1.0).passed
 
 
 def test_face_contact_fails_and_bad_record_raises() -> None:
-    res = evaluate_force_record(T, half_sine(20.0), "face")
+    res = evaluate_force_record(T, half_sine(20.0), "face", 1.0)
     assert not res.passed and not res.peak_ok
     assert any("no transient contact" in n for n in res.notes)
     json.dumps(res.as_dict())
     with pytest.raises(ConfigError):
-        evaluate_force_record([0.0, 0.001], [1.0], "hand_fingers")
+        evaluate_force_record([0.0, 0.001], [1.0], "hand_fingers", 1.0)
     with pytest.raises(ConfigError, match="unknown body region"):
-        evaluate_force_record(T, half_sine(20.0), "elbow")
+        evaluate_force_record(T, half_sine(20.0), "elbow", 1.0)
 
 
 # --- CLI ---------------------------------------------------------------------------------------

@@ -1,0 +1,1 @@
+"""Commissioning: calibrations run on the joint before use (detection floors)."""
