@@ -10,7 +10,7 @@ from pathlib import Path
 
 from drive.cli.safety import add_action
 from drive.errors import UsageError
-from drive.tools.campaign import build_cases, run_campaign
+from drive.tools.campaign import MONTE_CARLO, PHASES, build_cases, run_campaign
 from firmware_py.config import load_config
 
 
@@ -22,8 +22,11 @@ def register() -> None:
                    help="report folder (default jointsense-campaign)")
     p.add_argument("--json", action="store_true", help="print the JSON summary and cases")
     p.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address (tcp://host:8786)")
-    p.add_argument("--monte-carlo", type=int, default=0, metavar="N",
-                   help="N plant draws around nominal per case (default 0)")
+    p.add_argument("--monte-carlo", type=int, default=MONTE_CARLO, metavar="N",
+                   help="N mismatched plants per nominal-speed case (default "
+                   f"{MONTE_CARLO}; 0: none)")
+    p.add_argument("--phases", type=int, default=PHASES, metavar="K",
+                   help=f"contact phases per case over one loop tick (default {PHASES})")
     p.add_argument("--seed", type=int, default=1, help="Monte Carlo seed (default 1)")
     p.add_argument("--workers", type=int, metavar="N", help="processes (default: all cores)")
     p.add_argument("--region", action="append", help="only this region (repeatable)")
@@ -39,7 +42,7 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("--workers must be >= 1")
     base = load_config(args.config)
     cases = build_cases(base, regions=args.region, observers=args.observer,
-                        monte_carlo=args.monte_carlo, seed=args.seed)
+                        monte_carlo=args.monte_carlo, seed=args.seed, phases=args.phases)
 
     def progress(done: int, total: int) -> None:
         if not args.json:

@@ -1,8 +1,10 @@
 """The ISO/TS 15066 collision campaign: every permitted region x contact x speed x observer.
 
 Each case is one lockstep HIL run (``drive.sim.run_in_process``) with the collision-test
-instrument of ``hil.instrument``; cases are independent and run on a process pool or on a
-Dask distributed cluster. The report is Markdown with one PNG per case.
+instrument of ``hil.instrument``, at one contact phase within a loop tick; cases are
+independent and run on a process pool or on a Dask distributed cluster (runs that are
+identical, e.g. the nominal and the over-speed case where both are capped at the live limit,
+run once). The report is Markdown with one PNG per case.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from firmware_py.iso15066 import (
 from firmware_py.observers import make_observer
 from firmware_py.safety import clamp_speed_limit, clamping_config, live_speed_limit
 from firmware_py.tomlconf import replace
+from hil import mismatch
 from hil.instrument import CollisionTestDevice, ForceRecord, decimate_max, force_record, judge
 from hil.params import PlantParams
 
@@ -51,7 +54,9 @@ OVER_FACTOR = 1.5  # the commanded speed above the limit
 START_DEG = -80.0
 T_MOVE_S = 0.15  # after the controller's 0.1 s warm-up
 CRUISE_S = 0.1  # at full speed before contact
-RECORD_AFTER_S = 0.8  # record this long after the expected contact
+RECORD_AFTER_S = 0.65  # record this long after the expected contact (contact + 0.5 s is seen)
+PHASES = 8  # contact phases spread uniformly over one loop tick (nominal plant)
+MONTE_CARLO = 4  # mismatched plants (hil.mismatch) per nominal-speed case, in the default run
 
 
 @dataclass(frozen=True)
@@ -67,6 +72,7 @@ class Case:
     nominal: bool  # the configured default speed (the bar applies)
     draw: int = 0  # 0: nominal plant; >0: a Monte Carlo draw
     plant: dict[str, Any] = field(default_factory=dict)  # extra plant overrides
+    phase: float = 0.0  # contact phase within one loop tick, in [0, 1)
 
 
 def campaign_config(base: ControllerConfig) -> ControllerConfig:
@@ -103,11 +109,15 @@ def permitted_regions() -> list[str]:
 
 def build_cases(base: ControllerConfig, regions: Iterable[str] | None = None,
                 contacts: Iterable[str] = CONTACTS, observers: Iterable[str] | None = None,
-                monte_carlo: int = 0, seed: int = 1) -> list[Case]:
-    """Regions x contacts x {nominal, 1.5x limit} x observers, then ``monte_carlo`` draws
-    of the plant around nominal for each (seeded, independent of the scheduling)."""
+                monte_carlo: int = MONTE_CARLO, seed: int = 1,
+                phases: int = PHASES) -> list[Case]:
+    """Regions x contacts x {nominal, 1.5x limit} x observers x ``phases`` contact phases on
+    the nominal plant; then each nominal-speed case on ``monte_carlo`` mismatched plants
+    (``hil.mismatch``, seeded), draw k at phase (k - 1) / monte_carlo."""
     if monte_carlo < 0:
         raise UsageError("--monte-carlo must be >= 0")
+    if phases < 1:
+        raise UsageError("--phases must be >= 1")
     regions = list(regions) if regions is not None else permitted_regions()
     observers = list(observers) if observers is not None else available_observers(base)
     if not observers:
@@ -123,31 +133,12 @@ def build_cases(base: ControllerConfig, regions: Iterable[str] | None = None,
                 for obs in observers:
                     cid = f"{region}-{contact}-{obs}-{'nom' if nominal else 'over'}"
                     cases.append(Case(cid, region, contact, obs, label, speed, nominal))
-    rng = np.random.default_rng(seed)
-    out = list(cases)
-    for k in range(1, monte_carlo + 1):
-        for c in cases:
-            out.append(dataclasses.replace(c, id=f"{c.id}-mc{k}", draw=k, plant=draw_plant(rng, k)))
+    out = [dataclasses.replace(c, id=f"{c.id}-p{j}", phase=j / phases)
+           for c in cases for j in range(phases)]
+    for k, plant in enumerate(mismatch.draws(monte_carlo, seed), start=1):
+        out += [dataclasses.replace(c, id=f"{c.id}-mc{k}", draw=k, plant=plant,
+                                    phase=(k - 1) / monte_carlo) for c in cases if c.nominal]
     return out
-
-
-def draw_plant(rng: np.random.Generator, k: int) -> dict[str, Any]:
-    """Plant overrides around the nominal plant (relative spreads are assumptions)."""
-    p = PlantParams()
-    g, fr, lk = p.gearbox, p.gearbox.friction, p.link
-    f_fric = float(rng.normal(1.0, 0.15))
-    f_link = float(rng.normal(1.0, 0.05))
-    return {
-        "motor": {"kt": p.motor.kt * rng.normal(1.0, 0.03),
-                  "j_m": p.motor.j_m * rng.normal(1.0, 0.05)},
-        "gearbox": {"k_s": g.k_s * rng.normal(1.0, 0.1),
-                    "backlash": g.backlash * rng.uniform(0.5, 1.5),
-                    "friction": {"coulomb": fr.coulomb * f_fric, "stiction": fr.stiction * f_fric,
-                                 "viscous": fr.viscous * rng.normal(1.0, 0.15)}},
-        "link": {"mass": lk.mass * f_link, "j_l": lk.j_l * f_link},  # keeps j_l >= m c^2
-        "contact": {"zeta": p.contact.zeta * rng.uniform(0.75, 1.25)},
-        "simulation": {"seed": p.simulation.seed + k},
-    }
 
 
 def scenario_for(case: Case, cfg: ControllerConfig) -> tuple[Scenario, PlantParams, float]:
@@ -157,6 +148,7 @@ def scenario_for(case: Case, cfg: ControllerConfig) -> tuple[Scenario, PlantPara
     v = min(cfg.trajectory.max_speed, limit)
     a = cfg.trajectory.max_accel
     travel = v * v / (2.0 * a) + v * CRUISE_S + math.radians(2.0)  # accelerate, then cruise
+    travel += case.phase * v * cfg.dt  # the contact moves by that fraction of a tick
     t_contact = T_MOVE_S + v / a + CRUISE_S + math.radians(2.0) / v + 0.05
     device = CollisionTestDevice(region=case.region, surface_deg=START_DEG + math.degrees(travel),
                                  lever=cfg.safety.contact_radius, kind=case.contact)
@@ -183,7 +175,8 @@ def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, 
         res = run_in_process(plant, cfg, sc, out_dir=Path(tmp), trace=True)
         sig = np.genfromtxt(Path(tmp) / "signals.csv", delimiter=",", names=True)
     rec = force_record(res.trace, plant)
-    verdict = judge(rec)
+    area = cfg.safety.contact_area_cm2
+    verdict = judge(rec, area)
     reg = body_regions()[case.region]
     dt = cfg.dt
     r = cfg.safety.contact_radius
@@ -193,6 +186,7 @@ def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, 
         "speed_label": case.speed_label, "commanded_rad_s": case.commanded,
         "nominal": case.nominal, "draw": case.draw, "limit_rad_s": limit,
         "closed_form_rad_s": closed, "wall_s": res.wall_s, "sim_s": res.sim_s,
+        "phase": case.phase, "contact_start_s": rec.contact_start_s,
         "pass_rule": verdict.as_dict(),
     }
     start = rec.contact_start_s
@@ -201,8 +195,11 @@ def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, 
     omega = np.gradient(theta, dt)
     if start is None:
         notes.append("no contact: the link never reached the device")
+        tick = res.loop.stats.first_collision_tick
+        if tick >= 0:
+            notes.append(f"collision flagged at {tick * dt:.3f} s with no contact")
         out.update(impact_speed_rad_s=None, speed_err_pct=None, detect_s=None,
-                   after_detect_n=None, release_s=None)
+                   after_detect_n=None, release_s=None, false_trigger=tick >= 0)
     else:
         k0 = int(start / dt)
         window = omega[max(k0 - 10, 0):max(k0, 1)]
@@ -212,7 +209,13 @@ def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, 
         out["speed_err_pct"] = (v_imp / limit - 1.0) * 100.0  # against the enforced limit
         tick = res.loop.stats.first_collision_tick
         t_det = tick * dt if tick >= 0 else None
-        out["detect_s"] = None if t_det is None else max(t_det - start, 0.0)
+        # a detection at a tick whose feedback predates the first contact sample is a false
+        # trigger (compared in internal samples: both stamped at the state's time)
+        n0 = int(np.flatnonzero(rec.f > 0)[0])
+        out["false_trigger"] = tick >= 0 and tick * plant.simulation.substeps <= n0
+        out["detect_s"] = None if t_det is None else t_det - start
+        if out["false_trigger"]:
+            notes.append(f"collision flagged {1e3 * (start - t_det):.1f} ms before contact")
         if t_det is None:
             notes.append("collision never detected")
             out.update(after_detect_n=None, release_s=None)
@@ -220,8 +223,8 @@ def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, 
             out["after_detect_n"] = rec.after(t_det)
             rel = rec.released_at(t_det, RELEASE_LEVEL * reg.f_quasi_static)
             out["release_s"] = None if rel is None else rel - t_det
-    out["checks"] = _checks(out, reg.f_quasi_static, verdict.passed)
-    out["margins_pct"] = _margins(out, verdict, reg.f_quasi_static)
+    out["checks"] = _checks(out, verdict.quasi_static_limit, verdict.passed)
+    out["margins_pct"] = _margins(out, verdict, verdict.quasi_static_limit)
     out["passed"] = all(out["checks"].values())
     out["notes"] = notes
     out["png"] = _plot(case, rec, sig, out, closed, r) if png else None
@@ -234,7 +237,8 @@ def _checks(out: dict[str, Any], f_qs: float, pass_rule: bool) -> dict[str, bool
     checks = {"pass_rule": pass_rule,
               "speed": v_imp is not None
               and v_imp <= out["closed_form_rad_s"] * (1.0 + SPEED_TOL_PCT / 100.0),
-              "detect": det is not None and det < DETECT_MAX_S}
+              "detect": det is not None and det < DETECT_MAX_S,
+              "no_false_trigger": not out.get("false_trigger", False)}
     if out["contact"] == "device":
         checks["after_detect"] = aft is not None and aft <= f_qs
         checks["release"] = rel is not None and rel <= RELEASE_MAX_S
@@ -245,7 +249,7 @@ def _margins(out: dict[str, Any], v: Any, f_qs: float) -> dict[str, float | None
     det, rel, aft = out.get("detect_s"), out.get("release_s"), out.get("after_detect_n")
     v_imp = out.get("impact_speed_rad_s")
     m = {"peak": v.peak_margin_pct, "quasi_static": v.quasi_static_margin_pct,
-         "energy": v.energy_margin_pct,
+         "energy_info": v.energy_margin_pct,
          "speed": None if v_imp is None else margin_pct(out["closed_form_rad_s"], v_imp),
          "detect": None if det is None else margin_pct(DETECT_MAX_S, det)}
     if out["contact"] == "device":
@@ -255,8 +259,9 @@ def _margins(out: dict[str, Any], v: Any, f_qs: float) -> dict[str, float | None
 
 
 def force_margin(row: dict[str, Any]) -> float | None:
-    """The lowest force-limit margin of a row (peak, quasi-static, energy, after detection)."""
-    keys = ("peak", "quasi_static", "energy", "after_detect")
+    """The lowest margin of a row against its binding force or pressure limits (peak,
+    quasi-static, after detection); the energy is information, not a limit."""
+    keys = ("peak", "quasi_static", "after_detect")
     vals = [row["margins_pct"].get(k) for k in keys]
     vals = [x for x in vals if x is not None]
     return min(vals) if vals else None
@@ -299,10 +304,40 @@ def _plot(case: Case, rec: ForceRecord, sig: Any, out: dict[str, Any], closed: f
 Progress = Callable[[int, int], None]
 
 
+def run_key(case: Case, base: ControllerConfig) -> tuple[Any, ...]:
+    """What a run depends on: the commanded speed only through min(commanded, live limit)
+    (the shaper and the approach both cap it there), so two cases with the same key are the
+    same run."""
+    speed = min(case.commanded, live_speed_limit(case_config(base, case)))
+    plant = json.dumps(case.plant, sort_keys=True)
+    return (case.region, case.contact, case.observer, case.draw, case.phase, speed, plant)
+
+
 def run_cases(cases: list[Case], base: ControllerConfig, workers: int | None = None,
               scheduler: str | None = None, png: bool = True,
               progress: Progress | None = None) -> list[dict[str, Any]]:
-    """Run every case: on a Dask cluster at ``scheduler``, else on ``workers`` processes."""
+    """Run every distinct case (``run_key``) once: on a Dask cluster at ``scheduler``, else
+    on ``workers`` processes; a case whose run was already made gets that run's row."""
+    keys = [run_key(c, base) for c in cases]
+    first: dict[tuple[Any, ...], int] = {}
+    for i, k in enumerate(keys):
+        first.setdefault(k, i)
+    unique = [cases[i] for i in first.values()]
+    rows = _run_unique(unique, base, workers, scheduler, png, progress)
+    by_key = dict(zip(first, rows, strict=True))
+    out = []
+    for c, k in zip(cases, keys, strict=True):
+        row = by_key[k]
+        if row["id"] != c.id:  # the same run under another case's labels
+            row = {**row, "id": c.id, "speed_label": c.speed_label,
+                   "commanded_rad_s": c.commanded, "nominal": c.nominal, "shared_run": True}
+        out.append(row)
+    return out
+
+
+def _run_unique(cases: list[Case], base: ControllerConfig, workers: int | None,
+                scheduler: str | None, png: bool,
+                progress: Progress | None) -> list[dict[str, Any]]:
     if scheduler:
         return _run_dask(cases, base, scheduler, png, progress)
     n = workers or os.cpu_count() or 1
@@ -352,26 +387,40 @@ def _run_dask(cases: list[Case], base: ControllerConfig, address: str, png: bool
 # --- Report ----------------------------------------------------------------------------------
 
 
+def _min_margin(rows: list[dict[str, Any]]) -> tuple[bool, float | None]:
+    """Whether every row keeps BAR_MARGIN_PCT, and the lowest margin (None: no row)."""
+    fm = [force_margin(r) for r in rows]
+    ok = bool(fm) and all(m is not None and m >= BAR_MARGIN_PCT for m in fm)
+    return ok, min((m for m in fm if m is not None), default=None)
+
+
 def summarise(rows: list[dict[str, Any]], wall_s: float, workers: str) -> dict[str, Any]:
-    """Counts and the issue's bars over the rows."""
-    nominal = [r for r in rows if r["nominal"] and r["draw"] == 0]
-    fm = [force_margin(r) for r in nominal]
+    """Counts and the issue's bars over the rows: nominal speed on the nominal plant (every
+    phase) and on the mismatched plants, separately."""
+    nom_ok, nom_min = _min_margin([r for r in rows if r["nominal"] and r["draw"] == 0])
+    mc_rows = [r for r in rows if r["nominal"] and r["draw"] > 0]
+    mc_ok, mc_min = _min_margin(mc_rows)
     speed = [abs(r["speed_err_pct"]) for r in rows if r["speed_err_pct"] is not None
              and r["speed_label"] != "nominal"]
     det = [r["detect_s"] for r in rows if r["detect_s"] is not None]
     rel = [r["release_s"] for r in rows if r.get("release_s") is not None]
+    false = [r["id"] for r in rows if r.get("false_trigger")]
     return {
-        "cases": len(rows), "passed": sum(r["passed"] for r in rows), "wall_s": wall_s,
-        "workers": workers,
+        "cases": len(rows), "passed": sum(r["passed"] for r in rows),
+        "failures": sum(not r["passed"] for r in rows),
+        "runs": sum(not r.get("shared_run") for r in rows), "wall_s": wall_s,
+        "workers": workers, "phases": len({r["phase"] for r in rows if r["draw"] == 0}),
+        "monte_carlo_draws": len({r["draw"] for r in mc_rows}),
+        "false_triggers": false,
         "bars": {
-            "nominal_margin_ge_10pct": bool(fm) and all(m is not None and m >= BAR_MARGIN_PCT
-                                                        for m in fm),
-            "nominal_min_force_margin_pct": min((m for m in fm if m is not None),
-                                                default=None),
+            "nominal_margin_ge_10pct": nom_ok, "nominal_min_margin_pct": nom_min,
+            "mismatch_margin_ge_10pct": mc_ok if mc_rows else None,
+            "mismatch_min_margin_pct": mc_min,
             "speed_limit_within_1pct": bool(speed) and max(speed) <= SPEED_TOL_PCT,
             "max_speed_err_pct": max(speed, default=None),
             "detection_lt_0_5s": len(det) == len(rows) and max(det, default=0) < DETECT_MAX_S,
             "max_detect_s": max(det, default=None),
+            "no_false_trigger": not false,
             "clamp_release_le_0_5s": all(r["checks"].get("release", True) for r in rows),
             "max_release_s": max(rel, default=None),
             "clamp_after_detect_ok": all(r["checks"].get("after_detect", True) for r in rows),
@@ -388,18 +437,29 @@ def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
     b = summary["bars"]
     lines = [
         "# ISO/TS 15066 collision campaign", "",
-        f"{summary['passed']} of {summary['cases']} cases pass; wall time "
-        f"{summary['wall_s']:.1f} s on {summary['workers']}.", "",
+        f"{summary['passed']} of {summary['cases']} cases pass ({summary['runs']} distinct "
+        f"runs); wall time {summary['wall_s']:.1f} s on {summary['workers']}. Nominal plant: "
+        f"{summary['phases']} contact phases per case, spread over one loop tick; "
+        f"{summary['monte_carlo_draws']} mismatched plants (hil.mismatch) per nominal-speed "
+        "case, one phase each.", "",
         "Pass rule (instrument): peak force <= transient limit, force from contact + 0.5 s <= "
-        "quasi-static limit, energy F^2/(2K) <= F_T^2/(2K); and impact speed <= closed-form "
-        f"limit + {SPEED_TOL_PCT:g} %, detection < {DETECT_MAX_S:g} s; clamping (device) also: "
+        "quasi-static limit, each the lower of the force limit and the pressure limit x the "
+        "contact area (the binding one); impact speed <= closed-form "
+        f"limit + {SPEED_TOL_PCT:g} %, detection < {DETECT_MAX_S:g} s and not before contact "
+        "(a false trigger fails); clamping (device) also: "
         "force after detection <= quasi-static limit, released (force < "
         f"{RELEASE_LEVEL:.0%} of the quasi-static limit) within {RELEASE_MAX_S:g} s. "
-        "Margin = (limit - value) / limit.", "",
+        "Margin = (limit - value) / limit, against the binding limit. Energy F^2/(2K) against "
+        "F_T^2/(2K) is information only (it ranks like the force).", "",
         "| bar | holds | figure |", "|---|---|---|",
-        f"| nominal speed: every case >= {BAR_MARGIN_PCT:g} % force margin | "
-        f"{_yn(b['nominal_margin_ge_10pct'])} | min {_f(b['nominal_min_force_margin_pct'], '.1f')}"
+        f"| nominal speed, nominal plant, every phase: >= {BAR_MARGIN_PCT:g} % margin | "
+        f"{_yn(b['nominal_margin_ge_10pct'])} | min {_f(b['nominal_min_margin_pct'], '.1f')}"
         " % |",
+        f"| nominal speed, mismatched plants: >= {BAR_MARGIN_PCT:g} % margin | "
+        f"{_yn(b['mismatch_margin_ge_10pct'])} | min "
+        f"{_f(b['mismatch_min_margin_pct'], '.1f')} % |",
+        f"| no collision flagged before contact | {_yn(b['no_false_trigger'])} | "
+        f"{len(summary['false_triggers'])} false triggers |",
         f"| impact speed = live limit (margin x closed form) within {SPEED_TOL_PCT:g} % "
         f"(commanded above it) | "
         f"{_yn(b['speed_limit_within_1pct'])} | max {_f(b['max_speed_err_pct'], '.2f')} % |",
@@ -409,9 +469,9 @@ def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
         f"{_yn(b['clamp_after_detect_ok'])} | |",
         f"| clamping: release <= {RELEASE_MAX_S:g} s | {_yn(b['clamp_release_le_0_5s'])} | "
         f"max {_f(_ms(b['max_release_s']))} ms |", "",
-        "| case | speed | v_cmd rad/s | v_impact / v_lim rad/s | peak N (margin %) | "
-        "after 0.5 s N (margin %) | energy margin % | detect ms | after detection N (margin %)"
-        " | release ms | result |",
+        "| case | speed | v_cmd rad/s | v_impact / v_lim rad/s | peak N (margin %, binding) | "
+        "after 0.5 s N (margin %) | energy margin % (info) | detect ms | "
+        "after detection N (margin %) | release ms | result |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -422,8 +482,10 @@ def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
         lines.append(
             f"| [{r['id']}](cases/{r['id']}.png) | {r['speed_label']} | "
             f"{r['commanded_rad_s']:.3f} | {_f(r.get('impact_speed_rad_s'), '.3f')} / "
-            f"{r['closed_form_rad_s']:.3f} | {p['peak_force']:.0f} ({_f(m['peak'])}) | "
-            f"{p['quasi_static_force']:.0f} ({_f(m['quasi_static'])}) | {_f(m['energy'])} | "
+            f"{r['closed_form_rad_s']:.3f} | {p['peak_force']:.0f} ({_f(m['peak'])}, "
+            f"{p['peak_binding'] or '-'}) | "
+            f"{p['quasi_static_force']:.0f} ({_f(m['quasi_static'])}) | "
+            f"{_f(m['energy_info'])} | "
             f"{_f(_ms(r.get('detect_s')))} | {after} | {rel} | "
             f"{'pass' if r['passed'] else 'FAIL'} |")
     fails = [r for r in rows if not r["passed"]]
