@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -54,49 +55,81 @@ def test_constant_error_of_a_known_push() -> None:
         bench.constant_error(t, y, 10.0, 5.0, 6.0)
 
 
-def test_band_limit_keeps_slow_and_cuts_fast() -> None:
-    t = np.arange(0.0, 1.0, 1e-4)
-    slow = np.sin(2 * np.pi * 5.0 * t)
-    fast = np.sin(2 * np.pi * 2000.0 * t)
-    bl = bench.band_limit(slow + fast)
-    assert bl.size == t.size // 10
-    assert np.max(np.abs(bl[10:-10] - slow[::10][10:-10])) < 0.01
+def test_tick_mean_of_a_one_sample_spike() -> None:
+    """A 20 N m spike lasting one 0.1 ms sample is 2 N m to a sensor averaging each 1 ms tick."""
+    y = np.zeros(40)
+    y[13] = 20.0
+    tm = bench.tick_mean(y, 10)
+    assert tm.tolist() == [0.0, 2.0, 0.0, 0.0]
+
+
+def _m(**over: float) -> dict:
+    good = {"impact_duration_error_pct": 10.0, "position_error_pct": 0.1,
+            "impact_torque_error_pct": 3.0, "device_impact_torque_error_pct": 3.0,
+            "constant_torque_error_pct": 1.0, "detection_delay_s": 0.005}
+    good.update(over)
+    return {k: {"mean": v, "worst": v, "median_mismatch": v, "worst_mismatch": v}
+            for k, v in good.items()}
 
 
 def test_pick_best_counts_bars_then_normalised_sum() -> None:
-    good = {"impact_duration_error_pct": 10.0, "position_error_pct": 0.1,
-            "impact_torque_error_pct": 3.0, "constant_torque_error_pct": 1.0,
-            "detection_delay_s": 0.005}
-    worse = {**good, "impact_torque_error_pct": 4.9}
-    bad = {**good, "detection_delay_s": math.nan, "impact_torque_error_pct": 0.1}
-    assert bench.pick_best({"a": worse, "b": good}) == "b"
-    assert bench.pick_best({"a": bad, "b": worse}) == "b"
+    good, worse = _m(), _m(impact_torque_error_pct=4.9)
+    bad = _m(detection_delay_s=math.nan, impact_torque_error_pct=0.1)
+    assert bench.pick_best({"a": worse, "b": good}, bench.OUR_BAR) == "b"
+    assert bench.pick_best({"a": bad, "b": worse}, bench.OUR_BAR) == "b"
+    # the bar is judged on the worse of the worst phase and the median mismatched plant
+    phase_miss = _m()
+    phase_miss["impact_torque_error_pct"]["worst"] = 6.0
+    assert not bench.meets(phase_miss, bench.OUR_BAR)["impact_torque_error_pct"]
+    assert bench.meets(phase_miss, bench.TARGETS)["impact_torque_error_pct"]
+
+
+def test_a_pre_contact_detection_is_a_miss_and_the_worst() -> None:
+    early = _m(detection_delay_s=-0.002)
+    assert not bench.meets(early, bench.OUR_BAR)["detection_delay_s"]
+    assert bench.worst("detection_delay_s", [0.004, -0.002, 0.019]) == -0.002
+    assert bench.worst("detection_delay_s", [0.004, math.nan, -0.002]) != 0.004
+    s = bench.summary("detection_delay_s", [0.004, -0.001], [0.003, 0.005, -0.01])
+    assert s["worst"] == -0.001 and s["worst_mismatch"] == -0.01
+    assert s["median_mismatch"] == 0.005  # upper median: 0.003, 0.005, then the miss
 
 
 @pytest.fixture(scope="module")
 def reduced() -> dict:
-    return bench.strip_runs(bench.benchmark(("lpf_dob", "flex_kf"), short=True))
+    return bench.benchmark(("flex_kf",), short=True, phases=4, draws=2,
+                           sensor_sets=("load_encoder",), workers=2)
 
 
 def test_reduced_benchmark_shape_and_values(reduced: dict) -> None:
-    assert set(reduced) >= {"observers", "targets", "best"}
-    assert set(reduced["observers"]) == {"lpf_dob", "flex_kf"}
-    assert reduced["best"] in reduced["observers"]
-    assert reduced["targets"] == bench.TARGETS
-    for res in reduced["observers"].values():
-        for obj in (res, res["band_limited"]):
-            for k in bench.METRICS:
-                assert math.isfinite(obj[k]), k
-                assert obj[k] >= 0.0, k
-        assert res["position_error_pct"] < 1.0
+    assert set(reduced) >= {"results", "best", "floors", "targets", "bars"}
+    res = reduced["results"]["load_encoder"]["flex_kf"]
+    assert set(res) == set(bench.METRICS)
+    for key, cell in res.items():
+        assert set(cell) == {"mean", "worst", "median_mismatch", "worst_mismatch"}
+        for v in cell.values():
+            assert math.isfinite(v) and v >= 0.0, key
+        assert cell["worst"] >= cell["mean"] - 1e-12, key
+    assert reduced["best"] == {"load_encoder": "flex_kf"}
+    floor = reduced["floors"]["load_encoder"]["flex_kf"]
+    assert math.isfinite(floor) and floor > 0.0
+    assert res["position_error_pct"]["worst"] < 1.0
 
 
-def test_twist_aware_observer_beats_lpf_dob_on_impact_peak(reduced: dict) -> None:
-    obs = reduced["observers"]
-    assert (obs["flex_kf"]["impact_torque_error_pct"]
-            < obs["lpf_dob"]["impact_torque_error_pct"])
+def test_phase_sweep_moves_the_contact_within_a_tick(reduced: dict) -> None:
+    """On the HIL truth, the first contact sample of the K free-hand runs falls at K
+    different places in the loop tick, spread over it (0.1 ms internal samples, 10 a tick)."""
+    det = reduced["detail"]["load_encoder"]["flex_kf"]
+    pos = det["contact_sample_in_tick"]
+    assert len(pos) == 4 and len(set(pos)) == 4
+    steps = [(b - a) % 10 for a, b in itertools.pairwise(pos)]
+    assert all(2 <= d <= 3 for d in steps)  # a quarter tick (2.5 samples) apart
+    # and the tick-mean truth the estimate is judged on changes with it
+    assert max(det["free_hand_true_peak_tick_nm"]) - min(det["free_hand_true_peak_tick_nm"]) > 1
 
 
 def test_cli_rejects_unknown_observer(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "accuracy", "--observers", "nope"]) == 2
     assert "unknown" in capsys.readouterr().err
+    for bad in (["--phases", "0"], ["--draws", "0"], ["--workers", "0"]):
+        assert main(["bench", "accuracy", *bad]) == 2
+        assert "must be >= 1" in capsys.readouterr().err

@@ -64,7 +64,7 @@ def test_instrument_pass_rule_on_a_real_run() -> None:
     rec = force_record(res.trace, plant)
     assert np.diff(rec.t)[0] == pytest.approx(1e-4)
     assert rec.contact_start_s is not None
-    verdict = judge(rec)
+    verdict = judge(rec, cfg.safety.contact_area_cm2)
     reg = body_region("hand_fingers")
     assert rec.peak > reg.f_transient and not verdict.peak_ok and not verdict.passed
     assert verdict.energy == pytest.approx(rec.peak**2 / (2 * reg.k))
@@ -113,7 +113,8 @@ def test_impact_speed_matches_v_rel_max(over_row, bare_over_row) -> None:
 
 def test_small_campaign_on_the_process_pool(tmp_path) -> None:
     base = ControllerConfig()
-    cases = campaign.build_cases(base, regions=["hand_fingers"], observers=["lpf_dob"])
+    cases = campaign.build_cases(base, regions=["hand_fingers"], observers=["lpf_dob"],
+                                 monte_carlo=0, phases=1)
     cases = [c for c in cases if c.nominal]
     assert {c.contact for c in cases} == {"free", "device"}
     out = campaign.run_campaign(base, tmp_path, cases, workers=2)
@@ -140,13 +141,57 @@ def test_campaign_on_a_dask_cluster() -> None:
     assert rows[0]["pass_rule"]["peak_force"] == pytest.approx(local["pass_rule"]["peak_force"])
 
 
-def test_monte_carlo_is_seeded() -> None:
+def test_monte_carlo_is_seeded_and_phases_spread() -> None:
     base = ControllerConfig()
-    a = campaign.build_cases(base, regions=["neck"], observers=["lpf_dob"], monte_carlo=2)
-    b = campaign.build_cases(base, regions=["neck"], observers=["lpf_dob"], monte_carlo=2)
-    assert len(a) == 3 * 4 and a == b
-    assert a[-1].plant and a[-1].plant != a[-5].plant
-    campaign.scenario_for(a[-1], campaign.case_config(base, a[-1]))  # a valid plant
+    a = campaign.build_cases(base, regions=["neck"], observers=["lpf_dob"], monte_carlo=2,
+                             phases=4)
+    b = campaign.build_cases(base, regions=["neck"], observers=["lpf_dob"], monte_carlo=2,
+                             phases=4)
+    assert a == b
+    nominal_plant = [c for c in a if c.draw == 0]
+    drawn = [c for c in a if c.draw > 0]
+    assert len(nominal_plant) == 4 * 4 and len(drawn) == 2 * 2  # nominal-speed cases only
+    assert all(c.nominal for c in drawn) and drawn[0].plant != drawn[-1].plant
+    assert sorted({c.phase for c in nominal_plant}) == [0.0, 0.25, 0.5, 0.75]
+    # the contact moves by the phase's fraction of one tick of travel at the approach speed
+    c0, c1 = (next(c for c in nominal_plant if c.contact == "device" and c.nominal
+                   and c.phase == ph) for ph in (0.0, 0.5))
+    cfg = campaign.case_config(base, c0)
+    s0 = campaign.scenario_for(c0, cfg)[1].contact.surface_deg
+    s1 = campaign.scenario_for(c1, cfg)[1].contact.surface_deg
+    v = min(cfg.trajectory.max_speed, live_speed_limit(cfg))
+    assert math.radians(s1 - s0) == pytest.approx(0.5 * v * cfg.dt)
+    campaign.scenario_for(drawn[-1], campaign.case_config(base, drawn[-1]))  # a valid plant
+
+
+def test_identical_runs_are_made_once() -> None:
+    """back_shoulders clamping: 1.0 rad/s and 1.5x the limit are both capped at the live
+    limit, so the two cases are one run reported twice."""
+    base = ControllerConfig()
+    cases = campaign.build_cases(base, regions=["back_shoulders"], contacts=("device",),
+                                 observers=["lpf_dob"], monte_carlo=0, phases=1)
+    assert len(cases) == 2 and cases[0].commanded != cases[1].commanded
+    rows = campaign.run_cases(cases, base, workers=1, png=False)
+    assert [r["id"] for r in rows] == [c.id for c in cases]
+    assert rows[1]["shared_run"] and not rows[1]["nominal"]
+    assert rows[1]["pass_rule"] == rows[0]["pass_rule"]
+    assert campaign.summarise(rows, 1.0, "1")["runs"] == 1
+
+
+def test_a_pre_contact_trigger_fails_the_case() -> None:
+    """A threshold under the observer's noise flags a collision before the link reaches the
+    hand: counted as a false trigger and failed, not reported as a 0 ms detection."""
+    jumpy = replace(ControllerConfig(), {"collision": {
+        "threshold": 0.2, "hysteresis": 0.0, "speed_gain": 0.0, "accel_gain": 0.0,
+        "floors": {"lpf_dob": 0.0}}})
+    case = next(c for c in campaign.build_cases(jumpy, regions=["hand_fingers"],
+                                                contacts=("device",), observers=["lpf_dob"],
+                                                monte_carlo=0, phases=1) if c.nominal)
+    row = campaign.run_case(case, jumpy, png=False)
+    assert row["false_trigger"] and not row["checks"]["no_false_trigger"]
+    assert not row["passed"]
+    s = campaign.summarise([row], 1.0, "1")
+    assert s["false_triggers"] == [case.id] and not s["bars"]["no_false_trigger"]
 
 
 def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> int:

@@ -219,7 +219,7 @@ def test_pressure_fails_what_force_alone_passes() -> None:
     """back_shoulders over 1 cm^2: p_T A = 320 N binds below F_T = 420 N, and p_qs A = 160 N
     below F_qs = 210 N; 350 N passes the force limit and fails the verdict."""
     res = evaluate_force_record(T, half_sine(350.0), "back_shoulders", 1.0)
-    assert 350.0 < body_region("back_shoulders").f_transient
+    assert body_region("back_shoulders").f_transient > 350.0
     assert not res.passed and not res.peak_ok and res.peak_binding == "pressure"
     assert res.peak_limit == pytest.approx(320.0)
     assert res.peak_margin_pct == pytest.approx((320 - 350) / 320 * 100)

@@ -155,3 +155,30 @@ def test_controller_nominal_model_defaults_match_the_default_plant(cfg) -> None:
     pf = p.gearbox.friction
     assert (f.coulomb, f.viscous, f.stiction, f.stribeck_speed) == (
         pf.coulomb, pf.viscous, pf.stiction, pf.stribeck_speed)
+
+
+def test_mismatch_draw_changes_every_listed_parameter_both_ways() -> None:
+    """16 seeded plants: every parameter of the issue's list is changed, each within its
+    range and on both sides of nominal (Latin hypercube strata)."""
+    from hil import mismatch
+
+    listed = {"j_m", "j_l", "coulomb", "viscous", "stiction", "kt", "k_s", "gravity",
+              "backlash"}
+    assert set(mismatch.PARAMS) == listed
+    nominal = PlantParams()
+    fs = mismatch.factors(16, seed=3)
+    assert fs == mismatch.factors(16, seed=3) and fs != mismatch.factors(16, seed=4)
+    plants = [replace(nominal, o) for o in mismatch.draws(16, seed=3)]
+    for name, path in mismatch.PARAMS.items():
+        lo, hi = (0.5, 2.0) if name == "backlash" else (0.9, 1.1)
+        vals = [f[name] for f in fs]
+        assert all(lo <= v <= hi for v in vals), name
+        assert sum(v < 1.0 for v in vals) == sum(v > 1.0 for v in vals) == 8, name
+
+        def get(p: PlantParams, path: tuple[str, ...] = path) -> float:
+            for key in path:
+                p = getattr(p, key)
+            return float(p)
+
+        assert all(get(p) != get(nominal) for p in plants), name
+        assert [get(p) / get(nominal) for p in plants] == pytest.approx(vals), name

@@ -1,8 +1,9 @@
 """``jointsense bench accuracy``: observer accuracy against the thesis's table 1.1 targets;
 ``jointsense bench step``: time and memory of the hot paths.
 
-Runs four lockstep HIL scenarios per observer (free move, free-hand impact, collision-test
-device impact, static push) on a plant 10 % off the nominal model; see docs/metrics.md.
+Runs lockstep HIL scenarios per observer and sensor set (free move, free-hand impact and
+collision-test device impact at K contact phases, static push, type-1 push) on the nominal
+plant and on seeded mismatched plants; see docs/metrics.md.
 """
 
 from __future__ import annotations
@@ -27,7 +28,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      help="write bench.json and one PNG per observer into DIR")
     acc.add_argument("--observers", default=None,
                      help="comma-separated subset of lpf_dob,medob,hosm,flex_kf (default all)")
-    acc.add_argument("--config", metavar="FILE", help="controller TOML file (base config)")
+    acc.add_argument("--phases", type=int, default=8, metavar="K",
+                     help="contact phases over one loop tick (default 8)")
+    acc.add_argument("--draws", type=int, default=16, metavar="N",
+                     help="mismatched plants (default 16)")
+    acc.add_argument("--seed", type=int, default=1, help="seed of the mismatch draw (default 1)")
+    acc.add_argument("--workers", type=int, metavar="N", help="processes (default: all cores)")
     acc.add_argument("--short", action="store_true", help="shorter scenarios (smoke test)")
     acc.set_defaults(func=run_accuracy)
     step = actions.add_parser("step", help="time and memory of the step, plant and codec",
@@ -52,7 +58,6 @@ def _jsonable(v: Any) -> Any:
 
 def run_accuracy(args: argparse.Namespace) -> int:
     from drive.tools.bench import accuracy as bench
-    from firmware_py.config import load_config
 
     if args.observers is None:
         observers = bench.OBSERVERS
@@ -62,16 +67,17 @@ def run_accuracy(args: argparse.Namespace) -> int:
         if bad or not observers:
             raise UsageError(f"--observers: unknown {', '.join(bad) or '(empty)'}; choose from "
                              f"{','.join(bench.OBSERVERS)}")
-    base = load_config(args.config) if args.config else None
-    result = bench.benchmark(observers, short=args.short, base_cfg=base,
-                             keep=args.out is not None)
-    data = _jsonable(bench.strip_runs(result))
+    if args.workers is not None and args.workers < 1:
+        raise UsageError("--workers must be >= 1")
+    result = bench.benchmark(observers, short=args.short, phases=args.phases, draws=args.draws,
+                             seed=args.seed, workers=args.workers)
+    data = _jsonable(result)
     if args.out is not None:
         try:
             args.out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise UsageError(f"cannot create --out {args.out}: {exc.strerror}") from None
-        paths = bench.plot(result, args.out)
+        paths = bench.plot(args.out, observers)
         (args.out / "bench.json").write_text(json.dumps(data, indent=2) + "\n")
     if args.json:
         print(json.dumps(data, indent=2))

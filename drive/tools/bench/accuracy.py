@@ -1,14 +1,19 @@
 """Accuracy benchmark (``jointsense bench accuracy``): the thesis's table 1.1 on the HIL.
 
-Every observer runs the same four lockstep scenarios on a plant whose inertia and friction are
-10 % above the controller's nominal model. The truth is the HIL's tau_d at its internal rate
-(10 kHz, unfiltered); the estimate is the step's ``tau_d_hat`` at the loop rate (1 kHz). The
-metric definitions are in ``docs/metrics.md``; the functions here are the reference for them.
+Every observer, with and without the load encoder, runs the same lockstep scenarios on the
+nominal plant (each impact at K contact phases over one loop tick) and on seeded mismatched
+plants (``hil.mismatch``). The truth is the HIL's tau_d at its internal rate (10 kHz, raw) and
+its mean over each loop tick; the estimate is the step's ``tau_d_hat`` at 1 kHz. Detection
+floors come from ``drive.tools.commission.floors`` on the nominal plant. The metric
+definitions are in ``docs/metrics.md``; the functions here are the reference for them.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
+import os
+import statistics
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,26 +25,33 @@ from drive.errors import UsageError
 from drive.report import headless_pyplot
 from drive.scenario import Scenario
 from drive.sim import run_in_process
+from drive.tools.commission.floors import calibrate_floors
 from firmware_py.config import ControllerConfig
 from firmware_py.tomlconf import replace
+from hil import mismatch
 from hil.params import PlantParams
 
 OBSERVERS = ("lpf_dob", "medob", "hosm", "flex_kf")
-METRICS = ("impact_duration_error_pct", "position_error_pct", "impact_torque_error_pct",
-           "constant_torque_error_pct", "detection_delay_s")
-# thesis table 1.1 (detection: ISO/TS 15066, 0.5 s); our bar is half of each, detection 20 ms
+SENSOR_SETS = {"load_encoder": True, "motor_only": False}  # loop.use_load_encoder
+NEEDS_LOAD_ENCODER = ("medob",)
+# thesis table 1.1 (detection: ISO/TS 15066, 0.5 s); our bar is half of each, detection 20 ms;
+# the device impact has the impact-torque tolerance on the raw truth
 TARGETS = {"impact_duration_error_pct": 50.0, "position_error_pct": 1.0,
-           "impact_torque_error_pct": 10.0, "constant_torque_error_pct": 5.0,
-           "detection_delay_s": 0.5}
+           "impact_torque_error_pct": 10.0, "device_impact_torque_error_pct": 10.0,
+           "constant_torque_error_pct": 5.0, "detection_delay_s": 0.5}
 OUR_BAR = {"impact_duration_error_pct": 25.0, "position_error_pct": 0.5,
-           "impact_torque_error_pct": 5.0, "constant_torque_error_pct": 2.5,
-           "detection_delay_s": 0.020}
+           "impact_torque_error_pct": 5.0, "device_impact_torque_error_pct": 5.0,
+           "constant_torque_error_pct": 2.5, "detection_delay_s": 0.020}
+BARS = {"load_encoder": OUR_BAR, "motor_only": TARGETS}
+INFO = ("impact_torque_error_raw_pct", "push_position_error_pct")  # reported, no bar
+METRICS = (*OUR_BAR, *INFO)
+PHASES = 8
+DRAWS = 16
+SEED = 1
 
 EDGE_FRACTION = 0.05  # impact start/end: first/last sample above 5 % of the peak
 IMPACT_WINDOW_S = 0.10  # impact analysis window after the first true contact
 PRE_WINDOW_S = 0.02  # and before it
-BAND_LIMIT_HZ = 200.0  # band-limited truth: 4th-order Butterworth, zero phase, then 1 kHz
-MODEL_ERROR = 1.10  # plant inertia and friction relative to the controller's nominal model
 
 MOVE_DEG = 30.0
 LEVER = 0.5  # m
@@ -50,6 +62,7 @@ PUSH_START_S = 0.3
 PUSH_RAMP_S = 0.1
 PUSH_HOLD_S = 2.0
 PUSH_AVG_S = 1.5  # the middle 1.5 s of the 2 s hold
+TYPE1_A_D = 1.0e-3  # rad/N m of the type-1 push: 10 N m gives way by 10 mrad
 
 
 # ---------------------------------------------------------------- metric functions
@@ -121,71 +134,106 @@ def constant_error(t_est: np.ndarray, y_est: np.ndarray, true_torque: float, t0:
     return pct_error(float(np.mean(y_est[m])), true_torque)
 
 
-def band_limit(y10k: np.ndarray, fs: float = 10000.0, fc: float = BAND_LIMIT_HZ,
-               decimate: int = 10) -> np.ndarray:
-    """The truth as a 1 kHz loop can observe it: scipy.signal.butter(4, fc) applied forwards
-    and backwards (sosfiltfilt, zero phase), then every ``decimate``-th sample."""
-    from scipy.signal import butter, sosfiltfilt
+def tick_mean(truth: np.ndarray, substeps: int) -> np.ndarray:
+    """The truth averaged over each loop tick (what an ideal torque sensor sampled at the loop
+    rate gives): sample k covers internal samples k*substeps to (k+1)*substeps - 1."""
+    n = truth.size // substeps * substeps
+    return np.asarray(truth[:n], float).reshape(-1, substeps).mean(axis=1)
 
-    sos = butter(4, fc, fs=fs, output="sos")
-    y = np.asarray(y10k, float)
-    yf = sosfiltfilt(sos, y) if y.size > 30 else y
-    return yf[::decimate]
+
+def badness(key: str, v: float) -> float:
+    """How bad a value is, for ordering: a NaN (a miss) and, for the detection delay, a
+    negative delay (detection before contact: a false trigger) are worse than any value."""
+    if not math.isfinite(v) or (key == "detection_delay_s" and v < 0.0):
+        return math.inf
+    return v
+
+
+def worst(key: str, values: list[float]) -> float:
+    """The worst of ``values`` (by ``badness``)."""
+    return max(values, key=lambda v: badness(key, v)) if values else math.nan
+
+
+def median(key: str, values: list[float]) -> float:
+    """The median of ``values`` ordered by ``badness`` (upper median for an even count)."""
+    if not values:
+        return math.nan
+    return sorted(values, key=lambda v: badness(key, v))[len(values) // 2]
+
+
+def summary(key: str, phases: list[float], draws: list[float]) -> dict[str, float]:
+    """mean and worst over the phases, median and worst over the mismatched plants."""
+    mean = statistics.fmean(phases) if all(badness(key, v) < math.inf for v in phases) \
+        else worst(key, phases)
+    return {"mean": mean, "worst": worst(key, phases), "median_mismatch": median(key, draws),
+            "worst_mismatch": worst(key, draws)}
 
 
 # ---------------------------------------------------------------- scenarios and runs
 
-def bench_plant(base: PlantParams | None = None, model_error: float = MODEL_ERROR) -> PlantParams:
-    """The default plant with inertia (j_m, j_l) and friction scaled by ``model_error``."""
-    p = base or PlantParams()
-    fr = p.gearbox.friction
-    return replace(p, {"motor": {"j_m": p.motor.j_m * model_error},
-                       "link": {"j_l": p.link.j_l * model_error},
-                       "gearbox": {"friction": {"coulomb": fr.coulomb * model_error,
-                                                "viscous": fr.viscous * model_error,
-                                                "stiction": fr.stiction * model_error}}})
-
-
 def scenarios(short: bool = False) -> dict[str, Scenario]:
-    """free_move, free_hand, device and push (``short`` trims them for tests)."""
+    """free_move, free_hand, device, push and push_type1 (``short`` trims them for tests)."""
     hold = 1.0 if short else PUSH_HOLD_S
-    impact_len = 1.3 if short else 1.5
     contact = {"region": "hand_fingers", "surface_deg": SURFACE_DEG, "lever": LEVER,
                "side": "above", "speed": 0.0, "start_s": 0.0}
+    push = Scenario("push", PUSH_START_S + 2 * PUSH_RAMP_S + hold + 0.1,
+                    plant={"push": {"torque": PUSH_TORQUE, "start_s": PUSH_START_S,
+                                    "hold_s": hold, "ramp_s": PUSH_RAMP_S}})
     return {
         "free_move": Scenario("free_move", 1.6 if short else 2.0, moves=((0.1, MOVE_DEG),)),
-        "free_hand": Scenario("free_hand", impact_len, moves=((0.1, 60.0),),
+        # the link cruises at IMPACT_SPEED from about 0.25 s and meets the surface at ~0.8 s
+        "free_hand": Scenario("free_hand", IMPACT_LEN_S, moves=((0.1, 60.0),),
                               plant={"contact": {"kind": "free", **contact}}),
-        "device": Scenario("device", impact_len, moves=((0.1, 60.0),),
+        "device": Scenario("device", IMPACT_LEN_S, moves=((0.1, 60.0),),
                            plant={"contact": {"kind": "device", **contact}}),
-        "push": Scenario("push", PUSH_START_S + 2 * PUSH_RAMP_S + hold + 0.1,
-                         plant={"push": {"torque": PUSH_TORQUE, "start_s": PUSH_START_S,
-                                         "hold_s": hold, "ramp_s": PUSH_RAMP_S}}),
+        "push": push,
+        "push_type1": Scenario("push_type1", push.duration_s, plant=push.plant),
     }
 
 
-def bench_config(kind: str, base: ControllerConfig | None = None,
-                 collision: dict[str, Any] | None = None) -> ControllerConfig:
-    """The controller for one observer: link speed limited to the impact speed, so the link
-    strikes at IMPACT_SPEED; every other setting is the default."""
+IMPACT_LEN_S = 1.0
+
+
+def phase_shift_deg(phase: float) -> float:
+    """The surface moved by ``phase`` of the link's travel in one tick at the impact speed."""
+    return math.degrees(phase * IMPACT_SPEED / LEVER / 1000.0)
+
+
+def bench_config(kind: str, sensor_set: str = "load_encoder",
+                 base: ControllerConfig | None = None,
+                 floors: dict[str, float] | None = None) -> ControllerConfig:
+    """The controller for one observer and sensor set: link speed limited to the impact
+    speed, so the link strikes at IMPACT_SPEED; the calibrated floors; else the defaults."""
     cfg = base or ControllerConfig()
     over: dict[str, Any] = {"observer": {"kind": kind},
-                            "trajectory": {"max_speed": IMPACT_SPEED / LEVER}}
-    if collision:
-        over["collision"] = collision
+                            "trajectory": {"max_speed": IMPACT_SPEED / LEVER},
+                            "loop": {"use_load_encoder": SENSOR_SETS[sensor_set]}}
+    if floors:
+        over["collision"] = {"floors": dict(floors)}
     return replace(cfg, over)
+
+
+def bench_plant(sensor_set: str, draw: dict[str, Any] | None = None) -> PlantParams:
+    """The nominal plant (equal to the nominal model), or a mismatched draw, with or without
+    the load encoder."""
+    over: dict[str, Any] = {"link": {"load_encoder": SENSOR_SETS[sensor_set]}}
+    p = replace(PlantParams(), draw) if draw else PlantParams()
+    return replace(p, over)
 
 
 @dataclass
 class Run:
-    """The signals of one run: 1 kHz loop samples and the 10 kHz truth."""
+    """The signals of one run: 1 kHz loop samples and the 10 kHz truth, each sample stamped
+    at the time of the state it comes from (docs/metrics.md, "Timestamps")."""
 
     t: np.ndarray
     est: np.ndarray
     collision: np.ndarray
     true_angle: np.ndarray
+    ref_pos: np.ndarray
     t10k: np.ndarray
     truth: np.ndarray
+    substeps: int
     first_collision_s: float
     final_angle: float
 
@@ -200,154 +248,222 @@ def run(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario) -> Run:
     t10k = np.arange(truth.size) / (plant.simulation.loop_hz * sub)
     k = res.loop.stats.first_collision_tick
     return Run(t=data["t"], est=data["cmd_tau_d_hat"], collision=data["cmd_collision"],
-               true_angle=data["true_load_angle"], t10k=t10k, truth=truth,
-               first_collision_s=k * cfg.dt if k >= 0 else math.nan,
+               true_angle=data["true_load_angle"], ref_pos=data["cmd_ref_pos"], t10k=t10k,
+               truth=truth, substeps=sub, first_collision_s=k * cfg.dt if k >= 0 else math.nan,
                final_angle=float(res.hil.x.th_l))
 
 
-def _impact_metrics(r: Run) -> tuple[dict[str, float], dict[str, float]]:
-    """Impact errors against the raw and the band-limited truth, and the detection delay."""
+def contact_sample(r: Run) -> int:
+    """Index of the first internal truth sample with contact (-1: never touched)."""
     nz = np.flatnonzero(np.abs(r.truth) > 1e-9)
-    if nz.size == 0:  # never touched (e.g. a false trigger stopped the link first)
-        nan = {k: math.nan for k in ("impact_torque_error_pct", "impact_duration_error_pct",
-                                     "true_peak", "est_peak", "true_duration_s",
-                                     "est_duration_s", "true_start_s", "detection_delay_s")}
-        return nan, dict(nan)
-    t_c = r.t10k[nz[0]]
+    return int(nz[0]) if nz.size else -1
+
+
+def impact_metrics(r: Run) -> dict[str, float]:
+    """Peak and duration errors against the raw and the tick-mean truth, and the detection
+    delay (negative: flagged before contact)."""
+    n0 = contact_sample(r)
+    if n0 < 0:  # never touched (e.g. a false trigger stopped the link first)
+        return {"peak_raw": math.nan, "peak_tick": math.nan, "duration": math.nan,
+                "delay": r.first_collision_s - math.inf if math.isfinite(r.first_collision_s)
+                else math.nan, "contact_sample": -1, "true_peak": math.nan,
+                "est_peak": math.nan}
+    t_c = r.t10k[n0]
     w0, w1 = t_c - PRE_WINDOW_S, t_c + IMPACT_WINDOW_S
     m10 = (r.t10k >= w0) & (r.t10k < w1)
     m1 = (r.t >= w0) & (r.t < w1)
     raw = impact_errors(r.t10k[m10], r.truth[m10], r.t[m1], r.est[m1])
-    bl_truth = band_limit(r.truth)
-    n = min(bl_truth.size, r.t.size)
-    t_bl = r.t10k[::10][:n]
-    mb = (t_bl >= w0) & (t_bl < w1)
-    bl = impact_errors(t_bl[mb], bl_truth[:n][mb], r.t[m1], r.est[m1])
-    delay = r.first_collision_s - raw["true_start_s"]
-    raw["detection_delay_s"] = delay
-    bl["detection_delay_s"] = r.first_collision_s - bl["true_start_s"]
-    return raw, bl
+    tm = tick_mean(r.truth, r.substeps)
+    t_tm = np.arange(tm.size) * (r.substeps * (r.t10k[1] - r.t10k[0]))
+    mt = (t_tm >= w0 - 1e-3) & (t_tm < w1)
+    tick = impact_errors(t_tm[mt], tm[mt], r.t[m1], r.est[m1])
+    return {"peak_raw": raw["impact_torque_error_pct"],
+            "peak_tick": tick["impact_torque_error_pct"],
+            "duration": raw["impact_duration_error_pct"],
+            "delay": r.first_collision_s - raw["true_start_s"], "contact_sample": n0,
+            "true_peak": raw["true_peak"], "true_peak_tick": tick["true_peak"],
+            "est_peak": raw["est_peak"]}
 
 
-def _worst(*delays: float) -> float:
-    """The largest delay; NaN when any contact went undetected."""
-    return math.nan if any(not math.isfinite(d) for d in delays) else max(delays)
-
-
-def evaluate(kind: str, plant: PlantParams, cfg: ControllerConfig,
-             scen: dict[str, Scenario], keep: bool = False) -> dict[str, Any]:
-    """All metrics of one observer; ``keep`` adds the runs (for the plots) under ``_runs``."""
-    runs = {name: run(plant, cfg, s) for name, s in scen.items()}
-    out: dict[str, Any] = {}
-    bl: dict[str, Any] = {}
-    # (1) free move
-    pos = abs(math.degrees(runs["free_move"].final_angle) - MOVE_DEG) / MOVE_DEG * 100.0
-    out["position_error_pct"] = bl["position_error_pct"] = pos
-    # (2) free hand and (3) device
-    hand, hand_bl = _impact_metrics(runs["free_hand"])
-    dev, dev_bl = _impact_metrics(runs["device"])
-    for key in ("impact_torque_error_pct", "impact_duration_error_pct"):
-        out[key], bl[key] = hand[key], hand_bl[key]
-    # detection: the worse of the two impacts; a contact never detected is a miss (NaN)
-    out["detection_delay_s"] = _worst(hand["detection_delay_s"], dev["detection_delay_s"])
-    bl["detection_delay_s"] = _worst(hand_bl["detection_delay_s"], dev_bl["detection_delay_s"])
-    # (4) push: the middle PUSH_AVG_S of the hold
-    p = scen["push"].plant_params(plant).push
+def push_window(scen: Scenario, plant: PlantParams) -> tuple[float, float, float]:
+    """(t0, t1, torque): the middle PUSH_AVG_S of the push's hold."""
+    p = scen.plant_params(plant).push
     mid = p.start_s + p.ramp_s + 0.5 * p.hold_s
     half = 0.5 * min(PUSH_AVG_S, 0.75 * p.hold_s)
-    r = runs["push"]
-    out["constant_torque_error_pct"] = constant_error(r.t, r.est, p.torque, mid - half, mid + half)
-    bl["constant_torque_error_pct"] = out["constant_torque_error_pct"]
-    out["band_limited"] = bl
-    # per-scenario detail, and honesty about false triggers
-    det = {}
-    for name, d in (("free_hand", hand), ("device", dev)):
-        det[name] = {k: d[k] for k in ("impact_torque_error_pct", "impact_duration_error_pct",
-                                       "detection_delay_s", "true_peak", "est_peak",
-                                       "true_duration_s", "est_duration_s")}
-    fm = runs["free_move"]
-    still = fm.t >= fm.t[-1] - 0.5
-    det["free_move"] = {"false_collision": bool(np.nanmax(fm.collision) > 0),
-                        "noise_rms_nm": float(np.std(fm.est[still])),
-                        "final_deg": math.degrees(fm.final_angle)}
-    push_t0 = p.start_s
-    pre = runs["push"].collision[runs["push"].t < push_t0]
-    det["push"] = {"false_collision_before_push": bool(pre.size and np.nanmax(pre) > 0),
-                   "window_s": [mid - half, mid + half]}
-    for name in ("free_hand", "device"):
-        rr = runs[name]
-        nz = np.flatnonzero(np.abs(rr.truth) > 1e-9)
-        t_c = rr.t10k[nz[0]] if nz.size else math.inf
-        det[name]["false_collision_before_contact"] = bool(
-            np.any(rr.collision[rr.t < t_c - 1e-3] > 0))
-    out["scenarios"] = det
-    if keep:
-        out["_runs"] = runs
+    return mid - half, mid + half, p.torque
+
+
+def job(task: tuple[str, str, str, dict[str, Any] | None, float, bool,
+                    dict[str, float]]) -> dict[str, float]:
+    """One run of the benchmark and its figures (a process-pool task):
+    (scenario, sensor set, observer, plant draw, contact phase, short, floors)."""
+    name, sset, kind, draw, phase, short, floors = task
+    plant = bench_plant(sset, draw)
+    cfg = bench_config(kind, sset, floors=floors)
+    scen = scenarios(short)[name]
+    if name in ("free_hand", "device"):
+        c = scen.plant["contact"]
+        scen = Scenario(scen.name, scen.duration_s, scen.moves, plant={
+            "contact": {**c, "surface_deg": c["surface_deg"] + phase_shift_deg(phase)}})
+    if name == "push_type1":  # eq. 3.7: the link gives way by A_d tau_d; no reaction
+        cfg = replace(cfg, {"impedance": {"type": 1, "a_d": TYPE1_A_D},
+                            "collision": {"reaction": "none"}})
+    r = run(plant, cfg, scen)
+    out: dict[str, float] = {}
+    if name == "free_move":
+        out["position_error_pct"] = abs(math.degrees(r.final_angle) - MOVE_DEG) / MOVE_DEG * 100
+        out["false_trigger"] = float(np.nanmax(r.collision) > 0)
+        still = r.t >= r.t[-1] - 0.5
+        out["noise_rms_nm"] = float(np.std(r.est[still]))
+    elif name in ("free_hand", "device"):
+        out.update(impact_metrics(r))
+    else:
+        t0, t1, torque = push_window(scen, plant)
+        if name == "push":
+            out["constant_torque_error_pct"] = constant_error(r.t, r.est, torque, t0, t1)
+        else:  # deviation from the reference against the compliance A_d tau (eq. 3.11)
+            m = (r.t >= t0) & (r.t < t1)
+            dev = float(np.mean(r.ref_pos[m] - r.true_angle[m]))
+            out["push_position_error_pct"] = pct_error(-dev, TYPE1_A_D * torque)
+        out["false_trigger"] = float(np.nanmax(r.collision[r.t < PUSH_START_S]) > 0)
     return out
 
 
-def meets(metrics: dict[str, float], bar: dict[str, float] = OUR_BAR) -> dict[str, bool]:
-    """Which metrics meet ``bar`` (a NaN or negative detection delay does not)."""
-    res = {}
-    for k, lim in bar.items():
-        v = metrics.get(k, math.nan)
-        ok = math.isfinite(v) and v <= lim
-        if k == "detection_delay_s":
-            ok = ok and v >= 0.0
-        res[k] = ok
-    return res
+def observers_for(sensor_set: str, observers: tuple[str, ...]) -> tuple[str, ...]:
+    """The observers that can run with ``sensor_set`` (medob needs the load encoder)."""
+    return tuple(o for o in observers
+                 if SENSOR_SETS[sensor_set] or o not in NEEDS_LOAD_ENCODER)
 
 
-def pick_best(results: dict[str, dict[str, Any]]) -> str:
-    """Most metrics meeting our bar; ties by the sum of errors normalised by our bar."""
+def _floor_job(task: tuple[str, str]) -> float:
+    sset, kind = task
+    return calibrate_floors(bench_config(kind, sset), bench_plant(sset), (kind,))[kind]
+
+
+def _metrics_of(runs: dict[str, dict[str, float]]) -> dict[str, float]:
+    """The benchmark's metrics from one plant's runs (free_hand and device at one phase)."""
+    hand, dev = runs["free_hand"], runs["device"]
+    return {"impact_duration_error_pct": hand["duration"],
+            "position_error_pct": runs["free_move"]["position_error_pct"],
+            "impact_torque_error_pct": hand["peak_tick"],
+            "impact_torque_error_raw_pct": hand["peak_raw"],
+            "device_impact_torque_error_pct": dev["peak_raw"],
+            "constant_torque_error_pct": runs["push"]["constant_torque_error_pct"],
+            "detection_delay_s": worst("detection_delay_s", [hand["delay"], dev["delay"]]),
+            "push_position_error_pct": runs["push_type1"]["push_position_error_pct"]}
+
+
+def _pool_map(fn: Any, tasks: list[Any], workers: int) -> list[Any]:
+    if workers <= 1:
+        return [fn(t) for t in tasks]
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(fn, tasks, chunksize=1))
+
+
+def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
+              phases: int = PHASES, draws: int = DRAWS, seed: int = SEED,
+              sensor_sets: tuple[str, ...] = tuple(SENSOR_SETS),
+              workers: int | None = None) -> dict[str, Any]:
+    """The benchmark's JSON object (see docs/metrics.md)."""
+    for o in observers:
+        if o not in OBSERVERS:
+            raise UsageError(f"unknown observer {o!r}; choose from {', '.join(OBSERVERS)}")
+    for ss in sensor_sets:
+        if ss not in SENSOR_SETS:
+            raise UsageError(f"unknown sensor set {ss!r}; choose from {', '.join(SENSOR_SETS)}")
+    if not observers or not sensor_sets:
+        raise UsageError("no observer to benchmark")
+    if phases < 1:
+        raise UsageError("--phases must be >= 1")
+    if draws < 1:
+        raise UsageError("--draws must be >= 1")
+    n = workers or os.cpu_count() or 1
+    pairs = [(ss, o) for ss in sensor_sets for o in observers_for(ss, observers)]
+    fl = dict(zip(pairs, _pool_map(_floor_job, pairs, n), strict=True))
+    floors = {ss: {o: fl[(s2, o)] for s2, o in pairs if s2 == ss} for ss in sensor_sets}
+    plants = mismatch.draws(draws, seed)
+    tasks: list[tuple[Any, ...]] = []
+    for ss, o in pairs:
+        f = floors[ss]
+        for name in ("free_move", "push", "push_type1"):
+            tasks.append((name, ss, o, None, 0.0, short, f))
+        for j in range(phases):
+            for name in ("free_hand", "device"):
+                tasks.append((name, ss, o, None, j / phases, short, f))
+        for k, d in enumerate(plants):
+            for name in ("free_move", "free_hand", "device", "push", "push_type1"):
+                tasks.append((name, ss, o, d, k / draws, short, f))
+    done = dict(zip([(t[0], t[1], t[2], id(t[3]), t[4]) for t in tasks],
+                    _pool_map(job, tasks, n), strict=True))
+    results: dict[str, dict[str, Any]] = {ss: {} for ss in sensor_sets}
+    detail: dict[str, dict[str, Any]] = {ss: {} for ss in sensor_sets}
+    for ss, o in pairs:
+        def get(name: str, d: Any, ph: float, ss: str = ss, o: str = o) -> dict[str, float]:
+            return done[(name, ss, o, id(d), ph)]
+
+        nominal = {nm: get(nm, None, 0.0) for nm in ("free_move", "push", "push_type1")}
+        per_phase = [_metrics_of({**nominal, "free_hand": get("free_hand", None, j / phases),
+                                  "device": get("device", None, j / phases)})
+                     for j in range(phases)]
+        per_draw = [_metrics_of({nm: get(nm, d, k / draws) for nm in
+                                 ("free_move", "free_hand", "device", "push", "push_type1")})
+                    for k, d in enumerate(plants)]
+        results[ss][o] = {key: summary(key, [m[key] for m in per_phase],
+                                       [m[key] for m in per_draw]) for key in METRICS}
+        hand = [get("free_hand", None, j / phases) for j in range(phases)]
+        false = sum(int(get(nm, d, ph).get("false_trigger", 0.0))
+                    for nm, d, ph in [("free_move", None, 0.0), ("push", None, 0.0)]
+                    + [("free_move", d, k / draws) for k, d in enumerate(plants)]
+                    + [("push", d, k / draws) for k, d in enumerate(plants)])
+        false += sum(m["detection_delay_s"] < 0 for m in per_phase + per_draw)
+        detail[ss][o] = {"false_triggers": false,
+                         "noise_rms_nm": nominal["free_move"]["noise_rms_nm"],
+                         "free_hand_true_peak_nm": [h["true_peak"] for h in hand],
+                         "free_hand_true_peak_tick_nm": [h.get("true_peak_tick", math.nan)
+                                                         for h in hand],
+                         "free_hand_est_peak_nm": [h["est_peak"] for h in hand],
+                         "contact_sample_in_tick": [h["contact_sample"] % 10 for h in hand]}
+    best = {ss: pick_best(results[ss], BARS[ss]) for ss in sensor_sets if results[ss]}
+    return {"results": results, "best": best, "targets": dict(TARGETS),
+            "our_bar": dict(OUR_BAR), "bars": {ss: BARS[ss] for ss in sensor_sets},
+            "floors": floors, "detail": detail,
+            "setup": {"plant": "nominal plant = the controller's nominal model; phases on it",
+                      "phases": phases, "draws": draws, "seed": seed,
+                      "mismatch": f"{draws} plants, hil.mismatch (Latin hypercube): +-10 % on "
+                                  + ", ".join(p for p in mismatch.PARAMS if p != "backlash")
+                                  + "; backlash x0.5 to x2; draw k at phase k/draws",
+                      "truth": "HIL tau_d at 10 kHz (raw) and its mean over each 1 ms tick",
+                      "estimate": "cmd tau_d_hat at 1 kHz",
+                      "impact": f"link at {IMPACT_SPEED} m/s at {LEVER} m into hand_fingers",
+                      "floors": "drive.tools.commission.floors: max|tau_d_hat| + 3 rms on a "
+                                "free move of the nominal plant, per sensor set",
+                      "bar_value": "the worse of the worst phase and the median mismatch",
+                      "short": short}}
+
+
+def bar_value(m: dict[str, dict[str, float]], key: str) -> float:
+    """What a bar is judged on: the worse of the worst phase and the median mismatched plant."""
+    a, b = m[key]["worst"], m[key]["median_mismatch"]
+    return a if badness(key, a) >= badness(key, b) else b
+
+
+def meets(m: dict[str, dict[str, float]], bar: dict[str, float]) -> dict[str, bool]:
+    """Which barred metrics meet ``bar`` (a NaN or a negative detection delay does not)."""
+    return {k: badness(k, bar_value(m, k)) <= lim for k, lim in bar.items()}
+
+
+def pick_best(results: dict[str, dict[str, Any]], bar: dict[str, float]) -> str:
+    """Most metrics meeting ``bar``; ties by the sum of the bar values normalised by the bar."""
     def score(name: str) -> tuple[int, float]:
         m = results[name]
-        n = sum(meets(m).values())
-        s = sum(abs(m[k]) / OUR_BAR[k] if math.isfinite(m[k]) else 1e9 for k in OUR_BAR)
+        n = sum(meets(m, bar).values())
+        s = sum(min(badness(k, bar_value(m, k)), 1e9) / bar[k] for k in bar)
         return (-n, s)
 
     return min(results, key=score)
 
 
-def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
-              base_cfg: ControllerConfig | None = None, keep: bool = False,
-              collision: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
-    """The benchmark's JSON object (see docs/metrics.md)."""
-    for o in observers:
-        if o not in OBSERVERS:
-            raise UsageError(f"unknown observer {o!r}; choose from {', '.join(OBSERVERS)}")
-    if not observers:
-        raise UsageError("no observer to benchmark")
-    plant = bench_plant()
-    scen = scenarios(short)
-    collision = collision if collision is not None else COLLISION_TUNING
-    results = {o: evaluate(o, plant, bench_config(o, base_cfg, collision.get(o)), scen, keep)
-               for o in observers}
-    return {"observers": results, "targets": dict(TARGETS), "our_bar": dict(OUR_BAR),
-            "best": pick_best(results),
-            "setup": {"model_error": f"plant j_m, j_l and friction x{MODEL_ERROR} of nominal",
-                      "truth": "HIL tau_d at 10 kHz, unfiltered",
-                      "estimate": "cmd tau_d_hat at 1 kHz",
-                      "band_limited": f"scipy.signal.butter(4, {BAND_LIMIT_HZ:g} Hz) "
-                                      "sosfiltfilt (zero phase), decimated to 1 kHz",
-                      "impact": f"link at {IMPACT_SPEED} m/s at {LEVER} m into hand_fingers",
-                      "collision_tuning": {o: collision.get(o, {}) for o in observers},
-                      "short": short}}
-
-
-# per-observer collision settings the benchmark overrides (reported in the output); none by
-# default: each observer's detection floor (e.g. hosm's) already sets its threshold.
-COLLISION_TUNING: dict[str, dict[str, Any]] = {}
-
-
 # ---------------------------------------------------------------- output
-
-def strip_runs(result: dict[str, Any]) -> dict[str, Any]:
-    """The result without the kept runs (JSON-safe)."""
-    obs = {k: {kk: vv for kk, vv in v.items() if kk != "_runs"}
-           for k, v in result["observers"].items()}
-    return {**result, "observers": obs}
-
 
 def _fmt(key: str, v: float) -> str:
     if not math.isfinite(v):
@@ -355,85 +471,76 @@ def _fmt(key: str, v: float) -> str:
     return f"{v * 1000:.1f} ms" if key == "detection_delay_s" else f"{v:.2f} %"
 
 
-def format_table(result: dict[str, Any]) -> str:
-    """The table of every observer beside the thesis targets and our bar."""
-    names = list(result["observers"])
-    labels = {"impact_duration_error_pct": "impact duration error",
-              "position_error_pct": "position error (free move)",
-              "impact_torque_error_pct": "peak impact torque error",
-              "constant_torque_error_pct": "constant torque error",
-              "detection_delay_s": "detection delay"}
-    w = 16
-    head = f"{'metric':<28}{'thesis':>9}{'our bar':>10}" + "".join(f"{n:>{w}}" for n in names)
-    lines = ["errors against the true tau_d (10 kHz, unfiltered); * = meets our bar", head,
-             "-" * len(head)]
+LABELS = {"impact_duration_error_pct": "impact duration",
+          "position_error_pct": "position (free move)",
+          "impact_torque_error_pct": "hand peak (tick-mean)",
+          "device_impact_torque_error_pct": "device peak (raw)",
+          "constant_torque_error_pct": "constant torque",
+          "detection_delay_s": "detection delay",
+          "impact_torque_error_raw_pct": "hand peak (raw), info",
+          "push_position_error_pct": "type-1 push give, info"}
 
-    def rows(get: Any) -> None:
+
+def format_table(result: dict[str, Any]) -> str:
+    """Per sensor set, every observer: worst phase / median mismatch / worst mismatch, with
+    MISS where the bar value misses the set's bar."""
+    s = result["setup"]
+    lines = [f"{s['phases']} contact phases on the nominal plant; {s['draws']} mismatched "
+             "plants; cell = worst phase / median mismatch / worst mismatch"]
+    for ss, res in result["results"].items():
+        bar = result["bars"][ss]
+        names = list(res)
+        w = 30
+        lines += ["", f"{ss} (bar: {'ours' if bar is OUR_BAR else 'thesis'}); floors "
+                  + ", ".join(f"{k} {v:.1f} N m" for k, v in result["floors"][ss].items())]
+        head = f"{'metric':<24}{'bar':>9}" + "".join(f"{n:>{w}}" for n in names)
+        lines += [head, "-" * len(head)]
         for k in METRICS:
-            tgt = f"<= {TARGETS[k] * 1000:g} ms" if k == "detection_delay_s" else \
-                f"<= {TARGETS[k]:g} %"
-            bar = f"<= {OUR_BAR[k] * 1000:g} ms" if k == "detection_delay_s" else \
-                f"<= {OUR_BAR[k]:g} %"
+            lim = bar.get(k)
+            lim_s = "-" if lim is None else (f"{lim * 1000:g} ms" if k == "detection_delay_s"
+                                            else f"{lim:g} %")
             cells = ""
             for n in names:
-                m = get(n)
-                ok = meets(m)[k]
-                cells += f"{_fmt(k, m[k]) + ('*' if ok else ' '):>{w}}"
-            lines.append(f"{labels[k]:<28}{tgt:>9}{bar:>10}{cells}")
-
-    rows(lambda n: result["observers"][n])
-    lines += ["", "band-limited truth (" + result["setup"]["band_limited"] + ")", head,
-              "-" * len(head)]
-    rows(lambda n: result["observers"][n]["band_limited"])
-    lines.append("")
-    for n in names:
-        sc = result["observers"][n]["scenarios"]
-        fh, dv = sc["free_hand"], sc["device"]
-        flags = [s for s, on in (("free move", sc["free_move"]["false_collision"]),
-                                 ("hand", fh["false_collision_before_contact"]),
-                                 ("device", dv["false_collision_before_contact"]),
-                                 ("push", sc["push"]["false_collision_before_push"])) if on]
-        dd = _fmt("detection_delay_s", fh["detection_delay_s"])
-        lines.append(
-            f"{n:>8}: noise {sc['free_move']['noise_rms_nm']:.2f} N m rms; hand peak "
-            f"{fh['est_peak']:.2f}/{fh['true_peak']:.2f} N m, "
-            f"{fh['est_duration_s'] * 1000:.1f}/{fh['true_duration_s'] * 1000:.1f} ms, "
-            f"detect {dd}; device peak {dv['est_peak']:.2f}/{dv['true_peak']:.2f} N m "
-            f"({dv['impact_torque_error_pct']:.1f} %)"
-            + (f"; FALSE TRIGGER: {', '.join(flags)}" if flags else ""))
-    tun = {k: v for k, v in result["setup"]["collision_tuning"].items() if v}
-    if tun:
-        lines.append(f"collision tuning per observer: {tun}")
-    lines.append(f"best: {result['best']}")
+                m = res[n][k]
+                txt = "/".join(_fmt(k, m[x]).replace(" ", "") for x in
+                               ("worst", "median_mismatch", "worst_mismatch"))
+                if lim is not None and not meets(res[n], {k: lim})[k]:
+                    txt += " MISS"
+                cells += f"{txt:>{w}}"
+            lines.append(f"{LABELS[k]:<24}{lim_s:>9}{cells}")
+        det = result["detail"][ss]
+        lines.append("false triggers: " + ", ".join(f"{n} {det[n]['false_triggers']}"
+                                                    for n in names))
+        lines.append(f"best ({ss}): {result['best'][ss]}")
     return "\n".join(lines)
 
 
-def plot(result: dict[str, Any], out: Path) -> list[Path]:
-    """One PNG per observer: estimated vs true tau_d over the free-hand impact, the device
-    impact and the push (needs ``benchmark(keep=True)``)."""
+def plot(out: Path, observers: tuple[str, ...] = OBSERVERS) -> list[Path]:
+    """One PNG per observer (load encoder, nominal plant, phase 0): estimated vs true tau_d
+    (raw and tick-mean) over the free-hand impact, the device impact and the push."""
     plt = headless_pyplot()
 
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name, res in result["observers"].items():
-        runs = res.get("_runs")
-        if runs is None:
-            continue
+    plant = bench_plant("load_encoder")
+    for name in observers:
+        floors = calibrate_floors(bench_config(name), plant, (name,))
+        cfg = bench_config(name, floors=floors)
         fig, axes = plt.subplots(1, 3, figsize=(15, 4))
         for ax, key in zip(axes, ("free_hand", "device", "push"), strict=True):
-            r = runs[key]
-            if key == "push":
+            r = run(plant, cfg, scenarios()[key])
+            n0 = contact_sample(r)
+            if key == "push" or n0 < 0:
                 lo, hi = 0.0, r.t[-1]
             else:
-                nz = np.flatnonzero(np.abs(r.truth) > 1e-9)
-                t_c = r.t10k[nz[0]] if nz.size else 0.0
-                lo, hi = t_c - 0.03, t_c + 0.12
+                lo, hi = r.t10k[n0] - 0.03, r.t10k[n0] + 0.12
             m10 = (r.t10k >= lo) & (r.t10k <= hi)
             m1 = (r.t >= lo) & (r.t <= hi)
+            tm = tick_mean(r.truth, r.substeps)
+            t_tm = np.arange(tm.size) / 1000.0
+            mt = (t_tm >= lo) & (t_tm <= hi)
             ax.plot(r.t10k[m10], r.truth[m10], lw=1, label="true tau_d (10 kHz)")
-            bl = band_limit(r.truth)[: r.t.size]
-            ax.plot(r.t[: bl.size][m1[: bl.size]], bl[m1[: bl.size]], lw=1, ls="--",
-                    label=f"true, band-limited {BAND_LIMIT_HZ:g} Hz")
+            ax.step(t_tm[mt], tm[mt], where="post", lw=1, ls="--", label="true, tick mean")
             ax.plot(r.t[m1], r.est[m1], lw=1.2, label="tau_d_hat (1 kHz)")
             if math.isfinite(r.first_collision_s) and lo <= r.first_collision_s <= hi:
                 ax.axvline(r.first_collision_s, color="r", lw=0.8, label="detected")
