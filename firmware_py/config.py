@@ -158,6 +158,9 @@ class Collision:
     release_s: float = 0.3  # hold the reaction at least this long
     resume: bool = True  # after a release, head for the set point again (else hold there)
     retract_deg: float = 5.0
+    # with safety.clamping and the load encoder: a collision also when the link moves at less
+    # than (1 - stall_fraction) of its reference speed; 0: off
+    stall_fraction: float = 0.5
     # N m per observer kind, replacing the observer's own detection floor (a calibration,
     # drive/tools/commission/floors.py); empty: the observers' floors
     floors: dict[str, float] = field(default_factory=dict)
@@ -168,6 +171,7 @@ class Collision:
                     f"of: {', '.join(OBSERVER_KINDS)})")
             require(math.isfinite(floor) and floor >= 0,
                     f"collision.floors.{kind} must be finite and >= 0")
+        require(0 <= self.stall_fraction < 1, "collision.stall_fraction must be in [0, 1)")
         require(self.threshold > 0, "collision.threshold must be > 0")
         require(0 <= self.hysteresis < self.threshold, "collision.hysteresis must be in "
                 "[0, threshold)")

@@ -26,6 +26,7 @@ TAPER_S = 0.02  # s, time constant of the approach to the speed limit
 MODE_NAMES = ("disabled", "enabled", "running", "fault")
 REACTIONS = ("none", "compliant", "float", "stop_hold", "retract")
 FAULT_DRIVE, FAULT_OVERTRAVEL, FAULT_OVERSPEED = 1, 2, 4
+STALL_MIN_SPEED = 0.1  # rad/s of reference speed below which a stall is not judged
 
 
 @dataclass(slots=True)
@@ -94,6 +95,7 @@ class ControllerState:
     obs_ready: bool = False
     phase: Any = None  # single-phase torque estimator state, when configured
     bl: Any = None  # backlash add-on state, when configured
+    theta_l_prev: float = math.nan  # load encoder angle of the last tick (stall detection)
 
 
 class Controller:
@@ -136,6 +138,10 @@ class Controller:
         self.retract = math.radians(cfg.collision.retract_deg)
         self.reaction_code = REACTIONS.index(cfg.collision.reaction)
         self.use_load_encoder = cfg.loop.use_load_encoder
+        # where a body part can be pinned, a link stalled against its moving reference is a
+        # collision too (load encoder only): it shows a clamp within a tick of contact
+        stall = cfg.collision.stall_fraction if cfg.safety.clamping else 0.0
+        self.stall_fraction = stall if self.use_load_encoder else 0.0
         self._inp = ObserverInput()  # scratch, fully overwritten every tick before use
 
     def initial_state(self) -> ControllerState:
@@ -204,11 +210,18 @@ class Controller:
         if omega_m != 0.0 or x.ref_vel != 0.0:
             covered = sat((abs(omega_m) - self.dead_zone) * self.inv_dead_zone, 0.0, 1.0)
             thr += self.stiction_link * (1.0 - covered)
+        stalled = False
+        if self.stall_fraction > 0.0:
+            v = x.ref_vel  # the link moves at less than (1 - fraction) of its reference speed
+            w_load = (theta_l - x.theta_l_prev) / self.dt  # nan on the first tick: no stall
+            stalled = abs(v) > STALL_MIN_SPEED and \
+                (v - w_load) * sign(v) > self.stall_fraction * abs(v)
+        x.theta_l_prev = theta_l
         was = x.collision
         x.enabled_ticks = x.enabled_ticks + 1 if x.mode in (ENABLED, RUNNING) else 0
         if x.enabled_ticks <= self.warmup_ticks:
             x.collision = False
-        elif abs(tau_d_hat) > thr:
+        elif abs(tau_d_hat) > thr or stalled:
             x.collision = True
         elif abs(tau_d_hat) < self.threshold - col.hysteresis:
             x.collision = False

@@ -16,7 +16,7 @@ from drive.sim import run_in_process
 from drive.tools import campaign
 from firmware_py.config import ControllerConfig
 from firmware_py.iso15066 import LinkGeometry, body_region, effective_mass, region_limits
-from firmware_py.safety import clamp_speed_limit, live_limits, live_speed_limit
+from firmware_py.safety import clamp_speed_limit, clamping_config, live_limits, live_speed_limit
 from firmware_py.step import Controller
 from firmware_py.tomlconf import replace
 from hil.instrument import CollisionTestDevice, force_record, judge
@@ -229,3 +229,34 @@ def test_reflected_mass_binds() -> None:
     geom = LinkGeometry.from_config(ControllerConfig())
     assert effective_mass(geom).used == "reflected"
     assert live_speed_limit(_region_cfg("neck")) < ControllerConfig().limits.load_speed
+
+
+def _abdomen_clamp(base: ControllerConfig) -> dict:
+    case = next(c for c in campaign.build_cases(base, regions=["abdomen"], contacts=("device",),
+                                                observers=["lpf_dob"], monte_carlo=0,
+                                                phases=1) if c.nominal)
+    return campaign.run_case(case, base, png=False)
+
+
+def test_stall_detection_keeps_the_abdomen_clamp_margin() -> None:
+    """Clamping the softest device with the rigid lpf_dob: its 20 Hz Q needs about 7 ms to
+    detect and leaves under 10 % margin after detection; the stall channel of a clamping
+    workspace detects within two ticks and keeps >= 10 %."""
+    base = ControllerConfig()
+    off = _abdomen_clamp(replace(base, {"collision": {"stall_fraction": 0.0}}))
+    on = _abdomen_clamp(base)
+    assert off["detect_s"] > 0.005 and off["margins_pct"]["after_detect"] < 10.0
+    assert 0.0 < on["detect_s"] <= 0.002 and not on["false_trigger"]
+    assert on["margins_pct"]["after_detect"] >= 10.0 and on["passed"]
+
+
+def test_stall_detection_stays_quiet_in_free_motion() -> None:
+    """A clamping workspace, a mismatched plant with twice the play, no contact: no flag."""
+    cfg = clamping_config(replace(ControllerConfig(), {"observer": {"kind": "lpf_dob"},
+                                                       "collision": {"reaction": "none"}}))
+    plant = replace(PlantParams(), {"gearbox": {"backlash": 2 * PlantParams().gearbox.backlash},
+                                    "simulation": {"initial_deg": -60.0}})
+    sc = Scenario("free", 2.0, moves=((0.15, 20.0), (1.0, -40.0)))
+    assert Controller(cfg).stall_fraction > 0.0
+    res = run_in_process(plant, cfg, sc)
+    assert res.loop.stats.first_collision_tick == -1

@@ -169,6 +169,7 @@ def closed_form_limit(cfg: ControllerConfig, contact: str) -> float:
 
 def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, Any]:
     """Run one case on the HIL and judge it; a dict of plain values (and the PNG bytes)."""
+    cpu0 = time.process_time()
     cfg = case_config(base, case)
     sc, plant, limit = scenario_for(case, cfg)
     with tempfile.TemporaryDirectory(prefix="jointsense-case-") as tmp:
@@ -228,6 +229,7 @@ def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, 
     out["passed"] = all(out["checks"].values())
     out["notes"] = notes
     out["png"] = _plot(case, rec, sig, out, closed, r) if png else None
+    out["cpu_s"] = time.process_time() - cpu0
     return out
 
 
@@ -409,6 +411,8 @@ def summarise(rows: list[dict[str, Any]], wall_s: float, workers: str) -> dict[s
         "cases": len(rows), "passed": sum(r["passed"] for r in rows),
         "failures": sum(not r["passed"] for r in rows),
         "runs": sum(not r.get("shared_run") for r in rows), "wall_s": wall_s,
+        # CPU seconds of the distinct runs: wall time on idle cores is about this / cores
+        "cpu_s": sum(r.get("cpu_s", 0.0) for r in rows if not r.get("shared_run")),
         "workers": workers, "phases": len({r["phase"] for r in rows if r["draw"] == 0}),
         "monte_carlo_draws": len({r["draw"] for r in mc_rows}),
         "false_triggers": false,
