@@ -54,7 +54,7 @@ OVER_FACTOR = 1.5  # the commanded speed above the limit
 START_DEG = -80.0
 T_MOVE_S = 0.15  # after the controller's 0.1 s warm-up
 CRUISE_S = 0.1  # at full speed before contact
-RECORD_AFTER_S = 0.65  # record this long after the expected contact (contact + 0.5 s is seen)
+RECORD_AFTER_S = 0.6  # record this long after the expected contact (contact + 0.5 s is seen)
 PHASES = 8  # contact phases spread uniformly over one loop tick (nominal plant)
 MONTE_CARLO = 4  # mismatched plants (hil.mismatch) per nominal-speed case, in the default run
 
@@ -228,7 +228,9 @@ def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, 
     out["margins_pct"] = _margins(out, verdict, verdict.quasi_static_limit)
     out["passed"] = all(out["checks"].values())
     out["notes"] = notes
-    out["png"] = _plot(case, rec, sig, out, closed, r) if png else None
+    # a PNG for the first phase on the nominal plant, and for every failure
+    drawn = png and (not out["passed"] or (case.phase == 0.0 and case.draw == 0))
+    out["png"] = _plot(case, rec, sig, out, closed, r) if drawn else None
     out["cpu_s"] = time.process_time() - cpu0
     return out
 
@@ -484,7 +486,7 @@ def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
                  f"{r['after_detect_n']:.0f} ({_f(m.get('after_detect'))})")
         rel = _f(_ms(r.get("release_s"))) if r["contact"] == "device" else "-"
         lines.append(
-            f"| [{r['id']}](cases/{r['id']}.png) | {r['speed_label']} | "
+            f"| {_link(r)} | {r['speed_label']} | "
             f"{r['commanded_rad_s']:.3f} | {_f(r.get('impact_speed_rad_s'), '.3f')} / "
             f"{r['closed_form_rad_s']:.3f} | {p['peak_force']:.0f} ({_f(m['peak'])}, "
             f"{p['peak_binding'] or '-'}) | "
@@ -498,6 +500,10 @@ def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
         lines += [f"- {r['id']}: " + ", ".join(k for k, ok in r["checks"].items() if not ok)
                   + ("; " + "; ".join(r["notes"]) if r["notes"] else "") for r in fails]
     return "\n".join(lines) + "\n"
+
+
+def _link(r: dict[str, Any]) -> str:
+    return f"[{r['id']}](cases/{r['id']}.png)" if r.get("png") else r["id"]
 
 
 def _yn(ok: bool) -> str:
