@@ -63,6 +63,7 @@ PUSH_RAMP_S = 0.1
 PUSH_HOLD_S = 2.0
 PUSH_AVG_S = 1.5  # the middle 1.5 s of the 2 s hold
 TYPE1_A_D = 1.0e-3  # rad/N m of the type-1 push: 10 N m gives way by 10 mrad
+TYPE1_R_D = 2.0  # J / J_d; at r_d = 1 the tau_d_hat terms of eq. 3.7 cancel (type 1 = type 2)
 
 
 # ---------------------------------------------------------------- metric functions
@@ -306,7 +307,7 @@ def job(task: tuple[str, str, str, dict[str, Any] | None, float, bool,
         scen = Scenario(scen.name, scen.duration_s, scen.moves, plant={
             "contact": {**c, "surface_deg": c["surface_deg"] + phase_shift_deg(phase)}})
     if name == "push_type1":  # eq. 3.7: the link gives way by A_d tau_d; no reaction
-        cfg = replace(cfg, {"impedance": {"type": 1, "a_d": TYPE1_A_D},
+        cfg = replace(cfg, {"impedance": {"type": 1, "a_d": TYPE1_A_D, "r_d": TYPE1_R_D},
                             "collision": {"reaction": "none"}})
     r = run(plant, cfg, scen)
     out: dict[str, float] = {}
@@ -324,7 +325,8 @@ def job(task: tuple[str, str, str, dict[str, Any] | None, float, bool,
         else:  # deviation from the reference against the compliance A_d tau (eq. 3.11)
             m = (r.t >= t0) & (r.t < t1)
             dev = float(np.mean(r.ref_pos[m] - r.true_angle[m]))
-            out["push_position_error_pct"] = pct_error(-dev, TYPE1_A_D * torque)
+            # a positive push opposes positive motion: the link gives way below its reference
+            out["push_position_error_pct"] = pct_error(dev, TYPE1_A_D * torque)
         out["false_trigger"] = float(np.nanmax(r.collision[r.t < PUSH_START_S]) > 0)
     return out
 
