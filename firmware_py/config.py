@@ -109,7 +109,7 @@ class Impedance:
 class Observer:
     """Which disturbance observer runs in the step, and its physical tuning."""
 
-    kind: ObserverKind = "flex_kf"  # the twist-aware observer: best in jointsense bench accuracy
+    kind: ObserverKind = "flex_kf"  # the twist-aware observer (docs/metrics.md for the figures)
     bandwidth_hz: float = 20.0
     q_order: int = 3  # 1: first-order Q; 3: binomial Q of seed 002 eq. 17
     hosm_m: float = 600.0  # bound M on |e'''| in rad/s^3, about max d(tau_d)/dt / J
