@@ -225,13 +225,16 @@ class Controller:
             x.collision = True
         elif abs(tau_d_hat) < self.threshold - col.hysteresis:
             x.collision = False
+        # the side the disturbance pushes from: a stall opposes the reference's motion
+        # (tau_d > 0 opposes positive motion, eq. 2.3); the estimate may not show it yet
+        push = sign(x.ref_vel) if stalled and abs(tau_d_hat) <= thr else sign(tau_d_hat)
         if x.mode >= ENABLED and x.mode != FAULT:
             if x.collision and not was and x.reaction == 0 and self.reaction_code:
                 x.reaction = self.reaction_code
                 x.reaction_ticks = 0
                 x.ref_vel = 0.0
                 x.ref_pos = theta_l
-                x.goal = theta_l - sign(tau_d_hat) * self.retract if x.reaction == 4 else theta_l
+                x.goal = theta_l - push * self.retract if x.reaction == 4 else theta_l
             elif x.reaction:
                 x.reaction_ticks += 1
                 if not x.collision and x.reaction_ticks >= self.release_ticks:

@@ -231,8 +231,8 @@ def test_reflected_mass_binds() -> None:
     assert live_speed_limit(_region_cfg("neck")) < ControllerConfig().limits.load_speed
 
 
-def _abdomen_clamp(base: ControllerConfig) -> dict:
-    case = next(c for c in campaign.build_cases(base, regions=["abdomen"], contacts=("device",),
+def _abdomen_clamp(base: ControllerConfig, region: str = "abdomen") -> dict:
+    case = next(c for c in campaign.build_cases(base, regions=[region], contacts=("device",),
                                                 observers=["lpf_dob"], monte_carlo=0,
                                                 phases=1) if c.nominal)
     return campaign.run_case(case, base, png=False)
@@ -248,6 +248,9 @@ def test_stall_detection_keeps_the_abdomen_clamp_margin() -> None:
     assert off["detect_s"] > 0.005 and off["margins_pct"]["after_detect"] < 10.0
     assert 0.0 < on["detect_s"] <= 0.002 and not on["false_trigger"]
     assert on["margins_pct"]["after_detect"] >= 10.0 and on["passed"]
+    # a stall is seen before the estimate rises: the retract still goes away from the body
+    chest = _abdomen_clamp(base, "chest")
+    assert chest["passed"] and campaign.force_margin(chest) >= 10.0
 
 
 def test_stall_detection_stays_quiet_in_free_motion() -> None:
