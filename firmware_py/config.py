@@ -152,7 +152,9 @@ class Collision:
     threshold: float = 4.0  # N m at the link
     hysteresis: float = 1.0  # N m; released below threshold - hysteresis
     speed_gain: float = 2.0  # N m per rad/s of link speed added to the threshold
-    accel_gain: float = 1.5  # N m per rad/s^2 of reference acceleration, while moving
+    # N m per rad/s^2 of reference acceleration, while moving: covers J x (inertia error +
+    # K_t error) over a +-10 % model mismatch each (0.2 x 10.4 kg m^2), with some room
+    accel_gain: float = 2.5
     reaction: Reaction = "compliant"
     compliant_a_d: float = 0.05  # rad/N m of the compliant impedance
     release_s: float = 0.3  # hold the reaction at least this long

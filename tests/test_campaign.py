@@ -263,3 +263,17 @@ def test_stall_detection_stays_quiet_in_free_motion() -> None:
     assert Controller(cfg).stall_fraction > 0.0
     res = run_in_process(plant, cfg, sc)
     assert res.loop.stats.first_collision_tick == -1
+
+
+def test_a_mismatched_plant_does_not_false_trigger_the_rigid_observer() -> None:
+    """Mismatched plant 4 of the default draw (j_m x1.09, K_t x0.92): while the link
+    accelerates towards the neck, lpf_dob's estimate carries J a times both errors; the
+    acceleration term of the threshold covers them, so the first flag is the contact."""
+    base = ControllerConfig()
+    case = next(c for c in campaign.build_cases(base, regions=["neck"], contacts=("free",),
+                                                observers=["lpf_dob"], monte_carlo=4,
+                                                phases=1) if c.draw == 4)
+    row = campaign.run_case(case, base, png=False)
+    assert not row["false_trigger"] and row["passed"]
+    low = replace(base, {"collision": {"accel_gain": 1.5}})
+    assert campaign.run_case(case, low, png=False)["false_trigger"]
