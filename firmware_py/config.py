@@ -201,22 +201,29 @@ class Collision:
     threshold: float = 4.0  # N m at the link
     hysteresis: float = 1.0  # N m; released below threshold - hysteresis
     speed_gain: float = 2.0  # N m per rad/s of link speed added to the threshold
-    accel_gain: float = 1.5  # N m per rad/s^2 of reference acceleration, while moving
+    # N m per rad/s^2 of reference acceleration, while moving: covers J x (inertia error +
+    # K_t error) over a +-10 % model mismatch each (0.2 x 10.4 kg m^2), with some room
+    accel_gain: float = 2.5
     reaction: Reaction = "compliant"
     compliant_a_d: float = 0.05  # rad/N m of the compliant impedance
     release_s: float = 0.3  # hold the reaction at least this long
     resume: bool = True  # after a release, head for the set point again (else hold there)
     retract_deg: float = 5.0
-    # per-observer detection floor, N m at the link (``jointsense commission``); an entry for
-    # the configured observer replaces that observer's built-in floor
+    # with safety.clamping and the load encoder: a collision also when the link moves at less
+    # than (1 - stall_fraction) of its reference speed; 0: off
+    stall_fraction: float = 0.5
+    # N m per observer kind, replacing the observer's own detection floor (a calibration,
+    # drive/tools/commission/floors.py); empty: the observers' floors
     floors: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        require(0 <= self.stall_fraction < 1, "collision.stall_fraction must be in [0, 1)")
         require(self.threshold > 0, "collision.threshold must be > 0")
         for kind, floor in self.floors.items():
             require(kind in OBSERVER_KINDS, f"collision.floors: unknown observer '{kind}' "
                     f"(one of {', '.join(OBSERVER_KINDS)})")
-            require(floor > 0, f"collision.floors.{kind} must be > 0")
+            require(math.isfinite(floor) and floor > 0,
+                    f"collision.floors.{kind} must be finite and > 0")
         require(0 <= self.hysteresis < self.threshold, "collision.hysteresis must be in "
                 "[0, threshold)")
         require(self.speed_gain >= 0, "collision.speed_gain must be >= 0")

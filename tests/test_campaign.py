@@ -16,7 +16,7 @@ from drive.sim import run_in_process
 from drive.tools import campaign
 from firmware_py.config import ControllerConfig
 from firmware_py.iso15066 import LinkGeometry, body_region, effective_mass, region_limits
-from firmware_py.safety import clamp_speed_limit, live_limits, live_speed_limit
+from firmware_py.safety import clamp_speed_limit, clamping_config, live_limits, live_speed_limit
 from firmware_py.step import Controller
 from firmware_py.tomlconf import replace
 from hil.instrument import CollisionTestDevice, force_record, judge
@@ -64,7 +64,7 @@ def test_instrument_pass_rule_on_a_real_run() -> None:
     rec = force_record(res.trace, plant)
     assert np.diff(rec.t)[0] == pytest.approx(1e-4)
     assert rec.contact_start_s is not None
-    verdict = judge(rec)
+    verdict = judge(rec, cfg.safety.contact_area_cm2)
     reg = body_region("hand_fingers")
     assert rec.peak > reg.f_transient and not verdict.peak_ok and not verdict.passed
     assert verdict.energy == pytest.approx(rec.peak**2 / (2 * reg.k))
@@ -113,7 +113,8 @@ def test_impact_speed_matches_v_rel_max(over_row, bare_over_row) -> None:
 
 def test_small_campaign_on_the_process_pool(tmp_path) -> None:
     base = ControllerConfig()
-    cases = campaign.build_cases(base, regions=["hand_fingers"], observers=["lpf_dob"])
+    cases = campaign.build_cases(base, regions=["hand_fingers"], observers=["lpf_dob"],
+                                 monte_carlo=0, phases=1)
     cases = [c for c in cases if c.nominal]
     assert {c.contact for c in cases} == {"free", "device"}
     out = campaign.run_campaign(base, tmp_path, cases, workers=2)
@@ -140,13 +141,57 @@ def test_campaign_on_a_dask_cluster() -> None:
     assert rows[0]["pass_rule"]["peak_force"] == pytest.approx(local["pass_rule"]["peak_force"])
 
 
-def test_monte_carlo_is_seeded() -> None:
+def test_monte_carlo_is_seeded_and_phases_spread() -> None:
     base = ControllerConfig()
-    a = campaign.build_cases(base, regions=["neck"], observers=["lpf_dob"], monte_carlo=2)
-    b = campaign.build_cases(base, regions=["neck"], observers=["lpf_dob"], monte_carlo=2)
-    assert len(a) == 3 * 4 and a == b
-    assert a[-1].plant and a[-1].plant != a[-5].plant
-    campaign.scenario_for(a[-1], campaign.case_config(base, a[-1]))  # a valid plant
+    a = campaign.build_cases(base, regions=["neck"], observers=["lpf_dob"], monte_carlo=2,
+                             phases=4)
+    b = campaign.build_cases(base, regions=["neck"], observers=["lpf_dob"], monte_carlo=2,
+                             phases=4)
+    assert a == b
+    nominal_plant = [c for c in a if c.draw == 0]
+    drawn = [c for c in a if c.draw > 0]
+    assert len(nominal_plant) == 4 * 4 and len(drawn) == 2 * 2  # nominal-speed cases only
+    assert all(c.nominal for c in drawn) and drawn[0].plant != drawn[-1].plant
+    assert sorted({c.phase for c in nominal_plant}) == [0.0, 0.25, 0.5, 0.75]
+    # the contact moves by the phase's fraction of one tick of travel at the approach speed
+    c0, c1 = (next(c for c in nominal_plant if c.contact == "device" and c.nominal
+                   and c.phase == ph) for ph in (0.0, 0.5))
+    cfg = campaign.case_config(base, c0)
+    s0 = campaign.scenario_for(c0, cfg)[1].contact.surface_deg
+    s1 = campaign.scenario_for(c1, cfg)[1].contact.surface_deg
+    v = min(cfg.trajectory.max_speed, live_speed_limit(cfg))
+    assert math.radians(s1 - s0) == pytest.approx(0.5 * v * cfg.dt)
+    campaign.scenario_for(drawn[-1], campaign.case_config(base, drawn[-1]))  # a valid plant
+
+
+def test_identical_runs_are_made_once() -> None:
+    """back_shoulders clamping: 1.0 rad/s and 1.5x the limit are both capped at the live
+    limit, so the two cases are one run reported twice."""
+    base = ControllerConfig()
+    cases = campaign.build_cases(base, regions=["back_shoulders"], contacts=("device",),
+                                 observers=["lpf_dob"], monte_carlo=0, phases=1)
+    assert len(cases) == 2 and cases[0].commanded != cases[1].commanded
+    rows = campaign.run_cases(cases, base, workers=1, png=False)
+    assert [r["id"] for r in rows] == [c.id for c in cases]
+    assert rows[1]["shared_run"] and not rows[1]["nominal"]
+    assert rows[1]["pass_rule"] == rows[0]["pass_rule"]
+    assert campaign.summarise(rows, 1.0, "1")["runs"] == 1
+
+
+def test_a_pre_contact_trigger_fails_the_case() -> None:
+    """A threshold under the observer's noise flags a collision before the link reaches the
+    hand: counted as a false trigger and failed, not reported as a 0 ms detection."""
+    jumpy = replace(ControllerConfig(), {"collision": {
+        "threshold": 0.2, "hysteresis": 0.0, "speed_gain": 0.0, "accel_gain": 0.0,
+        "floors": {"lpf_dob": 0.0}}})
+    case = next(c for c in campaign.build_cases(jumpy, regions=["hand_fingers"],
+                                                contacts=("device",), observers=["lpf_dob"],
+                                                monte_carlo=0, phases=1) if c.nominal)
+    row = campaign.run_case(case, jumpy, png=False)
+    assert row["false_trigger"] and not row["checks"]["no_false_trigger"]
+    assert not row["passed"]
+    s = campaign.summarise([row], 1.0, "1")
+    assert s["false_triggers"] == [case.id] and not s["bars"]["no_false_trigger"]
 
 
 def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> int:
@@ -184,3 +229,51 @@ def test_reflected_mass_binds() -> None:
     geom = LinkGeometry.from_config(ControllerConfig())
     assert effective_mass(geom).used == "reflected"
     assert live_speed_limit(_region_cfg("neck")) < ControllerConfig().limits.load_speed
+
+
+def _abdomen_clamp(base: ControllerConfig, region: str = "abdomen") -> dict:
+    case = next(c for c in campaign.build_cases(base, regions=[region], contacts=("device",),
+                                                observers=["lpf_dob"], monte_carlo=0,
+                                                phases=1) if c.nominal)
+    return campaign.run_case(case, base, png=False)
+
+
+def test_stall_detection_keeps_the_abdomen_clamp_margin() -> None:
+    """Clamping the softest device with the rigid lpf_dob: its 20 Hz Q needs about 7 ms to
+    detect and leaves under 10 % margin after detection; the stall channel of a clamping
+    workspace detects within two ticks and keeps >= 10 %."""
+    base = ControllerConfig()
+    off = _abdomen_clamp(replace(base, {"collision": {"stall_fraction": 0.0}}))
+    on = _abdomen_clamp(base)
+    assert off["detect_s"] > 0.005 and off["margins_pct"]["after_detect"] < 10.0
+    assert 0.0 < on["detect_s"] <= 0.002 and not on["false_trigger"]
+    assert on["margins_pct"]["after_detect"] >= 10.0 and on["passed"]
+    # a stall is seen before the estimate rises: the retract still goes away from the body
+    chest = _abdomen_clamp(base, "chest")
+    assert chest["passed"] and campaign.force_margin(chest) >= 10.0
+
+
+def test_stall_detection_stays_quiet_in_free_motion() -> None:
+    """A clamping workspace, a mismatched plant with twice the play, no contact: no flag."""
+    cfg = clamping_config(replace(ControllerConfig(), {"observer": {"kind": "lpf_dob"},
+                                                       "collision": {"reaction": "none"}}))
+    plant = replace(PlantParams(), {"gearbox": {"backlash": 2 * PlantParams().gearbox.backlash},
+                                    "simulation": {"initial_deg": -60.0}})
+    sc = Scenario("free", 2.0, moves=((0.15, 20.0), (1.0, -40.0)))
+    assert Controller(cfg).stall_fraction > 0.0
+    res = run_in_process(plant, cfg, sc)
+    assert res.loop.stats.first_collision_tick == -1
+
+
+def test_a_mismatched_plant_does_not_false_trigger_the_rigid_observer() -> None:
+    """Mismatched plant 4 of the default draw (j_m x1.09, K_t x0.92): while the link
+    accelerates towards the neck, lpf_dob's estimate carries J a times both errors; the
+    acceleration term of the threshold covers them, so the first flag is the contact."""
+    base = ControllerConfig()
+    case = next(c for c in campaign.build_cases(base, regions=["neck"], contacts=("free",),
+                                                observers=["lpf_dob"], monte_carlo=4,
+                                                phases=1) if c.draw == 4)
+    row = campaign.run_case(case, base, png=False)
+    assert not row["false_trigger"] and row["passed"]
+    low = replace(base, {"collision": {"accel_gain": 1.5}})
+    assert campaign.run_case(case, low, png=False)["false_trigger"]
