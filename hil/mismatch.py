@@ -12,8 +12,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from scipy.stats import qmc
-
 from hil.params import PlantParams
 
 SPREAD = 0.10  # +-10 %
@@ -34,6 +32,8 @@ def factors(n: int, seed: int) -> list[dict[str, float]]:
         raise ValueError("the number of draws must be >= 0")
     if n == 0:
         return []
+    from scipy.stats import qmc  # a draw-time import: the CLI loads this module at start
+
     u = qmc.LatinHypercube(d=len(PARAMS), seed=seed).random(n)
     lo, hi = math.log(BACKLASH[0]), math.log(BACKLASH[1])
     out = []
