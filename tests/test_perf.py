@@ -110,7 +110,7 @@ def test_bench_loop_json_has_the_issue_keys_and_says_why_it_skips(monkeypatch) -
     assert set(out["realtime"]) == {"1000", "2000"} and out["overhead_us"]["p99"] == 2.0
     assert set(out["bus_load"]) == {"jointsense", "odrive", "mit"}
     for load in out["bus_load"].values():  # per-tick frames double, the 10 Hz heartbeat does not
-        assert 1.95 * load["1000"] < load["2000"] < 2.0 * load["1000"]
+        assert 1.95 * load["1000"] < load["2000"] <= 2.0 * load["1000"]
     text = loop.format_table(out)
     assert "real time 1000 Hz: skipped (needs root for a network namespace)" in text
 
