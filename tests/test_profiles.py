@@ -459,3 +459,15 @@ def test_no_load_encoder_profile_runs_motor_only() -> None:
 
 def test_mit_enter_motor_mode_frame() -> None:
     assert make_profile(_cfg("mit")).enable()[0].data == bytearray(ENTER)
+
+
+def test_bench_accuracy_runs_a_sensor_set_over_a_drive_profile() -> None:
+    from drive.errors import UsageError
+    from drive.tools.bench import accuracy
+
+    assert accuracy.split_set("motor_only@odrive") == (False, "odrive")
+    assert accuracy.split_set("load_encoder") == (True, "jointsense")
+    assert accuracy.bench_config("lpf_dob", "motor_only@mit").drive.profile == "mit"
+    assert accuracy.bars_of("motor_only@odrive") == accuracy.BARS["motor_only"]
+    with pytest.raises(UsageError, match="unknown sensor set"):
+        accuracy.split_set("both@odrive")

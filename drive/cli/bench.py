@@ -35,6 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      help="mismatched plants (default 16)")
     acc.add_argument("--seed", type=int, default=1, help="seed of the mismatch draw (default 1)")
     acc.add_argument("--workers", type=int, metavar="N", help="processes (default: all cores)")
+    acc.add_argument("--drive", metavar="PROFILE", help="also run the sensor sets this drive "
+                     "profile has over its own protocol (odrive, mit), beside jointsense")
     acc.add_argument("--short", action="store_true", help="shorter scenarios (smoke test)")
     acc.set_defaults(func=run_accuracy)
     step = actions.add_parser("step", help="time and memory of the step, plant and codec",
@@ -115,8 +117,15 @@ def run_accuracy(args: argparse.Namespace) -> int:
                              f"{','.join(bench.OBSERVERS)}")
     if args.workers is not None and args.workers < 1:
         raise UsageError("--workers must be >= 1")
+    sets = tuple(bench.SENSOR_SETS)
+    if args.drive not in (None, "jointsense"):  # beside jointsense: its sensor set, that drive
+        from drive.profiles import profile_class
+
+        cls = profile_class(args.drive)
+        sets += tuple(f"{s}@{args.drive}" for s in bench.SENSOR_SETS
+                      if cls.has_load_encoder or not bench.SENSOR_SETS[s])
     result = bench.benchmark(observers, short=args.short, phases=args.phases, draws=args.draws,
-                             seed=args.seed, workers=args.workers)
+                             seed=args.seed, workers=args.workers, sensor_sets=sets)
     data = _jsonable(result)
     if args.out is not None:
         try:

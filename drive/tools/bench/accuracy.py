@@ -33,6 +33,21 @@ from hil.params import PlantParams
 
 OBSERVERS = ("lpf_dob", "medob", "hosm", "flex_kf")
 SENSOR_SETS = {"load_encoder": True, "motor_only": False}  # loop.use_load_encoder
+# a sensor set may name the drive profile it runs over: "motor_only@odrive" (default jointsense)
+
+
+def bars_of(sensor_set: str) -> dict[str, float]:
+    """Our bar with the load encoder, the thesis's tolerances without, on any profile."""
+    return BARS["load_encoder" if split_set(sensor_set)[0] else "motor_only"]
+
+
+def split_set(sensor_set: str) -> tuple[bool, str]:
+    """(use_load_encoder, drive profile) of a sensor set name; an unknown one is a UsageError."""
+    base, _, profile = sensor_set.partition("@")
+    if base not in SENSOR_SETS:
+        raise UsageError(f"unknown sensor set {sensor_set!r}; choose from "
+                         f"{', '.join(SENSOR_SETS)} (optionally @odrive or @mit)")
+    return SENSOR_SETS[base], profile or "jointsense"
 NEEDS_LOAD_ENCODER = ("medob",)
 # thesis table 1.1 (detection: ISO/TS 15066, 0.5 s); our bar is half of each, detection 20 ms;
 # the device impact has the impact-torque tolerance on the raw truth
@@ -208,7 +223,9 @@ def bench_config(kind: str, sensor_set: str = "load_encoder",
     cfg = base or ControllerConfig()
     over: dict[str, Any] = {"observer": {"kind": kind},
                             "trajectory": {"max_speed": IMPACT_SPEED / LEVER},
-                            "loop": {"use_load_encoder": SENSOR_SETS[sensor_set]}}
+                            "loop": {"use_load_encoder": split_set(sensor_set)[0]},
+                            "drive": {"profile": split_set(sensor_set)[1],
+                                      "watchdog_confirmed": True}}
     if floors:
         over["collision"] = {"floors": dict(floors)}
     return replace(cfg, over)
@@ -217,7 +234,7 @@ def bench_config(kind: str, sensor_set: str = "load_encoder",
 def bench_plant(sensor_set: str, draw: dict[str, Any] | None = None) -> PlantParams:
     """The nominal plant (equal to the nominal model), or a mismatched draw, with or without
     the load encoder."""
-    over: dict[str, Any] = {"link": {"load_encoder": SENSOR_SETS[sensor_set]}}
+    over: dict[str, Any] = {"link": {"load_encoder": split_set(sensor_set)[0]}}
     p = replace(PlantParams(), draw) if draw else PlantParams()
     return replace(p, over)
 
@@ -334,7 +351,7 @@ def job(task: tuple[str, str, str, dict[str, Any] | None, float, bool,
 def observers_for(sensor_set: str, observers: tuple[str, ...]) -> tuple[str, ...]:
     """The observers that can run with ``sensor_set`` (medob needs the load encoder)."""
     return tuple(o for o in observers
-                 if SENSOR_SETS[sensor_set] or o not in NEEDS_LOAD_ENCODER)
+                 if split_set(sensor_set)[0] or o not in NEEDS_LOAD_ENCODER)
 
 
 def _floor_job(task: tuple[str, str]) -> float:
@@ -371,8 +388,7 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
         if o not in OBSERVERS:
             raise UsageError(f"unknown observer {o!r}; choose from {', '.join(OBSERVERS)}")
     for ss in sensor_sets:
-        if ss not in SENSOR_SETS:
-            raise UsageError(f"unknown sensor set {ss!r}; choose from {', '.join(SENSOR_SETS)}")
+        split_set(ss)
     if not observers or not sensor_sets:
         raise UsageError("no observer to benchmark")
     if phases < 1:
@@ -425,9 +441,9 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
                                                          for h in hand],
                          "free_hand_est_peak_nm": [h["est_peak"] for h in hand],
                          "contact_sample_in_tick": [h["contact_sample"] % 10 for h in hand]}
-    best = {ss: pick_best(results[ss], BARS[ss]) for ss in sensor_sets if results[ss]}
+    best = {ss: pick_best(results[ss], bars_of(ss)) for ss in sensor_sets if results[ss]}
     return {"results": results, "best": best, "targets": dict(TARGETS),
-            "our_bar": dict(OUR_BAR), "bars": {ss: BARS[ss] for ss in sensor_sets},
+            "our_bar": dict(OUR_BAR), "bars": {ss: bars_of(ss) for ss in sensor_sets},
             "floors": floors, "detail": detail,
             "setup": {"plant": "nominal plant = the controller's nominal model; phases on it",
                       "phases": phases, "draws": draws, "seed": seed,
