@@ -222,8 +222,8 @@ class Collision:
         for kind, floor in self.floors.items():
             require(kind in OBSERVER_KINDS, f"collision.floors: unknown observer '{kind}' "
                     f"(one of {', '.join(OBSERVER_KINDS)})")
-            require(math.isfinite(floor) and floor > 0,
-                    f"collision.floors.{kind} must be finite and > 0")
+            require(math.isfinite(floor) and floor >= 0,  # 0: the threshold alone
+                    f"collision.floors.{kind} must be finite and >= 0")
         require(0 <= self.hysteresis < self.threshold, "collision.hysteresis must be in "
                 "[0, threshold)")
         require(self.speed_gain >= 0, "collision.speed_gain must be >= 0")

@@ -166,7 +166,7 @@ def test_cogging_table_and_floors_in_the_config(tmp_path: Path) -> None:
     assert np.allclose(ch.cogging_torque(c.cogging, th), 0.002 * np.sin(84 * th))
     tab = from_mapping(ControllerConfig, {"cogging": {"table": [0.0, 1e-3, 0.0, -1e-3]}})
     assert ch.cogging_torque(tab.cogging, math.pi / 4) == pytest.approx(5e-4)
-    for bad in ({"collision": {"floors": {"nope": 1.0}}}, {"collision": {"floors": {"hosm": 0}}},
+    for bad in ({"collision": {"floors": {"nope": 1.0}}}, {"collision": {"floors": {"hosm": -1.0}}},
                 {"collision": {"floors": 3}}, {"cogging": {"amplitude": -1.0}},
                 {"cogging": {"periods": 0}}, {"cogging": {"table": [0.1, 0.2]}}):
         with pytest.raises(ConfigError):

@@ -82,16 +82,19 @@ class DriveProfile(abc.ABC):
         self.check_rates = True  # judge cyclic rates on the wall clock (not in lockstep)
         self.fault_reason = ""  # a protocol-level fault the loop must act on
 
-    # -- frame filter -----------------------------------------------------------------------
-    @property
-    @abc.abstractmethod
-    def rx_ids(self) -> frozenset[int]:
-        """The IDs this profile decodes."""
+    # -- frame filter: each profile sets _rx and _tx --------------------------------------------
+    _rx: frozenset[int]
+    _tx: frozenset[int]
 
     @property
-    @abc.abstractmethod
+    def rx_ids(self) -> frozenset[int]:
+        """The IDs this profile decodes."""
+        return self._rx
+
+    @property
     def tx_ids(self) -> frozenset[int]:
         """The IDs the host sends (their echoes are dropped)."""
+        return self._tx
 
     # -- receive ----------------------------------------------------------------------------
     @abc.abstractmethod

@@ -74,14 +74,6 @@ class JointsenseProfile(DriveProfile):
         self.lost = 0  # feedback ticks never received (counter gaps)
         self._ctl_counter = 0
 
-    @property
-    def rx_ids(self) -> frozenset[int]:
-        return self._rx
-
-    @property
-    def tx_ids(self) -> frozenset[int]:
-        return self._tx
-
     def waiting_for(self) -> str:
         if self._fb_counter < 0:
             return "no Feedback frame"

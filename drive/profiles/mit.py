@@ -149,6 +149,7 @@ class MitProfile(DriveProfile):
         self.gear = d.gear
         self.kt = cfg.model.kt
         self.id_cmd, self.id_reply = self.node_id, d.host_id
+        self._rx, self._tx = frozenset((self.id_reply,)), frozenset((self.id_cmd,))
         self.foreign = 0  # replies from other actuators on the shared reply ID
         self._p_last = math.nan
         self._turns = 0
@@ -161,14 +162,6 @@ class MitProfile(DriveProfile):
                 f"the link's travel of +-{travel:g} deg is +-{need:.1f} rad at the "
                 f"{self.act.name} output, beyond its +-{self.act.p_max:g} rad position range "
                 "(narrow limits.position_*_deg, or use a model that wraps)")
-
-    @property
-    def rx_ids(self) -> frozenset[int]:
-        return frozenset((self.id_reply,))
-
-    @property
-    def tx_ids(self) -> frozenset[int]:
-        return frozenset((self.id_cmd,))
 
     def waiting_for(self) -> str:
         return (f"no reply from MIT actuator {self.node_id} on ID {self.id_reply:#x} "

@@ -123,14 +123,6 @@ class ODriveProfile(DriveProfile):
         self.warned_watchdog = cfg.drive.watchdog_confirmed
 
     @property
-    def rx_ids(self) -> frozenset[int]:
-        return self._rx
-
-    @property
-    def tx_ids(self) -> frozenset[int]:
-        return self._tx
-
-    @property
     def fw(self) -> str:
         """The firmware line in use (0.6 until the drive shows otherwise)."""
         return self.firmware or "0.6"

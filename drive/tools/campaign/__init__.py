@@ -28,6 +28,7 @@ from drive.errors import UsageError
 from drive.report import headless_pyplot
 from drive.scenario import Scenario
 from drive.sim import run_in_process
+from drive.tools.cluster import connect
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import ConfigError
 from firmware_py.iso15066 import (
@@ -371,15 +372,7 @@ def _collect(futs: dict[Any, int], n: int, done: Iterable[Any],
 
 def _run_dask(cases: list[Case], base: ControllerConfig, address: str, png: bool,
               progress: Progress | None) -> list[dict[str, Any]]:
-    try:
-        from distributed import Client, as_completed
-    except ImportError:
-        raise UsageError("--scheduler needs dask[distributed] (pip install "
-                         "'jointsense[cluster]')") from None
-    try:
-        client = Client(address, timeout="5s")
-    except (OSError, TimeoutError) as exc:
-        raise UsageError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    client, as_completed = connect(address)
     try:
         futs = {client.submit(run_case, c, base, png, pure=False): i for i, c in
                 enumerate(cases)}

@@ -22,6 +22,7 @@ from typing import Any
 
 from drive.errors import UsageError
 from drive.tools.campaign import Progress, _collect
+from drive.tools.cluster import connect
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import JointsenseError
 from hil.params import PlantParams
@@ -124,15 +125,7 @@ def run(n: int, seed: int, base: ControllerConfig | None = None, workers: int | 
 
 def _run_dask(draws: list[dict[str, Any]], base: ControllerConfig, address: str,
               keep: Path | None, progress: Progress | None) -> list[dict[str, Any]]:
-    try:
-        from distributed import Client, as_completed
-    except ImportError:
-        raise UsageError("--scheduler needs dask[distributed] (pip install "
-                         "'jointsense[cluster]')") from None
-    try:
-        client = Client(address, timeout="5s")
-    except (OSError, TimeoutError) as exc:
-        raise UsageError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    client, as_completed = connect(address)
     try:
         futs = {client.submit(commission_one, i, t, base, keep, pure=False): i
                 for i, t in enumerate(draws)}
