@@ -58,9 +58,11 @@ class FeedbackGuard:
         self.speed_tol = SPEED_TOL * self.max_motor_step
 
     def check(self, s: GuardState, fb: Feedback, iq_sent: float, enabled: bool,
-              ticks: int = 1) -> str:
+              ticks: int = 1, drive_clock: bool = True) -> str:
         """'' when ``fb`` is plausible, else the reason; ``iq_sent`` is the last set point,
-        ``ticks`` the drive ticks since the last feedback (more than 1 after a loss)."""
+        ``ticks`` the drive ticks since the last feedback (more than 1 after a loss).
+        Without the drive's own tick (``drive_clock`` False) the angle's change cannot be held
+        against the speed, only against the largest physical step."""
         for name, v in (("motor angle", fb.motor_angle), ("motor speed", fb.motor_speed),
                         ("current", fb.iq)):
             if not math.isfinite(v):
@@ -71,7 +73,8 @@ class FeedbackGuard:
             if abs(moved) > self.max_motor_step * ticks:
                 why = (f"motor encoder jumped {abs(moved):.3g} rad in {ticks} tick(s) (at most "
                        f"{self.max_motor_step * ticks:.3g} rad is physical)")
-            elif abs(moved - fb.motor_speed * self.dt * ticks) > self.speed_tol * ticks:
+            elif drive_clock and abs(moved - fb.motor_speed * self.dt * ticks) > (
+                    self.speed_tol * ticks):
                 why = (f"motor angle moved {moved:.3g} rad in {ticks} tick(s) while the drive "
                        f"reports {fb.motor_speed:.3g} rad/s (an encoder jump)")
         if self.use_load and not why:

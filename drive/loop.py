@@ -29,7 +29,7 @@ from drive.protocol import codec, database, truth_ids
 from drive.record import BusRecorder, SignalRecorder
 from drive.scenario import Scenario
 from firmware_py.config import ControllerConfig
-from firmware_py.step import FAULT, Command, Setpoint, make_controller
+from firmware_py.step import FAULT, Command, Feedback, Setpoint, make_controller
 
 
 @dataclass
@@ -68,6 +68,7 @@ class ControlLoop:
         self.scheduler = scheduler
         self._hb_at_hello = 0
         self._iq_sent = 0.0
+        self._t_fb = 0.0  # host clock: when the last feedback came
         top = self.client.profile.current_range()
         if cfg.limits.current > top:
             raise ConfigError(f"limits.current {cfg.limits.current} A is beyond the "
@@ -79,6 +80,9 @@ class ControlLoop:
         self.stopped = ""  # "SIGINT" or "SIGTERM" when the run was stopped from outside
         self.loss_ticks = max(2, round(cfg.loop.feedback_timeout_ms * cfg.loop.rate_hz / 1e3))
         self.x = self.controller.initial_state()
+        # one step on throwaway state before any clock runs: first-call costs (tables, caches)
+        # are paid here, not in the drive's first watchdog period
+        self.controller.step(self.controller.initial_state(), Feedback(), Setpoint(), Command())
         self.cmd = Command()
         self.sp = Setpoint()
         self.stats = LoopStats()
@@ -206,8 +210,14 @@ class ControlLoop:
         gap = 1
         if self.k < 0:
             self.k = fb.tick
+            if self.scheduler is not None:
+                self._t_fb = self.scheduler.now()
         else:
             step = (fb.tick - self.k) & 0xFF
+            if self.scheduler is not None:  # the host's clock: ticks from the time between
+                now = self.scheduler.now()  # replies (the drive integrates on its own clock)
+                step = max(1, round((now - self._t_fb) / self.dt))
+                self._t_fb = now
             self.stats.lost_ticks += max(0, step - 1)
             gap = step if step else 256
             self.k += gap
@@ -216,7 +226,8 @@ class ControlLoop:
         if not self.faulted:
             enabled = self.client.profile.status.state != "disabled"
             why = (self._check_drive_state()
-                   or self.guard.check(self.guard_state, fb, self._iq_sent, enabled, gap))
+                   or self.guard.check(self.guard_state, fb, self._iq_sent, enabled, gap,
+                                       self.scheduler is None))
             if fb.drive_fault and not why:
                 st = self.client.profile.status
                 why = f"the drive reports a fault ({st.error_text or st.errors or 'fault bit'})"

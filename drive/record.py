@@ -32,7 +32,7 @@ _EOL = "\r\n"  # the csv module's line ending, as the file always had
 class SignalRecorder:
     """signals.csv; the truth of a tick is filled in when its frames arrive."""
 
-    def __init__(self, path: Path, flush_every: int = 500) -> None:
+    def __init__(self, path: Path, flush_every: int = 50) -> None:
         self._f: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
         self._f.write(",".join(COLUMNS) + _EOL)
         self._n = len(COLUMNS)

@@ -55,6 +55,10 @@ class TickScheduler:
         """Clock time of tick k (default: the next one)."""
         return self._t0 + (self.ticks + 1 if k is None else k) * self.period
 
+    def now(self) -> float:
+        """The scheduler's clock."""
+        return self._clock()
+
     def remaining(self) -> float:
         """Seconds until the next deadline (negative once it has passed)."""
         return self.deadline() - self._clock()

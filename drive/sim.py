@@ -114,7 +114,7 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Sce
             if scheduler is not None:
                 scheduler.start()
             t0 = time.perf_counter()
-            while loop.stats.ticks < n_ticks:
+            while loop.stats.ticks + loop.stats.lost_ticks < n_ticks:  # the drive's ticks
                 if not loop.service(timeout):
                     if not loop.faulted:
                         loop.fault(loop.lost_reason(timeout))

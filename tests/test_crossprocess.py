@@ -89,7 +89,8 @@ def test_demo_in_real_time_across_processes(tmp_path) -> None:
     rows = (out / "signals.csv").read_text().count("\n") - 1
     assert rows == report["ticks"] and report["exit_code"] == code
     if report["result"] == "clean":
-        assert code == 0 and report["ticks"] == 5000 and report["wall_s"] > 4.9
+        # every drive tick is stepped or counted lost (late frames under load)
+        assert code == 0 and 4000 < report["ticks"] <= 5000 and report["wall_s"] > 4.5
         assert abs(report["final_position_error_deg"]) < 0.3
         late = report["late_ticks"]  # the HIL's own tick timing (TickScheduler)
         assert late["ticks"] == 5000 and 0.0 <= late["on_time_pct"] <= 100.0

@@ -24,6 +24,8 @@ from firmware_py.tomlconf import as_dict, dumps
 from hil.params import PlantParams, load_plant
 from hil.presets import PRESETS, preset
 
+REALTIME_TAIL_S = 0.2  # s the HIL outlasts the controller in real time
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the 5 s demo: move, hold, hand impact, release",
@@ -128,7 +130,8 @@ def run_with_hil_process(config: dict, plant: PlantParams, cfg, scenario, out: P
     with tempfile.TemporaryDirectory() as tmp:
         plant_file = Path(tmp) / "plant.toml"
         plant_file.write_text(dumps(as_dict(plant)))
-        cmd = hil_command(config, plant_file, scenario.duration_s, realtime, cfg.loop.node_id,
+        hil_s = scenario.duration_s + (REALTIME_TAIL_S if realtime else 0.0)
+        cmd = hil_command(config, plant_file, hil_s, realtime, cfg.loop.node_id,
                           extra)
         proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
         err = ""
