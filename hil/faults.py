@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import can
 
 from drive.errors import UsageError
+from drive.profiles.base import message
 
 if TYPE_CHECKING:
     from hil.plant import Sensors
@@ -182,17 +183,17 @@ class Injector:
         if (f := self.active("foreign", tick)) and self._hit(f):
             for fid in ids["feedback"]:
                 n = self.rng.randrange(9)
-                frames.append(_msg(fid, bytes(self.rng.randrange(256) for _ in range(n))))
+                frames.append(message(fid, bytes(self.rng.randrange(256) for _ in range(n))))
         if f := self.active("flood", tick):
-            frames += [_msg(0x000, bytes(8)) for _ in range(round(f.size))]
+            frames += [message(0x000, bytes(8)) for _ in range(round(f.size))]
         if (f := self.active("forge", tick)) and self._hit(f):
-            frames += [_msg(fid, data) for fid, data in forge(tick)]
+            frames += [message(fid, data) for fid, data in forge(tick)]
             self.tampered.add(tick)
         to_drive: list[can.Message] = []
         if (f := self.active("setpoint_forge", tick)) and self._hit(f):
-            to_drive += [_msg(ids["setpoint"], data) for data in forge_setpoint(hil, f.size)]
+            to_drive += [message(ids["setpoint"], data) for data in forge_setpoint(hil, f.size)]
         if (f := self.active("control_garbage", tick)) and self._hit(f):
-            to_drive.append(_msg(ids["control"], bytes(self.rng.randrange(256)
+            to_drive.append(message(ids["control"], bytes(self.rng.randrange(256)
                                                        for _ in range(2))))
         if frames or to_drive:
             self._mark(tick)
@@ -241,10 +242,6 @@ class Injector:
             self.killed = "controller"
             return False
         return True
-
-
-def _msg(fid: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
 
 
 def forge_setpoint(hil: HilDrive, amps: float) -> list[bytes]:

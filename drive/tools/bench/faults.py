@@ -15,14 +15,11 @@ exit code, and the time to the safe state (the drive's power stage off).
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import signal
 import subprocess
 import sys
 import tempfile
 import time
-import uuid
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -153,44 +150,32 @@ def _run_watched(plant, cfg, sc, out, runner):
 
 
 # -- across processes ----------------------------------------------------------------------
-def _netns_ready() -> str:
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        return "needs root and iproute2 for a network namespace"
-    return ""
-
-
 def crossprocess_case(kind: str, seconds: float = 3.0, at_s: float = 0.3) -> dict[str, Any]:
     """HIL and controller as two processes in real time, in a namespace of their own."""
+    from drive.tools.bench.loop import Namespace, netns_unavailable
+
     rec: dict[str, Any] = {"type": kind, "setting": f"{kind} at {at_s:g} s", "where":
                            "cross-process"}
-    why = _netns_ready()
+    why = netns_unavailable()
     if why:
         rec.update(crashed=False, detected=False, skipped=why)
         return rec
-    ns = f"jsfault-{uuid.uuid4().hex[:8]}"
-    subprocess.run(["ip", "netns", "add", ns], check=True)
-    try:
-        subprocess.run(["ip", "netns", "exec", ns, "sh", "-c",
-                        "ip link set lo up && ip route add 224.0.0.0/4 dev lo"], check=True)
+    with Namespace() as ns:
         return _crossprocess(ns, kind, seconds, at_s, rec)
-    finally:
-        subprocess.run(["ip", "netns", "del", ns], check=False)
 
 
-def _crossprocess(ns: str, kind: str, seconds: float, at_s: float, rec: dict) -> dict:
+def _crossprocess(ns, kind: str, seconds: float, at_s: float, rec: dict) -> dict:
+    from drive.tools.bench.loop import BUS
     from firmware_py.config import ControllerConfig
 
-    exe = [sys.executable, "-m", "drive.cli"]
-    bus = ["-i", "udp_multicast", "-c", "239.74.163.2"]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out"
-        hil = subprocess.Popen(["ip", "netns", "exec", ns, *exe, "hil", *bus, "--realtime",
-                                "--duration", str(seconds + 1.0), "--start-timeout", "20"],
+        hil = subprocess.Popen(ns.cmd("hil", *BUS, "--realtime", "--duration",
+                                      str(seconds + 1.0), "--start-timeout", "20"),
                                stderr=subprocess.PIPE, text=True)
-        ctl = subprocess.Popen(["ip", "netns", "exec", ns, *exe, "run", *bus, "--position",
-                                "20", "--duration", str(seconds), "--start-timeout", "20",
-                                "--out", str(out)], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
+        ctl = subprocess.Popen(ns.cmd("run", *BUS, "--position", "20", "--duration",
+                                      str(seconds), "--start-timeout", "20", "--out", str(out)),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         _wait_until_stepping(out / "signals.csv", ctl, 120.0)
         time.sleep(at_s)  # the fault at about at_s into the run
         if kind == "kill_hil":
@@ -238,7 +223,7 @@ def _wait_until_stepping(csv: Path, proc: subprocess.Popen, timeout: float) -> N
         time.sleep(0.05)
 
 
-def _stranger(ns: str, kind: str) -> None:
+def _stranger(ns, kind: str) -> None:
     """A third process on the bus: a flood of ID 0 frames, or one foreign UDP datagram."""
     code = ("import can,time\n"
             "b=can.Bus(interface='udp_multicast',channel='239.74.163.2',hop_limit=0)\n"
@@ -250,7 +235,7 @@ def _stranger(ns: str, kind: str) -> None:
             "s=socket.socket(socket.AF_INET,socket.SOCK_DGRAM)\n"
             "s.setsockopt(socket.IPPROTO_IP,socket.IP_MULTICAST_TTL,0)\n"
             "[s.sendto(b'not a can frame',('239.74.163.2',43113)) for _ in range(5)]\n")
-    subprocess.run(["ip", "netns", "exec", ns, sys.executable, "-c", code], check=True,
+    subprocess.run(["ip", "netns", "exec", ns.name, sys.executable, "-c", code], check=True,
                    timeout=30)
 
 
