@@ -23,9 +23,16 @@ from firmware_py.config import ControllerConfig
 from firmware_py.tomlconf import replace
 from hil.params import PlantParams
 
-# seed 003: the elbow's unit. J_m (motor, cylinders, pulleys) is an *assumption*; k_m follows
-# from w^2 = k_m / J_m and the damping from xi = c_m / (2 J_m w) (eq. 9)
-RDHT_J_M = 1.2e-3
+# seed 003: the elbow's unit. J_m is the water in the two 1 m hoses (5 mm bore) seen at the
+# motor through the A_e = 510 mm^2 cylinders on the r = 23.9 mm pulleys (section II):
+# 2 rho L A_h (A_e r / A_h)^2 = 1.5e-2 kg m^2, with the rotor's 1e-4 (*assumption*, the AM8043
+# class) on top; k_m follows from w^2 = k_m / J_m and the damping from xi = c_m / (2 J_m w)
+# (eq. 9). With a lighter J_m the eq. 3 quadratic friction, fed forward from the speed one
+# tick late, dominates the unit's inertia and the held-output torque loop limit-cycles.
+RDHT_HOSE_BORE_M, RDHT_HOSE_LENGTH_M, RDHT_AREA_M2, RDHT_PULLEY_M = 5e-3, 1.0, 510e-6, 23.9e-3
+_HOSE_AREA = math.pi * RDHT_HOSE_BORE_M**2 / 4
+RDHT_J_M = 1e-4 + (2 * 1000.0 * RDHT_HOSE_LENGTH_M * _HOSE_AREA
+                   * (RDHT_AREA_M2 * RDHT_PULLEY_M / _HOSE_AREA) ** 2)
 RDHT_W = 2 * math.pi * 25.2
 RDHT_XI = 0.11
 RDHT_COGGING = (0.0, 0.012, 0.02, 0.012, 0.0, -0.012, -0.02, -0.012)  # N m, *assumption*

@@ -167,7 +167,7 @@ def test_analyze_json_has_every_figure(name, tmp_path, capsys) -> None:
     assert (tmp_path / "bode.png").stat().st_size > 0 and (tmp_path / "step.png").exists()
 
 
-@pytest.mark.parametrize(("name", "extra"), [("puma", []),
+@pytest.mark.parametrize(("name", "extra"), [("puma", []), ("rdht", []),
                                              ("rsea", ["--amplitude", "0.01", "--f1", "100"])])
 def test_chirp_agrees_with_analyze_on_bandwidth(name, extra, tmp_path, capsys) -> None:
     assert main(["characterise", "chirp", "--preset", name, "--json", "--no-plot",
@@ -252,4 +252,25 @@ def test_chirp_agrees_with_analyze_on_random_plants(draw, tmp_path, capsys) -> N
                  str(tmp_path / "cfg.toml"), "--json", "--no-plot", "--out", str(tmp_path)]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["results"]["saturated_pct"] < 0.5
+    assert abs(out["error_pct"]["bandwidth_hz"]) < 10.0
+
+
+def test_chirp_json_reports_a_missing_resonance_as_null(tmp_path, capsys) -> None:
+    """A linear rdht unit (no friction, no cogging) has no closed-loop peak: the resonance is
+    null in the JSON, never a traceback."""
+    from firmware_py.tomlconf import as_dict, dumps
+
+    plant = as_dict(PRESETS["rdht"].plant_params())
+    for k in ("coulomb", "stiction", "quadratic", "spring_rate"):
+        plant["gearbox"]["friction"][k] = 0.0
+    plant["motor"]["cogging_table"] = []
+    cfg = as_dict(PRESETS["rdht"].controller_config())
+    cfg["friction"]["enabled"] = False
+    (tmp_path / "plant.toml").write_text(dumps(plant))
+    (tmp_path / "cfg.toml").write_text(dumps(cfg))
+    assert main(["characterise", "chirp", "--plant", str(tmp_path / "plant.toml"), "--config",
+                 str(tmp_path / "cfg.toml"), "--amplitude", "1", "--json", "--no-plot",
+                 "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["results"]["resonance_hz"] is None
     assert abs(out["error_pct"]["bandwidth_hz"]) < 10.0

@@ -152,8 +152,9 @@ def torque_loop_analysis(p: PlantParams, cfg: ControllerConfig) -> dict[str, Any
         cases["link_fixed" if fixed else "link_free"] = {
             "bandwidth_hz": bandwidth_3db(mag, f), "resonance_hz": resonance_peak(mag, f),
             "gain_margin_db": gm, "phase_margin_deg": pm,
-            # a free link's drift (|z| = 1, untouched by torque feedback) is not instability
-            "stable": bool(np.all(np.abs(control.poles(t_cl)) < 1.0 + 1e-9)),
+            # a free link's drift (|z| = 1, untouched by torque feedback) is not instability;
+            # its double pole splits numerically by about sqrt(eps), hence the 1e-6
+            "stable": bool(np.all(np.abs(control.poles(t_cl)) < 1.0 + 1e-6)),
             "_t": t_cl, "_l": lg}
         if fixed:  # eq. 17: G = T, H = Q_d S with Q_d the link-motion path of eq. 9
             jm = p.gearbox.ratio**2 * p.motor.j_m

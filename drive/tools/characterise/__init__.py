@@ -612,7 +612,7 @@ def report(ctx: Context, results: dict[str, Any], truth: dict[str, float] | None
         out["wall_s"] = round(ctx.wall_s, 3)
         out["sim_s"] = round(ctx.sim_s, 3)
         out["files"] = ctx.files
-        print(json.dumps(out, indent=2, allow_nan=False, default=_json_default))
+        print(json.dumps(json_safe(out), indent=2, allow_nan=False, default=_json_default))
         return 0
     for line in text:
         print(line)
@@ -635,6 +635,18 @@ def _json_default(v: Any) -> Any:
 def finite(x: float) -> float | None:
     """JSON-safe number (inf/nan become null)."""
     return float(x) if math.isfinite(x) else None
+
+
+def json_safe(v: Any) -> Any:
+    """``v`` with every non-finite float, at any depth, as null (a resonance that is not
+    there is nan)."""
+    if isinstance(v, dict):
+        return {k: json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [json_safe(x) for x in v]
+    if isinstance(v, float | np.floating):
+        return finite(float(v))
+    return v
 
 
 def plot(ctx: Context, name: str, draw: Callable[[Any], None]) -> None:

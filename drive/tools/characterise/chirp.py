@@ -38,6 +38,9 @@ from firmware_py.fxmath import sat
 from hil.presets import PRESETS, preset
 
 SETTLE_S = 0.3  # s at zero demand before the sweep
+# the default demand is at least this many breakaway torques: a sweep inside the friction
+# band measures the friction, not the loop (seed 003's unit: 0.28 N m of Coulomb friction)
+BREAKAWAY_MULTIPLE = 3.0
 
 
 def register(subs: argparse._SubParsersAction) -> None:
@@ -47,7 +50,8 @@ def register(subs: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS),
                    help="a seed paper's joint and its controller (HIL)")
     p.add_argument("--amplitude", type=float, help="N m at the link (default 1 %% of the "
-                   "current limit's torque)")
+                   "current limit's torque, and at least 3 breakaway torques of the "
+                   "configured friction)")
     p.add_argument("--f0", type=float, default=0.5, help="start frequency, Hz (default 0.5)")
     p.add_argument("--f1", type=float, help="end frequency, Hz (default 0.4 x the loop rate)")
     p.add_argument("--chirp-duration", type=float, default=8.0,
@@ -174,8 +178,10 @@ def main(args: argparse.Namespace) -> int:
             raise UsageError(f"{name} must be a finite number > 0")
     if not args.f0 < f1 <= 0.45 * fs:
         raise UsageError(f"need --f0 < --f1 <= {0.45 * fs:g} Hz (0.45 x the loop rate)")
-    amp = args.amplitude if args.amplitude is not None else (
-        0.01 * cfg.model.ratio * cfg.model.kt * cfg.limits.current)
+    fr = cfg.friction
+    amp = args.amplitude if args.amplitude is not None else max(
+        0.01 * cfg.model.ratio * cfg.model.kt * cfg.limits.current,
+        BREAKAWAY_MULTIPLE * cfg.model.ratio * max(fr.coulomb, fr.stiction))
     if not (math.isfinite(amp) and amp > 0):
         raise UsageError("--amplitude must be a finite number > 0")
     loop = make_torque_loop(cfg)
