@@ -6,12 +6,14 @@ Defaults match the default plant of ``hil/params.py`` (a test checks this).
 
 from __future__ import annotations
 
+import itertools
 import math
 import typing
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
+from firmware_py.errors import ConfigError
 from firmware_py.iso15066 import body_region
 from firmware_py.tomlconf import from_mapping, load_toml, require
 
@@ -172,22 +174,26 @@ class Cogging:
     """Cogging torque the motor must supply to hold its angle theta_M (N m at the motor).
 
     amplitude * sin(periods * theta_M + phase), or, when ``table`` is given, that table of
-    values evenly spaced over one motor revolution (entry k at theta_M = 2 pi k / len) instead.
-    Identified by ``jointsense characterise cogging`` (seed 003: a table over the motor angle).
+    values evenly spaced over one of the ``periods`` cogging periods per motor revolution
+    (entry k at theta_M = 2 pi k / (len periods), repeated) instead. ``file``: the table from
+    ``jointsense characterise cogging`` (its ``cogging_table.csv``, relative to the config
+    file), read at load. Seed 003: a table over the motor angle.
     """
 
     amplitude: float = 0.0  # N m at the motor
     periods: int = 1  # per motor revolution
     phase: float = 0.0  # rad
-    table: tuple[float, ...] = ()  # N m at the motor over one revolution
+    table: tuple[float, ...] = ()  # N m at the motor over one period
+    file: str = ""  # a characterise cogging_table.csv
 
     def __post_init__(self) -> None:
         require(self.amplitude >= 0, "cogging.amplitude must be >= 0")
         require(self.periods >= 1, "cogging.periods must be >= 1")
         require(len(self.table) == 0 or len(self.table) >= 4,
                 "cogging.table needs at least 4 entries (or none)")
-        require(all(abs(v) < 1.0 for v in self.table),
-                "cogging.table entries must be below 1 N m in magnitude")
+        require(all(math.isfinite(v) and abs(v) < 1.0 for v in self.table),
+                "cogging.table entries must be finite and below 1 N m in magnitude")
+        require(not (self.file and self.table), "cogging: give table or file, not both")
 
     @property
     def active(self) -> bool:
@@ -396,4 +402,35 @@ def load_config(path: str | Path | None = None) -> ControllerConfig:
     file = cfg.friction.file
     if file and not Path(file).is_absolute():  # a results file next to the config file
         cfg = replace(cfg, friction=replace(cfg.friction, file=str(Path(path).parent / file)))
+    if cfg.cogging.file:
+        cog = cfg.cogging
+        table = cogging_table(Path(path).parent / cog.file, cog.periods)
+        cfg = replace(cfg, cogging=replace(cog, file="", table=table))
     return cfg
+
+
+def cogging_table(path: Path, periods: int) -> tuple[float, ...]:
+    """The table of a ``characterise cogging`` CSV (angle within one period, torque; bin
+    centres), resampled at entry k = 2 pi k / (len periods) by periodic linear interpolation."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()[1:]
+        rows = [tuple(float(v) for v in ln.split(",")[:2]) for ln in lines if ln.strip()]
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ConfigError(f"cogging.file {path}: cannot read a cogging table ({exc})") from None
+    span = 2.0 * math.pi / periods
+    require(len(rows) >= 4 and all(math.isfinite(a) and math.isfinite(t) for a, t in rows)
+            and all(0.0 <= a < span for a, _ in rows)
+            and all(b[0] > a[0] for a, b in itertools.pairwise(rows)),
+            f"cogging.file {path}: need >= 4 finite rows with increasing angles in "
+            f"[0, {span:.4g}) rad (one of {periods} periods per revolution)")
+    n = len(rows)
+    ang = [a for a, _ in rows] + [rows[0][0] + span]
+    val = [t for _, t in rows] + [rows[0][1]]
+    out = []
+    for k in range(n):
+        a = k * span / n
+        if a < ang[0]:
+            a += span
+        j = max(i for i in range(n) if ang[i] <= a)
+        out.append(val[j] + (a - ang[j]) / (ang[j + 1] - ang[j]) * (val[j + 1] - val[j]))
+    return tuple(out)

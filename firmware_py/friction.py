@@ -69,6 +69,7 @@ spring_rate/i^2, theta_0*i.
 
 from __future__ import annotations
 
+import cmath
 import datetime as _dt
 import math
 import numbers
@@ -217,6 +218,53 @@ class FrictionFeedforward:
         if not self.enabled:
             return 0.0
         return self.spring_rate * (theta_m - self.theta_0)
+
+
+COGGING_MAX_HZ = 50.0  # cogging faster than this (a tenth of the 1 kHz Nyquist) is left out
+
+
+class CoggingFeedforward:
+    """The cogging torque T_c the motor must supply at its angle (seed 003 section III-A: a
+    table over the motor angle, compensated ahead of the torque loop), N m at the motor.
+
+    ``[cogging]``: amplitude * sin(periods * theta_M + phase), or a table spanning one of the
+    ``periods`` periods per revolution (linear interpolation, periodic). Zero where the ripple
+    (|omega_M| periods h / 2 pi, h the table's dominant harmonic) is above COGGING_MAX_HZ: a
+    1 kHz sample of a faster ripple aliases to a slow torque the motor never felt (the ripple
+    itself averages out over the motion). No allocation and no transcendental per call for a
+    table; the sinusoid costs one sin."""
+
+    def __init__(self, cog: Any) -> None:
+        tab = tuple(cog.table)
+        self.n = len(tab)
+        self.table = (*tab, tab[0]) if tab else ()
+        self.scale = self.n * cog.periods / (2.0 * math.pi)  # table index per motor rad
+        self.amplitude, self.periods, self.phase = cog.amplitude, cog.periods, cog.phase
+        self.w_max = 2.0 * math.pi * COGGING_MAX_HZ / (cog.periods * dominant_harmonic(tab))
+        self.active = bool(cog.active)
+
+    def torque(self, theta_m: float, omega_m: float) -> float:
+        if not self.active or not -self.w_max <= omega_m <= self.w_max:
+            return 0.0
+        if self.n:
+            u = (theta_m * self.scale) % self.n
+            k = int(u)
+            if k >= self.n:  # u rounds up to n for a tiny negative angle
+                k, u = 0, 0.0
+            lo = self.table[k]
+            return lo + (u - k) * (self.table[k + 1] - lo)
+        return self.amplitude * math.sin(self.periods * theta_m + self.phase)
+
+
+def dominant_harmonic(table: tuple[float, ...]) -> int:
+    """The strongest harmonic of a periodic table (1 for no table), by its DFT."""
+    n = len(table)
+    best, h_best = -1.0, 1
+    for h in range(1, n // 2 + 1):
+        c = sum(v * cmath.exp(-2j * math.pi * h * k / n) for k, v in enumerate(table))
+        if abs(c) > best + 1e-12:
+            best, h_best = abs(c), h
+    return h_best
 
 
 def feedforward_from_config(model_cfg: Any, base_dir: str | Path | None = None

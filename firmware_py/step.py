@@ -15,7 +15,7 @@ from typing import Any
 
 from firmware_py.config import ControllerConfig
 from firmware_py.controllers import TorqueInput, make_torque_loop
-from firmware_py.friction import feedforward_from_config
+from firmware_py.friction import CoggingFeedforward, feedforward_from_config
 from firmware_py.fxmath import CosTable, sat, sign
 from firmware_py.observers import ObserverInput, make_observer, resolved_kind
 from firmware_py.observers.backlash import BacklashTorque
@@ -119,6 +119,7 @@ class Controller:
         self.mgl = m.gravity_gain
         self.cos = CosTable()
         self.friction = feedforward_from_config(cfg.friction)
+        self.cogging = CoggingFeedforward(cfg.cogging)
         self.observer = make_observer(cfg)
         self.phase = PhaseCurrentTorque(cfg) if cfg.observer.phase_current_n > 0 else None
         self.backlash = BacklashTorque(cfg) if cfg.observer.backlash_addon else None
@@ -182,8 +183,10 @@ class Controller:
             if x.phase is None:
                 x.phase = self.phase.init_state(self.kt * fb.iq)
             tau_m = self.phase.update(x.phase, fb.phase_current, fb.iq)
-        # friction feedforward, plus the spring-rate term of a seed 003 eq. 3 fit (0 otherwise)
-        tau_f = self.friction.torque(omega_m) + self.friction.spring_torque(theta_m)
+        # friction feedforward, plus the spring-rate term of a seed 003 eq. 3 fit and the
+        # cogging T_c of seed 003 section III-A (0 where not configured)
+        tau_f = (self.friction.torque(omega_m) + self.friction.spring_torque(theta_m)
+                 + self.cogging.torque(theta_m, omega_m))
         tau_g = self.mgl * self.cos(theta_l)
 
         inp = self._inp

@@ -274,3 +274,68 @@ def test_chirp_json_reports_a_missing_resonance_as_null(tmp_path, capsys) -> Non
     out = json.loads(capsys.readouterr().out)
     assert out["results"]["resonance_hz"] is None
     assert abs(out["error_pct"]["bandwidth_hz"]) < 10.0
+
+
+# --- seed 003 cogging table ---------------------------------------------------------------
+
+
+def test_cogging_feedforward_is_the_plants_cogging_at_any_angle() -> None:
+    """The step's table (seed 003 T_c) and the HIL's cogging are two implementations of the
+    same table over one of 48 periods per revolution."""
+    from firmware_py.config import Cogging
+    from firmware_py.friction import CoggingFeedforward
+
+    params = PRESETS["rdht"].plant_params()
+    plant = Plant(params)
+    ff = CoggingFeedforward(Cogging(periods=params.motor.cogging_periods,
+                                    table=params.motor.cogging_table))
+    rng = np.random.default_rng(3)
+    for th in rng.uniform(-20.0, 20.0, 2000):
+        assert ff.torque(float(th), 0.0) == pytest.approx(plant.cogging(float(th)), abs=1e-12)
+    fast = 2 * math.pi * 60.0 / params.motor.cogging_periods  # a 60 Hz ripple aliases at 1 kHz
+    assert ff.torque(0.05, fast) == 0.0 and ff.torque(0.05, -fast) == 0.0
+
+
+def test_cogging_file_loads_resampled_and_refuses_a_bad_one(tmp_path) -> None:
+    from firmware_py.config import load_config
+
+    periods, n = 48, 32
+    span = 2 * math.pi / periods
+    centres = (np.arange(n) + 0.5) * span / n
+    rows = "\n".join(f"{a:.17g},{0.1 * math.sin(2 * math.pi * a / span):.17g}" for a in centres)
+    (tmp_path / "cogging_table.csv").write_text("motor_angle_rad,torque_nm_at_motor\n" + rows)
+    (tmp_path / "c.toml").write_text('[cogging]\nperiods = 48\nfile = "cogging_table.csv"\n')
+    tab = load_config(tmp_path / "c.toml").cogging.table
+    want = 0.1 * np.sin(2 * math.pi * np.arange(n) / n)
+    assert np.max(np.abs(np.array(tab) - want)) < 0.1 * (1 - math.cos(math.pi / n)) + 1e-12
+    (tmp_path / "c.toml").write_text('[cogging]\nperiods = 96\nfile = "cogging_table.csv"\n')
+    with pytest.raises(ConfigError, match="one of 96 periods"):
+        load_config(tmp_path / "c.toml")  # the table spans more than one period of 96
+
+
+def test_characterised_cogging_table_lowers_the_rdht_tracking_error(tmp_path, capsys) -> None:
+    """seed 003's loop with the cogging table that ``characterise cogging`` measures on a joint
+    with strong cogging (8x the preset's): the free move's position error drops by a third."""
+    from firmware_py.tomlconf import as_dict, dumps
+
+    plant = as_dict(PRESETS["rdht"].plant_params())
+    plant["motor"]["cogging_table"] = [8 * v for v in plant["motor"]["cogging_table"]]
+    cfg = as_dict(PRESETS["rdht"].controller_config())
+    (tmp_path / "plant.toml").write_text(dumps(plant))
+    (tmp_path / "cfg.toml").write_text(dumps(cfg))
+    assert main(["characterise", "cogging", "--plant", str(tmp_path / "plant.toml"),
+                 "--config", str(tmp_path / "cfg.toml"), "--periods", "48", "--revs", "0.2",
+                 "--speed", "0.1", "--no-plot", "--json", "--out", str(tmp_path)]) == 0
+    res = json.loads(capsys.readouterr().out)["results"]
+    assert res["cogging_periods"] == 48
+    cfg["cogging"] = {"periods": 48, "file": "cogging_table.csv"}
+    (tmp_path / "cfg_cog.toml").write_text(dumps(cfg))
+    rms = {}
+    for name in ("cfg", "cfg_cog"):
+        out = tmp_path / name
+        assert main(["demo", "--plant", str(tmp_path / "plant.toml"), "--config",
+                     str(tmp_path / f"{name}.toml"), "--out", str(out)]) == 0
+        d = np.genfromtxt(out / "signals.csv", delimiter=",", names=True)
+        m = (d["t"] > 0.3) & (d["t"] < 1.9)  # the move and the hold, before the hand
+        rms[name] = float(np.sqrt(np.mean(d["cmd_position_error"][m] ** 2)))
+    assert rms["cfg_cog"] < 0.8 * rms["cfg"], rms

@@ -152,6 +152,8 @@ class FixedCore:
         if kind not in OBSERVERS:
             raise ConfigError(f"fixed point: observer '{kind}' is not available (one of: "
                               f"{', '.join(OBSERVERS)})")
+        if cfg.cogging.active:
+            raise ConfigError("fixed point: the [cogging] feedforward is not available")
         if cfg.observer.phase_current_n > 0 or cfg.observer.backlash_addon:
             raise ConfigError("fixed point: observer.phase_current_n and "
                               "observer.backlash_addon are not available")

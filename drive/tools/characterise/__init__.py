@@ -31,6 +31,7 @@ from drive.errors import BusError, ConfigError, UsageError
 from drive.report import headless_pyplot
 from firmware_py.config import Cogging, ControllerConfig, Model, load_config
 from firmware_py.errors import JointsenseError
+from firmware_py.friction import CoggingFeedforward
 from firmware_py.step import Feedback
 from hil.params import PlantParams, load_plant
 from hil.server import HilDrive
@@ -79,23 +80,10 @@ def check_finite_args(args: argparse.Namespace) -> None:
                              + " ".join(f"{x:g}" for x in vals))
 
 
-COGGING_MAX_HZ = 50.0  # cogging faster than this (a tenth of the 1 kHz Nyquist) is left out
-
-
 def cogging_torque(cog: Cogging, theta_m: Any, omega_m: Any = 0.0) -> Any:
-    """Cogging torque the motor supplies at motor angle ``theta_m`` (``Cogging``'s model).
-
-    Zero where the cogging frequency |omega_m| periods / (2 pi) is above COGGING_MAX_HZ: a
-    1 kHz sample of a faster ripple aliases to a slow torque the motor never felt (the ripple
-    itself averages out over the motion)."""
-    th = np.asarray(theta_m, dtype=float)
-    periods = len(cog.table) if cog.table else cog.periods
-    slow = np.abs(np.asarray(omega_m, dtype=float)) * periods <= TWO_PI * COGGING_MAX_HZ
-    if cog.table:
-        tab = np.asarray(cog.table)
-        x = (th % TWO_PI) / TWO_PI * tab.size
-        return slow * np.interp(x, np.arange(tab.size + 1), np.append(tab, tab[0]))
-    return slow * cog.amplitude * np.sin(cog.periods * th + cog.phase)
+    """Cogging torque the motor supplies at ``theta_m`` and ``omega_m`` (scalars or arrays):
+    the step's own ``CoggingFeedforward``."""
+    return np.vectorize(CoggingFeedforward(cog).torque, otypes=[float])(theta_m, omega_m)
 
 
 @dataclass(frozen=True)

@@ -1,11 +1,14 @@
 """``jointsense characterise cogging``: a motor-angle torque lookup table (seed 003).
 
 A stiff motor-side position loop turns the motor slowly at constant speed through ``--revs``
-revolutions each way; the torque it needs, less nominal gravity and the mean (friction) of
-each direction, is binned over one motor revolution and the two directions are averaged
-(friction is odd in speed and cancels). The dominant harmonic of the table is reported as
-amplitude * sin(periods * theta_M + phase) (the keys of the controller's [cogging] table),
-fitted by least squares on the table at that harmonic.
+revolutions each way; the torque it needs, less nominal gravity and a quadratic trend in the
+motor angle (friction, a spring rate, the gravity model's error) per direction, is binned over
+one of ``--periods`` cogging periods per revolution (1: the whole revolution) and the two
+directions are averaged (friction is odd in speed and cancels). A direct drive whose range is
+less than a revolution (seed 003's joints) sweeps a few periods: ``--periods 48 --revs 0.1``.
+The table (``cogging_table.csv``) is what the controller's ``[cogging] file`` loads, with the
+same ``periods``. The dominant harmonic is reported as amplitude * sin(periods * theta_M +
+phase), fitted by least squares on the table at that harmonic.
 """
 
 from __future__ import annotations
@@ -41,7 +44,10 @@ def register(subs: argparse._SubParsersAction) -> None:
     add_common_arguments(p)
     p.add_argument("--revs", type=float, default=1.0, help="motor revolutions per direction")
     p.add_argument("--speed", type=float, default=0.5, help="motor speed, rad/s (default 0.5)")
-    p.add_argument("--bins", type=int, default=1024, help="table entries per revolution")
+    p.add_argument("--bins", type=int, help="table entries per period (default 1024 per "
+                   "revolution, 32 per period when --periods > 1)")
+    p.add_argument("--periods", type=int, default=1,
+                   help="cogging periods per motor revolution the table spans one of (default 1)")
     p.set_defaults(func=main)
 
 
@@ -62,14 +68,17 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
         rig.step(rig.iq_for(pid.update(th_ref, w, now.motor_angle, now.motor_speed)))
 
 
-def table(model: Any, data: dict[str, np.ndarray], bins: int) -> np.ndarray:
-    """Cogging torque per motor-angle bin, averaged over the directions (N m at the motor)."""
+def table(model: Any, data: dict[str, np.ndarray], bins: int, periods: int = 1) -> np.ndarray:
+    """Cogging torque per bin of one period, averaged over the directions (N m at the motor)."""
+    span = TWO_PI / periods
     per_dir = []
     for _, d in segments(data):
         m = d["phase"] == 1
         tau = torque_motor(model, {k: v[m] for k, v in d.items()})
-        idx = np.floor((d["motor_angle"][m] % TWO_PI) / TWO_PI * bins).astype(int) % bins
-        r = tau - np.median(tau)
+        th = d["motor_angle"][m]
+        trend = np.polyval(np.polyfit(th, tau, 2), th) if th.size > 3 else np.median(tau)
+        idx = np.floor((th % span) / span * bins).astype(int) % bins
+        r = tau - trend
         s = np.bincount(idx, r, bins)
         c = np.bincount(idx, None, bins)
         per_dir.append(np.where(c > 0, s / np.maximum(c, 1), np.nan))
@@ -83,16 +92,22 @@ def table(model: Any, data: dict[str, np.ndarray], bins: int) -> np.ndarray:
 
 def main(args: argparse.Namespace) -> int:
     ctx = context(args, "cogging")
-    if args.revs < 1 or args.speed <= 0 or args.bins < 16:
-        raise UsageError("--revs must be >= 1 (the table spans a revolution), --speed > 0, "
-                         "--bins >= 16")
-    plan = {"revs": args.revs, "speed": args.speed, "bins": args.bins}
+    periods = args.periods
+    bins = args.bins if args.bins is not None else (1024 if periods == 1 else 32)
+    if not 1 <= periods <= 1000 or args.speed <= 0 or bins < 16:
+        raise UsageError("--periods must be in 1..1000, --speed > 0, --bins >= 16")
+    if args.revs * periods < min(periods, 4):
+        raise UsageError(f"--revs {args.revs:g} sweeps {args.revs * periods:g} cogging periods: "
+                         f"the table needs {min(periods, 4)} (a revolution for --periods 1)")
+    plan = {"revs": args.revs, "speed": args.speed, "bins": bins, "periods": periods}
     path, plan = run_plan(ctx, plan, lambda p: 2, run_segment)
-    tab = table(ctx.cfg.model, load_data(path, "cogging"), plan["bins"])
+    periods = plan.get("periods", 1)
+    tab = table(ctx.cfg.model, load_data(path, "cogging"), plan["bins"], periods)
     spec = np.fft.rfft(tab)
     k = int(np.argmax(np.abs(spec[1:]))) + 1
-    angles = (np.arange(plan["bins"]) + 0.5) * TWO_PI / plan["bins"]
-    x = np.column_stack([np.sin(k * angles), np.cos(k * angles)])
+    span = TWO_PI / periods
+    angles = (np.arange(plan["bins"]) + 0.5) * span / plan["bins"]
+    x = np.column_stack([np.sin(k * periods * angles), np.cos(k * periods * angles)])
     (sa, ca), *_ = np.linalg.lstsq(x, tab, rcond=None)
     amp, phase = float(np.hypot(sa, ca)), float(np.arctan2(ca, sa))
     if not (math.isfinite(amp) and amp < 1.0):
@@ -101,7 +116,8 @@ def main(args: argparse.Namespace) -> int:
     np.savetxt(out, np.column_stack([angles, tab]), delimiter=",",
                header="motor_angle_rad,torque_nm_at_motor", comments="")
     ctx.files["table"] = str(out)
-    res = {"cogging_amplitude": amp, "cogging_periods": k, "cogging_phase": phase,
+    res = {"cogging_amplitude": amp, "cogging_periods": k * periods, "cogging_phase": phase,
+           "table_periods": periods,
            "rms": float(np.std(tab)), "rms_beyond_harmonic": float(np.std(tab - x @ (sa, ca))),
            "bins": plan["bins"], "unit": "N m at the motor"}
 
@@ -110,13 +126,14 @@ def main(args: argparse.Namespace) -> int:
         ax.plot(angles, tab, lw=0.8)
         ax.set_xlabel("motor angle, rad")
         ax.set_ylabel("cogging torque at the motor, N m")
-        ax.set_title(f"dominant: {k} periods/rev, amplitude {amp:.3g} N m")
+        ax.set_title(f"dominant: {k * periods} periods/rev, amplitude {amp:.3g} N m")
         ax.grid(True)
 
     plot(ctx, "cogging", draw)
     mo = ctx.plant.motor
     truth = ({"cogging_amplitude": mo.cogging_amplitude, "cogging_periods": mo.cogging_periods}
              if mo.cogging_amplitude else None)
-    text = [f"cogging: dominant {k} periods per revolution, amplitude {amp:.4g} N m at the "
-            f"motor, table RMS {res['rms']:.3g} N m ({plan['bins']} bins) in {out}"]
+    text = [f"cogging: dominant {k * periods} periods per revolution, amplitude {amp:.4g} N m "
+            f"at the motor, table RMS {res['rms']:.3g} N m ({plan['bins']} bins over one of "
+            f"{periods} periods per revolution) in {out}"]
     return report(ctx, res, truth, text)
