@@ -246,8 +246,10 @@ class Rig:
         while True:
             msg = self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
             if msg is None:
-                raise BusError(f"no feedback from drive node {self.client.profile.node_id} "
-                               f"within {timeout:g} s")
+                where = "in the HIL's tick" if self.hil is not None else f"within {timeout:g} s"
+                raise BusError(f"no complete feedback from drive node "
+                               f"{self.client.profile.node_id} {where} "
+                               f"({self.client.waiting_for()})")
             if self.client.feed(msg):
                 return self.client.fb
 
@@ -348,8 +350,13 @@ class Rig:
 
     @contextmanager
     def session(self) -> Iterator[Rig]:
-        """Enabled drive; a safe stop on any error or Ctrl-C, then disable."""
-        self.start()
+        """Enabled drive; a safe stop on any error or Ctrl-C, then disable (the buses are
+        released on every exit, a failed start included)."""
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
         try:
             yield self
         except (KeyboardInterrupt, JointsenseError):
