@@ -177,6 +177,18 @@ def test_chirp_agrees_with_analyze_on_bandwidth(name, extra, tmp_path, capsys) -
     assert abs(out["error_pct"]["bandwidth_hz"]) < 10.0
 
 
+def test_artisan_chirp_bandwidth_is_past_the_grid_and_its_resonance_agrees(tmp_path,
+                                                                          capsys) -> None:
+    """ARTISAN's loop (seed 001) is faster than a 1 kHz loop resolves: both the sweep and
+    analyze give only lower bounds for its bandwidth, so the closed-loop peak is compared."""
+    assert main(["characterise", "chirp", "--preset", "artisan", "--json", "--no-plot",
+                 "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["results"]["bandwidth_limited"] and out["results"]["saturated_pct"] < 0.5
+    assert "bandwidth_hz" not in out["error_pct"]
+    assert abs(out["error_pct"]["resonance_hz"]) < 10.0
+
+
 def _one_line_exit_2(argv: list[str], capsys) -> str:
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()

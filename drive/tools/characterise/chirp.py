@@ -5,8 +5,10 @@ rig with the link held (the HIL clamps its output; on a real drive, clamp the li
 torque demand is a logarithmic chirp ``--f0`` to ``--f1`` Hz of ``--amplitude`` N m over
 ``--duration`` s. The FRF from demand to measured torque is the ratio of their spectra over the
 sweep (averaged in log-spaced bins); its -3 dB bandwidth and peak are compared with the
-prediction of ``jointsense analyze`` (link fixed). In the CSV, ``w_target`` carries the
-torque demand and ``pi`` the measured torque (N m at the link). A model
+prediction of ``jointsense analyze`` (link fixed). A bandwidth past both the sweep and the
+prediction's grid (seed 001's ARTISAN loop at 1 kHz) is two lower bounds, not compared.
+In the CSV, ``w_target`` carries the torque demand and ``pi`` the measured torque (N m at
+the link). A model
 K (tau_z s + 1) w^2 / (s^2 + 2 zeta w s + w^2) times the loop's dead time is fitted to the FRF
 (scipy.optimize.least_squares) and plotted beside it and the prediction. A current that
 saturates makes the loop nonlinear: the run warns above 0.5 % of the ticks.
@@ -202,10 +204,14 @@ def main(args: argparse.Namespace) -> int:
                 "f_n_hz": fit["x"][2] / (2 * np.pi), "zeta": fit["x"][3]},
         "amplitude": amp, "f0": args.f0, "f1": f1,
         "saturated_pct": 100.0 * run["_saturated"][0] / max(1, len(t_des)),
+        # the FRF stays above -3 dB to the sweep's last bin: the bandwidth is a lower bound
+        "bandwidth_limited": bool(fit["bandwidth_hz"] >= 0.999 * fit["f"][-1]),
     }
     truth = None
     if pred is not None:
-        truth = {"bandwidth_hz": pred["bandwidth_hz"]}
+        truth = {}
+        if not (results["bandwidth_limited"] and pred["bandwidth_limited"]):
+            truth["bandwidth_hz"] = pred["bandwidth_hz"]  # two lower bounds: not compared
         if math.isfinite(pred["resonance_hz"]) and math.isfinite(fit["resonance_hz"]):
             truth["resonance_hz"] = pred["resonance_hz"]
 
@@ -226,8 +232,12 @@ def main(args: argparse.Namespace) -> int:
         ax.legend()
 
     plot(ctx, "chirp", draw)
+    above = " or more (past the sweep)" if results["bandwidth_limited"] else ""
     text = [f"chirp ({cfg.controller.kind}): closed-loop bandwidth {fit['bandwidth_hz']:.4g} Hz"
-            f", resonance {fit['resonance_hz']:.4g} Hz"]
+            f"{above}, resonance {fit['resonance_hz']:.4g} Hz"]
+    if truth is not None and "bandwidth_hz" not in truth:
+        text.append(f"  bandwidth: past the sweep and past analyze's grid "
+                    f"({pred['bandwidth_hz']:.4g} Hz or more): not compared")
     if results["saturated_pct"] > 0.5:  # a saturated loop is not the linear loop analysed
         text.append(f"warning: the current saturated in {results['saturated_pct']:.1f} % of "
                     "the ticks; lower --amplitude")
