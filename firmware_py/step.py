@@ -17,17 +17,26 @@ from firmware_py.config import ControllerConfig
 from firmware_py.controllers import TorqueInput, make_torque_loop
 from firmware_py.friction import CoggingFeedforward, feedforward_from_config
 from firmware_py.fxmath import CosTable, sat, sign
+from firmware_py.modes import (
+    DISABLED,
+    ENABLED,
+    FAULT,
+    FAULT_DRIVE,
+    FAULT_OVERSPEED,
+    FAULT_OVERTRAVEL,
+    FAULT_TORQUE,
+    RUNNING,
+    advance_mode,
+)
 from firmware_py.observers import ObserverInput, make_observer, resolved_kind
 from firmware_py.observers.backlash import BacklashTorque
 from firmware_py.observers.phase_current import PhaseCurrentTorque
 from firmware_py.safety import live_speed_limit
 
-DISABLED, ENABLED, RUNNING, FAULT = 0, 1, 2, 3
 INF = math.inf
 TAPER_S = 0.02  # s, time constant of the approach to the speed limit
 MODE_NAMES = ("disabled", "enabled", "running", "fault")
 REACTIONS = ("none", "compliant", "float", "stop_hold", "retract")
-FAULT_DRIVE, FAULT_OVERTRAVEL, FAULT_OVERSPEED, FAULT_TORQUE = 1, 2, 4, 8
 STALL_MIN_SPEED = 0.1  # rad/s of reference speed below which a stall is not judged
 
 
@@ -201,28 +210,13 @@ class Controller:
         if self.backlash is not None:  # seed 000 eq. 2.16 add-on
             tau_d_hat += self.backlash.update(x.bl, inp)
 
-        # state machine: disabled -> enabled (hold) -> running (track); fault latches
-        if fb.drive_fault:
-            x.fault |= FAULT_DRIVE
+        # state machine (firmware_py.modes): disabled -> enabled -> running; faults latch
+        faults = FAULT_DRIVE if fb.drive_fault else 0
         if theta_l < self.pos_min - self.overtravel or theta_l > self.pos_max + self.overtravel:
-            x.fault |= FAULT_OVERTRAVEL
+            faults |= FAULT_OVERTRAVEL
         if abs(omega_l) > 1.5 * self.speed_limit:
-            x.fault |= FAULT_OVERSPEED
-        if x.fault and sp.clear_fault and not fb.drive_fault:
-            x.fault = 0
-            x.mode = DISABLED
-        if x.fault:
-            x.mode = FAULT
-        elif not sp.enable:
-            x.mode = DISABLED
-        elif x.mode in (DISABLED, FAULT):
-            x.mode = ENABLED
-            x.ref_pos, x.ref_vel, x.goal = theta_l, 0.0, theta_l
-            x.collision, x.reaction, x.reaction_ticks, x.enabled_ticks = False, 0, 0, 0
-        elif sp.run:
-            x.mode = RUNNING
-        else:
-            x.mode = ENABLED
+            faults |= FAULT_OVERSPEED
+        advance_mode(x, sp, fb.drive_fault, faults, theta_l, 0.0)
 
         # collision detection: threshold with hysteresis, raised with speed, with the recent
         # reference acceleration (inertia error) and, while moving, with the friction that the

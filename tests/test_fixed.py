@@ -11,6 +11,7 @@ import pytest
 import firmware_py.fixed as fixed_pkg
 from drive.cli import main
 from drive.tools.bench.fixedpoint import shadow_demo
+from firmware_py import modes
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import ConfigError
 from firmware_py.fixed import FixedController
@@ -29,6 +30,7 @@ from firmware_py.step import Command, Controller, Feedback, Setpoint, make_contr
 from firmware_py.tomlconf import replace
 
 FIXED_DIR = str(Path(fixed_pkg.__file__).parent)
+MODES_FILE = modes.__file__
 
 
 def _floats_in(obj, seen: set[int]) -> list[str]:
@@ -73,7 +75,8 @@ def _trace_floats(fn, *args) -> int:
         return local
 
     def global_(frame, event, arg):
-        if frame.f_code.co_filename.startswith(FIXED_DIR):
+        if frame.f_code.co_filename.startswith(FIXED_DIR) or \
+                frame.f_code.co_filename == MODES_FILE:  # the state machine both steps share
             frame.f_trace_opcodes = True
             return local
         return None

@@ -37,8 +37,7 @@ from firmware_py.fixed.q import (
     to_word,
     word,
 )
-from firmware_py.observers import resolved_kind
-from firmware_py.step import (
+from firmware_py.modes import (
     DISABLED,
     ENABLED,
     FAULT,
@@ -46,6 +45,10 @@ from firmware_py.step import (
     FAULT_OVERSPEED,
     FAULT_OVERTRAVEL,
     RUNNING,
+    advance_mode,
+)
+from firmware_py.observers import resolved_kind
+from firmware_py.step import (
     TAPER_S,
     Command,
     Controller,
@@ -230,28 +233,13 @@ class FixedCore:
             x.obs_ready = True
         tau_d_hat = self.observer.update(alu, x.obs, inp)
 
-        if fb.drive_fault:
-            x.fault |= FAULT_DRIVE
+        faults = FAULT_DRIVE if fb.drive_fault else 0
         if theta_l < self.travel_min or theta_l > self.travel_max:
-            x.fault |= FAULT_OVERTRAVEL
+            faults |= FAULT_OVERTRAVEL
         abs_omega_l = -omega_l if omega_l < 0 else omega_l
         if abs_omega_l > self.fault_speed:
-            x.fault |= FAULT_OVERSPEED
-        if x.fault and sp.clear_fault and not fb.drive_fault:
-            x.fault = 0
-            x.mode = DISABLED
-        if x.fault:
-            x.mode = FAULT
-        elif not sp.enable:
-            x.mode = DISABLED
-        elif x.mode in (DISABLED, FAULT):
-            x.mode = ENABLED
-            x.ref_pos, x.ref_vel, x.goal = theta_l, 0, theta_l
-            x.collision, x.reaction, x.reaction_ticks, x.enabled_ticks = False, 0, 0, 0
-        elif sp.run:
-            x.mode = RUNNING
-        else:
-            x.mode = ENABLED
+            faults |= FAULT_OVERSPEED
+        advance_mode(x, sp, fb.drive_fault, faults, theta_l, 0)
 
         # collision threshold: speed, recent reference acceleration, uncovered friction
         abs_omega_m = -omega_m if omega_m < 0 else omega_m

@@ -1,0 +1,34 @@
+"""The step's state machine, shared by the float step and its fixed-point twin.
+
+disabled -> enabled (hold where the link is) -> running (track); a fault latches until a
+clear request while the drive reports none. Flags and integers only: the angle that seeds the
+hold is passed through in the caller's number type (a word in the fixed-point twin)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+DISABLED, ENABLED, RUNNING, FAULT = 0, 1, 2, 3
+FAULT_DRIVE, FAULT_OVERTRAVEL, FAULT_OVERSPEED, FAULT_TORQUE = 1, 2, 4, 8
+
+
+def advance_mode(x: Any, sp: Any, drive_fault: bool, new_faults: int, hold: Any,
+                 zero: Any) -> None:
+    """Latch ``new_faults`` into ``x.fault`` and take ``x.mode`` one tick on; entering the
+    enabled hold sets the reference to ``hold`` at rest (``zero`` speed)."""
+    x.fault |= new_faults
+    if x.fault and sp.clear_fault and not drive_fault:
+        x.fault = 0
+        x.mode = DISABLED
+    if x.fault:
+        x.mode = FAULT
+    elif not sp.enable:
+        x.mode = DISABLED
+    elif x.mode in (DISABLED, FAULT):
+        x.mode = ENABLED
+        x.ref_pos, x.ref_vel, x.goal = hold, zero, hold
+        x.collision, x.reaction, x.reaction_ticks, x.enabled_ticks = False, 0, 0, 0
+    elif sp.run:
+        x.mode = RUNNING
+    else:
+        x.mode = ENABLED
