@@ -433,6 +433,16 @@ class Context:
         return Path(self.args.resume) if self.args.resume else self.out / f"{self.sub}.csv"
 
 
+def add_subcommand(subs: argparse._SubParsersAction, name: str, help_: str,
+                   doc: str | None) -> argparse.ArgumentParser:
+    """The parser of ``characterise NAME``: its module docstring as the description, and the
+    arguments every run shares."""
+    p = subs.add_parser(name, help=help_, description=doc,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_arguments(p)
+    return p
+
+
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
     """Bus, configuration, limits and output flags shared by every sub-subcommand."""
     add_bus_arguments(p)

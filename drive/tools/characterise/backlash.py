@@ -20,7 +20,7 @@ from drive.errors import UsageError
 from drive.tools.characterise import (
     PositionPID,
     Rig,
-    add_common_arguments,
+    add_subcommand,
     check_plausible,
     cogging_torque,
     context,
@@ -37,9 +37,7 @@ SETTLE_S = 0.2  # s after each reversal left out of the fit
 
 
 def register(subs: argparse._SubParsersAction) -> None:
-    p = subs.add_parser("backlash", help="backlash with the output held",
-                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p)
+    p = add_subcommand(subs, "backlash", "backlash with the output held", __doc__)
     p.add_argument("--cycles", type=int, default=3, help="back-and-forth cycles (default 3)")
     p.add_argument("--torque", type=float, default=0.1,
                    help="reversal torque, N m at the motor (default 0.1)")

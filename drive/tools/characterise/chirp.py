@@ -26,7 +26,7 @@ import numpy as np
 from drive.errors import ConfigError, UsageError
 from drive.tools.characterise import (
     Rig,
-    add_common_arguments,
+    add_subcommand,
     context,
     load_data,
     plot,
@@ -46,9 +46,7 @@ BREAKAWAY_MULTIPLE = 3.0
 
 
 def register(subs: argparse._SubParsersAction) -> None:
-    p = subs.add_parser("chirp", help="closed-loop torque FRF by a swept sine, link held",
-                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p)
+    p = add_subcommand(subs, "chirp", "closed-loop torque FRF by a swept sine, link held", __doc__)
     p.add_argument("--preset", choices=sorted(PRESETS),
                    help="a seed paper's joint and its controller (HIL)")
     p.add_argument("--amplitude", type=float, help="N m at the link (default 1 %% of the "

@@ -24,7 +24,7 @@ from drive.tools.characterise import (
     Implausible,
     PositionPID,
     Rig,
-    add_common_arguments,
+    add_subcommand,
     context,
     load_data,
     plot,
@@ -39,9 +39,7 @@ RAMP_S = 0.5  # speed ramp at the start of a sweep, left out of the table
 
 
 def register(subs: argparse._SubParsersAction) -> None:
-    p = subs.add_parser("cogging", help="cogging torque table over the motor angle",
-                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p)
+    p = add_subcommand(subs, "cogging", "cogging torque table over the motor angle", __doc__)
     p.add_argument("--revs", type=float, default=1.0, help="motor revolutions per direction")
     p.add_argument("--speed", type=float, default=0.5, help="motor speed, rad/s (default 0.5)")
     p.add_argument("--bins", type=int, help="table entries per period (default 1024 per "

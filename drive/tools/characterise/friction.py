@@ -30,7 +30,7 @@ from drive.tools.characterise import (
     Implausible,
     Rig,
     SpeedPI,
-    add_common_arguments,
+    add_subcommand,
     check_plausible,
     context,
     finite,
@@ -50,10 +50,8 @@ SETTLE_S = 0.2  # plateau settle time after the cruise starts (steady_plateaus s
 
 
 def register(subs: argparse._SubParsersAction) -> None:
-    p = subs.add_parser("friction", help="friction sweep and fits (results file for the "
-                        "controller)", description=__doc__,
-                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p)
+    p = add_subcommand(subs, "friction", "friction sweep and fits (results file for the "
+                        "controller)", __doc__)
     p.add_argument("--speeds", type=float, nargs=2, default=(0.1, 3.0), metavar=("MIN", "MAX"),
                    help="link speed range, rad/s (default 0.1 3)")
     p.add_argument("--n-speeds", type=int, default=10, help="grid points (geometric, default 10)")

@@ -26,7 +26,7 @@ from drive.tools.characterise import (
     Implausible,
     Rig,
     SpeedPI,
-    add_common_arguments,
+    add_subcommand,
     check_plausible,
     cogging_torque,
     context,
@@ -43,10 +43,8 @@ MAX_OFFSET_DEG = 10.0  # a larger angle offset means a mis-zeroed load encoder: 
 
 
 def register(subs: argparse._SubParsersAction) -> None:
-    p = subs.add_parser("gravity", help="gravity torque, angle offset and sign by a slow "
-                        "bidirectional sweep", description=__doc__,
-                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p)
+    p = add_subcommand(subs, "gravity", "gravity torque, angle offset and sign by a slow "
+                        "bidirectional sweep", __doc__)
     p.add_argument("--sweep", type=float, default=75.0, help="+-sweep, deg (default 75)")
     p.add_argument("--speed", type=float, default=0.3,
                    help="link speed of the sweep, rad/s (default 0.3)")

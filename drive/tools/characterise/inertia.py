@@ -23,7 +23,7 @@ from drive.tools.characterise import (
     Implausible,
     Rig,
     SpeedPI,
-    add_common_arguments,
+    add_subcommand,
     brake,
     check_plausible,
     context,
@@ -42,9 +42,7 @@ ROOM_DEG = 60.0  # the steps start from this far on the other side
 
 
 def register(subs: argparse._SubParsersAction) -> None:
-    p = subs.add_parser("inertia", help="inertia and damping from torque steps",
-                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p)
+    p = add_subcommand(subs, "inertia", "inertia and damping from torque steps", __doc__)
     p.add_argument("--reps", type=int, default=2, help="steps per direction (default 2)")
     p.add_argument("--speed", type=float, default=0.3,
                    help="link speed before the step, rad/s (default 0.3)")

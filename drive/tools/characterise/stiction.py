@@ -27,7 +27,7 @@ from drive.tools.characterise import (
     Implausible,
     Rig,
     SpeedPI,
-    add_common_arguments,
+    add_subcommand,
     check_plausible,
     cogging_torque,
     context,
@@ -48,9 +48,7 @@ AFTER_S = 0.1  # ramp continues this long after motion is seen (the onset fit's 
 
 
 def register(subs: argparse._SubParsersAction) -> None:
-    p = subs.add_parser("stiction", help="breakaway torque by slow torque ramps",
-                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p)
+    p = add_subcommand(subs, "stiction", "breakaway torque by slow torque ramps", __doc__)
     p.add_argument("--side", choices=("motor", "load"), default="motor",
                    help="ramp from the motor or from the load side (load: HIL only)")
     p.add_argument("--reps", type=int, default=3, help="ramps per direction (default 3)")
