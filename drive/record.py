@@ -19,7 +19,7 @@ from firmware_py.step import Command, Feedback, Setpoint
 FEEDBACK_COLS = ("motor_angle", "motor_speed", "iq", "load_angle", "phase_current", "drive_fault")
 COMMAND_COLS = ("iq_ref", "mode", "tau_d_hat", "tau_m", "theta_l", "omega_l", "ref_pos",
                 "ref_vel", "ref_acc", "tau_ff_fric", "tau_ff_grav", "position_error",
-                "collision", "speed_limited", "saturated", "reaction", "fault")
+                "threshold", "collision", "speed_limited", "saturated", "reaction", "fault")
 TRUTH_COLS = ("true_load_angle", "true_motor_torque", "true_tau_d", "true_tau_d_peak",
               "true_contact_force", "true_contact")
 COLUMNS = ("tick", "t", "sp_position", *FEEDBACK_COLS,

@@ -82,6 +82,7 @@ class Command:
     tau_des: float = math.nan  # N m, a torque loop's demand (nan under impedance control)
     tau_meas: float = math.nan  # N m, the torque that loop measures
     position_error: float = 0.0
+    threshold: float = 0.0  # N m at the link: this tick's collision threshold on |tau_d_hat|
     collision: bool = False
     speed_limited: bool = False
     saturated: bool = False
@@ -328,6 +329,7 @@ class Controller:
         cmd.tau_ff_fric, cmd.tau_ff_grav = tau_f, tau_g
         cmd.tau_des, cmd.tau_meas = tau_des, tau_meas
         cmd.position_error = x.ref_pos - theta_l
+        cmd.threshold = thr
         cmd.collision = x.collision
         cmd.speed_limited = speed_limited
         cmd.saturated = iq_sat != iq_ref

@@ -194,6 +194,27 @@ def test_floor_rule() -> None:
     assert residual_floor(x) == pytest.approx(2.0 + K_RMS * math.sqrt(1.5))
     with pytest.raises(ConfigError):
         residual_floor(np.array([1.0, math.nan]))
+    # what the step's own allowance covers is not counted again
+    e = np.array([0.0, 0.5, 1.0, 0.0])
+    assert residual_floor(x, np.array([1.0, 1.5, 0.0, 0.5])) == pytest.approx(
+        1.0 + K_RMS * math.sqrt(float(np.mean(e * e))))
+
+
+def test_calibrated_floor_does_not_trigger_on_the_free_motion_it_came_from() -> None:
+    """The rule's floor, with the allowance subtracted, is the floor the step needs: the same
+    free motion (another noise seed) then runs without a collision, and the floor is below the
+    old rule's max |tau_d_hat| + 3 rms."""
+    from drive.sim import run_in_process
+    from drive.tools.commission.floors import calibrate_floors, free_motion
+    from firmware_py.tomlconf import replace
+
+    cfg, plant = ControllerConfig(), load_plant()
+    cfg = replace(cfg, {"loop": {"use_load_encoder": False}, "observer": {"kind": "lpf_dob"}})
+    floor = calibrate_floors(cfg, plant, observers=("lpf_dob",), seconds=3.0)["lpf_dob"]
+    run = run_in_process(replace(plant, {"simulation": {"seed": 77}}),
+                         replace(cfg, {"collision": {"floors": {"lpf_dob": floor}}}),
+                         free_motion(3.0))
+    assert not run.loop.faulted and run.loop.stats.first_collision_tick < 0
 
 
 def _ci_plants() -> list[dict]:

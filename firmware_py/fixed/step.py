@@ -92,6 +92,7 @@ class FixedCommand:
     tau_ff_fric: int = 0  # TQ_M
     tau_ff_grav: int = 0  # TQ_L
     position_error: int = 0  # ANG_L
+    threshold: int = 0  # TQ_L
     collision: bool = False
     speed_limited: bool = False
     saturated: bool = False
@@ -341,6 +342,7 @@ class FixedCore:
         cmd.ref_pos, cmd.ref_vel, cmd.ref_acc = x.ref_pos, x.ref_vel, ref_acc
         cmd.tau_ff_fric, cmd.tau_ff_grav = tau_f, tau_g
         cmd.position_error = alu.sub(x.ref_pos, theta_l)
+        cmd.threshold = thr
         cmd.collision = x.collision
         cmd.speed_limited = speed_limited
         cmd.saturated = iq_sat != iq_ref
@@ -393,6 +395,7 @@ class FixedController:
         cmd.tau_ff_fric = to_float(c.tau_ff_fric, TQ_M.frac)
         cmd.tau_ff_grav = to_float(c.tau_ff_grav, TQ_L.frac)
         cmd.position_error = to_float(c.position_error, ANG_L.frac)
+        cmd.threshold = to_float(c.threshold, TQ_L.frac)
         cmd.collision, cmd.speed_limited, cmd.saturated = c.collision, c.speed_limited, \
             c.saturated
         cmd.reaction, cmd.fault = c.reaction, c.fault
