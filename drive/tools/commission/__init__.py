@@ -253,8 +253,8 @@ def model_toml(model: dict[str, Any], stderr: dict[str, float]) -> str:
             lines.append(f"{k} = {_value(v)}{note}")
     floors = model.get("collision", {}).get("floors", {})
     if floors:
-        lines.append("\n[collision.floors]  # N m at the link: max|tau_d_hat| + 3 rms, free "
-                     "motion (docs/commissioning.md)")
+        lines.append("\n[collision.floors]  # N m at the link: peak + 3 rms of |tau_d_hat| "
+                     "past the step's allowance, free motion (docs/commissioning.md)")
         lines += [f"{k} = {_value(float(v))}" for k, v in floors.items()]
     return "\n".join(lines) + "\n"
 
