@@ -252,3 +252,21 @@ def test_commission_a_seeded_small_draw(tmp_path: Path) -> None:
                                             cfg.collision.floors[resolved_kind(cfg)])
     report = (tmp_path / "plant001" / "report.md").read_text()
     assert "## gravity" in report and "gravity/gravity.png" in report
+
+
+def test_end_to_end_summary_counts_the_plants_and_names_the_misses() -> None:
+    from drive.tools.bench.accuracy import OUR_BAR, TARGETS
+
+    good = {k: 0.4 * v for k, v in OUR_BAR.items()}
+    bad = dict(good, impact_torque_error_pct=3 * TARGETS["impact_torque_error_pct"])
+
+    def plant(m: dict, ok: bool) -> dict:
+        return {"load_encoder": {"best": "flex_kf", "meets_thesis": ok, "meets_our_bar": ok,
+                                 "worst": {"flex_kf": m}, "false_triggers": {"flex_kf": 0}}}
+
+    e = bench.end_to_end({0: plant(good, True), 3: plant(bad, False), 7: plant(good, True)})
+    le = e["load_encoder"]
+    assert le["plants"] == 3 and le["best_meets_thesis"] == 2
+    assert le["misses"] == [{"plant": 3, "best": "flex_kf",
+                             "over_thesis": ["impact_torque_error_pct"]}]
+    assert le["median_plant_meets_our_bar"]  # the median plant is a good one

@@ -88,7 +88,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     com.add_argument("--workers", type=int, help="processes (default: the CPU count)")
     com.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address")
     com.add_argument("--keep", type=Path, metavar="DIR",
-                     help="keep each plant's commissioning folder (reports, PNGs) in DIR")
+                     help="keep each plant's commissioning folder (reports, PNGs) in DIR; "
+                     "a rerun with the same DIR resumes from the stored steps")
+    com.add_argument("--accuracy-phases", type=int, default=4, metavar="K",
+                     help="end to end: the accuracy scenarios on each commissioned plant at K "
+                     "contact phases (default 4; 0 skips them)")
     com.set_defaults(func=run_commission)
 
 
@@ -148,13 +152,15 @@ def run_commission(args: argparse.Namespace) -> int:
 
     if args.plants < 1 or (args.workers is not None and args.workers < 1):
         raise UsageError("--plants and --workers must be >= 1")
+    if args.accuracy_phases < 0:
+        raise UsageError("--accuracy-phases must be >= 0")
     import sys
 
     def progress(done: int, total: int) -> None:
         print(f"bench commission: {done}/{total} plants", file=sys.stderr, flush=True)
 
     res = cb.run(args.plants, args.seed, workers=args.workers, scheduler=args.scheduler,
-                 keep=args.keep, progress=progress)
+                 keep=args.keep, progress=progress, accuracy_phases=args.accuracy_phases)
     if args.json:
         print(json.dumps(_jsonable(res), indent=2))
     else:

@@ -311,13 +311,13 @@ def push_window(scen: Scenario, plant: PlantParams) -> tuple[float, float, float
     return mid - half, mid + half, p.torque
 
 
-def job(task: tuple[str, str, str, dict[str, Any] | None, float, bool,
-                    dict[str, float]]) -> dict[str, float]:
+def job(task: tuple[Any, ...]) -> dict[str, float]:
     """One run of the benchmark and its figures (a process-pool task):
-    (scenario, sensor set, observer, plant draw, contact phase, short, floors)."""
-    name, sset, kind, draw, phase, short, floors = task
+    (scenario, sensor set, observer, plant draw, contact phase, short, floors[, base config])."""
+    name, sset, kind, draw, phase, short, floors = task[:7]
+    base = task[7] if len(task) > 7 else None
     plant = bench_plant(sset, draw)
-    cfg = bench_config(kind, sset, floors=floors)
+    cfg = bench_config(kind, sset, base=base, floors=floors)
     scen = scenarios(short)[name]
     if name in ("free_hand", "device"):
         c = scen.plant["contact"]
@@ -453,10 +453,50 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
                       "truth": "HIL tau_d at 10 kHz (raw) and its mean over each 1 ms tick",
                       "estimate": "cmd tau_d_hat at 1 kHz",
                       "impact": f"link at {IMPACT_SPEED} m/s at {LEVER} m into hand_fingers",
-                      "floors": "drive.tools.commission.floors: max|tau_d_hat| + 3 rms on a "
-                                "free move of the nominal plant, per sensor set",
+                      "floors": "drive.tools.commission.floors: peak + 3 rms of |tau_d_hat| "
+                                "past the step's allowance on a free motion of the nominal "
+                                "plant, per sensor set",
                       "bar_value": "the worse of the worst phase and the median mismatch",
                       "short": short}}
+
+
+def on_plant(draw: dict[str, Any], base: ControllerConfig, phases: int = 4,
+             observers: tuple[str, ...] = OBSERVERS,
+             sensor_sets: tuple[str, ...] = tuple(SENSOR_SETS)) -> dict[str, Any]:
+    """The accuracy scenarios on one plant (``draw``: its tables) under a controller whose
+    model is ``base`` (a commissioned model.toml): the impacts at ``phases`` contact phases,
+    floors by the calibration rule on that plant, the worst phase per metric; per sensor set
+    the best observer and whether it meets the thesis's tolerances and our bar."""
+    out: dict[str, Any] = {}
+    for ss in sensor_sets:
+        cfg_ss = replace(base, {"loop": {"use_load_encoder": split_set(ss)[0]}})
+        plant = bench_plant(ss, draw)
+        res: dict[str, dict[str, Any]] = {}
+        for o in observers_for(ss, observers):
+            f = calibrate_floors(bench_config(o, ss, base=cfg_ss), plant, (o,))
+            fixed = {nm: job((nm, ss, o, draw, 0.0, False, f, cfg_ss))
+                     for nm in ("free_move", "push", "push_type1")}
+            per_phase = [_metrics_of({**fixed, **{nm: job((nm, ss, o, draw, j / phases, False,
+                                                           f, cfg_ss))
+                                                  for nm in ("free_hand", "device")}})
+                         for j in range(phases)]
+            w = {k: worst(k, [m[k] for m in per_phase]) for k in METRICS}
+            # one plant: the bars judge its worst phase (there is no mismatch draw to take
+            # the median of)
+            res[o] = {k: {"worst": v, "median_mismatch": v} for k, v in w.items()}
+            res[o]["false_triggers"] = int(fixed["free_move"]["false_trigger"]
+                                           + fixed["push"]["false_trigger"]
+                                           + sum(m["detection_delay_s"] < 0 for m in per_phase))
+        best = pick_best({o: {k: v for k, v in m.items() if k != "false_triggers"}
+                          for o, m in res.items()}, bars_of(ss))
+        m = res[best]
+        out[ss] = {"best": best, "meets_thesis": all(meets(m, TARGETS).values())
+                   and not m["false_triggers"],
+                   "meets_our_bar": all(meets(m, OUR_BAR).values()) and not m["false_triggers"],
+                   "worst": {o: {k: v["worst"] for k, v in r.items() if k != "false_triggers"}
+                             for o, r in res.items()},
+                   "false_triggers": {o: r["false_triggers"] for o, r in res.items()}}
+    return out
 
 
 def bar_value(m: dict[str, dict[str, float]], key: str) -> float:

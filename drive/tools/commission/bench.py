@@ -64,8 +64,9 @@ def plant_toml(tables: dict[str, Any]) -> str:
 
 
 def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
-                   keep: Path | None = None) -> dict[str, Any]:
-    """Commission one drawn plant; the errors in %, or the refusal's reason."""
+                   keep: Path | None = None, accuracy_phases: int = 0) -> dict[str, Any]:
+    """Commission one drawn plant; the errors in %, or the refusal's reason; with
+    ``accuracy_phases``, the accuracy scenarios on the plant under its model.toml."""
     from drive.tools.commission import Commissioning, commission, identified, truth_of
     from firmware_py.tomlconf import from_mapping
 
@@ -90,6 +91,12 @@ def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
         row["wall_s"] = time.perf_counter() - t0
         ident = identified(c.model)
         done = set(c.results)
+        if accuracy_phases and row["refused"] is None:
+            from drive.tools.bench.accuracy import on_plant
+            from firmware_py.config import load_config
+
+            row["accuracy"] = on_plant(tables, load_config(out / "model.toml"),
+                                       phases=accuracy_phases)
     step_of = {"coulomb": "friction", "viscous": "friction", "stiction": "stiction",
                "inertia": "inertia", "gravity": "gravity", "backlash": "backlash",
                "k_s": "backlash", "cogging": "cogging"}
@@ -104,8 +111,9 @@ def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
 
 def run(n: int, seed: int, base: ControllerConfig | None = None, workers: int | None = None,
         scheduler: str | None = None, keep: Path | None = None,
-        progress: Progress | None = None) -> dict[str, Any]:
-    """Draw and commission ``n`` plants (process pool, or a Dask cluster at ``scheduler``)."""
+        progress: Progress | None = None, accuracy_phases: int = 0) -> dict[str, Any]:
+    """Draw and commission ``n`` plants (process pool, or a Dask cluster at ``scheduler``);
+    with ``accuracy_phases``, the end-to-end accuracy on each commissioned plant too."""
     if n < 1:
         raise UsageError("--plants must be >= 1")
     rng = random.Random(seed)
@@ -113,21 +121,23 @@ def run(n: int, seed: int, base: ControllerConfig | None = None, workers: int | 
     base = base or ControllerConfig()
     t0 = time.perf_counter()
     if scheduler:
-        rows = _run_dask(draws, base, scheduler, keep, progress)
+        rows = _run_dask(draws, base, scheduler, keep, progress, accuracy_phases)
     else:
         w = max(1, min(workers or os.cpu_count() or 1, n))
         with concurrent.futures.ProcessPoolExecutor(max_workers=w) as pool:
-            futs = {pool.submit(commission_one, i, t, base, keep): i
+            futs = {pool.submit(commission_one, i, t, base, keep, accuracy_phases): i
                     for i, t in enumerate(draws)}
             rows = _collect(futs, n, concurrent.futures.as_completed(futs), progress)
     return summarise(rows, seed, time.perf_counter() - t0)
 
 
 def _run_dask(draws: list[dict[str, Any]], base: ControllerConfig, address: str,
-              keep: Path | None, progress: Progress | None) -> list[dict[str, Any]]:
+              keep: Path | None, progress: Progress | None,
+              accuracy_phases: int = 0) -> list[dict[str, Any]]:
     client, as_completed = connect(address)
     try:
-        futs = {client.submit(commission_one, i, t, base, keep, pure=False): i
+        futs = {client.submit(commission_one, i, t, base, keep, accuracy_phases,
+                              pure=False): i
                 for i, t in enumerate(draws)}
         return _collect(futs, len(draws), as_completed(list(futs)), progress)
     finally:
@@ -154,11 +164,37 @@ def summarise(rows: list[dict[str, Any]], seed: int, wall_s: float) -> dict[str,
             "within_bar_fraction": within / len(scored) if scored else None,
             "silently_wrong": sum(e > 2 * bar for e in errs)}
     walls = [r["wall_s"] for r in rows]
-    return {"plants": len(rows), "seed": seed, "wall_s": wall_s,
-            "commission_wall_s_median": statistics.median(walls) if walls else None,
-            "refusals": [{"plant": r["plant"], "reason": r["refused"]} for r in rows
-                         if r["refused"]],
-            "params": params, "rows": rows}
+    out = {"plants": len(rows), "seed": seed, "wall_s": wall_s,
+           "commission_wall_s_median": statistics.median(walls) if walls else None,
+           "refusals": [{"plant": r["plant"], "reason": r["refused"]} for r in rows
+                        if r["refused"]],
+           "params": params, "rows": rows}
+    acc = {r["plant"]: r["accuracy"] for r in rows if r.get("accuracy")}
+    if acc:
+        out["end_to_end"] = end_to_end(acc)
+    return out
+
+
+def end_to_end(acc: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Per sensor set: plants whose best observer meets the thesis's tolerances (the bar on
+    every plant), and the median plant (per metric, over the plants' best observers) against
+    our bar."""
+    from drive.tools.bench.accuracy import OUR_BAR, TARGETS, badness
+
+    res: dict[str, Any] = {}
+    for ss in next(iter(acc.values())):
+        best = [a[ss]["worst"][a[ss]["best"]] for a in acc.values()]
+        median = {k: statistics.median(badness(k, b[k]) for b in best) for k in OUR_BAR}
+        res[ss] = {"plants": len(acc),
+                   "best_meets_thesis": sum(a[ss]["meets_thesis"] for a in acc.values()),
+                   "median_plant": median,
+                   "median_plant_meets_our_bar": all(median[k] <= OUR_BAR[k] for k in OUR_BAR),
+                   "misses": [{"plant": i, "best": a[ss]["best"],
+                               "over_thesis": [k for k in TARGETS
+                                               if badness(k, a[ss]["worst"][a[ss]["best"]][k])
+                                               > TARGETS[k]]}
+                              for i, a in acc.items() if not a[ss]["meets_thesis"]]}
+    return res
 
 
 def format_table(res: dict[str, Any]) -> str:
@@ -176,4 +212,10 @@ def format_table(res: dict[str, Any]) -> str:
                      f"{f(p['worst_pct']):>9}{p['refused']:>9}{frac:>8}{p['silently_wrong']:>8}")
     for r in res["refusals"]:
         lines.append(f"  plant {r['plant']} refused: {r['reason']}")
+    for ss, e in res.get("end_to_end", {}).items():
+        lines.append(f"end to end, {ss}: the best observer meets the thesis's tolerances on "
+                     f"{e['best_meets_thesis']} of {e['plants']} commissioned plants; the median "
+                     f"plant {'meets' if e['median_plant_meets_our_bar'] else 'misses'} our bar")
+        for m in e["misses"]:
+            lines.append(f"  plant {m['plant']} ({m['best']}) over: {', '.join(m['over_thesis'])}")
     return "\n".join(lines)
