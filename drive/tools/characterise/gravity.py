@@ -7,8 +7,9 @@ is constant per direction (seed 000 eq. 2.3, 2.2 at constant speed); the fit
 
     k_t i_q - cogging = a cos(theta_L) + b sin(theta_L) + c_up [up] + c_down [down]
 
-(linear least squares) takes the friction as one constant per direction, so that neither the
-nominal model's gravity nor its friction enters. With tau_g = m g l_c cos(theta_L + theta_0):
+(linear least squares, on the means over each whole motor revolution, so that cogging averages
+out) takes the friction as one constant per direction, so that neither the nominal model's
+gravity nor its friction enters. With tau_g = m g l_c cos(theta_L + theta_0):
 m g l_c = i sqrt(a^2 + b^2), theta_0 = atan2(-b, a), and the sign of a says which way gravity
 pulls. (c_up - c_down) / 2 is the friction at the sweep speed, their mean an even offset.
 """
@@ -40,6 +41,7 @@ from drive.tools.characterise.fits import _cov_stderr
 
 SETTLE_S = 0.3  # s of cruise left out after the cruise starts
 MAX_OFFSET_DEG = 10.0  # a larger angle offset means a mis-zeroed load encoder: refused
+MIN_REVS = 16  # whole motor revolutions (both directions) for the fit on revolution means
 
 
 def register(subs: argparse._SubParsersAction) -> None:
@@ -64,6 +66,21 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     stroke(rig, pi, d * end, plan["speed"], 4.0)
 
 
+def revolution_means(motor_angle: np.ndarray, up: np.ndarray, *signals: np.ndarray
+                     ) -> tuple[np.ndarray, ...]:
+    """``up`` and ``signals`` averaged over each whole motor revolution per direction: a
+    cogging ripple not yet identified (or too fast to sample) averages out of the fit and of
+    its R^2. Partial revolutions (a cruise's ends) are dropped. A sweep of fewer than
+    MIN_REVS whole revolutions (a direct drive) is fitted sample by sample."""
+    key = np.floor(motor_angle / (2.0 * math.pi)).astype(np.int64) * 2 + up.astype(np.int64)
+    _, inv, n = np.unique(key, return_inverse=True, return_counts=True)
+    full = n >= 0.9 * np.median(n)
+    if full.sum() < MIN_REVS:
+        return (*signals, up)
+    means = [np.bincount(inv, v, n.size)[full] / n[full] for v in (up, *signals)]
+    return (*means[1:], means[0])
+
+
 def fit_gravity(model: Any, cog: Any, data: dict[str, np.ndarray]) -> dict[str, Any]:
     """The fit of the module docstring on the cruising samples (after SETTLE_S)."""
     w = data["w_target"]
@@ -79,6 +96,7 @@ def fit_gravity(model: Any, cog: Any, data: dict[str, np.ndarray]) -> dict[str, 
     if cog.active:
         tau = tau - cogging_torque(cog, data["motor_angle"][m], data["motor_speed"][m])
     up = (w[m] > 0).astype(float)
+    th, tau, up = revolution_means(data["motor_angle"][m], up, th, tau)
     x = np.column_stack([np.cos(th), np.sin(th), up, 1.0 - up])
     coef, *_ = np.linalg.lstsq(x, tau, rcond=None)
     resid = tau - x @ coef

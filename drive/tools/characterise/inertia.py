@@ -4,8 +4,10 @@ Seed 002 (table I): the speed loop brings the link to a steady speed, the drive 
 torque open loop (a level above stiction) and steps it up by ``--step``. ``fits.
 fit_inertia_step`` fits J w' + beta w = tau - tau_c sign(w) to each record in integrated form
 (the two torque levels separate J from tau_c). Motor side: J is J_M + J_L / i^2, the load-side
-inertia is i^2 times that. Gravity: the configured m g l cos(theta_L) / i (and [cogging]) is
-subtracted. A step whose fit fails is dropped with a note; a negative J or damping, or a J
+inertia is i^2 times that. Gravity: the configured m g l cos(theta_L) / i, [cogging] and the
+configured friction (Stribeck, viscous) are subtracted, so that beta is the configured viscous
+term plus what the fit finds beyond it, and a Stribeck slope near the step's speed cannot bias
+J. A step whose fit fails is dropped with a note; a negative J or damping, or a J
 whose spread over the steps is above 5 % (standard error), is refused.
 """
 
@@ -37,6 +39,7 @@ from drive.tools.characterise import (
     stroke,
     torque_motor,
 )
+from firmware_py.friction import feedforward_from_config
 
 ROOM_DEG = 60.0  # the steps start from this far on the other side
 
@@ -94,11 +97,16 @@ def main(args: argparse.Namespace) -> int:
             "duration": args.duration}
     path, plan = run_plan(ctx, plan, lambda p: 2 * p["reps"], run_segment)
     model = ctx.cfg.model
+    # the configured friction (the friction and stiction steps' fit when commissioning) is
+    # subtracted: a Stribeck slope near the step's speed would otherwise enter J and beta
+    fric = feedforward_from_config(ctx.cfg.friction)
+    friction = np.vectorize(fric.torque, otypes=[float])
     recs = []
     for _, d in segments(load_data(path, "inertia")):
         m = d["phase"] == 1
-        recs.append((d["t"][m], d["motor_speed"][m],
-                     torque_motor(model, {k: v[m] for k, v in d.items()}, ctx.cfg.cogging)))
+        w = d["motor_speed"][m]
+        recs.append((d["t"][m], w, torque_motor(model, {k: v[m] for k, v in d.items()},
+                                                ctx.cfg.cogging) - friction(w)))
     steps, kept, notes = [], [], []
     for k, r in enumerate(recs):
         try:
@@ -110,11 +118,15 @@ def main(args: argparse.Namespace) -> int:
         raise Implausible("inertia: no step could be fitted (" + "; ".join(notes) + ")")
     recs = kept
     j = np.array([s.params["j"] for s in steps])
-    beta = np.array([s.params["beta"] for s in steps])
+    beta_res = np.array([s.params["beta"] for s in steps])  # beyond the configured viscous
+    beta = beta_res + (fric.viscous if fric.enabled else 0.0)
     results: dict[str, Any] = {
         "j": float(j.mean()), "j_std": float(j.std()), "beta": float(beta.mean()),
-        "beta_std": float(beta.std()), "j_load": float(j.mean() * model.ratio**2),
-        "tau_c": float(np.mean([s.params["tau_c"] for s in steps])), "steps": len(steps),
+        "beta_std": float(beta.std()), "beta_residual": float(beta_res.mean()),
+        "j_load": float(j.mean() * model.ratio**2),
+        # the friction level the configured model leaves at the steps' speed
+        "tau_c_residual": float(np.mean([s.params["tau_c"] for s in steps])),
+        "steps": len(steps),
         "unit": "motor side: kg m^2, N m s/rad, N m", "notes": notes,
     }
     check_plausible("inertia J", results["j"], results["j_std"] / math.sqrt(j.size)
@@ -140,8 +152,7 @@ def main(args: argparse.Namespace) -> int:
     plot(ctx, "inertia", draw)
     p = ctx.plant
     truth = {"j": p.motor.j_m + p.link.j_l / p.gearbox.ratio**2,
-             "j_load": p.reflected_inertia, "beta": p.gearbox.friction.viscous,
-             "tau_c": p.gearbox.friction.coulomb}
+             "j_load": p.reflected_inertia, "beta": p.gearbox.friction.viscous}
     text = [f"inertia ({len(steps)} steps): J = {results['j']:.5g} +- {results['j_std']:.2g} "
             f"kg m^2 at the motor ({results['j_load']:.4g} at the link), beta = "
             f"{results['beta']:.3g} +- {results['beta_std']:.2g} N m s/rad"]
