@@ -89,6 +89,7 @@ class Plant:
         self.cog_table = (*tab, tab[0]) if tab else ()  # closed for interpolation
         self.cog_scale = len(tab) * m.cogging_periods / TWO_PI  # table index per motor rad
         self.th_start = math.radians(sim.initial_deg)
+        self.cogging_on = bool(m.cogging_amplitude or self.cog_table)
 
     def cogging(self, th_m: float) -> float:
         """Cogging torque at the motor: the sinusoid plus the table (seed 003 section III-A)."""
@@ -129,26 +130,57 @@ class Plant:
         pu = self.params.push
         if pu.torque == 0.0:
             return 0.0
-        s = t - pu.start_s
-        if s <= 0.0 or s >= 2.0 * pu.ramp_s + pu.hold_s:
-            return 0.0
-        if s < pu.ramp_s:
-            return pu.torque * s / pu.ramp_s
-        if s < pu.ramp_s + pu.hold_s:
-            return pu.torque
-        return pu.torque * (2.0 * pu.ramp_s + pu.hold_s - s) / pu.ramp_s
+        return pu.torque * trapezoid(t - pu.start_s, pu.ramp_s, pu.hold_s)
+
+    def twist_torque(self, th_m: float, w_m: float, th_l: float, w_l: float) -> float:
+        """Transmitted torque of the gearbox twist with its backlash dead zone (seed 000
+        eq. 2.4; seed 003's transmission spring k_m with no backlash)."""
+        gb = self.params.gearbox
+        half_bl, ratio = 0.5 * gb.backlash, self.ratio
+        tw = th_m / ratio - th_l
+        if tw > half_bl:
+            return gb.k_s * (tw - half_bl) + gb.c_s * (w_m / ratio - w_l)
+        if tw < -half_bl:
+            return gb.k_s * (tw + half_bl) + gb.c_s * (w_m / ratio - w_l)
+        return 0.0
+
+    def motor_step(self, th_m: float, w_m: float, tau_m: float, tau_s: float
+                   ) -> tuple[float, float]:
+        """One internal step of the motor side: (new motor speed, friction torque), with
+        Karnopp stick-slip (seed 000 eq. 2.2, seed 002 eq. 16), cogging and the seed 003 eq. 3
+        quadratic viscosity and spring rate; ``tau_s`` is the transmitted (twist) torque."""
+        fr, jm, dt = self.params.gearbox.friction, self.params.motor.j_m, self.dt
+        tau_trans = tau_s / self.ratio
+        loss = fr.mesh_loss_forward if tau_s * w_m > 0.0 else fr.mesh_loss_backward
+        coul = fr.coulomb + loss * abs(tau_trans)
+        stic = fr.stiction + loss * abs(tau_trans)
+        tau_net = tau_m - tau_trans
+        if self.cogging_on:
+            tau_net -= self.cogging(th_m)
+        if fr.spring_rate:  # the transmission's spring rate, seed 003 eq. 3
+            tau_net -= fr.spring_rate * (th_m - fr.theta_0)
+        if w_m == 0.0:
+            tau_fr = tau_net if abs(tau_net) <= stic else math.copysign(stic, tau_net)
+            return w_m + dt * (tau_net - tau_fr) / jm, tau_fr
+        sgn = 1.0 if w_m > 0.0 else -1.0
+        r = w_m / fr.stribeck_speed
+        tau_fr = fr.viscous * w_m + sgn * (coul + (stic - coul) * math.exp(-r * r))
+        if fr.quadratic:  # c_v |w| w, seed 003 eq. 3
+            tau_fr += fr.quadratic * abs(w_m) * w_m
+        w_new = w_m + dt * (tau_net - tau_fr) / jm
+        if w_new * w_m < 0.0:  # friction cannot reverse the motion: stick this step
+            return 0.0, tau_net + jm * w_m / dt
+        return w_new, tau_fr
 
     def advance(self, x: PlantState, u: PlantInput, trace: array | None = None) -> None:
         """Integrate one loop tick (``substeps`` internal steps) in place.
 
         ``trace``, when given, receives the true tau_d at every internal step."""
         p = self.params
-        mo, gb, fr, lk, co = p.motor, p.gearbox, p.gearbox.friction, p.link, p.contact
-        dt, ratio = self.dt, self.ratio
-        jm, jl, ks, cs = mo.j_m, lk.j_l + p.subject.j_s, gb.k_s, gb.c_s
+        mo, lk, co = p.motor, p.link, p.contact
+        dt = self.dt
+        jl = lk.j_l + p.subject.j_s
         subject = p.subject.moving
-        cogging = mo.cogging_amplitude or self.cog_table
-        half_bl = 0.5 * gb.backlash
         mgl = lk.mass * lk.gravity * lk.com
         iq_ref = max(-mo.current_limit, min(mo.current_limit, u.iq_ref)) if u.torque_on else 0.0
         lever, side = co.lever, self.side
@@ -162,14 +194,7 @@ class Plant:
         for _ in range(self.substeps):
             iq += (iq_ref - iq) * self.iq_alpha
             tau_m = mo.kt * iq
-            # gearbox twist with backlash dead zone, seed 000 eq. 2.4
-            tw = th_m / ratio - th_l
-            if tw > half_bl:
-                tau_s = ks * (tw - half_bl) + cs * (w_m / ratio - w_l)
-            elif tw < -half_bl:
-                tau_s = ks * (tw + half_bl) + cs * (w_m / ratio - w_l)
-            else:
-                tau_s = 0.0
+            tau_s = self.twist_torque(th_m, w_m, th_l, w_l)
             # human contact through the ISO spring and damper, seed 000 section 3.2
             f = 0.0
             if contact_kind != "none" and co.start_s <= t < co.end_s:
@@ -195,30 +220,7 @@ class Plant:
                 peak = tau_d
             if trace is not None:
                 trace.append(tau_d)
-            # motor side with Karnopp stick-slip, seed 000 eq. 2.2 and seed 002 eq. 16
-            tau_trans = tau_s / ratio
-            loss = fr.mesh_loss_forward if tau_s * w_m > 0.0 else fr.mesh_loss_backward
-            coul = fr.coulomb + loss * abs(tau_trans)
-            stic = fr.stiction + loss * abs(tau_trans)
-            tau_net = tau_m - tau_trans
-            if cogging:
-                tau_net -= self.cogging(th_m)
-            if fr.spring_rate:  # the transmission's spring rate, seed 003 eq. 3
-                tau_net -= fr.spring_rate * (th_m - fr.theta_0)
-            if w_m == 0.0:
-                tau_fr = tau_net if abs(tau_net) <= stic else math.copysign(stic, tau_net)
-                w_m += dt * (tau_net - tau_fr) / jm
-            else:
-                sgn = 1.0 if w_m > 0.0 else -1.0
-                r = w_m / fr.stribeck_speed
-                tau_fr = fr.viscous * w_m + sgn * (coul + (stic - coul) * math.exp(-r * r))
-                if fr.quadratic:  # c_v |w| w, seed 003 eq. 3
-                    tau_fr += fr.quadratic * abs(w_m) * w_m
-                w_new = w_m + dt * (tau_net - tau_fr) / jm
-                if w_new * w_m < 0.0:  # friction cannot reverse the motion: stick this step
-                    tau_fr = tau_net + jm * w_m / dt
-                    w_new = 0.0
-                w_m = w_new
+            w_m, tau_fr = self.motor_step(th_m, w_m, tau_m, tau_s)
             th_m += dt * w_m
             # link side, seed 000 eq. 2.3
             if u.hold_output:
@@ -253,6 +255,17 @@ class Plant:
         if ts.present:  # series sensor reads the twist torque, seed 001 section 2
             noise = x.rng.gauss(0.0, ts.noise_rms) if ts.noise_rms else 0.0
             out.sensor_torque = _quantise(x.tau_s + noise, ts.lsb)
+
+
+def trapezoid(s: float, ramp: float, hold: float) -> float:
+    """A unit trapezoid at time s from its start: ramp up, hold, ramp down, then 0."""
+    if s <= 0.0 or s >= 2.0 * ramp + hold:
+        return 0.0
+    if s < ramp:
+        return s / ramp
+    if s < ramp + hold:
+        return 1.0
+    return (2.0 * ramp + hold - s) / ramp
 
 
 def _quantise(value: float, lsb: float) -> float:
