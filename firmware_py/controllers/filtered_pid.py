@@ -77,6 +77,11 @@ class FilteredPid:
     def reset(self, s: PidState, inp: TorqueInput) -> None:
         rest_memory(s.z, self._unit, 0.0)  # C has an integrator: start from zero error
 
+    def start_at(self, s: PidState, t_a: float) -> None:
+        """Rest at zero error with the output t_a (its integrator carries it): a start that
+        keeps the torque the unit transmits now."""
+        self.c.hold_output(s.z, t_a)
+
     def update(self, s: PidState, inp: TorqueInput) -> float:
         t_a = self.c.step(s.z, inp.tau_des - inp.tau_meas)  # eq. 13
         return t_a + self.ratio * inp.tau_f  # eq. 3 precompensation

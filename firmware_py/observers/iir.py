@@ -49,6 +49,14 @@ class Iir:
         """Fresh filter memory at the steady state of a constant input x0."""
         return array("d", (v * x0 for v in self._zi))
 
+    def hold_output(self, z: array, y0: float) -> None:
+        """Overwrite ``z`` with the rest state of output y0 under zero input, in place; only an
+        integrating filter (a pole at z = 1, 1 + sum(a[1:]) = 0) has one."""
+        a, acc = self._a, 0.0
+        for k in range(self._n - 1, -1, -1):
+            acc -= a[k + 1] * y0
+            z[k] = acc
+
     def step(self, z: array, x: float) -> float:
         """Filter one sample x, updating the memory z in place; returns y."""
         b, a, n = self._b, self._a, self._n
