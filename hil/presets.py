@@ -7,7 +7,9 @@ Bowden cable (taken as rigid), the spring torque from both encoders, a human sub
 output, DOB torque mode in zero-torque mode. ``rdht``: seed 003's elbow unit (j = 2), the
 second-order unit of eq. 9 (xi = 0.11, w = 25.2 Hz) as a motor inertia on the transmission
 spring with the damping to ground that gives eq. 9 exactly, the eq. 3 friction and spring
-rate, a cogging table, pressure-sensed torque, the filtered PID of eq. 13, 14.
+rate, a cogging table, pressure-sensed torque, the filtered PID of eq. 13, 14. ``rdht2``: seed
+003's whole arm (``ARM_PRESETS``), the shoulder and elbow units on two 0.32 m links under the
+operational-space law of eq. 19.
 
 Values not in the seeds are marked *assumption* in the comments below.
 """
@@ -19,8 +21,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from drive.errors import UsageError
+from firmware_py.arm import ArmGeometry, mass_matrix
 from firmware_py.config import ControllerConfig
-from firmware_py.tomlconf import replace
+from firmware_py.tomlconf import as_dict, replace
+from hil.arm import ArmParams
 from hil.params import PlantParams
 
 # seed 003: the elbow's unit. J_m (motor, cylinders, pulleys) is an *assumption*; k_m follows
@@ -149,6 +153,109 @@ PRESETS: dict[str, Preset] = {
                 "controller": {"kind": "filtered_pid", "xi": RDHT_XI, "omega_hz": 25.2,
                                "xi_t": math.sqrt(2) / 2, "omega_t_hz": 14.0}}),
 }
+
+
+# seed 003 arm (section II, fig. 4): links 0.32 m; joints of 700 g incl. two pressure sensors;
+# joint encoders 4096 cpr; motors with 20-bit encoders. Link masses, centres and inertias are
+# *assumptions*: link 1 a 0.3 kg tube carrying the 0.7 kg elbow joint at its tip, link 2 a
+# 0.3 kg tube with a 0.2 kg handle at its tip (the shoulder joint sits at the base).
+RDHT2_GEO = ArmGeometry(l1=0.32, l2=0.32, m1=1.0, c1=0.272, i1=0.0085, m2=0.5, c2=0.224,
+                        i2=0.0056)
+# shoulder unit (j = 1): xi1 = 0.15, w1 = 29.7 Hz; J_m (the larger AM8053) and k_t are
+# *assumptions*; the elbow (j = 2) is the rdht preset's unit. Both use the elbow's eq. 3 fit
+# ("similar results are obtained at the shoulder joint": the same modular transmission).
+RDHT2_UNITS = ((2.0e-3, 2 * math.pi * 29.7, 0.15, 1.0), (RDHT_J_M, RDHT_W, RDHT_XI, 0.5))
+RDHT2_TARGET_HZ = (16.0, 14.0)  # w_t1, w_t2 of the filtered PIDs (seed 003 fig. 4)
+RDHT2_LIMITS_DEG = ((-50.0, 90.0), (-5.0, 135.0))  # 140 deg of travel each (section II)
+
+
+def _rdht2_unit(j: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Plant and axis tables of joint j of the arm (0 shoulder, 1 elbow)."""
+    j_m, w, xi, kt = RDHT2_UNITS[j]
+    k_m = j_m * w * w  # eq. 9: w^2 = k_m / J_m, xi = c_m / (2 J_m w)
+    fric = {"coulomb": 0.28, "stiction": 0.28, "viscous": 2 * xi * w * j_m, "quadratic": 0.21,
+            "spring_rate": 0.28, "theta_0": 0.047, "stribeck_speed": 0.05}
+    plant = {"motor": {"j_m": j_m, "kt": kt, "current_limit": 20.0, "encoder_cpr": 1 << 20,
+                       "cogging_periods": 48, "cogging_table": list(RDHT_COGGING)},
+             "gearbox": {"fixed_ratio": 1.0, "k_s": k_m, "c_s": 0.0, "backlash": 0.0,
+                         "friction": fric},
+             "link": {"load_encoder": True, "load_encoder_cpr": 4096},
+             "torque_sensor": {"present": True, "noise_rms": 0.01},
+             "simulation": {"rate_hz": 10000.0, "seed": 1 + j}}
+    # the observer's rigid joint: the arm's diagonal inertia at a right-angled elbow
+    j_l = mass_matrix(RDHT2_GEO, (0.0, 0.5 * math.pi))[j][j]
+    g = RDHT2_GEO
+    mass = g.m1 + g.m2 if j == 0 else g.m2
+    com = (g.m1 * g.c1 + g.m2 * (g.l1 + g.c2)) / mass if j == 0 else g.c2
+    lo, hi = RDHT2_LIMITS_DEG[j]
+    axis = {"name": ("shoulder", "elbow")[j], "node": 1 + j,
+            "model": {"kt": kt, "j_m": j_m, "ratio": 1.0, "k_s": k_m, "c_s": 0.0,
+                      "backlash": 0.0, "j_l": j_l, "link_mass": mass, "link_com": com,
+                      "link_length": g.l1 + g.l2 if j == 0 else g.l2,
+                      "motor_cpr": 1 << 20, "load_cpr": 4096},
+            "limits": {"current": 20.0, "position_min_deg": lo, "position_max_deg": hi},
+            "safety": {"contact_radius": g.l1 + g.l2 if j == 0 else g.l2},
+            "controller": {"kind": "filtered_pid", "xi": xi, "omega_hz": w / (2 * math.pi),
+                           "xi_t": math.sqrt(2) / 2, "omega_t_hz": RDHT2_TARGET_HZ[j]}}
+    return plant, axis
+
+
+@dataclass(frozen=True)
+class ArmPreset:
+    """A seed paper's arm: the plant (both units and the links) and the system configuration
+    mapping (``[[axis]]`` tables, ``[controller] kind = "opspace"``, ``[opspace]``)."""
+
+    name: str
+    seed: str
+    joints: tuple[dict[str, Any], dict[str, Any]]
+    geometry: ArmGeometry
+    initial_deg: tuple[float, float]
+    config: dict[str, Any]
+
+    def arm_params(self, overrides: dict[str, Any] | None = None) -> ArmParams:
+        """The plant, with ``overrides`` (e.g. a scenario's contact and push tables)."""
+        base = ArmParams(joints=(replace(PlantParams(), self.joints[0]),
+                                 replace(PlantParams(), self.joints[1])),
+                         geometry=self.geometry, initial_deg=self.initial_deg)
+        return replace(base, overrides) if overrides else base
+
+
+def _rdht2() -> ArmPreset:
+    (p1, a1), (p2, a2) = _rdht2_unit(0), _rdht2_unit(1)
+    # the loop runs at 1 kHz (the seed's 2 kHz: see the README's bus budget). K_e, D_e and
+    # the observers' 5 Hz are *assumptions* (the seed's stiffness test used diag(160, 80) N/m;
+    # k_f = 50 rad/s is its eq. 21 setting): the torque loops' 14 to 16 Hz lag bounds D_e, the
+    # light direction of the end effector (about 0.3 kg) turning unstable near D_e = 15 N s/m;
+    # the rigid-joint observer sees the units' 30 Hz mode through the motor speed, hence 5 Hz
+    # (``docs/architecture.md``, arm). The feedforward keeps eq. 3's c_u and c_e;
+    # c_v |w| w, fitted on 0.1 to 3 rad/s strokes, fed forward a tick late on the units' 30 Hz
+    # mode, sustains a 5 N m limit cycle at (-20, 110) deg: the PIDs' integrators take it.
+    config = {"controller": {"kind": "opspace"},
+              "loop": {"use_load_encoder": True},
+              "observer": {"kind": "lpf_dob", "bandwidth_hz": 5.0},
+              "friction": {"model": "quadratic", "coulomb": 0.28, "viscous": 0.0,
+                           "stiction": 0.0, "quadratic": 0.0, "spring_rate": 0.28,
+                           "theta_0": 0.047, "dead_zone": 1.0},
+              "collision": {"threshold": 2.0, "hysteresis": 0.5, "speed_gain": 0.2,
+                            "accel_gain": 0.05, "reaction": "stop_hold"},
+              "safety": {"regions": ["hand_fingers"]},
+              "opspace": {"k_e": [[120.0, 0.0], [0.0, 120.0]],
+                          "d_e": [[4.0, 0.0], [0.0, 4.0]],
+                          "dls_damping": 0.01, "speed_filter": 50.0, "max_accel": 1.0,
+                          "geometry": as_dict(RDHT2_GEO)},
+              "axis": [a1, a2]}
+    return ArmPreset(name="rdht2", seed="003", joints=(p1, p2), geometry=RDHT2_GEO,
+                     initial_deg=(30.0, 60.0), config=config)
+
+
+ARM_PRESETS: dict[str, ArmPreset] = {"rdht2": _rdht2()}
+
+
+def arm_preset(name: str) -> ArmPreset:
+    """The arm preset ``name``, or a UsageError naming the ones there are."""
+    if name not in ARM_PRESETS:
+        raise UsageError(f"no arm preset '{name}' (one of: {', '.join(ARM_PRESETS)})")
+    return ARM_PRESETS[name]
 
 
 def preset(name: str) -> Preset:
