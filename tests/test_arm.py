@@ -1,0 +1,334 @@
+"""The seed 003 arm: kinematics, the eq. 19 law on the two-unit HIL plant, its checks.
+
+A small lockstep harness (sense, step, advance, one tick of actuation delay as in the HIL) runs
+the ArmController on the ArmPlant without a bus. The physics the assertions compare against
+is written out here (finite differences, potential and kinetic energy from the links' centres
+of mass), not taken from the code under test.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+
+from firmware_py import arm
+from firmware_py.arm import ArmGeometry
+from firmware_py.config import ControllerConfig
+from firmware_py.controllers.opspace import (
+    ArmController,
+    CartesianSetpoint,
+    OpSpaceConfig,
+    dls_force,
+)
+from firmware_py.errors import ConfigError
+from firmware_py.step import ENABLED, FAULT, RUNNING, Command, Feedback
+from firmware_py.tomlconf import replace
+from hil.arm import ArmPlant
+from hil.plant import PlantInput, Sensors
+from hil.presets import ArmPreset, arm_preset
+
+PRESET: ArmPreset = arm_preset("rdht2")
+GEO = PRESET.geometry
+
+
+@dataclass(frozen=True)
+class System:
+    """The part of firmware_py.config.SystemConfig the arm controller reads."""
+
+    base: ControllerConfig
+    axes: tuple[ControllerConfig, ...]
+    names: tuple[str, ...]
+    opspace: dict[str, Any]
+
+
+def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def system(opspace: dict[str, Any] | None = None) -> System:
+    """The preset's mapping as a System: each [[axis]] table over the top-level tables."""
+    cfg = dict(PRESET.config)
+    axes_tables, table = cfg.pop("axis"), cfg.pop("opspace")
+    names, axes = [], []
+    for t in axes_tables:
+        t = dict(t)
+        names.append(t.pop("name"))
+        node = t.pop("node")
+        merged = _merge(_merge(cfg, t), {"loop": {"node_id": node}})
+        axes.append(replace(ControllerConfig(), merged))
+    base = {k: v for k, v in cfg.items() if k != "controller"}
+    return System(base=replace(ControllerConfig(), base), axes=tuple(axes), names=tuple(names),
+                  opspace=_merge(table, opspace or {}))
+
+
+class Rig:
+    """Plant and controller in lockstep; the set point of tick n acts during tick n + 1."""
+
+    def __init__(self, plant_over: dict[str, Any] | None = None,
+                 opspace: dict[str, Any] | None = None) -> None:
+        self.plant = ArmPlant(PRESET.arm_params(plant_over))
+        self.x = self.plant.initial_state()
+        self.ctl = ArmController(system(opspace))
+        self.cs = self.ctl.initial_state()
+        self.sensors = [Sensors(), Sensors()]
+        self.fbs = [Feedback(), Feedback()]
+        self.cmds = [Command(), Command()]
+        self.us = [PlantInput(), PlantInput()]
+        self.sp = CartesianSetpoint(enable=True, run=True)
+        self.sp.x, self.sp.y = self.x.p_e
+        self.loadenc = [p.link.load_encoder for p in self.plant.params.joints]
+
+    def tick(self) -> None:
+        for j in (0, 1):
+            s, fb = self.sensors[j], self.fbs[j]
+            self.plant.sense(self.x, j, s)
+            fb.tick = self.x.tick
+            fb.motor_angle, fb.motor_speed, fb.iq = s.motor_angle, s.motor_speed, s.iq
+            fb.load_angle = s.load_angle if self.loadenc[j] else math.nan
+            fb.phase_current, fb.sensor_torque = s.phase_current, s.sensor_torque
+        self.ctl.step(self.cs, self.fbs, self.sp, self.cmds)
+        self.plant.advance(self.x, self.us)
+        for u, c in zip(self.us, self.cmds, strict=True):  # applied from the next tick on
+            u.iq_ref = c.iq_ref
+            u.torque_on = c.mode in (ENABLED, RUNNING)
+
+    def run(self, seconds: float) -> None:
+        for _ in range(round(seconds / self.plant.tick_dt)):
+            self.tick()
+
+    @property
+    def q(self) -> tuple[float, float]:
+        return (self.x.joints[0].th_l, self.x.joints[1].th_l)
+
+
+def pose(deg: tuple[float, float]) -> dict[str, Any]:
+    return {"initial_deg": list(deg)}
+
+
+# --- kinematics and the model, against independent calculations -------------------------------
+
+
+def test_jacobian_matches_finite_differences() -> None:
+    rng = random.Random(14)
+    geo = ArmGeometry(l1=0.32, l2=0.27, m1=1.0, m2=0.5, c1=0.2, c2=0.1)
+    h = 1e-6
+    for _ in range(50):
+        q = (rng.uniform(-math.pi, math.pi), rng.uniform(-math.pi, math.pi))
+        s = rng.choice((None, rng.uniform(0.0, geo.l2)))
+        jac = np.array(arm.jacobian(geo, q, s))
+        at = geo.l2 if s is None else s
+        num = np.empty((2, 2))
+        for k in (0, 1):
+            dq = [0.0, 0.0]
+            dq[k] = h
+            plus = arm.point(geo, (q[0] + dq[0], q[1] + dq[1]), at)
+            minus = arm.point(geo, (q[0] - dq[0], q[1] - dq[1]), at)
+            num[:, k] = (np.array(plus) - np.array(minus)) / (2 * h)
+        assert np.allclose(jac, num, atol=1e-8), (q, s)
+        if s is None:
+            assert arm.fk(geo, q) == arm.point(geo, q, geo.l2)
+
+
+def _potential(geo: ArmGeometry, q: tuple[float, float]) -> float:
+    """g times the height of every mass (links' centres of mass, the payload)."""
+    y1 = geo.c1 * math.sin(q[0])
+    y2 = geo.l1 * math.sin(q[0]) + geo.c2 * math.sin(q[0] + q[1])
+    yt = geo.l1 * math.sin(q[0]) + geo.l2 * math.sin(q[0] + q[1])
+    return geo.g * (geo.m1 * y1 + geo.m2 * y2 + geo.payload * yt)
+
+
+def _kinetic(geo: ArmGeometry, q: tuple[float, float], dq: tuple[float, float]) -> float:
+    """1/2 sum m |v_c|^2 + 1/2 i w^2 of both links and the payload."""
+    s1, c1, s12, c12 = math.sin(q[0]), math.cos(q[0]), math.sin(sum(q)), math.cos(sum(q))
+    w1, w12 = dq[0], dq[0] + dq[1]
+    v1 = (geo.c1 * w1) ** 2
+
+    def v2(r: float) -> float:  # |v|^2 of the point at r along link 2
+        return (-geo.l1 * s1 * w1 - r * s12 * w12) ** 2 + (geo.l1 * c1 * w1 + r * c12 * w12) ** 2
+
+    return 0.5 * (geo.m1 * v1 + geo.i1 * w1**2 + geo.m2 * v2(geo.c2) + geo.i2 * w12**2
+                  + geo.payload * v2(geo.l2))
+
+
+def test_gravity_and_mass_matrix_from_the_energies() -> None:
+    rng = random.Random(3)
+    geo = ArmGeometry(l1=0.32, l2=0.32, m1=1.0, m2=0.5, c1=0.27, c2=0.22, i1=0.008,
+                      i2=0.005, payload=0.4)
+    h = 1e-6
+    for _ in range(30):
+        q = (rng.uniform(-3, 3), rng.uniform(-3, 3))
+        g = arm.gravity(geo, q)
+        for k in (0, 1):
+            e = (h, 0.0) if k == 0 else (0.0, h)
+            dv = (_potential(geo, (q[0] + e[0], q[1] + e[1]))
+                  - _potential(geo, (q[0] - e[0], q[1] - e[1]))) / (2 * h)
+            assert g[k] == pytest.approx(dv, abs=1e-7)
+        dq = (rng.uniform(-2, 2), rng.uniform(-2, 2))
+        m = np.array(arm.mass_matrix(geo, q))
+        v = np.array(dq)
+        assert 0.5 * v @ m @ v == pytest.approx(_kinetic(geo, q, dq), rel=1e-12)
+
+
+# --- the law on the plant ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_static_cartesian_stiffness(seed: int) -> None:
+    """A constant end-effector force deflects it by K_e^-1 F (eq. 24), gravity on."""
+    rng = random.Random(seed)
+    deg = (rng.uniform(0.0, 60.0), rng.uniform(40.0, 110.0))
+    ang = rng.uniform(0, 2 * math.pi)
+    mag = rng.uniform(3.0, 6.0)
+    f = np.array([mag * math.cos(ang), mag * math.sin(ang)])
+    ke = [[150.0, 30.0], [30.0, 100.0]]
+    rig = Rig({**pose(deg), "push": {"fx": f[0], "fy": f[1], "start_s": 1.0, "ramp_s": 0.5,
+                                     "hold_s": 5.0}}, {"k_e": ke})
+    p0 = np.array([rig.sp.x, rig.sp.y])
+    rig.run(3.6)
+    got = []
+    for _ in range(400):
+        rig.tick()
+        got.append(rig.x.p_e)
+    assert all(c.mode == RUNNING for c in rig.cmds)
+    want = np.linalg.solve(np.array(ke), f)
+    dp = np.mean(got, axis=0) - p0
+    err = np.linalg.norm(dp - want) / np.linalg.norm(want)
+    assert err < 0.05, (deg, f, dp, want, err)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gravity_compensation_holds_a_random_pose(seed: int) -> None:
+    rng = random.Random(100 + seed)
+    deg = (rng.uniform(-30.0, 70.0), rng.uniform(20.0, 120.0))
+    rig = Rig(pose(deg))
+    rig.run(2.0)  # the start: the motors take the arm's weight from the springs
+    worst = 0.0
+    for _ in range(1000):
+        rig.tick()
+        worst = max(worst, *(abs(math.degrees(a) - d) for a, d in zip(rig.q, deg, strict=True)))
+    assert all(c.mode == RUNNING and not c.collision for c in rig.cmds)
+    assert worst < 0.5, (deg, worst)
+
+
+def test_passive_at_the_end_effector_port() -> None:
+    """Storage (seed 003 eq. 25): H = 1/2 q'^T M_r q' + 1/2 (P_e - P_0)^T K_e (P_e - P_0).
+    Over a random push, H(t) - H(t0) minus the work the push did on the end effector never
+    exceeds a small tolerance (eq. 26: H' <= P_e'^T F)."""
+    rng = random.Random(26)
+    ke = np.array([[120.0, 20.0], [20.0, 90.0]])
+    pu = {"fx": rng.uniform(-8, 8), "fy": rng.uniform(-8, 8), "start_s": 0.8,
+          "ramp_s": rng.uniform(0.05, 0.3), "hold_s": rng.uniform(0.2, 0.8)}
+    rig = Rig({**pose((20.0, 70.0)), "push": pu},
+              {"k_e": ke.tolist(), "d_e": [[6.0, 1.0], [1.0, 5.0]]})
+    p0 = np.array([rig.sp.x, rig.sp.y])
+    fvec = np.array([pu["fx"], pu["fy"]])
+    dt = rig.plant.tick_dt
+
+    def storage() -> float:
+        q = rig.q
+        dq = (rig.x.joints[0].w_l, rig.x.joints[1].w_l)
+        e = np.array(rig.x.p_e) - p0
+        return _kinetic(GEO, q, dq) + 0.5 * e @ ke @ e
+
+    def push(t: float) -> float:
+        s = t - pu["start_s"]
+        ramp, hold = pu["ramp_s"], pu["hold_s"]
+        return float(np.interp(s, [0, ramp, ramp + hold, 2 * ramp + hold], [0, 1, 1, 0],
+                               left=0.0, right=0.0))
+
+    rig.run(0.6)
+    h0, work, worst, wmax = storage(), 0.0, -math.inf, 0.0
+    for _ in range(round(2.4 / dt)):
+        t, p = rig.x.t, np.array(rig.x.p_e)
+        rig.tick()
+        work += push(t + 0.5 * dt) * fvec @ (np.array(rig.x.p_e) - p)
+        worst = max(worst, storage() - h0 - work)
+        wmax = max(wmax, abs(work))
+    assert wmax > 0.05  # the push did work
+    assert worst < 0.02 * wmax, (worst, wmax)
+
+
+# --- refusals and safe stops -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("k_e, eig", [([[100.0, 0.0], [0.0, -5.0]], "-5"),
+                                      ([[100.0, 200.0], [200.0, 100.0]], "-100")])
+def test_indefinite_stiffness_is_refused_in_one_line(k_e: list[list[float]], eig: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        ArmController(system({"k_e": k_e}))
+    msg = str(e.value)
+    assert "\n" not in msg and "opspace.k_e" in msg and f"eigenvalue {eig} " in msg
+
+
+@pytest.mark.parametrize("table, what", [({"d_e": [[5.0, 1.0], [0.0, 5.0]]}, "symmetric"),
+                                         ({"d_e": [[0.0, 0.0], [0.0, 5.0]]}, "eigenvalue 0 "),
+                                         ({"k_e": [[1.0, 0.0]]}, "2x2"),
+                                         ({"dls_damping": 0.0}, "dls_damping"),
+                                         ({"gain": 1.0}, "opspace.gain")])
+def test_bad_opspace_tables_are_refused(table: dict[str, Any], what: str) -> None:
+    with pytest.raises(ConfigError, match=what):
+        OpSpaceConfig.from_table(table)
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+@pytest.mark.parametrize("name", ["motor_angle", "motor_speed", "iq", "load_angle",
+                                  "sensor_torque"])
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_non_finite_feedback_is_a_safe_stop_of_every_axis(axis: int, name: str,
+                                                          bad: float) -> None:
+    rig = Rig(pose((30.0, 60.0)))
+    rig.run(0.2)
+    assert all(c.mode == RUNNING for c in rig.cmds)
+    setattr(rig.fbs[axis], name, bad)
+    rig.ctl.step(rig.cs, rig.fbs, rig.sp, rig.cmds)
+    for c in rig.cmds:
+        assert c.mode == FAULT and c.iq_ref == 0.0 and c.fault
+    rig.tick()  # finite again: the fault is latched
+    assert all(c.mode == FAULT and c.iq_ref == 0.0 for c in rig.cmds)
+
+
+def test_one_axis_fault_stops_both() -> None:
+    rig = Rig(pose((30.0, 60.0)))
+    rig.run(0.2)
+    rig.fbs[1].drive_fault = True
+    rig.ctl.step(rig.cs, rig.fbs, rig.sp, rig.cmds)
+    assert [(c.mode, c.iq_ref) for c in rig.cmds] == [(FAULT, 0.0), (FAULT, 0.0)]
+
+
+# --- the force estimate near the singularity --------------------------------------------------
+
+
+def test_force_estimate_inverts_the_jacobian_transpose_away_from_the_singularity() -> None:
+    rng = random.Random(5)
+    for _ in range(20):
+        q = (rng.uniform(-1, 1), rng.uniform(0.5, 2.5))
+        jac = arm.jacobian(GEO, q)
+        tau = (rng.uniform(-3, 3), rng.uniform(-3, 3))
+        got = dls_force(jac, tau, 0.01, arm.sigma_min(jac))
+        assert np.allclose(got, np.linalg.solve(np.array(jac).T, tau), rtol=1e-9)
+
+
+def test_stretched_arm_keeps_the_force_estimate_finite_and_reports_dls() -> None:
+    sv = np.linalg.svd(np.array(arm.jacobian(GEO, (0.3, 0.0))), compute_uv=False)
+    jac = arm.jacobian(GEO, (0.3, 0.0))
+    assert arm.sigma_min(jac) == pytest.approx(sv.min(), abs=1e-12)
+    f = dls_force(jac, (1.0, -2.0), 0.01, arm.sigma_min(jac))
+    assert all(math.isfinite(v) for v in f) and math.hypot(*f) <= math.hypot(1.0, -2.0) / 0.01
+    # in closed loop, held stretched and pushed across the arm
+    rig = Rig({**pose((10.0, 0.4)), "push": {"fy": -4.0, "start_s": 0.3, "hold_s": 1.0}})
+    seen = []
+    for _ in range(900):
+        rig.tick()
+        seen.append((rig.cs.dls_active, rig.cs.sigma_min, *rig.cs.f_hat))
+    arr = np.array(seen, dtype=float)
+    assert np.isfinite(arr).all()
+    assert arr[:, 0].any() and (arr[arr[:, 0] > 0, 1] < 0.01).all()
+    assert all(c.mode == RUNNING for c in rig.cmds)
