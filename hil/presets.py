@@ -222,14 +222,16 @@ class ArmPreset:
 
 def _rdht2() -> ArmPreset:
     (p1, a1), (p2, a2) = _rdht2_unit(0), _rdht2_unit(1)
-    # the loop runs at 1 kHz (the seed's 2 kHz: see the README's bus budget). K_e, D_e and
-    # the observers' 5 Hz are *assumptions* (the seed's stiffness test used diag(160, 80) N/m;
-    # k_f = 50 rad/s is its eq. 21 setting): the torque loops' 14 to 16 Hz lag bounds D_e, the
-    # light direction of the end effector (about 0.3 kg) turning unstable near D_e = 15 N s/m;
-    # the rigid-joint observer sees the units' 30 Hz mode through the motor speed, hence 5 Hz
-    # (``docs/architecture.md``, arm). The feedforward keeps eq. 3's c_u and c_e;
-    # c_v |w| w, fitted on 0.1 to 3 rad/s strokes, fed forward a tick late on the units' 30 Hz
-    # mode, sustains a 5 N m limit cycle at (-20, 110) deg: the PIDs' integrators take it.
+    # the loop runs at 1 kHz (the seed's 2 kHz: see the README's bus budget). K_e, D_e, k_f
+    # and the observers' 5 Hz are *assumptions* (the seed's stiffness test used diag(160, 80)
+    # N/m). theta' comes from the motor angles: with the joint encoders (the seed's eq. 21)
+    # the torque loops' 14 to 16 Hz lag lets D_e feed the units' transmission mode and D_e
+    # above about 5 N s/m is unstable in the light direction of the end effector (about
+    # 0.3 kg); from the motors D_e = 15 holds, and K_e = 200 does not at every pose
+    # (tests/test_arm.py). The rigid-joint observer sees the units' 30 Hz mode through the motor
+    # speed, hence 5 Hz. The feedforward keeps eq. 3's c_u and c_e; c_v |w| w, fitted on 0.1
+    # to 3 rad/s strokes, fed forward a tick late on the 30 Hz mode, sustains a 5 N m limit
+    # cycle at (-20, 110) deg: the PIDs' integrators take it.
     config = {"controller": {"kind": "opspace"},
               "loop": {"use_load_encoder": True},
               "observer": {"kind": "lpf_dob", "bandwidth_hz": 5.0},
@@ -240,8 +242,9 @@ def _rdht2() -> ArmPreset:
                             "accel_gain": 0.05, "reaction": "stop_hold"},
               "safety": {"regions": ["hand_fingers"]},
               "opspace": {"k_e": [[120.0, 0.0], [0.0, 120.0]],
-                          "d_e": [[4.0, 0.0], [0.0, 4.0]],
-                          "dls_damping": 0.01, "speed_filter": 50.0, "max_accel": 1.0,
+                          "d_e": [[15.0, 0.0], [0.0, 15.0]],
+                          "dls_damping": 0.01, "speed_filter": 200.0, "speed_source": "motor",
+                          "max_accel": 1.0,
                           "geometry": as_dict(RDHT2_GEO)},
               "axis": [a1, a2]}
     return ArmPreset(name="rdht2", seed="003", joints=(p1, p2), geometry=RDHT2_GEO,

@@ -322,13 +322,17 @@ def test_stretched_arm_keeps_the_force_estimate_finite_and_reports_dls() -> None
     assert arm.sigma_min(jac) == pytest.approx(sv.min(), abs=1e-12)
     f = dls_force(jac, (1.0, -2.0), 0.01, arm.sigma_min(jac))
     assert all(math.isfinite(v) for v in f) and math.hypot(*f) <= math.hypot(1.0, -2.0) / 0.01
-    # in closed loop, held stretched and pushed across the arm
-    rig = Rig({**pose((10.0, 0.4)), "push": {"fy": -4.0, "start_s": 0.3, "hold_s": 1.0}})
+    # in closed loop, held stretched and pulled along the arm (the direction J^T cannot see)
+    pull = {"fx": 4.0 * math.cos(math.radians(10.0)), "fy": 4.0 * math.sin(math.radians(10.0)),
+            "start_s": 0.3, "hold_s": 1.0}
+    rig = Rig({**pose((10.0, 0.4)), "push": pull})
     seen = []
     for _ in range(900):
         rig.tick()
-        seen.append((rig.cs.dls_active, rig.cs.sigma_min, *rig.cs.f_hat))
+        tau = math.hypot(rig.cmds[0].tau_d_hat, rig.cmds[1].tau_d_hat)
+        seen.append((rig.cs.dls_active, rig.cs.sigma_min, *rig.cs.f_hat, tau))
     arr = np.array(seen, dtype=float)
     assert np.isfinite(arr).all()
-    assert arr[:, 0].any() and (arr[arr[:, 0] > 0, 1] < 0.01).all()
+    assert arr[:, 0].all() and (arr[:, 1] < 0.01).all()  # damped throughout, and reported
+    assert (np.hypot(arr[:, 2], arr[:, 3]) <= arr[:, 4] / 0.01 + 1e-9).all()
     assert all(c.mode == RUNNING for c in rig.cmds)

@@ -4,10 +4,11 @@
 
 K_e, D_e symmetric positive definite (eq. 20; refused otherwise), P_0 the Cartesian reference
 shaped from the set point so that the end effector's speed stays under the ISO/TS 15066 limit
-of the configured body regions (``firmware_py.safety``), theta' from the joint angle through
-the high-pass of eq. 21. Each joint's T_s goes through that axis's torque loop when its
-``[controller]`` names one (seed 003's filtered PID, eq. 13, 14), else it is commanded as
-current with the axis's friction feedforward (eq. 3). Each axis's observer estimates its joint's
+of the configured body regions (``firmware_py.safety``), theta' from the joint angle (or,
+``speed_source = "motor"``, the motor angle) through the high-pass of eq. 21. Each joint's
+T_s goes through that axis's torque loop when its ``[controller]`` names one (seed 003's
+filtered PID, eq. 13, 14), else it is commanded as current with the axis's friction
+feedforward (eq. 3). Each axis's observer estimates its joint's
 external torque; the Cartesian force F_hat = J^-T tau_hat is solved by damped least squares
 near the stretched-arm singularity. A collision on any joint stops the reference for every
 axis; a fault on any axis, or a non-finite value anywhere, is a safe stop of every axis
@@ -19,7 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 from firmware_py import arm
 from firmware_py.arm import ArmGeometry, Pair
@@ -74,6 +75,9 @@ class OpSpaceConfig:
     d_e: tuple[tuple[float, ...], ...] = ((15.0, 0.0), (0.0, 15.0))  # N s/m
     dls_damping: float = 0.01  # m, lambda of J^-T by damped least squares
     speed_filter: float = 50.0  # rad/s, k_f of eq. 21 (the seed's setting)
+    # theta' of eq. 19 from the joint angle (the seed) or the motor angle, collocated with the
+    # units' torque (their transmission mode then cannot draw energy from D_e)
+    speed_source: Literal["joint", "motor"] = "joint"
     max_accel: float = 1.0  # m/s^2 of the Cartesian reference
     geometry: ArmGeometry = field(default_factory=ArmGeometry)
 
@@ -171,6 +175,7 @@ class ArmController:
             for a, o in zip(axes, self.observers, strict=True))
         kf = self.cfg.speed_filter
         self.vfilter = Iir.bilinear([kf, 0.0], [1.0, kf], axes[0].loop.rate_hz)  # eq. 21
+        self.motor_speed = self.cfg.speed_source == "motor"
         # ISO/TS 15066 speed of the contact point (m/s): each axis's live link limit at its
         # contact radius; the lowest binds
         self.v_lim = min(live_speed_limit(a) * a.safety.contact_radius for a in axes)
@@ -227,9 +232,11 @@ class ArmController:
         q0 = self._joint_angle(f0, a0, self.loops[0] is not None)
         q1 = self._joint_angle(f1, a1, self.loops[1] is not None)
         q = (q0, q1)
+        s0, s1 = (f0.motor_angle / a0.model.ratio, f1.motor_angle / a1.model.ratio) \
+            if self.motor_speed else q
         if not x.ready:
-            x.vf = [self.vfilter.memory(q0), self.vfilter.memory(q1)]
-        dq = (self.vfilter.step(x.vf[0], q0), self.vfilter.step(x.vf[1], q1))  # eq. 21
+            x.vf = [self.vfilter.memory(s0), self.vfilter.memory(s1)]
+        dq = (self.vfilter.step(x.vf[0], s0), self.vfilter.step(x.vf[1], s1))  # eq. 21
         geo = self.geo
         p = arm.fk(geo, q)
         jac = arm.jacobian(geo, q)
