@@ -336,3 +336,58 @@ def test_stretched_arm_keeps_the_force_estimate_finite_and_reports_dls() -> None
     assert arr[:, 0].all() and (arr[:, 1] < 0.01).all()  # damped throughout, and reported
     assert (np.hypot(arr[:, 2], arr[:, 3]) <= arr[:, 4] / 0.01 + 1e-9).all()
     assert all(c.mode == RUNNING for c in rig.cmds)
+
+
+# --- the HIL arm's contact and its per-joint views ----------------------------------------------
+
+
+def test_clamped_hand_takes_the_series_spring_force() -> None:
+    """The reference moved 2 cm into a hand pinned above the end effector: at rest the force is
+    that of K_e in series with the hand's ISO spring, and each joint's truth is -(J^T F)_j."""
+    k_h = 75e3  # N/m, hand_fingers (ISO/TS 15066 table A.2)
+    rig = Rig({**pose((20.0, 80.0)),
+               "contact": {"kind": "clamped", "region": "hand_fingers", "direction_deg": -90.0}})
+    rig.run(0.5)
+    rig.sp.y += 0.02
+    rig.run(3.0)
+    fy = np.mean([(rig.tick(), rig.x.f_ext[1])[1] for _ in range(300)])
+    want = -0.02 / (1.0 / 120.0 + 1.0 / k_h)
+    assert fy == pytest.approx(want, rel=0.05)
+    assert rig.x.joints[0].contact and rig.x.joints[1].force_peak > 0
+    jac = arm.jacobian(GEO, rig.q)
+    tau = -np.array(jac).T @ np.array(rig.x.f_ext)
+    assert [x.tau_d for x in rig.x.joints] == pytest.approx(tau.tolist(), rel=1e-5)
+
+
+def test_free_hand_strikes_and_leaves() -> None:
+    """A free hand thrown at the held end effector pushes it along its direction, then
+    bounces off: the force is along the hand's direction and ends."""
+    rig = Rig({**pose((20.0, 80.0)),
+               "contact": {"kind": "free", "direction_deg": 180.0, "speed": 0.2, "gap": 0.01,
+                           "start_s": 0.3}})
+    forces = []
+    for _ in range(1500):
+        rig.tick()
+        forces.append(rig.x.f_ext)
+    f = np.array(forces)
+    assert f[:, 0].min() < -1.0 and f[:, 0].max() <= 0.0  # pushes along -x only
+    assert np.allclose(f[:, 1], 0.0, atol=1e-9)
+    assert not rig.x.joints[0].contact and np.allclose(f[-100:], 0.0)
+
+
+def test_joint_views_drive_the_arm_as_one_plant() -> None:
+    plant = ArmPlant(PRESET.arm_params())
+    a, b = plant.initial_state(), plant.initial_state()
+    views = plant.views(b)
+    us = [PlantInput(iq_ref=1.0, torque_on=True), PlantInput(iq_ref=0.5, torque_on=True)]
+    for _ in range(20):
+        plant.advance(a, us)
+        for v, u in zip(views, us, strict=True):
+            x = v.initial_state()
+            v.advance(x, u)
+        plant.advance_stored(b)
+    assert [x.th_l for x in a.joints] == [x.th_l for x in b.joints]
+    s1, s2 = Sensors(), Sensors()
+    plant.sense(a, 1, s1)
+    views[1].sense(views[1].initial_state(), s2)
+    assert s1.load_angle == s2.load_angle and s1.sensor_torque == s2.sensor_torque
