@@ -53,9 +53,11 @@ def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def system(opspace: dict[str, Any] | None = None) -> System:
-    """The preset's mapping as a System: each [[axis]] table over the top-level tables."""
-    cfg = dict(PRESET.config)
+def system(opspace: dict[str, Any] | None = None,
+           tables: dict[str, Any] | None = None) -> System:
+    """The preset's mapping as a System: each [[axis]] table over the top-level tables
+    (``tables`` overrides those)."""
+    cfg = _merge(dict(PRESET.config), tables or {})
     axes_tables, table = cfg.pop("axis"), cfg.pop("opspace")
     names, axes = [], []
     for t in axes_tables:
@@ -73,10 +75,11 @@ class Rig:
     """Plant and controller in lockstep; the set point of tick n acts during tick n + 1."""
 
     def __init__(self, plant_over: dict[str, Any] | None = None,
-                 opspace: dict[str, Any] | None = None) -> None:
+                 opspace: dict[str, Any] | None = None,
+                 tables: dict[str, Any] | None = None) -> None:
         self.plant = ArmPlant(PRESET.arm_params(plant_over))
         self.x = self.plant.initial_state()
-        self.ctl = ArmController(system(opspace))
+        self.ctl = ArmController(system(opspace, tables))
         self.cs = self.ctl.initial_state()
         self.sensors = [Sensors(), Sensors()]
         self.fbs = [Feedback(), Feedback()]
@@ -229,8 +232,10 @@ def test_passive_at_the_end_effector_port(seed: int) -> None:
     ke = np.array([[120.0, 20.0], [20.0, 90.0]])
     pu = {"fx": rng.uniform(-8, 8), "fy": rng.uniform(-8, 8), "start_s": 0.8,
           "ramp_s": rng.uniform(0.2, 0.5), "hold_s": rng.uniform(0.2, 0.8)}
+    # the ISO supervisor, which moves P_0 to an arm pushed past the speed limit, is off
     rig = Rig({**pose((20.0, 70.0)), "push": pu},
-              {"k_e": ke.tolist(), "d_e": [[6.0, 1.0], [1.0, 5.0]]})
+              {"k_e": ke.tolist(), "d_e": [[6.0, 1.0], [1.0, 5.0]]},
+              {"safety": {"speed_limit": False}, "limits": {"load_speed": 20.0}})
     p0 = np.array([rig.sp.x, rig.sp.y])
     fvec = np.array([pu["fx"], pu["fy"]])
     dt = rig.plant.tick_dt
@@ -255,8 +260,30 @@ def test_passive_at_the_end_effector_port(seed: int) -> None:
         work += push(t + 0.5 * dt) * fvec @ (np.array(rig.x.p_e) - p)
         worst = max(worst, storage() - h0 - work)
         wmax = max(wmax, abs(work))
+        assert not rig.cmds[0].speed_limited
     assert wmax > 0.05  # the push did work
     assert worst < 0.05 * wmax, (worst, wmax)
+
+
+def test_cartesian_reference_keeps_the_iso_speed_of_the_contact_point() -> None:
+    """limits.load_speed = 0.4 rad/s caps each axis's ISO limit: the contact point may move at
+    min(0.4 * 0.64, 0.4 * 0.32) m/s; a 12 cm step's reference is shaped under it. The compliant
+    arm lags its reference by D_e v / K_e and overshoots its speed (1.45 x, measured) without
+    reaching the overspeed fault at 1.5 x."""
+    v_lim = 0.4 * 0.32
+    rig = Rig(pose((20.0, 80.0)), tables={"limits": {"load_speed": 0.4}})
+    assert rig.ctl.v_lim == pytest.approx(v_lim)
+    rig.run(0.3)
+    rig.sp.x -= 0.12
+    ref, true = [], []
+    for _ in range(2000):
+        p = rig.x.p_e
+        rig.tick()
+        ref.append(math.hypot(*rig.cs.v_ref))
+        true.append(math.hypot(rig.x.p_e[0] - p[0], rig.x.p_e[1] - p[1]) / rig.plant.tick_dt)
+    assert max(ref) <= 0.995 * v_lim + 1e-12 and max(ref) > 0.9 * v_lim
+    assert max(true) < 1.5 * v_lim and all(c.mode == RUNNING for c in rig.cmds)
+    assert rig.x.p_e[0] == pytest.approx(rig.sp.x, abs=2e-3)
 
 
 # --- refusals and safe stops -------------------------------------------------------------------

@@ -52,6 +52,7 @@ INF = math.inf
 FLOAT = REACTIONS.index("float")
 STOP = REACTIONS.index("stop_hold")
 REACH_MARGIN = 0.01  # m: the reference stays this far inside the reachable annulus
+LINK_KF = 50.0  # rad/s: eq. 21 on the joint encoders for the links' speed (the seed's k_f)
 
 
 def _spd(name: str, m: tuple[tuple[float, ...], ...], unit: str) -> tuple[Pair, Pair]:
@@ -174,7 +175,9 @@ class ArmController:
             max(a.collision.threshold, a.collision.floors.get(resolved_kind(a), o.detection_floor))
             for a, o in zip(axes, self.observers, strict=True))
         kf = self.cfg.speed_filter
-        self.vfilter = Iir.bilinear([kf, 0.0], [1.0, kf], axes[0].loop.rate_hz)  # eq. 21
+        fs = axes[0].loop.rate_hz
+        self.vfilter = Iir.bilinear([kf, 0.0], [1.0, kf], fs)  # eq. 21
+        self.lfilter = Iir.bilinear([LINK_KF, 0.0], [1.0, LINK_KF], fs)
         self.motor_speed = self.cfg.speed_source == "motor"
         # ISO/TS 15066 speed of the contact point (m/s): each axis's live link limit at its
         # contact radius; the lowest binds
@@ -232,16 +235,20 @@ class ArmController:
         q0 = self._joint_angle(f0, a0, self.loops[0] is not None)
         q1 = self._joint_angle(f1, a1, self.loops[1] is not None)
         q = (q0, q1)
-        s0, s1 = (f0.motor_angle / a0.model.ratio, f1.motor_angle / a1.model.ratio) \
-            if self.motor_speed else q
+        m0, m1 = f0.motor_angle / a0.model.ratio, f1.motor_angle / a1.model.ratio
+        s0, s1 = (m0, m1) if self.motor_speed else q
+        lf, vf = self.lfilter, self.vfilter
         if not x.ready:
-            x.vf = [self.vfilter.memory(s0), self.vfilter.memory(s1)]
-        dq = (self.vfilter.step(x.vf[0], s0), self.vfilter.step(x.vf[1], s1))  # eq. 21
+            x.vf = [lf.memory(q0), lf.memory(q1), vf.memory(s0), vf.memory(s1)]
+        # eq. 21: the links' speed (ISO supervision, collision), and theta' of the law
+        dq = (lf.step(x.vf[0], q0), lf.step(x.vf[1], q1))
+        dl = (vf.step(x.vf[2], s0), vf.step(x.vf[3], s1))
         geo = self.geo
         p = arm.fk(geo, q)
         jac = arm.jacobian(geo, q)
-        v = arm.times(jac, dq)
-        speed = math.hypot(v[0], v[1])
+        v_link = arm.times(jac, dq)
+        speed = math.hypot(v_link[0], v_link[1])
+        v = arm.times(jac, dl)
         g = arm.gravity(geo, q)
 
         # per-joint observers: tau_d hat in the eq. 2.3 sign (opposing positive motion)
@@ -345,7 +352,7 @@ class ArmController:
             if speed > self.supervisor_speed:  # backstop: pull the reference to the arm
                 speed_limited = True
                 x.p_ref = p
-                x.v_ref = (v[0] * self.v_max / speed, v[1] * self.v_max / speed)
+                x.v_ref = (v_link[0] * self.v_max / speed, v_link[1] * self.v_max / speed)
 
         # eq. 19: T_s = G_r - J^T (K_e (P_e - P_0) + D_e J theta')
         ke, de = self.ke, self.de
