@@ -191,10 +191,11 @@ class Plant:
         fpeak = 0.0
         touched = False
         tau_d = tau_fr = tau_s = 0.0
+        twist, motor_step, iq_alpha = self.twist_torque, self.motor_step, self.iq_alpha
         for _ in range(self.substeps):
-            iq += (iq_ref - iq) * self.iq_alpha
+            iq += (iq_ref - iq) * iq_alpha
             tau_m = mo.kt * iq
-            tau_s = self.twist_torque(th_m, w_m, th_l, w_l)
+            tau_s = twist(th_m, w_m, th_l, w_l)
             # human contact through the ISO spring and damper, seed 000 section 3.2
             f = 0.0
             if contact_kind != "none" and co.start_s <= t < co.end_s:
@@ -220,7 +221,7 @@ class Plant:
                 peak = tau_d
             if trace is not None:
                 trace.append(tau_d)
-            w_m, tau_fr = self.motor_step(th_m, w_m, tau_m, tau_s)
+            w_m, tau_fr = motor_step(th_m, w_m, tau_m, tau_s)
             th_m += dt * w_m
             # link side, seed 000 eq. 2.3
             if u.hold_output:
