@@ -227,7 +227,7 @@ def test_passive_at_the_end_effector_port(seed: int) -> None:
     Over a random push (ramps of 0.2 s or more: inside the 0 to 6 Hz band where eq. 18 holds),
     H(t) - H(t0) minus the work the push did on the end effector stays below 5 % of that work
     (eq. 26, H' <= P_e'^T F, assumes T_r = T_s; the units' torque loops are not ideal and
-    inject a little: 4.4 % at worst over 12 seeds, seed 3; 0 within noise for most)."""
+    inject a little: 3.3 % at worst over 12 seeds, seed 3; 0 within noise for most)."""
     rng = random.Random(seed)
     ke = np.array([[120.0, 20.0], [20.0, 90.0]])
     pu = {"fx": rng.uniform(-8, 8), "fy": rng.uniform(-8, 8), "start_s": 0.8,
