@@ -168,8 +168,9 @@ PRESETS: dict[str, Preset] = {
 # 0.3 kg tube with a 0.2 kg handle at its tip (the shoulder joint sits at the base).
 RDHT2_GEO = ArmGeometry(l1=0.32, l2=0.32, m1=1.0, c1=0.272, i1=0.0085, m2=0.5, c2=0.224,
                         i2=0.0056)
-# shoulder unit (j = 1): xi1 = 0.15, w1 = 29.7 Hz; J_m (the larger AM8053) and k_t are
-# *assumptions*; the elbow (j = 2) is the rdht preset's unit. Both use the elbow's eq. 3 fit
+# shoulder unit (j = 1): xi1 = 0.15, w1 = 29.7 Hz; J_m and k_t are *assumptions* (J_m 2e-3,
+# below the elbow's hose-water 1.5e-2: the arm's gains and its ISO supervision were tuned on
+# it); the elbow (j = 2) is the rdht preset's unit. Both use the elbow's eq. 3 fit
 # ("similar results are obtained at the shoulder joint": the same modular transmission).
 RDHT2_UNITS = ((2.0e-3, 2 * math.pi * 29.7, 0.15, 1.0), (RDHT_J_M, RDHT_W, RDHT_XI, 0.5))
 RDHT2_TARGET_HZ = (16.0, 14.0)  # w_t1, w_t2 of the filtered PIDs (seed 003 fig. 4)
