@@ -90,6 +90,12 @@ class Plant:
         self.cog_scale = len(tab) * m.cogging_periods / TWO_PI  # table index per motor rad
         self.th_start = math.radians(sim.initial_deg)
         self.cogging_on = bool(m.cogging_amplitude or self.cog_table)
+        # the inner loop's constants, unpacked once (the steps below run 10x per tick)
+        fr = g.friction
+        self._twist = (g.ratio, 0.5 * g.backlash, g.k_s, g.c_s)
+        self._motor = (1.0 / g.ratio, fr.mesh_loss_forward, fr.mesh_loss_backward, fr.coulomb,
+                       fr.stiction, fr.viscous, 1.0 / fr.stribeck_speed, fr.quadratic,
+                       fr.spring_rate, fr.theta_0, m.j_m, self.dt / m.j_m)
 
     def cogging(self, th_m: float) -> float:
         """Cogging torque at the motor: the sinusoid plus the table (seed 003 section III-A)."""
@@ -135,13 +141,12 @@ class Plant:
     def twist_torque(self, th_m: float, w_m: float, th_l: float, w_l: float) -> float:
         """Transmitted torque of the gearbox twist with its backlash dead zone (seed 000
         eq. 2.4; seed 003's transmission spring k_m with no backlash)."""
-        gb = self.params.gearbox
-        half_bl, ratio = 0.5 * gb.backlash, self.ratio
+        ratio, half_bl, ks, cs = self._twist
         tw = th_m / ratio - th_l
         if tw > half_bl:
-            return gb.k_s * (tw - half_bl) + gb.c_s * (w_m / ratio - w_l)
+            return ks * (tw - half_bl) + cs * (w_m / ratio - w_l)
         if tw < -half_bl:
-            return gb.k_s * (tw + half_bl) + gb.c_s * (w_m / ratio - w_l)
+            return ks * (tw + half_bl) + cs * (w_m / ratio - w_l)
         return 0.0
 
     def motor_step(self, th_m: float, w_m: float, tau_m: float, tau_s: float
@@ -149,27 +154,29 @@ class Plant:
         """One internal step of the motor side: (new motor speed, friction torque), with
         Karnopp stick-slip (seed 000 eq. 2.2, seed 002 eq. 16), cogging and the seed 003 eq. 3
         quadratic viscosity and spring rate; ``tau_s`` is the transmitted (twist) torque."""
-        fr, jm, dt = self.params.gearbox.friction, self.params.motor.j_m, self.dt
-        tau_trans = tau_s / self.ratio
-        loss = fr.mesh_loss_forward if tau_s * w_m > 0.0 else fr.mesh_loss_backward
-        coul = fr.coulomb + loss * abs(tau_trans)
-        stic = fr.stiction + loss * abs(tau_trans)
+        inv_ratio, l_fwd, l_bwd, coul, stic, visc, inv_ws, quad, spring, th_0, jm, dt_jm = \
+            self._motor
+        tau_trans = tau_s * inv_ratio
+        loss = l_fwd if tau_s * w_m > 0.0 else l_bwd
+        if loss:
+            a = loss * abs(tau_trans)
+            coul, stic = coul + a, stic + a
         tau_net = tau_m - tau_trans
         if self.cogging_on:
             tau_net -= self.cogging(th_m)
-        if fr.spring_rate:  # the transmission's spring rate, seed 003 eq. 3
-            tau_net -= fr.spring_rate * (th_m - fr.theta_0)
+        if spring:  # the transmission's spring rate, seed 003 eq. 3
+            tau_net -= spring * (th_m - th_0)
         if w_m == 0.0:
             tau_fr = tau_net if abs(tau_net) <= stic else math.copysign(stic, tau_net)
-            return w_m + dt * (tau_net - tau_fr) / jm, tau_fr
-        sgn = 1.0 if w_m > 0.0 else -1.0
-        r = w_m / fr.stribeck_speed
-        tau_fr = fr.viscous * w_m + sgn * (coul + (stic - coul) * math.exp(-r * r))
-        if fr.quadratic:  # c_v |w| w, seed 003 eq. 3
-            tau_fr += fr.quadratic * abs(w_m) * w_m
-        w_new = w_m + dt * (tau_net - tau_fr) / jm
+            return dt_jm * (tau_net - tau_fr), tau_fr
+        r = w_m * inv_ws
+        level = coul + (stic - coul) * math.exp(-r * r)
+        tau_fr = visc * w_m + (level if w_m > 0.0 else -level)
+        if quad:  # c_v |w| w, seed 003 eq. 3
+            tau_fr += quad * abs(w_m) * w_m
+        w_new = w_m + dt_jm * (tau_net - tau_fr)
         if w_new * w_m < 0.0:  # friction cannot reverse the motion: stick this step
-            return 0.0, tau_net + jm * w_m / dt
+            return 0.0, tau_net + jm * w_m / self.dt
         return w_new, tau_fr
 
     def advance(self, x: PlantState, u: PlantInput, trace: array | None = None) -> None:
