@@ -11,6 +11,7 @@ torque i b apart in motor angle (``fit_backlash``), free of friction.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from typing import Any
 
@@ -29,6 +30,7 @@ from drive.tools.characterise import (
     report,
     run_plan,
 )
+from firmware_py.friction import feedforward_from_config
 
 MARGIN = 0.15  # of --torque: samples this far from the gap's friction torque are on a flank
 REACH = 0.45  # of --torque: flank samples used, up to this far from the gap's torque
@@ -67,12 +69,14 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
             rig.step(rig.iq_for(tau + rig.cogging_motor()))
 
 
-def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any = None
-                 ) -> dict[str, float]:
+def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any = None,
+                 friction: Any = None) -> dict[str, float]:
     """Backlash (rad at the link) and K_s from the quasi-static flank samples.
 
-    Per sweep direction the gap is crossed at the friction torque g, the mode of the torque
-    histogram (the torque stays there while the angle runs through the gap); samples between
+    Per sweep direction the gap is crossed at the friction torque g: the configured friction
+    at the sweep's speed (``friction``, the friction step's fit when commissioning), else the
+    mode of the torque histogram (the torque stays there while the angle runs through the gap;
+    not so where a soft flank outlasts a small gap); samples between
     MARGIN and REACH times ``torque`` above or below g are on the + or - flank. A line
     theta_M(tau) per flank, evaluated at g, gives the flank's contact angle; the gap between
     them is i b. The first SETTLE_S after each reversal (stick and release) are left out."""
@@ -91,8 +95,11 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any =
         k = ok & (s == sd)
         if k.sum() < 50:
             raise UsageError("backlash: too few moving samples (raise --torque or --cycles)")
-        counts, edges = np.histogram(tau[k], bins=np.arange(-torque, torque, 0.02 * torque))
-        g = 0.5 * (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1])
+        if friction is not None and friction.enabled and friction.coulomb > 0:
+            g = friction.torque(float(np.median(d["motor_speed"][k])))
+        else:
+            counts, edges = np.histogram(tau[k], bins=np.arange(-torque, torque, 0.02 * torque))
+            g = 0.5 * (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1])
         at = []
         for lo, hi in ((g + MARGIN * torque, g + REACH * torque),
                        (g - REACH * torque, g - MARGIN * torque)):
@@ -121,7 +128,8 @@ def main(args: argparse.Namespace) -> int:
     path, plan = run_plan(ctx, plan, lambda p: p["cycles"], run_segment)
     model = ctx.cfg.model
     data = load_data(path, "backlash")
-    res: dict[str, Any] = fit_backlash(model, data, plan["torque"], ctx.cfg.cogging)
+    fric = feedforward_from_config(dataclasses.replace(ctx.cfg.friction, dead_zone=0.0))
+    res: dict[str, Any] = fit_backlash(model, data, plan["torque"], ctx.cfg.cogging, fric)
     check_plausible("backlash", res["backlash"], res["backlash_std"],  # = the mean's se (n = 2)
                     lo=0.0, hi=0.05, rel_se=0.2)
     check_plausible("k_s", res["k_s"], lo=0.0, hi=1e7)

@@ -41,7 +41,8 @@ RAMP_S = 0.5  # speed ramp at the start of a sweep, left out of the table
 def register(subs: argparse._SubParsersAction) -> None:
     p = add_subcommand(subs, "cogging", "cogging torque table over the motor angle", __doc__)
     p.add_argument("--revs", type=float, default=1.0, help="motor revolutions per direction")
-    p.add_argument("--speed", type=float, default=0.5, help="motor speed, rad/s (default 0.5)")
+    p.add_argument("--speed", type=float, default=0.25, help="motor speed, rad/s (default "
+                   "0.25: the ripple stays slow, so the motor inertia hardly enters the table)")
     p.add_argument("--bins", type=int, help="table entries per period (default 1024 per "
                    "revolution, 32 per period when --periods > 1)")
     p.add_argument("--periods", type=int, default=1,
