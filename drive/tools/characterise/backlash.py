@@ -35,7 +35,7 @@ from firmware_py.friction import feedforward_from_config
 MARGIN = 0.15  # of --torque: samples this far from the gap's friction torque are on a flank
 REACH = 0.45  # of --torque: flank samples used, up to this far from the gap's torque
 SMOOTH = 25  # samples of the moving mean that sorts samples onto the flanks
-SETTLE_S = 0.2  # s after each reversal left out of the fit
+SETTLE_S = 0.05  # s after each reversal left out of the fit
 
 
 def register(subs: argparse._SubParsersAction) -> None:
