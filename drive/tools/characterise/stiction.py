@@ -140,7 +140,8 @@ def main(args: argparse.Namespace) -> int:
     plan = {"side": args.side, "reps": args.reps, "rate": args.rate, "angle_deg": args.angle}
     path, plan = run_plan(ctx, plan, lambda p: 2 * p["reps"], run_segment)
     model = ctx.cfg.model
-    found, notes = breakaways(model, load_data(path, "stiction"), plan["side"], ctx.cfg.cogging)
+    data = load_data(path, "stiction")
+    found, notes = breakaways(model, data, plan["side"], ctx.cfg.cogging)
     bas = [b for b in found if b is not None]
     pos = np.array([b.tau for b in bas if b.tau > 0])
     neg = np.array([-b.tau for b in bas if b.tau < 0])
@@ -165,7 +166,7 @@ def main(args: argparse.Namespace) -> int:
 
     def draw(fig: Any) -> None:
         ax = fig.add_subplot(111)
-        for (_, d), b in zip(segments(load_data(path, "stiction")), found, strict=True):
+        for (_, d), b in zip(segments(data), found, strict=True):  # the data fitted
             if b is None:
                 continue
             m = d["phase"] == 1
