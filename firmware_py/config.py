@@ -9,16 +9,19 @@ from __future__ import annotations
 import math
 import typing
 from dataclasses import dataclass, field, replace
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
+from firmware_py.errors import ConfigError
 from firmware_py.iso15066 import body_region
 from firmware_py.tomlconf import from_mapping, load_toml, require
+from firmware_py.tomlconf import replace as override
 
 ObserverKind = Literal["auto", "none", "lpf_dob", "medob", "hosm", "flex_kf"]
 OBSERVER_KINDS: tuple[str, ...] = tuple(k for k in typing.get_args(ObserverKind) if k != "auto")
 ControllerKind = Literal["impedance", "joint_torque_pd", "joint_torque_i", "dob_torque",
-                         "filtered_pid"]
+                         "filtered_pid", "opspace"]
 Reaction = Literal["none", "compliant", "float", "stop_hold", "retract"]
 ProfileName = Literal["jointsense", "odrive", "mit"]
 Arithmetic = Literal["float", "fixed"]
@@ -389,11 +392,124 @@ class ControllerConfig:
 
 
 def load_config(path: str | Path | None = None) -> ControllerConfig:
-    """The defaults, or the defaults overridden by a controller TOML file."""
+    """The defaults, or the defaults overridden by a controller TOML file (one axis)."""
     if path is None:
         return ControllerConfig()
-    cfg = from_mapping(ControllerConfig, load_toml(path), "")
+    data = load_toml(path)
+    if "axis" in data or "opspace" in data:
+        raise ConfigError(f"{path}: [[axis]] and [opspace] tables configure several axes; "
+                          "this command runs one")
+    return _friction_file(from_mapping(ControllerConfig, data, ""), Path(path).parent)
+
+
+def _friction_file(cfg: ControllerConfig, folder: Path | None) -> ControllerConfig:
+    """A relative ``friction.file`` is next to the config file."""
     file = cfg.friction.file
-    if file and not Path(file).is_absolute():  # a results file next to the config file
-        cfg = replace(cfg, friction=replace(cfg.friction, file=str(Path(path).parent / file)))
-    return cfg
+    if folder is None or not file or Path(file).is_absolute():
+        return cfg
+    return replace(cfg, friction=replace(cfg.friction, file=str(folder / file)))
+
+
+SECTIONS = tuple(f.name for f in dataclass_fields(ControllerConfig))
+AXIS_KEYS = ("name", "node", "profile")
+
+
+@dataclass(frozen=True)
+class SystemConfig:
+    """N >= 1 axes on one bus: the top-level tables (``base``) are every axis's defaults, each
+    ``[[axis]]`` table overrides them for its axis; ``opspace`` is the raw ``[opspace]``."""
+
+    base: ControllerConfig = field(default_factory=ControllerConfig)
+    axes: tuple[ControllerConfig, ...] = ()
+    names: tuple[str, ...] = ()
+    opspace: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.axes:  # one axis: the base itself
+            object.__setattr__(self, "axes", (self.base,))
+        if not self.names:
+            object.__setattr__(self, "names", ("joint",) if len(self.axes) == 1 else tuple(
+                f"node{c.loop.node_id}" for c in self.axes))
+        require(len(self.names) == len(self.axes), "one name per axis")
+        seen: dict[int, str] = {}
+        for name, c in zip(self.names, self.axes, strict=True):
+            node = c.loop.node_id
+            require(node not in seen, f"axes '{seen.get(node)}' and '{name}' both have node "
+                    f"{node}: node IDs must be distinct on one bus")
+            seen[node] = name
+        require(len(set(self.names)) == len(self.names), "axis names must be distinct")
+        rates = {c.loop.rate_hz for c in self.axes}
+        require(len(rates) == 1, "every axis runs at the same loop.rate_hz (one tick, one bus)")
+        kinds = {c.controller.kind == "opspace" for c in self.axes}
+        require(len(kinds) == 1, "controller.kind = 'opspace' is set for the whole arm in "
+                "[controller], not per axis")
+        if self.opspace_kind:
+            require(len(self.axes) >= 2, "controller.kind = 'opspace' needs at least 2 "
+                    "[[axis]] tables")
+        else:
+            require(not self.opspace, "[opspace] is only for controller.kind = 'opspace'")
+
+    @property
+    def opspace_kind(self) -> bool:
+        """True when one arm controller (operational space) drives every axis."""
+        return self.base.controller.kind == "opspace"
+
+    @property
+    def n(self) -> int:
+        return len(self.axes)
+
+    @property
+    def rate_hz(self) -> float:
+        return self.base.loop.rate_hz
+
+
+def system_from_mapping(data: dict[str, Any], folder: Path | None = None) -> SystemConfig:
+    """A SystemConfig from a parsed TOML mapping (``folder``: where relative files are)."""
+    data = dict(data)
+    tables = data.pop("axis", None)
+    opspace = data.pop("opspace", {})
+    if not isinstance(opspace, dict):
+        raise ConfigError("'opspace' must be a table")
+    base = from_mapping(ControllerConfig, data, "")
+    if tables is None:
+        return SystemConfig(base=_friction_file(base, folder), opspace=opspace)
+    if not isinstance(tables, list) or not tables or not all(isinstance(t, dict)
+                                                            for t in tables):
+        raise ConfigError("'axis' must be an array of tables ([[axis]])")
+    axes, names = [], []
+    for i, table in enumerate(tables):
+        name = table.get("name", f"axis{i + 1}")
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ConfigError(f"axis {i + 1}: name must be a word (letters, digits, _), got "
+                              f"{name!r}")
+        where = f"axis '{name}'"
+        for key in table:
+            if key not in AXIS_KEYS and key not in SECTIONS:
+                raise ConfigError(f"{where}: unknown parameter '{key}' (one of "
+                                  f"{', '.join(AXIS_KEYS + SECTIONS)})")
+        if "model" not in table:
+            raise ConfigError(f"{where} has no [axis.model]")
+        node = table.get("node")
+        if isinstance(node, bool) or not isinstance(node, int):
+            raise ConfigError(f"{where}: node must be an integer node ID, got {node!r}")
+        over: dict[str, Any] = {k: table[k] for k in SECTIONS if k in table}
+        for key, value in over.items():
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: '{key}' must be a table")
+        over["loop"] = {**over.get("loop", {}), "node_id": node}
+        if "profile" in table:
+            over["drive"] = {**over.get("drive", {}), "profile": table["profile"]}
+        try:
+            cfg = override(base, over)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        axes.append(_friction_file(cfg, folder))
+        names.append(name)
+    return SystemConfig(base=base, axes=tuple(axes), names=tuple(names), opspace=opspace)
+
+
+def load_system(path: str | Path | None = None) -> SystemConfig:
+    """The axes of a controller TOML file: its ``[[axis]]`` tables, else one axis."""
+    if path is None:
+        return SystemConfig()
+    return system_from_mapping(load_toml(path), Path(path).parent)

@@ -17,6 +17,7 @@ import can
 from drive.errors import ProtocolError
 from drive.protocol import frame_bits
 from firmware_py.config import ControllerConfig
+from firmware_py.controllers import SENSORLESS
 from firmware_py.step import Feedback
 
 Clock = Literal["drive", "host"]
@@ -47,7 +48,7 @@ class Cyclic:
 def needs_torque_sensor(cfg: ControllerConfig) -> bool:
     """True when the configured controller closes its loop on a series torque sensor."""
     c = cfg.controller
-    return c.kind != "impedance" and c.torque_source == "sensor"
+    return c.kind not in SENSORLESS and c.torque_source == "sensor"
 
 
 def message(fid: int, data: bytes = b"", rtr: bool = False, dlc: int | None = None) -> can.Message:

@@ -99,11 +99,22 @@ def check_stable(name: str, radius: float, what: str) -> None:
                           f"the loop rate (pole radius {radius:.3f} >= 1): lower the gains")
 
 
+SENSORLESS = ("impedance", "opspace")  # laws that close no loop on a measured joint torque
+
+
+def refuse_opspace(cfg: ControllerConfig) -> None:
+    """A single joint's step cannot run the arm's operational-space law."""
+    if cfg.controller.kind == "opspace":
+        raise ConfigError("controller.kind = 'opspace' is the arm's controller (2 or more "
+                          "[[axis]] tables); one joint's step cannot run it")
+
+
 def make_torque_loop(cfg: ControllerConfig) -> TorqueLoop | None:
     """The loop named by ``cfg.controller.kind``, or None for the impedance controller."""
     kind = cfg.controller.kind
     if kind == "impedance":
         return None
+    refuse_opspace(cfg)
     from firmware_py.controllers import dob_torque, filtered_pid, joint_torque
 
     kinds: dict[str, Any] = {"joint_torque_pd": joint_torque.JointTorquePd,
@@ -116,7 +127,7 @@ def make_torque_loop(cfg: ControllerConfig) -> TorqueLoop | None:
 def sensors_missing(cfg: ControllerConfig, torque_sensor: bool, load_encoder: bool) -> str:
     """Why the configured controller cannot run on a drive with these sensors ('' if it can)."""
     c = cfg.controller
-    if c.kind == "impedance":
+    if c.kind in SENSORLESS:
         return ""
     if c.torque_source == "sensor" and not torque_sensor:
         return (f"controller.kind = '{c.kind}' needs a torque sensor (SensorTorque frames) "
