@@ -1,11 +1,14 @@
 """The controller side of the 1 kHz loop: wait for feedback, run the step, send the command.
 
-The loop never reads a clock to decide anything: each tick is triggered by a feedback frame
-from the drive (or the HIL), which owns the clock. HIL truth frames are routed to the
+N >= 1 axes share one bus: a tick is complete once every axis's feedback for it is, then one
+step runs over all of them and every set point is sent. The loop never reads a clock to
+decide anything: each tick is triggered by feedback frames from the drives (or the HIL), which
+own the clock. HIL truth frames are routed to the
 recorder only; the controller never sees them. No frame raises out of the receive path: what
 cannot be decoded is counted. A fault (refused frames, implausible feedback, a drive that is
-not enabled or reports a fault, lost feedback, a non-finite command) sends ``disable`` at once,
-is recorded with its reason, and ends the stepping: the run is then a faulted run.
+not enabled or reports a fault, lost feedback, a non-finite command) on any axis sends
+``disable`` to every drive at once, is recorded with its reason and axis, and ends the
+stepping: the run is then a faulted run.
 """
 
 from __future__ import annotations
@@ -13,12 +16,13 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import can
 import cantools
+from cantools.database.can import Message
 
 from drive import interrupt
 from drive.client import DriveClient
@@ -26,23 +30,32 @@ from drive.errors import BusError, ConfigError, ProtocolError
 from drive.guard import FeedbackGuard, GuardState
 from drive.profiles import for_profile
 from drive.protocol import codec, database, truth_ids
-from drive.record import BusRecorder, SignalRecorder
-from drive.scenario import Scenario
-from firmware_py.config import ControllerConfig
-from firmware_py.step import FAULT, Command, Feedback, Setpoint, make_controller
+from drive.record import ARM_COLS, ARM_TRUTH_COLS, BusRecorder, SignalRecorder
+from firmware_py.config import ControllerConfig, SystemConfig
+from firmware_py.step import FAULT, Command, Feedback, JointGroup, Setpoint
 
 
 @dataclass
 class LoopStats:
     ticks: int = 0
-    lost_ticks: int = 0  # gaps in the drive's tick counter
-    first_collision_tick: int = -1
-    peak_contact_force: float = 0.0  # N, from the HIL truth frames
-    true_load_angle: float = float("nan")  # rad, last HIL truth
+    lost_ticks: int = 0  # gaps in the drive's tick counter (the largest of any axis)
+    first_collision_tick: int = -1  # on any axis
+    peak_contact_force: float = 0.0  # N, from the HIL truth frames (the largest of any axis)
+    true_load_angle: float = float("nan")  # rad, last HIL truth (of the first axis)
     undecodable: int = 0  # datagrams or frames no decoder could take (foreign, short, garbage)
-    foreign: int = 0  # frames on IDs that are neither the drive's nor the HIL's
+    foreign: int = 0  # frames on IDs that are neither the drives' nor the HIL's
     missing_ticks: int = 0  # consecutive drive ticks without complete feedback (in-process)
     fault_tick: int = -1
+
+
+@dataclass
+class AxisStats:
+    """What one axis measured (the loop's ``LoopStats`` holds the run's totals)."""
+
+    lost_ticks: int = 0
+    first_collision_tick: int = -1
+    peak_contact_force: float = 0.0  # N
+    true_load_angle: float = float("nan")  # rad
 
 
 @dataclass(frozen=True)
@@ -50,48 +63,152 @@ class FaultRecord:
     tick: int
     t: float
     reason: str
+    axis: str = ""  # the axis it came from ("" when the loop has one axis)
+
+
+class Axis:
+    """One drive of the loop: its client (over the drive profile), feedback guard, state
+    check and tick tracking."""
+
+    def __init__(self, bus: can.BusABC, cfg: ControllerConfig, name: str, named: bool) -> None:
+        self.cfg = cfg
+        self.name = name
+        self.label = f"{name}: " if named else ""  # how a fault names it (N > 1)
+        self.client = DriveClient(bus, cfg)
+        top = self.client.profile.current_range()
+        if cfg.limits.current > top:
+            raise ConfigError(f"{self.label}limits.current {cfg.limits.current} A is beyond "
+                              f"the {cfg.drive.profile} command frame's range {top:g} A")
+        self.guard = FeedbackGuard(cfg, self.client.profile.use_aux)
+        self.guard_state = GuardState()
+        self.stats = AxisStats()
+        self.truth_ids = truth_ids(cfg.loop.node_id)
+        self.k = -1  # unwrapped tick of this drive
+        self.gap = 1  # drive ticks since this axis's last complete feedback
+        self.ready = False  # this tick's feedback is complete
+        self.hb_at_hello = 0
+        self.iq_sent = 0.0
+        self.t_fb = 0.0  # host clock: when the last feedback came
+
+    def lost_reason(self, seconds: float) -> str:
+        prof = self.client.profile
+        return (f"{self.label}feedback lost: {prof.name} node {prof.node_id} sent no complete "
+                f"feedback for {1e3 * seconds:.0f} ms ({self.client.waiting_for()})")
+
+    def drive_state(self) -> str:
+        """After two reports of its state since hello, the drive must be enabled."""
+        st = self.client.profile.status
+        if st.heartbeats - self.hb_at_hello < 2 or st.state == "enabled":
+            return ""
+        errors = f" with errors {st.error_text or st.errors}" if st.errors else ""
+        return (f"{self.client.profile.name} drive node {self.client.profile.node_id} is "
+                f"{st.state}{errors}: expected enabled (closed-loop torque control)")
+
+
+def make_group(system: SystemConfig) -> Any:
+    """The step over every axis: independent joints (``JointGroup``), or for
+    ``kind = "opspace"`` the arm's operational-space controller."""
+    if system.opspace_kind:
+        from firmware_py.controllers.opspace import ArmController
+
+        return ArmController(system)
+    return JointGroup(system.axes)
 
 
 class ControlLoop:
-    """One axis: DriveClient (over the configured drive profile) + Controller step + recording.
+    """N >= 1 axes on one bus: a DriveClient (over each axis's drive profile) per axis, one
+    step over all of them, recording.
 
-    ``scheduler`` paces the set points on the host's clock (profiles whose drive answers each
-    command instead of sending feedback on its own clock); lockstep runs pass None."""
+    One tick gathers every axis's feedback, steps once and sends every set point; a fault,
+    lost feedback or a refused state on any axis takes torque off every axis. ``cfg`` is one
+    axis's ``ControllerConfig`` or a ``SystemConfig``. ``scheduler`` paces the set points on
+    the host's clock (profiles whose drive answers each command instead of sending feedback on
+    its own clock); lockstep runs pass None."""
 
-    def __init__(self, bus: can.BusABC, cfg: ControllerConfig, scenario: Scenario,
-                 out_dir: Path | None = None, scheduler: Any = None) -> None:
-        cfg = for_profile(cfg)
+    def __init__(self, bus: can.BusABC, cfg: ControllerConfig | SystemConfig,
+                 scenario: Any, out_dir: Path | None = None, scheduler: Any = None) -> None:
+        system = cfg if isinstance(cfg, SystemConfig) else SystemConfig(base=cfg)
+        system = replace(system, axes=tuple(for_profile(c) for c in system.axes))
+        self.system = system
+        self.n = system.n
         self.bus = bus
-        self.cfg = cfg
         self.scenario = scenario
-        self.client = DriveClient(bus, cfg)
         self.scheduler = scheduler
-        self._hb_at_hello = 0
-        self._iq_sent = 0.0
-        self._t_fb = 0.0  # host clock: when the last feedback came
-        top = self.client.profile.current_range()
-        if cfg.limits.current > top:
-            raise ConfigError(f"limits.current {cfg.limits.current} A is beyond the "
-                              f"{cfg.drive.profile} command frame's range {top:g} A")
-        self.controller = make_controller(cfg)
-        self.guard = FeedbackGuard(cfg, self.client.profile.use_aux)
-        self.guard_state = GuardState()
+        self.axes = tuple(Axis(bus, c, name, self.n > 1)
+                          for c, name in zip(system.axes, system.names, strict=True))
+        self._rx: dict[int, Axis] = {}
+        self._truth: dict[int, tuple[Axis, Message]] = {}
+        tx: set[int] = set()
+        for a in self.axes:
+            ids = a.client.rx_ids | a.client.tx_ids | frozenset(a.truth_ids.values())
+            if ids & (set(self._rx) | tx | set(self._truth)):
+                raise ConfigError(f"axis '{a.name}' shares frame IDs with another axis on the "
+                                  "bus: give it another node ID")
+            self._rx.update(dict.fromkeys(a.client.rx_ids, a))
+            tx |= a.client.tx_ids
+            self._truth.update({fid: (a, database().get_message_by_name(name))
+                                for name, fid in a.truth_ids.items()})
+        self._tx = frozenset(tx)
+        first = self.axes[0]
+        self.cfg = first.cfg
+        self.client = first.client
+        self.guard = first.guard
+        self.guard_state = first.guard_state
         self.faults: list[FaultRecord] = []
         self.stopped = ""  # "SIGINT" or "SIGTERM" when the run was stopped from outside
-        self.loss_ticks = max(2, round(cfg.loop.feedback_timeout_ms * cfg.loop.rate_hz / 1e3))
-        self.x = self.controller.initial_state()
+        self.loss_ticks = min(max(2, round(c.loop.feedback_timeout_ms * c.loop.rate_hz / 1e3))
+                              for c in system.axes)
+        self.group = make_group(system)
+        self.fbs = tuple(a.client.fb for a in self.axes)
+        self.cmds = tuple(Command() for _ in self.axes)
+        self.cmd = self.cmds[0]
+        self.sps, self.sp, self._sp_of = self._setpoints()
+        self._targets = self.sps if self.sps is not None else (self.sp,)  # the scenario's
+        self.state = self.group.initial_state()
         # one step on throwaway state before any clock runs: first-call costs (tables, caches)
         # are paid here, not in the drive's first watchdog period
-        self.controller.step(self.controller.initial_state(), Feedback(), Setpoint(), Command())
-        self.cmd = Command()
-        self.sp = Setpoint()
+        warm = self._setpoints()[2]
+        self.group.step(self.group.initial_state(), tuple(Feedback() for _ in self.axes), warm,
+                        tuple(Command() for _ in self.axes))
         self.stats = LoopStats()
-        self.k = -1  # unwrapped tick
-        self.dt = cfg.dt
-        self._truth = {fid: database().get_message_by_name(name)
-                       for name, fid in truth_ids(cfg.loop.node_id).items()}
-        self.signals = SignalRecorder(out_dir / "signals.csv") if out_dir else None
+        self._waiting = self.n  # axes whose feedback of this tick is not complete yet
+        self.k = -1  # unwrapped tick (the first axis's)
+        self.dt = self.cfg.dt
+        arm = system.opspace_kind
+        self.signals = SignalRecorder(
+            out_dir / "signals.csv", system.names if self.n > 1 else ("",),
+            ARM_COLS if arm else (), ARM_TRUTH_COLS if arm else ()) if out_dir else None
         self.buslog = BusRecorder(out_dir / "bus.log") if out_dir else None
+
+    def _setpoints(self) -> tuple[tuple[Setpoint, ...] | None, Any, Any]:
+        """(per-joint set points or None, the first one or the arm's Cartesian set point,
+        what the step takes)."""
+        if self.system.opspace_kind:
+            from firmware_py.controllers.opspace import CartesianSetpoint
+
+            sp = CartesianSetpoint()
+            return None, sp, sp
+        sps = tuple(Setpoint() for _ in self.axes)
+        return sps, sps[0], sps
+
+    # -- one axis's names, kept for the single-axis callers -----------------------------------
+    @property
+    def controller(self) -> Any:
+        """The step: the one joint's Controller, else the group."""
+        return self.group.controllers[0] if self.sps is not None and self.n == 1 else self.group
+
+    @controller.setter
+    def controller(self, c: Any) -> None:
+        self.group.controllers[0] = c
+
+    @property
+    def x(self) -> Any:
+        """The step's state: the one joint's, else the group's."""
+        return self.state[0] if self.sps is not None and self.n == 1 else self.state
+
+    @x.setter
+    def x(self, value: Any) -> None:
+        self.state[0] = value
 
     @property
     def t(self) -> float:
@@ -105,15 +222,28 @@ class ControlLoop:
         for msg in frames:
             self._log(msg)
 
+    def set_check_rates(self, on: bool) -> None:
+        """Judge the drives' cyclic rates on the wall clock (off in lockstep)."""
+        for a in self.axes:
+            a.client.profile.check_rates = on
+
     def hello(self) -> None:
-        """Configure the drive and ask it to enable (with the configured watchdog)."""
-        self._hb_at_hello = self.client.profile.status.heartbeats
-        self._log_all(self.client.send_control("start"))
-        self._log_all(self.client.send_control("enable"))
+        """Configure every drive and ask it to enable (with the configured watchdog)."""
+        for a in self.axes:
+            a.hb_at_hello = a.client.profile.status.heartbeats
+            self._log_all(a.client.send_control("start"))
+            self._log_all(a.client.send_control("enable"))
 
     def goodbye(self) -> None:
-        """Take torque off."""
-        self._log_all(self.client.send_control("disable"))
+        """Take torque off every drive (each is tried; the first bus error is raised)."""
+        err: can.CanError | None = None
+        for a in self.axes:
+            try:
+                self._log_all(a.client.send_control("disable"))
+            except can.CanError as exc:
+                err = err or exc
+        if err is not None:
+            raise err
 
     def handshake(self, timeout: float, resend: float = 0.05) -> None:
         """Say hello until the first feedback arrives (the HIL may start later)."""
@@ -122,58 +252,78 @@ class ControlLoop:
             self.hello()
             if self.service(resend):
                 return
-        raise BusError(f"no complete feedback from drive node {self.cfg.loop.node_id} within "
-                       f"{timeout} s ({self.client.waiting_for()})")
+        late = [a for a in self.axes if not a.ready] or list(self.axes)
+        raise BusError("no complete feedback from drive node " + ", ".join(
+            f"{a.cfg.loop.node_id}" for a in late) + f" within {timeout} s (" + "; ".join(
+            a.client.waiting_for() for a in late) + ")")
 
     @property
     def faulted(self) -> bool:
         return bool(self.faults)
 
-    def fault(self, reason: str, late_ticks: int = 0) -> None:
-        """Record a fault and take torque off at once (only the first one stops the drive);
-        ``late_ticks`` are the drive ticks since the last complete feedback."""
+    def fault(self, reason: str, late_ticks: int = 0, axis: Axis | None = None) -> None:
+        """Record a fault and take torque off every axis at once (only the first one stops
+        the drives); ``late_ticks`` are the drive ticks since the last complete feedback."""
         k = self.k + late_ticks
-        self.faults.append(FaultRecord(k, max(k, 0) * self.dt, reason))
+        name = axis.name if axis is not None and self.n > 1 else ""
+        if axis is not None and not reason.startswith(axis.label):
+            reason = axis.label + reason
+        self.faults.append(FaultRecord(k, max(k, 0) * self.dt, reason, name))
         if len(self.faults) == 1:
             self.stats.fault_tick = k
-            self.cmd.iq_ref = 0.0
+            for cmd in self.cmds:
+                cmd.iq_ref = 0.0
             with contextlib.suppress(can.CanError):
                 self.goodbye()
 
     def on_frame(self, msg: can.Message) -> bool:
-        """Route one received frame; True when a tick's feedback is complete. Never raises on
-        a frame's content."""
+        """Route one received frame; True when a tick's feedback is complete on every axis.
+        Never raises on a frame's content."""
         fid = msg.arbitration_id
-        if fid in self.client.tx_ids:  # our own echo
+        if fid in self._tx:  # our own echo
             return False
         self._log(msg)
-        prof = self.client.profile
-        if self.client.accepts(fid):
+        a = self._rx.get(fid)
+        if a is not None:
             try:
-                done = self.client.feed(msg)
+                done = a.client.feed(msg)
             except ProtocolError as exc:  # the profile's own verdict (rates, state)
                 if not self.faulted:
-                    self.fault(str(exc), 1 + self.stats.missing_ticks)  # at the tick arriving
+                    self.fault(str(exc), 1 + self.stats.missing_ticks, a)  # at the tick arriving
                 return False
             except (ValueError, KeyError, IndexError, cantools.database.DecodeError):
                 self.stats.undecodable += 1
                 return False
+            prof = a.client.profile
             if prof.fault_reason and not self.faulted:
-                self.fault(prof.fault_reason, 1 + self.stats.missing_ticks)
-            return done
-        truth = self._truth.get(fid)
-        if truth is None:
-            self.stats.foreign += 1  # neither our drive's nor the HIL's: counted, not used
-        elif len(msg.data) == truth.length:
+                self.fault(prof.fault_reason, 1 + self.stats.missing_ticks, a)
+            if done and not a.ready:
+                a.ready = True
+                self._waiting -= 1
+            return done and not self._waiting
+        hit = self._truth.get(fid)
+        if hit is None:
+            self.stats.foreign += 1  # neither our drives' nor the HIL's: counted, not used
+            return False
+        a, truth = hit
+        if len(msg.data) == truth.length:
             sig = codec(truth).decode(bytes(msg.data))
+            st = a.stats
             if truth.name == "HilTruth":
-                self.stats.peak_contact_force = max(self.stats.peak_contact_force,
-                                                    float(sig["ContactForce"]))
+                force = float(sig["ContactForce"])
+                st.peak_contact_force = max(st.peak_contact_force, force)
+                self.stats.peak_contact_force = max(self.stats.peak_contact_force, force)
             else:
-                self.stats.true_load_angle = float(sig["LoadAngle"])
+                st.true_load_angle = float(sig["LoadAngle"])
+                if a is self.axes[0]:
+                    self.stats.true_load_angle = st.true_load_angle
             if self.signals is not None:
-                self.signals.truth(int(sig["Tick"]), _truth_columns(truth.name, sig))
+                self.signals.truth(int(sig["Tick"]), _truth_columns(truth.name, sig),
+                                   self._axis_index(a))
         return False
+
+    def _axis_index(self, a: Axis) -> int:
+        return 0 if self.n == 1 else self.axes.index(a)
 
     def service(self, timeout: float) -> bool:
         """Receive until a tick's feedback is complete, then step and reply; False on timeout."""
@@ -197,70 +347,83 @@ class ControlLoop:
         """A drive tick passed without complete feedback (in-process runner)."""
         self.stats.missing_ticks += 1
         if self.stats.missing_ticks >= self.loss_ticks and not self.faulted:
-            self.fault(self.lost_reason(self.stats.missing_ticks / self.cfg.loop.rate_hz),
-                       self.stats.missing_ticks)
+            self.lost(self.stats.missing_ticks / self.cfg.loop.rate_hz,
+                      self.stats.missing_ticks)
 
-    def lost_reason(self, seconds: float) -> str:
-        return (f"feedback lost: {self.client.profile.name} node "
-                f"{self.client.profile.node_id} sent no complete feedback for "
-                f"{1e3 * seconds:.0f} ms ({self.client.waiting_for()})")
+    def lost(self, seconds: float, late_ticks: int = 0) -> None:
+        """No complete feedback for ``seconds``: a fault naming the axes it is missing on."""
+        late = [a for a in self.axes if not a.ready] or list(self.axes)
+        self.fault("; ".join(a.lost_reason(seconds) for a in late), late_ticks, late[0])
 
     def _tick(self) -> None:
-        fb = self.client.fb
-        gap = 1
-        if self.k < 0:
-            self.k = fb.tick
-            if self.scheduler is not None:
-                self._t_fb = self.scheduler.now()
+        sched = self.scheduler
+        now = sched.now() if sched is not None else 0.0
+        lost = 0
+        for a in self.axes:
+            a.ready = False
+            tick = a.client.fb.tick
+            if a.k < 0:
+                a.k, a.gap, a.t_fb = tick, 1, now
+                continue
+            step = (tick - a.k) & 0xFF
+            if sched is not None:  # the host's clock: ticks from the time between replies
+                step = max(1, round((now - a.t_fb) / self.dt))  # (the drive integrates on
+                a.t_fb = now  # its own clock)
+            if step > 1:
+                a.stats.lost_ticks += step - 1
+                lost = max(lost, step - 1)
+            a.gap = step if step else 256
+            a.k += a.gap
+        self._waiting = self.n
+        stats = self.stats
+        stats.lost_ticks += lost
+        self.k = self.axes[0].k
+        stats.missing_ticks = 0
+        t = self.t
+        for sp in self._targets:
+            self.scenario.setpoint(t, sp)
+        if not self.faulted:
+            for a in self.axes:
+                fb = a.client.fb
+                prof = a.client.profile
+                enabled = prof.status.state != "disabled"
+                why = (a.drive_state()
+                       or a.guard.check(a.guard_state, fb, a.iq_sent, enabled, a.gap,
+                                        sched is None))
+                if fb.drive_fault and not why:
+                    st = prof.status
+                    why = f"the drive reports a fault ({st.error_text or st.errors or 'fault bit'})"
+                if why:
+                    self.fault(why, axis=a)
+                    break
+        cmds = self.cmds
+        if not self.faulted:
+            self.group.step(self.state, self.fbs, self._sp_of, cmds)
+            for a, cmd in zip(self.axes, cmds, strict=True):
+                if not math.isfinite(cmd.iq_ref):
+                    self.fault("the step's current command is not finite: safe stop", axis=a)
+                    break
+        if not self.faulted:
+            if sched is not None:
+                sched.wait()
+            for a, cmd in zip(self.axes, cmds, strict=True):
+                self._log_all(a.client.send_setpoint(cmd.iq_ref))
+                a.iq_sent = cmd.iq_ref
+                if self.k % a.cfg.loop.telemetry_every == 0:
+                    self._log_all(a.client.send_telemetry(cmd))
         else:
-            step = (fb.tick - self.k) & 0xFF
-            if self.scheduler is not None:  # the host's clock: ticks from the time between
-                now = self.scheduler.now()  # replies (the drive integrates on its own clock)
-                step = max(1, round((now - self._t_fb) / self.dt))
-                self._t_fb = now
-            self.stats.lost_ticks += max(0, step - 1)
-            gap = step if step else 256
-            self.k += gap
-        self.stats.missing_ticks = 0
-        self.scenario.setpoint(self.t, self.sp)
-        if not self.faulted:
-            enabled = self.client.profile.status.state != "disabled"
-            why = (self._check_drive_state()
-                   or self.guard.check(self.guard_state, fb, self._iq_sent, enabled, gap,
-                                       self.scheduler is None))
-            if fb.drive_fault and not why:
-                st = self.client.profile.status
-                why = f"the drive reports a fault ({st.error_text or st.errors or 'fault bit'})"
-            if why:
-                self.fault(why)
-        if not self.faulted:
-            self.controller.step(self.x, fb, self.sp, self.cmd)
-            if not math.isfinite(self.cmd.iq_ref):
-                self.fault("the step's current command is not finite: safe stop")
-        if not self.faulted:
-            if self.scheduler is not None:
-                self.scheduler.wait()
-            self._log_all(self.client.send_setpoint(self.cmd.iq_ref))
-            self._iq_sent = self.cmd.iq_ref
-            if self.k % self.cfg.loop.telemetry_every == 0:
-                self._log_all(self.client.send_telemetry(self.cmd))
-        else:
-            self.cmd.iq_ref = 0.0
-            self.cmd.mode = FAULT
-        if self.cmd.collision and self.stats.first_collision_tick < 0:
-            self.stats.first_collision_tick = self.k
-        self.stats.ticks += 1
+            for cmd in cmds:
+                cmd.iq_ref = 0.0
+                cmd.mode = FAULT
+        for a, cmd in zip(self.axes, cmds, strict=True):
+            if cmd.collision and a.stats.first_collision_tick < 0:
+                a.stats.first_collision_tick = self.k
+                if stats.first_collision_tick < 0:
+                    stats.first_collision_tick = self.k
+        stats.ticks += 1
         if self.signals is not None:
-            self.signals.tick(self.k, self.t, fb, self.sp, self.cmd)
-
-    def _check_drive_state(self) -> str:
-        """After two reports of its state since hello, the drive must be enabled."""
-        st = self.client.profile.status
-        if st.heartbeats - self._hb_at_hello < 2 or st.state == "enabled":
-            return ""
-        errors = f" with errors {st.error_text or st.errors}" if st.errors else ""
-        return (f"{self.client.profile.name} drive node {self.client.profile.node_id} is "
-                f"{st.state}{errors}: expected enabled (closed-loop torque control)")
+            self.signals.tick(self.k, t, self.fbs, self.sps, cmds,
+                              None if self.sps is not None else arm_values(self.state, self.sp))
 
     def drain(self) -> None:
         """Take the frames still queued (the last tick's truth) without stepping."""
@@ -282,6 +445,11 @@ class ControlLoop:
         if self.buslog is not None:
             self.buslog.close()
             self.buslog = None
+
+
+def arm_values(x: Any, sp: Any) -> tuple[float, ...]:
+    """The arm's own signals of a tick, in ``ARM_COLS`` order."""
+    return (sp.x, sp.y, *x.p, *x.p_ref, *x.f_hat, x.sigma_min, float(x.dls_active))
 
 
 def _truth_columns(name: str, sig: dict) -> dict[str, float]:

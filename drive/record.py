@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from array import array
+from collections.abc import Sequence
 from pathlib import Path
 from typing import IO
 
@@ -22,52 +23,91 @@ COMMAND_COLS = ("iq_ref", "mode", "tau_d_hat", "tau_m", "theta_l", "omega_l", "r
                 "collision", "speed_limited", "saturated", "reaction", "fault")
 TRUTH_COLS = ("true_load_angle", "true_motor_torque", "true_tau_d", "true_tau_d_peak",
               "true_contact_force", "true_contact")
-COLUMNS = ("tick", "t", "sp_position", *FEEDBACK_COLS,
-           *(f"cmd_{c}" for c in COMMAND_COLS), *TRUTH_COLS)
+AXIS_COLS = ("sp_position", *FEEDBACK_COLS, *(f"cmd_{c}" for c in COMMAND_COLS), *TRUTH_COLS)
+COLUMNS = ("tick", "t", *AXIS_COLS)  # one axis
+# the arm's own signals (opspace): Cartesian set point, end effector, its reference, the
+# estimated external force, the smallest singular value of J and whether damping acted
+ARM_COLS = ("sp_x", "sp_y", "px", "py", "px_ref", "py_ref", "fx_hat", "fy_hat", "sigma_min",
+            "dls_active")
+ARM_TRUTH_COLS = ("true_fx", "true_fy")
 INT_COLUMNS = frozenset(("tick", "drive_fault", "cmd_mode", "cmd_collision",
-                         "cmd_speed_limited", "cmd_saturated", "cmd_reaction", "cmd_fault"))
+                         "cmd_speed_limited", "cmd_saturated", "cmd_reaction", "cmd_fault",
+                         "dls_active"))
 _EOL = "\r\n"  # the csv module's line ending, as the file always had
 
 
-class SignalRecorder:
-    """signals.csv; the truth of a tick is filled in when its frames arrive."""
+def columns(names: tuple[str, ...] = ("",), extra: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The CSV header: per axis the ``AXIS_COLS`` prefixed ``<name>_`` (no prefix for one
+    unnamed axis), then the ``extra`` columns."""
+    return ("tick", "t", *(f"{p}_{c}" if p else c for p in names for c in AXIS_COLS), *extra)
 
-    def __init__(self, path: Path, flush_every: int = 50) -> None:
+
+class SignalRecorder:
+    """signals.csv; the truth of a tick is filled in when its frames arrive.
+
+    ``names``: one prefix per axis (``("",)``: one axis, today's columns); ``extra``: columns
+    the loop gives at each tick, ``extra_truth``: columns the runner fills like the truth."""
+
+    def __init__(self, path: Path, names: tuple[str, ...] = ("",),
+                 extra: tuple[str, ...] = (), extra_truth: tuple[str, ...] = (),
+                 flush_every: int = 50) -> None:
+        cols = columns(names, extra + extra_truth)
         self._f: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
-        self._f.write(",".join(COLUMNS) + _EOL)
-        self._n = len(COLUMNS)
-        self._ints = frozenset(i for i, c in enumerate(COLUMNS) if c in INT_COLUMNS)
-        self._truth_base = self._n - len(TRUTH_COLS)
+        self._f.write(",".join(cols) + _EOL)
+        self._n = len(cols)
+        block = len(AXIS_COLS)
+        per_axis = [i for i, c in enumerate(AXIS_COLS) if c in INT_COLUMNS]
+        tail = range(2 + len(names) * block, self._n)
+        self._ints = frozenset([0, *(2 + j * block + i for j in range(len(names))
+                                     for i in per_axis),
+                                *(i for i in tail if cols[i] in INT_COLUMNS)])
+        self._truth_at = tuple(2 + (j + 1) * block - len(TRUTH_COLS) for j in range(len(names)))
+        self._extra_truth = {c: self._n - len(extra_truth) + i for i, c in enumerate(extra_truth)}
         self._no_truth = array("d", [math.nan] * len(TRUTH_COLS))
+        self._no_extra_truth = array("d", [math.nan] * len(extra_truth))
         self._buf = array("d")
         self._buffered = 0
         self._pending_tick = -1
         self._flush_every = flush_every
         self.rows = 0
 
-    def tick(self, tick: int, t: float, fb: Feedback, sp: Setpoint, cmd: Command) -> None:
-        """Stage the row of ``tick``; it takes truth until the next tick starts."""
+    def tick(self, tick: int, t: float, fbs: Sequence[Feedback], sps: Sequence[Setpoint] | None,
+             cmds: Sequence[Command], extra: Sequence[float] | None = None) -> None:
+        """Stage the row of ``tick`` (``sps`` None: no per-joint set point, as on an arm); it
+        takes truth until the next tick starts."""
         if self._buffered >= self._flush_every:
             self._write()
         buf = self._buf
         buf.append(tick)
         buf.append(t)
-        buf.append(sp.position)
-        buf.extend([getattr(fb, c) for c in FEEDBACK_COLS])
-        buf.extend([getattr(cmd, c) for c in COMMAND_COLS])
-        buf.extend(self._no_truth)
+        for j, fb in enumerate(fbs):
+            buf.append(sps[j].position if sps is not None else math.nan)
+            buf.extend([getattr(fb, c) for c in FEEDBACK_COLS])
+            buf.extend([getattr(cmds[j], c) for c in COMMAND_COLS])
+            buf.extend(self._no_truth)
+        if extra is not None:
+            buf.extend(extra)
+        buf.extend(self._no_extra_truth)
         self._buffered += 1
         self._pending_tick = tick & 0xFF
 
-    def truth(self, tick8: int, values: dict[str, float]) -> None:
-        """Attach HIL truth (decoded HilTruth / HilTruthState signals) to the staged row."""
+    def truth(self, tick8: int, values: dict[str, float], axis: int = 0) -> None:
+        """Attach HIL truth (decoded HilTruth / HilTruthState signals of ``axis``) to the
+        staged row."""
         if not self._buffered or tick8 != self._pending_tick:
             return
-        base = len(self._buf) - self._n + self._truth_base
+        base = len(self._buf) - self._n + self._truth_at[axis]
         for i, name in enumerate(TRUTH_COLS):
             if name in values:
                 self._buf[base + i] = values[name]
 
+    def extra_truth(self, values: dict[str, float]) -> None:
+        """Attach the runner's truth of the staged row (the ``extra_truth`` columns)."""
+        if not self._buffered:
+            return
+        base = len(self._buf) - self._n
+        for name, v in values.items():
+            self._buf[base + self._extra_truth[name]] = v
     def _write(self) -> None:
         """Format the buffered rows, write and flush them."""
         if not self._buffered:

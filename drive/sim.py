@@ -56,7 +56,7 @@ def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario
     try:
         hil = HilDrive(hil_bus, plant, cfg.loop.node_id, trace=trace)
         loop = ControlLoop(ctl_bus, cfg, scenario, out_dir)
-        loop.client.profile.check_rates = False  # lockstep: the wall clock means nothing
+        loop.set_check_rates(False)  # lockstep: the wall clock means nothing
         t0 = time.perf_counter()
         try:
             loop.hello()
@@ -106,7 +106,7 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Sce
 
             scheduler = TickScheduler(1.0 / cfg.loop.rate_hz)
         loop = ControlLoop(bus, cfg, scenario, out_dir, scheduler=scheduler)
-        loop.client.profile.check_rates = not lockstep
+        loop.set_check_rates(not lockstep)
         timeout = tick_timeout if lockstep else loop.cfg.loop.feedback_timeout_ms / 1e3
         t0 = time.perf_counter()
         try:
@@ -117,7 +117,7 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Sce
             while loop.stats.ticks + loop.stats.lost_ticks < n_ticks:  # the drive's ticks
                 if not loop.service(timeout):
                     if not loop.faulted:
-                        loop.fault(loop.lost_reason(timeout))
+                        loop.lost(timeout)
                     break
                 if loop.faulted and loop.k - loop.stats.fault_tick >= POST_FAULT_TICKS:
                     break

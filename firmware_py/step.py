@@ -10,11 +10,12 @@ builds no containers, so the same step runs in the HIL, in the tests and in the 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from firmware_py.config import ControllerConfig
-from firmware_py.controllers import TorqueInput, make_torque_loop
+from firmware_py.controllers import TorqueInput, make_torque_loop, refuse_opspace
 from firmware_py.friction import feedforward_from_config
 from firmware_py.fxmath import CosTable, sat, sign
 from firmware_py.observers import ObserverInput, make_observer, resolved_kind
@@ -373,8 +374,25 @@ class Controller:
 
 def make_controller(cfg: ControllerConfig) -> Any:
     """The step ``cfg.loop.arithmetic`` names: ``Controller``, or its fixed-point twin."""
+    refuse_opspace(cfg)
     if cfg.loop.arithmetic == "fixed":
         from firmware_py.fixed import FixedController
 
         return FixedController(cfg)
     return Controller(cfg)
+
+
+class JointGroup:
+    """N independent joints: one single-joint step per axis, stepped in order."""
+
+    def __init__(self, cfgs: Sequence[ControllerConfig]) -> None:
+        self.controllers = [make_controller(c) for c in cfgs]
+
+    def initial_state(self) -> list[Any]:
+        return [c.initial_state() for c in self.controllers]
+
+    def step(self, x: list[Any], fbs: Sequence[Feedback], sps: Sequence[Setpoint],
+             cmds: Sequence[Command]) -> None:
+        """One tick of every joint: ``x[j]`` and ``cmds[j]`` overwritten in place."""
+        for c, xj, fb, sp, cmd in zip(self.controllers, x, fbs, sps, cmds, strict=True):
+            c.step(xj, fb, sp, cmd)
