@@ -68,6 +68,7 @@ class SignalRecorder:
         self._buf = array("d")
         self._buffered = 0
         self._pending_tick = -1
+        self._early: list[tuple[int, dict[str, float], int]] = []
         self._flush_every = flush_every
         self.rows = 0
 
@@ -89,13 +90,22 @@ class SignalRecorder:
             buf.extend(extra)
         buf.extend(self._no_extra_truth)
         self._buffered += 1
-        self._pending_tick = tick & 0xFF
+        self._pending_tick = tick8 = tick & 0xFF
+        if self._early:  # truth of this tick that came before its row (an axis before the last)
+            for t8, values, axis in self._early:
+                if t8 == tick8:
+                    self._attach(values, axis)
+            self._early.clear()
 
     def truth(self, tick8: int, values: dict[str, float], axis: int = 0) -> None:
         """Attach HIL truth (decoded HilTruth / HilTruthState signals of ``axis``) to the
-        staged row."""
+        staged row, or to the next row when it is that row's truth."""
         if not self._buffered or tick8 != self._pending_tick:
+            self._early.append((tick8, values, axis))
             return
+        self._attach(values, axis)
+
+    def _attach(self, values: dict[str, float], axis: int) -> None:
         base = len(self._buf) - self._n + self._truth_at[axis]
         for i, name in enumerate(TRUTH_COLS):
             if name in values:

@@ -30,48 +30,80 @@ def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
               bus: str, clock: str, *, watchdog_trips: int = 0,
               timing: dict[str, Any] | None = None) -> dict[str, Any]:
     """The figures of one run; truth figures need the HIL's truth frames. ``timing``: the
-    late-tick statistics of a host-owned clock (``TickScheduler.stats``), in real time."""
+    late-tick statistics of a host-owned clock (``TickScheduler.stats``), in real time. With
+    several axes, each axis's figures are under ``axes`` by name."""
     stats = loop.stats
     sim_s = stats.ticks * loop.dt
-    target = math.radians(scenario.target_deg)
-    final = stats.true_load_angle
-    source = "hil_truth"
-    if math.isnan(final):
-        final, source = loop.cmd.theta_l, "controller_estimate"
-    err = final - target
-    move = abs(target) or 1.0
-    detect = stats.first_collision_tick
-    prof = loop.client.profile
     result, why = outcome(loop, watchdog_trips)
-    return {
+    profs = [a.client.profile for a in loop.axes]
+    out: dict[str, Any] = {
         "result": result,
         "result_text": why,
         "exit_code": EXIT_CODES[result],
-        "faults": [{"tick": f.tick, "t": f.t, "reason": f.reason} for f in loop.faults],
+        "faults": [{"tick": f.tick, "t": f.t, "reason": f.reason,
+                    **({"axis": f.axis} if f.axis else {})} for f in loop.faults],
         "watchdog_trips": watchdog_trips,
-        "rejected": {"frames": prof.rejected, "by_reason": dict(getattr(prof, "rejections", {})),
+        "rejected": {"frames": sum(p.rejected for p in profs),
+                     "by_reason": _sum_dicts(getattr(p, "rejections", {}) for p in profs),
                      "undecodable": stats.undecodable, "foreign_ids": stats.foreign,
-                     "drive_refused_commands": getattr(prof, "drive_rejections", 0)},
+                     "drive_refused_commands": sum(getattr(p, "drive_rejections", 0)
+                                                   for p in profs)},
         "scenario": scenario.name,
         "bus": bus,
         "clock": clock,
-        "drive": {"profile": prof.name, "node": prof.node_id, "firmware": prof.status.firmware,
-                  "state": prof.status.state, "errors": prof.status.errors,
-                  "error_text": prof.status.error_text, "rejected_frames": prof.rejected},
-        "observer": resolved_kind(loop.cfg),
-        "final_position_deg": math.degrees(final),
-        "final_position_error_deg": math.degrees(err),
-        "final_position_error_pct_of_move": 100.0 * abs(err) / move,
-        "position_source": source,
-        "peak_contact_force_n": stats.peak_contact_force,
-        "collision_detected_s": detect * loop.dt if detect >= 0 else None,
+    }
+    axes = [_axis_summary(loop, a, cmd, scenario)
+            for a, cmd in zip(loop.axes, loop.cmds, strict=True)]
+    if loop.n == 1:
+        out.update(axes[0])
+    else:
+        detect = stats.first_collision_tick
+        out["axes"] = {a.name: d for a, d in zip(loop.axes, axes, strict=True)}
+        out["peak_contact_force_n"] = stats.peak_contact_force
+        out["collision_detected_s"] = detect * loop.dt if detect >= 0 else None
+    out.update({
         "ticks": stats.ticks,
         "missed_ticks": missed + stats.lost_ticks,
         "wall_s": wall_s,
         "sim_s": sim_s,
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
         "late_ticks": _finite(timing) if timing else None,
+    })
+    return out
+
+
+def _axis_summary(loop: ControlLoop, a: Any, cmd: Any, scenario: Scenario) -> dict[str, Any]:
+    """One axis's drive, observer, final position against the scenario's target, contact."""
+    st = a.stats
+    target = math.radians(scenario.target_deg)
+    final = st.true_load_angle
+    source = "hil_truth"
+    if math.isnan(final):
+        final, source = cmd.theta_l, "controller_estimate"
+    err = final - target
+    move = abs(target) or 1.0
+    detect = st.first_collision_tick
+    prof = a.client.profile
+    return {
+        "drive": {"profile": prof.name, "node": prof.node_id, "firmware": prof.status.firmware,
+                  "state": prof.status.state, "errors": prof.status.errors,
+                  "error_text": prof.status.error_text, "rejected_frames": prof.rejected},
+        "observer": resolved_kind(a.cfg),
+        "final_position_deg": math.degrees(final),
+        "final_position_error_deg": math.degrees(err),
+        "final_position_error_pct_of_move": 100.0 * abs(err) / move,
+        "position_source": source,
+        "peak_contact_force_n": st.peak_contact_force,
+        "collision_detected_s": detect * loop.dt if detect >= 0 else None,
     }
+
+
+def _sum_dicts(dicts: Any) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in dicts:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + v
+    return out
 
 
 def _finite(d: dict[str, Any]) -> dict[str, Any]:
@@ -81,16 +113,32 @@ def _finite(d: dict[str, Any]) -> dict[str, Any]:
 
 def print_report(report: dict[str, Any]) -> None:
     """The short human summary."""
-    det = report["collision_detected_s"]
     lines = [
         f"result          {report['result_text']}",
         f"scenario        {report['scenario']} on {report['bus']} ({report['clock']})",
-        f"drive           {_drive_line(report['drive'])}, observer {report['observer']}",
-        f"final position  {report['final_position_deg']:.4f} deg, error "
-        f"{report['final_position_error_deg']:+.4f} deg "
-        f"({report['final_position_error_pct_of_move']:.3f} % of the move)",
-        f"peak contact    {report['peak_contact_force_n']:.1f} N",
-        f"collision       {f'detected at {det:.3f} s' if det is not None else 'none detected'}",
+    ]
+    if "axes" not in report:
+        det = report["collision_detected_s"]
+        lines += [
+            f"drive           {_drive_line(report['drive'])}, observer {report['observer']}",
+            f"final position  {report['final_position_deg']:.4f} deg, error "
+            f"{report['final_position_error_deg']:+.4f} deg "
+            f"({report['final_position_error_pct_of_move']:.3f} % of the move)",
+            f"peak contact    {report['peak_contact_force_n']:.1f} N",
+            f"collision       "
+            f"{f'detected at {det:.3f} s' if det is not None else 'none detected'}",
+        ]
+    for name, a in report.get("axes", {}).items():
+        det = a["collision_detected_s"]
+        lines += [
+            f"axis {name:<10} {_drive_line(a['drive'])}, observer {a['observer']}",
+            f"  position      {a['final_position_deg']:.4f} deg, error "
+            f"{a['final_position_error_deg']:+.4f} deg "
+            f"({a['final_position_error_pct_of_move']:.3f} % of the move)",
+            f"  contact       peak {a['peak_contact_force_n']:.1f} N, collision "
+            f"{f'detected at {det:.3f} s' if det is not None else 'none detected'}",
+        ]
+    lines += [
         f"ticks           {report['ticks']} ({report['missed_ticks']} missed)",
         f"wall time       {report['wall_s']:.2f} s, real-time factor "
         f"{report['realtime_factor'] or 0.0:.2f}",
@@ -127,14 +175,16 @@ def headless_pyplot() -> Any:
     return plt
 
 
-def plot_signals(csv_path: Path, png_path: Path, ratio: float) -> None:
-    """Angle, torque and contact force against time."""
+def plot_signals(csv_path: Path, png_path: Path, ratio: float, prefix: str = "") -> None:
+    """Angle, torque and contact force against time (of the axis whose columns start with
+    ``prefix``)."""
     import numpy as np
 
     plt = headless_pyplot()
 
-    d = np.genfromtxt(csv_path, delimiter=",", names=True)
-    t = d["t"]
+    rows = np.genfromtxt(csv_path, delimiter=",", names=True)
+    t = rows["t"]
+    d = {c[len(prefix):]: rows[c] for c in rows.dtype.names if c.startswith(prefix)}
     fig, ax = plt.subplots(3, 1, sharex=True, figsize=(9, 7.5))
     ax[0].plot(t, np.degrees(d["cmd_ref_pos"]), "--", label="reference")
     ax[0].plot(t, np.degrees(d["cmd_theta_l"]), label="measured")

@@ -1,4 +1,4 @@
-"""In-process lockstep runner: HIL and controller on one python-can ``virtual`` bus.
+"""In-process lockstep runner: HIL and controller on one in-process bus, N >= 1 axes.
 
 This runner owns the clock: it alternates HIL feedback, controller step and HIL integration,
 one tick at a time, so a run is bit-identical every time."""
@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import contextlib
 import time
-from array import array
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import can
 
@@ -17,56 +18,84 @@ from drive.bus import open_bus, virtual_pair
 from drive.errors import ConfigError, Terminated
 from drive.loop import ControlLoop
 from drive.profiles import profile_class
-from drive.scenario import Scenario
-from firmware_py.config import ControllerConfig
+from firmware_py.config import ControllerConfig, SystemConfig
 from hil.params import PlantParams
-from hil.server import HilDrive
+from hil.server import HilDrive, HilGroup
 
 POST_FAULT_TICKS = 50  # ticks still recorded after a fault: the safe state being reached
 
 
 @dataclass
 class RunResult:
-    """What a run measured; ``trace`` is the true tau_d at the HIL's internal rate."""
+    """What a run measured; ``trace`` is the true tau_d at the HIL's internal rate (one per
+    drive for a group)."""
 
     loop: ControlLoop
-    hil: HilDrive
+    hil: HilDrive | HilGroup
     wall_s: float
     sim_s: float
-    trace: array | None
+    trace: Any
 
     @property
     def realtime_factor(self) -> float:
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario,
-                   out_dir: Path | None = None, trace: bool = False) -> RunResult:
-    """Run ``scenario`` in lockstep; records go to ``out_dir`` when given."""
-    n_ticks = round(scenario.duration_s * plant.simulation.loop_hz)
-    plant = replace(plant, drive=replace(plant.drive, profile=cfg.drive.profile))
-    if cfg.limits.current > plant.motor.current_limit:
-        raise ConfigError(f"limits.current {cfg.limits.current:g} A is above the drive's own "
-                          f"limit {plant.motor.current_limit:g} A (motor.current_limit)")
-    if abs(cfg.loop.rate_hz - plant.simulation.loop_hz) > 1e-9:
-        raise ConfigError(f"loop.rate_hz {cfg.loop.rate_hz:g} differs from the drive's "
-                          f"simulation.loop_hz {plant.simulation.loop_hz:g}")
+def axis_plants(plant: PlantParams | Sequence[PlantParams],
+                system: SystemConfig) -> tuple[PlantParams, ...]:
+    """One HIL plant per axis, emulating that axis's drive profile (``plant`` alone: the same
+    plant on every axis); refused when an axis's limits do not fit its drive."""
+    plants = (plant,) * system.n if isinstance(plant, PlantParams) else tuple(plant)
+    if len(plants) != system.n:
+        raise ConfigError(f"{len(plants)} plants for {system.n} axes")
+    out = []
+    for name, cfg, p in zip(system.names, system.axes, plants, strict=True):
+        where = f"axis '{name}': " if system.n > 1 else ""
+        p = replace(p, drive=replace(p.drive, profile=cfg.drive.profile))
+        if cfg.limits.current > p.motor.current_limit:
+            raise ConfigError(f"{where}limits.current {cfg.limits.current:g} A is above the "
+                              f"drive's own limit {p.motor.current_limit:g} A "
+                              "(motor.current_limit)")
+        if abs(cfg.loop.rate_hz - p.simulation.loop_hz) > 1e-9:
+            raise ConfigError(f"{where}loop.rate_hz {cfg.loop.rate_hz:g} differs from the "
+                              f"drive's simulation.loop_hz {p.simulation.loop_hz:g}")
+        out.append(p)
+    return tuple(out)
+
+
+def make_hil(bus: can.BusABC, plants: Sequence[PlantParams], system: SystemConfig,
+             trace: bool = False) -> HilDrive | HilGroup:
+    """The HIL of independent joints: one drive, or a group of one drive per axis."""
+    drives = [HilDrive(bus, p, c.loop.node_id, trace=trace)
+              for p, c in zip(plants, system.axes, strict=True)]
+    return drives[0] if len(drives) == 1 else HilGroup(bus, drives)
+
+
+def run_in_process(plant: PlantParams | Sequence[PlantParams],
+                   cfg: ControllerConfig | SystemConfig, scenario: Any,
+                   out_dir: Path | None = None, trace: bool = False,
+                   hil: Callable[[can.BusABC], HilGroup] | None = None) -> RunResult:
+    """Run ``scenario`` in lockstep; records go to ``out_dir`` when given. ``plant``: one per
+    axis (or one for all); ``hil`` builds a coupled HIL (an arm) on the HIL's bus instead."""
+    system = cfg if isinstance(cfg, SystemConfig) else SystemConfig(base=cfg)
+    plants = axis_plants(plant, system)
+    n_ticks = round(scenario.duration_s * plants[0].simulation.loop_hz)
     ctl_bus, hil_bus = virtual_pair()
     ticks = 0
     try:
-        hil = HilDrive(hil_bus, plant, cfg.loop.node_id, trace=trace)
-        loop = ControlLoop(ctl_bus, cfg, scenario, out_dir)
+        sim = hil(hil_bus) if hil is not None else make_hil(hil_bus, plants, system, trace)
+        loop = ControlLoop(ctl_bus, system, scenario, out_dir)
         loop.set_check_rates(False)  # lockstep: the wall clock means nothing
         t0 = time.perf_counter()
         try:
             loop.hello()
-            hil.poll(0.0)
+            sim.poll(0.0)
             for ticks in range(1, n_ticks + 1):  # noqa: B007 - ticks is the count run
-                hil.publish()
-                if hil.expects_command and not loop.service(0.0):
+                sim.publish()
+                if sim.expects_command and not loop.service(0.0):
                     loop.missed()
-                hil.poll(0.0)
-                hil.advance()
+                sim.poll(0.0)
+                sim.advance()
                 if loop.faulted and loop.k - loop.stats.fault_tick >= POST_FAULT_TICKS:
                     break
             loop.drain()
@@ -80,11 +109,12 @@ def run_in_process(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario
     finally:
         ctl_bus.shutdown()
         hil_bus.shutdown()
-    return RunResult(loop=loop, hil=hil, wall_s=wall, sim_s=ticks / plant.simulation.loop_hz,
-                     trace=hil.trace)
+    return RunResult(loop=loop, hil=sim, wall_s=wall, sim_s=ticks / plants[0].simulation.loop_hz,
+                     trace=sim.trace)
 
 
-def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Scenario,
+def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig,
+                          scenario: Any,
                           out_dir: Path | None, start_timeout: float = 10.0,
                           tick_timeout: float = 1.0,
                           lockstep: bool = False) -> tuple[ControlLoop, float]:
@@ -96,18 +126,21 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig, scenario: Sce
     (``tick_timeout`` in lockstep, where the wall clock is not the drive's) is a fault, and
     a fault ends it ``POST_FAULT_TICKS`` later. Torque goes off and records are closed on
     every exit, Ctrl-C and SIGTERM included."""
-    n_ticks = round(scenario.duration_s * cfg.loop.rate_hz)
+    system = cfg if isinstance(cfg, SystemConfig) else SystemConfig(base=cfg)
+    n_ticks = round(scenario.duration_s * system.rate_hz)
     bus = open_bus(bus_config)
     wall = 0.0
     try:
         scheduler = None
-        if not lockstep and profile_class(cfg.drive.profile).clock == "host":
+        if not lockstep and any(profile_class(c.drive.profile).clock == "host"
+                                for c in system.axes):
             from drive.schedule import TickScheduler
 
-            scheduler = TickScheduler(1.0 / cfg.loop.rate_hz)
-        loop = ControlLoop(bus, cfg, scenario, out_dir, scheduler=scheduler)
+            scheduler = TickScheduler(1.0 / system.rate_hz)
+        loop = ControlLoop(bus, system, scenario, out_dir, scheduler=scheduler)
         loop.set_check_rates(not lockstep)
-        timeout = tick_timeout if lockstep else loop.cfg.loop.feedback_timeout_ms / 1e3
+        timeout = tick_timeout if lockstep else min(
+            c.loop.feedback_timeout_ms for c in system.axes) / 1e3
         t0 = time.perf_counter()
         try:
             loop.handshake(start_timeout)

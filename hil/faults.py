@@ -1,11 +1,12 @@
 """Fault injection, built into the HIL: the bus, the sensors and the drive misbehave on cue.
 
 An ``Injection`` names a fault type, when it starts and how long it lasts; ``jointsense hil
---inject TYPE@START[:DURATION][,value=V][,rate=R]`` and the plant's ``[[faults]]`` tables give
-them. ``Injector`` applies them to the frames the HIL sends, the frames it receives, its
-sensors and its drive state, and keeps the truth of what it did (which feedback it tampered
-with, which third-party commands reached the drive), so that a benchmark can count what was
-acted on. Every decision comes from the tick and a seeded generator: a run is repeatable.
+--inject TYPE@START[:DURATION][,value=V][,rate=R][,node=N]`` and the plant's ``[[faults]]``
+tables give them (``node``: only that drive of a multi-node HIL). ``Injector`` applies them
+to the frames the HIL sends, the frames it receives, its sensors and its drive state, and
+keeps the truth of what it did (which feedback it tampered with, which third-party commands
+reached the drive), so that a benchmark can count what was acted on. Every decision comes
+from the tick and a seeded generator: a run is repeatable.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ class Injection:
     value: float = 0.0  # size (0: the type's default): ticks of delay or replay, rad, A, frames
     rate: float = 1.0  # fraction of the frames in the window that are hit
     seed: int = 1
+    node: int = 0  # the drive node it hits (0: every node the HIL serves)
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -57,6 +59,9 @@ class Injection:
             raise UsageError(f"fault {self.kind}: rate must be in (0, 1]")
         if not math.isfinite(self.value):
             raise UsageError(f"fault {self.kind}: value must be finite")
+        if not 0 <= self.node <= 127:
+            raise UsageError(f"fault {self.kind}: node must be a node ID in 0..127 (0: every "
+                             "node)")
 
     @property
     def size(self) -> float:
@@ -64,7 +69,7 @@ class Injection:
 
 
 def parse(spec: str) -> Injection:
-    """``TYPE@START[:DURATION][,value=V][,rate=R][,seed=S]`` as an Injection."""
+    """``TYPE@START[:DURATION][,value=V][,rate=R][,seed=S][,node=N]`` as an Injection."""
     head, *opts = spec.split(",")
     kind, _, when = head.partition("@")
     start, _, duration = when.partition(":")
@@ -74,12 +79,12 @@ def parse(spec: str) -> Injection:
         kw["duration_s"] = float(duration) if duration else 0.0
         for opt in opts:
             key, _, val = opt.partition("=")
-            if key not in ("value", "rate", "seed"):
+            if key not in ("value", "rate", "seed", "node"):
                 raise UsageError(f"--inject {spec}: unknown option '{key}'")
-            kw[key] = int(val) if key == "seed" else float(val)
+            kw[key] = int(val) if key in ("seed", "node") else float(val)
     except ValueError:
         raise UsageError(f"--inject {spec}: expected TYPE@START[:DURATION][,value=V]"
-                         "[,rate=R][,seed=S]") from None
+                         "[,rate=R][,seed=S][,node=N]") from None
     return Injection(kind=kind.strip(), **kw)  # type: ignore[arg-type]
 
 

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import time
 from array import array
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import can
 import cantools
 
-from drive.errors import BusError
+from drive.errors import BusError, ConfigError
 from drive.protocol import database, saturating_encoder, truth_ids
 from drive.schedule import TickScheduler
 from hil.drives import make_emulation
@@ -45,13 +47,14 @@ class DriveStatus:
 
 
 class HilDrive:
-    """One axis: drive emulation on ``bus`` around a ``Plant``."""
+    """One axis: drive emulation on ``bus`` around a ``Plant``, or around ``plant``, one
+    joint's view of a coupled plant (``initial_state``, ``sense``, ``advance``)."""
 
     def __init__(self, bus: can.BusABC, params: PlantParams, node_id: int = 1,
-                 trace: bool = False) -> None:
+                 trace: bool = False, plant: Any = None) -> None:
         self.bus = bus
         self.params = params
-        self.plant = Plant(params)
+        self.plant = plant if plant is not None else Plant(params)
         self.node_id = node_id
         self.x = self.plant.initial_state()
         self.u = PlantInput()
@@ -68,7 +71,7 @@ class HilDrive:
         truth = truth_ids(node_id)
         self._id_truth, self._id_truth_state = truth["HilTruth"], truth["HilTruthState"]
         self.emulation = make_emulation(self)
-        faults = params.faults
+        faults = tuple(f for f in params.faults if f.node in (0, node_id))
         self.injector = Injector(faults, params.simulation.loop_hz) if faults else None
         self.deaf = False  # the controller is gone (an injected kill): nothing more is heard
         self.torque_off_tick = -1  # first tick the stage was off after having been on
@@ -227,10 +230,95 @@ class HilDrive:
             self.applied = 0.0
         self.pending = None
 
-    def wait_for_controller(self, timeout: float) -> bool:
-        """Lockstep start: wait until a controller has sent a frame to this drive."""
+
+class HilGroup:
+    """N drives on one bus, served as one HIL: one receive path hands each frame to every
+    drive (each keeps its own state machine, watchdog and counters). ``integrate`` runs once
+    every drive has advanced (a coupled plant whose joint views only store their input);
+    without it each drive's plant integrates on its own. The runners' interface of
+    ``HilDrive``: publish, poll, advance, expects_command."""
+
+    def __init__(self, bus: can.BusABC, drives: Sequence[HilDrive],
+                 integrate: Callable[[], None] | None = None) -> None:
+        nodes = [d.node_id for d in drives]
+        if not drives or len(set(nodes)) != len(nodes):
+            raise ConfigError(f"a HIL serves distinct drive nodes, got {nodes}")
+        self.bus = bus
+        self.drives = tuple(drives)
+        self.integrate = integrate
+        self.params = drives[0].params
+        self.bad_datagrams = 0  # what the interface could not unpack (no drive's)
+
+    @property
+    def tick(self) -> int:
+        return self.drives[0].tick
+
+    @property
+    def expects_command(self) -> bool:
+        return any(d.expects_command for d in self.drives)
+
+    @property
+    def trace(self) -> tuple[array | None, ...]:
+        return tuple(d.trace for d in self.drives)
+
+    @property
+    def missed(self) -> int:
+        return sum(d.status.missed for d in self.drives)
+
+    @property
+    def watchdog_trips(self) -> int:
+        return sum(d.status.watchdog_trips for d in self.drives)
+
+    def set_realtime(self, on: bool) -> None:
+        for d in self.drives:
+            d.realtime = on
+
+    def publish(self) -> None:
+        for d in self.drives:
+            d.publish()
+
+    def handle(self, msg: can.Message) -> None:
+        for d in self.drives:
+            d.handle(msg)
+
+    def recv(self, timeout: float) -> can.Message | None:
+        """One frame; a datagram the interface cannot unpack is counted, never raised."""
         deadline = time.monotonic() + timeout
-        while not self.status.started:
+        while True:
+            try:
+                return self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+            except can.CanOperationError:
+                self.bad_datagrams += 1
+
+    def commanded(self, every: bool = False) -> bool:
+        """True once this tick's set point has arrived at every drive waiting for one (at
+        every drive, with ``every``)."""
+        return all(d.pending is not None for d in self.drives if every or d.expects_command)
+
+    def poll(self, timeout: float) -> bool:
+        """Receive frames until every waiting drive has this tick's set point, or ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while not self.commanded():
+            msg = self.recv(max(0.0, deadline - time.monotonic()))
+            if msg is None:
+                return False
+            self.handle(msg)
+        return True
+
+    def resend(self) -> None:
+        for d in self.drives:
+            d.emulation.resend()
+
+    def advance(self) -> None:
+        for d in self.drives:
+            d.advance()
+        if self.integrate is not None:
+            self.integrate()
+
+    def wait_for_controller(self, timeout: float) -> bool:
+        """Lockstep start: wait until a controller has sent a frame to every drive."""
+        deadline = time.monotonic() + timeout
+        while not all(d.status.started for d in self.drives):
             left = deadline - time.monotonic()
             if left <= 0:
                 return False
@@ -240,51 +328,68 @@ class HilDrive:
         return True
 
 
-def serve(hil: HilDrive, duration_s: float, realtime: bool = False,
+def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
           start_timeout: float = 30.0, resend_s: float = 0.25) -> dict:
-    """Run the HIL as its own process until ``duration_s`` of simulated time.
+    """Run the HIL (one drive or a group) as its own process until ``duration_s`` of
+    simulated time.
 
     Lockstep: tick k+1 starts only once the set point for tick k has arrived (feedback is
     re-sent every ``resend_s`` in case a datagram was lost; with no set point for
     ``lockstep_timeout_s`` the controller is taken to be gone and the run ends with a
     BusError). Real time: ticks follow the wall clock and a late command is counted as missed
     while the last one is held."""
-    sim = hil.params.simulation
+    group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
+    sim = group.params.simulation
     n_ticks = round(duration_s * sim.loop_hz)
-    if not hil.wait_for_controller(start_timeout):
+    if not group.wait_for_controller(start_timeout):
         raise BusError(f"no controller on the bus within {start_timeout:g} s")
     t0 = time.perf_counter()
     sched = TickScheduler(1.0 / sim.loop_hz)
     sched.start()
     for _ in range(n_ticks):
-        hil.publish()
+        group.publish()
         if realtime:
-            while hil.pending is None and (left := sched.remaining()) > 0:
-                msg = hil.recv(left)
+            while not group.commanded(every=True) and (left := sched.remaining()) > 0:
+                msg = group.recv(left)
                 if msg is not None:
-                    hil.handle(msg)
+                    group.handle(msg)
             sched.wait()  # sleep, then spin to the deadline
-        elif hil.expects_command:
+        elif group.expects_command:
             waited = 0.0
-            while not hil.poll(resend_s):
+            while not group.poll(resend_s):
                 waited += resend_s
                 if waited >= sim.lockstep_timeout_s:
                     raise BusError(f"no set point for {sim.lockstep_timeout_s:g} s at tick "
-                                   f"{hil.tick}: the controller has stopped")
-                hil.emulation.resend()
+                                   f"{group.tick}: the controller has stopped")
+                group.resend()
         else:
-            while (msg := hil.recv(0.0)) is not None:
-                hil.handle(msg)
-        hil.advance()
+            while (msg := group.recv(0.0)) is not None:
+                group.handle(msg)
+        group.advance()
     wall = time.perf_counter() - t0
-    # the controller's last set point to the stage off (0 when it was off already)
-    after = None
-    if hil.last_command_tick >= 0 and not hil.u.torque_on:
-        after = 1e3 * max(0, hil.last_off_tick - hil.last_command_tick) / sim.loop_hz
-    out: dict = {"ticks": n_ticks, "missed": hil.status.missed, "wall_s": wall,
-                 "watchdog_trips": hil.status.watchdog_trips,
-                 "watchdog_tripped": hil.status.watchdog_trips > 0,
-                 "bad_frames": hil.status.bad_frames, "torque_off_after_last_command_ms": after}
+    per = {d.node_id: _drive_stats(d) for d in group.drives}
+    out: dict = {"ticks": n_ticks, "missed": sum(p["missed"] for p in per.values()),
+                 "wall_s": wall,
+                 "watchdog_trips": sum(p["watchdog_trips"] for p in per.values()),
+                 "watchdog_tripped": any(p["watchdog_tripped"] for p in per.values()),
+                 "bad_frames": sum(p["bad_frames"] for p in per.values()) + group.bad_datagrams,
+                 "torque_off_after_last_command_ms": max(
+                     (p["torque_off_after_last_command_ms"] for p in per.values()
+                      if p["torque_off_after_last_command_ms"] is not None), default=None)}
+    if len(per) > 1:
+        out["nodes"] = {str(n): p for n, p in per.items()}
     if realtime:
         out["timing"] = sched.stats()
     return out
+
+
+def _drive_stats(d: HilDrive) -> dict:
+    """One drive's counters at the end of a served run."""
+    # the controller's last set point to the stage off (None while the stage is on)
+    after = None
+    if d.last_command_tick >= 0 and not d.u.torque_on:
+        after = 1e3 * max(0, d.last_off_tick - d.last_command_tick) / d.params.simulation.loop_hz
+    return {"missed": d.status.missed, "watchdog_trips": d.status.watchdog_trips,
+            "watchdog_tripped": d.status.watchdog_trips > 0, "bad_frames": d.status.bad_frames,
+            "torque_off_after_last_command_ms": after, "torque_off_tick": d.torque_off_tick,
+            "last_command_tick": d.last_command_tick}

@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 import tempfile
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -17,12 +18,13 @@ from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import demo
 from drive.schedule import add_realtime_arguments, realtime_request
 from drive.sim import run_controller_on_bus, run_in_process
-from firmware_py.config import ControllerConfig, load_config
+from firmware_py.config import ControllerConfig, SystemConfig, load_system
 from firmware_py.controllers import sensors_missing
 from firmware_py.errors import ConfigError
 from firmware_py.tomlconf import as_dict, dumps
 from hil.params import PlantParams, load_plant
 from hil.presets import PRESETS, preset
+from hil.server import HilDrive, HilGroup
 
 REALTIME_TAIL_S = 0.2  # s the HIL outlasts the controller in real time
 
@@ -69,13 +71,20 @@ def with_drive(args: argparse.Namespace, cfg: ControllerConfig,
 
 def main(args: argparse.Namespace) -> int:
     chosen = preset(args.preset) if args.preset else None
-    base = chosen.controller_config() if chosen and not args.config else load_config(args.config)
+    system = (SystemConfig(base=chosen.controller_config()) if chosen and not args.config
+              else load_system(args.config))
     scenario = demo()
-    cfg, plant = with_drive(args, base, scenario.plant_params(
-        chosen.plant_params() if chosen else load_plant(args.plant)))
-    missing = sensors_missing(cfg, plant.torque_sensor.present, plant.link.load_encoder)
-    if missing:
-        raise ConfigError(missing)
+    base_plant = scenario.plant_params(chosen.plant_params() if chosen
+                                       else load_plant(args.plant))
+    cfgs, plants = [], []
+    for c in system.axes:
+        c, p = with_drive(args, c, base_plant)
+        missing = sensors_missing(c, p.torque_sensor.present, p.link.load_encoder)
+        if missing:
+            raise ConfigError(missing)
+        cfgs.append(c)
+        plants.append(p)
+    system = replace(system, axes=tuple(cfgs))
     out = out_dir(args.out)
     config = bus_config(args)
     if config is None and args.realtime:
@@ -86,35 +95,46 @@ def main(args: argparse.Namespace) -> int:
         print(f"jointsense demo: controller: {realtime_request(args)}")
     timing = None
     if config is None:
-        result = run_in_process(plant, cfg, scenario, out)
+        result = run_in_process(plants, system, scenario, out)
         loop, wall, clock = result.loop, result.wall_s, "lockstep"
-        missed, trips = result.hil.status.missed, result.hil.status.watchdog_trips
+        missed, trips = hil_counts(result.hil)
     else:
         loop, wall, missed, clock, trips, timing = run_with_hil_process(
-            config, plant, cfg, scenario, out, args.realtime, rt)
-    return finish(out, loop, scenario, wall, missed, describe(config), clock, trips,
-                  cfg.model.ratio, timing)
+            config, plants, system, scenario, out, args.realtime, rt)
+    return finish(out, loop, scenario, wall, missed, describe(config), clock, trips, timing)
+
+
+def hil_counts(hil: HilDrive | HilGroup) -> tuple[int, int]:
+    """(missed commands, watchdog trips) of an in-process HIL, over every drive."""
+    drives = hil.drives if isinstance(hil, HilGroup) else (hil,)
+    return (sum(d.status.missed for d in drives), sum(d.status.watchdog_trips for d in drives))
 
 
 def finish(out: Path, loop, scenario, wall: float, missed: int, bus: str, clock: str,
-           trips: int, ratio: float, timing: dict | None = None) -> int:
-    """Write the report and the plot, print the summary; the run's exit code."""
+           trips: int, timing: dict | None = None) -> int:
+    """Write the report and the plots (one per axis), print the summary; the exit code."""
     report = summarise(loop, scenario, wall, missed, bus, clock, watchdog_trips=trips,
                        timing=timing)
     write_report(out, report)
+    plots = []
     if loop.stats.ticks:
-        plot_signals(out / "signals.csv", out / "plot.png", ratio)
+        for a in loop.axes:
+            png = "plot.png" if loop.n == 1 else f"plot_{a.name}.png"
+            plot_signals(out / "signals.csv", out / png, a.cfg.model.ratio,
+                         "" if loop.n == 1 else f"{a.name}_")
+            plots.append(png)
     print_report(report)
-    print(f"wrote {out}/signals.csv, bus.log, report.json" + (", plot.png" if loop.stats.ticks
-                                                              else ""))
+    print(f"wrote {out}/" + ", ".join(["signals.csv", "bus.log", "report.json", *plots]))
     return int(report["exit_code"])
 
 
 def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
-                node: int, extra: list[str] | None = None) -> list[str]:
+                nodes: Sequence[int], extra: list[str] | None = None) -> list[str]:
     """The ``jointsense hil`` command line for the same bus."""
     cmd = [sys.executable, "-m", "drive.cli", "hil", "-i", str(config["interface"]),
-           "--plant", str(plant_file), "--duration", str(duration), "--node", str(node)]
+           "--plant", str(plant_file), "--duration", str(duration)]
+    cmd += (["--node", str(nodes[0])] if len(nodes) == 1
+            else ["--nodes", ",".join(map(str, nodes))])
     if config.get("channel") is not None:
         cmd += ["-c", str(config["channel"])]
     if config.get("bitrate"):
@@ -122,31 +142,40 @@ def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
     return cmd + (["--realtime"] if realtime else []) + (extra or [])
 
 
-def run_with_hil_process(config: dict, plant: PlantParams, cfg, scenario, out: Path,
-                         realtime: bool, extra: list[str] | None = None):
+def run_with_hil_process(config: dict, plants: Sequence[PlantParams], system: SystemConfig,
+                         scenario, out: Path, realtime: bool, extra: list[str] | None = None):
     """Start ``jointsense hil`` as a separate process on the bus, then run the controller.
 
-    A run the controller ended early (a fault, SIGINT, SIGTERM) stops the HIL too."""
+    The HIL process serves one plant on every node; a run the controller ended early (a
+    fault, SIGINT, SIGTERM) stops the HIL too."""
+    if any(p != plants[0] for p in plants):
+        raise UsageError("across processes every axis's plant and drive profile must be the "
+                         "same (the HIL process serves one plant on every node)")
     with tempfile.TemporaryDirectory() as tmp:
         plant_file = Path(tmp) / "plant.toml"
-        plant_file.write_text(dumps(as_dict(plant)))
+        plant_file.write_text(dumps(as_dict(plants[0])))
         hil_s = scenario.duration_s + (REALTIME_TAIL_S if realtime else 0.0)
-        cmd = hil_command(config, plant_file, hil_s, realtime, cfg.loop.node_id,
-                          extra)
-        proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
-        err = ""
-        try:
-            loop, wall = run_controller_on_bus(config, cfg, scenario, out,
-                                               lockstep=not realtime)
-            if not (loop.faulted or loop.stopped):
-                _, err = proc.communicate(timeout=30)
-        finally:
-            if proc.poll() is None:
-                proc.terminate()
-                proc.wait()
-        if not (loop.faulted or loop.stopped) and proc.returncode != 0:
-            last = err.strip().splitlines()[-1] if err.strip() else f"exit {proc.returncode}"
-            raise BusError(f"the HIL process failed: {last}")
+        cmd = hil_command(config, plant_file, hil_s, realtime,
+                          [c.loop.node_id for c in system.axes], extra)
+        return _with_process(cmd, config, system, scenario, out, realtime)
+
+
+def _with_process(cmd: list[str], config: dict, system: SystemConfig, scenario, out: Path,
+                  realtime: bool):
+    """Run the controller on the bus while the HIL process ``cmd`` serves it."""
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    err = ""
+    try:
+        loop, wall = run_controller_on_bus(config, system, scenario, out, lockstep=not realtime)
+        if not (loop.faulted or loop.stopped):
+            _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait()
+    if not (loop.faulted or loop.stopped) and proc.returncode != 0:
+        last = err.strip().splitlines()[-1] if err.strip() else f"exit {proc.returncode}"
+        raise BusError(f"the HIL process failed: {last}")
     stats = json.loads(err.strip().splitlines()[-1]) if err.strip() else {}
     clock = "real time" if realtime else "lockstep"
     return (loop, wall, int(stats.get("missed", 0)), f"{clock}, HIL in a separate process",

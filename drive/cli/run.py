@@ -13,7 +13,7 @@ from drive.errors import UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.scenario import SCENARIOS, hold
 from drive.sim import run_controller_on_bus
-from firmware_py.config import load_config
+from firmware_py.config import load_system
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,8 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config)
-    cfg = replace(cfg, drive=drive_overrides(args, cfg.drive, ("0.5", "0.6")))
+    system = load_system(args.config)
+    system = replace(system, axes=tuple(
+        replace(c, drive=drive_overrides(args, c.drive, ("0.5", "0.6"))) for c in system.axes))
     if not args.duration > 0 or not math.isfinite(args.duration):
         raise UsageError("--duration must be a finite number > 0")
     if not math.isfinite(args.position):
@@ -49,10 +50,11 @@ def main(args: argparse.Namespace) -> int:
     if config is None:
         raise UsageError("name a bus (-i socketcan -c can0, or python-can's environment/config)")
     out = out_dir(args.out)
-    loop, wall = run_controller_on_bus(config, cfg, scenario, out, args.start_timeout,
+    loop, wall = run_controller_on_bus(config, system, scenario, out, args.start_timeout,
                                        lockstep=args.lockstep)
-    st = loop.client.profile.status
-    missed = int(st.raw.get("MissedCommands", 0))  # as the drive counts them
-    trips = 1 if st.errors & 1 and loop.client.profile.name == "jointsense" else 0
-    return finish(out, loop, scenario, wall, missed, describe(config), "drive clock", trips,
-                  cfg.model.ratio)
+    missed = trips = 0
+    for a in loop.axes:
+        st = a.client.profile.status
+        missed += int(st.raw.get("MissedCommands", 0))  # as the drive counts them
+        trips += 1 if st.errors & 1 and a.client.profile.name == "jointsense" else 0
+    return finish(out, loop, scenario, wall, missed, describe(config), "drive clock", trips)
