@@ -8,7 +8,7 @@ frame IDs to other nodes: ID = (node_id << 5) | command for drive frames, 0x700 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any
@@ -189,3 +189,35 @@ def saturating_encoder(msg: Message) -> Callable[[dict[str, Any]], bytes]:
 def frame_bits(dlc: int) -> int:
     """Worst-case bits of a classic CAN frame with an 11-bit ID, stuffing and 3-bit IFS."""
     return 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
+
+
+BUS_BUDGET_PCT = 100.0  # a tick's frames must go out within the tick (worst-case stuffing)
+
+
+def cyclic_load(frames: Iterable[Any], rate_hz: float, bitrate: int
+                ) -> tuple[dict[str, dict[str, float]], float, float]:
+    """(per-frame rows, frames per tick, load in %) of cyclic frames (``name``, ``dlc``,
+    ``per_tick``, ``hz``) at ``rate_hz`` ticks per second on a ``bitrate`` bus."""
+    rows: dict[str, dict[str, float]] = {}
+    bits = per_tick = 0.0
+    for c in frames:
+        n = c.per_tick + c.hz / rate_hz
+        b = frame_bits(c.dlc) * n * rate_hz
+        rows[c.name] = {"dlc": c.dlc, "per_tick": n, "load_pct": 100.0 * b / bitrate}
+        bits += b
+        per_tick += n
+    return rows, per_tick, 100.0 * bits / bitrate
+
+
+def bus_load(profiles: Sequence[Any], rate_hz: float = 1000.0, bitrate: int = 1_000_000,
+             hil_truth: bool = False) -> dict[str, Any]:
+    """Bus load of N axes on one bus: every axis's ``DriveProfile.bus_load``, their sum, and
+    with ``hil_truth`` the HIL's two 8-byte truth frames per axis and tick (a HIL bus only).
+    ``fits``: the total is within ``BUS_BUDGET_PCT``."""
+    axes = [p.bus_load(rate_hz, bitrate) for p in profiles]
+    truth = 2 * len(axes) * frame_bits(8) * rate_hz * 100.0 / bitrate if hil_truth else 0.0
+    total = sum(a["total_pct"] for a in axes) + truth
+    return {"rate_hz": rate_hz, "bitrate": bitrate, "axes": axes,
+            "frames_per_tick": sum(a["frames_per_tick"] for a in axes)
+            + (2 * len(axes) if hil_truth else 0), "hil_truth_pct": truth,
+            "total_pct": total, "fits": total <= BUS_BUDGET_PCT}

@@ -207,3 +207,31 @@ def test_losing_a_node_across_processes_faults_both(tmp_path) -> None:
     else:  # a fault before the kill (late set points under load) took both off at once
         assert off[0] >= 0 and abs(off[0] - off[1]) <= 1, off
     assert math.isfinite(report["wall_s"])
+
+
+def test_bus_load_of_two_axes_against_a_hand_count() -> None:
+    from drive.profiles import for_profile, make_profile
+    from drive.protocol import bus_load
+
+    def profiles(name: str, n: int) -> list:
+        base = override(ControllerConfig(), {"drive": {"profile": name}})
+        return [make_profile(for_profile(override(base, {"loop": {"node_id": k}})))
+                for k in range(1, n + 1)]
+
+    # MIT, per axis and tick: an 8-byte command and a 7-byte reply. A classic 11-bit frame:
+    # SOF 1 + ID 11 + RTR, IDE, r0 3 + DLC 4 + data + CRC 15 + delimiters, ACK 3 + EOF 7 +
+    # IFS 3 = 47 + 8 n bits, plus worst-case stuffing of the 34 + 8 n stuffed bits, one per 4
+    command, reply = 47 + 64 + 97 // 4, 47 + 56 + 89 // 4
+    assert (command, reply) == (135, 125)
+    mit = profiles("mit", 2)
+    at_2k = bus_load(mit, 2000.0)
+    assert at_2k["total_pct"] == pytest.approx(100.0 * 2 * (135 + 125) * 2000 / 1e6)
+    assert at_2k["total_pct"] == pytest.approx(104.0) and not at_2k["fits"]
+    assert bus_load(mit, 1000.0)["fits"] and bus_load(mit[:1], 2000.0)["fits"]
+    # jointsense: two axes fit at 1 kHz (74 %), not at 2 kHz; the HIL's truth frames (two
+    # 8-byte frames per axis and tick) would add 54 % on a HIL bus
+    js = bus_load(profiles("jointsense", 2), 1000.0, hil_truth=True)
+    assert js["hil_truth_pct"] == pytest.approx(54.0)
+    assert js["total_pct"] - js["hil_truth_pct"] == pytest.approx(73.97)
+    assert not bus_load(profiles("jointsense", 2), 2000.0)["fits"]
+    assert [a["node"] for a in js["axes"]] == [1, 2]

@@ -187,6 +187,13 @@ def run_step(args: argparse.Namespace) -> int:
     print(f"{'bus, one axis at 1 kHz':<24}{'frames/tick':>12}{'load @ 1 Mbit/s':>17}")
     for name, b in out["bus_load"].items():
         print(f"  {name:<22}{b['frames_per_tick']:>12.2f}{b['total_pct']:>15.1f} %")
+    print("bus, N axes at 1 Mbit/s  " + "".join(f"{k:>12}" for k in next(iter(
+        out["bus_load_axes"].values()))))
+    for name, cases in out["bus_load_axes"].items():
+        print(f"  {name:<22}" + "".join(
+            f"{c['total_pct']:>9.1f} %{'' if c['fits'] else '!'}{' ' if c['fits'] else ''}"
+            for c in cases.values()))
+    print("  (! : over the bus: the tick's frames need more than one tick of bus time)")
     return 0
 
 

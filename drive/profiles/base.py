@@ -15,7 +15,7 @@ from typing import Any, ClassVar, Literal
 import can
 
 from drive.errors import ProtocolError
-from drive.protocol import frame_bits
+from drive.protocol import cyclic_load
 from firmware_py.config import ControllerConfig
 from firmware_py.controllers import SENSORLESS
 from firmware_py.step import Feedback
@@ -149,16 +149,9 @@ class DriveProfile(abc.ABC):
         """Every periodic frame of a run, per loop tick, both directions."""
 
     def bus_load(self, rate_hz: float = 1000.0, bitrate: int = 1_000_000) -> dict[str, Any]:
-        """Frames per tick and bus load at ``bitrate`` (worst-case stuffing)."""
-        rows = {}
-        total = 0.0
-        per_tick = 0.0
-        for c in self.cyclic():
-            n = c.per_tick + c.hz / rate_hz
-            bits = frame_bits(c.dlc) * n * rate_hz
-            rows[c.name] = {"dlc": c.dlc, "per_tick": n, "load_pct": 100.0 * bits / bitrate}
-            total += bits
-            per_tick += n
+        """Frames per tick and bus load at ``bitrate`` (worst-case stuffing); several axes on
+        one bus: ``drive.protocol.bus_load``."""
+        rows, per_tick, total = cyclic_load(self.cyclic(), rate_hz, bitrate)
         return {"profile": self.name, "node": self.node_id, "rate_hz": rate_hz,
                 "bitrate": bitrate, "frames_per_tick": per_tick, "messages": rows,
-                "total_pct": 100.0 * total / bitrate}
+                "total_pct": total}

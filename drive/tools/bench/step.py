@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from drive.profiles import PROFILES, for_profile, make_profile
-from drive.protocol import NodeProtocol
+from drive.protocol import NodeProtocol, bus_load
 from drive.scenario import demo
 from drive.sim import run_in_process
 from firmware_py.config import ControllerConfig
@@ -127,10 +127,30 @@ def profile_bus_load(rate_hz: float = 1000.0) -> dict[str, dict[str, Any]]:
     return out
 
 
+def axes_bus_load(axes: tuple[int, ...] = (1, 2), rates: tuple[float, ...] = (1000.0, 2000.0)
+                  ) -> dict[str, dict[str, dict[str, Any]]]:
+    """Bus load at 1 Mbit/s of N axes of each drive profile on one bus (nodes 1..N), at each
+    loop rate: ``{profile: {"<N>x<rate>": {frames_per_tick, total_pct, fits}}}``."""
+    base = ControllerConfig()
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for name in PROFILES:
+        d = dataclasses.replace(base.drive, profile=name, watchdog_confirmed=True)
+        out[name] = {}
+        for n in axes:
+            profs = [make_profile(for_profile(dataclasses.replace(
+                base, drive=d, loop=dataclasses.replace(base.loop, node_id=k))))
+                for k in range(1, n + 1)]
+            for rate in rates:
+                load = bus_load(profs, rate)
+                out[name][f"{n}x{rate:g}"] = {k: load[k] for k in
+                                              ("frames_per_tick", "total_pct", "fits")}
+    return out
+
+
 def run_all(repeats: int = 5) -> dict[str, Any]:
     fbs, sps = recorded_feedback()
     steps = {k: step_cost(k, fbs, sps, repeats) for k in OBSERVERS}
     out = {"step": steps, "plant": plant_cost(repeats), "codec": codec_cost(repeats),
            "loop": loop_rtf(max(3, repeats // 2)), "budget_us_per_tick": 1000.0,
-           "bus_load": profile_bus_load()}
+           "bus_load": profile_bus_load(), "bus_load_axes": axes_bus_load()}
     return out
