@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 from drive.loop import ControlLoop
-from drive.scenario import Scenario
 from firmware_py.observers import resolved_kind
 
 EXIT_CODES = {"clean": 0, "faulted": 3, "watchdog": 4, "SIGINT": 130, "SIGTERM": 143}
@@ -26,7 +25,7 @@ def outcome(loop: ControlLoop, watchdog_trips: int) -> tuple[str, str]:
     return "clean", "clean run"
 
 
-def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
+def summarise(loop: ControlLoop, scenario: Any, wall_s: float, missed: int,
               bus: str, clock: str, *, watchdog_trips: int = 0,
               timing: dict[str, Any] | None = None) -> dict[str, Any]:
     """The figures of one run; truth figures need the HIL's truth frames. ``timing``: the
@@ -54,6 +53,8 @@ def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
     }
     axes = [_axis_summary(loop, a, cmd, scenario)
             for a, cmd in zip(loop.axes, loop.cmds, strict=True)]
+    if loop.system.opspace_kind:
+        out["arm"] = _arm_summary(loop)
     if loop.n == 1:
         out.update(axes[0])
     else:
@@ -72,14 +73,30 @@ def summarise(loop: ControlLoop, scenario: Scenario, wall_s: float, missed: int,
     return out
 
 
-def _axis_summary(loop: ControlLoop, a: Any, cmd: Any, scenario: Scenario) -> dict[str, Any]:
-    """One axis's drive, observer, final position against the scenario's target, contact."""
+def _arm_summary(loop: ControlLoop) -> dict[str, Any]:
+    """The end effector at the end of the run: where it is, its reference, the force
+    estimate, the smallest singular value of J (controller side)."""
+    x, sp = loop.state, loop.sp
+    err = math.hypot(x.p[0] - x.p_ref[0], x.p[1] - x.p_ref[1])
+    return {"end_effector_m": list(x.p), "reference_m": list(x.p_ref),
+            "setpoint_m": [sp.x, sp.y], "error_to_reference_mm": _num(1e3 * err),
+            "force_estimate_n": list(x.f_hat), "sigma_min_m": _num(x.sigma_min),
+            "dls_active": bool(x.dls_active)}
+
+
+def _num(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def _axis_summary(loop: ControlLoop, a: Any, cmd: Any, scenario: Any) -> dict[str, Any]:
+    """One axis's drive, observer, final position against the scenario's target (a joint
+    scenario; an arm's has none), contact."""
     st = a.stats
-    target = math.radians(scenario.target_deg)
     final = st.true_load_angle
     source = "hil_truth"
     if math.isnan(final):
         final, source = cmd.theta_l, "controller_estimate"
+    target = math.radians(getattr(scenario, "target_deg", math.degrees(final)))
     err = final - target
     move = abs(target) or 1.0
     detect = st.first_collision_tick
@@ -128,16 +145,24 @@ def print_report(report: dict[str, Any]) -> None:
             f"collision       "
             f"{f'detected at {det:.3f} s' if det is not None else 'none detected'}",
         ]
+    arm = report.get("arm")
     for name, a in report.get("axes", {}).items():
         det = a["collision_detected_s"]
+        move = "" if arm else (f", error {a['final_position_error_deg']:+.4f} deg "
+                               f"({a['final_position_error_pct_of_move']:.3f} % of the move)")
         lines += [
             f"axis {name:<10} {_drive_line(a['drive'])}, observer {a['observer']}",
-            f"  position      {a['final_position_deg']:.4f} deg, error "
-            f"{a['final_position_error_deg']:+.4f} deg "
-            f"({a['final_position_error_pct_of_move']:.3f} % of the move)",
+            f"  position      {a['final_position_deg']:.4f} deg{move}",
             f"  contact       peak {a['peak_contact_force_n']:.1f} N, collision "
             f"{f'detected at {det:.3f} s' if det is not None else 'none detected'}",
         ]
+    if arm:
+        p, f = arm["end_effector_m"], arm["force_estimate_n"]
+        err, sig = arm["error_to_reference_mm"], arm["sigma_min_m"]
+        lines += [f"end effector    ({p[0]:.4f}, {p[1]:.4f}) m, "
+                  f"{'-' if err is None else f'{err:.2f}'} mm from its reference; force "
+                  f"estimate ({f[0]:+.2f}, {f[1]:+.2f}) N; smallest singular value of J "
+                  f"{'-' if sig is None else f'{sig:.3f}'} m"]
     lines += [
         f"ticks           {report['ticks']} ({report['missed_ticks']} missed)",
         f"wall time       {report['wall_s']:.2f} s, real-time factor "

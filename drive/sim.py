@@ -86,14 +86,18 @@ def run_in_process(plant: PlantParams | Sequence[PlantParams],
         sim = hil(hil_bus) if hil is not None else make_hil(hil_bus, plants, system, trace)
         loop = ControlLoop(ctl_bus, system, scenario, out_dir)
         loop.set_check_rates(False)  # lockstep: the wall clock means nothing
+        truth = getattr(sim, "truth", None) if loop.signals is not None else None
         t0 = time.perf_counter()
         try:
             loop.hello()
             sim.poll(0.0)
             for ticks in range(1, n_ticks + 1):  # noqa: B007 - ticks is the count run
                 sim.publish()
-                if sim.expects_command and not loop.service(0.0):
-                    loop.missed()
+                if sim.expects_command:
+                    if not loop.service(0.0):
+                        loop.missed()
+                    elif truth is not None and loop.signals is not None:
+                        loop.signals.extra_truth(truth())  # an arm's force, on this tick's row
                 sim.poll(0.0)
                 sim.advance()
                 if loop.faulted and loop.k - loop.stats.fault_tick >= POST_FAULT_TICKS:

@@ -236,16 +236,19 @@ class HilGroup:
     drive (each keeps its own state machine, watchdog and counters). ``integrate`` runs once
     every drive has advanced (a coupled plant whose joint views only store their input);
     without it each drive's plant integrates on its own. The runners' interface of
-    ``HilDrive``: publish, poll, advance, expects_command."""
+    ``HilDrive``: publish, poll, advance, expects_command; ``truth`` gives the coupled plant's
+    own truth (an arm's external force) to an in-process recorder."""
 
     def __init__(self, bus: can.BusABC, drives: Sequence[HilDrive],
-                 integrate: Callable[[], None] | None = None) -> None:
+                 integrate: Callable[[], None] | None = None,
+                 truth: Callable[[], dict[str, float]] | None = None) -> None:
         nodes = [d.node_id for d in drives]
         if not drives or len(set(nodes)) != len(nodes):
             raise ConfigError(f"a HIL serves distinct drive nodes, got {nodes}")
         self.bus = bus
         self.drives = tuple(drives)
         self.integrate = integrate
+        self.truth = truth  # the coupled plant's own truth of the last tick (in-process records)
         self.params = drives[0].params
         self.bad_datagrams = 0  # what the interface could not unpack (no drive's)
 
@@ -326,6 +329,20 @@ class HilGroup:
             if msg is not None:
                 self.handle(msg)
         return True
+
+
+def arm_group(bus: can.BusABC, params: Any, nodes: Sequence[int],
+              trace: bool = False) -> HilGroup:
+    """The HIL of an arm (``hil.arm.ArmParams``): one drive per joint around the arm's joint
+    views on node ``nodes[j]``, the arm integrated once every drive has advanced."""
+    from hil.arm import ArmPlant
+
+    arm = ArmPlant(params)
+    state = arm.initial_state()
+    drives = [HilDrive(bus, params.joints[j], node, trace=trace, plant=view)
+              for j, (node, view) in enumerate(zip(nodes, arm.views(state), strict=True))]
+    return HilGroup(bus, drives, integrate=lambda: arm.advance_stored(state),
+                    truth=lambda: {"true_fx": state.f_ext[0], "true_fy": state.f_ext[1]})
 
 
 def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
