@@ -211,12 +211,14 @@ class JointsenseProfile(DriveProfile):
         return min(-lo, hi)
 
     def telemetry(self, cmd) -> list[can.Message]:
+        """The controller's telemetry frame; a signal the step does not have (nan, e.g. an
+        arm's per-joint position error) goes out as 0."""
         data = self.proto.encode_saturated("Telemetry", {
-            "TorqueEstimate": cmd.tau_d_hat,
+            "TorqueEstimate": _or_zero(cmd.tau_d_hat),
             "ControllerMode": cmd.mode, "Collision": int(cmd.collision),
             "SpeedLimited": int(cmd.speed_limited), "TorqueSaturated": int(cmd.saturated),
             "ReactionActive": int(cmd.reaction != 0), "Reaction": cmd.reaction,
-            "PositionError": cmd.position_error, "Tick": self.fb.tick & 0xFF,
+            "PositionError": _or_zero(cmd.position_error), "Tick": self.fb.tick & 0xFF,
         })
         return [message(self.proto.ids["Telemetry"], data)]
 
@@ -232,3 +234,7 @@ class JointsenseProfile(DriveProfile):
                         1.0 / self.cfg.loop.telemetry_every),
                  Cyclic("Heartbeat", db.message("Heartbeat").length, hz=10.0)]
         return tuple(rows)
+
+
+def _or_zero(v: float) -> float:
+    return v if math.isfinite(v) else 0.0
