@@ -235,3 +235,12 @@ def test_bus_load_of_two_axes_against_a_hand_count() -> None:
     assert js["total_pct"] - js["hil_truth_pct"] == pytest.approx(73.97)
     assert not bus_load(profiles("jointsense", 2), 2000.0)["fits"]
     assert [a["node"] for a in js["axes"]] == [1, 2]
+
+
+@pytest.mark.parametrize("command", ["demo", "run"])
+def test_an_arm_config_needs_the_arm_scenario(tmp_path, capsys, command) -> None:
+    cfg = _write(tmp_path, '[controller]\nkind = "opspace"\n' + TWO)
+    extra = ["-i", "virtual"] if command == "run" else []
+    assert main([command, *extra, "--config", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'opspace'" in err[0], err

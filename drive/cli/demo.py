@@ -73,6 +73,9 @@ def main(args: argparse.Namespace) -> int:
     chosen = preset(args.preset) if args.preset else None
     system = (SystemConfig(base=chosen.controller_config()) if chosen and not args.config
               else load_system(args.config))
+    if system.opspace_kind:
+        raise ConfigError("controller.kind = 'opspace' drives an arm: run it with an arm "
+                          "preset (--preset rdht2)")
     scenario = demo()
     base_plant = scenario.plant_params(chosen.plant_params() if chosen
                                        else load_plant(args.plant))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from drive.bus import add_bus_arguments, bus_config, describe
 from drive.cli.demo import finish, out_dir
-from drive.errors import UsageError
+from drive.errors import ConfigError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.scenario import SCENARIOS, hold
 from drive.sim import run_controller_on_bus
@@ -37,6 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     system = load_system(args.config)
+    if system.opspace_kind:
+        raise ConfigError("controller.kind = 'opspace' needs Cartesian set points: 'jointsense "
+                          "run' gives joint ones (the arm runs in 'jointsense demo --preset "
+                          "rdht2')")
     system = replace(system, axes=tuple(
         replace(c, drive=drive_overrides(args, c.drive, ("0.5", "0.6"))) for c in system.axes))
     if not args.duration > 0 or not math.isfinite(args.duration):
