@@ -136,15 +136,21 @@ class ControlLoop:
         self.scheduler = scheduler
         self.axes = tuple(Axis(bus, c, name, self.n > 1)
                           for c, name in zip(system.axes, system.names, strict=True))
-        self._rx: dict[int, Axis] = {}
+        # frame ID -> the axes that decode it: one, or several of a profile whose drives share
+        # a reply ID and name themselves in the payload (MIT)
+        self._rx: dict[int, tuple[Axis, ...]] = {}
         self._truth: dict[int, tuple[Axis, Message]] = {}
         tx: set[int] = set()
         for a in self.axes:
-            ids = a.client.rx_ids | a.client.tx_ids | frozenset(a.truth_ids.values())
-            if ids & (set(self._rx) | tx | set(self._truth)):
+            shared = {fid for fid in a.client.rx_ids & set(self._rx)
+                      if all(b.cfg.drive.profile == a.cfg.drive.profile == "mit"
+                             for b in self._rx[fid])}
+            ids = a.client.rx_ids - shared | a.client.tx_ids | frozenset(a.truth_ids.values())
+            if ids & (set(self._rx) | tx | set(self._truth)) or a.client.rx_ids & tx:
                 raise ConfigError(f"axis '{a.name}' shares frame IDs with another axis on the "
                                   "bus: give it another node ID")
-            self._rx.update(dict.fromkeys(a.client.rx_ids, a))
+            for fid in a.client.rx_ids:
+                self._rx[fid] = (*self._rx.get(fid, ()), a)
             tx |= a.client.tx_ids
             self._truth.update({fid: (a, database().get_message_by_name(name))
                                 for name, fid in a.truth_ids.items()})
@@ -283,24 +289,28 @@ class ControlLoop:
         if fid in self._tx:  # our own echo
             return False
         self._log(msg)
-        a = self._rx.get(fid)
-        if a is not None:
-            try:
-                done = a.client.feed(msg)
-            except ProtocolError as exc:  # the profile's own verdict (rates, state)
-                if not self.faulted:
-                    self.fault(str(exc), 1 + self.stats.missing_ticks, a)  # at the tick arriving
-                return False
-            except (ValueError, KeyError, IndexError, cantools.database.DecodeError):
-                self.stats.undecodable += 1
-                return False
-            prof = a.client.profile
-            if prof.fault_reason and not self.faulted:
-                self.fault(prof.fault_reason, 1 + self.stats.missing_ticks, a)
-            if done and not a.ready:
-                a.ready = True
-                self._waiting -= 1
-            return done and not self._waiting
+        axes = self._rx.get(fid)
+        if axes is not None:
+            complete = False
+            for a in axes:
+                try:
+                    done = a.client.feed(msg)
+                except ProtocolError as exc:  # the profile's own verdict (rates, state)
+                    if not self.faulted:  # at the tick arriving
+                        self.fault(str(exc), 1 + self.stats.missing_ticks, a)
+                    continue
+                except (ValueError, KeyError, IndexError, cantools.database.DecodeError):
+                    self.stats.undecodable += 1
+                    continue
+                prof = a.client.profile
+                if prof.fault_reason and not self.faulted:
+                    self.fault(prof.fault_reason, 1 + self.stats.missing_ticks, a)
+                if done:
+                    complete = True
+                    if not a.ready:
+                        a.ready = True
+                        self._waiting -= 1
+            return complete and not self._waiting
         hit = self._truth.get(fid)
         if hit is None:
             self.stats.foreign += 1  # neither our drives' nor the HIL's: counted, not used

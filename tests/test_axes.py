@@ -244,3 +244,16 @@ def test_an_arm_config_needs_the_arm_scenario(tmp_path, capsys, command) -> None
     assert main([command, *extra, "--config", str(cfg), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "'opspace'" in err[0], err
+
+
+def test_two_mit_actuators_share_the_reply_id(tmp_path) -> None:
+    """MIT actuators all answer on the host's ID, naming themselves in the payload: two
+    axes on it are one bus, each decoding its own replies."""
+    cfg = _write(tmp_path, TWO.replace("[[axis]]", '[[axis]]\nprofile = "mit"', 1))
+    system = load_system(cfg)
+    assert [c.drive.profile for c in system.axes] == ["mit", "jointsense"]
+    out = tmp_path / "o"
+    assert main(["demo", "--config", str(cfg), "--drive", "mit", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert [a["drive"]["profile"] for a in report["axes"].values()] == ["mit", "mit"]
+    assert all(abs(a["final_position_error_deg"]) < 0.3 for a in report["axes"].values())
