@@ -435,11 +435,12 @@ class ControlLoop:
             self.signals.tick(self.k, t, self.fbs, self.sps, cmds,
                               None if self.sps is not None else arm_values(self.state, self.sp))
 
-    def drain(self) -> None:
-        """Take the frames still queued (the last tick's truth) without stepping."""
+    def drain(self, linger: float = 0.0) -> None:
+        """Take the frames still queued (the last tick's truth) without stepping, until none
+        has come for ``linger`` s (a HIL in another process may still be sending them)."""
         while True:
             try:
-                msg = self.bus.recv(timeout=0.0)
+                msg = self.bus.recv(timeout=linger)
             except can.CanOperationError:
                 self.stats.undecodable += 1
                 continue

@@ -59,7 +59,8 @@ def summarise(loop: ControlLoop, scenario: Any, wall_s: float, missed: int,
         out.update(axes[0])
     else:
         detect = stats.first_collision_tick
-        out["axes"] = {a.name: d for a, d in zip(loop.axes, axes, strict=True)}
+        out["axes"] = {a.name: {**d, "lost_ticks": a.stats.lost_ticks}
+                       for a, d in zip(loop.axes, axes, strict=True)}
         out["peak_contact_force_n"] = stats.peak_contact_force
         out["collision_detected_s"] = detect * loop.dt if detect >= 0 else None
     out.update({

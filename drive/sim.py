@@ -23,6 +23,7 @@ from hil.params import PlantParams
 from hil.server import HilDrive, HilGroup
 
 POST_FAULT_TICKS = 50  # ticks still recorded after a fault: the safe state being reached
+DRAIN_S = 0.05  # s a lockstep controller waits for the last tick's truth from another process
 
 
 @dataclass
@@ -158,11 +159,12 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig
                     break
                 if loop.faulted and loop.k - loop.stats.fault_tick >= POST_FAULT_TICKS:
                     break
-            loop.drain()
+            wall = time.perf_counter() - t0
+            loop.drain(DRAIN_S if lockstep else 0.0)  # the last tick's truth, when it lags
         except KeyboardInterrupt as exc:
             loop.stopped = stop_name(exc)
         finally:
-            wall = time.perf_counter() - t0
+            wall = wall or time.perf_counter() - t0
             with contextlib.suppress(can.CanError):
                 loop.goodbye()  # torque off on every exit
             loop.close()
