@@ -75,7 +75,10 @@ class Axis:
         self.name = name
         self.label = f"{name}: " if named else ""  # how a fault names it (N > 1)
         self.client = DriveClient(bus, cfg)
-        top = self.client.profile.current_range()
+        self.profile = self.client.profile
+        self.fb = self.profile.fb  # the profile decodes into it in place
+        self.telemetry_every = cfg.loop.telemetry_every
+        top = self.profile.current_range()
         if cfg.limits.current > top:
             raise ConfigError(f"{self.label}limits.current {cfg.limits.current} A is beyond "
                               f"the {cfg.drive.profile} command frame's range {top:g} A")
@@ -165,9 +168,10 @@ class ControlLoop:
         self.loss_ticks = min(max(2, round(c.loop.feedback_timeout_ms * c.loop.rate_hz / 1e3))
                               for c in system.axes)
         self.group = make_group(system)
-        self.fbs = tuple(a.client.fb for a in self.axes)
+        self.fbs = tuple(a.fb for a in self.axes)
         self.cmds = tuple(Command() for _ in self.axes)
         self.cmd = self.cmds[0]
+        self._pairs = tuple(zip(self.axes, self.cmds, strict=True))
         self.sps, self.sp, self._sp_of = self._setpoints()
         self._targets = self.sps if self.sps is not None else (self.sp,)  # the scenario's
         self.state = self.group.initial_state()
@@ -371,7 +375,7 @@ class ControlLoop:
         lost = 0
         for a in self.axes:
             a.ready = False
-            tick = a.client.fb.tick
+            tick = a.fb.tick
             if a.k < 0:
                 a.k, a.gap, a.t_fb = tick, 1, now
                 continue
@@ -392,10 +396,10 @@ class ControlLoop:
         t = self.t
         for sp in self._targets:
             self.scenario.setpoint(t, sp)
-        if not self.faulted:
+        if not self.faults:
             for a in self.axes:
-                fb = a.client.fb
-                prof = a.client.profile
+                fb = a.fb
+                prof = a.profile
                 enabled = prof.status.state != "disabled"
                 why = (a.drive_state()
                        or a.guard.check(a.guard_state, fb, a.iq_sent, enabled, a.gap,
@@ -406,26 +410,26 @@ class ControlLoop:
                 if why:
                     self.fault(why, axis=a)
                     break
-        cmds = self.cmds
-        if not self.faulted:
+        cmds, pairs = self.cmds, self._pairs
+        if not self.faults:
             self.group.step(self.state, self.fbs, self._sp_of, cmds)
-            for a, cmd in zip(self.axes, cmds, strict=True):
+            for a, cmd in pairs:
                 if not math.isfinite(cmd.iq_ref):
                     self.fault("the step's current command is not finite: safe stop", axis=a)
                     break
-        if not self.faulted:
+        if not self.faults:
             if sched is not None:
                 sched.wait()
-            for a, cmd in zip(self.axes, cmds, strict=True):
+            for a, cmd in pairs:
                 self._log_all(a.client.send_setpoint(cmd.iq_ref))
                 a.iq_sent = cmd.iq_ref
-                if self.k % a.cfg.loop.telemetry_every == 0:
+                if self.k % a.telemetry_every == 0:
                     self._log_all(a.client.send_telemetry(cmd))
         else:
             for cmd in cmds:
                 cmd.iq_ref = 0.0
                 cmd.mode = FAULT
-        for a, cmd in zip(self.axes, cmds, strict=True):
+        for a, cmd in pairs:
             if cmd.collision and a.stats.first_collision_tick < 0:
                 a.stats.first_collision_tick = self.k
                 if stats.first_collision_tick < 0:

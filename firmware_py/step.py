@@ -394,5 +394,5 @@ class JointGroup:
     def step(self, x: list[Any], fbs: Sequence[Feedback], sps: Sequence[Setpoint],
              cmds: Sequence[Command]) -> None:
         """One tick of every joint: ``x[j]`` and ``cmds[j]`` overwritten in place."""
-        for c, xj, fb, sp, cmd in zip(self.controllers, x, fbs, sps, cmds, strict=True):
+        for c, xj, fb, sp, cmd in zip(self.controllers, x, fbs, sps, cmds):  # noqa: B905 - one per axis
             c.step(xj, fb, sp, cmd)
