@@ -189,6 +189,7 @@ class ControlLoop:
             out_dir / "signals.csv", system.names if self.n > 1 else ("",),
             ARM_COLS if arm else (), ARM_TRUTH_COLS if arm else ()) if out_dir else None
         self.buslog = BusRecorder(out_dir / "bus.log") if out_dir else None
+        self._received: list[tuple[can.Message, float]] = []  # to log, (frame, time)
 
     def _setpoints(self) -> tuple[tuple[Setpoint, ...] | None, Any, Any]:
         """(per-joint set points or None, the first one or the arm's Cartesian set point,
@@ -225,8 +226,17 @@ class ControlLoop:
         return max(self.k, 0) * self.dt
 
     def _log(self, msg: can.Message) -> None:
+        """Log a frame sent now, after the received ones it answers."""
         if self.buslog is not None:
+            self._log_received()
             self.buslog(msg, self.t)
+
+    def _log_received(self) -> None:
+        """Log the frames received since the last send, with the time they came at: their
+        formatting is off the path from feedback to set point."""
+        for msg, t in self._received:
+            self.buslog(msg, t)  # type: ignore[misc]
+        self._received.clear()
 
     def _log_all(self, frames: list[can.Message]) -> None:
         for msg in frames:
@@ -292,7 +302,8 @@ class ControlLoop:
         fid = msg.arbitration_id
         if fid in self._tx:  # our own echo
             return False
-        self._log(msg)
+        if self.buslog is not None:
+            self._received.append((msg, self.t))
         axes = self._rx.get(fid)
         if axes is not None:
             complete = False
@@ -420,11 +431,14 @@ class ControlLoop:
         if not self.faults:
             if sched is not None:
                 sched.wait()
+            sent: list[can.Message] = []
             for a, cmd in pairs:
-                self._log_all(a.client.send_setpoint(cmd.iq_ref))
+                sent += a.client.send_setpoint(cmd.iq_ref)
                 a.iq_sent = cmd.iq_ref
+            for a, cmd in pairs:  # logged, and telemetry sent, once every set point is out
                 if self.k % a.telemetry_every == 0:
-                    self._log_all(a.client.send_telemetry(cmd))
+                    sent += a.client.send_telemetry(cmd)
+            self._log_all(sent)
         else:
             for cmd in cmds:
                 cmd.iq_ref = 0.0
@@ -458,6 +472,7 @@ class ControlLoop:
             self.signals.close()
             self.signals = None
         if self.buslog is not None:
+            self._log_received()
             self.buslog.close()
             self.buslog = None
 

@@ -1,9 +1,10 @@
 """Recording: one CSV row per tick, and the raw bus in a python-can log.
 
 Rows are kept as binary doubles (an ``array('d')``) and formatted in blocks of ``flush_every``
-rows, then flushed; the last block on close, which the loop runs on every exit (Ctrl-C, a
-fault), so nothing stepped is lost. Integer and flag columns are written as integers, the
-others with ``repr`` (exact round trip), NaN as an empty field."""
+rows (50 rows of one axis; with more axes, as many values per block), then flushed; the last
+block on close, which the loop runs on every exit (Ctrl-C, a fault), so nothing stepped is
+lost. Integer and flag columns are written as integers, the others with ``repr`` (exact round
+trip), NaN as an empty field."""
 
 from __future__ import annotations
 
@@ -34,6 +35,10 @@ INT_COLUMNS = frozenset(("tick", "drive_fault", "cmd_mode", "cmd_collision",
                          "cmd_speed_limited", "cmd_saturated", "cmd_reaction", "cmd_fault",
                          "dls_active"))
 _EOL = "\r\n"  # the csv module's line ending, as the file always had
+BLOCK_VALUES = 50 * len(COLUMNS)  # values formatted per block: 50 rows of one axis
+# on the wall clock a block is formatted between two ticks: 10 rows of one axis take about
+# 0.2 ms, well inside a 1 kHz tick's slack with two axes
+REALTIME_BLOCK_VALUES = 10 * len(COLUMNS)
 
 
 def columns(names: tuple[str, ...] = ("",), extra: tuple[str, ...] = ()) -> tuple[str, ...]:
@@ -50,7 +55,7 @@ class SignalRecorder:
 
     def __init__(self, path: Path, names: tuple[str, ...] = ("",),
                  extra: tuple[str, ...] = (), extra_truth: tuple[str, ...] = (),
-                 flush_every: int = 50) -> None:
+                 flush_every: int = 0) -> None:
         cols = columns(names, extra + extra_truth)
         self._f: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
         self._f.write(",".join(cols) + _EOL)
@@ -69,8 +74,17 @@ class SignalRecorder:
         self._buffered = 0
         self._pending_tick = -1
         self._early: list[tuple[int, dict[str, float], int]] = []
-        self._flush_every = flush_every
+        # a block of 50 one-axis rows formats within a tick's slack; wider rows, fewer of them
+        self._flush_every = flush_every or self.rows_for(BLOCK_VALUES)
         self.rows = 0
+
+    def rows_for(self, values: int) -> int:
+        """Rows of this file's width in a block of about ``values`` values."""
+        return max(1, round(values / self._n))
+
+    def set_block(self, values: int) -> None:
+        """Format and flush blocks of about ``values`` values (smaller: shorter stalls)."""
+        self._flush_every = self.rows_for(values)
 
     def tick(self, tick: int, t: float, fbs: Sequence[Feedback], sps: Sequence[Setpoint] | None,
              cmds: Sequence[Command], extra: Sequence[float] | None = None) -> None:

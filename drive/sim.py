@@ -18,6 +18,7 @@ from drive.bus import open_bus, virtual_pair
 from drive.errors import ConfigError, Terminated
 from drive.loop import ControlLoop
 from drive.profiles import profile_class
+from drive.record import REALTIME_BLOCK_VALUES
 from firmware_py.config import ControllerConfig, SystemConfig
 from hil.params import PlantParams
 from hil.server import HilDrive, HilGroup
@@ -144,6 +145,8 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig
             scheduler = TickScheduler(1.0 / system.rate_hz)
         loop = ControlLoop(bus, system, scenario, out_dir, scheduler=scheduler)
         loop.set_check_rates(not lockstep)
+        if loop.signals is not None and not lockstep:
+            loop.signals.set_block(REALTIME_BLOCK_VALUES)
         timeout = tick_timeout if lockstep else min(
             c.loop.feedback_timeout_ms for c in system.axes) / 1e3
         t0 = time.perf_counter()

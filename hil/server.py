@@ -155,10 +155,18 @@ class HilDrive:
     # -- the runner's interface ---------------------------------------------------------------
     def publish(self) -> None:
         """Send this tick's drive frames (the emulation's cyclic messages) and the truth."""
+        self.publish_feedback()
+        self.publish_truth()
+
+    def publish_feedback(self) -> None:
+        """This tick's drive frames (the emulation's cyclic messages)."""
         self.sense()
         if self.injector is not None:
             self.injector.third_party(self)
         self.expects_command = self.emulation.publish()
+
+    def publish_truth(self) -> None:
+        """This tick's ground truth (HilTruth, HilTruthState)."""
         x = self.x
         tick = x.tick & 0xFF
         truth, state = self._truth_msgs
@@ -277,8 +285,12 @@ class HilGroup:
             d.realtime = on
 
     def publish(self) -> None:
+        """Every drive's frames, then every drive's truth (the controller's tick is complete
+        once the last drive's feedback is in: truth does not delay it)."""
         for d in self.drives:
-            d.publish()
+            d.publish_feedback()
+        for d in self.drives:
+            d.publish_truth()
 
     def handle(self, msg: can.Message) -> None:
         for d in self.drives:
@@ -353,8 +365,8 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     Lockstep: tick k+1 starts only once the set point for tick k has arrived (feedback is
     re-sent every ``resend_s`` in case a datagram was lost; with no set point for
     ``lockstep_timeout_s`` the controller is taken to be gone and the run ends with a
-    BusError). Real time: ticks follow the wall clock and a late command is counted as missed
-    while the last one is held."""
+    BusError). Real time: ticks follow the wall clock from the controller's first answer, and a
+    late command is counted as missed while the last one is held."""
     group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
     sim = group.params.simulation
     n_ticks = round(duration_s * sim.loop_hz)
@@ -363,15 +375,20 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     t0 = time.perf_counter()
     sched = TickScheduler(1.0 / sim.loop_hz)
     sched.start()
-    for _ in range(n_ticks):
+    for k in range(n_ticks):
         group.publish()
         if realtime:
+            if k == 0:  # the clock starts at the controller's first answer: its start-up
+                _first_answer(group, sim.lockstep_timeout_s)  # is no late tick
+                sched.start()
             while not group.commanded(every=True) and (left := sched.remaining()) > 0:
                 msg = group.recv(left)
                 if msg is not None:
                     group.handle(msg)
+            group.advance()  # the tick's integration in its own slack, not after its end
             sched.wait()  # sleep, then spin to the deadline
-        elif group.expects_command:
+            continue
+        if group.expects_command:
             waited = 0.0
             while not group.poll(resend_s):
                 waited += resend_s
@@ -398,6 +415,18 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     if realtime:
         out["timing"] = sched.stats()
     return out
+
+
+def _first_answer(group: HilGroup, timeout: float) -> None:
+    """Real time: wait for the set points of the first tick (every drive's)."""
+    deadline = time.monotonic() + timeout
+    while not group.commanded(every=True):
+        left = deadline - time.monotonic()
+        msg = group.recv(left) if left > 0 else None
+        if msg is None:
+            raise BusError(f"no set point for {timeout:g} s at the first tick: the controller "
+                           "has stopped")
+        group.handle(msg)
 
 
 def _drive_stats(d: HilDrive) -> dict:
