@@ -6,6 +6,7 @@ Defaults match the default plant of ``hil/params.py`` (a test checks this).
 
 from __future__ import annotations
 
+import itertools
 import math
 import typing
 from dataclasses import dataclass, field, replace
@@ -175,22 +176,26 @@ class Cogging:
     """Cogging torque the motor must supply to hold its angle theta_M (N m at the motor).
 
     amplitude * sin(periods * theta_M + phase), or, when ``table`` is given, that table of
-    values evenly spaced over one motor revolution (entry k at theta_M = 2 pi k / len) instead.
-    Identified by ``jointsense characterise cogging`` (seed 003: a table over the motor angle).
+    values evenly spaced over one of the ``periods`` cogging periods per motor revolution
+    (entry k at theta_M = 2 pi k / (len periods), repeated) instead. ``file``: the table from
+    ``jointsense characterise cogging`` (its ``cogging_table.csv``, relative to the config
+    file), read at load. Seed 003: a table over the motor angle.
     """
 
     amplitude: float = 0.0  # N m at the motor
     periods: int = 1  # per motor revolution
     phase: float = 0.0  # rad
-    table: tuple[float, ...] = ()  # N m at the motor over one revolution
+    table: tuple[float, ...] = ()  # N m at the motor over one period
+    file: str = ""  # a characterise cogging_table.csv
 
     def __post_init__(self) -> None:
         require(self.amplitude >= 0, "cogging.amplitude must be >= 0")
         require(self.periods >= 1, "cogging.periods must be >= 1")
         require(len(self.table) == 0 or len(self.table) >= 4,
                 "cogging.table needs at least 4 entries (or none)")
-        require(all(abs(v) < 1.0 for v in self.table),
-                "cogging.table entries must be below 1 N m in magnitude")
+        require(all(math.isfinite(v) and abs(v) < 1.0 for v in self.table),
+                "cogging.table entries must be finite and below 1 N m in magnitude")
+        require(not (self.file and self.table), "cogging: give table or file, not both")
 
     @property
     def active(self) -> bool:
@@ -399,15 +404,20 @@ def load_config(path: str | Path | None = None) -> ControllerConfig:
     if "axis" in data or "opspace" in data:
         raise ConfigError(f"{path}: [[axis]] and [opspace] tables configure several axes; "
                           "this command runs one")
-    return _friction_file(from_mapping(ControllerConfig, data, ""), Path(path).parent)
+    return _files(from_mapping(ControllerConfig, data, ""), Path(path).parent)
 
 
-def _friction_file(cfg: ControllerConfig, folder: Path | None) -> ControllerConfig:
-    """A relative ``friction.file`` is next to the config file."""
+def _files(cfg: ControllerConfig, folder: Path | None) -> ControllerConfig:
+    """A relative ``friction.file`` is next to the config file (in ``folder``); a
+    ``cogging.file`` there is read into the cogging table."""
     file = cfg.friction.file
-    if folder is None or not file or Path(file).is_absolute():
-        return cfg
-    return replace(cfg, friction=replace(cfg.friction, file=str(folder / file)))
+    if folder is not None and file and not Path(file).is_absolute():
+        cfg = replace(cfg, friction=replace(cfg.friction, file=str(folder / file)))
+    if cfg.cogging.file:
+        cog = cfg.cogging
+        path = Path(cog.file) if folder is None else folder / cog.file
+        cfg = replace(cfg, cogging=replace(cog, file="", table=cogging_table(path, cog.periods)))
+    return cfg
 
 
 SECTIONS = tuple(f.name for f in dataclass_fields(ControllerConfig))
@@ -470,9 +480,9 @@ def system_from_mapping(data: dict[str, Any], folder: Path | None = None) -> Sys
     opspace = data.pop("opspace", {})
     if not isinstance(opspace, dict):
         raise ConfigError("'opspace' must be a table")
-    base = from_mapping(ControllerConfig, data, "")
+    base = _files(from_mapping(ControllerConfig, data, ""), folder)
     if tables is None:
-        return SystemConfig(base=_friction_file(base, folder), opspace=opspace)
+        return SystemConfig(base=base, opspace=opspace)
     if not isinstance(tables, list) or not tables or not all(isinstance(t, dict)
                                                             for t in tables):
         raise ConfigError("'axis' must be an array of tables ([[axis]])")
@@ -503,7 +513,7 @@ def system_from_mapping(data: dict[str, Any], folder: Path | None = None) -> Sys
             cfg = override(base, over)
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None
-        axes.append(_friction_file(cfg, folder))
+        axes.append(_files(cfg, folder))
         names.append(name)
     return SystemConfig(base=base, axes=tuple(axes), names=tuple(names), opspace=opspace)
 
@@ -513,3 +523,30 @@ def load_system(path: str | Path | None = None) -> SystemConfig:
     if path is None:
         return SystemConfig()
     return system_from_mapping(load_toml(path), Path(path).parent)
+
+
+def cogging_table(path: Path, periods: int) -> tuple[float, ...]:
+    """The table of a ``characterise cogging`` CSV (angle within one period, torque; bin
+    centres), resampled at entry k = 2 pi k / (len periods) by periodic linear interpolation."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()[1:]
+        rows = [tuple(float(v) for v in ln.split(",")[:2]) for ln in lines if ln.strip()]
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ConfigError(f"cogging.file {path}: cannot read a cogging table ({exc})") from None
+    span = 2.0 * math.pi / periods
+    require(len(rows) >= 4 and all(math.isfinite(a) and math.isfinite(t) for a, t in rows)
+            and all(0.0 <= a < span for a, _ in rows)
+            and all(b[0] > a[0] for a, b in itertools.pairwise(rows)),
+            f"cogging.file {path}: need >= 4 finite rows with increasing angles in "
+            f"[0, {span:.4g}) rad (one of {periods} periods per revolution)")
+    n = len(rows)
+    ang = [a for a, _ in rows] + [rows[0][0] + span]
+    val = [t for _, t in rows] + [rows[0][1]]
+    out = []
+    for k in range(n):
+        a = k * span / n
+        if a < ang[0]:
+            a += span
+        j = max(i for i in range(n) if ang[i] <= a)
+        out.append(val[j] + (a - ang[j]) / (ang[j + 1] - ang[j]) * (val[j + 1] - val[j]))
+    return tuple(out)

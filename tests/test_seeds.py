@@ -167,7 +167,7 @@ def test_analyze_json_has_every_figure(name, tmp_path, capsys) -> None:
     assert (tmp_path / "bode.png").stat().st_size > 0 and (tmp_path / "step.png").exists()
 
 
-@pytest.mark.parametrize(("name", "extra"), [("puma", []),
+@pytest.mark.parametrize(("name", "extra"), [("puma", []), ("rdht", []),
                                              ("rsea", ["--amplitude", "0.01", "--f1", "100"])])
 def test_chirp_agrees_with_analyze_on_bandwidth(name, extra, tmp_path, capsys) -> None:
     assert main(["characterise", "chirp", "--preset", name, "--json", "--no-plot",
@@ -175,6 +175,18 @@ def test_chirp_agrees_with_analyze_on_bandwidth(name, extra, tmp_path, capsys) -
     out = json.loads(capsys.readouterr().out)
     assert out["results"]["saturated_pct"] < 0.5
     assert abs(out["error_pct"]["bandwidth_hz"]) < 10.0
+
+
+def test_artisan_chirp_bandwidth_is_past_the_grid_and_its_resonance_agrees(tmp_path,
+                                                                          capsys) -> None:
+    """ARTISAN's loop (seed 001) is faster than a 1 kHz loop resolves: both the sweep and
+    analyze give only lower bounds for its bandwidth, so the closed-loop peak is compared."""
+    assert main(["characterise", "chirp", "--preset", "artisan", "--json", "--no-plot",
+                 "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["results"]["bandwidth_limited"] and out["results"]["saturated_pct"] < 0.5
+    assert "bandwidth_hz" not in out["error_pct"]
+    assert abs(out["error_pct"]["resonance_hz"]) < 10.0
 
 
 def _one_line_exit_2(argv: list[str], capsys) -> str:
@@ -220,13 +232,15 @@ def test_every_preset_runs_the_demo_in_process(name, tmp_path) -> None:
         assert abs(report["final_position_error_deg"]) < 2.0
 
 
-def test_a_sensor_preset_across_processes_is_the_in_process_run(tmp_path) -> None:
-    """artisan's SensorTorque frames cross the bus: the same run as in-process, bit for bit."""
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_across_processes_is_the_in_process_run(name, tmp_path) -> None:
+    """Each preset's frames (artisan's and rdht's SensorTorque, rsea's two encoders) cross the
+    bus: the same run as in-process, bit for bit."""
     from test_crossprocess import _demo
 
-    report = _demo(tmp_path / "xp", "--preset", "artisan")
+    report = _demo(tmp_path / "xp", "--preset", name)
     assert "separate process" in report["clock"] and report["ticks"] == 5000
-    assert main(["demo", "--preset", "artisan", "--out", str(tmp_path / "ip")]) == 0
+    assert main(["demo", "--preset", name, "--out", str(tmp_path / "ip")]) == 0
     assert (tmp_path / "xp" / "signals.csv").read_bytes() == (
         tmp_path / "ip" / "signals.csv").read_bytes()
 
@@ -253,3 +267,89 @@ def test_chirp_agrees_with_analyze_on_random_plants(draw, tmp_path, capsys) -> N
     out = json.loads(capsys.readouterr().out)
     assert out["results"]["saturated_pct"] < 0.5
     assert abs(out["error_pct"]["bandwidth_hz"]) < 10.0
+
+
+def test_chirp_json_reports_a_missing_resonance_as_null(tmp_path, capsys) -> None:
+    """A linear rdht unit (no friction, no cogging) has no closed-loop peak: the resonance is
+    null in the JSON, never a traceback."""
+    from firmware_py.tomlconf import as_dict, dumps
+
+    plant = as_dict(PRESETS["rdht"].plant_params())
+    for k in ("coulomb", "stiction", "quadratic", "spring_rate"):
+        plant["gearbox"]["friction"][k] = 0.0
+    plant["motor"]["cogging_table"] = []
+    cfg = as_dict(PRESETS["rdht"].controller_config())
+    cfg["friction"]["enabled"] = False
+    (tmp_path / "plant.toml").write_text(dumps(plant))
+    (tmp_path / "cfg.toml").write_text(dumps(cfg))
+    assert main(["characterise", "chirp", "--plant", str(tmp_path / "plant.toml"), "--config",
+                 str(tmp_path / "cfg.toml"), "--amplitude", "1", "--json", "--no-plot",
+                 "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["results"]["resonance_hz"] is None
+    assert abs(out["error_pct"]["bandwidth_hz"]) < 10.0
+
+
+# --- seed 003 cogging table ---------------------------------------------------------------
+
+
+def test_cogging_feedforward_is_the_plants_cogging_at_any_angle() -> None:
+    """The step's table (seed 003 T_c) and the HIL's cogging are two implementations of the
+    same table over one of 48 periods per revolution."""
+    from firmware_py.config import Cogging
+    from firmware_py.friction import CoggingFeedforward
+
+    params = PRESETS["rdht"].plant_params()
+    plant = Plant(params)
+    ff = CoggingFeedforward(Cogging(periods=params.motor.cogging_periods,
+                                    table=params.motor.cogging_table))
+    rng = np.random.default_rng(3)
+    for th in rng.uniform(-20.0, 20.0, 2000):
+        assert ff.torque(float(th), 0.0) == pytest.approx(plant.cogging(float(th)), abs=1e-12)
+    fast = 2 * math.pi * 60.0 / params.motor.cogging_periods  # a 60 Hz ripple aliases at 1 kHz
+    assert ff.torque(0.05, fast) == 0.0 and ff.torque(0.05, -fast) == 0.0
+
+
+def test_cogging_file_loads_resampled_and_refuses_a_bad_one(tmp_path) -> None:
+    from firmware_py.config import load_config
+
+    periods, n = 48, 32
+    span = 2 * math.pi / periods
+    centres = (np.arange(n) + 0.5) * span / n
+    rows = "\n".join(f"{a:.17g},{0.1 * math.sin(2 * math.pi * a / span):.17g}" for a in centres)
+    (tmp_path / "cogging_table.csv").write_text("motor_angle_rad,torque_nm_at_motor\n" + rows)
+    (tmp_path / "c.toml").write_text('[cogging]\nperiods = 48\nfile = "cogging_table.csv"\n')
+    tab = load_config(tmp_path / "c.toml").cogging.table
+    want = 0.1 * np.sin(2 * math.pi * np.arange(n) / n)
+    assert np.max(np.abs(np.array(tab) - want)) < 0.1 * (1 - math.cos(math.pi / n)) + 1e-12
+    (tmp_path / "c.toml").write_text('[cogging]\nperiods = 96\nfile = "cogging_table.csv"\n')
+    with pytest.raises(ConfigError, match="one of 96 periods"):
+        load_config(tmp_path / "c.toml")  # the table spans more than one period of 96
+
+
+def test_characterised_cogging_table_lowers_the_rdht_tracking_error(tmp_path, capsys) -> None:
+    """seed 003's loop with the cogging table that ``characterise cogging`` measures on a joint
+    with strong cogging (8x the preset's): the free move's position error drops by a third."""
+    from firmware_py.tomlconf import as_dict, dumps
+
+    plant = as_dict(PRESETS["rdht"].plant_params())
+    plant["motor"]["cogging_table"] = [8 * v for v in plant["motor"]["cogging_table"]]
+    cfg = as_dict(PRESETS["rdht"].controller_config())
+    (tmp_path / "plant.toml").write_text(dumps(plant))
+    (tmp_path / "cfg.toml").write_text(dumps(cfg))
+    assert main(["characterise", "cogging", "--plant", str(tmp_path / "plant.toml"),
+                 "--config", str(tmp_path / "cfg.toml"), "--periods", "48", "--revs", "0.2",
+                 "--speed", "0.1", "--no-plot", "--json", "--out", str(tmp_path)]) == 0
+    res = json.loads(capsys.readouterr().out)["results"]
+    assert res["cogging_periods"] == 48
+    cfg["cogging"] = {"periods": 48, "file": "cogging_table.csv"}
+    (tmp_path / "cfg_cog.toml").write_text(dumps(cfg))
+    rms = {}
+    for name in ("cfg", "cfg_cog"):
+        out = tmp_path / name
+        assert main(["demo", "--plant", str(tmp_path / "plant.toml"), "--config",
+                     str(tmp_path / f"{name}.toml"), "--out", str(out)]) == 0
+        d = np.genfromtxt(out / "signals.csv", delimiter=",", names=True)
+        m = (d["t"] > 0.3) & (d["t"] < 1.9)  # the move and the hold, before the hand
+        rms[name] = float(np.sqrt(np.mean(d["cmd_position_error"][m] ** 2)))
+    assert rms["cfg_cog"] < 0.8 * rms["cfg"], rms

@@ -37,8 +37,7 @@ from firmware_py.fixed.q import (
     to_word,
     word,
 )
-from firmware_py.observers import resolved_kind
-from firmware_py.step import (
+from firmware_py.modes import (
     DISABLED,
     ENABLED,
     FAULT,
@@ -46,6 +45,10 @@ from firmware_py.step import (
     FAULT_OVERSPEED,
     FAULT_OVERTRAVEL,
     RUNNING,
+    advance_mode,
+)
+from firmware_py.observers import resolved_kind
+from firmware_py.step import (
     TAPER_S,
     Command,
     Controller,
@@ -89,6 +92,7 @@ class FixedCommand:
     tau_ff_fric: int = 0  # TQ_M
     tau_ff_grav: int = 0  # TQ_L
     position_error: int = 0  # ANG_L
+    threshold: int = 0  # TQ_L
     collision: bool = False
     speed_limited: bool = False
     saturated: bool = False
@@ -152,6 +156,8 @@ class FixedCore:
         if kind not in OBSERVERS:
             raise ConfigError(f"fixed point: observer '{kind}' is not available (one of: "
                               f"{', '.join(OBSERVERS)})")
+        if cfg.cogging.active:
+            raise ConfigError("fixed point: the [cogging] feedforward is not available")
         if cfg.observer.phase_current_n > 0 or cfg.observer.backlash_addon:
             raise ConfigError("fixed point: observer.phase_current_n and "
                               "observer.backlash_addon are not available")
@@ -228,28 +234,13 @@ class FixedCore:
             x.obs_ready = True
         tau_d_hat = self.observer.update(alu, x.obs, inp)
 
-        if fb.drive_fault:
-            x.fault |= FAULT_DRIVE
+        faults = FAULT_DRIVE if fb.drive_fault else 0
         if theta_l < self.travel_min or theta_l > self.travel_max:
-            x.fault |= FAULT_OVERTRAVEL
+            faults |= FAULT_OVERTRAVEL
         abs_omega_l = -omega_l if omega_l < 0 else omega_l
         if abs_omega_l > self.fault_speed:
-            x.fault |= FAULT_OVERSPEED
-        if x.fault and sp.clear_fault and not fb.drive_fault:
-            x.fault = 0
-            x.mode = DISABLED
-        if x.fault:
-            x.mode = FAULT
-        elif not sp.enable:
-            x.mode = DISABLED
-        elif x.mode in (DISABLED, FAULT):
-            x.mode = ENABLED
-            x.ref_pos, x.ref_vel, x.goal = theta_l, 0, theta_l
-            x.collision, x.reaction, x.reaction_ticks, x.enabled_ticks = False, 0, 0, 0
-        elif sp.run:
-            x.mode = RUNNING
-        else:
-            x.mode = ENABLED
+            faults |= FAULT_OVERSPEED
+        advance_mode(x, sp, fb.drive_fault, faults, theta_l, 0)
 
         # collision threshold: speed, recent reference acceleration, uncovered friction
         abs_omega_m = -omega_m if omega_m < 0 else omega_m
@@ -351,6 +342,7 @@ class FixedCore:
         cmd.ref_pos, cmd.ref_vel, cmd.ref_acc = x.ref_pos, x.ref_vel, ref_acc
         cmd.tau_ff_fric, cmd.tau_ff_grav = tau_f, tau_g
         cmd.position_error = alu.sub(x.ref_pos, theta_l)
+        cmd.threshold = thr
         cmd.collision = x.collision
         cmd.speed_limited = speed_limited
         cmd.saturated = iq_sat != iq_ref
@@ -403,6 +395,7 @@ class FixedController:
         cmd.tau_ff_fric = to_float(c.tau_ff_fric, TQ_M.frac)
         cmd.tau_ff_grav = to_float(c.tau_ff_grav, TQ_L.frac)
         cmd.position_error = to_float(c.position_error, ANG_L.frac)
+        cmd.threshold = to_float(c.threshold, TQ_L.frac)
         cmd.collision, cmd.speed_limited, cmd.saturated = c.collision, c.speed_limited, \
             c.saturated
         cmd.reaction, cmd.fault = c.reaction, c.fault

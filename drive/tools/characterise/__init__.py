@@ -31,6 +31,7 @@ from drive.errors import BusError, ConfigError, UsageError
 from drive.report import headless_pyplot
 from firmware_py.config import Cogging, ControllerConfig, Model, load_config
 from firmware_py.errors import JointsenseError
+from firmware_py.friction import CoggingFeedforward
 from firmware_py.step import Feedback
 from hil.params import PlantParams, load_plant
 from hil.server import HilDrive
@@ -79,23 +80,10 @@ def check_finite_args(args: argparse.Namespace) -> None:
                              + " ".join(f"{x:g}" for x in vals))
 
 
-COGGING_MAX_HZ = 50.0  # cogging faster than this (a tenth of the 1 kHz Nyquist) is left out
-
-
 def cogging_torque(cog: Cogging, theta_m: Any, omega_m: Any = 0.0) -> Any:
-    """Cogging torque the motor supplies at motor angle ``theta_m`` (``Cogging``'s model).
-
-    Zero where the cogging frequency |omega_m| periods / (2 pi) is above COGGING_MAX_HZ: a
-    1 kHz sample of a faster ripple aliases to a slow torque the motor never felt (the ripple
-    itself averages out over the motion)."""
-    th = np.asarray(theta_m, dtype=float)
-    periods = len(cog.table) if cog.table else cog.periods
-    slow = np.abs(np.asarray(omega_m, dtype=float)) * periods <= TWO_PI * COGGING_MAX_HZ
-    if cog.table:
-        tab = np.asarray(cog.table)
-        x = (th % TWO_PI) / TWO_PI * tab.size
-        return slow * np.interp(x, np.arange(tab.size + 1), np.append(tab, tab[0]))
-    return slow * cog.amplitude * np.sin(cog.periods * th + cog.phase)
+    """Cogging torque the motor supplies at ``theta_m`` and ``omega_m`` (scalars or arrays):
+    the step's own ``CoggingFeedforward``."""
+    return np.vectorize(CoggingFeedforward(cog).torque, otypes=[float])(theta_m, omega_m)
 
 
 @dataclass(frozen=True)
@@ -258,8 +246,10 @@ class Rig:
         while True:
             msg = self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
             if msg is None:
-                raise BusError(f"no feedback from drive node {self.client.profile.node_id} "
-                               f"within {timeout:g} s")
+                where = "in the HIL's tick" if self.hil is not None else f"within {timeout:g} s"
+                raise BusError(f"no complete feedback from drive node "
+                               f"{self.client.profile.node_id} {where} "
+                               f"({self.client.waiting_for()})")
             if self.client.feed(msg):
                 return self.client.fb
 
@@ -360,8 +350,13 @@ class Rig:
 
     @contextmanager
     def session(self) -> Iterator[Rig]:
-        """Enabled drive; a safe stop on any error or Ctrl-C, then disable."""
-        self.start()
+        """Enabled drive; a safe stop on any error or Ctrl-C, then disable (the buses are
+        released on every exit, a failed start included)."""
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
         try:
             yield self
         except (KeyboardInterrupt, JointsenseError):
@@ -436,6 +431,16 @@ class Context:
 
     def csv_path(self) -> Path:
         return Path(self.args.resume) if self.args.resume else self.out / f"{self.sub}.csv"
+
+
+def add_subcommand(subs: argparse._SubParsersAction, name: str, help_: str,
+                   doc: str | None) -> argparse.ArgumentParser:
+    """The parser of ``characterise NAME``: its module docstring as the description, and the
+    arguments every run shares."""
+    p = subs.add_parser(name, help=help_, description=doc,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_arguments(p)
+    return p
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
@@ -612,7 +617,7 @@ def report(ctx: Context, results: dict[str, Any], truth: dict[str, float] | None
         out["wall_s"] = round(ctx.wall_s, 3)
         out["sim_s"] = round(ctx.sim_s, 3)
         out["files"] = ctx.files
-        print(json.dumps(out, indent=2, allow_nan=False, default=_json_default))
+        print(json.dumps(json_safe(out), indent=2, allow_nan=False, default=_json_default))
         return 0
     for line in text:
         print(line)
@@ -635,6 +640,18 @@ def _json_default(v: Any) -> Any:
 def finite(x: float) -> float | None:
     """JSON-safe number (inf/nan become null)."""
     return float(x) if math.isfinite(x) else None
+
+
+def json_safe(v: Any) -> Any:
+    """``v`` with every non-finite float, at any depth, as null (a resonance that is not
+    there is nan)."""
+    if isinstance(v, dict):
+        return {k: json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [json_safe(x) for x in v]
+    if isinstance(v, float | np.floating):
+        return finite(float(v))
+    return v
 
 
 def plot(ctx: Context, name: str, draw: Callable[[Any], None]) -> None:

@@ -5,8 +5,10 @@ rig with the link held (the HIL clamps its output; on a real drive, clamp the li
 torque demand is a logarithmic chirp ``--f0`` to ``--f1`` Hz of ``--amplitude`` N m over
 ``--duration`` s. The FRF from demand to measured torque is the ratio of their spectra over the
 sweep (averaged in log-spaced bins); its -3 dB bandwidth and peak are compared with the
-prediction of ``jointsense analyze`` (link fixed). In the CSV, ``w_target`` carries the
-torque demand and ``pi`` the measured torque (N m at the link). A model
+prediction of ``jointsense analyze`` (link fixed). A bandwidth past both the sweep and the
+prediction's grid (seed 001's ARTISAN loop at 1 kHz) is two lower bounds, not compared.
+In the CSV, ``w_target`` carries the torque demand and ``pi`` the measured torque (N m at
+the link). A model
 K (tau_z s + 1) w^2 / (s^2 + 2 zeta w s + w^2) times the loop's dead time is fitted to the FRF
 (scipy.optimize.least_squares) and plotted beside it and the prediction. A current that
 saturates makes the loop nonlinear: the run warns above 0.5 % of the ticks.
@@ -24,7 +26,7 @@ import numpy as np
 from drive.errors import ConfigError, UsageError
 from drive.tools.characterise import (
     Rig,
-    add_common_arguments,
+    add_subcommand,
     context,
     load_data,
     plot,
@@ -33,21 +35,23 @@ from drive.tools.characterise import (
     segments,
 )
 from firmware_py.controllers import TorqueInput, loop_dead_time, make_torque_loop, sensors_missing
-from firmware_py.friction import feedforward_from_config
+from firmware_py.friction import CoggingFeedforward, feedforward_from_config
 from firmware_py.fxmath import sat
 from hil.presets import PRESETS, preset
 
 SETTLE_S = 0.3  # s at zero demand before the sweep
+# the default demand is at least this many breakaway torques: a sweep inside the friction
+# band measures the friction, not the loop (seed 003's unit: 0.28 N m of Coulomb friction)
+BREAKAWAY_MULTIPLE = 3.0
 
 
 def register(subs: argparse._SubParsersAction) -> None:
-    p = subs.add_parser("chirp", help="closed-loop torque FRF by a swept sine, link held",
-                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p)
+    p = add_subcommand(subs, "chirp", "closed-loop torque FRF by a swept sine, link held", __doc__)
     p.add_argument("--preset", choices=sorted(PRESETS),
                    help="a seed paper's joint and its controller (HIL)")
     p.add_argument("--amplitude", type=float, help="N m at the link (default 1 %% of the "
-                   "current limit's torque)")
+                   "current limit's torque, and at least 3 breakaway torques of the "
+                   "configured friction)")
     p.add_argument("--f0", type=float, default=0.5, help="start frequency, Hz (default 0.5)")
     p.add_argument("--f1", type=float, help="end frequency, Hz (default 0.4 x the loop rate)")
     p.add_argument("--chirp-duration", type=float, default=8.0,
@@ -70,7 +74,7 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     rig.step(0.0)  # one tick so that the feedback includes the sensed torque
     s = loop.init_state()
     tin = TorqueInput()
-    fric = plan["_friction"]
+    fric, cog = plan["_friction"], plan["_cogging"]
     lim = rig.limits.current
     n_settle = round(SETTLE_S / rig.dt)
     n = n_settle + round(plan["duration"] / rig.dt)
@@ -86,7 +90,8 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
             raise ConfigError("the measured torque is not finite (no torque sensor?)")
         tin.tau_des, tin.tau_meas = float(demand[j]), tau
         tin.tau_m, tin.omega_m = m.kt * fb.iq, fb.motor_speed
-        tin.tau_f = fric.torque(fb.motor_speed) + fric.spring_torque(fb.motor_angle)  # as the step
+        tin.tau_f = (fric.torque(fb.motor_speed) + fric.spring_torque(fb.motor_angle)  # as the
+                     + cog.torque(fb.motor_angle, fb.motor_speed))  # step does
         if j == 0:
             loop.reset(s, tin)
         out = loop.update(s, tin)
@@ -174,14 +179,16 @@ def main(args: argparse.Namespace) -> int:
             raise UsageError(f"{name} must be a finite number > 0")
     if not args.f0 < f1 <= 0.45 * fs:
         raise UsageError(f"need --f0 < --f1 <= {0.45 * fs:g} Hz (0.45 x the loop rate)")
-    amp = args.amplitude if args.amplitude is not None else (
-        0.01 * cfg.model.ratio * cfg.model.kt * cfg.limits.current)
+    fr = cfg.friction
+    amp = args.amplitude if args.amplitude is not None else max(
+        0.01 * cfg.model.ratio * cfg.model.kt * cfg.limits.current,
+        BREAKAWAY_MULTIPLE * cfg.model.ratio * max(fr.coulomb, fr.stiction))
     if not (math.isfinite(amp) and amp > 0):
         raise UsageError("--amplitude must be a finite number > 0")
     loop = make_torque_loop(cfg)
     plan = {"amplitude": amp, "f0": args.f0, "f1": f1, "duration": args.chirp_duration}
     run = dict(plan, _loop=loop, _cfg=cfg, _friction=feedforward_from_config(cfg.friction),
-               _saturated=[0])
+               _cogging=CoggingFeedforward(cfg.cogging), _saturated=[0])
     path, _ = run_plan(ctx, plan, lambda p: 1, lambda rig, p, k: run_segment(rig, run, k))
     _, d = next(segments(load_data(path, "chirp")))
     m = d["phase"] == 1
@@ -195,10 +202,14 @@ def main(args: argparse.Namespace) -> int:
                 "f_n_hz": fit["x"][2] / (2 * np.pi), "zeta": fit["x"][3]},
         "amplitude": amp, "f0": args.f0, "f1": f1,
         "saturated_pct": 100.0 * run["_saturated"][0] / max(1, len(t_des)),
+        # the FRF stays above -3 dB to the sweep's last bin: the bandwidth is a lower bound
+        "bandwidth_limited": bool(fit["bandwidth_hz"] >= 0.999 * fit["f"][-1]),
     }
     truth = None
     if pred is not None:
-        truth = {"bandwidth_hz": pred["bandwidth_hz"]}
+        truth = {}
+        if not (results["bandwidth_limited"] and pred["bandwidth_limited"]):
+            truth["bandwidth_hz"] = pred["bandwidth_hz"]  # two lower bounds: not compared
         if math.isfinite(pred["resonance_hz"]) and math.isfinite(fit["resonance_hz"]):
             truth["resonance_hz"] = pred["resonance_hz"]
 
@@ -219,8 +230,12 @@ def main(args: argparse.Namespace) -> int:
         ax.legend()
 
     plot(ctx, "chirp", draw)
+    above = " or more (past the sweep)" if results["bandwidth_limited"] else ""
     text = [f"chirp ({cfg.controller.kind}): closed-loop bandwidth {fit['bandwidth_hz']:.4g} Hz"
-            f", resonance {fit['resonance_hz']:.4g} Hz"]
+            f"{above}, resonance {fit['resonance_hz']:.4g} Hz"]
+    if truth is not None and "bandwidth_hz" not in truth:
+        text.append(f"  bandwidth: past the sweep and past analyze's grid "
+                    f"({pred['bandwidth_hz']:.4g} Hz or more): not compared")
     if results["saturated_pct"] > 0.5:  # a saturated loop is not the linear loop analysed
         text.append(f"warning: the current saturated in {results['saturated_pct']:.1f} % of "
                     "the ticks; lower --amplitude")
