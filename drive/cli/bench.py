@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from drive.errors import UsageError
+from hil.presets import ARM_PRESETS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -25,6 +26,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     acc = actions.add_parser("accuracy", help="estimation accuracy vs thesis table 1.1",
                              description=__doc__)
     acc.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    acc.add_argument("--preset", choices=sorted(ARM_PRESETS),
+                     help="an arm (rdht2): its Cartesian force estimate against the HIL truth "
+                          "instead (--phases of the push, both sensor sets)")
     acc.add_argument("--out", type=Path, metavar="DIR",
                      help="write bench.json and one PNG per observer into DIR")
     acc.add_argument("--observers", default=None,
@@ -109,6 +113,8 @@ def _jsonable(v: Any) -> Any:
 
 
 def run_accuracy(args: argparse.Namespace) -> int:
+    if args.preset:
+        return run_arm_accuracy(args)
     from drive.tools.bench import accuracy as bench
 
     if args.observers is None:
@@ -165,6 +171,17 @@ def run_commission(args: argparse.Namespace) -> int:
         print(json.dumps(_jsonable(res), indent=2))
     else:
         print(cb.format_table(res))
+    return 0
+
+
+def run_arm_accuracy(args: argparse.Namespace) -> int:
+    from drive.tools.bench import arm_accuracy
+
+    if not 1 <= args.phases <= 64:
+        raise UsageError("--phases must be in 1..64")
+    result = arm_accuracy.benchmark(args.preset, args.phases)
+    print(json.dumps(_jsonable(result), indent=2) if args.json
+          else arm_accuracy.format_table(result))
     return 0
 
 

@@ -15,16 +15,16 @@ from drive.bus import add_bus_arguments, bus_config, describe
 from drive.errors import BusError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import plot_signals, print_report, summarise, write_report
-from drive.scenario import demo
+from drive.scenario import arm_demo, demo
 from drive.schedule import add_realtime_arguments, realtime_request
 from drive.sim import run_controller_on_bus, run_in_process
-from firmware_py.config import ControllerConfig, SystemConfig, load_system
+from firmware_py.config import ControllerConfig, SystemConfig, load_system, system_from_mapping
 from firmware_py.controllers import sensors_missing
 from firmware_py.errors import ConfigError
 from firmware_py.tomlconf import as_dict, dumps
 from hil.params import PlantParams, load_plant
-from hil.presets import PRESETS, preset
-from hil.server import HilDrive, HilGroup
+from hil.presets import ARM_PRESETS, PRESETS, arm_preset, preset
+from hil.server import HilDrive, HilGroup, arm_group
 
 REALTIME_TAIL_S = 0.2  # s the HIL outlasts the controller in real time
 
@@ -38,8 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="output folder (default ./jointsense-out)")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--plant", metavar="FILE", help="HIL plant parameters (TOML)")
-    src.add_argument("--preset", choices=sorted(PRESETS),
-                     help="a seed paper's joint and its controller (see hil/presets.py)")
+    src.add_argument("--preset", choices=sorted(PRESETS) + sorted(ARM_PRESETS),
+                     help="a seed paper's joint (or arm: rdht2) and its controller (see "
+                          "hil/presets.py)")
     p.add_argument("--config", metavar="FILE",
                    help="controller parameters (TOML); default built in or the preset's")
     p.add_argument("--realtime", action="store_true",
@@ -70,6 +71,8 @@ def with_drive(args: argparse.Namespace, cfg: ControllerConfig,
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.preset in ARM_PRESETS:
+        return arm_main(args)
     chosen = preset(args.preset) if args.preset else None
     system = (SystemConfig(base=chosen.controller_config()) if chosen and not args.config
               else load_system(args.config))
@@ -104,6 +107,44 @@ def main(args: argparse.Namespace) -> int:
     else:
         loop, wall, missed, clock, trips, timing = run_with_hil_process(
             config, plants, system, scenario, out, args.realtime, rt)
+    return finish(out, loop, scenario, wall, missed, describe(config), clock, trips, timing)
+
+
+def arm_main(args: argparse.Namespace) -> int:
+    """The arm demo (``arm_demo``): a Cartesian circle, a hand pushes the end effector."""
+    pr = arm_preset(args.preset)
+    scenario = arm_demo()
+    system = load_system(args.config) if args.config else system_from_mapping(pr.config)
+    if not system.opspace_kind or system.n != 2:
+        raise ConfigError(f"--preset {args.preset} needs two [[axis]] tables and "
+                          "controller.kind = 'opspace'")
+    params = pr.arm_params(scenario.plant)
+    axes = [with_drive(args, c, p) for c, p in zip(system.axes, params.joints, strict=True)]
+    for c, p in axes:
+        missing = sensors_missing(c, p.torque_sensor.present, p.link.load_encoder)
+        if missing:
+            raise ConfigError(missing)
+    system = replace(system, axes=tuple(c for c, _ in axes))
+    params = replace(params, joints=tuple(p for _, p in axes))
+    nodes = [c.loop.node_id for c in system.axes]
+    out = out_dir(args.out)
+    config = bus_config(args)
+    if config is None and args.realtime:
+        raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
+    timing = None
+    if config is None:
+        result = run_in_process(params.joints, system, scenario, out,
+                                hil=lambda bus: arm_group(bus, params, nodes))
+        loop, wall, clock = result.loop, result.wall_s, "lockstep"
+        missed, trips = hil_counts(result.hil)
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            plant_file = Path(tmp) / "arm.toml"
+            plant_file.write_text(dumps(as_dict(params)))
+            hil_s = scenario.duration_s + (REALTIME_TAIL_S if args.realtime else 0.0)
+            cmd = hil_command(config, plant_file, hil_s, args.realtime, nodes, ["--arm"])
+            loop, wall, missed, clock, trips, timing = _with_process(
+                cmd, config, system, scenario, out, args.realtime)
     return finish(out, loop, scenario, wall, missed, describe(config), clock, trips, timing)
 
 

@@ -10,13 +10,13 @@ from dataclasses import replace
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus
 from drive.errors import UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
-from drive.scenario import SCENARIOS
+from drive.scenario import SCENARIOS, arm_demo
 from drive.schedule import add_realtime_arguments, realtime_request
-from firmware_py.tomlconf import as_dict, dumps
+from firmware_py.tomlconf import as_dict, dumps, from_mapping, load_toml
 from hil.faults import parse
 from hil.params import load_plant
-from hil.presets import PRESETS, preset
-from hil.server import HilDrive, HilGroup, serve
+from hil.presets import ARM_PRESETS, PRESETS, arm_preset, preset
+from hil.server import HilDrive, HilGroup, arm_group, serve
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,8 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(repeatable; types in hil/faults.py)")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--plant", metavar="FILE", help="plant parameters (TOML); default built in")
-    src.add_argument("--preset", choices=sorted(PRESETS),
-                     help="a seed paper's joint (see hil/presets.py)")
+    src.add_argument("--preset", choices=sorted(PRESETS) + sorted(ARM_PRESETS),
+                     help="a seed paper's joint, or arm (rdht2: two nodes, see hil/presets.py)")
     p.add_argument("--scenario", choices=sorted(SCENARIOS),
                    help="apply a scenario's plant set-up (e.g. the demo's hand)")
     p.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
@@ -43,12 +43,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_realtime_arguments(p)
     p.add_argument("--start-timeout", type=float, default=30.0,
                    help="lockstep: seconds to wait for a controller (default 30)")
+    p.add_argument("--arm", action="store_true",
+                   help="--plant FILE is an arm's parameters (hil.arm.ArmParams, e.g. from "
+                        "--preset rdht2 --print-plant): one drive per joint")
     p.add_argument("--print-plant", action="store_true",
                    help="print the effective plant parameters as TOML and exit")
+    p.add_argument("--print-config", action="store_true",
+                   help="with a preset: print the controller configuration that fits it "
+                        "(TOML) and exit")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.arm or args.preset in ARM_PRESETS:
+        return arm_main(args)
+    if args.print_config:
+        if not args.preset:
+            raise UsageError("--print-config needs --preset")
+        sys.stdout.write(dumps(as_dict(preset(args.preset).controller_config())))
+        return 0
     plant = preset(args.preset).plant_params() if args.preset else load_plant(args.plant)
     plant = replace(plant, drive=drive_overrides(args, plant.drive, ("0.5", "0.6")))
     if args.inject:
@@ -58,6 +71,53 @@ def main(args: argparse.Namespace) -> int:
     if args.print_plant:
         sys.stdout.write(dumps(as_dict(plant)))
         return 0
+    config = _bus(args)
+    nodes = parse_nodes(args.nodes) if args.nodes else [args.node]
+    bus = open_bus(config)
+    try:
+        return _serve(args, config, HilGroup(bus, [HilDrive(bus, plant, node_id=n)
+                                                   for n in nodes]))
+    finally:
+        bus.shutdown()
+
+
+def arm_main(args: argparse.Namespace) -> int:
+    """An arm's HIL: one drive per joint (nodes 1 and 2, or ``--nodes``) on the coupled arm."""
+    from hil.arm import ArmParams
+
+    if args.preset:
+        pr = arm_preset(args.preset)
+        if args.print_config:
+            sys.stdout.write(dumps(pr.config))
+            return 0
+        # the preset's demo set-up: the arm demo's contact and push
+        params = pr.arm_params(arm_demo().plant if args.scenario else None)
+    else:
+        if not args.plant:
+            raise UsageError("--arm needs --plant FILE (an arm's parameters)")
+        params = from_mapping(ArmParams, load_toml(args.plant), "")
+    joints = tuple(replace(p, drive=drive_overrides(args, p.drive, ("0.5", "0.6")))
+                   for p in params.joints)
+    if args.inject:
+        joints = tuple(replace(p, faults=p.faults + tuple(parse(s) for s in args.inject))
+                       for p in joints)
+    params = replace(params, joints=joints)
+    if args.print_plant:
+        sys.stdout.write(dumps(as_dict(params)))
+        return 0
+    nodes = parse_nodes(args.nodes) if args.nodes else [1, 2]
+    if len(nodes) != len(params.joints):
+        raise UsageError(f"--nodes: the arm has {len(params.joints)} joints")
+    config = _bus(args)
+    bus = open_bus(config)
+    try:
+        return _serve(args, config, arm_group(bus, params, nodes))
+    finally:
+        bus.shutdown()
+
+
+def _bus(args: argparse.Namespace) -> dict:
+    """The named bus, after the checks of the run's flags."""
     if args.duration <= 0:
         raise UsageError("--duration must be > 0")
     config = bus_config(args)
@@ -66,14 +126,13 @@ def main(args: argparse.Namespace) -> int:
                          "'jointsense demo' runs the HIL in-process")
     if args.rt_priority is not None or args.cpus is not None:
         print(f"jointsense hil: {realtime_request(args)}", file=sys.stderr)
-    nodes = parse_nodes(args.nodes) if args.nodes else [args.node]
-    bus = open_bus(config)
-    try:
-        hil = HilGroup(bus, [HilDrive(bus, plant, node_id=n) for n in nodes])
-        hil.set_realtime(args.realtime)
-        stats = serve(hil, args.duration, realtime=args.realtime, start_timeout=args.start_timeout)
-    finally:
-        bus.shutdown()
+    return config
+
+
+def _serve(args: argparse.Namespace, config: dict, hil: HilGroup) -> int:
+    """Serve the drives until ``--duration``; the run's figures as JSON on stderr."""
+    hil.set_realtime(args.realtime)
+    stats = serve(hil, args.duration, realtime=args.realtime, start_timeout=args.start_timeout)
     stats["bus"] = describe(config)  # type: ignore[assignment]
     print(json.dumps(stats), file=sys.stderr)
     return 0
