@@ -12,6 +12,7 @@ from drive.cli.demo import finish, out_dir
 from drive.errors import ConfigError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.scenario import SCENARIOS, hold
+from drive.schedule import add_realtime_arguments, realtime_request
 from drive.sim import run_controller_on_bus
 from firmware_py.config import load_system
 
@@ -32,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="hold scenario: seconds (default 5); a named scenario has its own")
     p.add_argument("--start-timeout", type=float, default=1.0,
                    help="seconds to wait for the drive's first feedback (default 1)")
+    add_realtime_arguments(p)
     p.set_defaults(func=main)
 
 
@@ -54,6 +56,8 @@ def main(args: argparse.Namespace) -> int:
     if config is None:
         raise UsageError("name a bus (-i socketcan -c can0, or python-can's environment/config)")
     out = out_dir(args.out)
+    if args.rt_priority is not None or args.cpus is not None:
+        print(f"jointsense run: {realtime_request(args)}")
     loop, wall = run_controller_on_bus(config, system, scenario, out, args.start_timeout,
                                        lockstep=args.lockstep)
     missed = trips = 0
