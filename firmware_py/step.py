@@ -218,7 +218,8 @@ class Controller:
             faults |= FAULT_OVERTRAVEL
         if abs(omega_l) > 1.5 * self.speed_limit:
             faults |= FAULT_OVERSPEED
-        advance_mode(x, sp, fb.drive_fault, faults, theta_l, 0.0)
+        if advance_mode(x, sp, fb.drive_fault, faults):
+            x.ref_pos, x.ref_vel, x.goal = theta_l, 0.0, theta_l
 
         # collision detection: threshold with hysteresis, raised with speed, with the recent
         # reference acceleration (inertia error) and, while moving, with the friction that the

@@ -46,6 +46,18 @@ class DriveStatus:
     fed: bool = False  # the watchdog was fed during this tick
 
 
+def receive(bus: can.BusABC, timeout: float) -> tuple[can.Message | None, int]:
+    """One frame within ``timeout`` (None: none came), and the datagrams the interface could
+    not unpack on the way (counted by the caller, never raised)."""
+    deadline = time.monotonic() + timeout
+    bad = 0
+    while True:
+        try:
+            return bus.recv(timeout=max(0.0, deadline - time.monotonic())), bad
+        except can.CanOperationError:
+            bad += 1
+
+
 class HilDrive:
     """One axis: drive emulation on ``bus`` around a ``Plant``, or around ``plant``, one
     joint's view of a coupled plant (``initial_state``, ``sense``, ``advance``)."""
@@ -198,12 +210,9 @@ class HilDrive:
 
     def recv(self, timeout: float) -> can.Message | None:
         """One frame; a datagram the interface cannot unpack is counted, never raised."""
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                return self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
-            except can.CanOperationError:
-                self.status.bad_frames += 1
+        msg, bad = receive(self.bus, timeout)
+        self.status.bad_frames += bad
+        return msg
 
     def advance(self) -> None:
         """Run the watchdog, then integrate one tick with the set point of the previous tick."""
@@ -298,12 +307,9 @@ class HilGroup:
 
     def recv(self, timeout: float) -> can.Message | None:
         """One frame; a datagram the interface cannot unpack is counted, never raised."""
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                return self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
-            except can.CanOperationError:
-                self.bad_datagrams += 1
+        msg, bad = receive(self.bus, timeout)
+        self.bad_datagrams += bad
+        return msg
 
     def commanded(self, every: bool = False) -> bool:
         """True once this tick's set point has arrived at every drive waiting for one (at

@@ -29,10 +29,7 @@ from firmware_py.controllers import TorqueInput, make_torque_loop
 from firmware_py.controllers.filtered_pid import FilteredPid
 from firmware_py.friction import feedforward_from_config
 from firmware_py.fxmath import sat
-from firmware_py.observers import ObserverInput, make_observer, resolved_kind
-from firmware_py.observers.iir import Iir
-from firmware_py.safety import live_speed_limit
-from firmware_py.step import (
+from firmware_py.modes import (
     DISABLED,
     ENABLED,
     FAULT,
@@ -40,12 +37,13 @@ from firmware_py.step import (
     FAULT_OVERSPEED,
     FAULT_OVERTRAVEL,
     FAULT_TORQUE,
-    REACTIONS,
     RUNNING,
-    TAPER_S,
-    Command,
-    Feedback,
+    advance_mode,
 )
+from firmware_py.observers import ObserverInput, make_observer, resolved_kind
+from firmware_py.observers.iir import Iir
+from firmware_py.safety import live_speed_limit
+from firmware_py.step import REACTIONS, TAPER_S, Command, Feedback
 from firmware_py.tomlconf import from_mapping, require
 
 INF = math.inf
@@ -271,27 +269,17 @@ class ArmController:
         x.ready = True
 
         # state machine over the arm: a fault on one axis is a fault of every axis
+        faults = 0
         for j, fb in ((0, f0), (1, f1)):
             if fb.drive_fault:
-                x.fault |= FAULT_DRIVE
+                faults |= FAULT_DRIVE
             lo, hi = self.pos_lim[j]
             if not lo <= q[j] <= hi:
-                x.fault |= FAULT_OVERTRAVEL
+                faults |= FAULT_OVERTRAVEL
         if speed > 1.5 * self.v_lim:
-            x.fault |= FAULT_OVERSPEED
-        if x.fault and sp.clear_fault and not (f0.drive_fault or f1.drive_fault):
-            x.fault = 0
-            x.mode = DISABLED
-        if x.fault:
-            x.mode = FAULT
-        elif not sp.enable:
-            x.mode = DISABLED
-        elif x.mode in (DISABLED, FAULT):
-            x.mode = ENABLED
+            faults |= FAULT_OVERSPEED
+        if advance_mode(x, sp, f0.drive_fault or f1.drive_fault, faults):
             x.p_ref, x.v_ref = p, (0.0, 0.0)
-            x.collision, x.reaction, x.reaction_ticks, x.enabled_ticks = False, 0, 0, 0
-        else:
-            x.mode = RUNNING if sp.run else ENABLED
         active = x.mode in (ENABLED, RUNNING)
 
         # collision on any joint: the observer's threshold, raised with the joint speed

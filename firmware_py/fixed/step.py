@@ -240,7 +240,8 @@ class FixedCore:
         abs_omega_l = -omega_l if omega_l < 0 else omega_l
         if abs_omega_l > self.fault_speed:
             faults |= FAULT_OVERSPEED
-        advance_mode(x, sp, fb.drive_fault, faults, theta_l, 0)
+        if advance_mode(x, sp, fb.drive_fault, faults):
+            x.ref_pos, x.ref_vel, x.goal = theta_l, 0, theta_l
 
         # collision threshold: speed, recent reference acceleration, uncovered friction
         abs_omega_m = -omega_m if omega_m < 0 else omega_m
