@@ -267,6 +267,25 @@ def dominant_harmonic(table: tuple[float, ...]) -> int:
     return h_best
 
 
+class MotorFeedforward:
+    """All the step feeds forward at the motor beyond the load (N m at the motor): the
+    friction at omega_M, the spring rate of a seed 003 eq. 3 fit and the cogging T_c at
+    theta_M (seed 003 section III-A); 0 for the terms not configured."""
+
+    def __init__(self, friction: FrictionFeedforward, cogging: CoggingFeedforward) -> None:
+        self.friction = friction
+        self.cogging = cogging
+
+    def torque(self, theta_m: float, omega_m: float) -> float:
+        return (self.friction.torque(omega_m) + self.friction.spring_torque(theta_m)
+                + self.cogging.torque(theta_m, omega_m))
+
+
+def motor_feedforward(cfg: Any) -> MotorFeedforward:
+    """The feedforward of a ``ControllerConfig``'s [friction] and [cogging] tables."""
+    return MotorFeedforward(feedforward_from_config(cfg.friction), CoggingFeedforward(cfg.cogging))
+
+
 def feedforward_from_config(model_cfg: Any, base_dir: str | Path | None = None
                             ) -> FrictionFeedforward:
     """The feedforward for a ``config.FrictionModel``: its own values, or those of the results

@@ -16,7 +16,7 @@ from typing import Any
 
 from firmware_py.config import ControllerConfig
 from firmware_py.controllers import TorqueInput, make_torque_loop, refuse_opspace
-from firmware_py.friction import CoggingFeedforward, feedforward_from_config
+from firmware_py.friction import motor_feedforward
 from firmware_py.fxmath import CosTable, sat, sign
 from firmware_py.modes import (
     DISABLED,
@@ -129,8 +129,8 @@ class Controller:
         self.kt = m.kt
         self.mgl = m.gravity_gain
         self.cos = CosTable()
-        self.friction = feedforward_from_config(cfg.friction)
-        self.cogging = CoggingFeedforward(cfg.cogging)
+        self.feedforward = motor_feedforward(cfg)
+        self.friction = self.feedforward.friction
         self.observer = make_observer(cfg)
         self.phase = PhaseCurrentTorque(cfg) if cfg.observer.phase_current_n > 0 else None
         self.backlash = BacklashTorque(cfg) if cfg.observer.backlash_addon else None
@@ -194,10 +194,8 @@ class Controller:
             if x.phase is None:
                 x.phase = self.phase.init_state(self.kt * fb.iq)
             tau_m = self.phase.update(x.phase, fb.phase_current, fb.iq)
-        # friction feedforward, plus the spring-rate term of a seed 003 eq. 3 fit and the
-        # cogging T_c of seed 003 section III-A (0 where not configured)
-        tau_f = (self.friction.torque(omega_m) + self.friction.spring_torque(theta_m)
-                 + self.cogging.torque(theta_m, omega_m))
+        # friction, the seed 003 eq. 3 spring rate and the cogging T_c, fed forward
+        tau_f = self.feedforward.torque(theta_m, omega_m)
         tau_g = self.mgl * self.cos(theta_l)
 
         inp = self._inp

@@ -27,7 +27,7 @@ from firmware_py.arm import ArmGeometry, Pair
 from firmware_py.config import ControllerConfig
 from firmware_py.controllers import TorqueInput, make_torque_loop
 from firmware_py.controllers.filtered_pid import FilteredPid
-from firmware_py.friction import feedforward_from_config
+from firmware_py.friction import motor_feedforward
 from firmware_py.fxmath import sat
 from firmware_py.modes import (
     DISABLED,
@@ -166,7 +166,7 @@ class ArmController:
         self.dt = axes[0].dt
         self.ke, self.de = self.cfg.k_e, self.cfg.d_e
         self.observers = tuple(make_observer(a) for a in axes)
-        self.friction = tuple(feedforward_from_config(a.friction) for a in axes)
+        self.feedforward = tuple(motor_feedforward(a) for a in axes)
         self.loops = tuple(None if a.controller.kind == "opspace" else make_torque_loop(a)
                            for a in axes)
         self.thresholds = tuple(
@@ -252,10 +252,8 @@ class ArmController:
         # per-joint observers: tau_d hat in the eq. 2.3 sign (opposing positive motion)
         inp = self._inp
         taus_m = (a0.model.kt * f0.iq, a1.model.kt * f1.iq)
-        taus_f = (self.friction[0].torque(f0.motor_speed)
-                  + self.friction[0].spring_torque(f0.motor_angle),
-                  self.friction[1].torque(f1.motor_speed)
-                  + self.friction[1].spring_torque(f1.motor_angle))
+        taus_f = (self.feedforward[0].torque(f0.motor_angle, f0.motor_speed),
+                  self.feedforward[1].torque(f1.motor_angle, f1.motor_speed))
         if not x.ready:
             x.obs = []
         hats = [0.0, 0.0]

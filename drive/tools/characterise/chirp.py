@@ -35,7 +35,7 @@ from drive.tools.characterise import (
     segments,
 )
 from firmware_py.controllers import TorqueInput, loop_dead_time, make_torque_loop, sensors_missing
-from firmware_py.friction import CoggingFeedforward, feedforward_from_config
+from firmware_py.friction import motor_feedforward
 from firmware_py.fxmath import sat
 from hil.presets import PRESETS, preset
 
@@ -74,7 +74,7 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     rig.step(0.0)  # one tick so that the feedback includes the sensed torque
     s = loop.init_state()
     tin = TorqueInput()
-    fric, cog = plan["_friction"], plan["_cogging"]
+    ff = plan["_feedforward"]
     lim = rig.limits.current
     n_settle = round(SETTLE_S / rig.dt)
     n = n_settle + round(plan["duration"] / rig.dt)
@@ -90,8 +90,7 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
             raise ConfigError("the measured torque is not finite (no torque sensor?)")
         tin.tau_des, tin.tau_meas = float(demand[j]), tau
         tin.tau_m, tin.omega_m = m.kt * fb.iq, fb.motor_speed
-        tin.tau_f = (fric.torque(fb.motor_speed) + fric.spring_torque(fb.motor_angle)  # as the
-                     + cog.torque(fb.motor_angle, fb.motor_speed))  # step does
+        tin.tau_f = ff.torque(fb.motor_angle, fb.motor_speed)  # as the step does
         if j == 0:
             loop.reset(s, tin)
         out = loop.update(s, tin)
@@ -187,8 +186,7 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("--amplitude must be a finite number > 0")
     loop = make_torque_loop(cfg)
     plan = {"amplitude": amp, "f0": args.f0, "f1": f1, "duration": args.chirp_duration}
-    run = dict(plan, _loop=loop, _cfg=cfg, _friction=feedforward_from_config(cfg.friction),
-               _cogging=CoggingFeedforward(cfg.cogging), _saturated=[0])
+    run = dict(plan, _loop=loop, _cfg=cfg, _feedforward=motor_feedforward(cfg), _saturated=[0])
     path, _ = run_plan(ctx, plan, lambda p: 1, lambda rig, p, k: run_segment(rig, run, k))
     _, d = next(segments(load_data(path, "chirp")))
     m = d["phase"] == 1
