@@ -6,6 +6,7 @@ Defaults match the default plant of ``hil/params.py`` (a test checks this).
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 import typing
@@ -547,6 +548,6 @@ def cogging_table(path: Path, periods: int) -> tuple[float, ...]:
         a = k * span / n
         if a < ang[0]:
             a += span
-        j = max(i for i in range(n) if ang[i] <= a)
+        j = bisect.bisect_right(ang, a) - 1
         out.append(val[j] + (a - ang[j]) / (ang[j + 1] - ang[j]) * (val[j + 1] - val[j]))
     return tuple(out)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -31,7 +32,11 @@ from drive.errors import BusError, ConfigError, UsageError
 from drive.report import headless_pyplot
 from firmware_py.config import Cogging, ControllerConfig, Model, load_config
 from firmware_py.errors import JointsenseError
-from firmware_py.friction import CoggingFeedforward
+from firmware_py.friction import (
+    CoggingFeedforward,
+    FrictionFeedforward,
+    feedforward_from_config,
+)
 from firmware_py.step import Feedback
 from hil.params import PlantParams, load_plant
 from hil.server import HilDrive
@@ -583,6 +588,12 @@ def speed_tick(rig: Rig, pi: SpeedPI, v_ref: float, a_ref: float, ff: float = 0.
     tau = (m.j * a_ref / m.ratio + rig.gravity_motor(now.load_angle)
            + rig.cogging_motor() + ff + corr)
     return rig.step(rig.iq_for(tau))
+
+
+def identified_friction(cfg: ControllerConfig) -> FrictionFeedforward:
+    """The configured friction as a curve (the friction and stiction steps' fit when
+    commissioning), without the feedforward's dead zone: what a fit subtracts."""
+    return feedforward_from_config(dataclasses.replace(cfg.friction, dead_zone=0.0))
 
 
 def torque_motor(rig_model: Model, d: dict[str, np.ndarray], cog: Cogging | None = None

@@ -11,7 +11,6 @@ torque i b apart in motor angle (``fit_backlash``), free of friction.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 from typing import Any
 
@@ -25,12 +24,12 @@ from drive.tools.characterise import (
     check_plausible,
     cogging_torque,
     context,
+    identified_friction,
     load_data,
     plot,
     report,
     run_plan,
 )
-from firmware_py.friction import feedforward_from_config
 
 MARGIN = 0.15  # of --torque: samples this far from the gap's friction torque are on a flank
 REACH = 0.45  # of --torque: flank samples used, up to this far from the gap's torque
@@ -128,8 +127,8 @@ def main(args: argparse.Namespace) -> int:
     path, plan = run_plan(ctx, plan, lambda p: p["cycles"], run_segment)
     model = ctx.cfg.model
     data = load_data(path, "backlash")
-    fric = feedforward_from_config(dataclasses.replace(ctx.cfg.friction, dead_zone=0.0))
-    res: dict[str, Any] = fit_backlash(model, data, plan["torque"], ctx.cfg.cogging, fric)
+    res: dict[str, Any] = fit_backlash(model, data, plan["torque"], ctx.cfg.cogging,
+                                       identified_friction(ctx.cfg))
     check_plausible("backlash", res["backlash"], res["backlash_std"],  # = the mean's se (n = 2)
                     lo=0.0, hi=0.05, rel_se=0.2)
     check_plausible("k_s", res["k_s"], lo=0.0, hi=1e7)

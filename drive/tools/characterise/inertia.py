@@ -31,6 +31,7 @@ from drive.tools.characterise import (
     context,
     fits,
     hold,
+    identified_friction,
     load_data,
     plot,
     report,
@@ -39,7 +40,6 @@ from drive.tools.characterise import (
     stroke,
     torque_motor,
 )
-from firmware_py.friction import feedforward_from_config
 
 ROOM_DEG = 60.0  # the steps start from this far on the other side
 
@@ -99,7 +99,7 @@ def main(args: argparse.Namespace) -> int:
     model = ctx.cfg.model
     # the configured friction (the friction and stiction steps' fit when commissioning) is
     # subtracted: a Stribeck slope near the step's speed would otherwise enter J and beta
-    fric = feedforward_from_config(ctx.cfg.friction)
+    fric = identified_friction(ctx.cfg)
     friction = np.vectorize(fric.torque, otypes=[float])
     recs = []
     for _, d in segments(load_data(path, "inertia")):
