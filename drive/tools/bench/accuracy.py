@@ -429,11 +429,10 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
         results[ss][o] = {key: summary(key, [m[key] for m in per_phase],
                                        [m[key] for m in per_draw]) for key in METRICS}
         hand = [get("free_hand", None, j / phases) for j in range(phases)]
-        false = sum(int(get(nm, d, ph).get("false_trigger", 0.0))
-                    for nm, d, ph in [("free_move", None, 0.0), ("push", None, 0.0)]
-                    + [("free_move", d, k / draws) for k, d in enumerate(plants)]
-                    + [("push", d, k / draws) for k, d in enumerate(plants)])
-        false += sum(m["detection_delay_s"] < 0 for m in per_phase + per_draw)
+        false = false_triggers(
+            [get(nm, d, ph) for nm, d, ph in [("free_move", None, 0.0), ("push", None, 0.0)]
+             + [("free_move", d, k / draws) for k, d in enumerate(plants)]
+             + [("push", d, k / draws) for k, d in enumerate(plants)]], per_phase + per_draw)
         detail[ss][o] = {"false_triggers": false,
                          "noise_rms_nm": nominal["free_move"]["noise_rms_nm"],
                          "free_hand_true_peak_nm": [h["true_peak"] for h in hand],
@@ -472,6 +471,7 @@ def on_plant(draw: dict[str, Any], base: ControllerConfig, phases: int = 4,
         cfg_ss = replace(base, {"loop": {"use_load_encoder": split_set(ss)[0]}})
         plant = bench_plant(ss, draw)
         res: dict[str, dict[str, Any]] = {}
+        false: dict[str, int] = {}
         for o in observers_for(ss, observers):
             f = calibrate_floors(bench_config(o, ss, base=cfg_ss), plant, (o,))
             fixed = {nm: job((nm, ss, o, draw, 0.0, False, f, cfg_ss))
@@ -484,19 +484,20 @@ def on_plant(draw: dict[str, Any], base: ControllerConfig, phases: int = 4,
             # one plant: the bars judge its worst phase (there is no mismatch draw to take
             # the median of)
             res[o] = {k: {"worst": v, "median_mismatch": v} for k, v in w.items()}
-            res[o]["false_triggers"] = int(fixed["free_move"]["false_trigger"]
-                                           + fixed["push"]["false_trigger"]
-                                           + sum(m["detection_delay_s"] < 0 for m in per_phase))
-        best = pick_best({o: {k: v for k, v in m.items() if k != "false_triggers"}
-                          for o, m in res.items()}, bars_of(ss))
-        m = res[best]
-        out[ss] = {"best": best, "meets_thesis": all(meets(m, TARGETS).values())
-                   and not m["false_triggers"],
-                   "meets_our_bar": all(meets(m, OUR_BAR).values()) and not m["false_triggers"],
-                   "worst": {o: {k: v["worst"] for k, v in r.items() if k != "false_triggers"}
-                             for o, r in res.items()},
-                   "false_triggers": {o: r["false_triggers"] for o, r in res.items()}}
+            false[o] = false_triggers([fixed["free_move"], fixed["push"]], per_phase)
+        best = pick_best(res, bars_of(ss))
+        m, clean = res[best], not false[best]
+        out[ss] = {"best": best, "meets_thesis": all(meets(m, TARGETS).values()) and clean,
+                   "meets_our_bar": all(meets(m, OUR_BAR).values()) and clean,
+                   "worst": {o: {k: v["worst"] for k, v in r.items()} for o, r in res.items()},
+                   "false_triggers": false}
     return out
+
+
+def false_triggers(runs: list[dict[str, float]], metrics: list[dict[str, float]]) -> int:
+    """Contact-free runs that flagged a collision, and impacts flagged before the contact."""
+    return (sum(int(r.get("false_trigger", 0.0)) for r in runs)
+            + sum(m["detection_delay_s"] < 0 for m in metrics))
 
 
 def bar_value(m: dict[str, dict[str, float]], key: str) -> float:
