@@ -9,11 +9,13 @@ host to pace it).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import gc
 import math
 import os
 import time
 from array import array
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 from drive.errors import UsageError
 
@@ -101,6 +103,25 @@ def _quantile(sorted_values: list[float], q: float) -> float:
     if k + 1 >= len(sorted_values):
         return sorted_values[-1]
     return sorted_values[k] + (sorted_values[k + 1] - sorted_values[k]) * (pos - k)
+
+
+@contextlib.contextmanager
+def collector_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector off for a run of ticks, and what exists before it
+    frozen out of every later collection. Its pauses land inside ticks (measured here across
+    processes at 2 kHz: generation 0 and 1 up to 5 ms, generation 2 68 ms); the loop's own
+    garbage is acyclic and freed by reference counting. One full collection runs after."""
+    was = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        if was:
+            gc.enable()
+        gc.collect()
 
 
 def set_realtime(priority: int | None, cpus: set[int] | None) -> str:

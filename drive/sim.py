@@ -18,7 +18,7 @@ from drive.bus import open_bus, virtual_pair
 from drive.errors import ConfigError, Terminated
 from drive.loop import ControlLoop
 from drive.profiles import profile_class
-from drive.record import REALTIME_BLOCK_VALUES
+from drive.schedule import collector_paused
 from firmware_py.config import ControllerConfig, SystemConfig
 from hil.params import PlantParams
 from hil.server import HilDrive, HilGroup
@@ -90,28 +90,29 @@ def run_in_process(plant: PlantParams | Sequence[PlantParams],
         loop.set_check_rates(False)  # lockstep: the wall clock means nothing
         truth = getattr(sim, "truth", None) if loop.signals is not None else None
         t0 = time.perf_counter()
-        try:
-            loop.hello()
-            sim.poll(0.0)
-            for ticks in range(1, n_ticks + 1):  # noqa: B007 - ticks is the count run
-                sim.publish()
-                if sim.expects_command:
-                    if not loop.service(0.0):
-                        loop.missed()
-                    elif truth is not None and loop.signals is not None:
-                        loop.signals.extra_truth(truth())  # an arm's force, on this tick's row
+        with collector_paused():
+            try:
+                loop.hello()
                 sim.poll(0.0)
-                sim.advance()
-                if loop.faulted and loop.k - loop.stats.fault_tick >= POST_FAULT_TICKS:
-                    break
-            loop.drain()
-        except KeyboardInterrupt as exc:
-            loop.stopped = stop_name(exc)
-        finally:
-            with contextlib.suppress(can.CanError):
-                loop.goodbye()
-            loop.close()
-        wall = time.perf_counter() - t0
+                for ticks in range(1, n_ticks + 1):  # noqa: B007 - ticks is the count run
+                    sim.publish()
+                    if sim.expects_command:
+                        if not loop.service(0.0):
+                            loop.missed()
+                        elif truth is not None and loop.signals is not None:
+                            loop.signals.extra_truth(truth())  # an arm's force, this row
+                    sim.poll(0.0)
+                    sim.advance()
+                    if loop.faulted and loop.k - loop.stats.fault_tick >= POST_FAULT_TICKS:
+                        break
+                loop.drain()
+            except KeyboardInterrupt as exc:
+                loop.stopped = stop_name(exc)
+            finally:
+                with contextlib.suppress(can.CanError):
+                    loop.goodbye()
+                loop.close()
+                wall = time.perf_counter() - t0
     finally:
         ctl_bus.shutdown()
         hil_bus.shutdown()
@@ -145,32 +146,31 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig
             scheduler = TickScheduler(1.0 / system.rate_hz)
         loop = ControlLoop(bus, system, scenario, out_dir, scheduler=scheduler)
         loop.set_check_rates(not lockstep)
-        if loop.signals is not None and not lockstep:
-            loop.signals.set_block(REALTIME_BLOCK_VALUES)
         timeout = tick_timeout if lockstep else min(
             c.loop.feedback_timeout_ms for c in system.axes) / 1e3
         t0 = time.perf_counter()
-        try:
-            loop.handshake(start_timeout)
-            if scheduler is not None:
-                scheduler.start()
-            t0 = time.perf_counter()
-            while loop.stats.ticks + loop.stats.lost_ticks < n_ticks:  # the drive's ticks
-                if not loop.service(timeout):
-                    if not loop.faulted:
-                        loop.lost(timeout)
-                    break
-                if loop.faulted and loop.k - loop.stats.fault_tick >= POST_FAULT_TICKS:
-                    break
-            wall = time.perf_counter() - t0
-            loop.drain(DRAIN_S if lockstep else 0.0)  # the last tick's truth, when it lags
-        except KeyboardInterrupt as exc:
-            loop.stopped = stop_name(exc)
-        finally:
-            wall = wall or time.perf_counter() - t0
-            with contextlib.suppress(can.CanError):
-                loop.goodbye()  # torque off on every exit
-            loop.close()
+        with collector_paused():
+            try:
+                loop.handshake(start_timeout)
+                if scheduler is not None:
+                    scheduler.start()
+                t0 = time.perf_counter()
+                while loop.stats.ticks + loop.stats.lost_ticks < n_ticks:  # the drive's ticks
+                    if not loop.service(timeout):
+                        if not loop.faulted:
+                            loop.lost(timeout)
+                        break
+                    if loop.faulted and loop.k - loop.stats.fault_tick >= POST_FAULT_TICKS:
+                        break
+                wall = time.perf_counter() - t0
+                loop.drain(DRAIN_S if lockstep else 0.0)  # the last tick's truth, when it lags
+            except KeyboardInterrupt as exc:
+                loop.stopped = stop_name(exc)
+            finally:
+                wall = wall or time.perf_counter() - t0
+                with contextlib.suppress(can.CanError):
+                    loop.goodbye()  # torque off on every exit
+                loop.close()
     finally:
         bus.shutdown()
     return loop, wall

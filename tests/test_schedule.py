@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import random
+import weakref
 
 import pytest
 
 from drive.errors import UsageError
-from drive.schedule import TickScheduler, set_realtime
+from drive.schedule import TickScheduler, collector_paused, set_realtime
 
 
 class FakeClock:
@@ -86,3 +88,23 @@ def test_realtime_request_refuses_bad_values_and_explains_refusals(monkeypatch) 
     msg = set_realtime(10, {0})
     assert "SCHED_FIFO not allowed here" in msg and "CPU affinity not allowed" in msg
     assert set_realtime(None, None) == "normal scheduler"
+
+
+def test_the_collector_is_paused_for_a_run_and_restored_after_it() -> None:
+    garbage = []
+    with collector_paused():
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+        cycle: list = []
+        cycle.append(cycle)  # a cycle made inside the run waits for the collection after it
+        garbage.append(weakref.ref(_Node(cycle)))
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    assert garbage[0]() is None
+    with pytest.raises(RuntimeError), collector_paused():
+        raise RuntimeError("a run that fails")
+    assert gc.isenabled()
+
+
+class _Node:
+    def __init__(self, other: list) -> None:
+        self.me = self
+        self.other = other
