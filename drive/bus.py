@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import time
 import uuid
+from collections import Counter, deque
 from queue import Empty, SimpleQueue
 from typing import Any
 
 import can
 import can.cli
+from can.interfaces.udp_multicast import UdpMulticastBus
 
 from drive.errors import BusError
 
@@ -47,10 +49,61 @@ def bus_config(args: argparse.Namespace) -> dict[str, Any] | None:
 def open_bus(config: dict[str, Any]) -> can.BusABC:
     """Open the bus; every failure becomes a one-line BusError."""
     try:
+        if config.get("interface") == "udp_multicast":
+            return MulticastBus(**{k: v for k, v in config.items() if k != "interface"})
         return can.Bus(**config)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
         name = f"{config.get('interface')}:{config.get('channel')}"
         raise BusError(f"cannot open bus {name}: {exc}") from None
+
+
+class _EchoFilter:
+    """The datagram socket of a udp_multicast bus, less the datagrams it sent itself."""
+
+    def __init__(self, socket: Any, depth: int = 256) -> None:
+        self._socket = socket
+        self._sent: deque[bytes] = deque()
+        self._pending: Counter[bytes] = Counter()
+        self._depth = depth  # echoes lost (no back-pressure) are forgotten after this many
+
+    def send(self, data: bytes, timeout: float | None = None) -> None:
+        if len(self._sent) >= self._depth:
+            self._forget(self._sent.popleft())
+        self._sent.append(data)
+        self._pending[data] += 1
+        self._socket.send(data, timeout)
+
+    def _forget(self, data: bytes) -> None:
+        self._pending[data] -= 1
+        if self._pending[data] <= 0:
+            del self._pending[data]
+
+    def recv(self, timeout: float | None = None) -> Any:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            got = self._socket.recv(left)
+            if not got or got[0] not in self._pending:
+                return got
+            self._forget(got[0])  # our own frame, looped back by the group
+            self._sent.remove(got[0])
+
+    def fileno(self) -> int:
+        return self._socket.fileno()
+
+    def shutdown(self) -> None:
+        self._socket.shutdown()
+
+
+class MulticastBus(UdpMulticastBus):
+    """python-can's ``udp_multicast`` bus that does not receive its own frames, as
+    ``receive_own_messages=False`` says (python-can 4.6 loops them back to the sender): they
+    are dropped by their bytes before they are unpacked, which halves the datagrams a HIL and
+    a controller each unpack per tick."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._multicast = _EchoFilter(self._multicast)
 
 
 class PairBus(can.BusABC):
