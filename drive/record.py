@@ -1,16 +1,20 @@
 """Recording: one CSV row per tick, and the raw bus in a python-can log.
 
-Rows are kept as binary doubles (an ``array('d')``) and formatted in blocks of ``flush_every``
-rows (50 rows of one axis; with more axes, as many values per block), then flushed; the last
-block on close, which the loop runs on every exit (Ctrl-C, a fault), so nothing stepped is
-lost. Integer and flag columns are written as integers, the others with ``repr`` (exact round
-trip), NaN as an empty field."""
+While the loop runs, nothing is formatted: rows are binary doubles (an ``array('d')``) and
+frames packed headers, spilled in blocks to ``signals.bin`` and ``bus.bin`` beside the final
+files (a few microseconds a block, where formatting a block cost a tick's slack). ``close``,
+which the loop runs on every exit (Ctrl-C, SIGTERM, a fault), writes ``signals.csv`` and
+``bus.log`` from them and removes them, so nothing stepped is lost; a process killed outright
+leaves them (``signals.bin``: float64 rows of the CSV header's width). Integer and flag columns
+are written as integers, the others with ``repr`` (exact round trip), NaN as an empty field."""
 
 from __future__ import annotations
 
+import contextlib
 import math
+import struct
 from array import array
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import IO
 
@@ -35,16 +39,24 @@ INT_COLUMNS = frozenset(("tick", "drive_fault", "cmd_mode", "cmd_collision",
                          "cmd_speed_limited", "cmd_saturated", "cmd_reaction", "cmd_fault",
                          "dls_active"))
 _EOL = "\r\n"  # the csv module's line ending, as the file always had
-BLOCK_VALUES = 50 * len(COLUMNS)  # values formatted per block: 50 rows of one axis
-# on the wall clock a block is formatted between two ticks: 10 rows of one axis take about
-# 0.2 ms, well inside a 1 kHz tick's slack with two axes
-REALTIME_BLOCK_VALUES = 10 * len(COLUMNS)
+BLOCK_VALUES = 50 * len(COLUMNS)  # values spilled per block: 50 rows of one axis
+FORMAT_ROWS = 2000  # rows read back and formatted at a time on close
 
 
 def columns(names: tuple[str, ...] = ("",), extra: tuple[str, ...] = ()) -> tuple[str, ...]:
     """The CSV header: per axis the ``AXIS_COLS`` prefixed ``<name>_`` (no prefix for one
     unnamed axis), then the ``extra`` columns."""
     return ("tick", "t", *(f"{p}_{c}" if p else c for p in names for c in AXIS_COLS), *extra)
+
+
+def spilled_rows(csv_path: Path) -> int:
+    """Rows a running recorder has spilled so far (0 before it has started)."""
+    spill = csv_path.with_suffix(".bin")
+    try:
+        width = csv_path.read_text().split(_EOL, 1)[0].count(",") + 1
+        return spill.stat().st_size // (8 * width)
+    except OSError:
+        return 0
 
 
 class SignalRecorder:
@@ -54,11 +66,13 @@ class SignalRecorder:
     the loop gives at each tick, ``extra_truth``: columns the runner fills like the truth."""
 
     def __init__(self, path: Path, names: tuple[str, ...] = ("",),
-                 extra: tuple[str, ...] = (), extra_truth: tuple[str, ...] = (),
-                 flush_every: int = 0) -> None:
+                 extra: tuple[str, ...] = (), extra_truth: tuple[str, ...] = ()) -> None:
         cols = columns(names, extra + extra_truth)
+        self._spill_path = path.with_suffix(".bin")
         self._f: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
         self._f.write(",".join(cols) + _EOL)
+        self._f.flush()
+        self._spill: IO[bytes] = open(self._spill_path, "wb")  # noqa: SIM115 - closed in close()
         self._n = len(cols)
         block = len(AXIS_COLS)
         per_axis = [i for i, c in enumerate(AXIS_COLS) if c in INT_COLUMNS]
@@ -74,17 +88,8 @@ class SignalRecorder:
         self._buffered = 0
         self._pending_tick = -1
         self._early: list[tuple[int, dict[str, float], int]] = []
-        # a block of 50 one-axis rows formats within a tick's slack; wider rows, fewer of them
-        self._flush_every = flush_every or self.rows_for(BLOCK_VALUES)
+        self._flush_every = max(1, round(BLOCK_VALUES / self._n))
         self.rows = 0
-
-    def rows_for(self, values: int) -> int:
-        """Rows of this file's width in a block of about ``values`` values."""
-        return max(1, round(values / self._n))
-
-    def set_block(self, values: int) -> None:
-        """Format and flush blocks of about ``values`` values (smaller: shorter stalls)."""
-        self._flush_every = self.rows_for(values)
 
     def tick(self, tick: int, t: float, fbs: Sequence[Feedback], sps: Sequence[Setpoint] | None,
              cmds: Sequence[Command], extra: Sequence[float] | None = None) -> None:
@@ -133,38 +138,90 @@ class SignalRecorder:
         for name, v in values.items():
             self._buf[base + self._extra_truth[name]] = v
     def _write(self) -> None:
-        """Format the buffered rows, write and flush them."""
+        """Spill the buffered rows (raw doubles) to the binary file."""
         if not self._buffered:
             return
-        n, buf = self._n, self._buf
-        cols = [[str(int(v)) for v in buf[i::n]] if i in self._ints
-                else [repr(v) if v == v else "" for v in buf[i::n]] for i in range(n)]
-        self._f.write(_EOL.join(map(",".join, zip(*cols, strict=True))) + _EOL)
-        self._f.flush()
+        self._buf.tofile(self._spill)
+        self._spill.flush()
         self.rows += self._buffered
         self._buffered = 0
         self._pending_tick = -1
-        del buf[:]
+        del self._buf[:]
 
     def close(self) -> None:
+        """Spill the last rows, then format every row into the CSV (safe to call twice)."""
+        if self._spill.closed:
+            return
         self._write()
+        self._spill.close()
+        n, ints = self._n, self._ints
+        with open(self._spill_path, "rb") as spill:
+            while True:
+                buf = array("d")
+                with contextlib.suppress(EOFError):  # the last, shorter chunk is kept
+                    buf.fromfile(spill, FORMAT_ROWS * n)
+                if not buf:
+                    break
+                cols = [[str(int(v)) for v in buf[i::n]] if i in ints
+                        else [repr(v) if v == v else "" for v in buf[i::n]] for i in range(n)]
+                self._f.write(_EOL.join(map(",".join, zip(*cols, strict=True))) + _EOL)
         self._f.close()
+        self._spill_path.unlink()
+
+
+_FRAME = struct.Struct("<dIBB")  # time, arbitration id, flags, data length; then the data
+_EXTENDED, _RX, _REMOTE, _FD, _ERROR = 1, 2, 4, 8, 16
 
 
 class BusRecorder:
-    """The raw frames the controller sent and received, via python-can's Logger (.log)."""
+    """The raw frames the controller sent and received, written on close to a python-can
+    log (.log) through python-can's Logger; meanwhile packed and spilled to ``.bin``."""
 
-    def __init__(self, path: Path) -> None:
-        self._logger = can.Logger(str(path))
-        self._t0: float | None = None
+    def __init__(self, path: Path, block_bytes: int = 1 << 16) -> None:
+        self._path = path
+        self._spill_path = path.with_suffix(".bin")
+        self._spill: IO[bytes] = open(self._spill_path, "wb")  # noqa: SIM115 - closed in close()
+        self._buf = bytearray()
+        self._block = block_bytes
+        path.touch()
 
     def __call__(self, msg: can.Message, t: float) -> None:
-        """Log ``msg`` stamped with simulated time ``t`` (so lockstep logs are repeatable)."""
-        stamped = can.Message(timestamp=t, arbitration_id=msg.arbitration_id, data=msg.data,
-                              is_extended_id=msg.is_extended_id, is_rx=msg.is_rx,
-                              is_remote_frame=msg.is_remote_frame, dlc=msg.dlc,
-                              channel="can0")
-        self._logger.on_message_received(stamped)
+        """Keep ``msg`` stamped with simulated time ``t`` (so lockstep logs are repeatable)."""
+        data = bytes(msg.data)
+        flags = (msg.is_extended_id * _EXTENDED | msg.is_rx * _RX | msg.is_remote_frame * _REMOTE
+                 | msg.is_fd * _FD | msg.is_error_frame * _ERROR)
+        self._buf += _FRAME.pack(t, msg.arbitration_id, flags, len(data))
+        self._buf += data
+        if len(self._buf) >= self._block:
+            self._flush()
+
+    def _flush(self) -> None:
+        self._spill.write(self._buf)
+        self._spill.flush()
+        self._buf.clear()
+
+    def _frames(self) -> Iterator[can.Message]:
+        raw = self._spill_path.read_bytes()
+        at, size = 0, _FRAME.size
+        while at + size <= len(raw):
+            t, fid, flags, n = _FRAME.unpack_from(raw, at)
+            at += size
+            yield can.Message(timestamp=t, arbitration_id=fid, data=raw[at:at + n],
+                              is_extended_id=bool(flags & _EXTENDED), is_rx=bool(flags & _RX),
+                              is_remote_frame=bool(flags & _REMOTE), is_fd=bool(flags & _FD),
+                              is_error_frame=bool(flags & _ERROR), dlc=n, channel="can0")
+            at += n
 
     def close(self) -> None:
-        self._logger.stop()
+        """Write the log from the spilled frames (safe to call twice)."""
+        if self._spill.closed:
+            return
+        self._flush()
+        self._spill.close()
+        logger = can.Logger(str(self._path))
+        try:
+            for msg in self._frames():
+                logger.on_message_received(msg)
+        finally:
+            logger.stop()
+        self._spill_path.unlink()

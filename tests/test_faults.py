@@ -23,6 +23,7 @@ from drive.loop import ControlLoop
 from drive.profiles import for_profile, make_profile
 from drive.profiles.jointsense import E2EReceiver
 from drive.protocol import NodeProtocol
+from drive.record import spilled_rows
 from drive.scenario import demo, hold
 from drive.sim import run_in_process
 from drive.tools.bench import faults as bench_faults
@@ -181,7 +182,7 @@ def test_a_faulted_demo_exits_non_zero_with_its_report(tmp_path, capsys) -> None
 def _wait_for_rows(path, rows: int, timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if path.exists() and path.read_text().count("\n") > rows:
+        if spilled_rows(path) > rows:
             return
         time.sleep(0.05)
     raise AssertionError(f"{path} did not reach {rows} rows")

@@ -25,6 +25,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from drive.record import spilled_rows
+
 START_S = 0.3
 CASES: tuple[tuple[str, str], ...] = (
     ("drop", "drop@0.3:0.002"),
@@ -214,11 +216,11 @@ def _crossprocess(ns, kind: str, seconds: float, at_s: float, rec: dict) -> dict
 
 
 def _wait_until_stepping(csv: Path, proc: subprocess.Popen, timeout: float) -> None:
-    """Until the controller has recorded its first block of ticks (start-up varies with the
+    """Until the controller has spilled its first block of ticks (start-up varies with the
     machine's load), or has ended."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and proc.poll() is None:
-        if csv.exists() and csv.stat().st_size > 0:
+        if spilled_rows(csv) > 0:
             return
         time.sleep(0.05)
 
