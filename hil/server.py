@@ -18,7 +18,7 @@ import cantools
 
 from drive.errors import BusError, ConfigError
 from drive.protocol import database, saturating_encoder, truth_ids
-from drive.schedule import TickScheduler
+from drive.schedule import TickScheduler, collector_paused
 from hil.drives import make_emulation
 from hil.faults import Injector
 from hil.params import PlantParams
@@ -363,6 +363,11 @@ def arm_group(bus: can.BusABC, params: Any, nodes: Sequence[int],
                     truth=lambda: {"true_fx": state.f_ext[0], "true_fy": state.f_ext[1]})
 
 
+# the first ticks of both sides run cold code (measured across processes: the HIL's first
+# publish 1.7 ms, its eighth 0.19 ms): real time starts after this many lockstep ticks
+WARMUP_TICKS = 50
+
+
 def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
           start_timeout: float = 30.0, resend_s: float = 0.25) -> dict:
     """Run the HIL (one drive or a group) as its own process until ``duration_s`` of
@@ -371,42 +376,47 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     Lockstep: tick k+1 starts only once the set point for tick k has arrived (feedback is
     re-sent every ``resend_s`` in case a datagram was lost; with no set point for
     ``lockstep_timeout_s`` the controller is taken to be gone and the run ends with a
-    BusError). Real time: ticks follow the wall clock from the controller's first answer, and a
-    late command is counted as missed while the last one is held."""
+    BusError). Real time: after ``WARMUP_TICKS`` lockstep ticks, ticks follow the wall clock,
+    and a late command is counted as missed while the last one is held."""
     group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
     sim = group.params.simulation
     n_ticks = round(duration_s * sim.loop_hz)
     if not group.wait_for_controller(start_timeout):
         raise BusError(f"no controller on the bus within {start_timeout:g} s")
-    t0 = time.perf_counter()
-    sched = TickScheduler(1.0 / sim.loop_hz)
-    sched.start()
-    for k in range(n_ticks):
-        group.publish()
-        if realtime:
-            if k == 0:  # the clock starts at the controller's first answer: its start-up
-                _first_answer(group, sim.lockstep_timeout_s)  # is no late tick
-                sched.start()
-            while not group.commanded(every=True) and (left := sched.remaining()) > 0:
-                msg = group.recv(left)
-                if msg is not None:
+    with collector_paused():
+        t0 = time.perf_counter()
+        sched = TickScheduler(1.0 / sim.loop_hz)
+        sched.start()
+        warm = min(WARMUP_TICKS, n_ticks) if realtime else 0
+        for k in range(n_ticks):
+            group.publish()
+            if k < warm:  # real time starts after these lockstep ticks
+                _answers(group, sim.lockstep_timeout_s)
+                group.advance()
+                if k == warm - 1:
+                    sched.start()
+                continue
+            if realtime:
+                while not group.commanded(every=True) and (left := sched.remaining()) > 0:
+                    msg = group.recv(left)
+                    if msg is not None:
+                        group.handle(msg)
+                group.advance()  # the tick's integration in its own slack, not after its end
+                sched.wait()  # sleep, then spin to the deadline
+                continue
+            if group.expects_command:
+                waited = 0.0
+                while not group.poll(resend_s):
+                    waited += resend_s
+                    if waited >= sim.lockstep_timeout_s:
+                        raise BusError(f"no set point for {sim.lockstep_timeout_s:g} s at tick "
+                                       f"{group.tick}: the controller has stopped")
+                    group.resend()
+            else:
+                while (msg := group.recv(0.0)) is not None:
                     group.handle(msg)
-            group.advance()  # the tick's integration in its own slack, not after its end
-            sched.wait()  # sleep, then spin to the deadline
-            continue
-        if group.expects_command:
-            waited = 0.0
-            while not group.poll(resend_s):
-                waited += resend_s
-                if waited >= sim.lockstep_timeout_s:
-                    raise BusError(f"no set point for {sim.lockstep_timeout_s:g} s at tick "
-                                   f"{group.tick}: the controller has stopped")
-                group.resend()
-        else:
-            while (msg := group.recv(0.0)) is not None:
-                group.handle(msg)
-        group.advance()
-    wall = time.perf_counter() - t0
+            group.advance()
+        wall = time.perf_counter() - t0
     per = {d.node_id: _drive_stats(d) for d in group.drives}
     out: dict = {"ticks": n_ticks, "missed": sum(p["missed"] for p in per.values()),
                  "wall_s": wall,
@@ -423,15 +433,15 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     return out
 
 
-def _first_answer(group: HilGroup, timeout: float) -> None:
-    """Real time: wait for the set points of the first tick (every drive's)."""
+def _answers(group: HilGroup, timeout: float) -> None:
+    """Wait for this tick's set point of every drive."""
     deadline = time.monotonic() + timeout
     while not group.commanded(every=True):
         left = deadline - time.monotonic()
         msg = group.recv(left) if left > 0 else None
         if msg is None:
-            raise BusError(f"no set point for {timeout:g} s at the first tick: the controller "
-                           "has stopped")
+            raise BusError(f"no set point for {timeout:g} s at tick {group.tick}: the "
+                           "controller has stopped")
         group.handle(msg)
 
 
