@@ -143,6 +143,7 @@ class ControlLoop:
         # a reply ID and name themselves in the payload (MIT)
         self._rx: dict[int, tuple[Axis, ...]] = {}
         self._truth: dict[int, tuple[Axis, Message]] = {}
+        self._truth_queue: list[tuple[tuple[Axis, Message], can.Message]] = []
         tx: set[int] = set()
         for a in self.axes:
             shared = {fid for fid in a.client.rx_ids & set(self._rx)
@@ -330,7 +331,16 @@ class ControlLoop:
         if hit is None:
             self.stats.foreign += 1  # neither our drives' nor the HIL's: counted, not used
             return False
-        a, truth = hit
+        self._truth_queue.append((hit, msg))  # decoded once the tick's set points are out
+        return False
+
+    def _take_truth(self) -> None:
+        """Decode the HIL's truth frames received since the last call."""
+        for hit, msg in self._truth_queue:
+            self._truth_frame(*hit, msg)
+        self._truth_queue.clear()
+
+    def _truth_frame(self, a: Axis, truth: Message, msg: can.Message) -> None:
         if len(msg.data) == truth.length:
             sig = codec(truth).decode(bytes(msg.data))
             st = a.stats
@@ -345,7 +355,6 @@ class ControlLoop:
             if self.signals is not None:
                 self.signals.truth(int(sig["Tick"]), _truth_columns(truth.name, sig),
                                    self._axis_index(a))
-        return False
 
     def _axis_index(self, a: Axis) -> int:
         return 0 if self.n == 1 else self.axes.index(a)
@@ -443,6 +452,7 @@ class ControlLoop:
             for cmd in cmds:
                 cmd.iq_ref = 0.0
                 cmd.mode = FAULT
+        self._take_truth()  # the last tick's truth, after this tick's set points
         for a, cmd in pairs:
             if cmd.collision and a.stats.first_collision_tick < 0:
                 a.stats.first_collision_tick = self.k
@@ -463,11 +473,13 @@ class ControlLoop:
                 self.stats.undecodable += 1
                 continue
             if msg is None:
+                self._take_truth()
                 return
             self.on_frame(msg)
 
     def close(self) -> None:
         """Flush and close every record (safe to call twice)."""
+        self._take_truth()
         if self.signals is not None:
             self.signals.close()
             self.signals = None
