@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -16,7 +17,7 @@ from drive.errors import BusError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import arm_demo, demo
-from drive.schedule import add_realtime_arguments, realtime_request
+from drive.schedule import add_realtime_arguments, set_realtime
 from drive.sim import run_controller_on_bus, run_in_process
 from firmware_py.config import ControllerConfig, SystemConfig, load_system, system_from_mapping
 from firmware_py.controllers import sensors_missing
@@ -95,10 +96,7 @@ def main(args: argparse.Namespace) -> int:
     config = bus_config(args)
     if config is None and args.realtime:
         raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
-    rt = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
-    rt += [] if args.cpus is None else ["--cpus", ",".join(map(str, sorted(args.cpus)))]
-    if rt:
-        print(f"jointsense demo: controller: {realtime_request(args)}")
+    rt = realtime_split(args)
     timing = None
     if config is None:
         result = run_in_process(plants, system, scenario, out)
@@ -131,6 +129,7 @@ def arm_main(args: argparse.Namespace) -> int:
     config = bus_config(args)
     if config is None and args.realtime:
         raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
+    rt = realtime_split(args)
     timing = None
     if config is None:
         result = run_in_process(params.joints, system, scenario, out,
@@ -142,10 +141,28 @@ def arm_main(args: argparse.Namespace) -> int:
             plant_file = Path(tmp) / "arm.toml"
             plant_file.write_text(dumps(as_dict(params)))
             hil_s = scenario.duration_s + (REALTIME_TAIL_S if args.realtime else 0.0)
-            cmd = hil_command(config, plant_file, hil_s, args.realtime, nodes, ["--arm"])
+            cmd = hil_command(config, plant_file, hil_s, args.realtime, nodes, ["--arm", *rt])
             loop, wall, missed, clock, trips, timing = _with_process(
                 cmd, config, system, scenario, out, args.realtime)
     return finish(out, loop, scenario, wall, missed, describe(config), clock, trips, timing)
+
+
+def realtime_split(args: argparse.Namespace) -> list[str]:
+    """Apply ``--rt-priority``/``--cpus`` to the controller and return the HIL process's
+    flags: with a priority and no ``--cpus``, on two CPUs or more, the controller takes the
+    first CPU and the HIL the last (both spin or wake at every tick)."""
+    if args.rt_priority is None and args.cpus is None:
+        return []
+    cpus = args.cpus
+    hil_cpus = cpus
+    n = os.cpu_count() or 1
+    if cpus is None and n > 1:
+        cpus, hil_cpus = {0}, {n - 1}
+    rt = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
+    rt += [] if hil_cpus is None else ["--cpus", ",".join(map(str, sorted(hil_cpus)))]
+    granted = set_realtime(args.rt_priority, cpus)
+    print(f"jointsense demo: controller: {granted}")
+    return rt
 
 
 def hil_counts(hil: HilDrive | HilGroup) -> tuple[int, int]:
