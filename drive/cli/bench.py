@@ -81,6 +81,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lp.add_argument("--rate", type=int, default=None, metavar="HZ",
                     help="real-time run at this rate only (default 1000 and 2000)")
     lp.add_argument("--repeats", type=int, default=3, help="lockstep runs per median (default 3)")
+    lp.add_argument("--rt-priority", type=int, metavar="N",
+                    help="real-time runs: both processes with SCHED_FIFO priority N, the HIL "
+                    "pinned to the last CPU and the controller to the first (where allowed)")
     lp.set_defaults(func=run_loop)
     com = actions.add_parser("commission", help="commission randomly drawn plants, error per "
                              "parameter", description="Draws N HIL plants (documented "
@@ -254,6 +257,8 @@ def run_loop(args: argparse.Namespace) -> int:
         raise UsageError("--rate must be in 1..10000 Hz")
     if args.repeats < 1:
         raise UsageError("--repeats must be >= 1")
-    out = loop.run_all(args.seconds, args.rate, args.repeats)
+    if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
+        raise UsageError("--rt-priority must be in 1..99")
+    out = loop.run_all(args.seconds, args.rate, args.repeats, args.rt_priority)
     print(json.dumps(_jsonable(out), indent=2) if args.json else loop.format_table(out))
     return 0

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from drive.bus import MULTICAST_CHANNEL
+from drive.errors import BusError
 from drive.loop import ControlLoop
 from drive.scenario import demo
 from drive.sim import run_in_process
@@ -161,23 +162,32 @@ def rtf_cross_process(ns: Namespace, repeats: int, tmp: Path) -> float:
         done = subprocess.run(ns.cmd("demo", *BUS, "--out", str(out)), capture_output=True,
                               text=True, timeout=600)
         if done.returncode != 0:
-            raise RuntimeError(done.stderr.strip().splitlines()[-1])
+            raise BusError(f"the cross-process demo failed: {_why(done)}")
         rtf.append(json.loads((out / "report.json").read_text())["realtime_factor"])
     return statistics.median(rtf)
 
 
-def realtime(ns: Namespace, rate_hz: int, seconds: float, tmp: Path) -> dict[str, Any]:
-    """``jointsense hil --realtime`` and ``jointsense run`` at ``rate_hz`` for ``seconds``."""
+def realtime(ns: Namespace, rate_hz: int, seconds: float, tmp: Path,
+             rt_priority: int | None = None) -> dict[str, Any]:
+    """``jointsense hil --realtime`` and ``jointsense run`` at ``rate_hz`` for ``seconds``;
+    with ``rt_priority``, both with SCHED_FIFO, the HIL on the last CPU, the controller on
+    the first."""
     plant = replace(PlantParams(), {"simulation": {"loop_hz": float(rate_hz),
                                                    "rate_hz": 10.0 * rate_hz}})
     pf, cf = tmp / f"plant{rate_hz}.toml", tmp / f"ctl{rate_hz}.toml"
     pf.write_text(dumps(as_dict(plant)))
     cf.write_text(f"[loop]\nrate_hz = {float(rate_hz)}\n")
+    rt_hil: tuple[str, ...] = ()
+    rt_ctl: tuple[str, ...] = ()
+    if rt_priority is not None:
+        last = str((os.cpu_count() or 1) - 1)
+        rt_hil = ("--rt-priority", str(rt_priority), "--cpus", last)
+        rt_ctl = ("--rt-priority", str(rt_priority), "--cpus", "0")
     hil = subprocess.Popen(ns.cmd("hil", *BUS, "--plant", str(pf), "--duration", str(seconds),
-                                  "--realtime"), stderr=subprocess.PIPE, text=True)
+                                  "--realtime", *rt_hil), stderr=subprocess.PIPE, text=True)
     try:
         run = subprocess.run(ns.cmd("run", *BUS, "--config", str(cf), "--duration",
-                                    str(seconds), "--out", str(tmp / f"rt{rate_hz}")),
+                                    str(seconds), "--out", str(tmp / f"rt{rate_hz}"), *rt_ctl),
                              capture_output=True, text=True, timeout=seconds + 120)
         _, err = hil.communicate(timeout=seconds + 60)
     finally:
@@ -192,7 +202,7 @@ def realtime(ns: Namespace, rate_hz: int, seconds: float, tmp: Path) -> dict[str
     ticks = stats["ticks"]
     # the controller waits for a full count of ticks: with ticks lost it is still waiting when
     # the HIL stops, and reports that; the HIL's figures stand
-    ctl = run.stderr.strip().splitlines()[-1] if run.returncode else "ok"
+    ctl = "ok" if run.returncode == 0 else _why(run)
     return {"seconds": seconds, "ticks": ticks,
             "on_time_pct": 100.0 * (ticks - stats["missed"]) / ticks,
             "late_p50_us": t["late_p50_us"], "late_p99_us": t["late_p99_us"],
@@ -201,8 +211,17 @@ def realtime(ns: Namespace, rate_hz: int, seconds: float, tmp: Path) -> dict[str
             "watchdog_trips": int(stats["watchdog_tripped"]), "controller": ctl}
 
 
-def run_all(seconds: float = 60.0, rate_hz: int | None = None, repeats: int = 3
-            ) -> dict[str, Any]:
+def _why(run: subprocess.CompletedProcess) -> str:
+    """A failed run's reason: its last error line, else its printed result line."""
+    lines = run.stderr.strip().splitlines()
+    if lines:
+        return lines[-1]
+    result = [ln for ln in run.stdout.splitlines() if ln.startswith("result")]
+    return result[0].split(None, 1)[1] if result else f"exit {run.returncode}"
+
+
+def run_all(seconds: float = 60.0, rate_hz: int | None = None, repeats: int = 3,
+            rt_priority: int | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"step_us": step_timing(), "plant_us": plant_timing()}
     with tempfile.TemporaryDirectory(prefix="jointsense-bench-loop-") as d:
         tmp = Path(d)
@@ -220,7 +239,7 @@ def run_all(seconds: float = 60.0, rate_hz: int | None = None, repeats: int = 3
             with Namespace() as ns:
                 out["lockstep_rtf"]["cross_process"] = rtf_cross_process(ns, repeats, tmp)
                 for r in rates:
-                    out["realtime"][str(r)] = realtime(ns, r, seconds, tmp)
+                    out["realtime"][str(r)] = realtime(ns, r, seconds, tmp, rt_priority)
     loads = {r: profile_bus_load(r) for r in (1000, 2000)}
     out["bus_load"] = {name: {str(r): loads[r][name]["total_pct"] for r in loads}
                        for name in loads[1000]}
