@@ -40,6 +40,7 @@ class DriveStatus:
     countdown: int = 20  # ticks left before the watchdog trips
     watchdog_trips: int = 0
     missed: int = 0  # commands that missed their tick or were invalid
+    uncommanded: int = 0  # ticks that ended without a valid command of their own
     bad_frames: int = 0
     heartbeat: int = 0
     started: bool = False  # a controller has said hello (lockstep start)
@@ -223,6 +224,7 @@ class HilDrive:
             st.fed = False
         if self.pending is None:
             st.missed += 1
+            st.uncommanded += 1
         if st.fed:
             st.countdown = st.watchdog_ticks
         elif st.state == ENABLED and st.countdown > 0:
@@ -419,6 +421,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         wall = time.perf_counter() - t0
     per = {d.node_id: _drive_stats(d) for d in group.drives}
     out: dict = {"ticks": n_ticks, "missed": sum(p["missed"] for p in per.values()),
+                 "uncommanded": max(p["uncommanded"] for p in per.values()),
                  "wall_s": wall,
                  "watchdog_trips": sum(p["watchdog_trips"] for p in per.values()),
                  "watchdog_tripped": any(p["watchdog_tripped"] for p in per.values()),
@@ -451,7 +454,8 @@ def _drive_stats(d: HilDrive) -> dict:
     after = None
     if d.last_command_tick >= 0 and not d.u.torque_on:
         after = 1e3 * max(0, d.last_off_tick - d.last_command_tick) / d.params.simulation.loop_hz
-    return {"missed": d.status.missed, "watchdog_trips": d.status.watchdog_trips,
+    return {"missed": d.status.missed, "uncommanded": d.status.uncommanded,
+            "watchdog_trips": d.status.watchdog_trips,
             "watchdog_tripped": d.status.watchdog_trips > 0, "bad_frames": d.status.bad_frames,
             "torque_off_after_last_command_ms": after, "torque_off_tick": d.torque_off_tick,
             "last_command_tick": d.last_command_tick}

@@ -204,11 +204,11 @@ def realtime(ns: Namespace, rate_hz: int, seconds: float, tmp: Path,
     # the HIL stops, and reports that; the HIL's figures stand
     ctl = "ok" if run.returncode == 0 else _why(run)
     return {"seconds": seconds, "ticks": ticks,
-            "on_time_pct": 100.0 * (ticks - stats["missed"]) / ticks,
+            "on_time_pct": 100.0 * (ticks - stats["uncommanded"]) / ticks,
             "late_p50_us": t["late_p50_us"], "late_p99_us": t["late_p99_us"],
-            "late_max_us": t["late_max_us"], "missed": stats["missed"],
-            "hil_ticks_on_time_pct": t["on_time_pct"],
-            "watchdog_trips": int(stats["watchdog_tripped"]), "controller": ctl}
+            "late_max_us": t["late_max_us"], "missed": stats["uncommanded"],
+            "refused_or_missed": stats["missed"], "hil_ticks_on_time_pct": t["on_time_pct"],
+            "watchdog_trips": stats["watchdog_trips"], "controller": ctl}
 
 
 def _why(run: subprocess.CompletedProcess) -> str:
