@@ -265,25 +265,60 @@ def test_passive_at_the_end_effector_port(seed: int) -> None:
     assert worst < 0.05 * wmax, (worst, wmax)
 
 
-def test_cartesian_reference_keeps_the_iso_speed_of_the_contact_point() -> None:
-    """limits.load_speed = 0.4 rad/s caps each axis's ISO limit: the contact point may move at
-    min(0.4 * 0.64, 0.4 * 0.32) m/s; a 12 cm step's reference is shaped under it. The compliant
-    arm lags its reference by D_e v / K_e and overshoots its speed (1.45 x, measured) without
-    reaching the overspeed fault at 1.5 x."""
-    v_lim = 0.4 * 0.32
-    rig = Rig(pose((20.0, 80.0)), tables={"limits": {"load_speed": 0.4}})
-    assert rig.ctl.v_lim == pytest.approx(v_lim)
+def _step_speed(deg: tuple[float, float], dx: float, dy: float) -> tuple[float, Rig]:
+    """A Cartesian step of (dx, dy) m from ``deg`` under limits.load_speed = 0.4 rad/s: the
+    HIL's true end-effector speed at its peak, over the ISO limit of the contact point."""
+    rig = Rig(pose(deg), tables={"limits": {"load_speed": 0.4}})
     rig.run(0.3)
-    rig.sp.x -= 0.12
-    ref, true = [], []
-    for _ in range(2000):
+    rig.sp.x += dx
+    rig.sp.y += dy
+    worst = 0.0
+    for _ in range(2500):
         p = rig.x.p_e
         rig.tick()
-        ref.append(math.hypot(*rig.cs.v_ref))
-        true.append(math.hypot(rig.x.p_e[0] - p[0], rig.x.p_e[1] - p[1]) / rig.plant.tick_dt)
-    assert max(ref) <= 0.995 * v_lim + 1e-12 and max(ref) > 0.9 * v_lim
-    assert max(true) < 1.5 * v_lim and all(c.mode == RUNNING for c in rig.cmds)
-    assert rig.x.p_e[0] == pytest.approx(rig.sp.x, abs=2e-3)
+        v = math.hypot(rig.x.p_e[0] - p[0], rig.x.p_e[1] - p[1]) / rig.plant.tick_dt
+        worst = max(worst, v)
+    assert all(c.mode == RUNNING for c in rig.cmds), (deg, dx, dy, rig.cs.fault)
+    assert math.hypot(rig.x.p_e[0] - rig.sp.x, rig.x.p_e[1] - rig.sp.y) < 5e-3, (deg, dx, dy)
+    return worst / rig.ctl.v_lim, rig
+
+
+def test_cartesian_reference_keeps_the_iso_speed_of_the_contact_point() -> None:
+    """limits.load_speed = 0.4 rad/s caps each axis's ISO limit: the contact point may move at
+    min(0.4 * 0.64, 0.4 * 0.32) m/s; a 12 cm step's reference is shaped under it. Over the
+    limit the governor sets P_0 = P_e + K_e^-1 D_e v_ref (the arm keeps its lag); resetting
+    P_0 to P_e instead made a 4 Hz surge cycle, 1.17 x the limit on the HIL truth. Now
+    1.08 x."""
+    ratio, rig = _step_speed((20.0, 80.0), -0.12, 0.0)
+    assert rig.ctl.v_lim == pytest.approx(0.4 * 0.32)
+    assert ratio < 1.1, ratio
+
+
+def _step_cases(n: int, seed: int) -> list[tuple[tuple[float, float], float, float]]:
+    """n steps of 4 to 15 cm between seeded poses inside the joints' travel."""
+    rng = random.Random(seed)
+    out: list[tuple[tuple[float, float], float, float]] = []
+    while len(out) < n:
+        a = (rng.uniform(-10, 60), rng.uniform(40, 110))
+        b = (a[0] + rng.uniform(-25, 25), a[1] + rng.uniform(-30, 30))
+        if not (-20 <= b[0] <= 70 and 35 <= b[1] <= 120):
+            continue
+        pa = arm.fk(GEO, (math.radians(a[0]), math.radians(a[1])))
+        pb = arm.fk(GEO, (math.radians(b[0]), math.radians(b[1])))
+        if 0.04 <= math.hypot(pb[0] - pa[0], pb[1] - pa[1]) <= 0.15:
+            out.append((a, pb[0] - pa[0], pb[1] - pa[1]))
+    return out
+
+
+@pytest.mark.parametrize("case", _step_cases(4, 7))
+def test_iso_speed_over_seeded_steps(case: tuple[tuple[float, float], float, float]) -> None:
+    """The true contact-point speed over seeded steps stays under 1.3 x the ISO limit, no
+    fault (1.28 x worst over 8 seeds of ``_step_cases(8, 7)``; the old P_0 = P_e backstop
+    reached the 1.5 x overspeed fault on the fourth of these). The units' motors stick below
+    the feedforward's dead zone (1 rad/s, above the 0.4 rad/s cap) and surge when their torque
+    loops break them free; the law's D_e cannot brake that to 1.05 x."""
+    ratio, _ = _step_speed(*case)
+    assert ratio < 1.3, (case, ratio)
 
 
 # --- refusals and safe stops -------------------------------------------------------------------

@@ -165,6 +165,9 @@ class ArmController:
         require(len(rates) == 1, "every axis of the arm must run at the same loop.rate_hz")
         self.dt = axes[0].dt
         self.ke, self.de = self.cfg.k_e, self.cfg.d_e
+        c0 = arm.solve2(self.ke, (self.de[0][0], self.de[1][0]))
+        c1 = arm.solve2(self.ke, (self.de[0][1], self.de[1][1]))
+        self.lead = ((c0[0], c1[0]), (c0[1], c1[1]))  # K_e^-1 D_e: the lag at a steady speed
         self.observers = tuple(make_observer(a) for a in axes)
         self.feedforward = tuple(motor_feedforward(a) for a in axes)
         self.loops = tuple(None if a.controller.kind == "opspace" else make_torque_loop(a)
@@ -335,10 +338,14 @@ class ArmController:
                     vx, vy = vx * self.v_max / vn, vy * self.v_max / vn
                 x.v_ref = (vx, vy)
                 x.p_ref = (x.p_ref[0] + vx * self.dt, x.p_ref[1] + vy * self.dt)
-            if speed > self.supervisor_speed:  # backstop: pull the reference to the arm
+            if speed > self.supervisor_speed:
+                # governor: P_0 = P_e + K_e^-1 D_e v_ref, so F_s = D_e (J theta' - v_ref) brakes
+                # the excess while the arm keeps the shaped speed (P_0 = P_e stopped the arm, the
+                # lag rebuilt and the arm surged again: a 4 Hz limit cycle)
                 speed_limited = True
-                x.p_ref = p
-                x.v_ref = (v_link[0] * self.v_max / speed, v_link[1] * self.v_max / speed)
+                (l00, l01), (l10, l11) = self.lead
+                vx, vy = x.v_ref
+                x.p_ref = (p[0] + l00 * vx + l01 * vy, p[1] + l10 * vx + l11 * vy)
 
         # eq. 19: T_s = G_r - J^T (K_e (P_e - P_0) + D_e J theta')
         ke, de = self.ke, self.de
