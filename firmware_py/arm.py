@@ -90,6 +90,12 @@ def coriolis(geo: ArmGeometry, q: Pair, dq: Pair) -> Pair:
     return (-hs * (2.0 * dq[0] * dq[1] + dq[1] * dq[1]), hs * dq[0] * dq[0])
 
 
+def coriolis_transpose(geo: ArmGeometry, q: Pair, dq: Pair) -> Pair:
+    """C_r(q, q')^T q', with C_r the Christoffel form of coriolis() (M_r' = C_r + C_r^T): the
+    term of the momentum's rate p' = tau + C_r^T q' - G_r (De Luca and Mattone 2005, eq. 4)."""
+    return (0.0, -_h(geo) * math.sin(q[1]) * dq[0] * (dq[0] + dq[1]))
+
+
 def solve2(a: Mat2, b: Pair) -> Pair:
     """a^-1 b for a 2x2 matrix (Cramer's rule)."""
     det = a[0][0] * a[1][1] - a[0][1] * a[1][0]

@@ -180,6 +180,20 @@ def test_gravity_and_mass_matrix_from_the_energies() -> None:
         assert 0.5 * v @ m @ v == pytest.approx(_kinetic(geo, q, dq), rel=1e-12)
 
 
+def test_coriolis_transpose_from_the_mass_matrix_rate() -> None:
+    """C^T q' = M' q' - C q' (M' = C + C^T), M' by finite differences along q'."""
+    rng = random.Random(9)
+    geo = ArmGeometry(l1=0.32, l2=0.3, m1=1.0, m2=0.5, c1=0.27, c2=0.2, payload=0.3)
+    h = 1e-6
+    for _ in range(30):
+        q = (rng.uniform(-3, 3), rng.uniform(-3, 3))
+        dq = (rng.uniform(-2, 2), rng.uniform(-2, 2))
+        mp = np.array(arm.mass_matrix(geo, (q[0] + h * dq[0], q[1] + h * dq[1])))
+        mm = np.array(arm.mass_matrix(geo, (q[0] - h * dq[0], q[1] - h * dq[1])))
+        want = (mp - mm) / (2 * h) @ np.array(dq) - np.array(arm.coriolis(geo, q, dq))
+        assert np.allclose(arm.coriolis_transpose(geo, q, dq), want, atol=1e-7)
+
+
 # --- the law on the plant ----------------------------------------------------------------------
 
 
@@ -394,13 +408,35 @@ def test_stretched_arm_keeps_the_force_estimate_finite_and_reports_dls() -> None
     seen = []
     for _ in range(900):
         rig.tick()
-        tau = math.hypot(rig.cmds[0].tau_d_hat, rig.cmds[1].tau_d_hat)
+        tau = math.hypot(*rig.cs.tau_hat)
         seen.append((rig.cs.dls_active, rig.cs.sigma_min, *rig.cs.f_hat, tau))
     arr = np.array(seen, dtype=float)
     assert np.isfinite(arr).all()
     assert arr[:, 0].all() and (arr[:, 1] < 0.01).all()  # damped throughout, and reported
     assert (np.hypot(arr[:, 2], arr[:, 3]) <= arr[:, 4] / 0.01 + 1e-9).all()
     assert all(c.mode == RUNNING for c in rig.cmds)
+
+
+@pytest.mark.parametrize("load_encoder", [True, False])
+def test_force_estimate_while_a_push_is_held(load_encoder: bool) -> None:
+    """F_hat against the HIL's force while a 3 to 6 N push is held, over 3 seeded poses and
+    directions: mean |F_hat - F| under 0.4 N on each (the momentum observer: 0.11 to 0.32 N;
+    J^-T of the rigid per-joint observers: 1.9 to 7.1 N)."""
+    rng = random.Random(1)
+    for _ in range(3):
+        deg = (rng.uniform(0, 60), rng.uniform(40, 110))
+        ang, mag = rng.uniform(0, 2 * math.pi), rng.uniform(3, 6)
+        f = (mag * math.cos(ang), mag * math.sin(ang))
+        rig = Rig({**pose(deg), "push": {"fx": f[0], "fy": f[1], "start_s": 0.8, "ramp_s": 0.2,
+                                         "hold_s": 1.0}},
+                  tables={"loop": {"use_load_encoder": load_encoder}})
+        err = []
+        for _ in range(2000):
+            rig.tick()
+            if math.hypot(*rig.x.f_ext) > 0.98 * mag:
+                err.append(math.dist(rig.cs.f_hat, rig.x.f_ext))
+        assert len(err) > 900 and all(c.mode == RUNNING for c in rig.cmds)
+        assert np.mean(err) < 0.4, (deg, f, np.mean(err), max(err))
 
 
 # --- the HIL arm's contact and its per-joint views ----------------------------------------------

@@ -41,6 +41,7 @@ from firmware_py.modes import (
     advance_mode,
 )
 from firmware_py.observers import ObserverInput, make_observer, resolved_kind
+from firmware_py.observers.arm_momentum import ArmMomentumInput, ArmMomentumObserver
 from firmware_py.observers.iir import Iir
 from firmware_py.safety import live_speed_limit
 from firmware_py.step import REACTIONS, TAPER_S, Command, Feedback
@@ -142,10 +143,12 @@ class ArmControllerState:
     p_ref: Pair = (math.nan, math.nan)  # P_0 of eq. 19
     v_ref: Pair = (0.0, 0.0)
     f_hat: Pair = (0.0, 0.0)  # external force on the end effector, N
+    tau_hat: Pair = (0.0, 0.0)  # the momentum observer's tau_d hat per joint, N m
     sigma_min: float = math.nan  # smallest singular value of J, m
     dls_active: bool = False
     speed: float = 0.0  # end-effector speed |J theta'|, m/s
     obs: list[Any] = field(default_factory=list)
+    momentum: Any = None  # ArmMomentumState
     tl: list[Any] = field(default_factory=list)
     tl_running: bool = False
     vf: list[Any] = field(default_factory=list)  # eq. 21 filter memories
@@ -195,7 +198,10 @@ class ArmController:
         self.warmup_ticks = round(0.1 * axes[0].loop.rate_hz)
         self.release_ticks = round(axes[0].collision.release_s * axes[0].loop.rate_hz)
         self.reaction_code = REACTIONS.index(axes[0].collision.reaction)
+        self.momentum = ArmMomentumObserver(self.geo, axes, (self.loops[0] is not None,
+                                                             self.loops[1] is not None), kf)
         self._inp = ObserverInput()  # scratch, fully overwritten before use
+        self._minp = ArmMomentumInput()
         self._tin = TorqueInput()
 
     def initial_state(self) -> ArmControllerState:
@@ -267,6 +273,13 @@ class ArmController:
             if not x.ready:
                 x.obs.append(self.observers[j].init_state(inp))
             hats[j] = self.observers[j].update(x.obs[j], inp)
+        # the links' coupling in the model: the generalized-momentum observer, for F_hat
+        mi = self._minp
+        mi.q, mi.omega_m, mi.tau_m, mi.tau_f = q, (f0.motor_speed, f1.motor_speed), taus_m, taus_f
+        mi.sensor_torque = (f0.sensor_torque, f1.sensor_torque)
+        if not x.ready:
+            x.momentum = self.momentum.init_state(mi)
+        tau_hat = self.momentum.update(x.momentum, mi)
         x.ready = True
 
         # state machine over the arm: a fault on one axis is a fault of every axis
@@ -356,7 +369,7 @@ class ArmController:
         t_s = (g[0] - jt[0], g[1] - jt[1])
 
         sm = arm.sigma_min(jac)
-        f_hat = dls_force(jac, (-hats[0], -hats[1]), self.cfg.dls_damping, sm)
+        f_hat = dls_force(jac, (-tau_hat[0], -tau_hat[1]), self.cfg.dls_damping, sm)
 
         if not all(-INF < val < INF for val in (*t_s, *f_hat, *p, *x.p_ref)):
             self._safe_stop(x, FAULT_TORQUE, cmds)
@@ -402,7 +415,7 @@ class ArmController:
             cmd.fault = x.fault
         x.tl_running = active
         x.ticks += 1
-        x.p, x.f_hat, x.sigma_min, x.speed = p, f_hat, sm, speed
+        x.p, x.f_hat, x.tau_hat, x.sigma_min, x.speed = p, f_hat, tau_hat, sm, speed
         x.dls_active = sm < self.cfg.dls_damping
 
     @staticmethod
