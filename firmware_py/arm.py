@@ -90,6 +90,12 @@ def coriolis(geo: ArmGeometry, q: Pair, dq: Pair) -> Pair:
     return (-hs * (2.0 * dq[0] * dq[1] + dq[1] * dq[1]), hs * dq[0] * dq[0])
 
 
+def mass_matrix_rate(geo: ArmGeometry, q: Pair, dq: Pair) -> Mat2:
+    """M_r'(q, q') = dM_r/dt: only the elbow's angle changes M_r."""
+    r = -_h(geo) * math.sin(q[1]) * dq[1]
+    return ((2.0 * r, r), (r, 0.0))
+
+
 def coriolis_transpose(geo: ArmGeometry, q: Pair, dq: Pair) -> Pair:
     """C_r(q, q')^T q', with C_r the Christoffel form of coriolis() (M_r' = C_r + C_r^T): the
     term of the momentum's rate p' = tau + C_r^T q' - G_r (De Luca and Mattone 2005, eq. 4)."""

@@ -26,6 +26,7 @@ from firmware_py.controllers.opspace import (
     dls_force,
 )
 from firmware_py.errors import ConfigError
+from firmware_py.observers.arm_momentum import ArmMomentumInput, ArmMomentumObserver
 from firmware_py.step import ENABLED, FAULT, RUNNING, Command, Feedback
 from firmware_py.tomlconf import replace
 from hil.arm import ArmPlant
@@ -181,7 +182,7 @@ def test_gravity_and_mass_matrix_from_the_energies() -> None:
 
 
 def test_coriolis_transpose_from_the_mass_matrix_rate() -> None:
-    """C^T q' = M' q' - C q' (M' = C + C^T), M' by finite differences along q'."""
+    """M' by finite differences along q', and C^T q' = M' q' - C q' (M' = C + C^T)."""
     rng = random.Random(9)
     geo = ArmGeometry(l1=0.32, l2=0.3, m1=1.0, m2=0.5, c1=0.27, c2=0.2, payload=0.3)
     h = 1e-6
@@ -190,7 +191,9 @@ def test_coriolis_transpose_from_the_mass_matrix_rate() -> None:
         dq = (rng.uniform(-2, 2), rng.uniform(-2, 2))
         mp = np.array(arm.mass_matrix(geo, (q[0] + h * dq[0], q[1] + h * dq[1])))
         mm = np.array(arm.mass_matrix(geo, (q[0] - h * dq[0], q[1] - h * dq[1])))
-        want = (mp - mm) / (2 * h) @ np.array(dq) - np.array(arm.coriolis(geo, q, dq))
+        rate = (mp - mm) / (2 * h)
+        assert np.allclose(arm.mass_matrix_rate(geo, q, dq), rate, atol=1e-7)
+        want = rate @ np.array(dq) - np.array(arm.coriolis(geo, q, dq))
         assert np.allclose(arm.coriolis_transpose(geo, q, dq), want, atol=1e-7)
 
 
@@ -437,6 +440,47 @@ def test_force_estimate_while_a_push_is_held(load_encoder: bool) -> None:
                 err.append(math.dist(rig.cs.f_hat, rig.x.f_ext))
         assert len(err) > 900 and all(c.mode == RUNNING for c in rig.cmds)
         assert np.mean(err) < 0.4, (deg, f, np.mean(err), max(err))
+
+
+@pytest.mark.parametrize("sensed", [True, False])
+def test_momentum_observer_recovers_an_external_torque_on_moving_links(sensed: bool) -> None:
+    """Rigid links (and, without the sensor, rigid transmissions with the motors' inertia)
+    integrated here from the Lagrangian model, swung about a pose by a PD law: a step of external
+    torque is recovered within 2 % once Q has settled, whatever the links' coupling."""
+    sys_ = system()
+    axes = sys_.axes
+    obs = ArmMomentumObserver(GEO, axes, (sensed, sensed), 200.0)
+    jm = np.array([0.0, 0.0]) if sensed else np.array([a.model.ratio * a.model.j_m for a in axes])
+    n = np.array([a.model.ratio for a in axes])
+    ks = np.array([a.model.k_s for a in axes]) if sensed else np.full(2, np.inf)
+    q, dq = np.array([0.4, 1.2]), np.zeros(2)
+    ext = np.array([0.8, -0.5])  # N m on the joints, from 0.5 s
+    inp = ArmMomentumInput()
+    dt, sub = 1e-3, 5
+    worst, theta_m = 0.0, None
+    for k in range(1100):
+        t = k * dt
+        ref = np.array([0.4 + 0.3 * math.sin(4 * t), 1.2 + 0.4 * math.sin(6 * t)])
+        tau = np.array(arm.gravity(GEO, tuple(q))) + 20.0 * (ref - q) - 2.0 * dq  # T_r or N tau_m
+        # the motor leads the link by the twist T_r / k_s (eq. 5); its speed a backward
+        # difference over the tick, as the drive's
+        th = n * (q + tau / ks)
+        inp.q, inp.omega_m = tuple(q), tuple((th - theta_m) / dt if theta_m is not None else dq)
+        theta_m = th
+        inp.sensor_torque, inp.tau_m, inp.tau_f = tuple(tau), tuple(tau / n), (0.0, 0.0)
+        if k == 0:
+            st = obs.init_state(inp)
+        hat = obs.update(st, inp)
+        if t > 1.0:  # 0.7 s after the step: Q has settled
+            worst = max(worst, float(np.max(np.abs(np.array(hat) + ext))))
+        e = ext if t >= 0.3 else np.zeros(2)
+        for _ in range(sub):
+            m = np.array(arm.mass_matrix(GEO, tuple(q))) + np.diag(jm)
+            c = np.array(arm.coriolis(GEO, tuple(q), tuple(dq)))
+            g = np.array(arm.gravity(GEO, tuple(q)))
+            dq = dq + dt / sub * np.linalg.solve(m, tau + e - c - g)
+            q = q + dt / sub * dq
+    assert worst < 0.02 * np.abs(ext).max(), worst
 
 
 # --- the HIL arm's contact and its per-joint views ----------------------------------------------

@@ -9,10 +9,11 @@ so in the eq. 2.3 sign (tau_d = -tau_ext), through the Q filter of ``lpf_dob``::
 (with a first-order Q this is De Luca's r = K_O (p - integral(tau + C^T q' - G + r) dt)). A
 joint whose unit senses its transmitted torque T_r (``sensor_torque``) is observed on the link
 side, so the motor's friction and inertia stay out; its link speed is theta_m' / N less the
-twist rate T_r' / k_s (seed 003 eq. 5), whose part of Q s p is Q s^2 k_f / (s + k_f) applied to
-M_r T_r / k_s. A joint without the sensor takes T_r = N (tau_m - tau_f) and adds its motor's
-momentum N J_M theta_m' to p (a rigid transmission). Unlike one ``lpf_dob`` per joint, which
-takes the diagonal of M_r as a constant J, the links' coupling is in the model.
+twist rate z' = T_r' / k_s (seed 003 eq. 5), and M_r z' = (M_r z)' - M_r' z, whose first part
+of Q s p is Q s^2 k_f / (s + k_f) applied to M_r z. A joint without the sensor takes
+T_r = N (tau_m - tau_f) and adds its motor's momentum N J_M theta_m' to p (a rigid
+transmission). Unlike one ``lpf_dob`` per joint, which takes the diagonal of M_r as a constant
+J, the links' coupling is in the model.
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ class ArmMomentumObserver:
                                list(np.polymul(den, [1.0, twist_filter])), fs)
 
     def _signals(self, inp: ArmMomentumInput) -> tuple[Pair, Pair, Pair]:
-        """(T_r + C^T q' - G_r, p, M_r T_r / k_s) per joint."""
+        """(T_r + C^T q' - G_r, p less its twist part, M_r T_r / k_s) per joint."""
         geo, n, sensed = self.geo, self.ratio, self.sensed
         w = (inp.omega_m[0] / n[0], inp.omega_m[1] / n[1])
         m = arm.mass_matrix(geo, inp.q)
@@ -83,6 +84,10 @@ class ArmMomentumObserver:
         p1 = m[1][0] * w[0] + m[1][1] * w[1] + self.motor_j[1] * inp.omega_m[1]
         z0 = inp.sensor_torque[0] * self.inv_ks[0] if sensed[0] else 0.0
         z1 = inp.sensor_torque[1] * self.inv_ks[1] if sensed[1] else 0.0
+        # p = M_r (w - z') = M_r w + M_r' z - (M_r z)': the last part goes through Q s^2
+        md = arm.mass_matrix_rate(geo, inp.q, w)
+        p0 += md[0][0] * z0 + md[0][1] * z1
+        p1 += md[1][0] * z0 + md[1][1] * z1
         tw = (m[0][0] * z0 + m[0][1] * z1, m[1][0] * z0 + m[1][1] * z1)
         return (t0 + ct[0] - g[0], t1 + ct[1] - g[1]), (p0, p1), tw
 
