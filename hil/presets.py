@@ -239,7 +239,13 @@ def _rdht2() -> ArmPreset:
     # (tests/test_arm.py). The rigid-joint observer sees the units' 30 Hz mode through the motor
     # speed, hence 5 Hz. The feedforward keeps eq. 3's c_u and c_e; c_v |w| w, fitted on 0.1
     # to 3 rad/s strokes, fed forward a tick late on the 30 Hz mode, sustains a 5 N m limit
-    # cycle at (-20, 110) deg: the PIDs' integrators take it.
+    # cycle at (-20, 110) deg: the PIDs' integrators take it. The Cartesian reference: in the
+    # heavy direction (1.3 to 3.2 kg over the workspace) K_e and D_e are a 6 to 10 rad/s loop
+    # with zeta 0.4 to 0.6, so a reference reaching its top speed in 0.13 s (1 m/s^2) makes
+    # the arm overshoot it; 0.3 m/s^2 takes 2 to 3 of its time constants. Below the
+    # feedforward's 1 rad/s dead zone the units' torque loops stick and surge: the arm peaked
+    # at 1.25 x its reference speed (tests/test_arm.py, the seeded steps), hence a top speed of
+    # 0.8 of the ISO limit (*assumptions*, both).
     config = {"controller": {"kind": "opspace"},
               "loop": {"use_load_encoder": True},
               "observer": {"kind": "lpf_dob", "bandwidth_hz": 5.0},
@@ -252,7 +258,7 @@ def _rdht2() -> ArmPreset:
               "opspace": {"k_e": [[120.0, 0.0], [0.0, 120.0]],
                           "d_e": [[15.0, 0.0], [0.0, 15.0]],
                           "dls_damping": 0.01, "speed_filter": 200.0, "speed_source": "motor",
-                          "max_accel": 1.0,
+                          "max_accel": 0.3, "speed_fraction": 0.8,
                           "geometry": as_dict(RDHT2_GEO)},
               "axis": [a1, a2]}
     return ArmPreset(name="rdht2", seed="003", joints=(p1, p2), geometry=RDHT2_GEO,

@@ -282,15 +282,17 @@ def test_passive_at_the_end_effector_port(seed: int) -> None:
     assert worst < 0.05 * wmax, (worst, wmax)
 
 
-def _step_speed(deg: tuple[float, float], dx: float, dy: float) -> tuple[float, Rig]:
-    """A Cartesian step of (dx, dy) m from ``deg`` under limits.load_speed = 0.4 rad/s: the
-    HIL's true end-effector speed at its peak, over the ISO limit of the contact point."""
-    rig = Rig(pose(deg), tables={"limits": {"load_speed": 0.4}})
+def _step_speed(deg: tuple[float, float], dx: float, dy: float, load_speed: float = 0.4,
+                load_encoder: bool = True, seconds: float = 2.5) -> tuple[float, Rig]:
+    """A Cartesian step of (dx, dy) m from ``deg`` under ``limits.load_speed``: the HIL's true
+    end-effector speed at its peak, over the ISO limit of the contact point."""
+    rig = Rig(pose(deg), tables={"limits": {"load_speed": load_speed},
+                                 "loop": {"use_load_encoder": load_encoder}})
     rig.run(0.3)
     rig.sp.x += dx
     rig.sp.y += dy
     worst = 0.0
-    for _ in range(2500):
+    for _ in range(round(seconds / rig.plant.tick_dt)):
         p = rig.x.p_e
         rig.tick()
         v = math.hypot(rig.x.p_e[0] - p[0], rig.x.p_e[1] - p[1]) / rig.plant.tick_dt
@@ -302,13 +304,13 @@ def _step_speed(deg: tuple[float, float], dx: float, dy: float) -> tuple[float, 
 
 def test_cartesian_reference_keeps_the_iso_speed_of_the_contact_point() -> None:
     """limits.load_speed = 0.4 rad/s caps each axis's ISO limit: the contact point may move at
-    min(0.4 * 0.64, 0.4 * 0.32) m/s; a 12 cm step's reference is shaped under it. Over the
-    limit the governor sets P_0 = P_e + K_e^-1 D_e v_ref (the arm keeps its lag); resetting
-    P_0 to P_e instead made a 4 Hz surge cycle, 1.17 x the limit on the HIL truth. Now
-    1.08 x."""
+    min(0.4 * 0.64, 0.4 * 0.32) m/s. A 12 cm step: the reference tops out at 0.8 of it
+    (``speed_fraction``) under 0.3 m/s^2, and the arm's true speed peaks at 0.81 x the limit
+    (1.17 x with 0.995, 1 m/s^2, the critically damped tracker and the P_0 = P_e backstop)."""
     ratio, rig = _step_speed((20.0, 80.0), -0.12, 0.0)
     assert rig.ctl.v_lim == pytest.approx(0.4 * 0.32)
-    assert ratio < 1.1, ratio
+    assert rig.ctl.v_max == pytest.approx(0.8 * 0.4 * 0.32)
+    assert ratio <= 1.05, ratio
 
 
 def _step_cases(n: int, seed: int) -> list[tuple[tuple[float, float], float, float]]:
@@ -327,15 +329,24 @@ def _step_cases(n: int, seed: int) -> list[tuple[tuple[float, float], float, flo
     return out
 
 
-@pytest.mark.parametrize("case", _step_cases(4, 7))
-def test_iso_speed_over_seeded_steps(case: tuple[tuple[float, float], float, float]) -> None:
-    """The true contact-point speed over seeded steps stays under 1.3 x the ISO limit, no
-    fault (1.28 x worst over 8 seeds of ``_step_cases(8, 7)``; the old P_0 = P_e backstop
-    reached the 1.5 x overspeed fault on the fourth of these). The units' motors stick below
-    the feedforward's dead zone (1 rad/s, above the 0.4 rad/s cap) and surge when their torque
-    loops break them free; the law's D_e cannot brake that to 1.05 x."""
-    ratio, _ = _step_speed(*case)
-    assert ratio < 1.3, (case, ratio)
+@pytest.mark.parametrize("k", range(4))
+def test_iso_speed_over_seeded_steps(k: int) -> None:
+    """The true contact-point speed over seeded steps (alternately with and without the joint
+    encoders) stays within 1.05 x the ISO limit, no fault: worst 1.011 x over the 16 of
+    ``_step_cases(16, 7)`` with them, 1.005 x without. Before (top speed 0.995, 1 m/s^2,
+    P_0 = P_e over the limit): 1.1 to 1.43 x, and the 1.5 x overspeed fault on the fourth."""
+    ratio, _ = _step_speed(*_step_cases(4, 7)[k], load_encoder=k % 2 == 0)
+    assert ratio <= 1.05, (k, ratio)
+
+
+@pytest.mark.parametrize("k", [1, 4])
+def test_slow_iso_limit_is_not_a_false_overspeed(k: int) -> None:
+    """load_speed = 0.2 rad/s (0.064 m/s at the end effector): the links' speed from the motor
+    encoders less the sensed twist (eq. 5) holds these steps without the overspeed fault that
+    the 4096-count joint encoders' quantisation raised. Below the feedforward's dead zone the
+    units stick and surge: 1.14 x the limit at worst over ``_step_cases(8, 7)``."""
+    ratio, _ = _step_speed(*_step_cases(5, 7)[k], load_speed=0.2, seconds=4.0)
+    assert ratio < 1.2, (k, ratio)
 
 
 # --- refusals and safe stops -------------------------------------------------------------------
@@ -354,6 +365,7 @@ def test_indefinite_stiffness_is_refused_in_one_line(k_e: list[list[float]], eig
                                          ({"d_e": [[0.0, 0.0], [0.0, 5.0]]}, "eigenvalue 0 "),
                                          ({"k_e": [[1.0, 0.0]]}, "2x2"),
                                          ({"dls_damping": 0.0}, "dls_damping"),
+                                         ({"speed_fraction": 1.2}, "speed_fraction"),
                                          ({"gain": 1.0}, "opspace.gain")])
 def test_bad_opspace_tables_are_refused(table: dict[str, Any], what: str) -> None:
     with pytest.raises(ConfigError, match=what):

@@ -3,16 +3,19 @@
     T_s = G_r(theta) - J^T(theta) F_s,   F_s = K_e (P_e - P_0) + D_e J theta'
 
 K_e, D_e symmetric positive definite (eq. 20; refused otherwise), P_0 the Cartesian reference
-shaped from the set point so that the end effector's speed stays under the ISO/TS 15066 limit
-of the configured body regions (``firmware_py.safety``), theta' from the joint angle (or,
-``speed_source = "motor"``, the motor angle) through the high-pass of eq. 21. Each joint's
-T_s goes through that axis's torque loop when its ``[controller]`` names one (seed 003's
-filtered PID, eq. 13, 14), else it is commanded as current with the axis's friction
-feedforward (eq. 3). Each axis's observer estimates its joint's
-external torque; the Cartesian force F_hat = J^-T tau_hat is solved by damped least squares
-near the stretched-arm singularity. A collision on any joint stops the reference for every
-axis; a fault on any axis, or a non-finite value anywhere, is a safe stop of every axis
-(FAULT, i_q = 0).
+shaped from the set point (a speed profile to the goal under ``max_accel``, topping out at
+``speed_fraction`` of the ISO/TS 15066 limit of the configured body regions,
+``firmware_py.safety``); an arm measured over 1.02 x that limit gets P_0 = P_e + K_e^-1 D_e
+v_ref, so F_s = D_e (J theta' - v_ref) brakes it, and over 1.5 x faults. theta' from the joint
+angle (or, ``speed_source = "motor"``, the motor angle) through the high-pass of eq. 21. Each
+joint's T_s goes through that axis's torque loop when its ``[controller]`` names one (seed
+003's filtered PID, eq. 13, 14), else it is commanded as current with the axis's friction
+feedforward (eq. 3). Each axis's observer estimates its joint's external torque for collision
+detection; the Cartesian force F_hat = J^-T tau_hat, with tau_hat from the links'
+generalized-momentum observer (``firmware_py.observers.arm_momentum``), is solved by damped
+least squares near the stretched-arm singularity. A collision on any joint stops the reference
+for every axis; a fault on any axis, or a non-finite value anywhere, is a safe stop of every
+axis (FAULT, i_q = 0).
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ INF = math.inf
 FLOAT = REACTIONS.index("float")
 STOP = REACTIONS.index("stop_hold")
 REACH_MARGIN = 0.01  # m: the reference stays this far inside the reachable annulus
+LINEAR_ZONE = 1e-3  # m: the reference's speed to the goal is proportional within this of it
 LINK_KF = 50.0  # rad/s: eq. 21 on the joint encoders for the links' speed (the seed's k_f)
 
 
@@ -79,6 +83,7 @@ class OpSpaceConfig:
     # units' torque (their transmission mode then cannot draw energy from D_e)
     speed_source: Literal["joint", "motor"] = "joint"
     max_accel: float = 1.0  # m/s^2 of the Cartesian reference
+    speed_fraction: float = 0.995  # of the ISO speed limit, the reference's top speed
     geometry: ArmGeometry = field(default_factory=ArmGeometry)
 
     def __post_init__(self) -> None:
@@ -87,6 +92,8 @@ class OpSpaceConfig:
         require(0 < self.dls_damping <= 0.1, "opspace.dls_damping must be in (0, 0.1] m")
         require(0 < self.speed_filter <= 2000, "opspace.speed_filter must be in (0, 2000] rad/s")
         require(0 < self.max_accel <= 50, "opspace.max_accel must be in (0, 50] m/s^2")
+        require(0 < self.speed_fraction <= 1, "opspace.speed_fraction must be in (0, 1] of the "
+                "ISO speed limit")
 
     @classmethod
     def from_table(cls, table: dict[str, Any]) -> OpSpaceConfig:
@@ -186,10 +193,10 @@ class ArmController:
         # ISO/TS 15066 speed of the contact point (m/s): each axis's live link limit at its
         # contact radius; the lowest binds
         self.v_lim = min(live_speed_limit(a) * a.safety.contact_radius for a in axes)
-        self.v_max = 0.995 * self.v_lim  # shape just under it; the supervisor allows 2 % more
+        self.v_max = self.cfg.speed_fraction * self.v_lim  # the governor acts at 1.02 x
         self.supervisor_speed = 1.02 * self.v_lim
         self.a_max = self.cfg.max_accel
-        self.shaper_w = 2.0 * self.a_max / self.v_max
+        self.track_w = math.sqrt(self.a_max / LINEAR_ZONE)  # where k d meets sqrt(a_max d)
         self.r_min = abs(self.geo.l1 - self.geo.l2) + REACH_MARGIN
         self.r_max = self.geo.l1 + self.geo.l2 - REACH_MARGIN
         self.pos_lim = tuple((math.radians(a.limits.position_min_deg) - math.radians(5.0),
@@ -244,11 +251,15 @@ class ArmController:
         q = (q0, q1)
         m0, m1 = f0.motor_angle / a0.model.ratio, f1.motor_angle / a1.model.ratio
         s0, s1 = (m0, m1) if self.motor_speed else q
+        # the links' angles for their speed: eq. 5 on a unit that senses T_r (its motor encoder
+        # resolves what a 4096-count joint encoder quantises into a false overspeed)
+        e0 = m0 - f0.sensor_torque / a0.model.k_s if self.loops[0] is not None else q0
+        e1 = m1 - f1.sensor_torque / a1.model.k_s if self.loops[1] is not None else q1
         lf, vf = self.lfilter, self.vfilter
         if not x.ready:
-            x.vf = [lf.memory(q0), lf.memory(q1), vf.memory(s0), vf.memory(s1)]
+            x.vf = [lf.memory(e0), lf.memory(e1), vf.memory(s0), vf.memory(s1)]
         # eq. 21: the links' speed (ISO supervision, collision), and theta' of the law
-        dq = (lf.step(x.vf[0], q0), lf.step(x.vf[1], q1))
+        dq = (lf.step(x.vf[0], e0), lf.step(x.vf[1], e1))
         dl = (vf.step(x.vf[2], s0), vf.step(x.vf[3], s1))
         geo = self.geo
         p = arm.fk(geo, q)
@@ -322,7 +333,8 @@ class ArmController:
                     if self.reaction_code == FLOAT:
                         x.p_ref, x.v_ref = p, (0.0, 0.0)
 
-        # Cartesian reference: a critically damped tracker with speed and acceleration limits
+        # Cartesian reference: a speed profile to the goal under the speed and acceleration
+        # limits
         speed_limited = False
         if active:
             if x.reaction == 0:
@@ -332,9 +344,15 @@ class ArmController:
                 if r > self.r_max or r < self.r_min:  # keep the goal reachable
                     k = sat(r, self.r_min, self.r_max) / r if r > 0 else 0.0
                     gx, gy = (gx * k, gy * k) if r > 0 else (self.r_min, 0.0)
-                w = self.shaper_w
-                ax = w * w * (gx - x.p_ref[0]) + 2.0 * w * (ux - x.v_ref[0])
-                ay = w * w * (gy - x.p_ref[1]) + 2.0 * w * (uy - x.v_ref[1])
+                # toward the goal at the speed from which half of a_max stops there (linear
+                # within LINEAR_ZONE of it), plus the set point's own velocity
+                rx, ry = gx - x.p_ref[0], gy - x.p_ref[1]
+                d = math.hypot(rx, ry)
+                k = min(self.v_max, math.sqrt(self.a_max * d), self.track_w * d) / d \
+                    if d > 0.0 else 0.0
+                kv = 4.0 * self.track_w  # the speed loop: critically damped with k
+                ax = kv * (ux + k * rx - x.v_ref[0])
+                ay = kv * (uy + k * ry - x.v_ref[1])
                 an = math.hypot(ax, ay)
                 if an > self.a_max:
                     ax, ay = ax * self.a_max / an, ay * self.a_max / an
