@@ -49,8 +49,9 @@ def bus_config(args: argparse.Namespace) -> dict[str, Any] | None:
 def open_bus(config: dict[str, Any]) -> can.BusABC:
     """Open the bus; every failure becomes a one-line BusError."""
     try:
-        if config.get("interface") == "udp_multicast":
-            return MulticastBus(**{k: v for k, v in config.items() if k != "interface"})
+        if config.get("interface") == "udp_multicast":  # python-can's config rules, our class
+            loaded = can.util.load_config(config=dict(config))
+            return MulticastBus(**{k: v for k, v in loaded.items() if k != "interface"})
         return can.Bus(**config)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
         name = f"{config.get('interface')}:{config.get('channel')}"
