@@ -60,7 +60,7 @@ def test_records_survive_a_fault_mid_block(plant, cfg, tmp_path, monkeypatch) ->
     assert np.isfinite(d["true_load_angle"]).all()  # truth reached every row, the last too
 
 
-def test_demo_imports_no_scipy_signal_nor_matplotlib_before_it_plots(tmp_path) -> None:
+def test_demo_imports_no_scipy_fits_nor_filters_nor_matplotlib_before_it_plots(tmp_path) -> None:
     code = textwrap.dedent(f"""
         import sys
         import drive.cli.demo as demo
@@ -68,8 +68,8 @@ def test_demo_imports_no_scipy_signal_nor_matplotlib_before_it_plots(tmp_path) -
         seen = []
         plot = demo.plot_signals
         def spy(*args):
-            seen.extend(m for m in ("scipy.signal", "scipy.stats", "matplotlib")
-                        if m in sys.modules)
+            seen.extend(m for m in ("scipy.signal", "scipy.stats", "scipy.optimize",
+                                    "scipy.integrate", "matplotlib") if m in sys.modules)
             plot(*args)
         demo.plot_signals = spy
         assert main(["demo", "--out", {str(tmp_path)!r}]) == 0

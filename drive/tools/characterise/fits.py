@@ -12,6 +12,8 @@ Linear models are solved by bounded linear least squares (``scipy.optimize.lsq_l
 magnitudes >= 0), the Stribeck model by ``scipy.optimize.least_squares``. Standard errors come
 from the covariance s^2 (J^T J)^-1, s^2 = RSS/(n - k), with J the Jacobian at the solution (an
 unidentifiable direction gives inf). AIC = n ln(RSS/n) + 2k.
+
+scipy is imported where a fit runs: every command line builds its parser from these modules.
 """
 
 from __future__ import annotations
@@ -22,8 +24,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.integrate import cumulative_trapezoid
-from scipy.optimize import least_squares, lsq_linear
 
 from firmware_py.errors import JointsenseError
 from firmware_py.friction import FrictionParams
@@ -121,6 +121,7 @@ def _goodness(model: str, names: list[str], p: np.ndarray, se: np.ndarray, y: np
 
 def _linear(model: str, names: list[str], x: np.ndarray, y: np.ndarray,
             lower: list[float]) -> tuple[FitResult, np.ndarray]:
+    from scipy.optimize import lsq_linear
     n, k = x.shape
     if n <= k:
         raise FitError(f"{model}: {n} points cannot fit {k} parameters")
@@ -175,6 +176,7 @@ def fit_stribeck(w: Any, tau: Any, allow_dip: bool = False) -> FitResult:
     as in seed 002's own identification. Several starts over stribeck_speed
     (log-spaced in that range) guard against local minima; the lowest cost wins.
     """
+    from scipy.optimize import least_squares
     w, tau = _arr(w, tau)
     a = np.abs(w[w != 0])
     if a.size < 6:
@@ -435,6 +437,7 @@ def fit_inertia_step(t: Any, w: Any, tau: Any, tau_c: float | None = None) -> Fi
     the record (for example a step between two nonzero torques from a steady speed); otherwise
     give it (the Coulomb torque of the friction fit). Params: j, beta, tau_c, w0.
     """
+    from scipy.integrate import cumulative_trapezoid
     t, w, tau = _arr(t, w, tau)
     if t.size < 10 or np.any(np.diff(t) <= 0):
         raise FitError("inertia: t must be increasing with at least 10 samples")
@@ -529,6 +532,7 @@ def breakaway(t: Any, w: Any, tau: Any, *, noise: float | None = None, k: float 
     or a wide Stribeck curve the simulated error is about 1 %; a narrow Stribeck dip (stribeck
     speed of 0.5 to 2 rad/s at the motor) creeps invisibly first and reads 2 to 5 % high.
     """
+    from scipy.optimize import least_squares
     t, w, tau = _arr(t, w, tau)
     n = t.size
     if n < 20 or np.any(np.diff(t) <= 0):

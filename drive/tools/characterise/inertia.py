@@ -18,7 +18,6 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy.integrate import cumulative_trapezoid
 
 from drive.errors import UsageError
 from drive.tools.characterise import (
@@ -134,6 +133,8 @@ def main(args: argparse.Namespace) -> int:
     check_plausible("damping beta", results["beta"], lo=-1e-300, hi=1.0)
 
     def draw(fig: Any) -> None:
+        from scipy.integrate import cumulative_trapezoid
+
         ax = fig.add_subplot(111)
         for (t, w, tau), s in zip(recs, steps, strict=True):
             q = s.params
