@@ -38,6 +38,7 @@ INF = math.inf
 TAPER_S = 0.02  # s, time constant of the approach to the speed limit
 MODE_NAMES = ("disabled", "enabled", "running", "fault")
 REACTIONS = ("none", "compliant", "float", "stop_hold", "retract")
+RETRACT = REACTIONS.index("retract")
 STALL_MIN_SPEED = 0.1  # rad/s of reference speed below which a stall is not judged
 
 
@@ -246,12 +247,18 @@ class Controller:
         # (tau_d > 0 opposes positive motion, eq. 2.3); the estimate may not show it yet
         push = sign(x.ref_vel) if stalled and abs(tau_d_hat) <= thr else sign(tau_d_hat)
         if x.mode >= ENABLED and x.mode != FAULT:
-            if x.collision and not was and x.reaction == 0 and self.reaction_code:
+            # a retract heading into the side the estimate, over the threshold, pushes from (a
+            # false trigger's retract toward the body) starts again, away from it; a stall
+            # alone does not turn it (a clamp holds the link whichever way it retracts)
+            heading = sign(x.goal - theta_l) if x.reaction == RETRACT else 0.0
+            if x.collision and self.reaction_code and (
+                    (not was and x.reaction == 0)
+                    or (abs(tau_d_hat) > thr and sign(tau_d_hat) == heading != 0.0)):
                 x.reaction = self.reaction_code
                 x.reaction_ticks = 0
                 x.ref_vel = 0.0
                 x.ref_pos = theta_l
-                x.goal = theta_l - push * self.retract if x.reaction == 4 else theta_l
+                x.goal = theta_l - push * self.retract if x.reaction == RETRACT else theta_l
             elif x.reaction:
                 x.reaction_ticks += 1
                 if not x.collision and x.reaction_ticks >= self.release_ticks:

@@ -277,3 +277,19 @@ def test_a_mismatched_plant_does_not_false_trigger_the_rigid_observer() -> None:
     assert not row["false_trigger"] and row["passed"]
     low = replace(base, {"collision": {"accel_gain": 1.5}})
     assert campaign.run_case(case, low, png=False)["false_trigger"]
+
+
+def test_a_retract_that_a_false_trigger_sent_toward_the_body_turns_at_contact() -> None:
+    """hosm on mismatched plant 3 flags a collision 118 ms before the lower legs' clamp, and the
+    retract it starts heads for the device (434 N against the 260 N limit before the turn was
+    added). The contact's estimate, over the threshold from the side the retract heads to,
+    starts the retract again, away: the clamp stays within the limits, with margin. The false
+    trigger still fails the case."""
+    base = ControllerConfig()
+    case = next(c for c in campaign.build_cases(base, regions=["lower_legs"],
+                                                contacts=("device",), observers=["hosm"])
+                if c.id == "lower_legs-device-hosm-nom-mc3")
+    row = campaign.run_case(case, base, png=False)
+    assert row["false_trigger"]  # the path under test: a retract running when the body is met
+    assert row["checks"]["pass_rule"], row["notes"]
+    assert row["margins_pct"]["peak"] > 10.0 and row["margins_pct"]["quasi_static"] > 10.0

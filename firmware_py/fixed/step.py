@@ -255,14 +255,19 @@ class FixedCore:
         was = x.collision
         x.enabled_ticks = x.enabled_ticks + 1 if x.mode in (ENABLED, RUNNING) else 0
         abs_tau = -tau_d_hat if tau_d_hat < 0 else tau_d_hat
+        over = abs_tau > thr
         if x.enabled_ticks <= self.warmup_ticks:
             x.collision = False
-        elif abs_tau > thr:
+        elif over:
             x.collision = True
         elif abs_tau < self.release_level:
             x.collision = False
         if x.mode >= ENABLED and x.mode != FAULT:
-            if x.collision and not was and x.reaction == 0 and self.reaction_code:
+            push = 1 if tau_d_hat > 0 else -1 if tau_d_hat < 0 else 0
+            heading = (1 if x.goal > theta_l else -1 if x.goal < theta_l else 0) \
+                if x.reaction == 4 else 0
+            if x.collision and self.reaction_code and (  # as the float step
+                    (not was and x.reaction == 0) or (over and push == heading != 0)):
                 x.reaction = self.reaction_code
                 x.reaction_ticks = 0
                 x.ref_vel = 0
