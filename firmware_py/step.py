@@ -39,6 +39,7 @@ TAPER_S = 0.02  # s, time constant of the approach to the speed limit
 MODE_NAMES = ("disabled", "enabled", "running", "fault")
 REACTIONS = ("none", "compliant", "float", "stop_hold", "retract")
 RETRACT = REACTIONS.index("retract")
+TURN_TICKS = 5  # ticks a retract heads into the estimate's push before it turns
 STALL_MIN_SPEED = 0.1  # rad/s of reference speed below which a stall is not judged
 
 
@@ -105,6 +106,7 @@ class ControllerState:
     collision: bool = False
     reaction: int = 0
     reaction_ticks: int = 0
+    against_ticks: int = 0  # consecutive ticks a retract has headed into the estimate's push
     fault: int = 0
     acc_hold: float = 0.0  # |reference acceleration|, peak-held with a 50 ms decay
     enabled_ticks: int = 0  # ticks since enable; detection waits for the observer to settle
@@ -247,13 +249,16 @@ class Controller:
         # (tau_d > 0 opposes positive motion, eq. 2.3); the estimate may not show it yet
         push = sign(x.ref_vel) if stalled and abs(tau_d_hat) <= thr else sign(tau_d_hat)
         if x.mode >= ENABLED and x.mode != FAULT:
-            # a retract heading into the side the estimate, over the threshold, pushes from (a
-            # false trigger's retract toward the body) starts again, away from it; a stall
-            # alone does not turn it (a clamp holds the link whichever way it retracts)
+            # a retract heading into the side the estimate, over the threshold, pushes from
+            # for TURN_TICKS (a false trigger's retract meeting the body; the estimate's
+            # ringing after the retract's own kick is shorter) starts again, away from it; a
+            # stall alone does not turn it (a clamp holds the link whichever way it retracts)
             heading = sign(x.goal - theta_l) if x.reaction == RETRACT else 0.0
+            against = abs(tau_d_hat) > thr and sign(tau_d_hat) == heading != 0.0
+            x.against_ticks = x.against_ticks + 1 if against else 0
             if x.collision and self.reaction_code and (
-                    (not was and x.reaction == 0)
-                    or (abs(tau_d_hat) > thr and sign(tau_d_hat) == heading != 0.0)):
+                    (not was and x.reaction == 0) or x.against_ticks >= TURN_TICKS):
+                x.against_ticks = 0
                 x.reaction = self.reaction_code
                 x.reaction_ticks = 0
                 x.ref_vel = 0.0

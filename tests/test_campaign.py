@@ -282,9 +282,9 @@ def test_a_mismatched_plant_does_not_false_trigger_the_rigid_observer() -> None:
 def test_a_retract_that_a_false_trigger_sent_toward_the_body_turns_at_contact() -> None:
     """hosm on mismatched plant 3 flags a collision 118 ms before the lower legs' clamp, and the
     retract it starts heads for the device (434 N against the 260 N limit before the turn was
-    added). The contact's estimate, over the threshold from the side the retract heads to,
-    starts the retract again, away: the clamp stays within the limits, with margin. The false
-    trigger still fails the case."""
+    added). The contact's estimate, over the threshold from the side the retract heads to for
+    5 ticks, starts the retract again, away: the clamp stays within the limits, with margin.
+    The false trigger still fails the case."""
     base = ControllerConfig()
     case = next(c for c in campaign.build_cases(base, regions=["lower_legs"],
                                                 contacts=("device",), observers=["hosm"])
@@ -293,3 +293,17 @@ def test_a_retract_that_a_false_trigger_sent_toward_the_body_turns_at_contact() 
     assert row["false_trigger"]  # the path under test: a retract running when the body is met
     assert row["checks"]["pass_rule"], row["notes"]
     assert row["margins_pct"]["peak"] > 10.0 and row["margins_pct"]["quasi_static"] > 10.0
+
+
+def test_the_estimate_ringing_after_a_retract_kick_does_not_turn_it() -> None:
+    """medob on mismatched plant 4 clamps the neck: the retract's own kick makes the estimate
+    ring past the threshold for a few ticks from the side it heads to. Turning on that (before
+    the 5-tick persistence) sent the link back into the device three times and the release
+    took 0.59 s; the case passes."""
+    base = ControllerConfig()
+    case = next(c for c in campaign.build_cases(base, regions=["neck"], contacts=("device",),
+                                                observers=["medob"])
+                if c.id == "neck-device-medob-nom-mc4")
+    row = campaign.run_case(case, base, png=False)
+    assert row["passed"], row["notes"]
+    assert row["margins_pct"]["release"] > 10.0

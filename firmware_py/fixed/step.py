@@ -50,6 +50,7 @@ from firmware_py.modes import (
 from firmware_py.observers import resolved_kind
 from firmware_py.step import (
     TAPER_S,
+    TURN_TICKS,
     Command,
     Controller,
     Feedback,
@@ -114,6 +115,7 @@ class FixedState:
     collision: bool = False
     reaction: int = 0
     reaction_ticks: int = 0
+    against_ticks: int = 0
     fault: int = 0
     acc_hold: int = 0  # ACC_L
     enabled_ticks: int = 0
@@ -266,8 +268,11 @@ class FixedCore:
             push = 1 if tau_d_hat > 0 else -1 if tau_d_hat < 0 else 0
             heading = (1 if x.goal > theta_l else -1 if x.goal < theta_l else 0) \
                 if x.reaction == 4 else 0
+            against = over and push == heading != 0
+            x.against_ticks = x.against_ticks + 1 if against else 0
             if x.collision and self.reaction_code and (  # as the float step
-                    (not was and x.reaction == 0) or (over and push == heading != 0)):
+                    (not was and x.reaction == 0) or x.against_ticks >= TURN_TICKS):
+                x.against_ticks = 0
                 x.reaction = self.reaction_code
                 x.reaction_ticks = 0
                 x.ref_vel = 0
