@@ -94,9 +94,11 @@ def test_demo_in_real_time_across_processes(tmp_path) -> None:
         assert abs(report["final_position_error_deg"]) < 0.3
         late = report["late_ticks"]  # the HIL's own tick timing (TickScheduler)
         from drive.cli.demo import REALTIME_TAIL_S
+        from hil.server import WARMUP_TICKS
 
-        # the HIL's own ticks: the demo, and the tail it runs past the controller
-        assert late["ticks"] == 5000 + round(1000 * REALTIME_TAIL_S)
+        # the HIL's own wall-clock ticks: the demo and the tail it runs past the controller,
+        # less the lockstep warm-up before the clock starts
+        assert late["ticks"] == 5000 + round(1000 * REALTIME_TAIL_S) - WARMUP_TICKS
         assert 0.0 <= late["on_time_pct"] <= 100.0
         assert late["late_max_us"] >= late["late_p99_us"] >= late["late_p50_us"] >= 0.0
     else:
