@@ -119,6 +119,7 @@ def test_small_campaign_on_the_process_pool(tmp_path) -> None:
     assert {c.contact for c in cases} == {"free", "device"}
     out = campaign.run_campaign(base, tmp_path, cases, workers=2)
     assert out["summary"]["cases"] == 2
+    assert 0.0 < out["summary"]["floors"]["lpf_dob"] < base.collision.threshold  # calibrated
     text = (tmp_path / "report.md").read_text()
     assert "| case | speed |" in text
     for c in cases:
@@ -307,3 +308,15 @@ def test_the_estimate_ringing_after_a_retract_kick_does_not_turn_it() -> None:
     row = campaign.run_case(case, base, png=False)
     assert row["passed"], row["notes"]
     assert row["margins_pct"]["release"] > 10.0
+
+
+def test_the_campaign_calibrates_only_the_floors_the_config_does_not_name() -> None:
+    """A configured floor (a commissioned model.toml's) is kept; the others come from the
+    commissioning rule on the nominal plant's free move, hosm's far above its noise-free
+    observers'."""
+    base = replace(ControllerConfig(), {"collision": {"floors": {"lpf_dob": 2.5}}})
+    cfg = campaign.calibrated(base, ["lpf_dob", "hosm", "lpf_dob"])
+    floors = cfg.collision.floors
+    assert floors["lpf_dob"] == 2.5 and set(floors) == {"lpf_dob", "hosm"}
+    assert 5.0 < floors["hosm"] < 40.0
+    assert campaign.calibrated(cfg, ["hosm"]) is cfg  # nothing left to calibrate

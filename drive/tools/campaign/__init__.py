@@ -29,6 +29,7 @@ from drive.report import headless_pyplot
 from drive.scenario import Scenario
 from drive.sim import run_in_process
 from drive.tools.cluster import connect
+from drive.tools.commission.floors import calibrate_floors
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import ConfigError
 from firmware_py.iso15066 import (
@@ -81,6 +82,17 @@ def campaign_config(base: ControllerConfig) -> ControllerConfig:
     col = dataclasses.replace(base.collision, reaction="retract",
                               release_s=max(base.collision.release_s, RECORD_AFTER_S + 0.2))
     return dataclasses.replace(base, collision=col)
+
+
+def calibrated(base: ControllerConfig, observers: Iterable[str]) -> ControllerConfig:
+    """``base`` with a detection floor for every observer it names none for, by the
+    commissioning rule (``drive.tools.commission.floors``) on a free move of the nominal
+    plant: no floor is read off the campaign's own cases."""
+    missing = [o for o in dict.fromkeys(observers) if o not in base.collision.floors]
+    if not missing:
+        return base
+    floors = calibrate_floors(campaign_config(base), PlantParams(), missing)
+    return replace(base, {"collision": {"floors": {**base.collision.floors, **floors}}})
 
 
 def case_config(base: ControllerConfig, case: Case) -> ControllerConfig:
@@ -528,13 +540,16 @@ def to_json(rows: list[dict[str, Any]], summary: dict[str, Any]) -> dict[str, An
 def run_campaign(base: ControllerConfig, out: Path | None, cases: list[Case],
                  workers: int | None = None, scheduler: str | None = None,
                  progress: Progress | None = None) -> dict[str, Any]:
-    """Run ``cases`` and write the report under ``out``; the JSON summary."""
+    """Run ``cases`` with the calibrated floors (``calibrated``) and write the report under
+    ``out``; the JSON summary, which names the floors used."""
     t0 = time.perf_counter()
+    base = calibrated(base, (c.observer for c in cases))
     rows = run_cases(cases, base, workers, scheduler, png=out is not None, progress=progress)
     wall = time.perf_counter() - t0
     where = f"Dask scheduler {scheduler}" if scheduler else \
         f"{workers or os.cpu_count() or 1} processes ({os.cpu_count()} cores)"
     summary = summarise(rows, wall, where)
+    summary["floors"] = dict(base.collision.floors)
     if out is not None:
         summary["report"] = str(write_report(out, rows, summary))
     return to_json(rows, summary)
