@@ -124,6 +124,18 @@ def collector_paused() -> Iterator[None]:
         gc.collect()
 
 
+def cpu_list(cpus: set[int]) -> str:
+    """``cpus`` as ``--cpus`` takes them: ``0,1``."""
+    return ",".join(map(str, sorted(cpus)))
+
+
+def split_cpus() -> tuple[set[int], set[int]] | None:
+    """(controller's, HIL's) CPUs for a controller and a HIL that both spin or wake at every
+    tick: the first and the last; None on a single CPU."""
+    n = os.cpu_count() or 1
+    return ({0}, {n - 1}) if n > 1 else None
+
+
 def set_realtime(priority: int | None, cpus: set[int] | None) -> str:
     """Ask for SCHED_FIFO at ``priority`` and CPU affinity ``cpus`` for this process.
 
@@ -136,7 +148,7 @@ def set_realtime(priority: int | None, cpus: set[int] | None) -> str:
             raise UsageError(f"--cpus must name CPUs in 0..{have - 1}")
         try:
             os.sched_setaffinity(0, cpus)
-            notes.append(f"pinned to CPU {','.join(map(str, sorted(cpus)))}")
+            notes.append(f"pinned to CPU {cpu_list(cpus)}")
         except OSError as exc:
             notes.append(f"CPU affinity not allowed here ({exc.strerror}); running on any CPU")
     if priority is not None:

@@ -28,6 +28,7 @@ from drive.bus import MULTICAST_CHANNEL
 from drive.errors import BusError
 from drive.loop import ControlLoop
 from drive.scenario import demo
+from drive.schedule import cpu_list, split_cpus
 from drive.sim import run_in_process
 from drive.tools.bench.step import OBSERVERS, profile_bus_load, recorded_feedback
 from firmware_py.config import ControllerConfig
@@ -180,9 +181,11 @@ def realtime(ns: Namespace, rate_hz: int, seconds: float, tmp: Path,
     rt_hil: tuple[str, ...] = ()
     rt_ctl: tuple[str, ...] = ()
     if rt_priority is not None:
-        last = str((os.cpu_count() or 1) - 1)
-        rt_hil = ("--rt-priority", str(rt_priority), "--cpus", last)
-        rt_ctl = ("--rt-priority", str(rt_priority), "--cpus", "0")
+        rt_hil = rt_ctl = ("--rt-priority", str(rt_priority))
+        if (split := split_cpus()) is not None:
+            ctl_cpus, hil_cpus = split
+            rt_hil += ("--cpus", cpu_list(hil_cpus))
+            rt_ctl += ("--cpus", cpu_list(ctl_cpus))
     hil = subprocess.Popen(ns.cmd("hil", *BUS, "--plant", str(pf), "--duration", str(seconds),
                                   "--realtime", *rt_hil), stderr=subprocess.PIPE, text=True)
     try:
