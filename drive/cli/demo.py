@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -17,7 +16,7 @@ from drive.errors import BusError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import arm_demo, demo
-from drive.schedule import add_realtime_arguments, set_realtime
+from drive.schedule import add_realtime_arguments, cpu_list, set_realtime, split_cpus
 from drive.sim import run_controller_on_bus, run_in_process
 from firmware_py.config import ControllerConfig, SystemConfig, load_system, system_from_mapping
 from firmware_py.controllers import sensors_missing
@@ -92,11 +91,7 @@ def main(args: argparse.Namespace) -> int:
         cfgs.append(c)
         plants.append(p)
     system = replace(system, axes=tuple(cfgs))
-    out = out_dir(args.out)
-    config = bus_config(args)
-    if config is None and args.realtime:
-        raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
-    rt = realtime_split(args)
+    out, config, rt = outputs_and_bus(args)
     timing = None
     if config is None:
         result = run_in_process(plants, system, scenario, out)
@@ -125,11 +120,7 @@ def arm_main(args: argparse.Namespace) -> int:
     system = replace(system, axes=tuple(c for c, _ in axes))
     params = replace(params, joints=tuple(p for _, p in axes))
     nodes = [c.loop.node_id for c in system.axes]
-    out = out_dir(args.out)
-    config = bus_config(args)
-    if config is None and args.realtime:
-        raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
-    rt = realtime_split(args)
+    out, config, rt = outputs_and_bus(args)
     timing = None
     if config is None:
         result = run_in_process(params.joints, system, scenario, out,
@@ -147,19 +138,27 @@ def arm_main(args: argparse.Namespace) -> int:
     return finish(out, loop, scenario, wall, missed, describe(config), clock, trips, timing)
 
 
+def outputs_and_bus(args: argparse.Namespace) -> tuple[Path, dict | None, list[str]]:
+    """The output folder, the named bus (None: in-process) and the HIL process's real-time
+    flags (``realtime_split``)."""
+    out = out_dir(args.out)
+    config = bus_config(args)
+    if config is None and args.realtime:
+        raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
+    return out, config, realtime_split(args)
+
+
 def realtime_split(args: argparse.Namespace) -> list[str]:
     """Apply ``--rt-priority``/``--cpus`` to the controller and return the HIL process's
     flags: with a priority and no ``--cpus``, on two CPUs or more, the controller takes the
     first CPU and the HIL the last (both spin or wake at every tick)."""
     if args.rt_priority is None and args.cpus is None:
         return []
-    cpus = args.cpus
-    hil_cpus = cpus
-    n = os.cpu_count() or 1
-    if cpus is None and n > 1:
-        cpus, hil_cpus = {0}, {n - 1}
+    cpus = hil_cpus = args.cpus
+    if cpus is None and (split := split_cpus()) is not None:
+        cpus, hil_cpus = split
     rt = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
-    rt += [] if hil_cpus is None else ["--cpus", ",".join(map(str, sorted(hil_cpus)))]
+    rt += [] if hil_cpus is None else ["--cpus", cpu_list(hil_cpus)]
     granted = set_realtime(args.rt_priority, cpus)
     print(f"jointsense demo: controller: {granted}")
     return rt
