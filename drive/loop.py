@@ -126,10 +126,12 @@ class ControlLoop:
     lost feedback or a refused state on any axis takes torque off every axis. ``cfg`` is one
     axis's ``ControllerConfig`` or a ``SystemConfig``. ``scheduler`` paces the set points on
     the host's clock (profiles whose drive answers each command instead of sending feedback on
-    its own clock); lockstep runs pass None."""
+    its own clock); lockstep runs pass None. ``scratch``: ``out_dir`` is scratch space for a
+    caller that reads the signals back (``record.spilled_table``): no CSV, no bus log."""
 
     def __init__(self, bus: can.BusABC, cfg: ControllerConfig | SystemConfig,
-                 scenario: Any, out_dir: Path | None = None, scheduler: Any = None) -> None:
+                 scenario: Any, out_dir: Path | None = None, scheduler: Any = None,
+                 scratch: bool = False) -> None:
         system = cfg if isinstance(cfg, SystemConfig) else SystemConfig(base=cfg)
         system = replace(system, axes=tuple(for_profile(c) for c in system.axes))
         self.system = system
@@ -188,8 +190,9 @@ class ControlLoop:
         arm = system.opspace_kind
         self.signals = SignalRecorder(
             out_dir / "signals.csv", system.names if self.n > 1 else ("",),
-            ARM_COLS if arm else (), ARM_TRUTH_COLS if arm else ()) if out_dir else None
-        self.buslog = BusRecorder(out_dir / "bus.log") if out_dir else None
+            ARM_COLS if arm else (), ARM_TRUTH_COLS if arm else (),
+            csv=not scratch) if out_dir else None
+        self.buslog = BusRecorder(out_dir / "bus.log") if out_dir and not scratch else None
         self._received: list[tuple[can.Message, float]] = []  # to log, (frame, time)
 
     def _setpoints(self) -> tuple[tuple[Setpoint, ...] | None, Any, Any]:

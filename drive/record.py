@@ -16,7 +16,7 @@ import struct
 from array import array
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import can
 
@@ -49,24 +49,42 @@ def columns(names: tuple[str, ...] = ("",), extra: tuple[str, ...] = ()) -> tupl
     return ("tick", "t", *(f"{p}_{c}" if p else c for p in names for c in AXIS_COLS), *extra)
 
 
+def _header(csv_path: Path) -> list[str]:
+    return csv_path.read_text().split(_EOL, 1)[0].split(",")
+
+
 def spilled_rows(csv_path: Path) -> int:
     """Rows a running recorder has spilled so far (0 before it has started)."""
     spill = csv_path.with_suffix(".bin")
     try:
-        width = csv_path.read_text().split(_EOL, 1)[0].count(",") + 1
-        return spill.stat().st_size // (8 * width)
+        return spill.stat().st_size // (8 * len(_header(csv_path)))
     except OSError:
         return 0
+
+
+def spilled_table(csv_path: Path) -> Any:
+    """The rows spilled beside ``csv_path`` (a scratch recorder's, or a run killed outright)
+    as a numpy record array named by the CSV header; a torn last row is left out."""
+    import numpy as np
+
+    names = _header(csv_path)
+    raw = np.fromfile(csv_path.with_suffix(".bin"), dtype=np.float64)
+    rows = raw[:raw.size - raw.size % len(names)].reshape(-1, len(names))
+    return np.rec.fromarrays(rows.T, names=names)
 
 
 class SignalRecorder:
     """signals.csv; the truth of a tick is filled in when its frames arrive.
 
     ``names``: one prefix per axis (``("",)``: one axis, today's columns); ``extra``: columns
-    the loop gives at each tick, ``extra_truth``: columns the runner fills like the truth."""
+    the loop gives at each tick, ``extra_truth``: columns the runner fills like the truth.
+    ``csv=False`` (scratch records, read back with ``spilled_table``): close leaves the
+    header and ``signals.bin`` and formats nothing."""
 
     def __init__(self, path: Path, names: tuple[str, ...] = ("",),
-                 extra: tuple[str, ...] = (), extra_truth: tuple[str, ...] = ()) -> None:
+                 extra: tuple[str, ...] = (), extra_truth: tuple[str, ...] = (),
+                 csv: bool = True) -> None:
+        self._csv = csv
         cols = columns(names, extra + extra_truth)
         self._spill_path = path.with_suffix(".bin")
         self._f: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
@@ -154,6 +172,9 @@ class SignalRecorder:
             return
         self._write()
         self._spill.close()
+        if not self._csv:
+            self._f.close()
+            return
         n, ints = self._n, self._ints
         with open(self._spill_path, "rb") as spill:
             while True:

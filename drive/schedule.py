@@ -106,13 +106,16 @@ def _quantile(sorted_values: list[float], q: float) -> float:
 
 
 @contextlib.contextmanager
-def collector_paused() -> Iterator[None]:
+def collector_paused(collect: bool = True) -> Iterator[None]:
     """Python's cyclic garbage collector off for a run of ticks, and what exists before it
     frozen out of every later collection. Its pauses land inside ticks (measured here across
     processes at 2 kHz: generation 0 and 1 up to 5 ms, generation 2 68 ms); the loop's own
-    garbage is acyclic and freed by reference counting. One full collection runs after."""
+    garbage is acyclic and freed by reference counting. A full collection runs before and
+    after; ``collect=False`` (lockstep, where no pause can land in a tick) skips both, 40 ms
+    each in a campaign worker."""
     was = gc.isenabled()
-    gc.collect()
+    if collect:
+        gc.collect()
     gc.freeze()
     gc.disable()
     try:
@@ -121,7 +124,8 @@ def collector_paused() -> Iterator[None]:
         gc.unfreeze()
         if was:
             gc.enable()
-        gc.collect()
+        if collect:
+            gc.collect()
 
 
 def cpu_list(cpus: set[int]) -> str:

@@ -6,6 +6,7 @@ one tick at a time, so a run is bit-identical every time."""
 from __future__ import annotations
 
 import contextlib
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -18,6 +19,7 @@ from drive.bus import open_bus, virtual_pair
 from drive.errors import ConfigError, Terminated
 from drive.loop import ControlLoop
 from drive.profiles import profile_class
+from drive.record import spilled_table
 from drive.schedule import collector_paused
 from firmware_py.config import ControllerConfig, SystemConfig
 from hil.params import PlantParams
@@ -76,9 +78,11 @@ def make_hil(bus: can.BusABC, plants: Sequence[PlantParams], system: SystemConfi
 def run_in_process(plant: PlantParams | Sequence[PlantParams],
                    cfg: ControllerConfig | SystemConfig, scenario: Any,
                    out_dir: Path | None = None, trace: bool = False,
-                   hil: Callable[[can.BusABC], HilGroup] | None = None) -> RunResult:
-    """Run ``scenario`` in lockstep; records go to ``out_dir`` when given. ``plant``: one per
-    axis (or one for all); ``hil`` builds a coupled HIL (an arm) on the HIL's bus instead."""
+                   hil: Callable[[can.BusABC], HilGroup] | None = None,
+                   scratch: bool = False) -> RunResult:
+    """Run ``scenario`` in lockstep; records go to ``out_dir`` when given (``scratch``: only
+    the signals, spilled for ``run_signals``). ``plant``: one per axis (or one for all);
+    ``hil`` builds a coupled HIL (an arm) on the HIL's bus instead."""
     system = cfg if isinstance(cfg, SystemConfig) else SystemConfig(base=cfg)
     plants = axis_plants(plant, system)
     n_ticks = round(scenario.duration_s * plants[0].simulation.loop_hz)
@@ -86,11 +90,11 @@ def run_in_process(plant: PlantParams | Sequence[PlantParams],
     ticks = 0
     try:
         sim = hil(hil_bus) if hil is not None else make_hil(hil_bus, plants, system, trace)
-        loop = ControlLoop(ctl_bus, system, scenario, out_dir)
+        loop = ControlLoop(ctl_bus, system, scenario, out_dir, scratch=scratch)
         loop.set_check_rates(False)  # lockstep: the wall clock means nothing
         truth = getattr(sim, "truth", None) if loop.signals is not None else None
         t0 = time.perf_counter()
-        with collector_paused():
+        with collector_paused(collect=False):  # lockstep: no pause to keep out of a tick
             try:
                 loop.hello()
                 sim.poll(0.0)
@@ -118,6 +122,16 @@ def run_in_process(plant: PlantParams | Sequence[PlantParams],
         hil_bus.shutdown()
     return RunResult(loop=loop, hil=sim, wall_s=wall, sim_s=ticks / plants[0].simulation.loop_hz,
                      trace=sim.trace)
+
+
+def run_signals(plant: PlantParams | Sequence[PlantParams],
+                cfg: ControllerConfig | SystemConfig, scenario: Any, trace: bool = False,
+                hil: Callable[[can.BusABC], HilGroup] | None = None) -> tuple[RunResult, Any]:
+    """A lockstep run whose signals a tool reads and throws away: (the result, the signals
+    as a numpy record array with ``signals.csv``'s columns); no CSV or bus log is written."""
+    with tempfile.TemporaryDirectory(prefix="jointsense-run-") as d:
+        res = run_in_process(plant, cfg, scenario, Path(d), trace=trace, hil=hil, scratch=True)
+        return res, spilled_table(Path(d) / "signals.csv")
 
 
 def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig,

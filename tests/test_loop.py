@@ -17,7 +17,7 @@ from drive.loop import ControlLoop
 from drive.protocol import NodeProtocol
 from drive.record import COMMAND_COLS
 from drive.scenario import demo, hold
-from drive.sim import run_in_process
+from drive.sim import run_in_process, run_signals
 from hil.server import FAULT, HilDrive
 
 PROTO = NodeProtocol(1)
@@ -179,6 +179,19 @@ def test_records_survive_an_interrupt(plant, cfg, tmp_path, monkeypatch) -> None
     rows = (tmp_path / "signals.csv").read_text().splitlines()
     assert len(rows) == 1 + 699  # header + every tick stepped before the interrupt
     assert (tmp_path / "bus.log").read_text().count("\n") > 699 * 3
+
+
+def test_scratch_signals_equal_the_csv_a_recorded_run_writes(plant, cfg, tmp_path) -> None:
+    # the tools' in-memory read (no CSV, no bus log) against the CSV, the same tick for tick
+    sc = hold(0.3, 10.0)
+    run_in_process(plant, cfg, sc, tmp_path)
+    csv = np.genfromtxt(tmp_path / "signals.csv", delimiter=",", names=True)
+    _, table = run_signals(plant, cfg, sc)
+    assert table.dtype.names == csv.dtype.names
+    assert len(table) == len(csv) == 300
+    for name in csv.dtype.names:
+        np.testing.assert_array_equal(table[name], csv[name], err_msg=name)
+    assert np.isnan(table["true_tau_d"]).sum() < 2  # the truth is attached, not left blank
 
 
 def test_hil_process_ends_when_no_controller_comes_or_it_stops(plant, buses) -> None:

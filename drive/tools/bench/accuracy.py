@@ -14,7 +14,6 @@ import concurrent.futures
 import math
 import os
 import statistics
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +23,7 @@ import numpy as np
 from drive.errors import UsageError
 from drive.report import headless_pyplot
 from drive.scenario import Scenario
-from drive.sim import run_in_process
+from drive.sim import run_signals
 from drive.tools.commission.floors import calibrate_floors
 from firmware_py.config import ControllerConfig
 from firmware_py.tomlconf import replace
@@ -258,9 +257,7 @@ class Run:
 
 def run(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario) -> Run:
     """Run one scenario in lockstep and read back the signals."""
-    with tempfile.TemporaryDirectory(prefix="jointsense-bench-") as d:
-        res = run_in_process(scenario.plant_params(plant), cfg, scenario, Path(d), trace=True)
-        data = np.genfromtxt(Path(d) / "signals.csv", delimiter=",", names=True)
+    res, data = run_signals(scenario.plant_params(plant), cfg, scenario, trace=True)
     truth = np.asarray(res.trace, float)
     sub = plant.simulation.substeps
     t10k = np.arange(truth.size) / (plant.simulation.loop_hz * sub)

@@ -14,15 +14,13 @@ peak: the ramps left out). Seed 003's anchor is its closed-loop force tracking (
 from __future__ import annotations
 
 import statistics
-import tempfile
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from drive.scenario import arm_demo
-from drive.sim import run_in_process
+from drive.sim import run_signals
 from firmware_py.config import system_from_mapping
 from firmware_py.tomlconf import replace as override
 from hil.presets import arm_preset
@@ -51,10 +49,8 @@ def run_case(name: str, phase: float, load_encoder: bool) -> dict[str, Any]:
     system = replace(system, axes=tuple(override(c, {"loop": {"use_load_encoder": load_encoder}})
                                         for c in system.axes))
     nodes = [c.loop.node_id for c in system.axes]
-    with tempfile.TemporaryDirectory() as tmp:
-        r = run_in_process(params.joints, system, scenario, Path(tmp),
-                           hil=lambda bus: arm_group(bus, params, nodes))
-        d = np.genfromtxt(Path(tmp) / "signals.csv", delimiter=",", names=True)
+    r, d = run_signals(params.joints, system, scenario,
+                       hil=lambda bus: arm_group(bus, params, nodes))
     true = np.hypot(d["true_fx"], d["true_fy"])
     err = np.hypot(d["fx_hat"] - d["true_fx"], d["fy_hat"] - d["true_fy"])
     on = true > CONTACT_N

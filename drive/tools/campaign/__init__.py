@@ -15,7 +15,6 @@ import io
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ import numpy as np
 from drive.errors import UsageError
 from drive.report import headless_pyplot
 from drive.scenario import Scenario
-from drive.sim import run_in_process
+from drive.sim import run_signals
 from drive.tools.cluster import connect
 from drive.tools.commission.floors import calibrate_floors
 from firmware_py.config import ControllerConfig
@@ -185,9 +184,7 @@ def run_case(case: Case, base: ControllerConfig, png: bool = True) -> dict[str, 
     cpu0 = time.process_time()
     cfg = case_config(base, case)
     sc, plant, limit = scenario_for(case, cfg)
-    with tempfile.TemporaryDirectory(prefix="jointsense-case-") as tmp:
-        res = run_in_process(plant, cfg, sc, out_dir=Path(tmp), trace=True)
-        sig = np.genfromtxt(Path(tmp) / "signals.csv", delimiter=",", names=True)
+    res, sig = run_signals(plant, cfg, sc, trace=True)
     rec = force_record(res.trace, plant)
     area = cfg.safety.contact_area_cm2
     verdict = judge(rec, area)

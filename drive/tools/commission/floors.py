@@ -19,15 +19,13 @@ the observer's built-in floor.
 from __future__ import annotations
 
 import math
-import tempfile
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 
 from drive.errors import ConfigError
 from drive.scenario import Scenario
-from drive.sim import run_in_process
+from drive.sim import run_signals
 from firmware_py.config import ControllerConfig
 from firmware_py.step import Controller
 from firmware_py.tomlconf import replace
@@ -74,9 +72,7 @@ def calibrate_floors(cfg: ControllerConfig, plant: PlantParams,
             if kind in requested:
                 raise
             continue  # an observer the joint's sensors cannot feed (medob, motor encoder only)
-        with tempfile.TemporaryDirectory(prefix="jointsense-floors-") as d:
-            run_in_process(plant, c, scenario, Path(d))
-            data = np.genfromtxt(Path(d) / "signals.csv", delimiter=",", names=True)
+        data = run_signals(plant, c, scenario)[1]
         m = data["t"] >= SETTLE_S
         floors[kind] = residual_floor(data["cmd_tau_d_hat"][m], data["cmd_threshold"][m] - base)
     return floors
