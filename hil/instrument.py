@@ -36,9 +36,13 @@ class ForceRecord:
         return float(self.f.max()) if self.f.size else 0.0
 
     def after(self, t0: float) -> float:
-        """The largest force at t >= t0 (0 when the record ends before t0)."""
+        """The largest force the reaction to a detection at t0 lets build: the maximum at
+        t >= t0, from the end of a fall already under way at t0 (the impact's own rebound,
+        which no command sent at t0 changes); 0 when the record ends before t0."""
         late = self.f[self.t >= t0]
-        return float(late.max()) if late.size else 0.0
+        rising = np.flatnonzero(np.diff(late) >= 0.0)  # the fall at t0 ends at the first rise
+        start = int(rising[0]) if rising.size else late.size - 1
+        return float(late[start:].max()) if late.size else 0.0
 
     def released_at(self, t0: float, level: float) -> float | None:
         """First time >= t0 from which the force stays at or below ``level``; None if never."""

@@ -19,7 +19,7 @@ from firmware_py.iso15066 import LinkGeometry, body_region, effective_mass, regi
 from firmware_py.safety import clamp_speed_limit, clamping_config, live_limits, live_speed_limit
 from firmware_py.step import Controller
 from firmware_py.tomlconf import replace
-from hil.instrument import CollisionTestDevice, force_record, judge
+from hil.instrument import CollisionTestDevice, ForceRecord, force_record, judge
 from hil.params import PlantParams
 
 
@@ -320,3 +320,16 @@ def test_the_campaign_calibrates_only_the_floors_the_config_does_not_name() -> N
     assert floors["lpf_dob"] == 2.5 and set(floors) == {"lpf_dob", "hosm"}
     assert 5.0 < floors["hosm"] < 40.0
     assert campaign.calibrated(cfg, ["hosm"]) is cfg  # nothing left to calibrate
+
+
+@pytest.mark.parametrize(("force", "expected"), [
+    ((0, 50, 80, 120, 90, 100), 120.0),  # rising at detection: everything after it counts
+    ((373, 207, 60, 17, 40, 113, 90), 113.0),  # the impact's rebound under way: from its end
+    ((207, 150, 60, 0, 0, 0), 0.0),  # the force only falls after detection
+])
+def test_force_after_detection_skips_only_a_fall_under_way(force, expected) -> None:
+    t = np.arange(len(force) + 2) * 1e-4
+    rec = ForceRecord(t=t, f=np.array((500.0, 400.0, *force)), region="thighs_knees",
+                      contact_start_s=0.0)
+    assert rec.after(2e-4) == expected
+    assert rec.after(1.0) == 0.0  # the record ends before the detection
