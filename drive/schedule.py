@@ -24,7 +24,9 @@ class TickScheduler:
     """Wake at ``t0 + k * period_s`` for k = 1, 2, ...; counts late and missed ticks.
 
     A tick is late when it wakes more than ``tolerance_s`` (default a tenth of the period)
-    after its deadline, and missed when it wakes a whole period or more after it."""
+    after its deadline. A wake-up a whole period or more late (a stall) has overrun the
+    deadlines in between: they are missed and skipped, so the next wake-up is the next grid
+    point to come, not a burst of catch-up ticks that no peer could answer in time."""
 
     def __init__(self, period_s: float, clock: Callable[[], float] = time.perf_counter,
                  sleep: Callable[[float], None] = time.sleep, spin_s: float = 2e-4,
@@ -75,17 +77,18 @@ class TickScheduler:
         now = clock()
         while now < deadline:  # the last spin_s by spinning
             now = clock()
-        self.ticks += 1
         lateness = now - deadline
         self._lateness.append(lateness)
         if lateness > self.tolerance:
             self.late += 1
-        if lateness >= self.period:
-            self.missed += 1
+        skipped = int(lateness // self.period)  # grid points the stall overran
+        self.missed += skipped
+        self.ticks += 1 + skipped
         return lateness
 
     def stats(self) -> dict[str, float]:
-        """on_time_pct, late_p50_us, late_p99_us, late_max_us, missed (and ticks, late)."""
+        """on_time_pct, late_p50_us, late_p99_us, late_max_us, missed (skipped deadlines), and
+        ticks (wake-ups) and late."""
         n = len(self._lateness)
         if n == 0:
             return {"ticks": 0, "on_time_pct": math.nan, "late_p50_us": math.nan,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import itertools
 import os
 import random
 import weakref
@@ -46,25 +47,33 @@ def test_no_drift_over_a_million_ticks() -> None:
     assert st["on_time_pct"] == 100.0 and st["missed"] == 0 and st["ticks"] == 1_000_000
 
 
-def test_late_ticks_are_counted_and_do_not_shift_the_grid() -> None:
+def test_a_stall_skips_the_deadlines_it_overran_and_keeps_the_grid() -> None:
     fake = FakeClock()
-    sched = TickScheduler(1e-3, clock=fake.clock, sleep=fake.sleep)
+    period = 1e-3
+    sched = TickScheduler(period, clock=fake.clock, sleep=fake.sleep)
     sched.start()
     t0 = fake.t
+    wakes = []
     for k in range(1, 101):
         if k in (10, 50):
-            fake.t += 2.5e-3  # a stall: this tick wakes 1.5 ms late, the next ones on time
+            fake.t += 2.5e-3  # a stall: this wake-up is 1.5 ms late, past the next deadline
+        if k == 70:
+            fake.t += 1.4e-3  # a shorter one: late, but the next deadline still to come
         late = sched.wait()
+        wakes.append(fake.t)
         assert late >= 0.0
         if k in (10, 50):
             assert late > 1e-3
-        elif k not in (11, 12, 51, 52):
+        elif k == 70:
+            assert 3e-4 < late < 1e-3
+        else:  # no burst after a stall: the next wake-up is on the grid
             assert late < 2.1e-5
-    assert fake.t == pytest.approx(t0 + 0.1, abs=2.1e-5)
+    # the grid is kept: wake-up 100 is grid point 102 (two deadlines skipped)
+    assert fake.t == pytest.approx(t0 + 0.102, abs=2.1e-5)
+    assert min(b - a for a, b in itertools.pairwise(wakes)) > 0.4 * period
     st = sched.stats()
-    # the stalled ticks are missed (a period late), the ones after them late but caught up
-    assert st["missed"] == 2 and st["late"] == 4
-    assert st["on_time_pct"] == pytest.approx(96.0)
+    assert st["missed"] == 2 and st["late"] == 3 and st["ticks"] == 100
+    assert st["on_time_pct"] == pytest.approx(97.0)
     assert st["late_max_us"] > 1000.0 and st["late_p50_us"] < 21.0
 
 
