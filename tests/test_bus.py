@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import struct
 from collections import deque
 
-from drive.bus import _EchoFilter
+import can
+import pytest
+from can.interfaces.udp_multicast.utils import pack_message
+
+from drive.bus import MulticastBus, _EchoFilter
 
 
 class LoopbackGroup:
@@ -25,7 +30,29 @@ class LoopbackGroup:
         self.queue.append(data)
 
     def recv(self, timeout: float | None = None):
+        self.waits += 1
         return (self.queue.popleft(), ("127.0.0.1", 43113), 0.0) if self.queue else None
+
+    waits = 0  # reads that went through python-can's select
+
+
+class StampedGroup(LoopbackGroup):
+    """The same group with the kernel's receive stamps: its queue is also readable at once."""
+
+    timestamp_nanosecond = True
+    max_buffer = 4096
+    received_ancillary_buffer_size = 32
+    received_timestamp_struct = "@ll"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._socket = self
+
+    def recvmsg(self, bufsize: int, ancbufsize: int, flags: int = 0):
+        if not self.queue:
+            raise BlockingIOError
+        stamp = struct.pack("@ll", 1700000000, 250_000_000)
+        return self.queue.popleft(), [(1, 35, stamp)], 0, ("127.0.0.1", 43113)
 
 
 def test_own_frames_are_dropped_and_the_peers_kept_in_order() -> None:
@@ -55,3 +82,38 @@ def test_a_lost_echo_is_forgotten_after_the_depth() -> None:
         pass
     sock.peer(b"lost")  # four frames later the filter no longer waits for that echo
     assert bus.recv(0.0)[0] == b"lost"
+
+
+def test_a_queued_datagram_is_read_at_once_with_its_kernel_stamp() -> None:
+    sock = StampedGroup()
+    bus = _EchoFilter(sock)
+    bus.send(b"mine")
+    sock.peer(b"peer")
+    data, _, stamp = bus.recv(0.01)
+    assert data == b"peer" and stamp == pytest.approx(1700000000.25)
+    assert sock.waits == 0  # no select for a datagram already there
+    assert bus.recv(0.0) is None and sock.waits == 1  # an empty queue waits python-can's way
+
+
+def _bus_on(group: LoopbackGroup) -> MulticastBus:
+    bus = MulticastBus.__new__(MulticastBus)  # the receive path alone, on a fake group
+    bus._multicast = _EchoFilter(group)
+    bus._can_protocol = can.CanProtocol.CAN_20
+    return bus
+
+
+def test_the_bus_unpacks_the_python_can_wire_format_and_refuses_garbage() -> None:
+    sock = StampedGroup()
+    bus = _bus_on(sock)
+    sent = can.Message(arbitration_id=0x181, data=bytes(range(8)), is_extended_id=False)
+    sock.peer(pack_message(sent))
+    msg, filtered = bus._recv_internal(0.0)
+    assert not filtered and msg.equals(sent, timestamp_delta=None)
+    assert msg.timestamp == pytest.approx(1700000000.25)
+    for junk in (b"\xff\x00garbage", pack_message(sent)[:-3], b""):
+        sock.peer(junk)
+        with pytest.raises(can.CanOperationError, match="could not unpack"):
+            bus._recv_internal(0.0)
+    fd = can.Message(arbitration_id=0x181, data=bytes(12), is_fd=True, is_extended_id=False)
+    sock.peer(pack_message(fd))
+    assert bus._recv_internal(0.0) == (None, False)  # an FD frame on a classic bus is dropped
