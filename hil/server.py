@@ -39,8 +39,8 @@ class DriveStatus:
     watchdog_ticks: int = 20  # configured timeout in ticks
     countdown: int = 20  # ticks left before the watchdog trips
     watchdog_trips: int = 0
-    missed: int = 0  # commands that missed their tick or were invalid
-    uncommanded: int = 0  # ticks that ended without a valid command of their own
+    missed: int = 0  # commands that missed their enabled tick or were invalid
+    uncommanded: int = 0  # enabled ticks that ended without a valid command of their own
     bad_frames: int = 0
     heartbeat: int = 0
     started: bool = False  # a controller has said hello (lockstep start)
@@ -222,7 +222,7 @@ class HilDrive:
             self.deaf = True
             self.pending = None
             st.fed = False
-        if self.pending is None:
+        if self.pending is None and st.state == ENABLED:  # a disabled stage expects none
             st.missed += 1
             st.uncommanded += 1
         if st.fed:

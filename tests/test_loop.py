@@ -145,6 +145,23 @@ def test_watchdog_latches_a_fault_until_an_explicit_clear(plant, buses) -> None:
     hil.poll(0.0)
     assert hil.status.state != FAULT and hil.status.faults == 0
 
+def test_only_an_enabled_stage_counts_missed_commands(plant, buses) -> None:
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, plant, 1)
+    for _ in range(30):  # disabled (before enable, or after the controller's goodbye)
+        hil.publish()
+        hil.poll(0.0)
+        hil.advance()
+    assert hil.status.missed == hil.status.uncommanded == 0
+    ctl_bus.send(_control(1))
+    hil.poll(0.0)
+    for _ in range(5):  # enabled, and no set point comes
+        hil.publish()
+        hil.poll(0.0)
+        hil.advance()
+    assert hil.status.missed == hil.status.uncommanded == 5
+
+
 def test_corrupted_setpoints_are_not_applied(plant, buses) -> None:
     hil = HilDrive(buses[1], plant, 1)
     data = bytearray(PROTO.setpoint(5.0, 0))
