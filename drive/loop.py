@@ -45,6 +45,7 @@ class LoopStats:
     undecodable: int = 0  # datagrams or frames no decoder could take (foreign, short, garbage)
     foreign: int = 0  # frames on IDs that are neither the drives' nor the HIL's
     missing_ticks: int = 0  # consecutive drive ticks without complete feedback (in-process)
+    stale: int = 0  # real time: feedback a period old when complete, skipped unanswered
     fault_tick: int = -1
 
 
@@ -194,6 +195,8 @@ class ControlLoop:
             csv=not scratch) if out_dir else None
         self.buslog = BusRecorder(out_dir / "bus.log") if out_dir and not scratch else None
         self._received: list[tuple[can.Message, float]] = []  # to log, (frame, time)
+        self._stale_s = 0.0  # feedback this old (s) when complete is stale; 0: not judged
+        self._wall = time.time  # the clock bus frames are stamped on
 
     def _setpoints(self) -> tuple[tuple[Setpoint, ...] | None, Any, Any]:
         """(per-joint set points or None, the first one or the arm's Cartesian set point,
@@ -247,9 +250,26 @@ class ControlLoop:
             self._log(msg)
 
     def set_check_rates(self, on: bool) -> None:
-        """Judge the drives' cyclic rates on the wall clock (off in lockstep)."""
+        """Judge the drives' cyclic rates, and the age of their feedback, on the wall clock
+        (off in lockstep)."""
         for a in self.axes:
             a.client.profile.check_rates = on
+        self._stale_s = self.dt if on and self.scheduler is None else 0.0
+
+    def _stale(self, msg: can.Message) -> bool:
+        """Real time, drive's clock: the tick's feedback completed a period or more before
+        now (this process was held up), so the drive has moved on and would refuse the
+        answer. It is skipped, counted, and the next tick's feedback answered: answering a
+        backlog tick by tick keeps every answer late. A frame stamp off this host's wall
+        clock (some interfaces stamp in hardware time) is not judged."""
+        age = self._wall() - msg.timestamp
+        if not self._stale_s <= age < 1.0:
+            return False
+        for a in self.axes:
+            a.ready = False
+        self._waiting = self.n
+        self.stats.stale += 1
+        return True
 
     def hello(self) -> None:
         """Configure every drive and ask it to enable (with the configured watchdog)."""
@@ -374,7 +394,7 @@ class ControlLoop:
                 continue
             if msg is None:
                 return False
-            if self.on_frame(msg):
+            if self.on_frame(msg) and not (self._stale_s and self._stale(msg)):
                 break
         with interrupt.atomic():
             self._tick()

@@ -66,6 +66,7 @@ def summarise(loop: ControlLoop, scenario: Any, wall_s: float, missed: int,
     out.update({
         "ticks": stats.ticks,
         "missed_ticks": missed + stats.lost_ticks,
+        "stale_feedback": stats.stale,
         "wall_s": wall_s,
         "sim_s": sim_s,
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import math
+import time
 
 import can
 import numpy as np
@@ -160,6 +161,30 @@ def test_only_an_enabled_stage_counts_missed_commands(plant, buses) -> None:
         hil.poll(0.0)
         hil.advance()
     assert hil.status.missed == hil.status.uncommanded == 5
+
+
+def test_real_time_feedback_a_period_old_is_skipped_not_answered(plant, cfg, buses) -> None:
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, plant, 1)
+    loop = ControlLoop(ctl_bus, cfg, hold(1.0, 10.0))
+    loop.set_check_rates(True)  # real time, on the drive's clock
+    delay = {"s": 0.0}
+    loop._wall = lambda: time.time() + delay["s"]
+    loop.hello()
+    hil.poll(0.0)
+    answered = []
+    for k in range(6):
+        delay["s"] = 1.5 * cfg.dt if k in (2, 3) else 0.0  # held up for ticks 2 and 3
+        hil.publish()
+        answered.append(loop.service(0.0))
+        hil.poll(0.0)
+        assert (hil.pending is not None) == answered[-1]  # a skipped tick sends nothing
+        hil.advance()
+    assert answered == [True, True, False, False, True, True]
+    assert loop.stats.stale == 2 and loop.stats.lost_ticks == 2 and not loop.faulted
+    delay["s"] = -5.0  # a stamp on another clock than this host's is not judged
+    hil.publish()
+    assert loop.service(0.0) and loop.stats.stale == 2
 
 
 def test_corrupted_setpoints_are_not_applied(plant, buses) -> None:
