@@ -31,6 +31,7 @@ from drive.guard import FeedbackGuard, GuardState
 from drive.profiles import for_profile
 from drive.protocol import codec, database, truth_ids
 from drive.record import ARM_COLS, ARM_TRUTH_COLS, BusRecorder, SignalRecorder
+from drive.schedule import WARMUP_TICKS
 from firmware_py.config import ControllerConfig, SystemConfig
 from firmware_py.step import FAULT, Command, Feedback, JointGroup, Setpoint
 
@@ -260,10 +261,11 @@ class ControlLoop:
         """Real time, drive's clock: the tick's feedback completed a period or more before
         now (this process was held up), so the drive has moved on and would refuse the
         answer. It is skipped, counted, and the next tick's feedback answered: answering a
-        backlog tick by tick keeps every answer late. A frame stamp off this host's wall
-        clock (some interfaces stamp in hardware time) is not judged."""
+        backlog tick by tick keeps every answer late. Not judged: the first ``WARMUP_TICKS``
+        (cold code; a real-time HIL runs them in lockstep, waiting for every answer), and a
+        frame stamp off this host's wall clock (some interfaces stamp in hardware time)."""
         age = self._wall() - msg.timestamp
-        if not self._stale_s <= age < 1.0:
+        if self.stats.ticks < WARMUP_TICKS or not self._stale_s <= age < 1.0:
             return False
         for a in self.axes:
             a.ready = False

@@ -19,6 +19,10 @@ from collections.abc import Callable, Iterator
 
 from drive.errors import UsageError
 
+# a real-time run starts with this many lockstep ticks: both sides' first ticks run cold code
+# (measured across processes: the HIL's first publish 1.7 ms, its eighth 0.19 ms)
+WARMUP_TICKS = 50
+
 
 class TickScheduler:
     """Wake at ``t0 + k * period_s`` for k = 1, 2, ...; counts late and missed ticks.

@@ -18,7 +18,7 @@ import cantools
 
 from drive.errors import BusError, ConfigError
 from drive.protocol import database, saturating_encoder, truth_ids
-from drive.schedule import TickScheduler, collector_paused
+from drive.schedule import WARMUP_TICKS, TickScheduler, collector_paused
 from hil.drives import make_emulation
 from hil.faults import Injector
 from hil.params import PlantParams
@@ -41,6 +41,7 @@ class DriveStatus:
     watchdog_trips: int = 0
     missed: int = 0  # commands that missed their enabled tick or were invalid
     uncommanded: int = 0  # enabled ticks that ended without a valid command of their own
+    commanded: int = 0  # enabled ticks that ended with one
     bad_frames: int = 0
     heartbeat: int = 0
     started: bool = False  # a controller has said hello (lockstep start)
@@ -222,9 +223,12 @@ class HilDrive:
             self.deaf = True
             self.pending = None
             st.fed = False
-        if self.pending is None and st.state == ENABLED:  # a disabled stage expects none
-            st.missed += 1
-            st.uncommanded += 1
+        if st.state == ENABLED:  # a disabled stage expects no set point
+            if self.pending is None:
+                st.missed += 1
+                st.uncommanded += 1
+            else:
+                st.commanded += 1
         if st.fed:
             st.countdown = st.watchdog_ticks
         elif st.state == ENABLED and st.countdown > 0:
@@ -365,11 +369,6 @@ def arm_group(bus: can.BusABC, params: Any, nodes: Sequence[int],
                     truth=lambda: {"true_fx": state.f_ext[0], "true_fy": state.f_ext[1]})
 
 
-# the first ticks of both sides run cold code (measured across processes: the HIL's first
-# publish 1.7 ms, its eighth 0.19 ms): real time starts after this many lockstep ticks
-WARMUP_TICKS = 50
-
-
 def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
           start_timeout: float = 30.0, resend_s: float = 0.25) -> dict:
     """Run the HIL (one drive or a group) as its own process until ``duration_s`` of
@@ -379,7 +378,9 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     re-sent every ``resend_s`` in case a datagram was lost; with no set point for
     ``lockstep_timeout_s`` the controller is taken to be gone and the run ends with a
     BusError). Real time: after ``WARMUP_TICKS`` lockstep ticks, ticks follow the wall clock,
-    and a late command is counted as missed while the last one is held."""
+    and a late command is counted as missed while the last one is held. A real-time tick
+    takes set points until its deadline and is integrated after it, before the next
+    feedback: a set point just in time never delays the next tick's feedback."""
     group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
     sim = group.params.simulation
     n_ticks = round(duration_s * sim.loop_hz)
@@ -403,8 +404,8 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
                     msg = group.recv(left)
                     if msg is not None:
                         group.handle(msg)
-                group.advance()  # the tick's integration in its own slack, not after its end
-                sched.wait()  # sleep, then spin to the deadline
+                sched.wait()  # sleep, then spin to the deadline: the tick's set points are in
+                group.advance()
                 continue
             if group.expects_command:
                 waited = 0.0
@@ -422,6 +423,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     per = {d.node_id: _drive_stats(d) for d in group.drives}
     out: dict = {"ticks": n_ticks, "missed": sum(p["missed"] for p in per.values()),
                  "uncommanded": max(p["uncommanded"] for p in per.values()),
+                 "commanded": min(p["commanded"] for p in per.values()),
                  "wall_s": wall,
                  "watchdog_trips": sum(p["watchdog_trips"] for p in per.values()),
                  "watchdog_tripped": any(p["watchdog_tripped"] for p in per.values()),
@@ -455,6 +457,7 @@ def _drive_stats(d: HilDrive) -> dict:
     if d.last_command_tick >= 0 and not d.u.torque_on:
         after = 1e3 * max(0, d.last_off_tick - d.last_command_tick) / d.params.simulation.loop_hz
     return {"missed": d.status.missed, "uncommanded": d.status.uncommanded,
+            "commanded": d.status.commanded,
             "watchdog_trips": d.status.watchdog_trips,
             "watchdog_tripped": d.status.watchdog_trips > 0, "bad_frames": d.status.bad_frames,
             "torque_off_after_last_command_ms": after, "torque_off_tick": d.torque_off_tick,

@@ -94,7 +94,7 @@ def test_demo_in_real_time_across_processes(tmp_path) -> None:
         assert abs(report["final_position_error_deg"]) < 0.3
         late = report["late_ticks"]  # the HIL's own tick timing (TickScheduler)
         from drive.cli.demo import REALTIME_TAIL_S
-        from hil.server import WARMUP_TICKS
+        from drive.schedule import WARMUP_TICKS
 
         # the HIL's own wall-clock ticks: the demo and the tail it runs past the controller,
         # less the lockstep warm-up before the clock starts

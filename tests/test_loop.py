@@ -18,6 +18,7 @@ from drive.loop import ControlLoop
 from drive.protocol import NodeProtocol
 from drive.record import COMMAND_COLS
 from drive.scenario import demo, hold
+from drive.schedule import WARMUP_TICKS
 from drive.sim import run_in_process, run_signals
 from hil.server import FAULT, HilDrive
 
@@ -160,7 +161,13 @@ def test_only_an_enabled_stage_counts_missed_commands(plant, buses) -> None:
         hil.publish()
         hil.poll(0.0)
         hil.advance()
-    assert hil.status.missed == hil.status.uncommanded == 5
+    assert hil.status.missed == hil.status.uncommanded == 5 and hil.status.commanded == 0
+    for _ in range(3):  # set points again
+        hil.publish()
+        ctl_bus.send(_setpoint(PROTO.setpoint(0.5, hil.tick)))
+        hil.poll(0.0)
+        hil.advance()
+    assert hil.status.commanded == 3 and hil.status.uncommanded == 5
 
 
 def test_real_time_feedback_a_period_old_is_skipped_not_answered(plant, cfg, buses) -> None:
@@ -173,14 +180,15 @@ def test_real_time_feedback_a_period_old_is_skipped_not_answered(plant, cfg, bus
     loop.hello()
     hil.poll(0.0)
     answered = []
-    for k in range(6):
-        delay["s"] = 1.5 * cfg.dt if k in (2, 3) else 0.0  # held up for ticks 2 and 3
+    w = WARMUP_TICKS
+    for k in range(w + 6):  # held up at tick 10 (warm-up: answered) and at w + 2 and w + 3
+        delay["s"] = 1.5 * cfg.dt if k in (10, w + 2, w + 3) else 0.0
         hil.publish()
         answered.append(loop.service(0.0))
         hil.poll(0.0)
         assert (hil.pending is not None) == answered[-1]  # a skipped tick sends nothing
         hil.advance()
-    assert answered == [True, True, False, False, True, True]
+    assert answered == [True] * (w + 2) + [False, False, True, True]
     assert loop.stats.stale == 2 and loop.stats.lost_ticks == 2 and not loop.faulted
     delay["s"] = -5.0  # a stamp on another clock than this host's is not judged
     hil.publish()

@@ -207,9 +207,9 @@ def realtime(ns: Namespace, rate_hz: int, seconds: float, tmp: Path,
     # the HIL stops, and reports that; the HIL's figures stand
     ctl = "ok" if run.returncode == 0 else _why(run)
     return {"seconds": seconds, "ticks": ticks,
-            "on_time_pct": 100.0 * (ticks - stats["uncommanded"]) / ticks,
+            "on_time_pct": 100.0 * stats["commanded"] / ticks,  # after a fault: none
             "late_p50_us": t["late_p50_us"], "late_p99_us": t["late_p99_us"],
-            "late_max_us": t["late_max_us"], "missed": stats["uncommanded"],
+            "late_max_us": t["late_max_us"], "missed": ticks - stats["commanded"],
             "refused_or_missed": stats["missed"], "hil_ticks_on_time_pct": t["on_time_pct"],
             "watchdog_trips": stats["watchdog_trips"], "controller": ctl}
 
