@@ -378,9 +378,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     re-sent every ``resend_s`` in case a datagram was lost; with no set point for
     ``lockstep_timeout_s`` the controller is taken to be gone and the run ends with a
     BusError). Real time: after ``WARMUP_TICKS`` lockstep ticks, ticks follow the wall clock,
-    and a late command is counted as missed while the last one is held. A real-time tick
-    takes set points until its deadline and is integrated after it, before the next
-    feedback: a set point just in time never delays the next tick's feedback."""
+    and a late command is counted as missed while the last one is held."""
     group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
     sim = group.params.simulation
     n_ticks = round(duration_s * sim.loop_hz)
@@ -404,8 +402,8 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
                     msg = group.recv(left)
                     if msg is not None:
                         group.handle(msg)
-                sched.wait()  # sleep, then spin to the deadline: the tick's set points are in
-                group.advance()
+                group.advance()  # the tick's integration in its own slack, not after its end
+                sched.wait()  # sleep, then spin to the deadline
                 continue
             if group.expects_command:
                 waited = 0.0
