@@ -13,7 +13,6 @@ from typing import Any
 
 import can
 import can.cli
-import msgpack
 from can.interfaces.udp_multicast import UdpMulticastBus
 
 from drive.errors import BusError
@@ -126,25 +125,12 @@ class MulticastBus(UdpMulticastBus):
     its own frames, as ``receive_own_messages=False`` says (python-can 4.6 loops them back to
     the sender): they are dropped by their bytes before they are unpacked, which halves the
     datagrams a HIL and a controller each unpack per tick. A frame already queued is read at
-    once and unpacked in one step (measured here: 33 to 22 us a frame)."""
+    once, without a ``select``. python-can's own receive unpacks what the filter returns (a
+    datagram it cannot unpack is one ``CanOperationError``)."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._multicast = _EchoFilter(self._multicast)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        got = self._multicast.recv(timeout)
-        if not got:
-            return None, False
-        try:
-            fields = msgpack.unpackb(got[0], raw=False)
-            fields["timestamp"] = got[2]
-            msg = can.Message(check=True, **fields)
-        except Exception as exc:  # any datagram on the port: a clear error, counted by callers
-            raise can.CanOperationError("could not unpack received message") from exc
-        if msg.is_fd and self.protocol is not can.CanProtocol.CAN_FD:
-            return None, False
-        return msg, False
 
 
 class PairBus(can.BusABC):
