@@ -49,6 +49,7 @@ from firmware_py.modes import (
 )
 from firmware_py.observers import resolved_kind
 from firmware_py.step import (
+    RETRACT,
     TAPER_S,
     TURN_TICKS,
     Command,
@@ -267,7 +268,7 @@ class FixedCore:
         if x.mode >= ENABLED and x.mode != FAULT:
             push = 1 if tau_d_hat > 0 else -1 if tau_d_hat < 0 else 0
             heading = (1 if x.goal > theta_l else -1 if x.goal < theta_l else 0) \
-                if x.reaction == 4 else 0
+                if x.reaction == RETRACT else 0
             against = over and push == heading != 0
             x.against_ticks = x.against_ticks + 1 if against else 0
             if x.collision and self.reaction_code and (  # as the float step
@@ -277,7 +278,7 @@ class FixedCore:
                 x.reaction_ticks = 0
                 x.ref_vel = 0
                 x.ref_pos = theta_l
-                if x.reaction == 4:
+                if x.reaction == RETRACT:
                     away = self.retract if tau_d_hat > 0 else -self.retract if tau_d_hat else 0
                     x.goal = alu.sub(theta_l, away)
                 else:
