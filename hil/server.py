@@ -391,13 +391,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         warm = min(WARMUP_TICKS, n_ticks) if realtime else 0
         for k in range(n_ticks):
             group.publish()
-            if k < warm:  # real time starts after these lockstep ticks
-                _answers(group, sim.lockstep_timeout_s)
-                group.advance()
-                if k == warm - 1:
-                    sched.start()
-                continue
-            if realtime:
+            if realtime and k >= warm:  # real time starts after the warm-up's lockstep ticks
                 while not group.commanded(every=True) and (left := sched.remaining()) > 0:
                     msg = group.recv(left)
                     if msg is not None:
@@ -417,6 +411,8 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
                 while (msg := group.recv(0.0)) is not None:
                     group.handle(msg)
             group.advance()
+            if k == warm - 1:
+                sched.start()
         wall = time.perf_counter() - t0
     per = {d.node_id: _drive_stats(d) for d in group.drives}
     out: dict = {"ticks": n_ticks, "missed": sum(p["missed"] for p in per.values()),
@@ -434,18 +430,6 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     if realtime:
         out["timing"] = sched.stats()
     return out
-
-
-def _answers(group: HilGroup, timeout: float) -> None:
-    """Wait for this tick's set point of every drive."""
-    deadline = time.monotonic() + timeout
-    while not group.commanded(every=True):
-        left = deadline - time.monotonic()
-        msg = group.recv(left) if left > 0 else None
-        if msg is None:
-            raise BusError(f"no set point for {timeout:g} s at tick {group.tick}: the "
-                           "controller has stopped")
-        group.handle(msg)
 
 
 def _drive_stats(d: HilDrive) -> dict:
