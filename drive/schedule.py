@@ -140,6 +140,12 @@ def cpu_list(cpus: set[int]) -> str:
     return ",".join(map(str, sorted(cpus)))
 
 
+def realtime_flags(priority: int | None, cpus: set[int] | None) -> list[str]:
+    """``--rt-priority`` and ``--cpus`` for another jointsense process (none for None)."""
+    return ([] if priority is None else ["--rt-priority", str(priority)]) + \
+        ([] if cpus is None else ["--cpus", cpu_list(cpus)])
+
+
 def split_cpus() -> tuple[set[int], set[int]] | None:
     """(controller's, HIL's) CPUs for a controller and a HIL that both spin or wake at every
     tick: the first and the last; None on a single CPU."""

@@ -16,7 +16,7 @@ from drive.errors import BusError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import arm_demo, demo
-from drive.schedule import add_realtime_arguments, cpu_list, set_realtime, split_cpus
+from drive.schedule import add_realtime_arguments, realtime_flags, set_realtime, split_cpus
 from drive.sim import run_controller_on_bus, run_in_process
 from firmware_py.config import ControllerConfig, SystemConfig, load_system, system_from_mapping
 from firmware_py.controllers import sensors_missing
@@ -157,11 +157,9 @@ def realtime_split(args: argparse.Namespace) -> list[str]:
     cpus = hil_cpus = args.cpus
     if cpus is None and (split := split_cpus()) is not None:
         cpus, hil_cpus = split
-    rt = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
-    rt += [] if hil_cpus is None else ["--cpus", cpu_list(hil_cpus)]
     granted = set_realtime(args.rt_priority, cpus)
     print(f"jointsense demo: controller: {granted}")
-    return rt
+    return realtime_flags(args.rt_priority, hil_cpus)
 
 
 def hil_counts(hil: HilDrive | HilGroup) -> tuple[int, int]:

@@ -28,7 +28,7 @@ from drive.bus import MULTICAST_CHANNEL
 from drive.errors import BusError
 from drive.loop import ControlLoop
 from drive.scenario import demo
-from drive.schedule import cpu_list, split_cpus
+from drive.schedule import realtime_flags, split_cpus
 from drive.sim import run_in_process
 from drive.tools.bench.step import OBSERVERS, profile_bus_load, recorded_feedback
 from firmware_py.config import ControllerConfig
@@ -178,14 +178,12 @@ def realtime(ns: Namespace, rate_hz: int, seconds: float, tmp: Path,
     pf, cf = tmp / f"plant{rate_hz}.toml", tmp / f"ctl{rate_hz}.toml"
     pf.write_text(dumps(as_dict(plant)))
     cf.write_text(f"[loop]\nrate_hz = {float(rate_hz)}\n")
-    rt_hil: tuple[str, ...] = ()
-    rt_ctl: tuple[str, ...] = ()
+    rt_hil: list[str] = []
+    rt_ctl: list[str] = []
     if rt_priority is not None:
-        rt_hil = rt_ctl = ("--rt-priority", str(rt_priority))
-        if (split := split_cpus()) is not None:
-            ctl_cpus, hil_cpus = split
-            rt_hil += ("--cpus", cpu_list(hil_cpus))
-            rt_ctl += ("--cpus", cpu_list(ctl_cpus))
+        ctl_cpus, hil_cpus = split_cpus() or (None, None)
+        rt_hil = realtime_flags(rt_priority, hil_cpus)
+        rt_ctl = realtime_flags(rt_priority, ctl_cpus)
     hil = subprocess.Popen(ns.cmd("hil", *BUS, "--plant", str(pf), "--duration", str(seconds),
                                   "--realtime", *rt_hil), stderr=subprocess.PIPE, text=True)
     try:
