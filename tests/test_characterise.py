@@ -86,13 +86,26 @@ def test_backlash_and_cogging_on_the_hil(tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     out = run_json(capsys, ["characterise", "backlash", "--cycles", "2", "--out",
                             str(tmp_path), "--json", "--no-plot"])
-    assert abs(out["error_pct"]["backlash"]) < 15.0, out
+    assert abs(out["error_pct"]["backlash"]) < 10.0, out
     cog = tmp_path / "cog.toml"
     cog.write_text("[motor]\ncogging_amplitude = 0.004\n")
     out = run_json(capsys, ["characterise", "cogging", "--plant", str(cog), "--revs", "1",
                             "--out", str(tmp_path), "--json", "--no-plot"])
     assert out["results"]["cogging_periods"] == 84
     assert abs(out["error_pct"]["cogging_amplitude"]) < 10.0, out
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_a_small_backlash_is_not_read_large(seed: int, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """0.2x the default gap (the smallest of bench commission's draw), measurement noise as
+    the default: a flank chosen by the noisy torque read it 40 to 50 % large."""
+    plant = tmp_path / "plant.toml"
+    plant.write_text(f"[gearbox]\nbacklash = 5.8e-5\n[simulation]\nseed = {seed}\n")
+    out = run_json(capsys, ["characterise", "backlash", "--plant", str(plant), "--out",
+                            str(tmp_path), "--json", "--no-plot"])
+    assert abs(out["error_pct"]["backlash"]) < 10.0, out
+    assert abs(out["error_pct"]["k_s"]) < 2.0, out
 
 
 def test_resume_continues_an_interrupted_sweep(tmp_path: Path,

@@ -5,7 +5,8 @@ On the HIL the output is held by the HIL; on a real drive the user clamps it and
 reversing when the torque reaches +-``--torque``. Within one sweep direction the friction
 torque tau_f is constant, so the motor torque is tau_f + (K_s/i) (theta_M/i -+ b/2) on the two
 flanks (seed 000 eq. 2.4): the gap is crossed at tau = tau_f, and the two flank lines meet that
-torque i b apart in motor angle (``fit_backlash``), free of friction.
+torque i b apart in motor angle (``fit_backlash``), free of friction. The torque is the commanded
+current's, and each flank's samples are chosen by angle, not by the noisy torque.
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ MARGIN = 0.15  # of --torque: samples this far from the gap's friction torque ar
 REACH = 0.45  # of --torque: flank samples used, up to this far from the gap's torque
 SMOOTH = 25  # samples of the moving mean that sorts samples onto the flanks
 SETTLE_S = 0.05  # s after each reversal left out of the fit
+FOLLOW = 0.05  # of --torque: the measured current's largest mean distance from the command
+RESELECT = 2  # passes that select the flank samples by angle from the previous pass's line
 
 
 def register(subs: argparse._SubParsersAction) -> None:
@@ -76,10 +79,13 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any =
     at the sweep's speed (``friction``, the friction step's fit when commissioning), else the
     mode of the torque histogram (the torque stays there while the angle runs through the gap;
     not so where a soft flank outlasts a small gap); samples between
-    MARGIN and REACH times ``torque`` above or below g are on the + or - flank. A line
-    theta_M(tau) per flank, evaluated at g, gives the flank's contact angle; the gap between
-    them is i b. The first SETTLE_S after each reversal (stick and release) are left out."""
-    tau = model.kt * d["iq"]
+    MARGIN and REACH times ``torque`` above or below g are on the + or - flank, first by the
+    smoothed torque, then RESELECT times by angle through the last line. A line per flank,
+    evaluated at g, gives the flank's contact angle; the gap between them is i b. The first
+    SETTLE_S after each reversal (stick and release) are left out."""
+    # the commanded current: the current loop follows it within a fraction of a tick, and the
+    # measured current's noise would set the error of a small gap (+-15 % at 6e-5 rad)
+    tau, th = model.kt * d["iq_cmd"], d["motor_angle"]
     if cog is not None and cog.active:
         tau = tau - cogging_torque(cog, d["motor_angle"], d["motor_speed"])
     sel = np.convolve(tau, np.ones(SMOOTH) / SMOOTH, mode="same")  # selection only
@@ -89,6 +95,12 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any =
     since = idx - np.maximum.accumulate(np.where(turn, idx, 0))
     ok = ((d["phase"] == 1) & (np.sign(d["motor_speed"]) == s)
           & (since * np.median(np.diff(d["t"])) > SETTLE_S) & (np.abs(tau) < 0.97 * torque))
+    off = d["iq"] - d["iq_cmd"]
+    lag = max((abs(float(np.mean(off[ok & (s == sd)]))) for sd in (1.0, -1.0)
+               if (ok & (s == sd)).any()), default=0.0)
+    if model.kt * lag > FOLLOW * torque:
+        raise UsageError(f"backlash: the measured current stays {lag:.3g} A from the command "
+                         "on average: is the drive's current loop saturated?")
     gaps, slopes, r2s = [], [], []
     for sd in (1.0, -1.0):
         k = ok & (s == sd)
@@ -103,10 +115,16 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any =
         for lo, hi in ((g + MARGIN * torque, g + REACH * torque),
                        (g - REACH * torque, g - MARGIN * torque)):
             kk = k & (sel > lo) & (sel < hi)
-            if kk.sum() < 20:
-                raise UsageError("backlash: too few samples on a flank (raise --torque?)")
-            a, c = np.polyfit(d["motor_angle"][kk], tau[kk], 1)  # the angle is the exact one
-            res = tau[kk] - (a * d["motor_angle"][kk] + c)
+            for n in range(RESELECT + 1):
+                if kk.sum() < 20:
+                    raise UsageError("backlash: too few samples on a flank (raise --torque?)")
+                a, c = np.polyfit(th[kk], tau[kk], 1)  # the angle is the exact one
+                if not a > 0:
+                    raise UsageError("backlash: a flank's torque does not rise with the angle")
+                if n < RESELECT:  # the flank again, by angle: a selection on the noisy torque
+                    # flattens the line and moves its contact angle out (+40 % at 6e-5 rad)
+                    kk = k & (np.abs(th - ((lo + hi) / 2 - c) / a) < (hi - lo) / (2 * a))
+            res = tau[kk] - (a * th[kk] + c)
             r2s.append(1.0 - float(res @ res) / max(float(np.var(tau[kk]) * kk.sum()), 1e-300))
             at.append((g - c) / a)
             slopes.append(1.0 / a)
