@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
@@ -18,6 +20,21 @@ def cfg() -> ControllerConfig:
 @pytest.fixture
 def plant() -> PlantParams:
     return PlantParams()
+
+
+@pytest.fixture
+def netns() -> Iterator[Any]:
+    """A loopback-only network namespace for a test across processes (deleted afterwards);
+    under CI a missing capability fails the test instead of skipping it."""
+    from drive.tools.bench.loop import Namespace, netns_unavailable
+
+    why = netns_unavailable()
+    if why:
+        if os.environ.get("CI"):
+            pytest.fail(f"cross-process test cannot run in CI: {why}")
+        pytest.skip(why)
+    with Namespace() as ns:
+        yield ns
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:

@@ -78,29 +78,20 @@ def test_bad_arm_configs_are_one_line_and_exit_2(tmp_path, capsys, change, messa
     assert len(err) == 1 and message in err[0], err
 
 
-def test_arm_demo_across_processes_is_the_in_process_run(tmp_path, monkeypatch) -> None:
+def test_arm_demo_across_processes_is_the_in_process_run(tmp_path, monkeypatch, netns) -> None:
     """The controller and ``jointsense hil --arm`` as two processes in a namespace, lockstep:
     the same run as in-process, bit for bit (but the arm's force truth, which only the
     in-process HIL hands to the record)."""
-    from drive.tools.bench.loop import BUS, Namespace, netns_unavailable
-
-    why = netns_unavailable()
-    if why:
-        import os
-
-        if os.environ.get("CI"):
-            pytest.fail(f"cross-process test cannot run in CI: {why}")
-        pytest.skip(why)
     import drive.cli.demo as demo
+    from drive.tools.bench.loop import BUS
 
-    with Namespace() as ns:
-        script = (f"import dataclasses\nimport drive.cli.demo as d\nfrom drive.cli import main"
-                  f"\nfrom drive.scenario import arm_demo\nd.arm_demo = lambda: "
-                  f"dataclasses.replace(arm_demo(), duration_s=1.0)\nraise SystemExit(main("
-                  f"['demo', '--preset', 'rdht2', *{list(BUS)!r}, '--out', "
-                  f"{str(tmp_path / 'xp')!r}]))\n")
-        done = subprocess.run(["ip", "netns", "exec", ns.name, sys.executable, "-c", script],
-                              capture_output=True, text=True, timeout=300)
+    script = (f"import dataclasses\nimport drive.cli.demo as d\nfrom drive.cli import main"
+              f"\nfrom drive.scenario import arm_demo\nd.arm_demo = lambda: "
+              f"dataclasses.replace(arm_demo(), duration_s=1.0)\nraise SystemExit(main("
+              f"['demo', '--preset', 'rdht2', *{list(BUS)!r}, '--out', "
+              f"{str(tmp_path / 'xp')!r}]))\n")
+    done = subprocess.run(["ip", "netns", "exec", netns.name, sys.executable, "-c", script],
+                          capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
     report = json.loads((tmp_path / "xp" / "report.json").read_text())
     assert "separate process" in report["clock"] and report["ticks"] == 1000

@@ -149,27 +149,13 @@ def test_two_drives_on_one_node_are_refused_by_the_hil() -> None:
         b.shutdown()
 
 
-def _namespace_or_fail():
-    from drive.tools.bench.loop import Namespace, netns_unavailable
-
-    why = netns_unavailable()
-    if why:
-        import os
-
-        if os.environ.get("CI"):
-            pytest.fail(f"cross-process test cannot run in CI: {why}")
-        pytest.skip(why)
-    return Namespace()
-
-
-def test_two_axis_demo_across_processes_is_the_in_process_run(tmp_path) -> None:
+def test_two_axis_demo_across_processes_is_the_in_process_run(tmp_path, netns) -> None:
     from drive.tools.bench.loop import BUS
 
     cfg = _write(tmp_path, TWO)
-    with _namespace_or_fail() as ns:
-        done = subprocess.run(ns.cmd("demo", *BUS, "--config", str(cfg), "--out",
-                                     str(tmp_path / "xp")),
-                              capture_output=True, text=True, timeout=300)
+    done = subprocess.run(netns.cmd("demo", *BUS, "--config", str(cfg), "--out",
+                                 str(tmp_path / "xp")),
+                          capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
     report = json.loads((tmp_path / "xp" / "report.json").read_text())
     assert "separate process" in report["clock"] and report["ticks"] == 5000
@@ -178,7 +164,7 @@ def test_two_axis_demo_across_processes_is_the_in_process_run(tmp_path) -> None:
         tmp_path / "ip" / "signals.csv").read_bytes()
 
 
-def test_losing_a_node_across_processes_faults_both(tmp_path) -> None:
+def test_losing_a_node_across_processes_faults_both(tmp_path, netns) -> None:
     """Real time, two processes (SCHED_FIFO where allowed): node 2's emulation goes silent
     0.3 s in. Both drives have torque off within 10 ms of it; or, when this machine's load
     faulted the run earlier, both went off at that fault (by the controller's disable or each
@@ -187,16 +173,15 @@ def test_losing_a_node_across_processes_faults_both(tmp_path) -> None:
 
     cfg = _write(tmp_path, TWO)
     rt = ("--rt-priority", "50")
-    with _namespace_or_fail() as ns:
-        hil = subprocess.Popen(ns.cmd("hil", *BUS, "--nodes", "1,2", "--realtime",
-                                      "--duration", "1.5", "--start-timeout", "60",
-                                      "--inject", "kill_hil@0.3,node=2", *rt),
-                               stderr=subprocess.PIPE, text=True)
-        ctl = subprocess.run(ns.cmd("run", *BUS, "--config", str(cfg), "--position", "10",
-                                    "--duration", "1.0", "--start-timeout", "60", "--out",
-                                    str(tmp_path / "o"), *rt),
-                             capture_output=True, text=True, timeout=120)
-        err = hil.communicate(timeout=60)[1]
+    hil = subprocess.Popen(netns.cmd("hil", *BUS, "--nodes", "1,2", "--realtime",
+                                  "--duration", "1.5", "--start-timeout", "60",
+                                  "--inject", "kill_hil@0.3,node=2", *rt),
+                           stderr=subprocess.PIPE, text=True)
+    ctl = subprocess.run(netns.cmd("run", *BUS, "--config", str(cfg), "--position", "10",
+                                "--duration", "1.0", "--start-timeout", "60", "--out",
+                                str(tmp_path / "o"), *rt),
+                         capture_output=True, text=True, timeout=120)
+    err = hil.communicate(timeout=60)[1]
     assert "Traceback" not in ctl.stderr + err, ctl.stderr + err
     report = json.loads((tmp_path / "o" / "report.json").read_text())
     assert ctl.returncode == 3 and report["faults"]  # the loss is a fault, always
