@@ -270,3 +270,65 @@ def test_end_to_end_summary_counts_the_plants_and_names_the_misses() -> None:
     assert le["misses"] == [{"plant": 3, "best": "flex_kf",
                              "over_thesis": ["impact_torque_error_pct"]}]
     assert le["median_plant_meets_our_bar"]  # the median plant is a good one
+
+
+def test_replay_is_the_run_bit_for_bit() -> None:
+    """The floors replay every observer on one run's recorded feedback: for the observer that
+    ran, the replayed estimate and threshold are the recorded ones, bit for bit."""
+    from drive.sim import run_signals
+    from drive.tools.commission.floors import free_motion, replay
+
+    cfg = ControllerConfig()
+    scenario = free_motion(2.0)
+    data = run_signals(load_plant(), cfg, scenario)[1]
+    est, thr = replay(cfg, data, scenario)
+    assert np.array_equal(est, data["cmd_tau_d_hat"])
+    assert np.array_equal(thr, data["cmd_threshold"])
+    assert np.ptp(est[data["t"] > 0.5]) > 0.1  # the motion moved the estimate
+
+
+def _stored_steps(out: Path) -> None:
+    """Steps 1 to 6 as if already run on the default joint (their nominal values), so that a
+    rerun resumes at the floors."""
+    import json
+
+    cfg = ControllerConfig()
+    m, fr = cfg.model, cfg.friction
+    j_l = max(m.link_mass * m.link_length ** 2 / 3.0, m.link_mass * m.link_com ** 2)
+    results = {
+        "gravity": {"link_mass": m.link_mass, "gravity_gain_stderr": 1e-3},
+        "cogging": {"cogging_amplitude": 0.0, "rms_beyond_harmonic": 1e-4, "bins": 100,
+                    "cogging_periods": 84, "cogging_phase": 0.0},
+        "friction": {"coulomb": fr.coulomb, "viscous": fr.viscous, "model": "linear",
+                     "stderr": {"coulomb": 1e-5, "viscous": 1e-7}},
+        "stiction": {"stiction": fr.stiction, "stiction_std": 1e-4, "ramps": 4},
+        "inertia": {"j": m.j_m + j_l / m.ratio ** 2, "j_std": 1e-6, "steps": 3},
+        "backlash": {"backlash": m.backlash, "k_s": m.k_s, "backlash_std": 1e-6}}
+    for step, r in results.items():
+        (out / step).mkdir(parents=True)
+        (out / step / "result.json").write_text(json.dumps({"results": r}))
+
+
+def test_floors_on_a_bus_are_the_in_process_floors(tmp_path: Path, netns) -> None:
+    """`commission -i ... --lockstep` with `jointsense hil` in another process: the floors'
+    free motion runs once on the bus, its record is kept, and model.toml is the in-process
+    commissioning's, to the last digit."""
+    import shutil
+    import subprocess
+
+    from drive.tools.bench.loop import BUS
+
+    bus, local = tmp_path / "bus", tmp_path / "local"
+    _stored_steps(bus)
+    shutil.copytree(bus, local)
+    hil = subprocess.Popen(netns.cmd("hil", *BUS, "--duration", "3.5", "--start-timeout", "60"),
+                           stderr=subprocess.PIPE, text=True)
+    done = subprocess.run(netns.cmd("commission", *BUS, "--lockstep", "--out", str(bus),
+                                    "--floors-seconds", "3", "--no-plot"),
+                          capture_output=True, text=True, timeout=300)
+    err = hil.communicate(timeout=60)[1]
+    assert done.returncode == 0 and "Traceback" not in done.stderr + err, done.stderr + err
+    assert (bus / "floors" / "signals.csv").stat().st_size > 0
+    assert main(["commission", "--out", str(local), "--floors-seconds", "3", "--no-plot"]) == 0
+    text = (bus / "model.toml").read_text()
+    assert "[collision.floors]" in text and text == (local / "model.toml").read_text()

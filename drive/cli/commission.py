@@ -24,6 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-plot", action="store_true", help="no PNG per step")
     p.add_argument("--output-clamped", action="store_true",
                    help="on a real drive: the output is clamped for the backlash step")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the bus's drive is a lockstep HIL (jointsense hil): the floors' free "
+                        "motion runs tick by tick")
     p.add_argument("--floors-seconds", type=float, default=4.5,
                    help="length of the free motion that sets the detection floors (default 4.5)")
     p.set_defaults(func=main)
@@ -38,14 +41,11 @@ def main(args: argparse.Namespace) -> int:
     bus_cfg = bus_config(args)
     if bus_cfg is not None and args.plant:
         raise UsageError("--plant describes the HIL; it cannot be used with a named bus")
-    bus_argv = []
-    if bus_cfg is not None:
-        bus_argv = ["-i", str(bus_cfg["interface"])]
-        if bus_cfg.get("channel") is not None:
-            bus_argv += ["-c", str(bus_cfg["channel"])]
+    if args.lockstep and bus_cfg is None:
+        raise UsageError("--lockstep describes a HIL on a named bus (-i)")
     c = Commissioning(out=args.out, base=load_config(args.config), plant_file=args.plant,
-                      bus_argv=bus_argv, no_plot=args.no_plot, floors_s=args.floors_seconds,
-                      output_clamped=args.output_clamped)
+                      bus=bus_cfg, lockstep=args.lockstep, no_plot=args.no_plot,
+                      floors_s=args.floors_seconds, output_clamped=args.output_clamped)
     summary = commission(c)
     if args.json:
         print(json.dumps(summary, indent=2, allow_nan=False))

@@ -50,7 +50,8 @@ class Commissioning:
     out: Path
     base: ControllerConfig
     plant_file: str | None = None
-    bus_argv: list[str] = field(default_factory=list)
+    bus: dict[str, Any] | None = None  # the drive's bus (drive.bus.bus_config); None: the HIL
+    lockstep: bool = False  # the bus's peer is a lockstep HIL (the floors' free motion)
     no_plot: bool = False
     output_clamped: bool = False  # on a real drive: the output is clamped for the backlash step
     floors_s: float = 4.5
@@ -64,6 +65,15 @@ class Commissioning:
 
     def config(self) -> ControllerConfig:
         return from_mapping(ControllerConfig, self.model, "")
+
+    @property
+    def bus_argv(self) -> list[str]:
+        """The bus flags of a characterise subcommand."""
+        if self.bus is None:
+            return []
+        argv = ["-i", str(self.bus["interface"])]
+        return argv + (["-c", str(self.bus["channel"])] if self.bus.get("channel") is not None
+                       else [])
 
     def config_file(self) -> Path:
         """The model so far, as a config file for the next step."""
@@ -159,12 +169,13 @@ def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
         t0 = time.perf_counter()
         try:
             if step == "floors":
-                from drive.tools.commission.floors import calibrate_floors
+                from drive.tools.commission.floors import calibrate_floors, floors_on_bus
 
-                if c.bus_argv:
-                    raise StepRefused("floors: the free motion runs on the in-process HIL "
-                                      "only; calibrate on the drive with the HIL model")
-                out = {"results": calibrate_floors(c.config(), plant, seconds=c.floors_s)}
+                if c.bus is not None:
+                    out = {"results": floors_on_bus(c.config(), c.bus, c.floors_s,
+                                                    c.out / step, lockstep=c.lockstep)}
+                else:
+                    out = {"results": calibrate_floors(c.config(), plant, seconds=c.floors_s)}
             else:
                 out = _run_sub(_sub_argv(c, step))
         except JointsenseError as exc:
@@ -290,7 +301,7 @@ def summarise(c: Commissioning, plant: PlantParams) -> dict[str, Any]:
                            "notes": {s: r["results"].get("notes", []) for s, r in c.results.items()
                                      if isinstance(r.get("results"), dict)
                                      and r["results"].get("notes")}}
-    if not c.bus_argv:
+    if c.bus is None:
         truth = truth_of(plant)
         out["truth"] = truth
         out["error_pct"] = {k: 100.0 * (ident[k] - v) / v if v else None
