@@ -27,6 +27,8 @@ ControllerKind = Literal["impedance", "joint_torque_pd", "joint_torque_i", "dob_
 Reaction = Literal["none", "compliant", "float", "stop_hold", "retract"]
 ProfileName = Literal["jointsense", "odrive", "mit"]
 Arithmetic = Literal["float", "fixed"]
+# rad: a larger angle between the load encoder's zero and horizontal is a mis-zeroed encoder
+MAX_GRAVITY_OFFSET = math.radians(10.0)
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,9 @@ class Model:
     link_com: float = 0.25  # m
     link_length: float = 0.5  # m
     gravity: float = 9.81
+    # rad: the link angle at which gravity's torque peaks is -gravity_offset (a load encoder
+    # zeroed off horizontal; characterise gravity)
+    gravity_offset: float = 0.0
     motor_cpr: int = 16384
     load_cpr: int = 524288
 
@@ -60,6 +65,8 @@ class Model:
         require(self.k_s <= 1e9, "model.k_s must be <= 1e9 N m/rad")
         require(self.backlash <= 0.1, "model.backlash must be <= 0.1 rad")
         require(self.gravity <= 20.0, "model.gravity must be <= 20 m/s^2")
+        require(abs(self.gravity_offset) <= MAX_GRAVITY_OFFSET,
+                f"model.gravity_offset must be within +-{MAX_GRAVITY_OFFSET:g} rad")
         require(self.link_mass <= 1000.0 and self.link_com <= 10.0 and self.link_length <= 10.0,
                 "model.link_mass must be <= 1000 kg and link_com, link_length <= 10 m")
         require(self.motor_cpr >= 4 and self.load_cpr >= 4, "model.motor_cpr and load_cpr "
@@ -72,7 +79,7 @@ class Model:
 
     @property
     def gravity_gain(self) -> float:
-        """m g l_c: tau_g = gravity_gain * cos(theta_L)."""
+        """m g l_c: tau_g = gravity_gain * cos(theta_L + gravity_offset)."""
         return self.link_mass * self.gravity * self.link_com
 
 

@@ -130,7 +130,7 @@ class Controller:
         self.ratio = m.ratio
         self.j = m.j
         self.kt = m.kt
-        self.mgl = m.gravity_gain
+        self.mgl, self.gravity_offset = m.gravity_gain, m.gravity_offset
         self.cos = CosTable()
         self.feedforward = motor_feedforward(cfg)
         self.friction = self.feedforward.friction
@@ -199,7 +199,7 @@ class Controller:
             tau_m = self.phase.update(x.phase, fb.phase_current, fb.iq)
         # friction, the seed 003 eq. 3 spring rate and the cogging T_c, fed forward
         tau_f = self.feedforward.torque(theta_m, omega_m)
-        tau_g = self.mgl * self.cos(theta_l)
+        tau_g = self.mgl * self.cos(theta_l + self.gravity_offset)  # seed 000 eq. 2.3
 
         inp = self._inp
         inp.tau_m, inp.theta_m, inp.omega_m = tau_m, theta_m, omega_m

@@ -127,12 +127,15 @@ class Link:
     length: float = 0.5  # m
     j_l: float = 0.0833  # kg m^2 about the pivot (uniform rod m L^2/3), incl. gear output
     gravity: float = 9.81
+    gravity_offset: float = 0.0  # rad: gravity's torque peaks at link angle -gravity_offset
     load_encoder: bool = True
     load_encoder_cpr: int = 524288  # 19-bit absolute encoder at the output
     load_torque_limit: float = 200.0  # N m, the HIL's load-side actuator (characterisation)
 
     def __post_init__(self) -> None:
         require(self.mass >= 0, "link.mass must be >= 0")
+        require(abs(self.gravity_offset) <= math.pi, "link.gravity_offset must be within "
+                "+-pi rad")
         require(self.com >= 0, "link.com must be >= 0")
         require(self.length > 0, "link.length must be > 0")
         require(self.j_l > 0, "link.j_l must be > 0")
@@ -298,8 +301,9 @@ class PlantParams:
         return self.gearbox.ratio**2 * self.motor.j_m + self.link.j_l + self.subject.j_s
 
     def gravity_torque(self, theta_l: float) -> float:
-        """tau_g of eq. 2.3 for a link angle measured from horizontal."""
-        return self.link.mass * self.link.gravity * self.link.com * math.cos(theta_l)
+        """tau_g of eq. 2.3 for a link angle measured from the encoder's zero."""
+        return self.link.mass * self.link.gravity * self.link.com * math.cos(
+            theta_l + self.link.gravity_offset)
 
 
 def load_plant(path: str | Path | None = None) -> PlantParams:

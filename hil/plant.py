@@ -188,7 +188,7 @@ class Plant:
         dt = self.dt
         jl = lk.j_l + p.subject.j_s
         subject = p.subject.moving
-        mgl = lk.mass * lk.gravity * lk.com
+        mgl, g_off = lk.mass * lk.gravity * lk.com, lk.gravity_offset
         iq_ref = max(-mo.current_limit, min(mo.current_limit, u.iq_ref)) if u.torque_on else 0.0
         lever, side = co.lever, self.side
         contact_kind = co.kind
@@ -234,7 +234,7 @@ class Plant:
             if u.hold_output:
                 w_l = 0.0
             else:
-                w_l += dt * (tau_s - tau_d - mgl * math.cos(th_l)) / jl
+                w_l += dt * (tau_s - tau_d - mgl * math.cos(th_l + g_off)) / jl
                 th_l += dt * w_l
             t += dt
         x.th_m, x.w_m, x.th_l, x.w_l, x.iq = th_m, w_m, th_l, w_l, iq

@@ -23,7 +23,7 @@ from firmware_py.config import ControllerConfig, Model, load_config
 from firmware_py.errors import ConfigError
 from firmware_py.observers import resolved_kind
 from firmware_py.step import Controller
-from firmware_py.tomlconf import from_mapping
+from firmware_py.tomlconf import from_mapping, replace
 from hil.params import load_plant
 
 SUBS = ("gravity", "stiction", "friction", "inertia", "backlash", "cogging")
@@ -155,6 +155,37 @@ def test_gravity_fit_recovers_mgl_and_offset_free_of_friction() -> None:
     assert g["friction_at_speed"] == pytest.approx(fric, rel=0.02) and g["sign"] == 1
 
 
+@pytest.mark.parametrize("load_encoder", [True, False])
+def test_the_identified_angle_offset_is_written_and_takes_gravity_out(
+        tmp_path: Path, load_encoder: bool) -> None:
+    """A link whose gravity peaks 8 deg off the encoder's zero, held at 80 deg: with the
+    offset that characterise gravity finds, written to model.toml, the estimate at rest is
+    free of gravity; without it, it holds the 0.34 N m the cos(theta) model misses."""
+    from drive.scenario import Scenario
+    from drive.sim import run_signals
+    from drive.tools.commission import Commissioning, _apply, _run_sub
+
+    plant = tmp_path / "plant.toml"
+    plant.write_text(f"[link]\ngravity_offset = {math.radians(8.0)!r}\n"
+                     f"load_encoder = {str(load_encoder).lower()}\n")
+    base = tmp_path / "base.toml"
+    base.write_text(f"[loop]\nuse_load_encoder = {str(load_encoder).lower()}\n")
+    found = _run_sub(["characterise", "gravity", "--plant", str(plant), "--config", str(base),
+                      "--out", str(tmp_path / "g"), "--json", "--no-plot", "--cycles", "1"])
+    c = Commissioning(out=tmp_path, base=load_config(base))
+    _apply(c, "gravity", found)
+    (tmp_path / "model.toml").write_text(model_toml(c.model, {}))
+    cfg = load_config(tmp_path / "model.toml")
+    assert math.degrees(cfg.model.gravity_offset) == pytest.approx(8.0, abs=0.1)
+    hold = Scenario("hold", 2.0, moves=((0.1, 80.0),))
+    rest = {}
+    for name, c in (("identified", cfg), ("none", replace(cfg, {"model": {"gravity_offset":
+                                                                          0.0}}))):
+        data = run_signals(load_plant(plant), c, hold)[1]
+        rest[name] = float(np.mean(data["cmd_tau_d_hat"][data["t"] > 1.5]))
+    assert abs(rest["identified"]) < 0.05 and abs(rest["none"]) > 0.25, rest
+
+
 def test_cogging_table_and_floors_in_the_config(tmp_path: Path) -> None:
     c = from_mapping(ControllerConfig, {"observer": {"kind": "hosm"},
                                         "collision": {"floors": {"hosm": 3.0}},
@@ -206,8 +237,6 @@ def test_calibrated_floor_does_not_trigger_on_the_free_motion_it_came_from() -> 
     old rule's max |tau_d_hat| + 3 rms."""
     from drive.sim import run_in_process
     from drive.tools.commission.floors import calibrate_floors, free_motion
-    from firmware_py.tomlconf import replace
-
     cfg, plant = ControllerConfig(), load_plant()
     cfg = replace(cfg, {"loop": {"use_load_encoder": False}, "observer": {"kind": "lpf_dob"}})
     floor = calibrate_floors(cfg, plant, observers=("lpf_dob",), seconds=3.0)["lpf_dob"]
@@ -296,7 +325,7 @@ def _stored_steps(out: Path) -> None:
     m, fr = cfg.model, cfg.friction
     j_l = max(m.link_mass * m.link_length ** 2 / 3.0, m.link_mass * m.link_com ** 2)
     results = {
-        "gravity": {"link_mass": m.link_mass, "gravity_gain_stderr": 1e-3},
+        "gravity": {"link_mass": m.link_mass, "gravity_gain_stderr": 1e-3, "offset_deg": 0.0},
         "cogging": {"cogging_amplitude": 0.0, "rms_beyond_harmonic": 1e-4, "bins": 100,
                     "cogging_periods": 84, "cogging_phase": 0.0},
         "friction": {"coulomb": fr.coulomb, "viscous": fr.viscous, "model": "linear",

@@ -193,6 +193,21 @@ def test_the_twin_follows_the_float_step_on_the_same_feedback(kind, imp) -> None
     assert r.overflows == 0
 
 
+def test_both_steps_take_the_gravity_offset() -> None:
+    """tau_g = m g l_c cos(theta_L + offset) in the float step and in its twin."""
+    cfg = replace(ControllerConfig(), {"model": {"gravity_offset": 0.15}})
+    m = cfg.model
+    for deg in (-60.0, 0.0, 60.0):
+        th = math.radians(deg)
+        fb = Feedback(motor_angle=th * m.ratio, load_angle=th)
+        want = m.gravity_gain * math.cos(th + 0.15)
+        assert abs(want - m.gravity_gain * math.cos(th)) > 0.02  # the offset matters here
+        for step in (Controller(cfg), FixedController(cfg)):
+            cmd = Command()
+            step.step(step.initial_state(), fb, Setpoint(), cmd)
+            assert cmd.tau_ff_grav == pytest.approx(want, abs=1e-3), (type(step), deg)
+
+
 def test_arithmetic_selects_the_step_and_refuses_what_it_lacks() -> None:
     base = ControllerConfig()
     assert isinstance(make_controller(base), Controller)

@@ -54,6 +54,9 @@ def main(args: argparse.Namespace) -> int:
     for k, v in summary["identified"].items():
         err = summary.get("error_pct", {}).get(k)
         print(f"  {k:<10} {v:.6g}" + (f"   (HIL truth {err:+.2f} %)" if err is not None else ""))
+    truth = summary.get("truth_gravity_offset_deg")
+    print(f"  {'offset':<10} {summary['gravity_offset_deg']:.4g} deg"
+          + (f"   (HIL truth {truth:.4g} deg)" if truth is not None else ""))
     print("  floors: " + ", ".join(f"{k} {v:.3g} N m" for k, v in summary["floors"].items()))
     print(f"wall {summary['wall_s']['total']:.1f} s")
     return 0

@@ -176,7 +176,7 @@ class FixedCore:
         self.inv_ratio_spd = gain(1.0 / c.ratio, SPD_M.frac, SPD_L.frac)
         self.ratio_tq = gain(c.ratio, TQ_M.frac, TQ_L.frac)
         self.kt = gain(c.kt, CUR.frac, TQ_M.frac)
-        self.mgl = word(c.mgl, TQ_L)
+        self.mgl, self.gravity_offset = word(c.mgl, TQ_L), word(c.gravity_offset, ANG_L)
         col = cfg.collision
         self.threshold = word(c.threshold, TQ_L)
         self.release_level = word(c.threshold - col.hysteresis, TQ_L)
@@ -226,7 +226,8 @@ class FixedCore:
         omega_l = alu.mulg(self.inv_ratio_spd, omega_m)
         tau_m = alu.mulg(self.kt, fb.iq)
         tau_f = self.friction.torque(alu, omega_m, theta_m)
-        tau_g = alu.mul(self.mgl, self.cos(alu, theta_l), UNIT.frac)
+        tau_g = alu.mul(self.mgl, self.cos(alu, alu.add(theta_l, self.gravity_offset)),
+                        UNIT.frac)
 
         inp = self._inp
         inp.tau_m, inp.theta_m, inp.omega_m = tau_m, theta_m, omega_m

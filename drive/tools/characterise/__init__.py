@@ -318,8 +318,10 @@ class Rig:
     # --- nominal model ---------------------------------------------------------------------
 
     def gravity_motor(self, theta_l: float) -> float:
-        """Nominal gravity torque at the motor, m g l cos(theta_L) / i (seed 000 eq. 2.3)."""
-        return self.model.gravity_gain * math.cos(theta_l) / self.model.ratio
+        """Nominal gravity torque at the motor, m g l cos(theta_L + offset) / i (seed 000 eq.
+        2.3)."""
+        m = self.model
+        return m.gravity_gain * math.cos(theta_l + m.gravity_offset) / m.ratio
 
     def cogging_motor(self) -> float:
         """The configured cogging torque at the motor now (0 without a [cogging] table)."""
@@ -599,7 +601,8 @@ def identified_friction(cfg: ControllerConfig) -> FrictionFeedforward:
 def torque_motor(rig_model: Model, d: dict[str, np.ndarray], cog: Cogging | None = None
                  ) -> np.ndarray:
     """Measured motor torque minus nominal gravity (and ``cog``'s cogging), N m at the motor."""
-    g = rig_model.gravity_gain * np.cos(d["load_angle"]) / rig_model.ratio
+    g = rig_model.gravity_gain * np.cos(d["load_angle"] + rig_model.gravity_offset) \
+        / rig_model.ratio
     tau = rig_model.kt * d["iq"] - g
     if cog is None or not cog.active:
         return tau

@@ -38,9 +38,9 @@ from drive.tools.characterise import (
     stroke,
 )
 from drive.tools.characterise.fits import _cov_stderr
+from firmware_py.config import MAX_GRAVITY_OFFSET
 
 SETTLE_S = 0.3  # s of cruise left out after the cruise starts
-MAX_OFFSET_DEG = 10.0  # a larger angle offset means a mis-zeroed load encoder: refused
 MIN_REVS = 16  # whole motor revolutions (both directions) for the fit on revolution means
 
 
@@ -132,9 +132,10 @@ def main(args: argparse.Namespace) -> int:
                           "load encoder's direction and zero")
     check_plausible("gravity m g l_c", g["mgl"], g["mgl_se"], hi=200.0, rel_se=0.03,
                     r2=g["r2"], r2_min=0.95)
-    if abs(math.degrees(g["offset"])) > MAX_OFFSET_DEG:
+    if abs(g["offset"]) > MAX_GRAVITY_OFFSET:
         raise Implausible(f"gravity: angle offset {math.degrees(g['offset']):.1f} deg is above "
-                          f"{MAX_OFFSET_DEG:g} deg: re-zero the load encoder (0 = horizontal)")
+                          f"{math.degrees(MAX_GRAVITY_OFFSET):g} deg: re-zero the load encoder "
+                          "(0 = horizontal)")
     link_mass = g["mgl"] / (model.gravity * model.link_com) if model.link_com > 0 else 0.0
     res: dict[str, Any] = {"gravity_gain": g["mgl"], "gravity_gain_stderr": g["mgl_se"],
                            "offset_deg": math.degrees(g["offset"]), "sign": g["sign"],

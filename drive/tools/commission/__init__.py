@@ -128,6 +128,7 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
     m, fr = c.model["model"], c.model["friction"]
     if step == "gravity":
         m["link_mass"] = r["link_mass"]
+        m["gravity_offset"] = math.radians(r["offset_deg"])
         c.stderr["model.link_mass"] = r["gravity_gain_stderr"] / (m["gravity"] * m["link_com"])
     elif step == "cogging":
         se = r["rms_beyond_harmonic"] * math.sqrt(2.0 / r["bins"])  # of one harmonic's fit
@@ -228,9 +229,10 @@ def load_config_text(text: str, path: Path) -> ControllerConfig:
 # --- model.toml ------------------------------------------------------------------------------
 
 WRITTEN = {"model": ("j_m", "j_l", "k_s", "backlash", "link_mass", "link_com", "link_length",
-                     "gravity", "kt", "ratio"),
+                     "gravity", "gravity_offset", "kt", "ratio"),
            "friction": ("coulomb", "viscous", "stiction", "stribeck_speed", "dead_zone"),
-           "cogging": ("amplitude", "periods", "phase", "table")}
+           "cogging": ("amplitude", "periods", "phase", "table"),
+           "loop": ("use_load_encoder",)}  # the sensor set the floors were calibrated with
 
 
 def _value(v: Any) -> str:
@@ -301,9 +303,11 @@ def summarise(c: Commissioning, plant: PlantParams) -> dict[str, Any]:
                            "notes": {s: r["results"].get("notes", []) for s, r in c.results.items()
                                      if isinstance(r.get("results"), dict)
                                      and r["results"].get("notes")}}
+    out["gravity_offset_deg"] = math.degrees(c.model["model"]["gravity_offset"])
     if c.bus is None:
         truth = truth_of(plant)
         out["truth"] = truth
+        out["truth_gravity_offset_deg"] = math.degrees(plant.link.gravity_offset)
         out["error_pct"] = {k: 100.0 * (ident[k] - v) / v if v else None
                             for k, v in truth.items()}
     return out
