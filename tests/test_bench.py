@@ -133,3 +133,23 @@ def test_cli_rejects_unknown_observer(capsys: pytest.CaptureFixture[str]) -> Non
     for bad in (["--phases", "0"], ["--draws", "0"], ["--workers", "0"]):
         assert main(["bench", "accuracy", *bad]) == 2
         assert "must be >= 1" in capsys.readouterr().err
+
+
+def test_a_spike_within_a_tick_is_seen_by_samples_as_by_its_split() -> None:
+    """Why the free-hand peak cannot be judged exactly on the tick-mean truth: an impulse in
+    the middle of a tick and two half impulses at the tick's start and end give a mass the
+    same position at every sample instant (so every 1 kHz signal is the same), and
+    ``sampled_truth`` sees them alike, while their tick-mean peaks are 2x apart."""
+    sub, n = 10, 60
+    mid, split = np.zeros(n * sub), np.zeros(n * sub)
+    mid[30 * sub + sub // 2] = 1.0
+    split[30 * sub] = split[31 * sub] = 0.5
+    dt = 1.0 / sub
+
+    def positions(f: np.ndarray) -> np.ndarray:  # a unit mass, exact integration
+        v = np.cumsum(f)  # each impulse changes the speed at its instant
+        return np.concatenate([[0.0], np.cumsum(v * dt)])[::sub]
+
+    assert np.allclose(positions(mid), positions(split))
+    assert np.allclose(bench.sampled_truth(mid, sub), bench.sampled_truth(split, sub))
+    assert bench.tick_mean(mid, sub).max() == pytest.approx(2 * bench.tick_mean(split, sub).max())

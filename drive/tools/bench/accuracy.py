@@ -57,7 +57,9 @@ OUR_BAR = {"impact_duration_error_pct": 25.0, "position_error_pct": 0.5,
            "impact_torque_error_pct": 5.0, "device_impact_torque_error_pct": 5.0,
            "constant_torque_error_pct": 2.5, "detection_delay_s": 0.020}
 BARS = {"load_encoder": OUR_BAR, "motor_only": TARGETS}
-INFO = ("impact_torque_error_raw_pct", "push_position_error_pct")  # reported, no bar
+# reported, no bar; impact_torque_sampling_pct is the truth's own: its tick-mean peak against
+# what exact angle samples resolve of it (no estimator enters)
+INFO = ("impact_torque_error_raw_pct", "impact_torque_sampling_pct", "push_position_error_pct")
 METRICS = (*OUR_BAR, *INFO)
 PHASES = 8
 DRAWS = 16
@@ -154,6 +156,13 @@ def tick_mean(truth: np.ndarray, substeps: int) -> np.ndarray:
     rate gives): sample k covers internal samples k*substeps to (k+1)*substeps - 1."""
     n = truth.size // substeps * substeps
     return np.asarray(truth[:n], float).reshape(-1, substeps).mean(axis=1)
+
+
+def sampled_truth(truth: np.ndarray, substeps: int) -> np.ndarray:
+    """The truth as the second difference of exact angle samples sees it: under the triangle of
+    two loop ticks centred on each sample instant (docs/metrics.md, "Sampling bound")."""
+    k = np.concatenate([np.arange(1, substeps + 1), np.arange(substeps - 1, 0, -1)])
+    return np.convolve(np.asarray(truth, float), k / substeps**2, mode="same")[::substeps]
 
 
 def badness(key: str, v: float) -> float:
@@ -279,7 +288,8 @@ def impact_metrics(r: Run) -> dict[str, float]:
     delay (negative: flagged before contact)."""
     n0 = contact_sample(r)
     if n0 < 0:  # never touched (e.g. a false trigger stopped the link first)
-        return {"peak_raw": math.nan, "peak_tick": math.nan, "duration": math.nan,
+        return {"peak_raw": math.nan, "peak_tick": math.nan, "peak_sampling": math.nan,
+                "duration": math.nan,
                 "delay": r.first_collision_s - math.inf if math.isfinite(r.first_collision_s)
                 else math.nan, "contact_sample": -1, "true_peak": math.nan,
                 "est_peak": math.nan}
@@ -292,8 +302,10 @@ def impact_metrics(r: Run) -> dict[str, float]:
     t_tm = np.arange(tm.size) * (r.substeps * (r.t10k[1] - r.t10k[0]))
     mt = (t_tm >= w0 - 1e-3) & (t_tm < w1)
     tick = impact_errors(t_tm[mt], tm[mt], r.t[m1], r.est[m1])
+    seen = sampled_truth(r.truth, r.substeps)[:tm.size][mt]
     return {"peak_raw": raw["impact_torque_error_pct"],
             "peak_tick": tick["impact_torque_error_pct"],
+            "peak_sampling": pct_error(float(seen[np.argmax(np.abs(seen))]), tick["true_peak"]),
             "duration": raw["impact_duration_error_pct"],
             "delay": r.first_collision_s - raw["true_start_s"], "contact_sample": n0,
             "true_peak": raw["true_peak"], "true_peak_tick": tick["true_peak"],
@@ -363,6 +375,7 @@ def _metrics_of(runs: dict[str, dict[str, float]]) -> dict[str, float]:
             "position_error_pct": runs["free_move"]["position_error_pct"],
             "impact_torque_error_pct": hand["peak_tick"],
             "impact_torque_error_raw_pct": hand["peak_raw"],
+            "impact_torque_sampling_pct": hand["peak_sampling"],
             "device_impact_torque_error_pct": dev["peak_raw"],
             "constant_torque_error_pct": runs["push"]["constant_torque_error_pct"],
             "detection_delay_s": worst("detection_delay_s", [hand["delay"], dev["delay"]]),
@@ -534,6 +547,7 @@ LABELS = {"impact_duration_error_pct": "impact duration",
           "constant_torque_error_pct": "constant torque",
           "detection_delay_s": "detection delay",
           "impact_torque_error_raw_pct": "hand peak (raw), info",
+          "impact_torque_sampling_pct": "hand peak sampling, info",
           "push_position_error_pct": "type-1 push give, info"}
 
 
