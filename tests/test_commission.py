@@ -210,10 +210,14 @@ def test_model_toml_is_loadable_and_refuses_non_finite(tmp_path: Path) -> None:
     m = as_dict(ControllerConfig())
     m["cogging"] = {"amplitude": 0.003, "periods": 60, "phase": 0.1, "table": []}
     m["collision"]["floors"] = {"flex_kf": 5.5}
+    m["drive"].update(profile="odrive", watchdog_confirmed=True)  # the base config's choices
+    m["limits"]["current"] = 5.0
     path = tmp_path / "model.toml"
     path.write_text(model_toml(m, {"friction.coulomb": 1e-4}))
     cfg = load_config(path)
     assert cfg.cogging.periods == 60 and cfg.collision.floors == {"flex_kf": 5.5}
+    assert cfg.drive.profile == "odrive" and cfg.drive.watchdog_confirmed
+    assert cfg.limits.current == 5.0 and "[observer]" not in path.read_text()  # defaults
     assert "+- 0.0001" in path.read_text()
     m["model"]["k_s"] = math.nan
     with pytest.raises(ConfigError):
@@ -336,6 +340,19 @@ def _stored_steps(out: Path) -> None:
     for step, r in results.items():
         (out / step).mkdir(parents=True)
         (out / step / "result.json").write_text(json.dumps({"results": r}))
+
+
+def test_a_clamped_output_stops_before_the_free_motion(tmp_path: Path) -> None:
+    """On a drive's bus the backlash step wants the output clamped and the floors want it
+    free: with --output-clamped the floors step refuses before it moves anything."""
+    from drive.tools.commission import Commissioning, StepRefused, commission
+
+    _stored_steps(tmp_path)
+    c = Commissioning(out=tmp_path, base=ControllerConfig(), bus={"interface": "virtual"},
+                      output_clamped=True)
+    with pytest.raises(StepRefused, match="step floors: the free motion needs the output free"):
+        commission(c)
+    assert not (tmp_path / "model.toml").exists() and not (tmp_path / "floors").exists()
 
 
 def test_floors_on_a_bus_are_the_in_process_floors(tmp_path: Path, netns) -> None:

@@ -172,6 +172,10 @@ def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
             if step == "floors":
                 from drive.tools.commission.floors import calibrate_floors, floors_on_bus
 
+                if c.bus is not None and c.output_clamped:
+                    raise StepRefused("the free motion needs the output free: unclamp it and "
+                                      "rerun without --output-clamped (the stored steps are "
+                                      "kept)")
                 if c.bus is not None:
                     out = {"results": floors_on_bus(c.config(), c.bus, c.floors_s,
                                                     c.out / step, lockstep=c.lockstep)}
@@ -248,20 +252,26 @@ def _value(v: Any) -> str:
 
 
 def model_toml(model: dict[str, Any], stderr: dict[str, float]) -> str:
-    """[model], [friction], [cogging], [collision.floors] with each value's standard error as a
-    comment (the config loader ignores comments; ``--config`` loads the file)."""
+    """The identified keys (``WRITTEN``, each with its standard error as a comment), then every
+    other key the base config set away from the defaults ([drive], limits, ...), and
+    [collision.floors]: ``--config`` loads it as the whole commissioned controller."""
+    defaults = as_dict(ControllerConfig())
     lines = ["# jointsense commission: identified joint model (load with --config)"]
-    for table, keys in WRITTEN.items():
-        if table not in model:
+    for table, values in model.items():
+        if not isinstance(values, dict):
+            continue
+        keys = [k for k in WRITTEN.get(table, ()) if values.get(k) is not None]
+        keys += [k for k, v in values.items() if k not in keys and not isinstance(v, dict)
+                 and v != defaults.get(table, {}).get(k)]
+        if not keys:
             continue
         lines.append(f"\n[{table}]")
         for k in keys:
-            v = model[table].get(k)
-            if v is None:
-                continue
-            se = stderr.get(f"{table}.{k}")
+            v, se = values[k], stderr.get(f"{table}.{k}")
             note = ""
-            if se is not None and isinstance(v, float) and v:
+            if k not in WRITTEN.get(table, ()):
+                note = "  # the base config's"
+            elif se is not None and isinstance(v, float) and v:
                 note = f"  # +- {se:.2g} ({100 * se / abs(v):.2g} %)"
             lines.append(f"{k} = {_value(v)}{note}")
     floors = model.get("collision", {}).get("floors", {})
