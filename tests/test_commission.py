@@ -314,7 +314,7 @@ def test_replay_is_the_run_bit_for_bit() -> None:
     cfg = ControllerConfig()
     scenario = free_motion(2.0)
     data = run_signals(load_plant(), cfg, scenario)[1]
-    est, thr = replay(cfg, data, scenario)
+    est, thr = replay(Controller(cfg), data, scenario)
     assert np.array_equal(est, data["cmd_tau_d_hat"])
     assert np.array_equal(thr, data["cmd_threshold"])
     assert np.ptp(est[data["t"] > 0.5]) > 0.1  # the motion moved the estimate

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from drive.errors import ConfigError
+from drive.loop import ControlLoop
 from drive.record import FEEDBACK_COLS
 from drive.scenario import Scenario
 from drive.sim import run_controller_on_bus, run_signals
@@ -61,10 +62,9 @@ def residual_floor(tau_d_hat: np.ndarray, allowance: np.ndarray | float = 0.0) -
     return float(np.max(e) + K_RMS * math.sqrt(float(np.mean(e * e))))
 
 
-def replay(cfg: ControllerConfig, data: Any, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """(tau_d_hat, threshold) that the step configured by ``cfg`` computes from a run's
-    recorded feedback and the scenario's set points, tick by tick as the loop called it."""
-    ctl = Controller(cfg)
+def replay(ctl: Controller, data: Any, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """(tau_d_hat, threshold) that the step ``ctl`` computes from a run's recorded feedback
+    and the scenario's set points, tick by tick as the loop called it."""
     x, fb, sp, cmd = ctl.initial_state(), Feedback(), Setpoint(), Command()
     cols = [np.asarray(data[c], dtype=float) for c in ("t", *FEEDBACK_COLS)]
     est, thr = np.empty(cols[0].size), np.empty(cols[0].size)
@@ -85,17 +85,25 @@ def floors_of_run(cfg: ControllerConfig, data: Any, scenario: Scenario,
     requested = tuple(observers)
     floors: dict[str, float] = {}
     for kind in requested or OBSERVERS:
-        c = replace(cfg, {"observer": {"kind": kind}, "collision": {"reaction": "none"}})
         try:
-            base = Controller(c).threshold  # what the run's threshold stands on
+            ctl = Controller(replace(cfg, {"observer": {"kind": kind},
+                                           "collision": {"reaction": "none"}}))
         except ConfigError:
             if kind in requested:
                 raise
             continue  # an observer the joint's sensors cannot feed (medob, motor encoder only)
-        est, thr = replay(c, data, scenario)
+        est, thr = replay(ctl, data, scenario)
         m = data["t"] >= SETTLE_S
-        floors[kind] = residual_floor(est[m], thr[m] - base)
+        floors[kind] = residual_floor(est[m], thr[m] - ctl.threshold)  # less what it stood on
     return floors
+
+
+def _motion_completed(loop: ControlLoop) -> None:
+    """A faulted or interrupted free motion sets no floor."""
+    if loop.faulted:
+        raise ConfigError(f"detection floor: the free motion faulted ({loop.faults[0].reason})")
+    if loop.stopped:
+        raise ConfigError(f"detection floor: the free motion was stopped ({loop.stopped})")
 
 
 def floors_on_bus(cfg: ControllerConfig, bus_config: dict[str, Any], seconds: float,
@@ -105,10 +113,7 @@ def floors_on_bus(cfg: ControllerConfig, bus_config: dict[str, Any], seconds: fl
     scenario = free_motion(seconds)
     out_dir.mkdir(parents=True, exist_ok=True)
     loop, _ = run_controller_on_bus(bus_config, cfg, scenario, out_dir, lockstep=lockstep)
-    if loop.faulted:
-        raise ConfigError(f"detection floor: the free motion faulted ({loop.faults[0].reason})")
-    if loop.stopped:
-        raise ConfigError(f"detection floor: the free motion was stopped ({loop.stopped})")
+    _motion_completed(loop)
     data = np.genfromtxt(out_dir / "signals.csv", delimiter=",", names=True)
     return floors_of_run(cfg, data, scenario)
 
@@ -119,6 +124,5 @@ def calibrate_floors(cfg: ControllerConfig, plant: PlantParams,
     """``floors_of_run`` of the free motion run on the in-process HIL."""
     scenario = free_motion(seconds)
     res, data = run_signals(plant, cfg, scenario)
-    if res.loop.faulted:
-        raise ConfigError(f"detection floor: the free motion faulted ({res.loop.faults[0].reason})")
+    _motion_completed(res.loop)
     return floors_of_run(cfg, data, scenario, observers or ())
