@@ -318,10 +318,8 @@ class Rig:
     # --- nominal model ---------------------------------------------------------------------
 
     def gravity_motor(self, theta_l: float) -> float:
-        """Nominal gravity torque at the motor, m g l cos(theta_L + offset) / i (seed 000 eq.
-        2.3)."""
-        m = self.model
-        return m.gravity_gain * math.cos(theta_l + m.gravity_offset) / m.ratio
+        """Nominal gravity torque at the motor (``nominal_gravity`` / i)."""
+        return float(nominal_gravity(self.model, theta_l)) / self.model.ratio
 
     def cogging_motor(self) -> float:
         """The configured cogging torque at the motor now (0 without a [cogging] table)."""
@@ -598,11 +596,16 @@ def identified_friction(cfg: ControllerConfig) -> FrictionFeedforward:
     return feedforward_from_config(dataclasses.replace(cfg.friction, dead_zone=0.0))
 
 
+def nominal_gravity(model: Model, theta_l: Any) -> Any:
+    """The model's gravity torque at the link, m g l_c cos(theta_L + offset) (seed 000 eq.
+    2.3), for an angle or an array of them."""
+    return model.gravity_gain * np.cos(theta_l + model.gravity_offset)
+
+
 def torque_motor(rig_model: Model, d: dict[str, np.ndarray], cog: Cogging | None = None
                  ) -> np.ndarray:
     """Measured motor torque minus nominal gravity (and ``cog``'s cogging), N m at the motor."""
-    g = rig_model.gravity_gain * np.cos(d["load_angle"] + rig_model.gravity_offset) \
-        / rig_model.ratio
+    g = nominal_gravity(rig_model, d["load_angle"]) / rig_model.ratio
     tau = rig_model.kt * d["iq"] - g
     if cog is None or not cog.active:
         return tau

@@ -95,17 +95,15 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any =
     since = idx - np.maximum.accumulate(np.where(turn, idx, 0))
     ok = ((d["phase"] == 1) & (np.sign(d["motor_speed"]) == s)
           & (since * np.median(np.diff(d["t"])) > SETTLE_S) & (np.abs(tau) < 0.97 * torque))
-    off = d["iq"] - d["iq_cmd"]
-    lag = max((abs(float(np.mean(off[ok & (s == sd)]))) for sd in (1.0, -1.0)
-               if (ok & (s == sd)).any()), default=0.0)
-    if model.kt * lag > FOLLOW * torque:
-        raise UsageError(f"backlash: the measured current stays {lag:.3g} A from the command "
-                         "on average: is the drive's current loop saturated?")
     gaps, slopes, r2s = [], [], []
     for sd in (1.0, -1.0):
         k = ok & (s == sd)
         if k.sum() < 50:
             raise UsageError("backlash: too few moving samples (raise --torque or --cycles)")
+        lag = abs(float(np.mean(d["iq"][k] - d["iq_cmd"][k])))
+        if model.kt * lag > FOLLOW * torque:
+            raise UsageError(f"backlash: the measured current stays {lag:.3g} A from the "
+                             "command on average: is the drive's current loop saturated?")
         if friction is not None and friction.enabled and friction.coulomb > 0:
             g = friction.torque(float(np.median(d["motor_speed"][k])))
         else:

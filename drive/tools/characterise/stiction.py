@@ -34,6 +34,7 @@ from drive.tools.characterise import (
     fits,
     hold,
     load_data,
+    nominal_gravity,
     plot,
     report,
     run_plan,
@@ -112,7 +113,7 @@ def breakaways(model: Any, data: dict[str, np.ndarray], side: str, cog: Any = No
         m = d["phase"] == 1
         dm = {k: v[m] for k, v in d.items()}
         if side == "load":
-            g = model.gravity_gain * np.cos(dm["load_angle"] + model.gravity_offset)
+            g = nominal_gravity(model, dm["load_angle"])
             tau = (dm["load_torque"] - g) / model.ratio
             if cog is not None and cog.active:
                 tau = tau - cogging_torque(cog, dm["motor_angle"], dm["motor_speed"])
