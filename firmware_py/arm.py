@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 from firmware_py.tomlconf import require
 
@@ -42,6 +43,38 @@ class ArmGeometry:
                 "geometry.c1 and c2 must lie on their links (0 <= c_j <= l_j)")
         require(0 <= self.g <= 20, "geometry.g must be in [0, 20] m/s^2")
 
+    @cached_property
+    def dynamics(self) -> Dynamics:
+        """The constant coefficients of M_r, C_r and G_r, computed once."""
+        return Dynamics(self)
+
+
+class Dynamics:
+    """Seed 003 eq. 4 with its constant coefficients folded: M_r, C_r q' and G_r take one
+    sine or cosine each (the HIL integrates them ten times a tick)."""
+
+    __slots__ = ("g1", "g2", "h", "m11", "m22")
+
+    def __init__(self, geo: ArmGeometry) -> None:
+        tip = geo.m2 * geo.c2 + geo.payload * geo.l2
+        self.h = geo.l1 * tip  # the coupling l1 (m2 c2 + m_payload l2) of M_r and C_r
+        self.m22 = geo.i2 + geo.m2 * geo.c2**2 + geo.payload * geo.l2**2
+        self.m11 = geo.i1 + geo.m1 * geo.c1**2 + (geo.m2 + geo.payload) * geo.l1**2 + self.m22
+        self.g2 = geo.g * tip
+        self.g1 = geo.g * (geo.m1 * geo.c1 + (geo.m2 + geo.payload) * geo.l1)
+
+    def acceleration(self, q0: float, q1: float, w0: float, w1: float, t0: float,
+                     t1: float) -> Pair:
+        """q'' = M_r^-1 (T - C_r q' - G_r) for joint torques (t0, t1) (seed 003 eq. 4)."""
+        h, m22 = self.h * math.cos(q1), self.m22
+        m11, m12 = self.m11 + 2.0 * h, m22 + h
+        hs = self.h * math.sin(q1)
+        g2 = self.g2 * math.cos(q0 + q1)
+        b0 = t0 - -hs * (2.0 * w0 * w1 + w1 * w1) - (self.g1 * math.cos(q0) + g2)
+        b1 = t1 - hs * w0 * w0 - g2
+        det = m11 * m22 - m12 * m12
+        return (m22 * b0 - m12 * b1) / det, (m11 * b1 - m12 * b0) / det
+
 
 def fk(geo: ArmGeometry, q: Pair) -> Pair:
     """End-effector position P_e (m): the direct kinematics K of seed 003 section IV."""
@@ -64,42 +97,34 @@ def jacobian(geo: ArmGeometry, q: Pair, s: float | None = None) -> Mat2:
 
 def gravity(geo: ArmGeometry, q: Pair) -> Pair:
     """G_r(q) of seed 003 eq. 4 and 18: the joint torques that hold the arm against gravity."""
-    tip = geo.m2 * geo.c2 + geo.payload * geo.l2
-    g2 = geo.g * tip * math.cos(q[0] + q[1])
-    g1 = geo.g * (geo.m1 * geo.c1 + (geo.m2 + geo.payload) * geo.l1) * math.cos(q[0]) + g2
-    return (g1, g2)
-
-
-def _h(geo: ArmGeometry) -> float:
-    """The coupling coefficient l1 (m2 c2 + m_payload l2) of M_r and C_r."""
-    return geo.l1 * (geo.m2 * geo.c2 + geo.payload * geo.l2)
+    d = geo.dynamics
+    g2 = d.g2 * math.cos(q[0] + q[1])
+    return (d.g1 * math.cos(q[0]) + g2, g2)
 
 
 def mass_matrix(geo: ArmGeometry, q: Pair) -> Mat2:
     """M_r(q) of seed 003 eq. 4 (symmetric, positive definite)."""
-    h = _h(geo) * math.cos(q[1])
-    m22 = geo.i2 + geo.m2 * geo.c2**2 + geo.payload * geo.l2**2
-    m11 = geo.i1 + geo.m1 * geo.c1**2 + (geo.m2 + geo.payload) * geo.l1**2 + m22 + 2.0 * h
-    m12 = m22 + h
-    return ((m11, m12), (m12, m22))
+    d = geo.dynamics
+    h = d.h * math.cos(q[1])
+    return ((d.m11 + 2.0 * h, d.m22 + h), (d.m22 + h, d.m22))
 
 
 def coriolis(geo: ArmGeometry, q: Pair, dq: Pair) -> Pair:
     """The Coriolis and centrifugal torques C_r(q, q') q' of seed 003 eq. 4."""
-    hs = _h(geo) * math.sin(q[1])
+    hs = geo.dynamics.h * math.sin(q[1])
     return (-hs * (2.0 * dq[0] * dq[1] + dq[1] * dq[1]), hs * dq[0] * dq[0])
 
 
 def mass_matrix_rate(geo: ArmGeometry, q: Pair, dq: Pair) -> Mat2:
     """M_r'(q, q') = dM_r/dt: only the elbow's angle changes M_r."""
-    r = -_h(geo) * math.sin(q[1]) * dq[1]
+    r = -geo.dynamics.h * math.sin(q[1]) * dq[1]
     return ((2.0 * r, r), (r, 0.0))
 
 
 def coriolis_transpose(geo: ArmGeometry, q: Pair, dq: Pair) -> Pair:
     """C_r(q, q')^T q', with C_r the Christoffel form of coriolis() (M_r' = C_r + C_r^T): the
     term of the momentum's rate p' = tau + C_r^T q' - G_r (De Luca and Mattone 2005, eq. 4)."""
-    return (0.0, -_h(geo) * math.sin(q[1]) * dq[0] * (dq[0] + dq[1]))
+    return (0.0, -geo.dynamics.h * math.sin(q[1]) * dq[0] * (dq[0] + dq[1]))
 
 
 def solve2(a: Mat2, b: Pair) -> Pair:

@@ -190,11 +190,15 @@ class ArmPlant:
         touched = False
         fx = fy = tau_d0 = tau_d1 = tau_s0 = tau_s1 = fr0 = fr1 = 0.0
         tr0, tr1 = trace if trace is not None else (None, None)
+        accel = geo.dynamics.acceleration
+        twist0, twist1, step0, step1 = (u0.twist_torque, u1.twist_torque, u0.motor_step,
+                                        u1.motor_step)
+        alpha0, alpha1 = u0.iq_alpha, u1.iq_alpha
         for _ in range(self.substeps):
-            x0.iq += (iq_ref[0] - x0.iq) * u0.iq_alpha
-            x1.iq += (iq_ref[1] - x1.iq) * u1.iq_alpha
-            tau_s0 = u0.twist_torque(x0.th_m, x0.w_m, q0, w0)
-            tau_s1 = u1.twist_torque(x1.th_m, x1.w_m, q1, w1)
+            x0.iq += (iq_ref[0] - x0.iq) * alpha0
+            x1.iq += (iq_ref[1] - x1.iq) * alpha1
+            tau_s0 = twist0(x0.th_m, x0.w_m, q0, w0)
+            tau_s1 = twist1(x1.th_m, x1.w_m, q1, w1)
             # the body part through the ISO spring and damper, seed 000 section 3.2
             f = 0.0
             e0 = e1 = 0.0
@@ -235,16 +239,12 @@ class ArmPlant:
             if tr1 is not None:
                 tr1.append(tau_d1)
             # the units' motor sides (seed 003 eq. 3, 4: M_m, D_m, K_m)
-            x0.w_m, fr0 = u0.motor_step(x0.th_m, x0.w_m, kt0 * x0.iq, tau_s0)
-            x1.w_m, fr1 = u1.motor_step(x1.th_m, x1.w_m, kt1 * x1.iq, tau_s1)
+            x0.w_m, fr0 = step0(x0.th_m, x0.w_m, kt0 * x0.iq, tau_s0)
+            x1.w_m, fr1 = step1(x1.th_m, x1.w_m, kt1 * x1.iq, tau_s1)
             x0.th_m += dt * x0.w_m
             x1.th_m += dt * x1.w_m
             # the links, seed 003 eq. 4: M_r q'' = T_r + J^T F - C_r q' - G_r
-            q = (q0, q1)
-            m = arm.mass_matrix(geo, q)
-            c = arm.coriolis(geo, q, (w0, w1))
-            g = arm.gravity(geo, q)
-            a0, a1 = arm.solve2(m, (tau_s0 + e0 - c[0] - g[0], tau_s1 + e1 - c[1] - g[1]))
+            a0, a1 = accel(q0, q1, w0, w1, tau_s0 + e0, tau_s1 + e1)
             w0 += dt * a0
             w1 += dt * a1
             q0 += dt * w0

@@ -89,6 +89,7 @@ class Plant:
         self.cog_table = (*tab, tab[0]) if tab else ()  # closed for interpolation
         self.cog_scale = len(tab) * m.cogging_periods / TWO_PI  # table index per motor rad
         self.th_start = math.radians(sim.initial_deg)
+        self._cog_sine = (m.cogging_amplitude, m.cogging_periods)
         self.cogging_on = bool(m.cogging_amplitude or self.cog_table)
         # the inner loop's constants, unpacked once (the steps below run 10x per tick)
         fr = g.friction
@@ -99,8 +100,8 @@ class Plant:
 
     def cogging(self, th_m: float) -> float:
         """Cogging torque at the motor: the sinusoid plus the table (seed 003 section III-A)."""
-        mo = self.params.motor
-        tau = mo.cogging_amplitude * math.sin(mo.cogging_periods * th_m)
+        amp, periods = self._cog_sine
+        tau = amp * math.sin(periods * th_m) if amp else 0.0
         if self.cog_table:
             u = (th_m * self.cog_scale) % (len(self.cog_table) - 1)
             k = int(u)

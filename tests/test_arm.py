@@ -179,6 +179,11 @@ def test_gravity_and_mass_matrix_from_the_energies() -> None:
         m = np.array(arm.mass_matrix(geo, q))
         v = np.array(dq)
         assert 0.5 * v @ m @ v == pytest.approx(_kinetic(geo, q, dq), rel=1e-12)
+        # the HIL's folded eq. 4: M q'' + C q' + G = T
+        tau = (rng.uniform(-5, 5), rng.uniform(-5, 5))
+        acc = geo.dynamics.acceleration(*q, *dq, *tau)
+        lhs = m @ np.array(acc) + np.array(arm.coriolis(geo, q, dq)) + np.array(g)
+        assert np.allclose(lhs, tau, rtol=0, atol=1e-9)
 
 
 def test_coriolis_transpose_from_the_mass_matrix_rate() -> None:
