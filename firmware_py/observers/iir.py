@@ -20,8 +20,8 @@ class Iir:
         n = max(len(a), len(b))
         bb = [float(v) / a0 for v in b] + [0.0] * (n - len(b))
         aa = [float(v) / a0 for v in a] + [0.0] * (n - len(a))
-        self._b = array("d", bb)
-        self._a = array("d", aa)
+        self._b = tuple(bb)  # tuples: indexing them makes no float object, unlike an array
+        self._a = tuple(aa)
         self._n = n - 1
         # memory of the steady state for a unit constant input (zeros if the DC gain is infinite)
         from scipy import signal  # design only, imported when a filter is built
@@ -39,11 +39,11 @@ class Iir:
 
     @property
     def b(self) -> tuple[float, ...]:
-        return tuple(self._b)
+        return self._b
 
     @property
     def a(self) -> tuple[float, ...]:
-        return tuple(self._a)
+        return self._a
 
     def memory(self, x0: float = 0.0) -> array:
         """Fresh filter memory at the steady state of a constant input x0."""
@@ -58,8 +58,18 @@ class Iir:
             z[k] = acc
 
     def step(self, z: array, x: float) -> float:
-        """Filter one sample x, updating the memory z in place; returns y."""
+        """Filter one sample x, updating the memory z in place; returns y. Orders 1 and 2,
+        every filter of the step, are unrolled (the same operations in the same order)."""
         b, a, n = self._b, self._a, self._n
+        if n == 1:
+            y = b[0] * x + z[0]
+            z[0] = b[1] * x - a[1] * y
+            return y
+        if n == 2:
+            y = b[0] * x + z[0]
+            z[0] = b[1] * x - a[1] * y + z[1]
+            z[1] = b[2] * x - a[2] * y
+            return y
         y = b[0] * x + (z[0] if n else 0.0)
         for k in range(n - 1):
             z[k] = b[k + 1] * x - a[k + 1] * y + z[k + 1]
