@@ -348,6 +348,8 @@ class Loop:
         require(self.telemetry_every >= 1, "loop.telemetry_every must be >= 1")
         require(1 <= self.watchdog_ms <= 255, "loop.watchdog_ms must be in 1..255")
         require(100 <= self.rate_hz <= 10000, "loop.rate_hz must be in 100..10000 Hz")
+        require(self.watchdog_ms * self.rate_hz >= 2000.0, "loop.watchdog_ms must be at "
+                "least 2 ticks (a set point acts in the tick after it is sent)")
         require(2000.0 / self.rate_hz <= self.feedback_timeout_ms <= 1000.0,
                 "loop.feedback_timeout_ms must be 2 ticks to 1000 ms")
         require(1 <= self.e2e_max_rejected <= 100, "loop.e2e_max_rejected must be in 1..100")

@@ -126,7 +126,7 @@ class Injector:
     def outgoing(self, hil: HilDrive, fid: int, data: bytes, feedback: bool) -> list[tuple[int,
                                                                                         bytes]]:
         """What actually goes on the bus for one frame the drive sends."""
-        tick = hil.x.tick
+        tick = hil.tick
         if feedback:
             self.pristine.setdefault(tick, data)
             self._history.append((tick, fid, data))
@@ -182,7 +182,7 @@ class Injector:
 
     def third_party(self, hil: HilDrive) -> None:
         """Frames a stranger sends this tick: onto the bus, and into the drive as received."""
-        tick = hil.x.tick
+        tick = hil.tick
         ids, forge = hil.emulation.fault_ids(), hil.emulation.forge
         frames: list[can.Message] = []
         if (f := self.active("foreign", tick)) and self._hit(f):
@@ -212,7 +212,7 @@ class Injector:
 
     # -- sensors and the drive itself -------------------------------------------------------
     def sensors(self, hil: HilDrive, s: Sensors) -> None:
-        tick = hil.x.tick
+        tick = hil.tick
         for kind, attr in (("stuck_motor", "motor_angle"), ("stuck_load", "load_angle")):
             if self.active(kind, tick):
                 self._mark(tick)
@@ -233,7 +233,7 @@ class Injector:
     def drive(self, hil: HilDrive) -> bool:
         """Drive-level faults at this tick; False when the controller is gone (it sends
         nothing from now on)."""
-        tick = hil.x.tick
+        tick = hil.tick
         from hil.server import FAULT_OVERCURRENT
 
         if self.active("drive_fault", tick):
@@ -255,4 +255,4 @@ def forge_setpoint(hil: HilDrive, amps: float) -> list[bytes]:
     proto = getattr(em, "proto", None)
     if proto is None:
         return []
-    return [proto.setpoint(amps, hil.x.tick)]
+    return [proto.setpoint(amps, hil.tick)]

@@ -244,6 +244,8 @@ class Simulation:
         require(abs(ratio - round(ratio)) < 1e-9,
                 "simulation.rate_hz must be a multiple of simulation.loop_hz")
         require(0 < self.watchdog_ms <= 255, "simulation.watchdog_ms must be in (0, 255]")
+        require(self.watchdog_ms * self.loop_hz >= 2000.0, "simulation.watchdog_ms must be at "
+                "least 2 ticks (a set point acts in the tick after it comes)")
         require(-180.0 <= self.initial_deg <= 180.0, "simulation.initial_deg must be within "
                 "+-180 deg")
         require(self.loop_hz <= 10000.0, "simulation.loop_hz must be <= 10000")

@@ -71,6 +71,7 @@ class HilDrive:
         self.plant = plant if plant is not None else Plant(params)
         self.node_id = node_id
         self.x = self.plant.initial_state()
+        self.tick = self.x.tick  # the drive's tick: its feedback is out, its set point due
         self.u = PlantInput()
         self.sensors = Sensors()
         self.status = DriveStatus()
@@ -93,10 +94,6 @@ class HilDrive:
         self.last_off_tick = -1  # the last tick the stage went off
         self._truth_msgs = (saturating_encoder(database().get_message_by_name("HilTruth")),
                             saturating_encoder(database().get_message_by_name("HilTruthState")))
-
-    @property
-    def tick(self) -> int:
-        return self.x.tick
 
     # -- what the emulations call -------------------------------------------------------------
     def set_watchdog_ms(self, ms: float) -> None:
@@ -155,15 +152,15 @@ class HilDrive:
         """This tick's q-current set point (A); it also feeds the watchdog."""
         self.pending = iq
         self.status.fed = True
-        self.last_command_tick = self.x.tick
+        self.last_command_tick = self.tick
 
     def sense(self) -> Sensors:
         """This tick's measurement (a re-sent tick repeats the same measurement)."""
-        if self._sensed_tick != self.x.tick:
+        if self._sensed_tick != self.tick:
             self.plant.sense(self.x, self.sensors)
             if self.injector is not None:
                 self.injector.sensors(self, self.sensors)
-            self._sensed_tick = self.x.tick
+            self._sensed_tick = self.tick
         return self.sensors
 
     # -- the runner's interface ---------------------------------------------------------------
@@ -182,7 +179,7 @@ class HilDrive:
     def publish_truth(self) -> None:
         """This tick's ground truth (HilTruth, HilTruthState)."""
         x = self.x
-        tick = x.tick & 0xFF
+        tick = self.tick & 0xFF
         truth, state = self._truth_msgs
         self._send(self._id_truth, truth({
             "ExternalTorque": x.tau_d, "ExternalTorquePeak": x.tau_d_peak,
@@ -217,7 +214,20 @@ class HilDrive:
         return msg
 
     def advance(self) -> None:
-        """Run the watchdog, then integrate one tick with the set point of the previous tick."""
+        """End the tick: integrate it, then take its set point (``integrate``, ``latch``)."""
+        self.integrate()
+        self.latch()
+
+    def integrate(self) -> None:
+        """Integrate this tick with what acts in it: the previous tick's set point, the stage
+        as the previous tick left it. It does not wait for this tick's frames, so a real-time
+        HIL runs it while the controller steps."""
+        self.plant.advance(self.x, self.u, self.trace)
+
+    def latch(self) -> None:
+        """This tick's frames are in: run the watchdog, and set what acts during the next
+        tick (a set point, a disable or an expiry takes effect at the next tick, as a drive's
+        next PWM period)."""
         st = self.status
         if self.injector is not None and not self.injector.drive(self):
             self.deaf = True
@@ -229,48 +239,53 @@ class HilDrive:
                 st.uncommanded += 1
             else:
                 st.commanded += 1
+        # the countdown: ticks the stage may still run; a set point of tick c keeps it on
+        # through tick c + W - 1 (off at c + W, W ms after it came)
+        expired = False
         if st.fed:
-            st.countdown = st.watchdog_ticks
+            st.countdown = st.watchdog_ticks - 1
+            expired = st.countdown == 0
         elif st.state == ENABLED and st.countdown > 0:
             st.countdown -= 1
-            if st.countdown == 0:
-                st.watchdog_trips += 1
-                if self.latching:
-                    self.fault(FAULT_WATCHDOG)
+            expired = st.countdown == 0
+        if expired and st.state == ENABLED:
+            st.watchdog_trips += 1
+            if self.latching:
+                self.fault(FAULT_WATCHDOG)
         st.fed = False
+        self.tick += 1
         u = self.u
         was_on = u.torque_on
         u.torque_on = st.state == ENABLED and st.countdown > 0
         if was_on and not u.torque_on:
-            self.last_off_tick = self.x.tick
+            self.last_off_tick = self.tick
             if self.torque_off_tick < 0:
-                self.torque_off_tick = self.x.tick
-        u.iq_ref = self.applied if u.torque_on else 0.0
-        self.plant.advance(self.x, u, self.trace)
+                self.torque_off_tick = self.tick
         if self.pending is not None:
             self.applied = self.pending
         elif not u.torque_on:
             self.applied = 0.0
         self.pending = None
+        u.iq_ref = self.applied if u.torque_on else 0.0
 
 
 class HilGroup:
     """N drives on one bus, served as one HIL: one receive path hands each frame to every
-    drive (each keeps its own state machine, watchdog and counters). ``integrate`` runs once
-    every drive has advanced (a coupled plant whose joint views only store their input);
+    drive (each keeps its own state machine, watchdog and counters). ``coupled`` runs once
+    every drive has integrated (a coupled plant whose joint views only store their input);
     without it each drive's plant integrates on its own. The runners' interface of
-    ``HilDrive``: publish, poll, advance, expects_command; ``truth`` gives the coupled plant's
-    own truth (an arm's external force) to an in-process recorder."""
+    ``HilDrive``: publish, poll, advance (integrate, latch), expects_command; ``truth`` gives
+    the coupled plant's own truth (an arm's external force) to an in-process recorder."""
 
     def __init__(self, bus: can.BusABC, drives: Sequence[HilDrive],
-                 integrate: Callable[[], None] | None = None,
+                 coupled: Callable[[], None] | None = None,
                  truth: Callable[[], dict[str, float]] | None = None) -> None:
         nodes = [d.node_id for d in drives]
         if not drives or len(set(nodes)) != len(nodes):
             raise ConfigError(f"a HIL serves distinct drive nodes, got {nodes}")
         self.bus = bus
         self.drives = tuple(drives)
-        self.integrate = integrate
+        self.coupled = coupled
         self.truth = truth  # the coupled plant's own truth of the last tick (in-process records)
         self.params = drives[0].params
         self.bad_datagrams = 0  # what the interface could not unpack (no drive's)
@@ -337,10 +352,18 @@ class HilGroup:
             d.emulation.resend()
 
     def advance(self) -> None:
+        self.integrate()
+        self.latch()
+
+    def integrate(self) -> None:
         for d in self.drives:
-            d.advance()
-        if self.integrate is not None:
-            self.integrate()
+            d.integrate()
+        if self.coupled is not None:
+            self.coupled()
+
+    def latch(self) -> None:
+        for d in self.drives:
+            d.latch()
 
     def wait_for_controller(self, timeout: float) -> bool:
         """Lockstep start: wait until a controller has sent a frame to every drive."""
@@ -358,14 +381,14 @@ class HilGroup:
 def arm_group(bus: can.BusABC, params: Any, nodes: Sequence[int],
               trace: bool = False) -> HilGroup:
     """The HIL of an arm (``hil.arm.ArmParams``): one drive per joint around the arm's joint
-    views on node ``nodes[j]``, the arm integrated once every drive has advanced."""
+    views on node ``nodes[j]``, the arm integrated once every drive has integrated."""
     from hil.arm import ArmPlant
 
     arm = ArmPlant(params)
     state = arm.initial_state()
     drives = [HilDrive(bus, params.joints[j], node, trace=trace, plant=view)
               for j, (node, view) in enumerate(zip(nodes, arm.views(state), strict=True))]
-    return HilGroup(bus, drives, integrate=lambda: arm.advance_stored(state),
+    return HilGroup(bus, drives, coupled=lambda: arm.advance_stored(state),
                     truth=lambda: {"true_fx": state.f_ext[0], "true_fy": state.f_ext[1]})
 
 
@@ -392,11 +415,12 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         for k in range(n_ticks):
             group.publish()
             if realtime and k >= warm:  # real time starts after the warm-up's lockstep ticks
+                group.integrate()  # while the controller steps: it needs no frame of this tick
                 while not group.commanded(every=True) and (left := sched.remaining()) > 0:
                     msg = group.recv(left)
                     if msg is not None:
                         group.handle(msg)
-                group.advance()  # the tick's integration in its own slack, not after its end
+                group.latch()
                 sched.wait()  # sleep, then spin to the deadline
                 continue
             if group.expects_command:

@@ -124,22 +124,24 @@ def test_watchdog_latches_a_fault_until_an_explicit_clear(plant, buses) -> None:
         hil.poll(0.0)
         hil.advance()
     assert hil.u.torque_on
-    for _ in range(19):  # commands stop: torque stays on until 20 ms have passed
+    last = hil.last_command_tick
+    for _ in range(18):  # commands stop: torque stays on until 20 ms have passed
         hil.publish()
         hil.poll(0.0)
         hil.advance()
-    assert hil.status.state != FAULT
+    assert hil.status.state != FAULT and hil.u.torque_on  # the next tick is the 19th
     hil.publish()
     hil.poll(0.0)
     hil.advance()
-    assert hil.status.state == FAULT and hil.status.faults & 0x1
+    assert hil.status.state == FAULT and hil.status.faults & 0x1 and not hil.u.torque_on
+    assert hil.torque_off_tick - last == 20  # off 20 ms after the last set point came
     for _ in range(3):  # valid commands again do not lift it
         hil.publish()
         ctl_bus.send(_setpoint(PROTO.setpoint(1.0, hil.tick)))
         hil.poll(0.0)
         hil.advance()
         assert hil.status.state == FAULT and not hil.u.torque_on and hil.x.iq == pytest.approx(
-            0.0, abs=1e-3)
+            0.0, abs=5e-3)  # the current loop's decay, never the 1 A command
     ctl_bus.send(_control(1))  # enabling does not lift it either
     hil.poll(0.0)
     assert hil.status.state == FAULT

@@ -53,14 +53,14 @@ class JointsenseDrive(Emulation):
                 (self._id_aux, self.proto.seal("FeedbackAux", aux))]
 
     def reset(self) -> None:
-        self.tick0 = self.hil.x.tick
+        self.tick0 = self.hil.tick
         self._ctl_counter = -1
         self.hil.status.heartbeat = 0
 
     def publish(self) -> bool:
         hil = self.hil
-        s, x, st = hil.sensors, hil.x, hil.status
-        counter = (x.tick - self.tick0) & COUNTER_MASK
+        s, st = hil.sensors, hil.status
+        counter = (hil.tick - self.tick0) & COUNTER_MASK
         self._send(self._id_fb, "Feedback", {
             "MotorAngle": s.motor_angle, "MotorSpeed": s.motor_speed, "Iq": s.iq,
             "Fault": 1 if st.state == FAULT else 0, "Rejected": 1 if self.rejected else 0,
@@ -72,7 +72,7 @@ class JointsenseDrive(Emulation):
         if hil.params.torque_sensor.present:
             self._send(self._id_sensor, "SensorTorque", {"Torque": s.sensor_torque,
                                                          "Counter": counter})
-        if x.tick % 100 == 0:
+        if hil.tick % 100 == 0:
             st.heartbeat = (st.heartbeat + 1) & COUNTER_MASK
             self._send(self._id_hb, "Heartbeat", {
                 "State": st.state, "FaultBits": st.faults,
@@ -120,7 +120,7 @@ class JointsenseDrive(Emulation):
                 self._refuse(FAULT_CHECKSUM)
                 return
             iq, counter = checked
-            if counter != ((hil.x.tick - self.tick0) & COUNTER_MASK):
+            if counter != ((hil.tick - self.tick0) & COUNTER_MASK):
                 self._refuse(FAULT_COUNTER)  # a stale, replayed or early set point
                 return
             if abs(iq) > hil.params.motor.current_limit:

@@ -105,7 +105,7 @@ class ODriveDrive(Emulation):
         self.hil.send(self.ids[name], self.enc[dbc_name(name, self.fw)](self._signals(name)))
 
     def publish(self) -> bool:
-        tick = self.hil.x.tick
+        tick = self.hil.tick
         if not self.watchdog:
             self.hil.feed_watchdog()
         clocked = False

@@ -127,7 +127,7 @@ def _run_watched(plant, cfg, sc, out, runner):
         original_tick(self)
         hil = state["hil"]
         if state["first"] < 0 and _anomalies(self):
-            state["first"] = hil.x.tick if hil is not None else self.k
+            state["first"] = hil.tick if hil is not None else self.k
         if before or self.faulted or hil is None:
             return
         fb = self.client.fb
