@@ -59,12 +59,17 @@ def _crc8_table() -> tuple[int, ...]:
 _CRC8 = _crc8_table()
 
 
-def crc8_j1850(data: bytes | bytearray) -> int:
-    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, final xor 0xFF)."""
-    crc = 0xFF
+def crc8_j1850(data: bytes | bytearray, crc: int = 0xFF) -> int:
+    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, final xor 0xFF); ``crc``: the register after
+    a prefix (``crc8_register``), to go on from there."""
     for b in data:
         crc = _CRC8[crc ^ b]
     return crc ^ 0xFF
+
+
+def crc8_register(prefix: bytes) -> int:
+    """The CRC-8 register after ``prefix`` (before the final xor)."""
+    return crc8_j1850(prefix) ^ 0xFF
 
 
 def truth_ids(node_id: int) -> dict[str, int]:
@@ -105,13 +110,23 @@ class NodeProtocol:
     def names(self) -> dict[int, str]:
         return {v: k for k, v in self.ids.items()}
 
+    @functools.cached_property
+    def _frames(self) -> dict[str, tuple[int, int, Codec]]:
+        """Per message: its length, the CRC register after its ID bytes, its codec."""
+        out = {}
+        for msg in database().messages:
+            fid = self.ids[msg.name]
+            out[msg.name] = (msg.length, crc8_register(bytes((fid & 0xFF, fid >> 8))),
+                             codec(msg))
+        return out
+
     def encode(self, name: str, signals: dict[str, Any], strict: bool = False) -> bytes:
         """Encode; ``strict`` range-checks through cantools (at the boundary), the hot path
         uses the precompiled codec (bit-identical, tests/test_codec.py)."""
         try:
             if strict:
                 return self.message(name).encode(signals, scaling=True, strict=True)
-            return codec(self.message(name)).encode(signals)
+            return self._frames[name][2].encode(signals)
         except (KeyError, ValueError, OverflowError, cantools.database.EncodeError) as exc:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
 
@@ -132,7 +147,9 @@ class NodeProtocol:
 
     def decode(self, name: str, data: bytes | bytearray) -> dict[str, Any]:
         try:
-            return codec(self.message(name)).decode(bytes(data))
+            return self._frames[name][2].decode(bytes(data))
+        except KeyError:
+            raise ProtocolError(f"message '{name}' is not in the DBC") from None
         except (ValueError, cantools.database.DecodeError) as exc:
             raise ProtocolError(f"cannot decode {name}: {exc}") from None
 
@@ -144,11 +161,10 @@ class NodeProtocol:
 
     def verify(self, name: str, data: bytes | bytearray) -> bool:
         """True when ``data`` has the message's length and a valid E2E checksum."""
-        return len(data) == self.message(name).length and data[-1] == self._crc(name, data)
+        return len(data) == self._frames[name][0] and data[-1] == self._crc(name, data)
 
     def _crc(self, name: str, data: bytes | bytearray) -> int:
-        fid = self.ids[name]
-        return crc8_j1850(bytes((fid & 0xFF, fid >> 8)) + bytes(data[:-1]))
+        return crc8_j1850(data[:-1], self._frames[name][1])
 
     def setpoint(self, iq_ref: float, counter: int) -> bytes:
         """The Setpoint frame with its rolling counter and CRC (end-to-end protection)."""

@@ -20,6 +20,7 @@ from drive.protocol import (
     E2E_MESSAGES,
     NodeProtocol,
     crc8_j1850,
+    crc8_register,
     database,
     dbc_path,
     frame_bits,
@@ -51,6 +52,19 @@ def test_every_message_round_trips_at_its_range_limits(msg) -> None:
 def test_crc8_j1850_check_value() -> None:
     # the catalogued check value of CRC-8/SAE-J1850 over "123456789"
     assert crc8_j1850(b"123456789") == 0x4B
+    # going on from the register after a prefix (the protocol's ID bytes) is the same CRC
+    for cut in range(10):
+        assert crc8_j1850(b"123456789"[cut:], crc8_register(b"123456789"[:cut])) == 0x4B
+
+
+def test_seal_covers_the_frame_id() -> None:
+    """The E2E checksum is over the node's frame ID and the payload: a frame sealed for node 1
+    does not verify as node 2's."""
+    data = NodeProtocol(1).setpoint(1.0, 3)
+    assert NodeProtocol(1).verify("Setpoint", data)
+    assert not NodeProtocol(2).verify("Setpoint", data)
+    fid = NodeProtocol(1).ids["Setpoint"]
+    assert data[-1] == crc8_j1850(bytes((fid & 0xFF, fid >> 8)) + data[:-1])
 
 
 def test_setpoint_end_to_end_protection_rejects_corruption() -> None:
