@@ -35,6 +35,8 @@ from drive.schedule import WARMUP_TICKS
 from firmware_py.config import ControllerConfig, SystemConfig
 from firmware_py.step import FAULT, Command, Feedback, JointGroup, Setpoint
 
+ANSWER_MARGIN = 1.5  # real time: feedback older than a period less this x the answer time skips
+
 
 @dataclass
 class LoopStats:
@@ -196,7 +198,9 @@ class ControlLoop:
             csv=not scratch) if out_dir else None
         self.buslog = BusRecorder(out_dir / "bus.log") if out_dir and not scratch else None
         self._received: list[tuple[can.Message, float]] = []  # to log, (frame, time)
-        self._stale_s = 0.0  # feedback this old (s) when complete is stale; 0: not judged
+        self._stale_s = 0.0  # the period feedback is judged against (s); 0: not judged
+        self._answer_s = 0.0  # running mean of complete feedback to set points sent (s)
+        self._t_complete = 0.0  # wall time the tick's feedback was judged complete
         self._wall = time.time  # the clock bus frames are stamped on
 
     def _setpoints(self) -> tuple[tuple[Setpoint, ...] | None, Any, Any]:
@@ -258,14 +262,20 @@ class ControlLoop:
         self._stale_s = self.dt if on and self.scheduler is None else 0.0
 
     def _stale(self, msg: can.Message) -> bool:
-        """Real time, drive's clock: the tick's feedback completed a period or more before
-        now (this process was held up), so the drive has moved on and would refuse the
-        answer. It is skipped, counted, and the next tick's feedback answered: answering a
-        backlog tick by tick keeps every answer late. Not judged: the first ``WARMUP_TICKS``
-        (cold code; a real-time HIL runs them in lockstep, waiting for every answer), and a
-        frame stamp off this host's wall clock (some interfaces stamp in hardware time)."""
-        age = self._wall() - msg.timestamp
-        if self.stats.ticks < WARMUP_TICKS or not self._stale_s <= age < 1.0:
+        """Real time, drive's clock: the tick's feedback completed so long before now (this
+        process was held up) that its answer would reach the drive after the period: a
+        period less ``ANSWER_MARGIN`` times the time this loop takes to answer (a running
+        mean, at most half the period off). The drive would refuse a late answer, and three
+        refusals in a row fault the run, so it is skipped and counted instead (the drive holds
+        its set point; its watchdog judges the gap), and the next tick's feedback answered:
+        answering a backlog tick by tick keeps every answer late. Not judged: the first
+        ``WARMUP_TICKS`` (cold code; a real-time HIL runs them in lockstep, waiting for every
+        answer), and a frame stamp off this host's wall clock (some interfaces stamp in
+        hardware time)."""
+        self._t_complete = now = self._wall()
+        age = now - msg.timestamp
+        limit = self._stale_s - min(ANSWER_MARGIN * self._answer_s, 0.5 * self._stale_s)
+        if self.stats.ticks < WARMUP_TICKS or not limit <= age < 1.0:
             return False
         for a in self.axes:
             a.ready = False
@@ -469,6 +479,8 @@ class ControlLoop:
             for a, cmd in pairs:
                 sent += a.client.send_setpoint(cmd.iq_ref)
                 a.iq_sent = cmd.iq_ref
+            if self._stale_s:
+                self._answer_s += (self._wall() - self._t_complete - self._answer_s) / 64.0
             for a, cmd in pairs:  # logged, and telemetry sent, once every set point is out
                 if self.k % a.telemetry_every == 0:
                     sent += a.client.send_telemetry(cmd)

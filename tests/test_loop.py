@@ -197,6 +197,38 @@ def test_real_time_feedback_a_period_old_is_skipped_not_answered(plant, cfg, bus
     assert loop.service(0.0) and loop.stats.stale == 2
 
 
+def test_real_time_feedback_too_old_to_answer_in_its_period_is_skipped(plant, cfg,
+                                                                      buses) -> None:
+    """Feedback 0.9 period old, with answers that take 0.3 period, would reach the drive
+    after its period, refused as late: it is skipped; feedback 0.3 period old is answered."""
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, plant, 1)
+    loop = ControlLoop(ctl_bus, cfg, hold(1.0, 10.0))
+    loop.set_check_rates(True)
+    clock = {"delay": 0.0, "reads": 0}
+
+    def wall() -> float:
+        # the loop reads its wall clock when a tick's feedback is complete and again once
+        # the set points are out: a tick's second read is 0.3 period later
+        clock["reads"] += 1
+        return time.time() + clock["delay"] + (0.3 * cfg.dt if clock["reads"] == 2 else 0.0)
+
+    loop._wall = wall
+    loop.hello()
+    hil.poll(0.0)
+    answered = []
+    w = WARMUP_TICKS
+    for k in range(w + 4):
+        clock["delay"] = {w: 0.9 * cfg.dt, w + 2: 0.3 * cfg.dt}.get(k, 0.0)
+        clock["reads"] = 0
+        hil.publish()
+        answered.append(loop.service(0.0))
+        hil.poll(0.0)
+        hil.advance()
+    assert answered[w:] == [False, True, True, True]
+    assert loop.stats.stale == 1 and not loop.faulted and hil.status.bad_frames == 0
+
+
 def test_corrupted_setpoints_are_not_applied(plant, buses) -> None:
     hil = HilDrive(buses[1], plant, 1)
     data = bytearray(PROTO.setpoint(5.0, 0))
