@@ -153,26 +153,32 @@ def split_cpus() -> tuple[set[int], set[int]] | None:
     return ({0}, {n - 1}) if n > 1 else None
 
 
+def check_realtime(priority: int | None, cpus: set[int] | None) -> None:
+    """A UsageError for a SCHED_FIFO priority or a CPU list this machine cannot have."""
+    have = os.cpu_count() or 1
+    if cpus is not None and (not cpus or any(c < 0 or c >= have for c in cpus)):
+        raise UsageError(f"--cpus must name CPUs in 0..{have - 1}")
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if priority is not None and not lo <= priority <= hi:
+        raise UsageError(f"--rt-priority must be in {lo}..{hi}")
+
+
 def set_realtime(priority: int | None, cpus: set[int] | None) -> str:
     """Ask for SCHED_FIFO at ``priority`` and CPU affinity ``cpus`` for this process.
 
-    A bad value is a UsageError; what the system does not allow is reported in the returned
-    message and the process carries on with the normal scheduler."""
+    A bad value is a UsageError (``check_realtime``); what the system does not allow is
+    reported in the returned message and the process carries on with the normal scheduler.
+    Apply it once the process is built: building under SCHED_FIFO spends the kernel's
+    real-time budget, and the throttle that follows stalls the first ticks."""
+    check_realtime(priority, cpus)
     notes = []
     if cpus is not None:
-        have = os.cpu_count() or 1
-        if not cpus or any(c < 0 or c >= have for c in cpus):
-            raise UsageError(f"--cpus must name CPUs in 0..{have - 1}")
         try:
             os.sched_setaffinity(0, cpus)
             notes.append(f"pinned to CPU {cpu_list(cpus)}")
         except OSError as exc:
             notes.append(f"CPU affinity not allowed here ({exc.strerror}); running on any CPU")
     if priority is not None:
-        lo = os.sched_get_priority_min(os.SCHED_FIFO)
-        hi = os.sched_get_priority_max(os.SCHED_FIFO)
-        if not lo <= priority <= hi:
-            raise UsageError(f"--rt-priority must be in {lo}..{hi}")
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             notes.append(f"SCHED_FIFO priority {priority}")

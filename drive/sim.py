@@ -138,7 +138,9 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig
                           scenario: Any,
                           out_dir: Path | None, start_timeout: float = 10.0,
                           tick_timeout: float = 1.0,
-                          lockstep: bool = False) -> tuple[ControlLoop, float]:
+                          lockstep: bool = False,
+                          on_start: Callable[[], None] | None = None
+                          ) -> tuple[ControlLoop, float]:
     """The controller side alone on a named bus (a separate HIL or a real drive).
 
     The drive owns the clock, or, for a host-clocked profile (mit) on a real bus, the loop's
@@ -146,7 +148,8 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig
     ``scenario.duration_s`` of ticks; feedback that stops for ``loop.feedback_timeout_ms``
     (``tick_timeout`` in lockstep, where the wall clock is not the drive's) is a fault, and
     a fault ends it ``POST_FAULT_TICKS`` later. Torque goes off and records are closed on
-    every exit, Ctrl-C and SIGTERM included."""
+    every exit, Ctrl-C and SIGTERM included. ``on_start`` runs once the loop is built, before
+    the handshake (a real-time priority is applied there, not during the build)."""
     system = cfg if isinstance(cfg, SystemConfig) else SystemConfig(base=cfg)
     n_ticks = round(scenario.duration_s * system.rate_hz)
     bus = open_bus(bus_config)
@@ -160,6 +163,8 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig
             scheduler = TickScheduler(1.0 / system.rate_hz)
         loop = ControlLoop(bus, system, scenario, out_dir, scheduler=scheduler)
         loop.set_check_rates(not lockstep)
+        if on_start is not None:
+            on_start()
         timeout = tick_timeout if lockstep else min(
             c.loop.feedback_timeout_ms for c in system.axes) / 1e3
         t0 = time.perf_counter()

@@ -7,7 +7,7 @@ import json
 import subprocess
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,7 +16,13 @@ from drive.errors import BusError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import plot_signals, print_report, summarise, write_report
 from drive.scenario import arm_demo, demo
-from drive.schedule import add_realtime_arguments, realtime_flags, set_realtime, split_cpus
+from drive.schedule import (
+    add_realtime_arguments,
+    check_realtime,
+    realtime_flags,
+    set_realtime,
+    split_cpus,
+)
 from drive.sim import run_controller_on_bus, run_in_process
 from firmware_py.config import ControllerConfig, SystemConfig, load_system, system_from_mapping
 from firmware_py.controllers import sensors_missing
@@ -91,15 +97,16 @@ def main(args: argparse.Namespace) -> int:
         cfgs.append(c)
         plants.append(p)
     system = replace(system, axes=tuple(cfgs))
-    out, config, rt = outputs_and_bus(args)
+    out, config, (rt, start) = outputs_and_bus(args)
     timing = None
     if config is None:
+        start()
         result = run_in_process(plants, system, scenario, out)
         loop, wall, clock = result.loop, result.wall_s, "lockstep"
         missed, trips = hil_counts(result.hil)
     else:
         loop, wall, missed, clock, trips, timing = run_with_hil_process(
-            config, plants, system, scenario, out, args.realtime, rt)
+            config, plants, system, scenario, out, args.realtime, rt, start)
     return finish(out, loop, scenario, wall, missed, describe(config), clock, trips, timing)
 
 
@@ -120,9 +127,10 @@ def arm_main(args: argparse.Namespace) -> int:
     system = replace(system, axes=tuple(c for c, _ in axes))
     params = replace(params, joints=tuple(p for _, p in axes))
     nodes = [c.loop.node_id for c in system.axes]
-    out, config, rt = outputs_and_bus(args)
+    out, config, (rt, start) = outputs_and_bus(args)
     timing = None
     if config is None:
+        start()
         result = run_in_process(params.joints, system, scenario, out,
                                 hil=lambda bus: arm_group(bus, params, nodes))
         loop, wall, clock = result.loop, result.wall_s, "lockstep"
@@ -134,13 +142,14 @@ def arm_main(args: argparse.Namespace) -> int:
             hil_s = scenario.duration_s + (REALTIME_TAIL_S if args.realtime else 0.0)
             cmd = hil_command(config, plant_file, hil_s, args.realtime, nodes, ["--arm", *rt])
             loop, wall, missed, clock, trips, timing = _with_process(
-                cmd, config, system, scenario, out, args.realtime)
+                cmd, config, system, scenario, out, args.realtime, start)
     return finish(out, loop, scenario, wall, missed, describe(config), clock, trips, timing)
 
 
-def outputs_and_bus(args: argparse.Namespace) -> tuple[Path, dict | None, list[str]]:
-    """The output folder, the named bus (None: in-process) and the HIL process's real-time
-    flags (``realtime_split``)."""
+def outputs_and_bus(args: argparse.Namespace
+                    ) -> tuple[Path, dict | None, tuple[list[str], Callable[[], None]]]:
+    """The output folder, the named bus (None: in-process), and the HIL process's real-time
+    flags with the controller's own (``realtime_split``)."""
     out = out_dir(args.out)
     config = bus_config(args)
     if config is None and args.realtime:
@@ -148,18 +157,24 @@ def outputs_and_bus(args: argparse.Namespace) -> tuple[Path, dict | None, list[s
     return out, config, realtime_split(args)
 
 
-def realtime_split(args: argparse.Namespace) -> list[str]:
-    """Apply ``--rt-priority``/``--cpus`` to the controller and return the HIL process's
-    flags: with a priority and no ``--cpus``, on two CPUs or more, the controller takes the
-    first CPU and the HIL the last (both spin or wake at every tick)."""
+def realtime_split(args: argparse.Namespace) -> tuple[list[str], Callable[[], None]]:
+    """``--rt-priority``/``--cpus``: the HIL process's flags, and what applies the
+    controller's (run it once the controller is built, after the HIL process has started: a
+    process that builds or starts a child under SCHED_FIFO spends the kernel's real-time
+    budget, and the throttle that follows stalled the run's first ticks by some 30 ms). With
+    a priority and no ``--cpus``, on two CPUs or more, the controller takes the first CPU and
+    the HIL the last (both spin or wake at every tick)."""
     if args.rt_priority is None and args.cpus is None:
-        return []
+        return [], lambda: None
     cpus = hil_cpus = args.cpus
     if cpus is None and (split := split_cpus()) is not None:
         cpus, hil_cpus = split
-    granted = set_realtime(args.rt_priority, cpus)
-    print(f"jointsense demo: controller: {granted}")
-    return realtime_flags(args.rt_priority, hil_cpus)
+    check_realtime(args.rt_priority, cpus)  # a bad value is refused before anything starts
+
+    def start() -> None:
+        print(f"jointsense demo: controller: {set_realtime(args.rt_priority, cpus)}")
+
+    return realtime_flags(args.rt_priority, hil_cpus), start
 
 
 def hil_counts(hil: HilDrive | HilGroup) -> tuple[int, int]:
@@ -201,7 +216,8 @@ def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
 
 
 def run_with_hil_process(config: dict, plants: Sequence[PlantParams], system: SystemConfig,
-                         scenario, out: Path, realtime: bool, extra: list[str] | None = None):
+                         scenario, out: Path, realtime: bool, extra: list[str] | None = None,
+                         start: Callable[[], None] | None = None):
     """Start ``jointsense hil`` as a separate process on the bus, then run the controller.
 
     The HIL process serves one plant on every node; a run the controller ended early (a
@@ -215,16 +231,18 @@ def run_with_hil_process(config: dict, plants: Sequence[PlantParams], system: Sy
         hil_s = scenario.duration_s + (REALTIME_TAIL_S if realtime else 0.0)
         cmd = hil_command(config, plant_file, hil_s, realtime,
                           [c.loop.node_id for c in system.axes], extra)
-        return _with_process(cmd, config, system, scenario, out, realtime)
+        return _with_process(cmd, config, system, scenario, out, realtime, start)
 
 
 def _with_process(cmd: list[str], config: dict, system: SystemConfig, scenario, out: Path,
-                  realtime: bool):
-    """Run the controller on the bus while the HIL process ``cmd`` serves it."""
+                  realtime: bool, start: Callable[[], None] | None = None):
+    """Run the controller on the bus while the HIL process ``cmd`` serves it; ``start``
+    runs once the controller is built (``realtime_split``)."""
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     err = ""
     try:
-        loop, wall = run_controller_on_bus(config, system, scenario, out, lockstep=not realtime)
+        loop, wall = run_controller_on_bus(config, system, scenario, out, lockstep=not realtime,
+                                           on_start=start)
         if not (loop.faulted or loop.stopped):
             _, err = proc.communicate(timeout=30)
     finally:

@@ -11,7 +11,7 @@ from drive.bus import add_bus_arguments, bus_config, describe, open_bus
 from drive.errors import UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.scenario import SCENARIOS, arm_demo
-from drive.schedule import add_realtime_arguments, realtime_request
+from drive.schedule import add_realtime_arguments, check_realtime, realtime_request
 from firmware_py.tomlconf import as_dict, dumps, from_mapping, load_toml
 from hil.faults import parse
 from hil.params import load_plant
@@ -124,13 +124,15 @@ def _bus(args: argparse.Namespace) -> dict:
     if config is None:
         raise UsageError("name a bus (-i/-c, or python-can's environment/config); "
                          "'jointsense demo' runs the HIL in-process")
-    if args.rt_priority is not None or args.cpus is not None:
-        print(f"jointsense hil: {realtime_request(args)}", file=sys.stderr)
+    check_realtime(args.rt_priority, args.cpus)
     return config
 
 
 def _serve(args: argparse.Namespace, config: dict, hil: HilGroup) -> int:
-    """Serve the drives until ``--duration``; the run's figures as JSON on stderr."""
+    """Serve the drives until ``--duration``; the run's figures as JSON on stderr. The
+    real-time priority is taken here, once the HIL is built."""
+    if args.rt_priority is not None or args.cpus is not None:
+        print(f"jointsense hil: {realtime_request(args)}", file=sys.stderr)
     hil.set_realtime(args.realtime)
     stats = serve(hil, args.duration, realtime=args.realtime, start_timeout=args.start_timeout)
     stats["bus"] = describe(config)  # type: ignore[assignment]

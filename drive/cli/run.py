@@ -12,7 +12,7 @@ from drive.cli.demo import finish, out_dir
 from drive.errors import ConfigError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.scenario import SCENARIOS, hold
-from drive.schedule import add_realtime_arguments, realtime_request
+from drive.schedule import add_realtime_arguments, check_realtime, realtime_request
 from drive.sim import run_controller_on_bus
 from firmware_py.config import load_system
 
@@ -56,10 +56,14 @@ def main(args: argparse.Namespace) -> int:
     if config is None:
         raise UsageError("name a bus (-i socketcan -c can0, or python-can's environment/config)")
     out = out_dir(args.out)
-    if args.rt_priority is not None or args.cpus is not None:
-        print(f"jointsense run: {realtime_request(args)}")
+    check_realtime(args.rt_priority, args.cpus)
+
+    def start() -> None:  # once the loop is built (run_controller_on_bus)
+        if args.rt_priority is not None or args.cpus is not None:
+            print(f"jointsense run: {realtime_request(args)}")
+
     loop, wall = run_controller_on_bus(config, system, scenario, out, args.start_timeout,
-                                       lockstep=args.lockstep)
+                                       lockstep=args.lockstep, on_start=start)
     missed = trips = 0
     for a in loop.axes:
         st = a.client.profile.status
