@@ -480,7 +480,10 @@ class ControlLoop:
                 sent += a.client.send_setpoint(cmd.iq_ref)
                 a.iq_sent = cmd.iq_ref
             if self._stale_s:
-                self._answer_s += (self._wall() - self._t_complete - self._answer_s) / 64.0
+                now = self._wall()
+                self._answer_s += (now - self._t_complete - self._answer_s) / 64.0
+                for a in self.axes:
+                    a.profile.answered_at = now
             for a, cmd in pairs:  # logged, and telemetry sent, once every set point is out
                 if self.k % a.telemetry_every == 0:
                     sent += a.client.send_telemetry(cmd)

@@ -229,6 +229,47 @@ def test_real_time_feedback_too_old_to_answer_in_its_period_is_skipped(plant, cf
     assert loop.stats.stale == 1 and not loop.faulted and hil.status.bad_frames == 0
 
 
+@pytest.mark.parametrize("sent_late", [True, False])
+def test_refusals_of_set_points_this_loop_sent_late_do_not_fault(plant, cfg, buses,
+                                                                 sent_late: bool) -> None:
+    """Six set points in a row reach the drive after its tick ended, and it refuses them.
+    Sent after the drive's next Feedback had come (this loop was held up), they are counted
+    apart and the run goes on; sent before it (delayed on the bus), three refusals in a row
+    are a fault."""
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, plant, 1)
+    loop = ControlLoop(ctl_bus, cfg, hold(1.0, 10.0))
+    loop.set_check_rates(True)
+    clock = {"late": False, "reads": 0}
+
+    def wall() -> float:
+        # a tick's second read is when its set points are out: 0.5 period later when late
+        clock["reads"] += 1
+        late = clock["late"] and clock["reads"] == 2
+        return time.time() + (0.5 * cfg.dt if late else 0.0)
+
+    loop._wall = wall
+    loop.hello()
+    hil.poll(0.0)
+    w = WARMUP_TICKS
+    for k in range(w + 8):
+        clock["late"], clock["reads"] = sent_late and w <= k < w + 6, 0
+        hil.publish()
+        if w < k <= w + 6:  # the last tick's set point comes after this tick's Feedback
+            hil.poll(0.0)
+        assert loop.service(0.0)
+        if not w <= k < w + 6:
+            hil.poll(0.0)
+        hil.advance()
+    prof = loop.client.profile
+    if sent_late:
+        assert hil.status.bad_frames == 6  # the drive refused all six
+        assert not loop.faulted and prof.drive_late == prof.drive_rejections >= 5
+    else:
+        assert hil.status.bad_frames >= 3 and loop.faulted and prof.drive_late == 0
+        assert "refused our commands 3 ticks in a row" in loop.faults[0].reason
+
+
 def test_corrupted_setpoints_are_not_applied(plant, buses) -> None:
     hil = HilDrive(buses[1], plant, 1)
     data = bytearray(PROTO.setpoint(5.0, 0))
