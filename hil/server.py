@@ -412,14 +412,20 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         sched = TickScheduler(1.0 / sim.loop_hz)
         sched.start()
         warm = min(WARMUP_TICKS, n_ticks) if realtime else 0
+        held: list[can.Message] = []
         for k in range(n_ticks):
             group.publish()
             if realtime and k >= warm:  # real time starts after the warm-up's lockstep ticks
                 group.integrate()  # while the controller steps: it needs no frame of this tick
+                for msg in held:  # what came after the last tick's deadline: this tick's
+                    group.handle(msg)
+                held.clear()
                 while not group.commanded(every=True) and (left := sched.remaining()) > 0:
                     msg = group.recv(left)
                     if msg is not None:
                         group.handle(msg)
+                if not group.commanded(every=True):
+                    _mailbox(group, time.time() + sched.remaining(), held)
                 group.latch()
                 sched.wait()  # sleep, then spin to the deadline
                 continue
@@ -454,6 +460,19 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     if realtime:
         out["timing"] = sched.stats()
     return out
+
+
+def _mailbox(group: HilGroup, due: float, held: list[can.Message]) -> None:
+    """This process was held up past the tick's deadline (wall time ``due``): the frames
+    queued that arrived before it are the tick's, as a drive's mailbox has them at its period
+    however late its firmware reads them. The first that came after it goes to ``held``."""
+    while (msg := group.recv(0.0)) is not None:
+        if not msg.timestamp <= due < msg.timestamp + 1.0:  # later, or not this host's clock
+            held.append(msg)
+            return
+        group.handle(msg)
+        if group.commanded(every=True):
+            return
 
 
 def _drive_stats(d: HilDrive) -> dict:

@@ -270,6 +270,35 @@ def test_refusals_of_set_points_this_loop_sent_late_do_not_fault(plant, cfg, bus
         assert "refused our commands 3 ticks in a row" in loop.faults[0].reason
 
 
+def test_a_held_up_hil_takes_the_set_points_that_came_before_its_deadline(plant,
+                                                                           buses) -> None:
+    """A real-time HIL read its socket past the tick's deadline: a set point stamped before
+    the deadline is this tick's (a drive's mailbox has it at its period), one stamped after
+    it is held for the next tick and refused there as late."""
+    from hil.server import HilGroup, _mailbox
+
+    ctl_bus, hil_bus = buses
+    group = HilGroup(hil_bus, [HilDrive(hil_bus, plant, 1)])
+    hil = group.drives[0]
+    ctl_bus.send(_control(1))
+    group.poll(0.0)
+    held: list[can.Message] = []
+    group.publish()
+    ctl_bus.send(_setpoint(PROTO.setpoint(1.0, hil.tick)))
+    _mailbox(group, time.time(), held)  # the deadline passed after it came
+    assert group.commanded(every=True) and not held
+    group.latch()
+    group.publish()
+    due = time.time() - 1e-3  # the deadline was a millisecond before this set point came
+    ctl_bus.send(_setpoint(PROTO.setpoint(1.0, hil.tick)))
+    _mailbox(group, due, held)
+    assert not group.commanded(every=True) and len(held) == 1
+    group.latch()
+    group.publish()
+    group.handle(held[0])
+    assert hil.status.bad_frames == 1 and hil.pending is None  # refused as late
+
+
 def test_corrupted_setpoints_are_not_applied(plant, buses) -> None:
     hil = HilDrive(buses[1], plant, 1)
     data = bytearray(PROTO.setpoint(5.0, 0))
