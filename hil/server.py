@@ -332,6 +332,11 @@ class HilGroup:
         self.bad_datagrams += bad
         return msg
 
+    @property
+    def enabled(self) -> bool:
+        """Some drive's stage is enabled (it expects set points)."""
+        return any(d.status.state == ENABLED for d in self.drives)
+
     def commanded(self, every: bool = False) -> bool:
         """True once this tick's set point has arrived at every drive waiting for one (at
         every drive, with ``every``)."""
@@ -424,7 +429,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
                     msg = group.recv(left)
                     if msg is not None:
                         group.handle(msg)
-                if not group.commanded(every=True):
+                if group.enabled and not group.commanded(every=True):
                     _mailbox(group, time.time() + sched.remaining(), held)
                 group.latch()
                 sched.wait()  # sleep, then spin to the deadline
