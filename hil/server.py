@@ -16,7 +16,7 @@ from typing import Any
 import can
 import cantools
 
-from drive.errors import BusError, ConfigError
+from drive.errors import BusError, ConfigError, Terminated
 from drive.protocol import database, saturating_encoder, truth_ids
 from drive.schedule import WARMUP_TICKS, TickScheduler, collector_paused
 from hil.drives import make_emulation
@@ -412,42 +412,24 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     n_ticks = round(duration_s * sim.loop_hz)
     if not group.wait_for_controller(start_timeout):
         raise BusError(f"no controller on the bus within {start_timeout:g} s")
+    stopped = ""
     with collector_paused():
         t0 = time.perf_counter()
         sched = TickScheduler(1.0 / sim.loop_hz)
         sched.start()
         warm = min(WARMUP_TICKS, n_ticks) if realtime else 0
         held: list[can.Message] = []
-        for k in range(n_ticks):
-            group.publish()
-            if realtime and k >= warm:  # real time starts after the warm-up's lockstep ticks
-                group.integrate()  # while the controller steps: it needs no frame of this tick
-                for msg in held:  # what came after the last tick's deadline: this tick's
-                    group.handle(msg)
-                held.clear()
-                while not group.commanded(every=True) and (left := sched.remaining()) > 0:
-                    msg = group.recv(left)
-                    if msg is not None:
-                        group.handle(msg)
-                if group.enabled and not group.commanded(every=True):
-                    _mailbox(group, time.time() + sched.remaining(), held)
-                group.latch()
-                sched.wait()  # sleep, then spin to the deadline
-                continue
-            if group.expects_command:
-                waited = 0.0
-                while not group.poll(resend_s):
-                    waited += resend_s
-                    if waited >= sim.lockstep_timeout_s:
-                        raise BusError(f"no set point for {sim.lockstep_timeout_s:g} s at tick "
-                                       f"{group.tick}: the controller has stopped")
-                    group.resend()
-            else:
-                while (msg := group.recv(0.0)) is not None:
-                    group.handle(msg)
-            group.advance()
-            if k == warm - 1:
-                sched.start()
+        try:
+            for k in range(n_ticks):
+                group.publish()
+                if realtime and k >= warm:  # real time starts after the warm-up's lockstep ticks
+                    _realtime_tick(group, sched, held)
+                    continue
+                _lockstep_tick(group, sim.lockstep_timeout_s, resend_s)
+                if k == warm - 1:
+                    sched.start()
+        except KeyboardInterrupt as exc:  # SIGINT or SIGTERM: the counters so far still count
+            stopped = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
         wall = time.perf_counter() - t0
     per = {d.node_id: _drive_stats(d) for d in group.drives}
     out: dict = {"ticks": n_ticks, "missed": sum(p["missed"] for p in per.values()),
@@ -464,7 +446,44 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         out["nodes"] = {str(n): p for n, p in per.items()}
     if realtime:
         out["timing"] = sched.stats()
+    if stopped:
+        out["stopped"] = stopped
     return out
+
+
+def _realtime_tick(group: HilGroup, sched: TickScheduler, held: list[can.Message]) -> None:
+    """The rest of a tick on the wall clock, once its feedback is out: integrate while the
+    controller steps (it needs no frame of this tick), take the frames held from the last
+    tick and then the set points until the deadline, latch, and sleep to the deadline."""
+    group.integrate()
+    for msg in held:  # what came after the last tick's deadline: this tick's
+        group.handle(msg)
+    held.clear()
+    while not group.commanded(every=True) and (left := sched.remaining()) > 0:
+        msg = group.recv(left)
+        if msg is not None:
+            group.handle(msg)
+    if group.enabled and not group.commanded(every=True):
+        _mailbox(group, time.time() + sched.remaining(), held)
+    group.latch()
+    sched.wait()  # sleep, then spin to the deadline
+
+
+def _lockstep_tick(group: HilGroup, timeout_s: float, resend_s: float) -> None:
+    """The rest of a lockstep tick: wait for the set point (feedback re-sent every
+    ``resend_s``; none for ``timeout_s`` is a BusError), then advance."""
+    if group.expects_command:
+        waited = 0.0
+        while not group.poll(resend_s):
+            waited += resend_s
+            if waited >= timeout_s:
+                raise BusError(f"no set point for {timeout_s:g} s at tick {group.tick}: the "
+                               "controller has stopped")
+            group.resend()
+    else:
+        while (msg := group.recv(0.0)) is not None:
+            group.handle(msg)
+    group.advance()
 
 
 def _mailbox(group: HilGroup, due: float, held: list[can.Message]) -> None:

@@ -362,6 +362,29 @@ def test_hil_process_ends_when_no_controller_comes_or_it_stops(plant, buses) -> 
         serve(hil, 1.0, start_timeout=0.05, resend_s=0.01)
 
 
+def test_a_hil_stopped_by_sigterm_still_reports_its_figures(plant, buses) -> None:
+    """The demo terminates the HIL process when the controller faulted: its counters and
+    timing so far are still its output."""
+    from drive.errors import Terminated
+    from hil.server import serve
+
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, plant, 1)
+    ctl_bus.send(_control(1))  # a controller is there, and enables the stage
+    publish = hil.publish_feedback
+
+    def stopped_at_tick_3() -> None:
+        if hil.tick == 3:
+            raise Terminated()
+        publish()
+
+    hil.publish_feedback = stopped_at_tick_3
+    for k in range(3):  # the controller answers ticks 0, 1, 2 ahead
+        ctl_bus.send(_setpoint(PROTO.setpoint(0.5, k)))
+    out = serve(hil, 1.0, start_timeout=0.05)
+    assert out["stopped"] == "SIGTERM" and out["commanded"] == 3 and out["missed"] == 0
+
+
 def test_clear_fault_clears_latched_bits_in_any_state(plant, buses) -> None:
     hil = HilDrive(buses[1], plant, 1)
     hil.status.state = 1  # enabled

@@ -239,20 +239,29 @@ def _with_process(cmd: list[str], config: dict, system: SystemConfig, scenario, 
     """Run the controller on the bus while the HIL process ``cmd`` serves it; ``start``
     runs once the controller is built (``realtime_split``)."""
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
-    err = ""
+    err: str | None = None
     try:
         loop, wall = run_controller_on_bus(config, system, scenario, out, lockstep=not realtime,
                                            on_start=start)
         if not (loop.faulted or loop.stopped):
             _, err = proc.communicate(timeout=30)
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            proc.wait()
+        if err is None:  # the run ended early: the HIL's figures so far are kept
+            if proc.poll() is None:
+                proc.terminate()
+            try:
+                _, err = proc.communicate(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                _, err = proc.communicate()
+    err = err or ""
+    last = err.strip().splitlines()[-1] if err.strip() else ""
     if not (loop.faulted or loop.stopped) and proc.returncode != 0:
-        last = err.strip().splitlines()[-1] if err.strip() else f"exit {proc.returncode}"
-        raise BusError(f"the HIL process failed: {last}")
-    stats = json.loads(err.strip().splitlines()[-1]) if err.strip() else {}
+        raise BusError(f"the HIL process failed: {last or f'exit {proc.returncode}'}")
+    try:
+        stats = json.loads(last) if last.startswith("{") else {}
+    except ValueError:
+        stats = {}
     clock = "real time" if realtime else "lockstep"
     return (loop, wall, int(stats.get("missed", 0)), f"{clock}, HIL in a separate process",
             int(stats.get("watchdog_trips", 0)), stats.get("timing"))

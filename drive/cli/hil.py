@@ -129,15 +129,16 @@ def _bus(args: argparse.Namespace) -> dict:
 
 
 def _serve(args: argparse.Namespace, config: dict, hil: HilGroup) -> int:
-    """Serve the drives until ``--duration``; the run's figures as JSON on stderr. The
-    real-time priority is taken here, once the HIL is built."""
+    """Serve the drives until ``--duration``; the run's figures as JSON on stderr, also when
+    SIGINT or SIGTERM stopped it (exit 130 or 143 then). The real-time priority is taken
+    here, once the HIL is built."""
     if args.rt_priority is not None or args.cpus is not None:
         print(f"jointsense hil: {realtime_request(args)}", file=sys.stderr)
     hil.set_realtime(args.realtime)
     stats = serve(hil, args.duration, realtime=args.realtime, start_timeout=args.start_timeout)
     stats["bus"] = describe(config)  # type: ignore[assignment]
     print(json.dumps(stats), file=sys.stderr)
-    return 0
+    return {"SIGINT": 130, "SIGTERM": 143}.get(stats.get("stopped", ""), 0)
 
 
 def parse_nodes(text: str) -> list[int]:
