@@ -10,6 +10,7 @@ from dataclasses import replace
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus
 from drive.errors import UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
+from drive.report import EXIT_CODES
 from drive.scenario import SCENARIOS, arm_demo
 from drive.schedule import add_realtime_arguments, check_realtime, realtime_request
 from firmware_py.tomlconf import as_dict, dumps, from_mapping, load_toml
@@ -138,7 +139,7 @@ def _serve(args: argparse.Namespace, config: dict, hil: HilGroup) -> int:
     stats = serve(hil, args.duration, realtime=args.realtime, start_timeout=args.start_timeout)
     stats["bus"] = describe(config)  # type: ignore[assignment]
     print(json.dumps(stats), file=sys.stderr)
-    return {"SIGINT": 130, "SIGTERM": 143}.get(stats.get("stopped", ""), 0)
+    return EXIT_CODES[stats["stopped"]] if "stopped" in stats else 0
 
 
 def parse_nodes(text: str) -> list[int]:
