@@ -30,11 +30,13 @@ class TickScheduler:
     A tick is late when it wakes more than ``tolerance_s`` (default a tenth of the period)
     after its deadline. A wake-up a whole period or more late (a stall) has overrun the
     deadlines in between: they are missed and skipped, so the next wake-up is the next grid
-    point to come, not a burst of catch-up ticks that no peer could answer in time."""
+    point to come, not a burst of catch-up ticks that no peer could answer in time. With
+    ``slip``, a late wake-up moves the grid instead: the next deadline is a full period after
+    it (a drive's clock, whose peer answers within the period from the drive's feedback)."""
 
     def __init__(self, period_s: float, clock: Callable[[], float] = time.perf_counter,
                  sleep: Callable[[float], None] = time.sleep, spin_s: float = 2e-4,
-                 tolerance_s: float | None = None) -> None:
+                 tolerance_s: float | None = None, slip: bool = False) -> None:
         if not (math.isfinite(period_s) and period_s > 0):
             raise UsageError(f"tick period must be a finite number > 0 s, not {period_s}")
         if not (math.isfinite(spin_s) and spin_s >= 0):
@@ -43,6 +45,7 @@ class TickScheduler:
         if not (math.isfinite(tol) and tol >= 0):
             raise UsageError(f"lateness tolerance must be a finite number >= 0 s, not {tol}")
         self.period = period_s
+        self.slip = slip
         self.spin = spin_s
         self.tolerance = tol
         self._clock = clock
@@ -88,6 +91,8 @@ class TickScheduler:
         skipped = int(lateness // self.period)  # grid points the stall overran
         self.missed += skipped
         self.ticks += 1 + skipped
+        if self.slip and lateness > self.tolerance:  # the next deadline a period from now
+            self._t0 += lateness - skipped * self.period
         return lateness
 
     def stats(self) -> dict[str, float]:

@@ -415,7 +415,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     stopped = ""
     with collector_paused():
         t0 = time.perf_counter()
-        sched = TickScheduler(1.0 / sim.loop_hz)
+        sched = TickScheduler(1.0 / sim.loop_hz, slip=True)  # the drive's clock
         sched.start()
         warm = min(WARMUP_TICKS, n_ticks) if realtime else 0
         held: list[can.Message] = []

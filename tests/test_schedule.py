@@ -77,6 +77,27 @@ def test_a_stall_skips_the_deadlines_it_overran_and_keeps_the_grid() -> None:
     assert st["late_max_us"] > 1000.0 and st["late_p50_us"] < 21.0
 
 
+def test_a_slipping_clock_gives_a_full_period_after_a_late_wake_up() -> None:
+    """The HIL's clock: after a wake-up 0.7 or 2.4 periods late, the next deadline is a whole
+    period after that wake-up; on-time ticks keep the grid."""
+    fake = FakeClock()
+    period = 1e-3
+    sched = TickScheduler(period, clock=fake.clock, sleep=fake.sleep, slip=True)
+    sched.start()
+    for k in range(1, 21):
+        if k in (5, 12):
+            fake.t += 1.7e-3 if k == 5 else 3.4e-3  # wake-ups 0.7 and 2.4 periods late
+        late = sched.wait()
+        woke = fake.t
+        if k in (5, 12):
+            assert late > 6e-4
+            assert sched.deadline() - woke == pytest.approx(period, abs=2.1e-5)
+        else:
+            assert late < 2.1e-5
+    st = sched.stats()
+    assert st["late"] == 2 and st["missed"] == 2 and st["ticks"] == 20
+
+
 @pytest.mark.parametrize("bad", [0.0, -1e-3, float("nan"), float("inf")])
 def test_bad_periods_are_refused(bad) -> None:
     with pytest.raises(UsageError, match="period"):
