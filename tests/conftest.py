@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 from collections.abc import Iterator
 from typing import Any
 
@@ -22,19 +23,34 @@ def plant() -> PlantParams:
     return PlantParams()
 
 
+def _unavailable(why: str) -> None:
+    """Skip a test across processes; under CI fail it instead."""
+    if os.environ.get("CI"):
+        pytest.fail(f"cross-process test cannot run in CI: {why}")
+    pytest.skip(why)
+
+
 @pytest.fixture
-def netns() -> Iterator[Any]:
-    """A loopback-only network namespace for a test across processes (deleted afterwards);
-    under CI a missing capability fails the test instead of skipping it."""
-    from drive.tools.bench.loop import Namespace, netns_unavailable
+def netns_available() -> None:
+    """A test that makes its own network namespace: root and iproute2 are there."""
+    from drive.tools.bench.loop import netns_unavailable
 
     why = netns_unavailable()
     if why:
-        if os.environ.get("CI"):
-            pytest.fail(f"cross-process test cannot run in CI: {why}")
-        pytest.skip(why)
-    with Namespace() as ns:
-        yield ns
+        _unavailable(why)
+
+
+@pytest.fixture
+def netns(netns_available: None) -> Iterator[Any]:
+    """A loopback-only network namespace for a test across processes (deleted afterwards);
+    under CI a missing capability fails the test instead of skipping it."""
+    from drive.tools.bench.loop import Namespace
+
+    try:
+        with Namespace() as ns:
+            yield ns
+    except subprocess.CalledProcessError as exc:  # only the set-up runs checked commands
+        _unavailable(f"ip netns failed: {(exc.stderr or b'').decode().strip()}")
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:

@@ -8,11 +8,8 @@ capability fails the test instead of skipping it."""
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 import sys
-import uuid
 from pathlib import Path
 
 import pytest
@@ -20,52 +17,30 @@ import pytest
 from drive.bus import MULTICAST_CHANNEL
 
 
-def _unavailable(reason: str) -> None:
-    if os.environ.get("CI"):
-        pytest.fail(f"cross-process test cannot run in CI: {reason}")
-    pytest.skip(reason)
-
-
-def _netns(name: str) -> None:
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        _unavailable("needs root and iproute2 for a network namespace")
-    made = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
-    if made.returncode != 0:
-        _unavailable(f"ip netns add failed: {made.stderr.strip()}")
-    subprocess.run(["ip", "netns", "exec", name, "sh", "-c",
-                    "ip link set lo up && ip route add 224.0.0.0/4 dev lo"], check=True)
-
-
-def _demo_code(out: Path, *extra: str) -> tuple[int, dict]:
+def _demo_code(request: pytest.FixtureRequest, out: Path, *extra: str) -> tuple[int, dict]:
     """The demo with its HIL in a separate process: socketcan on vcan0 where the kernel has
-    it, else udp_multicast in a namespace made for the test. (exit code, report)"""
+    it, else udp_multicast in a namespace made for the test (``netns``). (exit code, report)"""
     if Path("/sys/class/net/vcan0").exists():
         cmd = [sys.executable, "-m", "drive.cli", "demo", "-i", "socketcan", "-c", "vcan0",
                "--out", str(out), *extra]
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     else:
-        ns = f"jointsense-{uuid.uuid4().hex[:8]}"
-        _netns(ns)
-        try:
-            cmd = ["ip", "netns", "exec", ns, sys.executable, "-m", "drive.cli", "demo",
-                   "-i", "udp_multicast", "-c", MULTICAST_CHANNEL, "--out", str(out), *extra]
-            done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        finally:
-            subprocess.run(["ip", "netns", "del", ns], check=False)
+        cmd = request.getfixturevalue("netns").cmd("demo", "-i", "udp_multicast", "-c",
+                                                   MULTICAST_CHANNEL, "--out", str(out), *extra)
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert "Traceback" not in done.stderr, done.stderr
     assert (out / "report.json").exists(), done.stderr
     return done.returncode, json.loads((out / "report.json").read_text())
 
 
-def _demo(out: Path, *extra: str) -> dict:
+def _demo(request: pytest.FixtureRequest, out: Path, *extra: str) -> dict:
     """A lockstep demo across processes, which must be clean."""
-    code, report = _demo_code(out, *extra)
+    code, report = _demo_code(request, out, *extra)
     assert code == 0, report.get("result_text")
     return report
 
 
-def test_demo_with_the_hil_in_another_process(tmp_path) -> None:
-    report = _demo(tmp_path / "xp")
+def test_demo_with_the_hil_in_another_process(tmp_path, request) -> None:
+    report = _demo(request, tmp_path / "xp")
     assert report["bus"] in (f"udp_multicast:{MULTICAST_CHANNEL}", "socketcan:vcan0")
     assert "separate process" in report["clock"]
     assert report["ticks"] == 5000
@@ -79,12 +54,12 @@ def test_demo_with_the_hil_in_another_process(tmp_path) -> None:
         tmp_path / "ip" / "signals.csv").read_bytes()
 
 
-def test_demo_in_real_time_across_processes(tmp_path) -> None:
+def test_demo_in_real_time_across_processes(tmp_path, request) -> None:
     """Wall-clock ticks: the run holds the link, or, when this machine's load starves a
     process past the 5 ms feedback timeout or the drive's watchdog, it ends as a faulted run
     with its reason, its records and a non-zero exit: never a silent success."""
     out = tmp_path / "rt"
-    code, report = _demo_code(out, "--realtime")
+    code, report = _demo_code(request, out, "--realtime")
     assert report["clock"].startswith("real time")
     rows = (out / "signals.csv").read_text().count("\n") - 1
     assert rows == report["ticks"] and report["exit_code"] == code
@@ -107,12 +82,12 @@ def test_demo_in_real_time_across_processes(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("drive", [("odrive", "0.5"), ("odrive", "0.6"), ("mit", None)])
-def test_demo_on_each_drive_profile_across_processes(tmp_path, drive) -> None:
+def test_demo_on_each_drive_profile_across_processes(tmp_path, request, drive) -> None:
     """The HIL emulates the bought drive; the controller reaches 30 deg and detects the hand,
     and the run is the in-process run bit for bit."""
     profile, fw = drive
     flags = ["--drive", profile, *(["--firmware", fw] if fw else [])]
-    report = _demo(tmp_path / "xp", *flags)
+    report = _demo(request, tmp_path / "xp", *flags)
     assert report["drive"]["profile"] == profile and report["drive"]["errors"] == 0
     assert abs(report["final_position_error_deg"]) < 0.3
     assert report["collision_detected_s"] is not None
@@ -125,14 +100,12 @@ def test_demo_on_each_drive_profile_across_processes(tmp_path, drive) -> None:
 
 
 @pytest.mark.parametrize("kind", ["kill_hil", "kill_controller", "foreign_datagram"])
-def test_killed_peers_and_foreign_datagrams_across_processes(kind) -> None:
+def test_killed_peers_and_foreign_datagrams_across_processes(kind, netns_available) -> None:
     """Two processes in real time in a namespace: a killed HIL faults the controller (loss),
     a killed controller has the drive's torque off within its 20 ms watchdog, and a foreign
     UDP datagram on the bus port crashes neither process."""
     from drive.tools.bench.faults import _passes, crossprocess_case
 
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        _unavailable("needs root and iproute2 for a network namespace")
     rec = crossprocess_case(kind)
     assert not rec["crashed"] and rec["records_complete"], rec
     assert rec["detected"] and _passes(rec), rec

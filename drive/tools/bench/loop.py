@@ -141,8 +141,13 @@ class Namespace:
     def __enter__(self) -> Namespace:
         self.name = f"jointsense-bench-{uuid.uuid4().hex[:8]}"
         subprocess.run(["ip", "netns", "add", self.name], check=True, capture_output=True)
-        subprocess.run(["ip", "netns", "exec", self.name, "sh", "-c",
-                        "ip link set lo up && ip route add 224.0.0.0/4 dev lo"], check=True)
+        try:
+            subprocess.run(["ip", "netns", "exec", self.name, "sh", "-c",
+                            "ip link set lo up && ip route add 224.0.0.0/4 dev lo"],
+                           check=True, capture_output=True)
+        except subprocess.CalledProcessError:
+            self.__exit__()  # no half-made namespace is left behind
+            raise
         return self
 
     def cmd(self, *args: str) -> list[str]:
