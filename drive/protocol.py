@@ -88,8 +88,7 @@ class NodeProtocol:
     def __post_init__(self) -> None:
         if not 1 <= self.node_id <= 31:
             raise ProtocolError(f"node id {self.node_id} is out of range 1..31")
-        for msg in database().messages:  # compiled now, not on the clock's first ticks
-            codec(msg)
+        self._frames  # noqa: B018 - every codec compiled now, not on the clock's first ticks
 
     def message(self, name: str) -> Message:
         try:
