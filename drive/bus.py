@@ -48,6 +48,17 @@ def bus_config(args: argparse.Namespace) -> dict[str, Any] | None:
     return config
 
 
+def bus_argv(config: dict[str, Any]) -> list[str]:
+    """The flags (``-i``, ``-c``, ``-b``) that name ``config``'s bus to another jointsense
+    command."""
+    argv = ["-i", str(config["interface"])]
+    if config.get("channel") is not None:
+        argv += ["-c", str(config["channel"])]
+    if config.get("bitrate"):
+        argv += ["-b", str(config["bitrate"])]
+    return argv
+
+
 def open_bus(config: dict[str, Any]) -> can.BusABC:
     """Open the bus; every failure becomes a one-line BusError."""
     try:

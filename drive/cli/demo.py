@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from drive.bus import add_bus_arguments, bus_config, describe
+from drive.bus import add_bus_arguments, bus_argv, bus_config, describe
 from drive.errors import BusError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import plot_signals, print_report, summarise, write_report
@@ -204,14 +204,10 @@ def finish(out: Path, loop, scenario, wall: float, missed: int, bus: str, clock:
 def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
                 nodes: Sequence[int], extra: list[str] | None = None) -> list[str]:
     """The ``jointsense hil`` command line for the same bus."""
-    cmd = [sys.executable, "-m", "drive.cli", "hil", "-i", str(config["interface"]),
+    cmd = [sys.executable, "-m", "drive.cli", "hil", *bus_argv(config),
            "--plant", str(plant_file), "--duration", str(duration)]
     cmd += (["--node", str(nodes[0])] if len(nodes) == 1
             else ["--nodes", ",".join(map(str, nodes))])
-    if config.get("channel") is not None:
-        cmd += ["-c", str(config["channel"])]
-    if config.get("bitrate"):
-        cmd += ["-b", str(config["bitrate"])]
     return cmd + (["--realtime"] if realtime else []) + (extra or [])
 
 

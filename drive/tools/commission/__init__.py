@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drive.bus import bus_argv
 from drive.errors import ConfigError
 from firmware_py.config import ControllerConfig, load_config
 from firmware_py.errors import JointsenseError
@@ -69,11 +70,7 @@ class Commissioning:
     @property
     def bus_argv(self) -> list[str]:
         """The bus flags of a characterise subcommand."""
-        if self.bus is None:
-            return []
-        argv = ["-i", str(self.bus["interface"])]
-        return argv + (["-c", str(self.bus["channel"])] if self.bus.get("channel") is not None
-                       else [])
+        return [] if self.bus is None else bus_argv(self.bus)
 
     def config_file(self) -> Path:
         """The model so far, as a config file for the next step."""
