@@ -233,12 +233,12 @@ def test_every_preset_runs_the_demo_in_process(name, tmp_path) -> None:
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
-def test_every_preset_across_processes_is_the_in_process_run(name, tmp_path) -> None:
+def test_every_preset_across_processes_is_the_in_process_run(name, tmp_path, request) -> None:
     """Each preset's frames (artisan's and rdht's SensorTorque, rsea's two encoders) cross the
     bus: the same run as in-process, bit for bit."""
     from test_crossprocess import _demo
 
-    report = _demo(tmp_path / "xp", "--preset", name)
+    report = _demo(request, tmp_path / "xp", "--preset", name)
     assert "separate process" in report["clock"] and report["ticks"] == 5000
     assert main(["demo", "--preset", name, "--out", str(tmp_path / "ip")]) == 0
     assert (tmp_path / "xp" / "signals.csv").read_bytes() == (
