@@ -480,10 +480,7 @@ class ControlLoop:
                 sent += a.client.send_setpoint(cmd.iq_ref)
                 a.iq_sent = cmd.iq_ref
             if self._stale_s:
-                now = self._wall()
-                self._answer_s += (now - self._t_complete - self._answer_s) / 64.0
-                for a in self.axes:
-                    a.profile.answered_at = now
+                self._answer_s += (self._wall() - self._t_complete - self._answer_s) / 64.0
             for a, cmd in pairs:  # logged, and telemetry sent, once every set point is out
                 if self.k % a.telemetry_every == 0:
                     sent += a.client.send_telemetry(cmd)

@@ -46,8 +46,7 @@ def summarise(loop: ControlLoop, scenario: Any, wall_s: float, missed: int,
                      "by_reason": _sum_dicts(getattr(p, "rejections", {}) for p in profs),
                      "undecodable": stats.undecodable, "foreign_ids": stats.foreign,
                      "drive_refused_commands": sum(getattr(p, "drive_rejections", 0)
-                                                   for p in profs),
-                     "drive_refused_late": sum(getattr(p, "drive_late", 0) for p in profs)},
+                                                   for p in profs)},
         "scenario": scenario.name,
         "bus": bus,
         "clock": clock,
@@ -174,9 +173,7 @@ def print_report(report: dict[str, Any]) -> None:
     rej = report["rejected"]
     if rej["frames"] or rej["undecodable"] or rej["drive_refused_commands"]:
         lines.append(f"refused frames  {rej['frames']} by the controller, {rej['undecodable']} "
-                     f"undecodable, {rej['drive_refused_commands']} reported by the drive"
-                     + (f" ({rej['drive_refused_late']} of ours sent late)"
-                        if rej["drive_refused_late"] else ""))
+                     f"undecodable, {rej['drive_refused_commands']} reported by the drive")
     late = report.get("late_ticks")
     if late:
         lines.append(f"tick timing     {late['on_time_pct']:.2f} % on time, late p50 "

@@ -43,6 +43,7 @@ class DriveStatus:
     uncommanded: int = 0  # enabled ticks that ended without a valid command of their own
     commanded: int = 0  # enabled ticks that ended with one
     bad_frames: int = 0
+    late: int = 0  # set points that came after their tick had ended (dropped, not refused)
     heartbeat: int = 0
     started: bool = False  # a controller has said hello (lockstep start)
     fed: bool = False  # the watchdog was fed during this tick
@@ -433,6 +434,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         wall = time.perf_counter() - t0
     per = {d.node_id: _drive_stats(d) for d in group.drives}
     out: dict = {"ticks": n_ticks, "missed": sum(p["missed"] for p in per.values()),
+                 "late_setpoints": sum(p["late_setpoints"] for p in per.values()),
                  "uncommanded": max(p["uncommanded"] for p in per.values()),
                  "commanded": min(p["commanded"] for p in per.values()),
                  "wall_s": wall,
@@ -505,7 +507,8 @@ def _drive_stats(d: HilDrive) -> dict:
     after = None
     if d.last_command_tick >= 0 and not d.u.torque_on:
         after = 1e3 * max(0, d.last_off_tick - d.last_command_tick) / d.params.simulation.loop_hz
-    return {"missed": d.status.missed, "uncommanded": d.status.uncommanded,
+    return {"missed": d.status.missed, "late_setpoints": d.status.late,
+            "uncommanded": d.status.uncommanded,
             "commanded": d.status.commanded,
             "watchdog_trips": d.status.watchdog_trips,
             "watchdog_tripped": d.status.watchdog_trips > 0, "bad_frames": d.status.bad_frames,

@@ -229,31 +229,18 @@ def test_real_time_feedback_too_old_to_answer_in_its_period_is_skipped(plant, cf
     assert loop.stats.stale == 1 and not loop.faulted and hil.status.bad_frames == 0
 
 
-@pytest.mark.parametrize("sent_late", [True, False])
-def test_refusals_of_set_points_this_loop_sent_late_do_not_fault(plant, cfg, buses,
-                                                                 sent_late: bool) -> None:
-    """Six set points in a row reach the drive after its tick ended, and it refuses them.
-    Sent after the drive's next Feedback had come (this loop was held up), they are counted
-    apart and the run goes on; sent before it (delayed on the bus), three refusals in a row
-    are a fault."""
+def test_set_points_a_tick_late_are_dropped_as_missed_not_refused(plant, cfg,
+                                                                  buses) -> None:
+    """Six set points in a row reach the drive after its tick ended (the loop or the bus was
+    held up). The drive drops each as late, counts its tick missed and holds its set point;
+    nothing is refused, so the run goes on and the watchdog judges a longer gap."""
     ctl_bus, hil_bus = buses
     hil = HilDrive(hil_bus, plant, 1)
     loop = ControlLoop(ctl_bus, cfg, hold(1.0, 10.0))
-    loop.set_check_rates(True)
-    clock = {"late": False, "reads": 0}
-
-    def wall() -> float:
-        # a tick's second read is when its set points are out: 0.5 period later when late
-        clock["reads"] += 1
-        late = clock["late"] and clock["reads"] == 2
-        return time.time() + (0.5 * cfg.dt if late else 0.0)
-
-    loop._wall = wall
     loop.hello()
     hil.poll(0.0)
     w = WARMUP_TICKS
     for k in range(w + 8):
-        clock["late"], clock["reads"] = sent_late and w <= k < w + 6, 0
         hil.publish()
         if w < k <= w + 6:  # the last tick's set point comes after this tick's Feedback
             hil.poll(0.0)
@@ -261,20 +248,37 @@ def test_refusals_of_set_points_this_loop_sent_late_do_not_fault(plant, cfg, bus
         if not w <= k < w + 6:
             hil.poll(0.0)
         hil.advance()
-    prof = loop.client.profile
-    if sent_late:
-        assert hil.status.bad_frames == 6  # the drive refused all six
-        assert not loop.faulted and prof.drive_late == prof.drive_rejections >= 5
-    else:
-        assert hil.status.bad_frames >= 3 and loop.faulted and prof.drive_late == 0
-        assert "refused our commands 3 ticks in a row" in loop.faults[0].reason
+    st = hil.status
+    assert st.late == 6 and st.bad_frames == 0 and st.missed == 6 and st.watchdog_trips == 0
+    assert not loop.faulted and loop.client.profile.drive_rejections == 0
+
+
+def test_a_replayed_or_older_set_point_is_refused_not_taken_as_late(plant, buses) -> None:
+    """Only the first set point for a tick that ended without one is late. A second one
+    for it, one for a tick that had its own, or one two ticks old is refused."""
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, plant, 1)
+    ctl_bus.send(_control(1))
+    hil.poll(0.0)
+    t = hil.tick
+    hil.handle(_setpoint(PROTO.setpoint(1.0, t)))
+    hil.advance()  # tick t had its set point
+    hil.handle(_setpoint(PROTO.setpoint(1.0, t)))  # its replay
+    assert hil.status.bad_frames == 1 and hil.status.late == 0
+    hil.advance()  # tick t + 1 ends without one
+    late = _setpoint(PROTO.setpoint(1.0, t + 1))
+    hil.handle(late)
+    assert hil.status.late == 1 and hil.status.bad_frames == 1 and hil.pending is None
+    hil.handle(late)  # the same again
+    hil.handle(_setpoint(PROTO.setpoint(1.0, t)))  # two ticks old
+    assert hil.status.late == 1 and hil.status.bad_frames == 3
 
 
 def test_a_held_up_hil_takes_the_set_points_that_came_before_its_deadline(plant,
                                                                            buses) -> None:
     """A real-time HIL read its socket past the tick's deadline: a set point stamped before
     the deadline is this tick's (a drive's mailbox has it at its period), one stamped after
-    it is held for the next tick and refused there as late."""
+    it is held for the next tick and dropped there as late."""
     from hil.server import HilGroup, _mailbox
 
     ctl_bus, hil_bus = buses
@@ -296,7 +300,7 @@ def test_a_held_up_hil_takes_the_set_points_that_came_before_its_deadline(plant,
     group.latch()
     group.publish()
     group.handle(held[0])
-    assert hil.status.bad_frames == 1 and hil.pending is None  # refused as late
+    assert hil.status.late == 1 and hil.status.bad_frames == 0 and hil.pending is None
 
 
 def test_corrupted_setpoints_are_not_applied(plant, buses) -> None:

@@ -82,8 +82,6 @@ class DriveProfile(abc.ABC):
         self.rejected = 0  # frames on our IDs that could not be decoded
         self.check_rates = True  # judge cyclic rates on the wall clock (not in lockstep)
         self.fault_reason = ""  # a protocol-level fault the loop must act on
-        # real time: wall time (the bus stamps' clock) the last set point was sent; 0: unknown
-        self.answered_at = 0.0
 
     # -- frame filter: each profile sets _rx and _tx --------------------------------------------
     _rx: frozenset[int]

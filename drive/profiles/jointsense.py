@@ -70,10 +70,6 @@ class JointsenseProfile(DriveProfile):
         self._row = dict.fromkeys(self._streams, 0)
         self.rejections: dict[str, int] = {}
         self.drive_rejections = 0  # feedbacks in which the drive said it refused a command
-        self.drive_late = 0  # of those, refusals of a set point we provably sent late
-        # by Feedback counter: the refusal it reports is of a set point sent after the
-        # drive's next Feedback had come (the drive had latched that tick)
-        self._late = [False] * (COUNTER_MASK + 1)
         self._refused_row = 0
         self.lost = 0  # feedback ticks never received (counter gaps)
         self._ctl_counter = 0
@@ -132,20 +128,12 @@ class JointsenseProfile(DriveProfile):
             fb.iq = float(sig["Iq"])
             fb.drive_fault = bool(sig["Fault"])
             counter = int(sig["Counter"])
-            excused, self._late[counter] = self._late[counter], False
-            if 0.0 < self.answered_at - msg.timestamp < 1.0:
-                # our last set point left after this Feedback came: the drive had moved on and
-                # refuses it, which its next Feedback reports
-                self._late[(counter + 1) & COUNTER_MASK] = True
-            if sig["Rejected"] and excused:
-                self.drive_rejections += 1
-                self.drive_late += 1  # late, not corrupt: the drive's watchdog judges it
-            elif sig["Rejected"]:
+            if sig["Rejected"]:
                 self.drive_rejections += 1
                 self._refused_row += 1
                 if self._refused_row >= self.max_rejected and not self.fault_reason:
                     self.fault_reason = (f"the drive refused our commands {self._refused_row} "
-                                         "ticks in a row (corrupt, forged or delayed set points)")
+                                         "ticks in a row (corrupt, forged or replayed set points)")
             else:
                 self._refused_row = 0
             self._fb_counter = counter

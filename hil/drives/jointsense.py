@@ -28,6 +28,7 @@ class JointsenseDrive(Emulation):
         self._ctl_counter = -1  # the last DriveControl counter taken
         self.tick0 = 0  # the tick the drive (re)started at: its counters count from there
         self.rejected = False  # a command was refused since the last feedback
+        self._late_tick = -1  # the last tick whose set point came after it had ended
 
     def _send(self, fid: int, name: str, signals: dict) -> None:
         signals["Checksum"] = 0
@@ -88,6 +89,16 @@ class JointsenseDrive(Emulation):
         if st.state == ENABLED:
             st.faults |= bits
 
+    def _late(self, counter: int) -> bool:
+        """The first set point for the last tick, which ended without one: it came late, as
+        a held-up controller's or bus's would, and is not a replay (that tick had none)."""
+        hil, last = self.hil, self.hil.tick - 1
+        if (last < self.tick0 or counter != (last - self.tick0) & COUNTER_MASK
+                or hil.last_command_tick == last or self._late_tick == last):
+            return False
+        self._late_tick = last
+        return True
+
     def handle(self, msg: can.Message) -> None:
         hil, st = self.hil, self.hil.status
         fid = msg.arbitration_id
@@ -121,6 +132,9 @@ class JointsenseDrive(Emulation):
                 return
             iq, counter = checked
             if counter != ((hil.tick - self.tick0) & COUNTER_MASK):
+                if self._late(counter):
+                    st.late += 1  # dropped: its tick is latched and counted missed
+                    return
                 self._refuse(FAULT_COUNTER)  # a stale, replayed or early set point
                 return
             if abs(iq) > hil.params.motor.current_limit:
