@@ -200,7 +200,7 @@ def test_real_time_feedback_a_period_old_is_skipped_not_answered(plant, cfg, bus
 def test_real_time_feedback_too_old_to_answer_in_its_period_is_skipped(plant, cfg,
                                                                       buses) -> None:
     """Feedback 0.9 period old, with answers that take 0.3 period, would reach the drive
-    after its period, refused as late: it is skipped; feedback 0.3 period old is answered."""
+    after its period, dropped as late: it is skipped; feedback 0.3 period old is answered."""
     ctl_bus, hil_bus = buses
     hil = HilDrive(hil_bus, plant, 1)
     loop = ControlLoop(ctl_bus, cfg, hold(1.0, 10.0))
