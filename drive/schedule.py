@@ -16,6 +16,7 @@ import os
 import time
 from array import array
 from collections.abc import Callable, Iterator
+from typing import TextIO
 
 from drive.errors import UsageError
 
@@ -208,6 +209,8 @@ def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pin to these CPUs, e.g. 1 or 0,1 (where the system allows it)")
 
 
-def realtime_request(args: argparse.Namespace) -> str:
-    """Apply ``--rt-priority``/``--cpus``; what was granted, or why not."""
-    return set_realtime(args.rt_priority, args.cpus)
+def apply_realtime(args: argparse.Namespace, who: str, file: TextIO | None = None) -> None:
+    """Apply ``--rt-priority``/``--cpus`` where asked, and print what was granted or why not
+    (``who: ...``, on ``file``, standard output by default)."""
+    if args.rt_priority is not None or args.cpus is not None:
+        print(f"{who}: {set_realtime(args.rt_priority, args.cpus)}", file=file)

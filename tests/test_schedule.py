@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import gc
 import itertools
 import os
@@ -11,7 +12,7 @@ import weakref
 import pytest
 
 from drive.errors import UsageError
-from drive.schedule import TickScheduler, collector_paused, set_realtime
+from drive.schedule import TickScheduler, apply_realtime, collector_paused, set_realtime
 
 
 class FakeClock:
@@ -118,6 +119,14 @@ def test_realtime_request_refuses_bad_values_and_explains_refusals(monkeypatch) 
     msg = set_realtime(10, {0})
     assert "SCHED_FIFO not allowed here" in msg and "CPU affinity not allowed" in msg
     assert set_realtime(None, None) == "normal scheduler"
+
+
+def test_apply_realtime_says_what_was_granted_only_when_asked(monkeypatch, capsys) -> None:
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cpus: None)
+    apply_realtime(argparse.Namespace(rt_priority=None, cpus=None), "jointsense run")
+    assert capsys.readouterr().out == ""
+    apply_realtime(argparse.Namespace(rt_priority=None, cpus={0}), "jointsense hil")
+    assert capsys.readouterr().out == "jointsense hil: pinned to CPU 0\n"
 
 
 def test_the_collector_is_paused_for_a_run_and_restored_after_it() -> None:

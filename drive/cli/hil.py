@@ -12,7 +12,7 @@ from drive.errors import UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import EXIT_CODES
 from drive.scenario import SCENARIOS, arm_demo
-from drive.schedule import add_realtime_arguments, check_realtime, realtime_request
+from drive.schedule import add_realtime_arguments, apply_realtime, check_realtime
 from firmware_py.tomlconf import as_dict, dumps, from_mapping, load_toml
 from hil.faults import parse
 from hil.params import load_plant
@@ -133,8 +133,7 @@ def _serve(args: argparse.Namespace, config: dict, hil: HilGroup) -> int:
     """Serve the drives until ``--duration``; the run's figures as JSON on stderr, also when
     SIGINT or SIGTERM stopped it (exit 130 or 143 then). The real-time priority is taken
     here, once the HIL is built."""
-    if args.rt_priority is not None or args.cpus is not None:
-        print(f"jointsense hil: {realtime_request(args)}", file=sys.stderr)
+    apply_realtime(args, "jointsense hil", file=sys.stderr)
     hil.set_realtime(args.realtime)
     stats = serve(hil, args.duration, realtime=args.realtime, start_timeout=args.start_timeout)
     stats["bus"] = describe(config)  # type: ignore[assignment]

@@ -12,7 +12,7 @@ from drive.cli.demo import finish, out_dir
 from drive.errors import ConfigError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.scenario import SCENARIOS, hold
-from drive.schedule import add_realtime_arguments, check_realtime, realtime_request
+from drive.schedule import add_realtime_arguments, apply_realtime, check_realtime
 from drive.sim import run_controller_on_bus
 from firmware_py.config import load_system
 
@@ -57,13 +57,9 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("name a bus (-i socketcan -c can0, or python-can's environment/config)")
     out = out_dir(args.out)
     check_realtime(args.rt_priority, args.cpus)
-
-    def start() -> None:  # once the loop is built (run_controller_on_bus)
-        if args.rt_priority is not None or args.cpus is not None:
-            print(f"jointsense run: {realtime_request(args)}")
-
-    loop, wall = run_controller_on_bus(config, system, scenario, out, args.start_timeout,
-                                       lockstep=args.lockstep, on_start=start)
+    loop, wall = run_controller_on_bus(  # real-time scheduling once the loop is built
+        config, system, scenario, out, args.start_timeout, lockstep=args.lockstep,
+        on_start=lambda: apply_realtime(args, "jointsense run"))
     missed = trips = 0
     for a in loop.axes:
         st = a.client.profile.status
