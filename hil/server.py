@@ -472,8 +472,10 @@ def _realtime_tick(group: HilGroup, sched: TickScheduler, held: list[can.Message
 
 
 def _lockstep_tick(group: HilGroup, timeout_s: float, resend_s: float) -> None:
-    """The rest of a lockstep tick: wait for the set point (feedback re-sent every
-    ``resend_s``; none for ``timeout_s`` is a BusError), then advance."""
+    """The rest of a lockstep tick, once its feedback is out: integrate while the controller
+    steps, wait for the set point (feedback re-sent every ``resend_s``; none for
+    ``timeout_s`` is a BusError), then latch."""
+    group.integrate()
     if group.expects_command:
         waited = 0.0
         while not group.poll(resend_s):
@@ -485,7 +487,7 @@ def _lockstep_tick(group: HilGroup, timeout_s: float, resend_s: float) -> None:
     else:
         while (msg := group.recv(0.0)) is not None:
             group.handle(msg)
-    group.advance()
+    group.latch()
 
 
 def _mailbox(group: HilGroup, due: float, held: list[can.Message]) -> None:
