@@ -274,6 +274,24 @@ def test_a_replayed_or_older_set_point_is_refused_not_taken_as_late(plant, buses
     assert hil.status.late == 1 and hil.status.bad_frames == 3
 
 
+def test_a_controller_always_a_tick_late_trips_the_watchdog(plant, buses) -> None:
+    """A late set point does not feed the watchdog: a controller whose every set point comes
+    a tick late has the stage off 20 ms (the watchdog) after its last one in time."""
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, plant, 1)
+    ctl_bus.send(_control(1))
+    hil.poll(0.0)
+    hil.handle(_setpoint(PROTO.setpoint(1.0, hil.tick)))
+    first = hil.tick
+    hil.advance()
+    for _ in range(25):
+        hil.advance()
+        hil.handle(_setpoint(PROTO.setpoint(1.0, hil.tick - 1)))
+    st = hil.status
+    assert st.late == 25 and st.bad_frames == 0 and st.watchdog_trips == 1
+    assert hil.torque_off_tick == first + 20 and not hil.u.torque_on
+
+
 def test_a_held_up_hil_takes_the_set_points_that_came_before_its_deadline(plant,
                                                                            buses) -> None:
     """A real-time HIL read its socket past the tick's deadline: a set point stamped before
