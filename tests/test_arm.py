@@ -230,6 +230,39 @@ def test_static_cartesian_stiffness(seed: int) -> None:
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
+def test_static_cartesian_stiffness_on_an_arm_unlike_the_model(seed: int) -> None:
+    """On a seeded arm whose masses, centres and inertias are each 0.9 to 1.1 times the
+    model's, with up to 0.1 kg at the tip, a constant force still deflects the end effector
+    by K_e^-1 F from where the arm settled before it (the gravity error only moves that)."""
+    rng = random.Random(200 + seed)
+    geo = {k: getattr(GEO, k) * rng.uniform(0.9, 1.1) for k in ("m1", "m2", "c1", "c2", "i1",
+                                                                 "i2")}
+    geo["payload"] = rng.uniform(0.0, 0.1)
+    deg = (rng.uniform(0.0, 60.0), rng.uniform(40.0, 110.0))
+    ang = rng.uniform(0, 2 * math.pi)
+    f = np.array([5.0 * math.cos(ang), 5.0 * math.sin(ang)])
+    ke = [[150.0, 30.0], [30.0, 100.0]]
+    rig = Rig({**pose(deg), "geometry": geo,
+               "push": {"fx": f[0], "fy": f[1], "start_s": 2.5, "ramp_s": 0.5, "hold_s": 5.0}},
+              {"k_e": ke})
+    rig.run(2.1)
+    before = []
+    for _ in range(400):
+        rig.tick()
+        before.append(rig.x.p_e)
+    rig.run(2.0)
+    got = []
+    for _ in range(400):
+        rig.tick()
+        got.append(rig.x.p_e)
+    assert all(c.mode == RUNNING for c in rig.cmds)
+    want = np.linalg.solve(np.array(ke), f)
+    dp = np.mean(got, axis=0) - np.mean(before, axis=0)
+    err = np.linalg.norm(dp - want) / np.linalg.norm(want)
+    assert err < 0.05, (geo, deg, f, dp, want, err)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
 def test_gravity_compensation_holds_a_random_pose(seed: int) -> None:
     rng = random.Random(100 + seed)
     deg = (rng.uniform(-30.0, 70.0), rng.uniform(20.0, 120.0))
