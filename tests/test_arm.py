@@ -492,6 +492,31 @@ def test_force_estimate_while_a_push_is_held(load_encoder: bool) -> None:
         assert np.mean(err) < 0.4, (deg, f, np.mean(err), max(err))
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_force_estimate_on_an_arm_unlike_the_model_is_its_gravity_error(seed: int) -> None:
+    """On a seeded arm whose masses, centres and inertias are 0.9 to 1.1 times the model's
+    (up to 0.1 kg at the tip), F_hat at rest is the model's gravity error at the end
+    effector, J^-T (G_model - G_true), within 0.05 N: the observer is right up to its model."""
+    rng = random.Random(300 + seed)
+    geo = {k: getattr(GEO, k) * rng.uniform(0.9, 1.1) for k in ("m1", "m2", "c1", "c2", "i1",
+                                                                 "i2")}
+    geo["payload"] = rng.uniform(0.0, 0.1)
+    rig = Rig({**pose((rng.uniform(0, 60), rng.uniform(40, 110))), "geometry": geo})
+    rig.run(0.8)
+    f_hat, qs = [], []
+    for _ in range(700):
+        rig.tick()
+        f_hat.append(rig.cs.f_hat)
+        qs.append(rig.q)
+    assert all(c.mode == RUNNING and not c.collision for c in rig.cmds)
+    q = tuple(np.mean(qs, axis=0))
+    dg = np.subtract(arm.gravity(GEO, q), arm.gravity(replace(GEO, geo), q))
+    want = np.linalg.solve(np.array(arm.jacobian(GEO, q)).T, dg)
+    got = np.mean(f_hat, axis=0)
+    assert np.linalg.norm(want) > 0.1  # the model is off by more than the tolerance
+    assert np.linalg.norm(got - want) < 0.05, (geo, got, want)
+
+
 @pytest.mark.parametrize("sensed", [True, False])
 def test_momentum_observer_recovers_an_external_torque_on_moving_links(sensed: bool) -> None:
     """Rigid links (and, without the sensor, rigid transmissions with the motors' inertia)
