@@ -321,11 +321,15 @@ def test_passive_at_the_end_effector_port(seed: int) -> None:
 
 
 def _step_speed(deg: tuple[float, float], dx: float, dy: float, load_speed: float = 0.4,
-                load_encoder: bool = True, seconds: float = 2.5) -> tuple[float, Rig]:
-    """A Cartesian step of (dx, dy) m from ``deg`` under ``limits.load_speed``: the HIL's true
-    end-effector speed at its peak, over the ISO limit of the contact point."""
-    rig = Rig(pose(deg), tables={"limits": {"load_speed": load_speed},
-                                 "loop": {"use_load_encoder": load_encoder}})
+                load_encoder: bool = True, seconds: float = 2.5,
+                geometry: dict[str, float] | None = None,
+                settle_m: float = 5e-3) -> tuple[float, Rig]:
+    """A Cartesian step of (dx, dy) m from ``deg`` under ``limits.load_speed`` (on the true
+    arm ``geometry``, the model's by default): the HIL's true end-effector speed at its peak,
+    over the ISO limit of the contact point; the arm ends within ``settle_m`` of the goal."""
+    rig = Rig({**pose(deg), **({"geometry": geometry} if geometry else {})},
+              tables={"limits": {"load_speed": load_speed},
+                      "loop": {"use_load_encoder": load_encoder}})
     rig.run(0.3)
     rig.sp.x += dx
     rig.sp.y += dy
@@ -336,7 +340,8 @@ def _step_speed(deg: tuple[float, float], dx: float, dy: float, load_speed: floa
         v = math.hypot(rig.x.p_e[0] - p[0], rig.x.p_e[1] - p[1]) / rig.plant.tick_dt
         worst = max(worst, v)
     assert all(c.mode == RUNNING for c in rig.cmds), (deg, dx, dy, rig.cs.fault)
-    assert math.hypot(rig.x.p_e[0] - rig.sp.x, rig.x.p_e[1] - rig.sp.y) < 5e-3, (deg, dx, dy)
+    off = math.hypot(rig.x.p_e[0] - rig.sp.x, rig.x.p_e[1] - rig.sp.y)
+    assert off < settle_m, (deg, dx, dy, off)
     return worst / rig.ctl.v_lim, rig
 
 
@@ -374,6 +379,20 @@ def test_iso_speed_over_seeded_steps(k: int) -> None:
     ``_step_cases(16, 7)`` with them, 1.005 x without. Before (top speed 0.995, 1 m/s^2,
     P_0 = P_e over the limit): 1.1 to 1.43 x, and the 1.5 x overspeed fault on the fourth."""
     ratio, _ = _step_speed(*_step_cases(4, 7)[k], load_encoder=k % 2 == 0)
+    assert ratio <= 1.05, (k, ratio)
+
+
+@pytest.mark.parametrize("k", [0, 5])
+def test_iso_speed_on_arms_unlike_the_model(k: int) -> None:
+    """The same bar on seeded arms whose masses, centres and inertias are 0.9 to 1.1 times the
+    model's (up to 0.1 kg at the tip): worst 0.93 x over the 8 of ``_step_cases(8, 11)``; the
+    gravity error leaves the arm up to 10 mm from the goal."""
+    rng = random.Random(5)
+    draws = [{**{n: getattr(GEO, n) * rng.uniform(0.9, 1.1)
+                 for n in ("m1", "m2", "c1", "c2", "i1", "i2")},
+              "payload": rng.uniform(0.0, 0.1)} for _ in range(8)]
+    ratio, _ = _step_speed(*_step_cases(8, 11)[k], load_encoder=k % 2 == 0,
+                           geometry=draws[k], settle_m=0.015)
     assert ratio <= 1.05, (k, ratio)
 
 
