@@ -205,59 +205,46 @@ def test_coriolis_transpose_from_the_mass_matrix_rate() -> None:
 # --- the law on the plant ----------------------------------------------------------------------
 
 
+def _unlike_model(rng: random.Random) -> dict[str, float]:
+    """A seeded arm unlike the model: masses, centres and inertias 0.9 to 1.1 times the
+    model's, up to 0.1 kg at the tip (a ``geometry`` table for ``Rig``)."""
+    geo = {k: getattr(GEO, k) * rng.uniform(0.9, 1.1) for k in ("m1", "m2", "c1", "c2", "i1",
+                                                                 "i2")}
+    return {**geo, "payload": rng.uniform(0.0, 0.1)}
+
+
+def _mean_p_e(rig: Rig, ticks: int = 400) -> np.ndarray:
+    """The end effector's mean position over the next ``ticks``."""
+    got = []
+    for _ in range(ticks):
+        rig.tick()
+        got.append(rig.x.p_e)
+    return np.mean(got, axis=0)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_static_cartesian_stiffness(seed: int) -> None:
-    """A constant end-effector force deflects it by K_e^-1 F (eq. 24), gravity on."""
-    rng = random.Random(seed)
+@pytest.mark.parametrize("unlike", [False, True])
+def test_static_cartesian_stiffness(seed: int, unlike: bool) -> None:
+    """A constant end-effector force deflects it by K_e^-1 F (eq. 24), gravity on: from P_0
+    on the model's arm; on an arm unlike the model, from where it settled before the push
+    (the gravity error only moves that pose)."""
+    rng = random.Random(seed + (200 if unlike else 0))
+    geo = _unlike_model(rng) if unlike else {}
     deg = (rng.uniform(0.0, 60.0), rng.uniform(40.0, 110.0))
     ang = rng.uniform(0, 2 * math.pi)
     mag = rng.uniform(3.0, 6.0)
     f = np.array([mag * math.cos(ang), mag * math.sin(ang)])
     ke = [[150.0, 30.0], [30.0, 100.0]]
-    rig = Rig({**pose(deg), "push": {"fx": f[0], "fy": f[1], "start_s": 1.0, "ramp_s": 0.5,
-                                     "hold_s": 5.0}}, {"k_e": ke})
-    p0 = np.array([rig.sp.x, rig.sp.y])
-    rig.run(3.6)
-    got = []
-    for _ in range(400):
-        rig.tick()
-        got.append(rig.x.p_e)
-    assert all(c.mode == RUNNING for c in rig.cmds)
-    want = np.linalg.solve(np.array(ke), f)
-    dp = np.mean(got, axis=0) - p0
-    err = np.linalg.norm(dp - want) / np.linalg.norm(want)
-    assert err < 0.05, (deg, f, dp, want, err)
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_static_cartesian_stiffness_on_an_arm_unlike_the_model(seed: int) -> None:
-    """On a seeded arm whose masses, centres and inertias are each 0.9 to 1.1 times the
-    model's, with up to 0.1 kg at the tip, a constant force still deflects the end effector
-    by K_e^-1 F from where the arm settled before it (the gravity error only moves that)."""
-    rng = random.Random(200 + seed)
-    geo = {k: getattr(GEO, k) * rng.uniform(0.9, 1.1) for k in ("m1", "m2", "c1", "c2", "i1",
-                                                                 "i2")}
-    geo["payload"] = rng.uniform(0.0, 0.1)
-    deg = (rng.uniform(0.0, 60.0), rng.uniform(40.0, 110.0))
-    ang = rng.uniform(0, 2 * math.pi)
-    f = np.array([5.0 * math.cos(ang), 5.0 * math.sin(ang)])
-    ke = [[150.0, 30.0], [30.0, 100.0]]
     rig = Rig({**pose(deg), "geometry": geo,
                "push": {"fx": f[0], "fy": f[1], "start_s": 2.5, "ramp_s": 0.5, "hold_s": 5.0}},
               {"k_e": ke})
+    p0 = np.array([rig.sp.x, rig.sp.y])
     rig.run(2.1)
-    before = []
-    for _ in range(400):
-        rig.tick()
-        before.append(rig.x.p_e)
+    before = _mean_p_e(rig)
     rig.run(2.0)
-    got = []
-    for _ in range(400):
-        rig.tick()
-        got.append(rig.x.p_e)
+    dp = _mean_p_e(rig) - (before if unlike else p0)
     assert all(c.mode == RUNNING for c in rig.cmds)
     want = np.linalg.solve(np.array(ke), f)
-    dp = np.mean(got, axis=0) - np.mean(before, axis=0)
     err = np.linalg.norm(dp - want) / np.linalg.norm(want)
     assert err < 0.05, (geo, deg, f, dp, want, err)
 
@@ -327,7 +314,7 @@ def _step_speed(deg: tuple[float, float], dx: float, dy: float, load_speed: floa
     """A Cartesian step of (dx, dy) m from ``deg`` under ``limits.load_speed`` (on the true
     arm ``geometry``, the model's by default): the HIL's true end-effector speed at its peak,
     over the ISO limit of the contact point; the arm ends within ``settle_m`` of the goal."""
-    rig = Rig({**pose(deg), **({"geometry": geometry} if geometry else {})},
+    rig = Rig({**pose(deg), "geometry": geometry or {}},
               tables={"limits": {"load_speed": load_speed},
                       "loop": {"use_load_encoder": load_encoder}})
     rig.run(0.3)
@@ -388,9 +375,7 @@ def test_iso_speed_on_arms_unlike_the_model(k: int) -> None:
     model's (up to 0.1 kg at the tip): worst 0.93 x over the 8 of ``_step_cases(8, 11)``; the
     gravity error leaves the arm up to 10 mm from the goal."""
     rng = random.Random(5)
-    draws = [{**{n: getattr(GEO, n) * rng.uniform(0.9, 1.1)
-                 for n in ("m1", "m2", "c1", "c2", "i1", "i2")},
-              "payload": rng.uniform(0.0, 0.1)} for _ in range(8)]
+    draws = [_unlike_model(rng) for _ in range(8)]
     ratio, _ = _step_speed(*_step_cases(8, 11)[k], load_encoder=k % 2 == 0,
                            geometry=draws[k], settle_m=0.015)
     assert ratio <= 1.05, (k, ratio)
@@ -517,9 +502,7 @@ def test_force_estimate_on_an_arm_unlike_the_model_is_its_gravity_error(seed: in
     (up to 0.1 kg at the tip), F_hat at rest is the model's gravity error at the end
     effector, J^-T (G_model - G_true), within 0.05 N: the observer is right up to its model."""
     rng = random.Random(300 + seed)
-    geo = {k: getattr(GEO, k) * rng.uniform(0.9, 1.1) for k in ("m1", "m2", "c1", "c2", "i1",
-                                                                 "i2")}
-    geo["payload"] = rng.uniform(0.0, 0.1)
+    geo = _unlike_model(rng)
     rig = Rig({**pose((rng.uniform(0, 60), rng.uniform(40, 110))), "geometry": geo})
     rig.run(0.8)
     f_hat, qs = [], []
