@@ -69,6 +69,13 @@ def test_probe_lists_every_drive_without_moving_it(capsys) -> None:
     assert moved == [0, 0, 0]  # every drive still disabled: the probe enabled nothing
 
 
+def _ticks(d: FreeRunningDrive, n: int) -> None:
+    """Wait until the free-running drive has ticked ``n`` more times."""
+    until = d.hil.tick + n
+    while d.hil.tick < until:
+        time.sleep(1e-3)
+
+
 @pytest.mark.parametrize("profile", ["odrive", "mit"])
 def test_enable_disable_estop_clear_read_back(profile, capsys) -> None:
     ch = _channel()
@@ -87,6 +94,20 @@ def test_enable_disable_estop_clear_read_back(profile, capsys) -> None:
             assert "expected" not in capsys.readouterr().out
             assert main(["drive", "clear-errors", *base]) == 0
             assert "node 1: disabled" in capsys.readouterr().out
+
+
+def test_jointsense_hosts_one_after_another_are_taken(capsys) -> None:
+    """Each command is its own host process, counting from 1: the drive takes a stop from
+    any host, and a new host's opening once the last has been quiet for a watchdog period."""
+    ch = _channel()
+    with FreeRunningDrive(ch, "jointsense", 1) as d:
+        base = ["-i", "virtual", "-c", ch, "--drive", "jointsense", "--node", "1"]
+        assert main(["drive", "clear-errors", *base]) == 0
+        assert main(["drive", "estop", *base]) == 0
+        _ticks(d, d.hil.status.watchdog_ticks)
+        assert main(["drive", "clear-errors", *base]) == 0
+        assert d.hil.status.bad_frames == 0
+    assert capsys.readouterr().out.count("jointsense node 1: disabled") == 3
 
 
 def test_a_drive_that_never_answers_is_named_within_the_timeout(capsys) -> None:

@@ -85,10 +85,46 @@ def test_drive_control_needs_checksum_and_next_counter(plant) -> None:
 
     hil.handle(control(1, 4))
     assert hil.status.state == ENABLED
-    hil.handle(control(2, 4))  # a replay of counter 4: refused
-    assert hil.status.state == ENABLED
     hil.handle(control(2, 5))
     assert hil.status.state == 0
+    hil.handle(control(1, 4))  # a replay of counter 4, the enable: refused
+    assert hil.status.state == 0 and hil.status.bad_frames == 4
+
+
+def test_a_new_host_session_is_taken_and_a_stop_is_never_refused(plant) -> None:
+    """Each process is a new host whose control counter starts again (commission runs one
+    per step; ``jointsense drive estop`` is one). The drive takes its opening ``none`` once
+    the last session has ended (no torque, quiet for a watchdog period); within a session an
+    out-of-window frame stays refused, but a disable, a stop, is carried out."""
+    hil = HilDrive(virtual_pair()[1], plant, 1)
+
+    def host(request: str) -> list[can.Message]:
+        return getattr(make_profile(for_profile(ControllerConfig())), request)()
+
+    def take(frames: list[can.Message]) -> None:
+        for m in frames:
+            hil.handle(m)
+
+    first = make_profile(for_profile(ControllerConfig()))
+    take(first.enable())  # the opener, then enable
+    assert hil.status.state == ENABLED and hil.status.bad_frames == 0
+    take(host("enable"))  # a second host while the first one runs: refused
+    assert hil.status.bad_frames == 2
+    take(host("estop"))  # a stop from another host is not
+    assert hil.status.state == 0 and hil.status.bad_frames == 2
+    take(first.enable())  # the first host's count goes on
+    assert hil.status.state == ENABLED and hil.status.bad_frames == 2
+    take(first.disable())
+    for _ in range(hil.status.watchdog_ticks - 1):
+        hil.advance()
+    take(host("enable"))  # still within a watchdog period of the first host's last frame
+    assert hil.status.state == 0 and hil.status.bad_frames == 4
+    hil.advance()
+    stray = host("enable")[1:]  # an enable without its opener is not a session
+    take(stray)
+    assert hil.status.state == 0 and hil.status.bad_frames == 5
+    take(host("enable"))
+    assert hil.status.state == ENABLED and hil.status.bad_frames == 5
 
 
 def test_guard_rules() -> None:

@@ -180,11 +180,17 @@ class JointsenseProfile(DriveProfile):
         return False
 
     def _control(self, request: str) -> list[can.Message]:
+        """One DriveControl frame; this session's first (but a stop) follows a ``none``, from
+        which the drive takes a new host's counter (``docs/faults.md``)."""
+        opener = self._ctl_counter == 0 and request != "disable"
+        return [self._control_frame(r) for r in ((("none",) if opener else ()) + (request,))]
+
+    def _control_frame(self, request: str) -> can.Message:
         self._ctl_counter = (self._ctl_counter + 1) & COUNTER_MASK
         data = self.proto.encode("DriveControl", {
             "Request": REQUESTS[request], "Mode": 0, "WatchdogMs": self.watchdog_ms,
             "Counter": self._ctl_counter, "Checksum": 0}, strict=True)
-        return [message(self.proto.ids["DriveControl"], self.proto.seal("DriveControl", data))]
+        return message(self.proto.ids["DriveControl"], self.proto.seal("DriveControl", data))
 
     def enable(self) -> list[can.Message]:
         return self._control("enable")

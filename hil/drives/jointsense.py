@@ -11,7 +11,7 @@ from drive.protocol import COUNTER_MASK, NodeProtocol
 from hil.drives.base import Emulation
 from hil.server import ENABLED, FAULT, FAULT_CHECKSUM, FAULT_COUNTER, FAULT_RANGE
 
-REQ_ENABLE, REQ_DISABLE, REQ_CLEAR = 1, 2, 3
+REQ_NONE, REQ_ENABLE, REQ_DISABLE, REQ_CLEAR = 0, 1, 2, 3
 
 
 class JointsenseDrive(Emulation):
@@ -26,6 +26,7 @@ class JointsenseDrive(Emulation):
             "Heartbeat"]
         self._id_sensor = ids["SensorTorque"]
         self._ctl_counter = -1  # the last DriveControl counter taken
+        self._ctl_tick = -1  # the tick it was taken in
         self.tick0 = 0  # the tick the drive (re)started at: its counters count from there
         self.rejected = False  # a command was refused since the last feedback
         self._late_tick = -1  # the last tick whose set point came after it had ended
@@ -99,6 +100,14 @@ class JointsenseDrive(Emulation):
         self._late_tick = last
         return True
 
+    def _new_host(self) -> bool:
+        """A ``none`` request outside the counter window opens a new host's session when the
+        stage drives no torque and no host frame was taken for a watchdog period (the last
+        session has ended; within one, it is a replay)."""
+        hil = self.hil
+        quiet = hil.tick - max(self._ctl_tick, hil.last_command_tick)
+        return not hil.u.torque_on and quiet >= hil.status.watchdog_ticks
+
     def handle(self, msg: can.Message) -> None:
         hil, st = self.hil, self.hil.status
         fid = msg.arbitration_id
@@ -109,14 +118,17 @@ class JointsenseDrive(Emulation):
                 self._refuse(FAULT_CHECKSUM)
                 return
             sig = self.proto.decode("DriveControl", msg.data)
-            counter = int(sig["Counter"])
+            counter, req = int(sig["Counter"]), int(sig["Request"])
             if self._ctl_counter >= 0 and not 1 <= (
                     (counter - self._ctl_counter) & COUNTER_MASK) <= 3:
-                self._refuse(FAULT_COUNTER)  # a replayed or stale control frame
-                return
-            self._ctl_counter = counter
+                if req == REQ_DISABLE:  # a stop is never refused (another host's estop)
+                    hil.disable()
+                    return
+                if req != REQ_NONE or not self._new_host():
+                    self._refuse(FAULT_COUNTER)  # a replayed or stale control frame
+                    return
+            self._ctl_counter, self._ctl_tick = counter, hil.tick
             st.started = True
-            req = int(sig["Request"])
             if int(sig["WatchdogMs"]):
                 hil.set_watchdog_ms(int(sig["WatchdogMs"]))
             if req == REQ_ENABLE:
