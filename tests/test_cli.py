@@ -19,8 +19,11 @@ def _run(*args: str, cwd=None) -> subprocess.CompletedProcess:
     (("run",), "name a bus"),
     (("hil",), "name a bus"),
     (("demo", "--plant", "/nonexistent/plant.toml"), "no such file"),
-    (("hil", "-i", "virtual", "--duration", "-1"), "--duration must be > 0"),
-    (("run", "-i", "virtual", "--duration", "0"), "--duration must be a finite number > 0"),
+    (("hil", "-i", "virtual", "--duration", "-1"), "--duration must be a finite number of"),
+    (("hil", "-i", "virtual", "--duration", "nan"), "--duration must be a finite number of"),
+    (("hil", "-i", "virtual", "--start-timeout", "inf"), "--start-timeout must be a finite"),
+    (("run", "-i", "virtual", "--duration", "0"), "--duration must be a finite number of"),
+    (("run", "-i", "virtual", "--start-timeout", "601"), "seconds > 0 and <= 600"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path) -> None:
     done = _run(*args, cwd=tmp_path)

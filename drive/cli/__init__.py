@@ -3,16 +3,28 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from collections.abc import Sequence
 
 from drive import interrupt
-from drive.errors import Terminated
+from drive.errors import Terminated, UsageError
 from firmware_py.errors import JointsenseError
 
 SUBCOMMANDS = ("demo", "run", "hil", "drive", "safety", "characterise", "commission", "bench",
                "analyze")
+
+
+def seconds(value: float, flag: str, most: float = math.inf, forever: bool = False) -> float:
+    """A flag's duration: > 0, at most ``most`` s and finite (inf too with ``forever``); nan
+    is refused."""
+    if forever and value == math.inf:
+        return value
+    if not (0 < value <= most and math.isfinite(value)):
+        raise UsageError(f"{flag} must be a finite number of seconds > 0"
+                         + (f" and <= {most:g}" if math.isfinite(most) else ""))
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -15,6 +15,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from drive.cli import seconds
 from drive.errors import UsageError
 from hil.presets import ARM_PRESETS
 
@@ -251,8 +252,7 @@ def run_fixedpoint(args: argparse.Namespace) -> int:
 def run_loop(args: argparse.Namespace) -> int:
     from drive.tools.bench import loop
 
-    if not (math.isfinite(args.seconds) and args.seconds > 0):
-        raise UsageError("--seconds must be a finite number > 0")
+    seconds(args.seconds, "--seconds")
     if args.rate is not None and not 1 <= args.rate <= 10000:
         raise UsageError("--rate must be in 1..10000 Hz")
     if args.repeats < 1:

@@ -16,6 +16,7 @@ from pathlib import Path
 import can
 
 from drive.bus import add_bus_arguments, bus_config, open_bus
+from drive.cli import seconds
 from drive.errors import BusError, UsageError
 from drive.profiles import PROFILES, add_drive_arguments, drive_overrides, for_profile, make_profile
 from firmware_py.config import load_config
@@ -53,12 +54,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         a.set_defaults(func=run_switch, request=REQUESTS[name])
 
 
-def _seconds(value: float, flag: str) -> float:
-    if not (value > 0):  # also refuses nan
-        raise UsageError(f"{flag} must be > 0")
-    return value
-
-
 def _bus(args: argparse.Namespace) -> can.BusABC:
     config = bus_config(args)
     if config is None:
@@ -66,8 +61,8 @@ def _bus(args: argparse.Namespace) -> can.BusABC:
     return open_bus(config)
 
 
-def _listen(bus: can.BusABC, view, seconds: float) -> None:
-    deadline = time.monotonic() + seconds
+def _listen(bus: can.BusABC, view, duration: float) -> None:
+    deadline = time.monotonic() + duration
     while (left := deadline - time.monotonic()) > 0:
         msg = bus.recv(timeout=min(left, 0.1))
         if msg is not None:
@@ -77,15 +72,15 @@ def _listen(bus: can.BusABC, view, seconds: float) -> None:
 def run_probe(args: argparse.Namespace) -> int:
     from drive.tools.inspect import BusView, table
 
-    seconds = _seconds(args.seconds, "--seconds")
+    listen_s = seconds(args.seconds, "--seconds")
     bus = _bus(args)
     try:
         view = BusView()
-        _listen(bus, view, seconds / 2)
+        _listen(bus, view, listen_s / 2)
         for v in list(view.nodes.values()):  # ask each ODrive for its version (0.6 answers)
             if v.profile.name == "odrive":
                 bus.send(v.profile.request("Get_Version"))
-        _listen(bus, view, seconds / 2)
+        _listen(bus, view, listen_s / 2)
     finally:
         bus.shutdown()
     rows = view.rows()
@@ -111,11 +106,11 @@ def run_monitor(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             raise UsageError(f"cannot read {args.log}: {exc}") from None
     else:
-        seconds = _seconds(args.seconds, "--seconds")
+        listen_s = seconds(args.seconds, "--seconds", forever=True)
         bus = _bus(args)
         try:
-            if args.json or not math.isinf(seconds):
-                _listen(bus, view, seconds)
+            if args.json or not math.isinf(listen_s):
+                _listen(bus, view, listen_s)
             else:
                 from rich.live import Live
 
@@ -140,7 +135,7 @@ def run_monitor(args: argparse.Namespace) -> int:
 def run_switch(args: argparse.Namespace) -> int:
     from drive.tools.inspect import switch
 
-    timeout = _seconds(args.timeout, "--timeout")
+    timeout = seconds(args.timeout, "--timeout")
     cfg = load_config(args.config)
     cfg = replace(cfg, drive=drive_overrides(args, cfg.drive, ("0.5", "0.6")))
     if args.node is not None:

@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from drive.bus import add_bus_arguments, bus_config, describe
+from drive.cli import seconds
 from drive.cli.demo import finish, out_dir
 from drive.errors import ConfigError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
@@ -45,12 +46,10 @@ def main(args: argparse.Namespace) -> int:
                           "rdht2')")
     system = replace(system, axes=tuple(
         replace(c, drive=drive_overrides(args, c.drive, ("0.5", "0.6"))) for c in system.axes))
-    if not args.duration > 0 or not math.isfinite(args.duration):
-        raise UsageError("--duration must be a finite number > 0")
+    seconds(args.duration, "--duration")
     if not math.isfinite(args.position):
         raise UsageError("--position must be a finite angle in deg")
-    if not 0 < args.start_timeout <= 600:
-        raise UsageError("--start-timeout must be in (0, 600] s")
+    seconds(args.start_timeout, "--start-timeout", most=600.0)
     scenario = SCENARIOS[args.scenario]() if args.scenario else hold(args.duration, args.position)
     config = bus_config(args)
     if config is None:
