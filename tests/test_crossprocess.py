@@ -8,6 +8,7 @@ capability fails the test instead of skipping it."""
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -17,16 +18,20 @@ import pytest
 from drive.bus import MULTICAST_CHANNEL
 
 
-def _demo_code(request: pytest.FixtureRequest, out: Path, *extra: str) -> tuple[int, dict]:
-    """The demo with its HIL in a separate process: socketcan on vcan0 where the kernel has
-    it, else udp_multicast in a namespace made for the test (``netns``). (exit code, report)"""
+def _on_bus(request: pytest.FixtureRequest, command: str, *args: str) -> list[str]:
+    """A jointsense command on a bus between processes: socketcan on vcan0 where the kernel
+    has it, else udp_multicast in a namespace made for the test (``netns``)."""
     if Path("/sys/class/net/vcan0").exists():
-        cmd = [sys.executable, "-m", "drive.cli", "demo", "-i", "socketcan", "-c", "vcan0",
-               "--out", str(out), *extra]
-    else:
-        cmd = request.getfixturevalue("netns").cmd("demo", "-i", "udp_multicast", "-c",
-                                                   MULTICAST_CHANNEL, "--out", str(out), *extra)
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        return [sys.executable, "-m", "drive.cli", command, "-i", "socketcan", "-c", "vcan0",
+                *args]
+    return request.getfixturevalue("netns").cmd(command, "-i", "udp_multicast", "-c",
+                                                MULTICAST_CHANNEL, *args)
+
+
+def _demo_code(request: pytest.FixtureRequest, out: Path, *extra: str) -> tuple[int, dict]:
+    """The demo with its HIL in a separate process (``_on_bus``). (exit code, report)"""
+    done = subprocess.run(_on_bus(request, "demo", "--out", str(out), *extra),
+                          capture_output=True, text=True, timeout=300)
     assert "Traceback" not in done.stderr, done.stderr
     assert (out / "report.json").exists(), done.stderr
     return done.returncode, json.loads((out / "report.json").read_text())
@@ -79,6 +84,36 @@ def test_demo_in_real_time_across_processes(tmp_path, request) -> None:
     else:
         assert code in (3, 4) and report["result"] in ("faulted", "watchdog")
         assert report["faults"] or report["watchdog_trips"]
+
+
+def test_host_sessions_one_after_another_on_one_drive(tmp_path, request) -> None:
+    """One real-time HIL, two controller processes in turn (as commissioning runs one per
+    step): each counts its control frames from 1, and the drive takes the second session's
+    opening once the first has ended. The runs are clean, or a fault this machine's load
+    caused, never the drive refusing the session."""
+    hil = subprocess.Popen(_on_bus(request, "hil", "--realtime", "--duration", "60",
+                                   "--start-timeout", "60"),
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        reports = []
+        for k in range(2):
+            out = tmp_path / f"run{k}"
+            done = subprocess.run(_on_bus(request, "run", "--duration", "0.5",
+                                          "--start-timeout", "30", "--out", str(out)),
+                                  capture_output=True, text=True, timeout=120)
+            assert "Traceback" not in done.stderr, done.stderr
+            reports.append(json.loads((out / "report.json").read_text()))
+    finally:
+        hil.send_signal(signal.SIGINT)
+        _, err = hil.communicate(timeout=30)
+    stats = json.loads(err.strip().splitlines()[-1])
+    assert stats["bad_frames"] == 0, stats  # no control frame of either session refused
+    for r in reports:
+        assert r["rejected"]["drive_refused_commands"] == 0, r
+        if r["result"] == "clean":
+            assert r["drive"]["state"] == "enabled", r
+        else:  # this machine's load (a stall past the feedback timeout), not the session
+            assert not any(w in f["reason"] for f in r["faults"] for w in ("disabled", "refused"))
 
 
 @pytest.mark.parametrize("drive", [("odrive", "0.5"), ("odrive", "0.6"), ("mit", None)])

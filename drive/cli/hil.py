@@ -38,6 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="apply a scenario's plant set-up (e.g. the demo's hand)")
     p.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
     p.add_argument("--realtime", action="store_true", help="wall-clock ticks instead of lockstep")
+    p.add_argument("--hold-output", action="store_true",
+                   help="hold the link still, as a clamp on the bench does (the backlash step "
+                        "of commissioning: jointsense commission --output-clamped)")
     p.add_argument("--node", type=int, default=1, help="drive node id (default 1)")
     p.add_argument("--nodes", metavar="N,N,...",
                    help="serve several drive nodes on the bus, each its own drive with the "
@@ -77,8 +80,10 @@ def main(args: argparse.Namespace) -> int:
     nodes = parse_nodes(args.nodes) if args.nodes else [args.node]
     bus = open_bus(config)
     try:
-        return _serve(args, config, HilGroup(bus, [HilDrive(bus, plant, node_id=n)
-                                                   for n in nodes]))
+        drives = [HilDrive(bus, plant, node_id=n) for n in nodes]
+        for d in drives:
+            d.u.hold_output = args.hold_output
+        return _serve(args, config, HilGroup(bus, drives))
     finally:
         bus.shutdown()
 
@@ -107,6 +112,8 @@ def arm_main(args: argparse.Namespace) -> int:
     if args.print_plant:
         sys.stdout.write(dumps(as_dict(params)))
         return 0
+    if args.hold_output:
+        raise UsageError("--hold-output holds a single joint's link, not an arm")
     nodes = parse_nodes(args.nodes) if args.nodes else [1, 2]
     if len(nodes) != len(params.joints):
         raise UsageError(f"--nodes: the arm has {len(params.joints)} joints")
