@@ -44,6 +44,7 @@ class DriveStatus:
     commanded: int = 0  # enabled ticks that ended with one
     bad_frames: int = 0
     late: int = 0  # set points that came after their tick had ended (dropped, not refused)
+    refused_control: int = 0  # control frames refused (checksum, or a counter out of order)
     heartbeat: int = 0
     started: bool = False  # a controller has said hello (lockstep start)
     fed: bool = False  # the watchdog was fed during this tick
@@ -435,6 +436,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     per = {d.node_id: _drive_stats(d) for d in group.drives}
     out: dict = {"ticks": n_ticks, "missed": sum(p["missed"] for p in per.values()),
                  "late_setpoints": sum(p["late_setpoints"] for p in per.values()),
+                 "refused_control": sum(p["refused_control"] for p in per.values()),
                  "uncommanded": max(p["uncommanded"] for p in per.values()),
                  "commanded": min(p["commanded"] for p in per.values()),
                  "wall_s": wall,
@@ -510,6 +512,7 @@ def _drive_stats(d: HilDrive) -> dict:
     if d.last_command_tick >= 0 and not d.u.torque_on:
         after = 1e3 * max(0, d.last_off_tick - d.last_command_tick) / d.params.simulation.loop_hz
     return {"missed": d.status.missed, "late_setpoints": d.status.late,
+            "refused_control": d.status.refused_control,
             "uncommanded": d.status.uncommanded,
             "commanded": d.status.commanded,
             "watchdog_trips": d.status.watchdog_trips,

@@ -87,16 +87,17 @@ def test_demo_in_real_time_across_processes(tmp_path, request) -> None:
 
 
 def test_host_sessions_one_after_another_on_one_drive(tmp_path, request) -> None:
-    """One real-time HIL, two controller processes in turn (as commissioning runs one per
-    step): each counts its control frames from 1, and the drive takes the second session's
-    opening once the first has ended. The runs are clean, or a fault this machine's load
-    caused, never the drive refusing the session."""
+    """One real-time HIL, three controller processes in turn (as commissioning runs one per
+    step): each counts its control frames from 1, and the drive takes each new session's
+    opening once the last has ended, refusing none of their control frames. The runs are
+    clean, or end on a fault this machine's load caused (late set points refused, feedback
+    lost), never on a drive left disabled."""
     hil = subprocess.Popen(_on_bus(request, "hil", "--realtime", "--duration", "60",
                                    "--start-timeout", "60"),
                            stderr=subprocess.PIPE, text=True)
     try:
         reports = []
-        for k in range(2):
+        for k in range(3):
             out = tmp_path / f"run{k}"
             done = subprocess.run(_on_bus(request, "run", "--duration", "0.5",
                                           "--start-timeout", "30", "--out", str(out)),
@@ -106,14 +107,12 @@ def test_host_sessions_one_after_another_on_one_drive(tmp_path, request) -> None
     finally:
         hil.send_signal(signal.SIGINT)
         _, err = hil.communicate(timeout=30)
-    stats = json.loads(err.strip().splitlines()[-1])
-    assert stats["bad_frames"] == 0, stats  # no control frame of either session refused
-    for r in reports:
-        assert r["rejected"]["drive_refused_commands"] == 0, r
+    assert "Traceback" not in err, err
+    assert json.loads(err.strip().splitlines()[-1])["refused_control"] == 0
+    for r in reports:  # refused, a later run's drive stays disabled and the run faults so
+        assert r["ticks"] > 0 and not any("is disabled" in f["reason"] for f in r["faults"]), r
         if r["result"] == "clean":
             assert r["drive"]["state"] == "enabled", r
-        else:  # this machine's load (a stall past the feedback timeout), not the session
-            assert not any(w in f["reason"] for f in r["faults"] for w in ("disabled", "refused"))
 
 
 @pytest.mark.parametrize("drive", [("odrive", "0.5"), ("odrive", "0.6"), ("mit", None)])

@@ -125,6 +125,7 @@ def test_a_new_host_session_is_taken_and_a_stop_is_never_refused(plant) -> None:
     assert hil.status.state == 0 and hil.status.bad_frames == 5
     take(host("enable"))
     assert hil.status.state == ENABLED and hil.status.bad_frames == 5
+    assert hil.status.refused_control == 5  # each one a control frame
 
 
 def test_guard_rules() -> None:

@@ -115,6 +115,7 @@ class JointsenseDrive(Emulation):
             return
         if fid == self._id_ctrl:
             if not self.proto.verify("DriveControl", msg.data):
+                st.refused_control += 1
                 self._refuse(FAULT_CHECKSUM)
                 return
             sig = self.proto.decode("DriveControl", msg.data)
@@ -125,6 +126,7 @@ class JointsenseDrive(Emulation):
                     hil.disable()
                     return
                 if req != REQ_NONE or not self._new_host():
+                    st.refused_control += 1
                     self._refuse(FAULT_COUNTER)  # a replayed or stale control frame
                     return
             self._ctl_counter, self._ctl_tick = counter, hil.tick
