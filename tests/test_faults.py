@@ -96,7 +96,8 @@ def test_a_new_host_session_is_taken_and_a_stop_is_never_refused(plant) -> None:
     per step; ``jointsense drive estop`` is one). The drive takes its opening ``none`` once
     the last session has ended (no torque, quiet for a watchdog period); within a session an
     out-of-window frame stays refused, but a disable, a stop, is carried out."""
-    hil = HilDrive(virtual_pair()[1], plant, 1)
+    ctl_bus, hil_bus = virtual_pair()
+    hil = HilDrive(hil_bus, plant, 1)
 
     def host(request: str) -> list[can.Message]:
         return getattr(make_profile(for_profile(ControllerConfig())), request)()
@@ -126,6 +127,8 @@ def test_a_new_host_session_is_taken_and_a_stop_is_never_refused(plant) -> None:
     take(host("enable"))
     assert hil.status.state == ENABLED and hil.status.bad_frames == 5
     assert hil.status.refused_control == 5  # each one a control frame
+    ctl_bus.shutdown()
+    hil_bus.shutdown()
 
 
 def test_guard_rules() -> None:

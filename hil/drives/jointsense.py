@@ -130,7 +130,8 @@ class JointsenseDrive(Emulation):
                     self._refuse(FAULT_COUNTER)  # a replayed or stale control frame
                     return
             self._ctl_counter, self._ctl_tick = counter, hil.tick
-            st.started = True
+            # a lockstep HIL starts on the session's first request, not on its opening none
+            st.started = st.started or req != REQ_NONE
             if int(sig["WatchdogMs"]):
                 hil.set_watchdog_ms(int(sig["WatchdogMs"]))
             if req == REQ_ENABLE:
