@@ -182,8 +182,11 @@ class JointsenseProfile(DriveProfile):
     def _control(self, request: str) -> list[can.Message]:
         """One DriveControl frame; this session's first (but a stop) follows a ``none``, from
         which the drive takes a new host's counter (``docs/faults.md``)."""
-        opener = self._ctl_counter == 0 and request != "disable"
-        return [self._control_frame(r) for r in ((("none",) if opener else ()) + (request,))]
+        frames = []
+        if self._ctl_counter == 0 and request != "disable":
+            frames.append(self._control_frame("none"))
+        frames.append(self._control_frame(request))
+        return frames
 
     def _control_frame(self, request: str) -> can.Message:
         self._ctl_counter = (self._ctl_counter + 1) & COUNTER_MASK
