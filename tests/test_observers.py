@@ -582,3 +582,32 @@ def test_backlash_addon_runs_in_the_step_and_needs_the_load_encoder() -> None:
     blind = dataclasses.replace(on, loop=dataclasses.replace(on.loop, use_load_encoder=False))
     with pytest.raises(ConfigError):
         Controller(blind)
+
+
+@pytest.mark.parametrize("arithmetic", ["float", "fixed"])
+@pytest.mark.parametrize("error", [-1.2, 1.2])
+def test_a_load_encoder_flickering_at_rest_is_no_collision(arithmetic: str, error: float) -> None:
+    """A link at rest on a load-encoder count edge flickers between two counts. The filter read
+    each one-tick flicker as a link acceleration (a 3.6 N m swing), so with 1.2 N m of model
+    error at rest (a 10 % mismatched plant's) the estimate crossed the 4 N m threshold."""
+    from firmware_py.step import make_controller
+    from firmware_py.tomlconf import replace
+
+    cfg = replace(cfg_with("flex_kf"), {"loop": {"arithmetic": arithmetic}})
+    ctl = make_controller(cfg)
+    m = cfg.model
+    lsb = 2.0 * math.pi / m.load_cpr
+    held = m.gravity_gain + error  # N m through the gearbox: its twist, and the current
+    fb = Feedback(motor_angle=m.ratio * (held / m.k_s + 0.5 * m.backlash), motor_speed=0.0,
+                  load_angle=0.0, iq=held / (m.ratio * m.kt))
+    sp, cmd, x = Setpoint(position=0.0, enable=True, run=True), Command(), ctl.initial_state()
+    rng = np.random.default_rng(5)
+    est, flagged = [], []
+    for k in range(3000):
+        fb.load_angle = -lsb if k >= 1000 and rng.random() < 0.3 else 0.0
+        ctl.step(x, fb, sp, cmd)
+        est.append(cmd.tau_d_hat)
+        flagged.append(cmd.collision)
+    assert abs(est[999] - error) < 0.05  # the model error, read as a disturbance
+    assert not any(flagged)
+    assert max(abs(e - est[999]) for e in est[1000:]) < 2.2  # at most one count's step

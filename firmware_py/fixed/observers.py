@@ -151,6 +151,8 @@ class FixedLpfDob:
 class FixedFlexKfState:
     x: array = field(default_factory=lambda: array("i"))  # 32-bit states
     p: array = field(default_factory=lambda: array("q"))  # 64-bit prediction scratch
+    theta_l: int = 0  # ANG_L, the load angle moved into the count's cell (FlexKf's)
+    has_l: bool = False
 
 
 class FixedFlexKf:
@@ -178,6 +180,7 @@ class FixedFlexKf:
         self.k_l = tuple(gain(g[1], qe_l, fmt[r] + KF_EXTRA) if self.use_l else gain(0.0, 0, 0)
                          for r, g in enumerate(f.gain))
         self.half_bl = word(f.half_bl, ANG_L)
+        self.lsb_l = word(f.lsb_l, ANG_L)
         self.inv_ratio = gain(f.inv_ratio, KF_ANG_M.frac, ANG_L.frac)
         self.inv_ratio_in = gain(f.inv_ratio, ANG_M.frac, ANG_L.frac)
         self.bound = word(TAU_D_BOUND, TQ_L)
@@ -187,7 +190,8 @@ class FixedFlexKf:
         x = array("i", [0] * self.n)
         x[0] = alu.sat32(inp.theta_m << M_SHIFT)
         x[2] = inp.theta_l if inp.has_l else alu.mulg(self.inv_ratio_in, inp.theta_m)
-        return FixedFlexKfState(x=x, p=array("q", [0] * self.n))
+        return FixedFlexKfState(x=x, p=array("q", [0] * self.n), theta_l=inp.theta_l,
+                                has_l=inp.has_l)
 
     def update(self, alu: Alu, s: FixedFlexKfState, inp: FixedInput) -> int:
         x, p, ext = s.x, s.p, KF_EXTRA
@@ -199,7 +203,12 @@ class FixedFlexKf:
         cut = ext - INNOV_EXTRA  # the innovations as 32-bit words
         e0 = alu.sat32(shr((inp.theta_m << (ext + M_SHIFT)) - p[0], cut))
         use_l = self.use_l and inp.has_l
-        e1 = alu.sat32(shr((inp.theta_l << ext) - p[2], cut)) if use_l else 0
+        e1 = 0
+        if use_l:  # as FlexKf: the last load angle, moved into the count's cell
+            th = inp.theta_l
+            y = clamp(s.theta_l, th, alu.add(th, self.lsb_l)) if s.has_l else th
+            s.theta_l, s.has_l = y, True
+            e1 = alu.sat32(shr((y << ext) - p[2], cut))
         for r in range(self.n):  # x = x- + K (y - C x-), rounded once into the 32-bit state
             km, kl = self.k_m[r], self.k_l[r]
             acc = p[r] + shr(km.c * e0, km.s) + (shr(kl.c * e1, kl.s) if use_l else 0)

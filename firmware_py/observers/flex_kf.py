@@ -10,7 +10,13 @@ State (seed 000 eq. 2.2 to 2.4 plus the disturbance as a random walk):
     tau_d' = n_d  (or tau_d'' = n_d with ``rate_state``),   tau_fe' = n_f
 
 Measured: the motor encoder and, when the load encoder is used, the load encoder; the noise of
-each is its quantisation, lsb^2 / 12. Discretised by ``zoh`` (scipy.signal.cont2discrete's
+each is its quantisation, lsb^2 / 12. A resting encoder at a count edge is not that white
+noise: it flickers between two counts, and the filter, which trusts the 19-bit load encoder,
+read a one-tick flicker as a link acceleration (a 3.6 N m swing of the estimate at rest, over
+the 4 N m threshold with 0.5 N m of model error). So the filter reads the load angle as the
+last one moved into the count's cell [count, count + 1) lsb, where the true angle is: a
+flicker between two counts moves it once, by at most one count (2.1 N m), onto the edge the
+link rests at, then not at all. Discretised by ``zoh`` (scipy.signal.cont2discrete's
 zero-order hold, on the inputs [tau_M - tau_f, tau_g, b]); process noise by Van Loan's
 method; the steady state gain from scipy.linalg.solve_discrete_are at construction. Per tick:
 one prediction and one correction with the fixed gain, in place. The prediction from tick k-1
@@ -73,6 +79,7 @@ FRICTION_ERROR_BOUND = 0.1  # N m at the motor, bound of the friction-error stat
 class FlexKfState:
     x: array = field(default_factory=lambda: array("d"))  # state estimate
     p: array = field(default_factory=lambda: array("d"))  # prediction scratch
+    theta_l: float = math.nan  # load angle moved into the count's cell (rad)
 
 
 class FlexKf:
@@ -145,6 +152,7 @@ class FlexKf:
         self.n = n
         self.i_f = i_f
         self.half_bl = 0.5 * backlash
+        self.lsb_l = lsb_l
         self.inv_ratio = 1.0 / i
         self.rows = tuple(rows)
         self.ad = tuple(tuple(float(v) for v in row) for row in ad)
@@ -162,7 +170,7 @@ class FlexKf:
         th_l = inp.theta_l if inp.theta_l == inp.theta_l else inp.theta_m / self.ratio
         x = array("d", [0.0] * self.n)
         x[0], x[2] = inp.theta_m, th_l
-        return FlexKfState(x=x, p=array("d", [0.0] * self.n))
+        return FlexKfState(x=x, p=array("d", [0.0] * self.n), theta_l=inp.theta_l)
 
     def update(self, s: FlexKfState, inp: ObserverInput) -> float:
         # prediction x- = Ad x + Bd u, then correction x = x- + K (y - C x-)
@@ -181,7 +189,12 @@ class FlexKf:
             p[r] = acc
         e0 = inp.theta_m - p[0]
         use_l = len(self.rows) == 2 and inp.theta_l == inp.theta_l
-        e1 = inp.theta_l - p[2] if use_l else 0.0
+        e1 = 0.0
+        if use_l:  # the true angle is in the count's cell [th, th + lsb): the last angle,
+            th, y = inp.theta_l, s.theta_l  # moved into it (the count before the first)
+            y = th if y != y else min(max(y, th), th + self.lsb_l)
+            s.theta_l = y
+            e1 = y - p[2]
         for r in range(n):
             g = self.gain[r]
             x[r] = p[r] + g[0] * e0 + (g[1] * e1 if use_l else 0.0)
