@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
+import os
+import signal
+from collections.abc import Sequence
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -237,3 +242,73 @@ def plot_signals(csv_path: Path, png_path: Path, ratio: float, prefix: str = "")
     fig.tight_layout()
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
+
+
+PlotJob = tuple[Path, Path, float, str]  # plot_signals' arguments
+
+
+def _plot_worker(conn: Connection) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the process group
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    os.nice(10)
+    headless_pyplot()
+    try:
+        jobs = conn.recv()
+    except EOFError:  # the run ended without a plot
+        return
+    try:
+        for job in jobs:
+            plot_signals(*job)
+    except Exception:  # the demo draws them itself, and meets the same error there
+        conn.send(False)
+    else:
+        conn.send(True)
+
+
+class Plotter:
+    """Plots drawn by a process forked before the run (``ahead``), which imports matplotlib
+    (about 0.5 s) on the other core while the run steps, then waits for them. A stopped run is
+    plotted too (the worker ignores SIGINT); when it cannot start or fails, the plots are
+    drawn here."""
+
+    def __init__(self, ahead: bool) -> None:
+        self._conn: Connection | None = None
+        self._proc: Any = None
+        if ahead:
+            ctx = multiprocessing.get_context("fork")
+            self._conn, child = ctx.Pipe()
+            self._proc = ctx.Process(target=_plot_worker, args=(child,), daemon=True)
+            self._proc.start()
+            child.close()
+
+    def __enter__(self) -> Plotter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def plot(self, jobs: Sequence[PlotJob]) -> None:
+        """Write every plot; returns once they are on disk."""
+        drawn = not jobs
+        if self._conn is not None and jobs:
+            try:
+                self._conn.send(list(jobs))
+                drawn = self._conn.recv() is True
+            except (OSError, EOFError):  # the worker is gone
+                pass
+        self.close()
+        if not drawn:
+            for job in jobs:
+                plot_signals(*job)
+
+    def close(self) -> None:
+        """Stop the worker (safe to call twice)."""
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+        if self._proc is not None:
+            self._proc.join(timeout=5.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join()
+            self._proc = None

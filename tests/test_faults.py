@@ -229,13 +229,17 @@ def _wait_for_rows(path, rows: int, timeout: float) -> None:
 
 
 @pytest.mark.parametrize("sig, code, name", [(15, 143, "SIGTERM"), (2, 130, "SIGINT")])
-def test_signals_disable_flush_and_report(tmp_path, sig, code, name) -> None:
+@pytest.mark.parametrize("group", [False, True])
+def test_signals_disable_flush_and_report(tmp_path, sig, code, name, group) -> None:
+    """To the demo alone, or to its process group as Ctrl-C is (the plot worker then ignores
+    SIGINT, and dies of SIGTERM: the demo draws the plot itself)."""
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "drive.cli", "demo", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=group)
     try:
         _wait_for_rows(out / "signals.csv", 400, 60.0)  # it has started stepping
-        os.kill(proc.pid, sig)
+        (os.killpg if group else os.kill)(proc.pid, sig)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -250,6 +254,7 @@ def test_signals_disable_flush_and_report(tmp_path, sig, code, name) -> None:
     log = list(can.LogReader(str(out / "bus.log")))
     last_ctl = [m for m in log if m.arbitration_id == PROTO.ids["DriveControl"]][-1]
     assert PROTO.decode("DriveControl", last_ctl.data)["Request"] == 2  # disable sent
+    assert (out / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.parametrize("toml, message", [

@@ -60,26 +60,31 @@ def test_records_survive_a_fault_mid_block(plant, cfg, tmp_path, monkeypatch) ->
     assert np.isfinite(d["true_load_angle"]).all()  # truth reached every row, the last too
 
 
-def test_demo_imports_no_scipy_fits_nor_filters_nor_matplotlib_before_it_plots(tmp_path) -> None:
+def test_demo_imports_no_scipy_fits_nor_filters_nor_matplotlib_and_still_plots(tmp_path) -> None:
+    """matplotlib is imported by the plot worker, forked before the run, never by the run."""
     code = textwrap.dedent(f"""
         import sys
-        import drive.cli.demo as demo
         from drive.cli import main
-        seen = []
-        plot = demo.plot_signals
-        def spy(*args):
-            seen.extend(m for m in ("scipy.signal", "scipy.stats", "scipy.optimize",
-                                    "scipy.integrate", "matplotlib") if m in sys.modules)
-            plot(*args)
-        demo.plot_signals = spy
         assert main(["demo", "--out", {str(tmp_path)!r}]) == 0
-        assert "matplotlib" in sys.modules  # it did plot
-        print("LOADED", seen)
+        print("LOADED", [m for m in ("scipy.signal", "scipy.stats", "scipy.optimize",
+                                     "scipy.integrate", "matplotlib") if m in sys.modules])
     """)
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stderr
     assert "LOADED []" in done.stdout
+    assert (tmp_path / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_plots_are_drawn_here_when_the_worker_is_gone(plant, cfg, tmp_path) -> None:
+    from drive.report import Plotter
+
+    run_in_process(plant, cfg, hold(0.2, 10.0), tmp_path)
+    job = (tmp_path / "signals.csv", tmp_path / "plot.png", cfg.model.ratio, "")
+    with Plotter(ahead=True) as p:
+        p._proc.kill()
+        p.plot([job])
+    assert (tmp_path / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.parametrize("argv", [["bench", "loop", "--seconds", "nan"],

@@ -14,7 +14,7 @@ from pathlib import Path
 from drive.bus import add_bus_arguments, bus_argv, bus_config, describe
 from drive.errors import BusError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
-from drive.report import plot_signals, print_report, summarise, write_report
+from drive.report import Plotter, print_report, summarise, write_report
 from drive.scenario import arm_demo, demo
 from drive.schedule import (
     add_realtime_arguments,
@@ -99,15 +99,17 @@ def main(args: argparse.Namespace) -> int:
     system = replace(system, axes=tuple(cfgs))
     out, config, (rt, start) = outputs_and_bus(args)
     timing = None
-    if config is None:
-        start()
-        result = run_in_process(plants, system, scenario, out)
-        loop, wall, clock = result.loop, result.wall_s, "lockstep"
-        missed, trips = hil_counts(result.hil)
-    else:
-        loop, wall, missed, clock, trips, timing = run_with_hil_process(
-            config, plants, system, scenario, out, args.realtime, rt, start)
-    return finish(out, loop, scenario, wall, missed, describe(config), clock, trips, timing)
+    with Plotter(ahead=not args.realtime) as plotter:
+        if config is None:
+            start()
+            result = run_in_process(plants, system, scenario, out)
+            loop, wall, clock = result.loop, result.wall_s, "lockstep"
+            missed, trips = hil_counts(result.hil)
+        else:
+            loop, wall, missed, clock, trips, timing = run_with_hil_process(
+                config, plants, system, scenario, out, args.realtime, rt, start)
+        return finish(out, loop, scenario, wall, missed, describe(config), clock, trips,
+                      timing, plotter)
 
 
 def arm_main(args: argparse.Namespace) -> int:
@@ -129,21 +131,24 @@ def arm_main(args: argparse.Namespace) -> int:
     nodes = [c.loop.node_id for c in system.axes]
     out, config, (rt, start) = outputs_and_bus(args)
     timing = None
-    if config is None:
-        start()
-        result = run_in_process(params.joints, system, scenario, out,
-                                hil=lambda bus: arm_group(bus, params, nodes))
-        loop, wall, clock = result.loop, result.wall_s, "lockstep"
-        missed, trips = hil_counts(result.hil)
-    else:
-        with tempfile.TemporaryDirectory() as tmp:
-            plant_file = Path(tmp) / "arm.toml"
-            plant_file.write_text(dumps(as_dict(params)))
-            hil_s = scenario.duration_s + (REALTIME_TAIL_S if args.realtime else 0.0)
-            cmd = hil_command(config, plant_file, hil_s, args.realtime, nodes, ["--arm", *rt])
-            loop, wall, missed, clock, trips, timing = _with_process(
-                cmd, config, system, scenario, out, args.realtime, start)
-    return finish(out, loop, scenario, wall, missed, describe(config), clock, trips, timing)
+    with Plotter(ahead=not args.realtime) as plotter:
+        if config is None:
+            start()
+            result = run_in_process(params.joints, system, scenario, out,
+                                    hil=lambda bus: arm_group(bus, params, nodes))
+            loop, wall, clock = result.loop, result.wall_s, "lockstep"
+            missed, trips = hil_counts(result.hil)
+        else:
+            with tempfile.TemporaryDirectory() as tmp:
+                plant_file = Path(tmp) / "arm.toml"
+                plant_file.write_text(dumps(as_dict(params)))
+                hil_s = scenario.duration_s + (REALTIME_TAIL_S if args.realtime else 0.0)
+                cmd = hil_command(config, plant_file, hil_s, args.realtime, nodes,
+                                  ["--arm", *rt])
+                loop, wall, missed, clock, trips, timing = _with_process(
+                    cmd, config, system, scenario, out, args.realtime, start)
+        return finish(out, loop, scenario, wall, missed, describe(config), clock, trips,
+                      timing, plotter)
 
 
 def outputs_and_bus(args: argparse.Namespace
@@ -184,18 +189,17 @@ def hil_counts(hil: HilDrive | HilGroup) -> tuple[int, int]:
 
 
 def finish(out: Path, loop, scenario, wall: float, missed: int, bus: str, clock: str,
-           trips: int, timing: dict | None = None) -> int:
+           trips: int, timing: dict | None = None, plotter: Plotter | None = None) -> int:
     """Write the report and the plots (one per axis), print the summary; the exit code."""
     report = summarise(loop, scenario, wall, missed, bus, clock, watchdog_trips=trips,
                        timing=timing)
     write_report(out, report)
-    plots = []
-    if loop.stats.ticks:
-        for a in loop.axes:
-            png = "plot.png" if loop.n == 1 else f"plot_{a.name}.png"
-            plot_signals(out / "signals.csv", out / png, a.cfg.model.ratio,
-                         "" if loop.n == 1 else f"{a.name}_")
-            plots.append(png)
+    jobs = [(out / "signals.csv", out / ("plot.png" if loop.n == 1 else f"plot_{a.name}.png"),
+             a.cfg.model.ratio, "" if loop.n == 1 else f"{a.name}_")
+            for a in loop.axes] if loop.stats.ticks else []
+    with plotter or Plotter(ahead=False) as p:
+        p.plot(jobs)
+    plots = [job[1].name for job in jobs]
     print_report(report)
     print(f"wrote {out}/" + ", ".join(["signals.csv", "bus.log", "report.json", *plots]))
     return int(report["exit_code"])
