@@ -214,9 +214,12 @@ def plot_signals(csv_path: Path, png_path: Path, ratio: float, prefix: str = "")
 
     plt = headless_pyplot()
 
-    rows = np.genfromtxt(csv_path, delimiter=",", names=True)
-    t = rows["t"]
-    d = {c[len(prefix):]: rows[c] for c in rows.dtype.names if c.startswith(prefix)}
+    with open(csv_path) as f:
+        names = f.readline().rstrip("\r\n").split(",")
+        # an empty field is a NaN (SignalRecorder); loadtxt takes half genfromtxt's time
+        rows = np.loadtxt(f, delimiter=",", ndmin=2, converters=lambda s: float(s or "nan"))
+    t = rows[:, names.index("t")]
+    d = {c[len(prefix):]: rows[:, k] for k, c in enumerate(names) if c.startswith(prefix)}
     fig, ax = plt.subplots(3, 1, sharex=True, figsize=(9, 7.5))
     ax[0].plot(t, np.degrees(d["cmd_ref_pos"]), "--", label="reference")
     ax[0].plot(t, np.degrees(d["cmd_theta_l"]), label="measured")
