@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from pathlib import Path
@@ -228,3 +229,23 @@ def test_the_demo_runs_on_the_fixed_step(tmp_path, capsys) -> None:
     conf.write_text('[loop]\narithmetic = "fixed"\n')
     assert main(["demo", "--config", str(conf), "--out", str(tmp_path / "o")]) == 0
     assert "detected at 2.0" in capsys.readouterr().out
+
+
+def test_bench_fixedpoint_runs_and_the_fixed_step_meets_the_float_steps_bars(
+        monkeypatch, capsys) -> None:
+    """One variant and one contact phase (the bench sweeps 8 variants and 4 phases); the
+    command had raised a TypeError since the accuracy bench took sensor sets."""
+    from drive.tools.bench import fixedpoint
+
+    monkeypatch.setattr(fixedpoint, "variants", lambda seeds: [
+        {"observer": "flex_kf", "impedance_type": 2, "load_encoder": True, "seed": 1}])
+    monkeypatch.setattr(fixedpoint, "OBSERVERS", ("flex_kf",))
+    monkeypatch.setattr(fixedpoint, "CLOSED_PHASES", 1)
+    assert main(["bench", "fixedpoint", "--short", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    s = out["summary"]
+    assert s["runs"] == 6 and s["overflows"] == 0 and s["same_tick_everywhere"]
+    assert s["max_pct_tau_d_hat"] <= fixedpoint.GOAL_PCT
+    assert set(out["closed_loop"]) == {"load_encoder", "motor_only"}
+    assert set(out["closed_loop"]["motor_only"]["flex_kf"]) == {"float", "fixed"}
+    assert s["bars_met_fixed"]

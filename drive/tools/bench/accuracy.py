@@ -469,11 +469,13 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
                       "short": short}}
 
 
-def on_plant(draw: dict[str, Any], base: ControllerConfig, phases: int = 4,
+def on_plant(draw: dict[str, Any] | None, base: ControllerConfig, phases: int = 4,
              observers: tuple[str, ...] = OBSERVERS,
-             sensor_sets: tuple[str, ...] = tuple(SENSOR_SETS)) -> dict[str, Any]:
-    """The accuracy scenarios on one plant (``draw``: its tables) under a controller whose
-    model is ``base`` (a commissioned model.toml): the impacts at ``phases`` contact phases,
+             sensor_sets: tuple[str, ...] = tuple(SENSOR_SETS),
+             short: bool = False) -> dict[str, Any]:
+    """The accuracy scenarios on one plant (``draw``: its tables; None: the nominal plant)
+    under a controller whose model is ``base`` (a commissioned model.toml): the impacts at
+    ``phases`` contact phases,
     floors by the calibration rule on that plant, the worst phase per metric; per sensor set
     the best observer and whether it meets the thesis's tolerances and our bar."""
     out: dict[str, Any] = {}
@@ -484,9 +486,9 @@ def on_plant(draw: dict[str, Any], base: ControllerConfig, phases: int = 4,
         false: dict[str, int] = {}
         for o in observers_for(ss, observers):
             f = calibrate_floors(bench_config(o, ss, base=cfg_ss), plant, (o,))
-            fixed = {nm: job((nm, ss, o, draw, 0.0, False, f, cfg_ss))
+            fixed = {nm: job((nm, ss, o, draw, 0.0, short, f, cfg_ss))
                      for nm in ("free_move", "push", "push_type1")}
-            per_phase = [_metrics_of({**fixed, **{nm: job((nm, ss, o, draw, j / phases, False,
+            per_phase = [_metrics_of({**fixed, **{nm: job((nm, ss, o, draw, j / phases, short,
                                                            f, cfg_ss))
                                                   for nm in ("free_hand", "device")}})
                          for j in range(phases)]

@@ -4,9 +4,11 @@ Shadow runs: the float step drives the lockstep HIL and the fixed-point step run
 the very same feedback and set points, so every difference is arithmetic: max and RMS deviation
 of iq_ref and tau_d_hat in % of full scale (iq: ``limits.current``; tau_d_hat: the range of the
 Telemetry frame's TorqueEstimate), overflow and saturation counts, and the first collision tick
-of each. Closed loop: the accuracy benchmark's scenarios with the fixed step driving the plant,
-against the same bars as the float step. Sweeps observers (lpf_dob, flex_kf), impedance types 1
-(with inertia shaping) and 2, both sensor sets, and the plant's noise seeds.
+of each. Closed loop: the accuracy benchmark's scenarios on the nominal plant
+(``accuracy.on_plant``: floors by the calibration rule, the worst of CLOSED_PHASES contact
+phases) with each step driving it, against the bars of each sensor set. Sweeps observers
+(lpf_dob, flex_kf), impedance types 1 (with inertia shaping) and 2, both sensor sets, and the
+plant's noise seeds.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from hil.server import HilDrive
 OBSERVERS = ("lpf_dob", "flex_kf")
 SIGNALS = ("iq_ref", "tau_d_hat")
 GOAL_PCT = 0.5
+CLOSED_PHASES = 4
 
 
 def full_scale(cfg: ControllerConfig) -> dict[str, float]:
@@ -150,9 +153,11 @@ def shadow_sweep(seeds: int = 1, short: bool = False) -> list[dict[str, Any]]:
     scen = {"demo": demo(), **accuracy.scenarios(short)}
     rows = []
     for v in variants(seeds):
+        ss = "load_encoder" if v["load_encoder"] else "motor_only"
         for name, sc in scen.items():
-            base = accuracy.bench_config(v["observer"]) if name != "demo" else ControllerConfig()
-            plant = accuracy.bench_plant() if name != "demo" else PlantParams()
+            base = (accuracy.bench_config(v["observer"], ss) if name != "demo"
+                    else ControllerConfig())
+            plant = accuracy.bench_plant(ss) if name != "demo" else PlantParams()
             cfg, p = _setup(v, base, plant)
             r = shadow_run(p, cfg, sc)
             rows.append({**v, "scenario": name, "ticks": r.ticks, "max_pct": r.max_pct,
@@ -163,19 +168,18 @@ def shadow_sweep(seeds: int = 1, short: bool = False) -> list[dict[str, Any]]:
     return rows
 
 
-def closed_loop(short: bool = False) -> dict[str, Any]:
-    """The accuracy benchmark's metrics with each arithmetic driving the plant."""
-    plant = accuracy.bench_plant()
-    scen = accuracy.scenarios(short)
-    out = {}
-    for kind in OBSERVERS:
-        res = {}
-        for arith in ("float", "fixed"):
-            cfg = replace(accuracy.bench_config(kind), {"loop": {"arithmetic": arith}})
-            m = accuracy.evaluate(kind, plant, cfg, scen)
-            res[arith] = {"metrics": {k: m[k] for k in accuracy.METRICS},
-                          "meets_our_bar": accuracy.meets(m)}
-        out[kind] = res
+def closed_loop(short: bool = False) -> dict[str, dict[str, dict[str, Any]]]:
+    """[sensor set][observer][arithmetic]: the accuracy scenarios' worst metrics with that
+    step driving the nominal plant, and which bars of the sensor set they meet."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for arith in ("float", "fixed"):
+        base = replace(ControllerConfig(), {"loop": {"arithmetic": arith}})
+        for ss, res in accuracy.on_plant(None, base, CLOSED_PHASES, OBSERVERS,
+                                         short=short).items():
+            for kind, worst in res["worst"].items():
+                m = {k: {"worst": v, "median_mismatch": v} for k, v in worst.items()}
+                out.setdefault(ss, {}).setdefault(kind, {})[arith] = {
+                    "metrics": worst, "meets_bar": accuracy.meets(m, accuracy.bars_of(ss))}
     return out
 
 
@@ -201,9 +205,9 @@ def run_all(seeds: int = 1, short: bool = False) -> dict[str, Any]:
                "runs": len(rows)}
     closed = closed_loop(short)
     # the fixed step meets every bar the float step meets
-    summary["bars_met_fixed"] = all(v["fixed"]["meets_our_bar"][k] or not ok
-                                    for v in closed.values()
-                                    for k, ok in v["float"]["meets_our_bar"].items())
+    summary["bars_met_fixed"] = all(v["fixed"]["meets_bar"][k] or not ok
+                                    for per in closed.values() for v in per.values()
+                                    for k, ok in v["float"]["meets_bar"].items())
     summary["goal_pct"] = GOAL_PCT
     return {"summary": summary, "shadow": rows, "closed_loop": closed,
             "fixed_step": step_cost(),
@@ -223,13 +227,17 @@ def format_table(out: dict[str, Any]) -> str:
              f"{s['rms_pct_tau_d_hat']:.4f} %   (goal <= {s['goal_pct']} %)",
              f"  overflows {s['overflows']}, saturations {s['saturations']}, detection on the "
              f"same tick in every run: {'yes' if s['same_tick_everywhere'] else 'NO'}",
-             "closed loop (accuracy scenarios, fixed step driving the plant):"]
-    for kind, res in out["closed_loop"].items():
-        for arith in ("float", "fixed"):
-            m = res[arith]["metrics"]
-            ok = all(res[arith]["meets_our_bar"].values())
-            lines.append(f"  {kind:<8}{arith:<6} " + "  ".join(
-                f"{k.replace('_pct', '').replace('_s', '')}={v:.4g}" for k, v in m.items())
-                + f"  {'meets' if ok else 'misses'} our bar")
+             f"closed loop (accuracy scenarios, each step driving the nominal plant, worst of "
+             f"{CLOSED_PHASES} phases): the fixed step meets every bar the float step meets: "
+             f"{'yes' if s['bars_met_fixed'] else 'NO'}"]
+    for ss, per in out["closed_loop"].items():
+        for kind, res in per.items():
+            for arith in ("float", "fixed"):
+                r = res[arith]
+                missed = [k for k, ok in r["meets_bar"].items() if not ok]
+                lines.append(f"  {ss:<13}{kind:<8}{arith:<6} " + "  ".join(
+                    f"{k.replace('_pct', '').replace('_s', '')}={r['metrics'][k]:.4g}"
+                    for k in r["meets_bar"]) + ("  misses " + ", ".join(missed) if missed
+                                                else "  meets every bar"))
     lines.append(f"fixed step in Python: {out['fixed_step']['us_per_tick']:.1f} us per tick")
     return "\n".join(lines)
