@@ -140,3 +140,17 @@ def test_report_carries_the_late_tick_statistics(plant, cfg, capsys) -> None:
     print_report(report)
     assert "tick timing" in capsys.readouterr().out
     assert summarise(r.loop, sc, r.wall_s, 0, "x", "lockstep")["late_ticks"] is None
+
+
+def test_bench_step_runs_and_prints_every_figure(capsys) -> None:
+    """The codec timing had encoded a Feedback with signals the frame no longer has."""
+    import json
+
+    from drive.cli import main
+
+    assert main(["bench", "step", "--repeats", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["step"]) >= {"lpf_dob", "medob", "hosm", "flex_kf"}
+    assert 0 < out["codec"]["feedback_decode_us"] < out["budget_us_per_tick"]
+    assert out["loop"]["realtime_factor_median"] > 0
+    assert set(out["bus_load"]) == {"jointsense", "odrive", "mit"}

@@ -101,7 +101,9 @@ def codec_cost(repeats: int = 5, n: int = 5000) -> dict[str, float]:
     """Encode a Setpoint (with CRC) and decode a Feedback frame through cantools."""
     proto = NodeProtocol(1)
     fb = proto.message("Feedback")
-    data = fb.encode({"MotorAngle": 1.0, "MotorSpeed": 2.0, "Iq": 0.5, "Fault": 0, "Tick": 3})
+    data = proto.seal("Feedback", proto.encode("Feedback", {
+        "MotorAngle": 1.0, "MotorSpeed": 2.0, "Iq": 0.5, "Fault": 0, "Rejected": 0,
+        "Counter": 3, "Checksum": 0}, strict=True))
     enc, _ = _per_tick_us(lambda: [proto.setpoint(0.5, k & 0xFF) for k in range(n)], n, repeats)
     dec, _ = _per_tick_us(lambda: [fb.decode(data, decode_choices=False) for _ in range(n)], n,
                           repeats)
