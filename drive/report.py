@@ -277,7 +277,7 @@ class Plotter:
     def __init__(self, ahead: bool) -> None:
         self._conn: Connection | None = None
         self._proc: Any = None
-        if ahead:
+        if ahead and "fork" in multiprocessing.get_all_start_methods():  # not on Windows
             ctx = multiprocessing.get_context("fork")
             self._conn, child = ctx.Pipe()
             self._proc = ctx.Process(target=_plot_worker, args=(child,), daemon=True)
