@@ -475,9 +475,9 @@ def on_plant(draw: dict[str, Any] | None, base: ControllerConfig, phases: int = 
              short: bool = False) -> dict[str, Any]:
     """The accuracy scenarios on one plant (``draw``: its tables; None: the nominal plant)
     under a controller whose model is ``base`` (a commissioned model.toml): the impacts at
-    ``phases`` contact phases,
-    floors by the calibration rule on that plant, the worst phase per metric; per sensor set
-    the best observer and whether it meets the thesis's tolerances and our bar."""
+    ``phases`` contact phases, floors by the calibration rule on that plant, the worst phase
+    per metric; per sensor set the best observer and whether it meets the thesis's
+    tolerances and our bar."""
     out: dict[str, Any] = {}
     for ss in sensor_sets:
         cfg_ss = replace(base, {"loop": {"use_load_encoder": split_set(ss)[0]}})
