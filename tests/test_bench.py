@@ -153,3 +153,37 @@ def test_a_spike_within_a_tick_is_seen_by_samples_as_by_its_split() -> None:
     assert np.allclose(positions(mid), positions(split))
     assert np.allclose(bench.sampled_truth(mid, sub), bench.sampled_truth(split, sub))
     assert bench.tick_mean(mid, sub).max() == pytest.approx(2 * bench.tick_mean(split, sub).max())
+
+
+def _clamp_run(flag_tick: int) -> bench.Run:
+    """A clamp's truth at 10 kHz: a first-touch spike at sample 8607 that falls below 5 % of
+    the later compression peak, then the compression; collision flagged at ``flag_tick``."""
+    n, sub = 12000, 10
+    truth = np.zeros(n)
+    truth[8607:8612] = [21.8, 17.4, 13.8, 11.1, 9.0]
+    truth[8612:8630] = 3.0  # below 5 % of the 118 N m peak below
+    truth[8630:9600] = np.linspace(6.0, 118.0, 970)
+    t = np.arange(n // sub) * 1e-3
+    est = np.zeros(t.size)
+    return bench.Run(t=t, est=est, collision=np.zeros(t.size), true_angle=np.zeros(t.size),
+                     ref_pos=np.zeros(t.size), t10k=np.arange(n) * 1e-4, truth=truth,
+                     substeps=sub, first_collision_s=flag_tick * 1e-3, final_angle=0.0)
+
+
+@pytest.mark.parametrize("tick, delay", [(862, 0.0013), (861, 0.0003), (860, -0.0007)])
+def test_the_detection_delay_counts_from_the_first_touch(tick: int, delay: float) -> None:
+    """Not from the impact's 5 % edge (here 2.3 ms after the touch): a detection 1.3 ms
+    after the touch had read as one 1 ms before it, a false trigger."""
+    r = _clamp_run(tick)
+    assert bench.detection_delay(r, bench.contact_sample(r)) == pytest.approx(delay, abs=1e-9)
+    assert bench.impact_metrics(r)["delay"] == pytest.approx(delay, abs=1e-9)
+    assert bench.false_triggers([], [{"detection_delay_s": delay}]) == int(delay <= 0)
+
+
+def test_a_flag_on_the_tick_whose_state_is_the_first_touch_is_before_contact() -> None:
+    r = _clamp_run(0)
+    r.truth[:] = 0.0
+    r.truth[8610:8700] = 5.0  # the touch at the very sample tick 861 is sensed from
+    r.first_collision_s = 0.861
+    d = bench.detection_delay(r, bench.contact_sample(r))
+    assert d == 0.0 and bench.badness("detection_delay_s", d) == math.inf

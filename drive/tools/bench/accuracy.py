@@ -167,8 +167,8 @@ def sampled_truth(truth: np.ndarray, substeps: int) -> np.ndarray:
 
 def badness(key: str, v: float) -> float:
     """How bad a value is, for ordering: a NaN (a miss) and, for the detection delay, a
-    negative delay (detection before contact: a false trigger) are worse than any value."""
-    if not math.isfinite(v) or (key == "detection_delay_s" and v < 0.0):
+    delay <= 0 (detection before contact: a false trigger) are worse than any value."""
+    if not math.isfinite(v) or (key == "detection_delay_s" and v <= 0.0):
         return math.inf
     return v
 
@@ -307,9 +307,21 @@ def impact_metrics(r: Run) -> dict[str, float]:
             "peak_tick": tick["impact_torque_error_pct"],
             "peak_sampling": pct_error(float(seen[np.argmax(np.abs(seen))]), tick["true_peak"]),
             "duration": raw["impact_duration_error_pct"],
-            "delay": r.first_collision_s - raw["true_start_s"], "contact_sample": n0,
+            "delay": detection_delay(r, n0), "contact_sample": n0,
             "true_peak": raw["true_peak"], "true_peak_tick": tick["true_peak"],
             "est_peak": raw["est_peak"]}
+
+
+def detection_delay(r: Run, n0: int) -> float:
+    """First flagged tick k less the first internal sample with contact n0, in s (docs/
+    metrics.md, "Timestamps"): <= 0 when flagged before contact (10 k <= n0), NaN if never.
+    Not from the impact's 5 % edge: a clamp's first touch can fall below 5 % of its later
+    peak before the compression builds, which read a detection 1.3 ms after the touch as
+    0.7 ms before it."""
+    if not math.isfinite(r.first_collision_s):
+        return math.nan
+    k = round(r.first_collision_s / (r.substeps * (r.t10k[1] - r.t10k[0])))
+    return (k * r.substeps - n0) * (r.t10k[1] - r.t10k[0])
 
 
 def push_window(scen: Scenario, plant: PlantParams) -> tuple[float, float, float]:
@@ -509,7 +521,7 @@ def on_plant(draw: dict[str, Any] | None, base: ControllerConfig, phases: int = 
 def false_triggers(runs: list[dict[str, float]], metrics: list[dict[str, float]]) -> int:
     """Contact-free runs that flagged a collision, and impacts flagged before the contact."""
     return (sum(int(r.get("false_trigger", 0.0)) for r in runs)
-            + sum(m["detection_delay_s"] < 0 for m in metrics))
+            + sum(m["detection_delay_s"] <= 0 for m in metrics))
 
 
 def bar_value(m: dict[str, dict[str, float]], key: str) -> float:
@@ -519,7 +531,7 @@ def bar_value(m: dict[str, dict[str, float]], key: str) -> float:
 
 
 def meets(m: dict[str, dict[str, float]], bar: dict[str, float]) -> dict[str, bool]:
-    """Which barred metrics meet ``bar`` (a NaN or a negative detection delay does not)."""
+    """Which barred metrics meet ``bar`` (a NaN or a detection delay <= 0 does not)."""
     return {k: badness(k, bar_value(m, k)) <= lim for k, lim in bar.items()}
 
 
