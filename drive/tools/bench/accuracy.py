@@ -138,8 +138,7 @@ def impact_errors(t_true: np.ndarray, y_true: np.ndarray, t_est: np.ndarray,
     return {"impact_torque_error_pct": pct_error(es.peak, tr.peak),
             "impact_duration_error_pct": pct_error(es.duration + dt_est, tr.duration + dt_true),
             "true_peak": tr.peak, "est_peak": es.peak,
-            "true_duration_s": tr.duration + dt_true, "est_duration_s": es.duration + dt_est,
-            "true_start_s": tr.start}
+            "true_duration_s": tr.duration + dt_true, "est_duration_s": es.duration + dt_est}
 
 
 def constant_error(t_est: np.ndarray, y_est: np.ndarray, true_torque: float, t0: float,
@@ -320,8 +319,9 @@ def detection_delay(r: Run, n0: int) -> float:
     0.7 ms before it."""
     if not math.isfinite(r.first_collision_s):
         return math.nan
-    k = round(r.first_collision_s / (r.substeps * (r.t10k[1] - r.t10k[0])))
-    return (k * r.substeps - n0) * (r.t10k[1] - r.t10k[0])
+    h = r.t10k[1] - r.t10k[0]  # the internal sample period
+    k = round(r.first_collision_s / (r.substeps * h))
+    return (k * r.substeps - n0) * h
 
 
 def push_window(scen: Scenario, plant: PlantParams) -> tuple[float, float, float]:
@@ -489,7 +489,7 @@ def on_plant(draw: dict[str, Any] | None, base: ControllerConfig, phases: int = 
     under a controller whose model is ``base`` (a commissioned model.toml): the impacts at
     ``phases`` contact phases, floors by the calibration rule on that plant, the worst phase
     per metric; per sensor set the best observer and whether it meets the thesis's
-    tolerances and our bar."""
+    tolerances and our bar, and which of the sensor set's bars each observer meets."""
     out: dict[str, Any] = {}
     for ss in sensor_sets:
         cfg_ss = replace(base, {"loop": {"use_load_encoder": split_set(ss)[0]}})
@@ -514,6 +514,7 @@ def on_plant(draw: dict[str, Any] | None, base: ControllerConfig, phases: int = 
         out[ss] = {"best": best, "meets_thesis": all(meets(m, TARGETS).values()) and clean,
                    "meets_our_bar": all(meets(m, OUR_BAR).values()) and clean,
                    "worst": {o: {k: v["worst"] for k, v in r.items()} for o, r in res.items()},
+                   "meets_bar": {o: meets(r, bars_of(ss)) for o, r in res.items()},
                    "false_triggers": false}
     return out
 

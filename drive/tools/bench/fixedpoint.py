@@ -177,9 +177,8 @@ def closed_loop(short: bool = False) -> dict[str, dict[str, dict[str, Any]]]:
         for ss, res in accuracy.on_plant(None, base, CLOSED_PHASES, OBSERVERS,
                                          short=short).items():
             for kind, worst in res["worst"].items():
-                m = {k: {"worst": v, "median_mismatch": v} for k, v in worst.items()}
                 out.setdefault(ss, {}).setdefault(kind, {})[arith] = {
-                    "metrics": worst, "meets_bar": accuracy.meets(m, accuracy.bars_of(ss))}
+                    "metrics": worst, "meets_bar": res["meets_bar"][kind]}
     return out
 
 
