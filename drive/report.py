@@ -291,7 +291,7 @@ class Plotter:
         self.close()
 
     def plot(self, jobs: Sequence[PlotJob]) -> None:
-        """Write every plot; returns once they are on disk."""
+        """Write every plot and stop the worker; returns once the plots are on disk."""
         drawn = not jobs
         if self._conn is not None and jobs:
             try:

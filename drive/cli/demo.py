@@ -197,8 +197,7 @@ def finish(out: Path, loop, scenario, wall: float, missed: int, bus: str, clock:
     jobs = [(out / "signals.csv", out / ("plot.png" if loop.n == 1 else f"plot_{a.name}.png"),
              a.cfg.model.ratio, "" if loop.n == 1 else f"{a.name}_")
             for a in loop.axes] if loop.stats.ticks else []
-    with plotter or Plotter(ahead=False) as p:
-        p.plot(jobs)
+    (plotter or Plotter(ahead=False)).plot(jobs)  # the plot stops the worker
     plots = [job[1].name for job in jobs]
     print_report(report)
     print(f"wrote {out}/" + ", ".join(["signals.csv", "bus.log", "report.json", *plots]))
