@@ -3,12 +3,14 @@ fault is surfaced (a faulted run sends disable, keeps its records and exits non-
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 
 import can
@@ -51,6 +53,17 @@ def test_e2e_receiver_takes_only_the_next_counter() -> None:
     assert r.check(1, b"f") == "ok" and r.gap == 7  # wraps at 16
 
 
+@contextlib.contextmanager
+def _hil_end() -> Iterator[can.BusABC]:
+    """The HIL's end of a fresh in-process bus pair, both ends shut down after."""
+    ctl, hil = virtual_pair()
+    try:
+        yield hil
+    finally:
+        ctl.shutdown()
+        hil.shutdown()
+
+
 def test_drive_refuses_an_out_of_range_setpoint_and_never_clamps_it(plant) -> None:
     ctl, bus = virtual_pair()
     try:
@@ -73,22 +86,23 @@ def test_drive_refuses_an_out_of_range_setpoint_and_never_clamps_it(plant) -> No
 
 
 def test_drive_control_needs_checksum_and_next_counter(plant) -> None:
-    hil = HilDrive(virtual_pair()[1], plant, 1)
-    for garbage in (b"\x01\x00", b"\x01\x00\x00\x00", bytes(4)):
-        hil.handle(_frame(PROTO.ids["DriveControl"], garbage))
-    assert hil.status.state == 0 and hil.status.bad_frames == 3
+    with _hil_end() as bus:
+        hil = HilDrive(bus, plant, 1)
+        for garbage in (b"\x01\x00", b"\x01\x00\x00\x00", bytes(4)):
+            hil.handle(_frame(PROTO.ids["DriveControl"], garbage))
+        assert hil.status.state == 0 and hil.status.bad_frames == 3
 
-    def control(req: int, counter: int) -> can.Message:
-        data = PROTO.encode("DriveControl", {"Request": req, "Mode": 0, "WatchdogMs": 0,
-                                             "Counter": counter, "Checksum": 0})
-        return _frame(PROTO.ids["DriveControl"], PROTO.seal("DriveControl", data))
+        def control(req: int, counter: int) -> can.Message:
+            data = PROTO.encode("DriveControl", {"Request": req, "Mode": 0, "WatchdogMs": 0,
+                                                 "Counter": counter, "Checksum": 0})
+            return _frame(PROTO.ids["DriveControl"], PROTO.seal("DriveControl", data))
 
-    hil.handle(control(1, 4))
-    assert hil.status.state == ENABLED
-    hil.handle(control(2, 5))
-    assert hil.status.state == 0
-    hil.handle(control(1, 4))  # a replay of counter 4, the enable: refused
-    assert hil.status.state == 0 and hil.status.bad_frames == 4
+        hil.handle(control(1, 4))
+        assert hil.status.state == ENABLED
+        hil.handle(control(2, 5))
+        assert hil.status.state == 0
+        hil.handle(control(1, 4))  # a replay of counter 4, the enable: refused
+        assert hil.status.state == 0 and hil.status.bad_frames == 4
 
 
 def test_a_new_host_session_is_taken_and_a_stop_is_never_refused(plant) -> None:
@@ -314,15 +328,16 @@ def test_random_frames_never_change_the_drives_command(msgs) -> None:
     """Without one valid, sealed, current set point, the emulated drives apply nothing."""
     for name in ("jointsense", "odrive", "mit"):
         p = PlantParams()
-        hil = HilDrive(virtual_pair()[1], replace(p, drive=replace(p.drive, profile=name)), 1)
-        hil.status.state = ENABLED
-        for m in msgs:
-            hil.handle(m)
-        if name == "jointsense":  # only a sealed set point with the right counter moves it
-            assert hil.pending is None or any(
-                PROTO.check_setpoint(m.data) is not None for m in msgs)
-        hil.advance()
-        assert math.isfinite(hil.applied) and abs(hil.applied) <= p.motor.current_limit
+        with _hil_end() as bus:
+            hil = HilDrive(bus, replace(p, drive=replace(p.drive, profile=name)), 1)
+            hil.status.state = ENABLED
+            for m in msgs:
+                hil.handle(m)
+            if name == "jointsense":  # only a sealed set point with the right counter moves it
+                assert hil.pending is None or any(
+                    PROTO.check_setpoint(m.data) is not None for m in msgs)
+            hil.advance()
+            assert math.isfinite(hil.applied) and abs(hil.applied) <= p.motor.current_limit
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow,
