@@ -241,7 +241,8 @@ def plot_signals(csv_path: Path, png_path: Path, ratio: float, prefix: str = "")
     ax[2].set_xlabel("time [s]")
     for a in ax:
         a.grid(True, alpha=0.3)
-        a.legend(loc="upper right", fontsize=8)
+        if a.get_legend_handles_labels()[0]:  # a real drive has no contact truth to label
+            a.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(png_path, dpi=110)
     plt.close(fig)

@@ -370,6 +370,26 @@ def test_scratch_signals_equal_the_csv_a_recorded_run_writes(plant, cfg, tmp_pat
     assert np.isnan(table["true_tau_d"]).sum() < 2  # the truth is attached, not left blank
 
 
+def test_a_run_without_hil_truth_plots_without_a_warning(plant, cfg, tmp_path) -> None:
+    """A real drive sends no truth: the contact panel has nothing to label, and matplotlib
+    must not warn about an empty legend on every run."""
+    import warnings
+
+    from drive.report import plot_signals
+
+    run_in_process(plant, cfg, hold(0.2, 10.0), tmp_path)
+    lines = (tmp_path / "signals.csv").read_text().splitlines()
+    names = lines[0].split(",")
+    truth = [k for k, n in enumerate(names) if n.startswith("true_")]
+    rows = [",".join("" if k in truth else v for k, v in enumerate(r.split(",")))
+            for r in lines[1:]]
+    (tmp_path / "real.csv").write_text("\n".join([lines[0], *rows]) + "\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        plot_signals(tmp_path / "real.csv", tmp_path / "real.png", cfg.model.ratio)
+    assert (tmp_path / "real.png").stat().st_size > 0
+
+
 def test_hil_process_ends_when_no_controller_comes_or_it_stops(plant, buses) -> None:
     from firmware_py.tomlconf import replace as override
     from hil.server import serve
