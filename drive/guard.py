@@ -57,9 +57,10 @@ class FeedbackGuard:
         self.dt = dt
         self.speed_tol = SPEED_TOL * self.max_motor_step
 
-    def check(self, s: GuardState, fb: Feedback, iq_sent: float, enabled: bool,
+    def check(self, s: GuardState, fb: Feedback, iq_sent: float, enabled: bool | None,
               ticks: int = 1, drive_clock: bool = True) -> str:
         """'' when ``fb`` is plausible, else the reason; ``iq_sent`` is the last set point,
+        ``enabled`` the drive's state (None: not known yet, the current is not judged),
         ``ticks`` the drive ticks since the last feedback (more than 1 after a loss).
         Without the drive's own tick (``drive_clock`` False) the angle's change cannot be held
         against the speed, only against the largest physical step."""
@@ -92,10 +93,11 @@ class FeedbackGuard:
                        f"the link (backlash plus the largest twist is {self.max_twist:.3g} rad)")
             s.load_angle = la
         s.motor_angle = fb.motor_angle
-        target = iq_sent if enabled else 0.0
+        target = 0.0 if enabled is False else iq_sent
         s.iq_expected += (target - s.iq_expected) * self.alpha
         tol = CURRENT_TOL_A + CURRENT_TOL_REL * abs(s.iq_expected)
-        s.off_ticks = s.off_ticks + 1 if abs(fb.iq - s.iq_expected) > tol else 0
+        off = enabled is not None and abs(fb.iq - s.iq_expected) > tol
+        s.off_ticks = s.off_ticks + 1 if off else 0
         if not why and s.off_ticks >= CURRENT_TICKS:
             why = (f"measured current {fb.iq:.3g} A does not follow the command "
                    f"(expected {s.iq_expected:.3g} A for {s.off_ticks} ticks)")

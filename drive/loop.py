@@ -49,6 +49,7 @@ class LoopStats:
     foreign: int = 0  # frames on IDs that are neither the drives' nor the HIL's
     missing_ticks: int = 0  # consecutive drive ticks without complete feedback (in-process)
     stale: int = 0  # real time: feedback a period old when complete, skipped unanswered
+    before_hello: int = 0  # frames queued before the session's hello, logged, not answered
     fault_tick: int = -1
 
 
@@ -101,6 +102,15 @@ class Axis:
         prof = self.client.profile
         return (f"{self.label}feedback lost: {prof.name} node {prof.node_id} sent no complete "
                 f"feedback for {1e3 * seconds:.0f} ms ({self.client.waiting_for()})")
+
+    def reported_enabled(self) -> bool | None:
+        """The drive's state for the current check. A ``disabled`` in the first report since
+        hello may have been sent before the enable took effect (a drive that was running):
+        None, not known."""
+        st = self.client.profile.status
+        if st.state == "disabled" and st.heartbeats - self.hb_at_hello < 2:
+            return None
+        return st.state != "disabled"
 
     def drive_state(self) -> str:
         """After two reports of its state since hello, the drive must be enabled."""
@@ -302,7 +312,9 @@ class ControlLoop:
             raise err
 
     def handshake(self, timeout: float, resend: float = 0.05) -> None:
-        """Say hello until the first feedback arrives (the HIL may start later)."""
+        """Say hello until the first feedback arrives (the HIL may start later). What a
+        running drive sent before the hello is logged, not answered: its ticks are over."""
+        self._take_queued()
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             self.hello()
@@ -312,6 +324,20 @@ class ControlLoop:
         raise BusError("no complete feedback from drive node " + ", ".join(
             f"{a.cfg.loop.node_id}" for a in late) + f" within {timeout} s (" + "; ".join(
             a.client.waiting_for() for a in late) + ")")
+
+    def _take_queued(self) -> None:
+        """Log the frames queued before this session's hello (``before_hello``)."""
+        while True:
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanOperationError:
+                self.stats.undecodable += 1
+                continue
+            if msg is None:
+                return
+            self.stats.before_hello += 1
+            if self.buslog is not None:
+                self.buslog(msg, 0.0)
 
     @property
     def faulted(self) -> bool:
@@ -455,10 +481,9 @@ class ControlLoop:
             for a in self.axes:
                 fb = a.fb
                 prof = a.profile
-                enabled = prof.status.state != "disabled"
                 why = (a.drive_state()
-                       or a.guard.check(a.guard_state, fb, a.iq_sent, enabled, a.gap,
-                                        sched is None))
+                       or a.guard.check(a.guard_state, fb, a.iq_sent, a.reported_enabled(),
+                                        a.gap, sched is None))
                 if fb.drive_fault and not why:
                     st = prof.status
                     why = f"the drive reports a fault ({st.error_text or st.errors or 'fault bit'})"

@@ -171,7 +171,35 @@ def test_guard_rules() -> None:
     fb = Feedback(motor_angle=0.0, load_angle=0.0, iq=0.0)
     results = [g.check(s, fb, 5.0, True) for _ in range(30)]  # 5 A asked, 0 A measured
     assert results[5] == "" and "does not follow" in results[-1]
+    # a drive that was running follows a new session's set points before its first report
+    # since the hello says enabled: taken as disabled, that current is not followed ...
+    fb = Feedback(motor_angle=0.0, load_angle=0.0, iq=-6.7)
+    s = GuardState()
+    assert "does not follow" in [g.check(s, fb, -6.7, False) for _ in range(30)][-1]
+    # ... while a state not known yet (None) judges no current
+    s = GuardState()
+    assert {g.check(s, fb, -6.7, None) for _ in range(30)} == {""}
     assert "non-finite" in g.check(GuardState(), Feedback(motor_angle=math.nan), 0.0, True)
+
+
+def test_the_first_state_report_since_hello_does_not_judge_the_current() -> None:
+    """A running drive's status frame sent before the session's enable took effect says
+    disabled: the current is not judged on it; the second report since hello is the state."""
+    from drive.loop import Axis
+
+    bus = can.Bus(interface="virtual", channel="first-report")
+    try:
+        a = Axis(bus, ControllerConfig(), "j", False)
+        st = a.client.profile.status
+        assert a.reported_enabled() is True  # nothing reported yet: the enable is assumed
+        a.hb_at_hello, st.heartbeats, st.state = 4, 5, "disabled"
+        assert a.reported_enabled() is None
+        st.heartbeats = 6
+        assert a.reported_enabled() is False
+        st.state = "enabled"
+        assert a.reported_enabled() is True
+    finally:
+        bus.shutdown()
 
 
 @pytest.mark.parametrize("spec, reason", [
