@@ -372,10 +372,20 @@ class HilGroup:
         for d in self.drives:
             d.latch()
 
+    @property
+    def started(self) -> bool:
+        """A controller has said hello to every drive."""
+        return all(d.status.started for d in self.drives)
+
+    def await_controller(self) -> None:
+        """The session has ended: every drive waits for the next controller's hello."""
+        for d in self.drives:
+            d.status.started = False
+
     def wait_for_controller(self, timeout: float) -> bool:
         """Lockstep start: wait until a controller has sent a frame to every drive."""
         deadline = time.monotonic() + timeout
-        while not all(d.status.started for d in self.drives):
+        while not self.started:
             left = deadline - time.monotonic()
             if left <= 0:
                 return False
@@ -406,9 +416,13 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
 
     Lockstep: tick k+1 starts only once the set point for tick k has arrived (feedback is
     re-sent every ``resend_s`` in case a datagram was lost; with no set point for
-    ``lockstep_timeout_s`` the controller is taken to be gone and the run ends with a
-    BusError). Real time: after ``WARMUP_TICKS`` lockstep ticks, ticks follow the wall clock,
-    and a late command is counted as missed while the last one is held."""
+    ``lockstep_timeout_s`` while a stage is enabled the controller is taken to be gone and
+    the run ends with a BusError). Once a session has enabled a stage, a tick with every stage
+    off and no set point within ``resend_s`` ends that session: the HIL ticks on the wall
+    clock, as a powered drive with no host does, until a new controller has said hello to
+    every drive, and is lockstep again from the next tick. Real time: after
+    ``WARMUP_TICKS`` lockstep ticks, ticks follow the wall clock, and a late command is
+    counted as missed while the last one is held."""
     group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
     sim = group.params.simulation
     n_ticks = round(duration_s * sim.loop_hz)
@@ -421,13 +435,24 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         sched.start()
         warm = min(WARMUP_TICKS, n_ticks) if realtime else 0
         held: list[can.Message] = []
+        served = idle = False  # lockstep: a session has enabled a stage; it has ended
+        idle_ticks = 0
         try:
             for k in range(n_ticks):
                 group.publish()
                 if realtime and k >= warm:  # real time starts after the warm-up's lockstep ticks
                     _realtime_tick(group, sched, held)
                     continue
-                _lockstep_tick(group, sim.lockstep_timeout_s, resend_s)
+                if idle:  # no session: the ticks of a powered drive, until a new hello
+                    _realtime_tick(group, sched, held)
+                    idle_ticks += 1
+                    idle = not group.started  # lockstep again from the next tick
+                    continue
+                idle = not _lockstep_tick(group, sim.lockstep_timeout_s, resend_s, served)
+                served = served or group.enabled
+                if idle:
+                    group.await_controller()
+                    sched.start()
                 if k == warm - 1:
                     sched.start()
         except KeyboardInterrupt as exc:  # SIGINT or SIGTERM: the counters so far still count
@@ -450,6 +475,8 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         out["nodes"] = {str(n): p for n, p in per.items()}
     if realtime:
         out["timing"] = sched.stats()
+    else:
+        out["wall_clock_ticks"] = idle_ticks  # after a session ended, until the next
     if stopped:
         out["stopped"] = stopped
     return out
@@ -473,14 +500,20 @@ def _realtime_tick(group: HilGroup, sched: TickScheduler, held: list[can.Message
     sched.wait()  # sleep, then spin to the deadline
 
 
-def _lockstep_tick(group: HilGroup, timeout_s: float, resend_s: float) -> None:
+def _lockstep_tick(group: HilGroup, timeout_s: float, resend_s: float,
+                   served: bool = False) -> bool:
     """The rest of a lockstep tick, once its feedback is out: integrate while the controller
     steps, wait for the set point (feedback re-sent every ``resend_s``; none for
-    ``timeout_s`` is a BusError), then latch."""
+    ``timeout_s`` is a BusError), then latch. After a ``served`` session, no set point within
+    ``resend_s`` with every stage off ends the session: the tick latches without one and
+    False is returned."""
     group.integrate()
     if group.expects_command:
         waited = 0.0
         while not group.poll(resend_s):
+            if served and not group.enabled:
+                group.latch()
+                return False
             waited += resend_s
             if waited >= timeout_s:
                 raise BusError(f"no set point for {timeout_s:g} s at tick {group.tick}: the "
@@ -490,6 +523,7 @@ def _lockstep_tick(group: HilGroup, timeout_s: float, resend_s: float) -> None:
         while (msg := group.recv(0.0)) is not None:
             group.handle(msg)
     group.latch()
+    return True
 
 
 def _mailbox(group: HilGroup, due: float, held: list[can.Message]) -> None:

@@ -115,6 +115,36 @@ def test_host_sessions_one_after_another_on_one_drive(tmp_path, request) -> None
             assert r["drive"]["state"] == "enabled", r
 
 
+def test_a_lockstep_hil_serves_sessions_one_after_another(tmp_path, request) -> None:
+    """A lockstep HIL, three lockstep controller processes in turn: after each goodbye the
+    drive ticks on the wall clock until the next hello, then waits for every set point again.
+    Each run is clean; what the running drive sent before a hello is logged, not answered."""
+    hil = subprocess.Popen(_on_bus(request, "hil", "--duration", "600", "--start-timeout", "60"),
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        reports = []
+        for k in range(3):
+            out = tmp_path / f"run{k}"
+            done = subprocess.run(_on_bus(request, "run", "--lockstep", "--duration", "0.5",
+                                          "--start-timeout", "30", "--out", str(out)),
+                                  capture_output=True, text=True, timeout=120)
+            assert "Traceback" not in done.stderr, done.stderr
+            report = json.loads((out / "report.json").read_text())
+            assert done.returncode == 0, report["result_text"]
+            reports.append(report)
+    finally:
+        hil.send_signal(signal.SIGINT)
+        _, err = hil.communicate(timeout=30)
+    assert "Traceback" not in err, err
+    stats = json.loads(err.strip().splitlines()[-1])
+    assert stats["refused_control"] == 0 and stats["watchdog_trips"] == 0
+    assert stats["commanded"] >= 3 * 500 and stats["wall_clock_ticks"] > 0
+    assert reports[0]["frames_before_hello"] == 0  # the lockstep start waits for the hello
+    for r in reports:
+        assert r["ticks"] == 500 and r["drive"]["state"] == "enabled", r
+    assert all(r["frames_before_hello"] > 0 for r in reports[1:])
+
+
 @pytest.mark.parametrize("drive", [("odrive", "0.5"), ("odrive", "0.6"), ("mit", None)])
 def test_demo_on_each_drive_profile_across_processes(tmp_path, request, drive) -> None:
     """The HIL emulates the bought drive; the controller reaches 30 deg and detects the hand,

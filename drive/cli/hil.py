@@ -36,7 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="a seed paper's joint, or arm (rdht2: two nodes, see hil/presets.py)")
     p.add_argument("--scenario", choices=sorted(SCENARIOS),
                    help="apply a scenario's plant set-up (e.g. the demo's hand)")
-    p.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
+    p.add_argument("--duration", type=float, default=5.0,
+                   help="simulated seconds (default 5); lockstep, the wall-clock ticks "
+                        "between one run's goodbye and the next run's hello count")
     p.add_argument("--realtime", action="store_true", help="wall-clock ticks instead of lockstep")
     p.add_argument("--hold-output", action="store_true",
                    help="hold the link still, as a clamp on the bench does (the backlash step "
