@@ -82,9 +82,13 @@ class JointsenseDrive(Emulation):
                 "MissedCommands": st.missed & 0xFF, "Counter": st.heartbeat})
         return True
 
-    def _refuse(self, bits: int = 0) -> None:
+    def _refuse(self, bits: int = 0, control: bool = False) -> None:
+        """Count a refused frame (``control``: a DriveControl) and flag it in the next
+        feedback; an enabled stage also gets the fault bits."""
         st = self.hil.status
         st.bad_frames += 1
+        if control:
+            st.refused_control += 1
         st.missed += 1
         self.rejected = True
         if st.state == ENABLED:
@@ -115,8 +119,7 @@ class JointsenseDrive(Emulation):
             return
         if fid == self._id_ctrl:
             if not self.proto.verify("DriveControl", msg.data):
-                st.refused_control += 1
-                self._refuse(FAULT_CHECKSUM)
+                self._refuse(FAULT_CHECKSUM, control=True)
                 return
             sig = self.proto.decode("DriveControl", msg.data)
             counter, req = int(sig["Counter"]), int(sig["Request"])
@@ -126,8 +129,7 @@ class JointsenseDrive(Emulation):
                     hil.disable()
                     return
                 if req != REQ_NONE or not self._new_host():
-                    st.refused_control += 1
-                    self._refuse(FAULT_COUNTER)  # a replayed or stale control frame
+                    self._refuse(FAULT_COUNTER, control=True)  # a replayed or stale frame
                     return
             self._ctl_counter, self._ctl_tick = counter, hil.tick
             # a lockstep HIL starts on the session's first request, not on its opening none
