@@ -371,6 +371,30 @@ def test_mit_packing_at_the_range_limits_and_clamping() -> None:
     assert len(MitCodec(actuators()["hil"]).pack_reply(3, 0.0, 0.0, 0.0)) == 7
 
 
+@pytest.mark.parametrize("model", sorted(actuators()))
+def test_a_mit_torque_at_a_limit_is_packed_within_it(model) -> None:
+    """The torque field's 12-bit code nearest a limit can lie above it, and a drive refuses
+    a command above its limit: the torque is rounded toward zero there."""
+    codec = MitCodec(actuators()[model])
+    t_max = codec.act.t_max
+    for top in (t_max * k / 1009 for k in range(1, 1010)):
+        for t in (top, -top):
+            back = codec.unpack_command(codec.pack_command(0.0, 0.0, 0.0, 0.0, t))["Torque"]
+            assert abs(back) <= top and abs(back - t) < 2 * t_max / 4095, (t, back)
+
+
+def test_the_hil_applies_a_mit_command_at_its_current_limit() -> None:
+    pair = Pair("mit")
+    try:
+        lim = pair.hil.params.motor.current_limit
+        pair.send("send_control", "enable")
+        pair.tick(None)
+        pair.tick(-lim)  # the saturated command is applied, not refused
+        assert pair.hil.status.bad_frames == 0 and pair.hil.applied < -0.99 * lim
+    finally:
+        pair.close()
+
+
 def test_mit_position_wraps_and_is_unwrapped() -> None:
     """The HIL actuator's position wraps over +-12.5 rad; the profile follows the motor
     through three wraps to within one position LSB."""

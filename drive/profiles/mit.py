@@ -74,12 +74,20 @@ def actuators(extra: str | Path | None = None) -> dict[str, Actuator]:
     return out
 
 
-def to_uint(x: float, lo: float, hi: float, bits: int) -> int:
-    """u = (x - min)(2^n - 1)/(max - min), x clamped into [min, max] first."""
+def to_uint(x: float, lo: float, hi: float, bits: int, inward: bool = False) -> int:
+    """u = (x - min)(2^n - 1)/(max - min), x clamped into [min, max] first. ``inward``:
+    rounded toward the middle of the range where the nearest code lies beyond x, so that a
+    torque at the drive's limit does not arrive above it."""
     if not math.isfinite(x):
         raise ProtocolError(f"cannot pack the non-finite value {x}")
     x = lo if x < lo else hi if x > hi else x
-    return round((x - lo) * ((1 << bits) - 1) / (hi - lo))
+    u = round((x - lo) * ((1 << bits) - 1) / (hi - lo))
+    if inward:
+        mid = 0.5 * (lo + hi)
+        v = to_float(u, lo, hi, bits)
+        if abs(v - mid) > abs(x - mid):
+            u += 1 if v < mid else -1
+    return u
 
 
 def to_float(u: int, lo: float, hi: float, bits: int) -> float:
@@ -100,7 +108,8 @@ class MitCodec:
         a = self.act
         vals = dict(zip(("Position", "Velocity", "Kp", "Kd", "Torque"), (p, v, kp, kd, t),
                         strict=True))
-        return self.cmd.encode({k: to_uint(x, *a.range(k), BITS[k]) for k, x in vals.items()})
+        return self.cmd.encode({k: to_uint(x, *a.range(k), BITS[k], inward=k == "Torque")
+                                for k, x in vals.items()})
 
     def unpack_command(self, data: bytes | bytearray) -> dict[str, float]:
         raw = self.cmd.decode(bytes(data))
