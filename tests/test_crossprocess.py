@@ -115,18 +115,20 @@ def test_host_sessions_one_after_another_on_one_drive(tmp_path, request) -> None
             assert r["drive"]["state"] == "enabled", r
 
 
-def test_a_lockstep_hil_serves_sessions_one_after_another(tmp_path, request) -> None:
+@pytest.mark.parametrize("profile", ["jointsense", "odrive", "mit"])
+def test_a_lockstep_hil_serves_sessions_one_after_another(tmp_path, request, profile) -> None:
     """A lockstep HIL, three lockstep controller processes in turn: after each goodbye the
     drive ticks on the wall clock until the next hello, then waits for every set point again.
-    Each run is clean; what the running drive sent before a hello is logged, not answered."""
-    hil = subprocess.Popen(_on_bus(request, "hil", "--duration", "600", "--start-timeout", "60"),
-                           stderr=subprocess.PIPE, text=True)
+    Each run is clean; what the running HIL sent before a hello is logged, not answered."""
+    drive = ["--drive", profile]
+    hil = subprocess.Popen(_on_bus(request, "hil", *drive, "--duration", "600",
+                                   "--start-timeout", "60"), stderr=subprocess.PIPE, text=True)
     try:
         reports = []
         for k in range(3):
             out = tmp_path / f"run{k}"
-            done = subprocess.run(_on_bus(request, "run", "--lockstep", "--duration", "0.5",
-                                          "--start-timeout", "30", "--out", str(out)),
+            done = subprocess.run(_on_bus(request, "run", *drive, "--lockstep", "--duration",
+                                          "0.5", "--start-timeout", "30", "--out", str(out)),
                                   capture_output=True, text=True, timeout=120)
             assert "Traceback" not in done.stderr, done.stderr
             report = json.loads((out / "report.json").read_text())
@@ -138,6 +140,7 @@ def test_a_lockstep_hil_serves_sessions_one_after_another(tmp_path, request) -> 
     assert "Traceback" not in err, err
     stats = json.loads(err.strip().splitlines()[-1])
     assert stats["refused_control"] == 0 and stats["watchdog_trips"] == 0
+    assert stats["bad_frames"] == 0
     assert stats["commanded"] >= 3 * 500 and stats["wall_clock_ticks"] > 0
     assert reports[0]["frames_before_hello"] == 0  # the lockstep start waits for the hello
     for r in reports:
