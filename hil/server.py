@@ -436,7 +436,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         warm = min(WARMUP_TICKS, n_ticks) if realtime else 0
         held: list[can.Message] = []
         served = idle = False  # lockstep: a session has enabled a stage; it has ended
-        idle_ticks = 0
+        wall_ticks = 0
         try:
             for k in range(n_ticks):
                 group.publish()
@@ -445,9 +445,12 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
                     continue
                 if idle:  # no session: the ticks of a powered drive, until a new hello
                     _realtime_tick(group, sched, held)
-                    idle_ticks += 1
+                    wall_ticks += 1
                     idle = not group.started  # lockstep again from the next tick
                     continue
+                for msg in held:  # what the last wall-clock tick held past its deadline
+                    group.handle(msg)
+                held.clear()
                 idle = not _lockstep_tick(group, sim.lockstep_timeout_s, resend_s, served)
                 served = served or group.enabled
                 if idle:
@@ -476,7 +479,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     if realtime:
         out["timing"] = sched.stats()
     else:
-        out["wall_clock_ticks"] = idle_ticks  # after a session ended, until the next
+        out["wall_clock_ticks"] = wall_ticks  # after a session ended, until the next
     if stopped:
         out["stopped"] = stopped
     return out
