@@ -423,8 +423,13 @@ def test_a_reply_from_the_wrong_node_is_ignored() -> None:
     assert not prof.feed(can.Message(arbitration_id=0, data=b"\x01\x02"))  # wrong length
     assert prof.rejected == 1
     # ODrive: a frame of another node never reaches the profile
-    od = DriveClient(virtual_pair()[0], _cfg("odrive"))
-    assert not od.accepts((2 << 5) | 0x09) and od.accepts((1 << 5) | 0x09)
+    ends = virtual_pair()
+    try:
+        od = DriveClient(ends[0], _cfg("odrive"))
+        assert not od.accepts((2 << 5) | 0x09) and od.accepts((1 << 5) | 0x09)
+    finally:
+        for bus in ends:
+            bus.shutdown()
 
 
 def test_bus_load_per_profile() -> None:
