@@ -381,6 +381,9 @@ def test_a_mit_torque_at_a_limit_is_packed_within_it(model) -> None:
         for t in (top, -top):
             back = codec.unpack_command(codec.pack_command(0.0, 0.0, 0.0, 0.0, t))["Torque"]
             assert abs(back) <= top and abs(back - t) < 2 * t_max / 4095, (t, back)
+    for t in (1e-5 * t_max, -1e-5 * t_max):  # within half a code of zero: not across it
+        back = codec.unpack_command(codec.pack_command(0.0, 0.0, 0.0, 0.0, t))["Torque"]
+        assert back * t > 0 and abs(back) <= t_max / 4095, (t, back)
 
 
 def test_the_hil_applies_a_mit_command_at_its_current_limit() -> None:

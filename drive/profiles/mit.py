@@ -76,8 +76,8 @@ def actuators(extra: str | Path | None = None) -> dict[str, Actuator]:
 
 def to_uint(x: float, lo: float, hi: float, bits: int, inward: bool = False) -> int:
     """u = (x - min)(2^n - 1)/(max - min), x clamped into [min, max] first. ``inward``:
-    rounded toward the middle of the range where the nearest code lies beyond x, so that a
-    torque at the drive's limit does not arrive above it."""
+    rounded toward the middle of the range (not across it) where the nearest code lies
+    beyond x, so that a torque at the drive's limit does not arrive above it."""
     if not math.isfinite(x):
         raise ProtocolError(f"cannot pack the non-finite value {x}")
     x = lo if x < lo else hi if x > hi else x
@@ -85,8 +85,9 @@ def to_uint(x: float, lo: float, hi: float, bits: int, inward: bool = False) -> 
     if inward:
         mid = 0.5 * (lo + hi)
         v = to_float(u, lo, hi, bits)
-        if abs(v - mid) > abs(x - mid):
-            u += 1 if v < mid else -1
+        w = u + (1 if v < mid else -1)
+        if abs(v - mid) > abs(x - mid) and (to_float(w, lo, hi, bits) - mid) * (v - mid) > 0:
+            u = w
     return u
 
 
