@@ -141,7 +141,10 @@ def test_a_lockstep_hil_serves_sessions_one_after_another(tmp_path, request, pro
     stats = json.loads(err.strip().splitlines()[-1])
     assert stats["refused_control"] == 0 and stats["watchdog_trips"] == 0
     assert stats["bad_frames"] == 0
-    assert stats["commanded"] >= 3 * 500 and stats["wall_clock_ticks"] > 0
+    # a later run's enable takes effect in the wall-clock tick its hello came in; when that
+    # tick's feedback went out before the hello (and the run discarded it), the tick is
+    # enabled with no set point of its own
+    assert stats["commanded"] >= 3 * 500 - 2 and stats["wall_clock_ticks"] > 0
     assert reports[0]["frames_before_hello"] == 0  # the lockstep start waits for the hello
     for r in reports:
         assert r["ticks"] == 500 and r["drive"]["state"] == "enabled", r
