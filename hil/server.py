@@ -335,6 +335,11 @@ class HilGroup:
         return msg
 
     @property
+    def refused(self) -> int:
+        """Frames the drives could not take so far (refused or undecodable)."""
+        return sum(d.status.bad_frames for d in self.drives) + self.bad_datagrams
+
+    @property
     def enabled(self) -> bool:
         """Some drive's stage is enabled (it expects set points)."""
         return any(d.status.state == ENABLED for d in self.drives)
@@ -507,16 +512,20 @@ def _lockstep_tick(group: HilGroup, timeout_s: float, resend_s: float,
                    served: bool = False) -> bool:
     """The rest of a lockstep tick, once its feedback is out: integrate while the controller
     steps, wait for the set point (feedback re-sent every ``resend_s``; none for
-    ``timeout_s`` is a BusError), then latch. After a ``served`` session, no set point within
-    ``resend_s`` with every stage off ends the session: the tick latches without one and
-    False is returned."""
+    ``timeout_s`` is a BusError), then latch. A refused frame and then no set point within
+    ``resend_s`` ends the tick without one: the controller answers each feedback once, so
+    that was its answer, and it waits for the next feedback (which flags the refusal). After
+    a ``served`` session, no set point within ``resend_s`` with every stage off ends the
+    session: the tick latches without one and False is returned."""
     group.integrate()
     if group.expects_command:
-        waited = 0.0
+        waited, refused = 0.0, group.refused
         while not group.poll(resend_s):
             if served and not group.enabled:
                 group.latch()
                 return False
+            if group.refused > refused:
+                break
             waited += resend_s
             if waited >= timeout_s:
                 raise BusError(f"no set point for {timeout_s:g} s at tick {group.tick}: the "

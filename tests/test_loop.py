@@ -427,6 +427,37 @@ def test_a_hil_stopped_by_sigterm_still_reports_its_figures(plant, buses) -> Non
     assert out["stopped"] == "SIGTERM" and out["commanded"] == 3 and out["missed"] == 0
 
 
+def test_a_lockstep_hil_ends_a_tick_whose_set_point_it_refused(plant, buses) -> None:
+    """A lockstep controller answers each feedback once. When the HIL refuses that answer,
+    the tick ends without it (missed) after the resend wait, and the next feedback flags the
+    refusal under a new counter: no deadlock, and no repeat of a tick with other bytes."""
+    from firmware_py.tomlconf import replace as override
+    from hil.server import serve
+
+    quick = override(plant, {"simulation": {"lockstep_timeout_s": 0.05}})
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, quick, 1)
+    ctl_bus.send(_control(1))
+    publish = hil.publish_feedback
+
+    def answered() -> None:  # the controller answers each feedback as it comes
+        publish()
+        data = bytearray(PROTO.setpoint(0.5, hil.tick))
+        if hil.tick == 2:
+            data[0] ^= 0x10  # corrupted on the way
+        ctl_bus.send(_setpoint(bytes(data)))
+
+    hil.publish_feedback = answered
+    out = serve(hil, 0.005, start_timeout=0.05, resend_s=0.01)
+    assert out["commanded"] == 4 and out["uncommanded"] == 1 and out["ticks"] == 5
+    feedback = []
+    while (msg := ctl_bus.recv(0.0)) is not None:
+        if msg.arbitration_id == PROTO.ids["Feedback"]:
+            feedback.append(PROTO.decode("Feedback", msg.data))
+    assert [int(f["Counter"]) for f in feedback] == [0, 1, 2, 3, 4]  # no tick sent twice
+    assert [int(f["Rejected"]) for f in feedback] == [0, 0, 0, 1, 0]
+
+
 def test_clear_fault_clears_latched_bits_in_any_state(plant, buses) -> None:
     hil = HilDrive(buses[1], plant, 1)
     hil.status.state = 1  # enabled
