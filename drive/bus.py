@@ -18,6 +18,7 @@ from can.interfaces.udp_multicast import UdpMulticastBus
 from drive.errors import BusError
 
 MULTICAST_CHANNEL = "239.74.163.2"
+LOCKSTEP_SPIN_S = 5e-4  # a lockstep peer answers within this (its step); a wake-up costs 45-70 us
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,9 +74,12 @@ def open_bus(config: dict[str, Any]) -> can.BusABC:
 
 class _EchoFilter:
     """The datagram socket of a udp_multicast bus (python-can's), less the datagrams it sent
-    itself; a datagram already queued is read without a ``select`` first."""
+    itself; a datagram already queued is read without a ``select`` first. With ``spin_s``, a
+    wait polls the queue for up to that long before it sleeps in the ``select``: a lockstep
+    peer's answer is due within its step, and each wake-up from a sleep costs 45 to 70 us."""
 
     def __init__(self, group: Any, depth: int = 256) -> None:
+        self.spin_s = 0.0
         self._socket = group
         self._sent: deque[bytes] = deque()
         self._pending: Counter[bytes] = Counter()
@@ -116,6 +120,12 @@ class _EchoFilter:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             got = self._queued()
+            if got is None and self.spin_s > 0.0 and timeout != 0.0 and self._raw is not None:
+                spin = time.monotonic() + self.spin_s
+                if deadline is not None:
+                    spin = min(spin, deadline)
+                while got is None and time.monotonic() < spin:
+                    got = self._queued()
             if got is None:
                 left = None if deadline is None else max(0.0, deadline - time.monotonic())
                 got = self._socket.recv(left)  # wait for one (python-can's select, recvmsg)
@@ -142,6 +152,14 @@ class MulticastBus(UdpMulticastBus):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._multicast = _EchoFilter(self._multicast)
+
+
+def set_spin(bus: can.BusABC, seconds: float) -> None:
+    """Poll for up to ``seconds`` before each blocking receive (a multicast bus; others
+    ignore it). For lockstep waits only: in real time the peer's frame is up to a period
+    away, and a spin under SCHED_FIFO spends the kernel's real-time budget."""
+    if isinstance(bus, MulticastBus):
+        bus._multicast.spin_s = seconds
 
 
 class PairBus(can.BusABC):

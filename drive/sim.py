@@ -15,7 +15,7 @@ from typing import Any
 
 import can
 
-from drive.bus import open_bus, virtual_pair
+from drive.bus import LOCKSTEP_SPIN_S, open_bus, set_spin, virtual_pair
 from drive.errors import ConfigError, Terminated
 from drive.loop import ControlLoop
 from drive.profiles import profile_class
@@ -153,6 +153,8 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig
     system = cfg if isinstance(cfg, SystemConfig) else SystemConfig(base=cfg)
     n_ticks = round(scenario.duration_s * system.rate_hz)
     bus = open_bus(bus_config)
+    if lockstep:
+        set_spin(bus, LOCKSTEP_SPIN_S)  # the HIL answers within its tick's integration
     wall = 0.0
     try:
         scheduler = None

@@ -16,6 +16,7 @@ from typing import Any
 import can
 import cantools
 
+from drive.bus import LOCKSTEP_SPIN_S, set_spin
 from drive.errors import BusError, ConfigError, Terminated
 from drive.protocol import database, saturating_encoder, truth_ids
 from drive.schedule import WARMUP_TICKS, TickScheduler, collector_paused
@@ -427,7 +428,8 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     clock, as a powered drive with no host does, until a new controller has said hello to
     every drive, and is lockstep again from the next tick. Real time: after
     ``WARMUP_TICKS`` lockstep ticks, ticks follow the wall clock, and a late command is
-    counted as missed while the last one is held."""
+    counted as missed while the last one is held. A lockstep tick polls for its set point
+    before it sleeps (``drive.bus.set_spin``); a wall-clock tick does not."""
     group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
     sim = group.params.simulation
     n_ticks = round(duration_s * sim.loop_hz)
@@ -442,8 +444,13 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         held: list[can.Message] = []
         served = idle = False  # lockstep: a session has enabled a stage; it has ended
         wall_ticks = 0
+        spinning = None
         try:
             for k in range(n_ticks):
+                lockstep = not idle and not (realtime and k >= warm)
+                if lockstep is not spinning:
+                    set_spin(group.bus, LOCKSTEP_SPIN_S if lockstep else 0.0)
+                    spinning = lockstep
                 group.publish()
                 if realtime and k >= warm:  # real time starts after the warm-up's lockstep ticks
                     _realtime_tick(group, sched, held)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import time
 from collections import deque
 
 import can
@@ -117,3 +118,51 @@ def test_the_bus_unpacks_the_python_can_wire_format_and_refuses_garbage() -> Non
     fd = can.Message(arbitration_id=0x181, data=bytes(12), is_fd=True, is_extended_id=False)
     sock.peer(pack_message(fd))
     assert bus._recv_internal(0.0) == (None, False)  # an FD frame on a classic bus is dropped
+
+
+class LateGroup(StampedGroup):
+    """A stamped group whose peer's datagram is queued only after ``polls`` empty reads."""
+
+    def __init__(self, polls: int) -> None:
+        super().__init__()
+        self.polls = polls
+
+    def recvmsg(self, bufsize: int, ancbufsize: int, flags: int = 0):
+        if self.polls > 0:
+            self.polls -= 1
+            if self.polls == 0:
+                self.peer(b"late")
+        return super().recvmsg(bufsize, ancbufsize, flags)
+
+
+def test_a_spinning_wait_takes_a_late_datagram_without_a_select() -> None:
+    still = _EchoFilter(LateGroup(polls=50))
+    assert still.recv(0.01) is None and still._socket.waits == 1  # no spin: the select
+    spun = _EchoFilter(LateGroup(polls=50))
+    spun.spin_s = 10.0
+    data, _, _ = spun.recv(10.0)
+    assert data == b"late" and spun._socket.waits == 0
+
+
+def test_a_spin_ends_at_the_wait_s_timeout_and_never_on_a_poll() -> None:
+    bus = _EchoFilter(LateGroup(polls=10**9))
+    bus.spin_s = 60.0
+    t0 = time.monotonic()
+    assert bus.recv(0.02) is None
+    assert time.monotonic() - t0 < 5.0 and bus._socket.waits == 1
+    bus.recv(0.0)  # a poll (timeout 0) reads the queue once and does not spin
+    assert bus._socket.waits == 2 and bus._socket.polls > 10**9 - 10**6
+
+
+def test_set_spin_reaches_a_multicast_bus_and_leaves_other_buses_alone() -> None:
+    from drive.bus import set_spin
+
+    bus = _bus_on(StampedGroup())
+    set_spin(bus, 5e-4)
+    assert bus._multicast.spin_s == 5e-4
+    other = can.Bus(interface="virtual", channel="spin-test")
+    try:
+        set_spin(other, 5e-4)
+        assert not hasattr(other, "_multicast")
+    finally:
+        other.shutdown()
