@@ -7,6 +7,7 @@ plant parameters)."""
 
 from __future__ import annotations
 
+import itertools
 import time
 from array import array
 from collections.abc import Callable, Sequence
@@ -415,10 +416,10 @@ def arm_group(bus: can.BusABC, params: Any, nodes: Sequence[int],
                     truth=lambda: {"true_fx": state.f_ext[0], "true_fy": state.f_ext[1]})
 
 
-def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
+def serve(hil: HilDrive | HilGroup, duration_s: float | None, realtime: bool = False,
           start_timeout: float = 30.0, resend_s: float = 0.25) -> dict:
     """Run the HIL (one drive or a group) as its own process until ``duration_s`` of
-    simulated time.
+    simulated time (None: until SIGINT or SIGTERM, as a powered drive runs).
 
     Lockstep: tick k+1 starts only once the set point for tick k has arrived (feedback is
     re-sent every ``resend_s`` in case a datagram was lost; with no set point for
@@ -432,7 +433,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
     before it sleeps (``drive.bus.set_spin``); a wall-clock tick does not."""
     group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
     sim = group.params.simulation
-    n_ticks = round(duration_s * sim.loop_hz)
+    n_ticks = None if duration_s is None else round(duration_s * sim.loop_hz)
     if not group.wait_for_controller(start_timeout):
         raise BusError(f"no controller on the bus within {start_timeout:g} s")
     stopped = ""
@@ -440,13 +441,16 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
         t0 = time.perf_counter()
         sched = TickScheduler(1.0 / sim.loop_hz, slip=True)  # the drive's clock
         sched.start()
-        warm = min(WARMUP_TICKS, n_ticks) if realtime else 0
+        warm = (WARMUP_TICKS if n_ticks is None else min(WARMUP_TICKS, n_ticks)) \
+            if realtime else 0
         held: list[can.Message] = []
         served = idle = False  # lockstep: a session has enabled a stage; it has ended
         wall_ticks = 0
         spinning = None
+        ticks = 0
         try:
-            for k in range(n_ticks):
+            for k in range(n_ticks) if n_ticks is not None else itertools.count():
+                ticks = k  # the ticks done before this one
                 lockstep = not idle and not (realtime and k >= warm)
                 if lockstep is not spinning:
                     set_spin(group.bus, LOCKSTEP_SPIN_S if lockstep else 0.0)
@@ -470,11 +474,13 @@ def serve(hil: HilDrive | HilGroup, duration_s: float, realtime: bool = False,
                     sched.start()
                 if k == warm - 1:
                     sched.start()
+            else:
+                ticks = n_ticks or 0
         except KeyboardInterrupt as exc:  # SIGINT or SIGTERM: the counters so far still count
             stopped = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
         wall = time.perf_counter() - t0
     per = {d.node_id: _drive_stats(d) for d in group.drives}
-    out: dict = {"ticks": n_ticks, "missed": sum(p["missed"] for p in per.values()),
+    out: dict = {"ticks": ticks, "missed": sum(p["missed"] for p in per.values()),
                  "late_setpoints": sum(p["late_setpoints"] for p in per.values()),
                  "refused_control": sum(p["refused_control"] for p in per.values()),
                  "uncommanded": max(p["uncommanded"] for p in per.values()),

@@ -121,8 +121,8 @@ def test_a_lockstep_hil_serves_sessions_one_after_another(tmp_path, request, pro
     drive ticks on the wall clock until the next hello, then waits for every set point again.
     Each run is clean; what the running HIL sent before a hello is logged, not answered."""
     drive = ["--drive", profile]
-    hil = subprocess.Popen(_on_bus(request, "hil", *drive, "--duration", "600",
-                                   "--start-timeout", "60"), stderr=subprocess.PIPE, text=True)
+    hil = subprocess.Popen(_on_bus(request, "hil", *drive, "--start-timeout", "60"),
+                           stderr=subprocess.PIPE, text=True)  # no duration: until SIGINT
     try:
         reports = []
         for k in range(3):

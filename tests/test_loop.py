@@ -427,6 +427,29 @@ def test_a_hil_stopped_by_sigterm_still_reports_its_figures(plant, buses) -> Non
     assert out["stopped"] == "SIGTERM" and out["commanded"] == 3 and out["missed"] == 0
 
 
+def test_a_hil_without_a_duration_serves_until_it_is_stopped(plant, buses) -> None:
+    """With no duration (``jointsense hil``'s default) the HIL serves past the 5 s that was
+    the default, until SIGINT or SIGTERM, and reports the ticks it finished."""
+    from drive.errors import Terminated
+    from hil.server import serve
+
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, plant, 1)
+    ctl_bus.send(_control(1))
+    publish = hil.publish_feedback
+
+    def answered() -> None:
+        if hil.tick == 6000:
+            raise Terminated()
+        publish()
+        ctl_bus.send(_setpoint(PROTO.setpoint(0.0, hil.tick)))
+
+    hil.publish_feedback = answered
+    out = serve(hil, None, start_timeout=0.05)
+    assert out["stopped"] == "SIGTERM" and out["ticks"] == 6000
+    assert out["commanded"] == 6000 and out["missed"] == 0
+
+
 def test_a_lockstep_hil_ends_a_tick_whose_set_point_it_refused(plant, buses) -> None:
     """A lockstep controller answers each feedback once. When the HIL refuses that answer,
     the tick ends without it (missed) after the resend wait, and the next feedback flags the

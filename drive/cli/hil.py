@@ -36,9 +36,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="a seed paper's joint, or arm (rdht2: two nodes, see hil/presets.py)")
     p.add_argument("--scenario", choices=sorted(SCENARIOS),
                    help="apply a scenario's plant set-up (e.g. the demo's hand)")
-    p.add_argument("--duration", type=float, default=5.0,
-                   help="simulated seconds (default 5); lockstep, the wall-clock ticks "
-                        "between one run's goodbye and the next run's hello count")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated seconds to serve (default: until SIGINT or SIGTERM, as a "
+                        "powered drive); lockstep, the wall-clock ticks between one run's "
+                        "goodbye and the next run's hello count")
     p.add_argument("--realtime", action="store_true", help="wall-clock ticks instead of lockstep")
     p.add_argument("--hold-output", action="store_true",
                    help="hold the link still, as a clamp on the bench does (the backlash step "
@@ -129,7 +130,8 @@ def arm_main(args: argparse.Namespace) -> int:
 
 def _bus(args: argparse.Namespace) -> dict:
     """The named bus, after the checks of the run's flags."""
-    seconds(args.duration, "--duration")
+    if args.duration is not None:
+        seconds(args.duration, "--duration")
     seconds(args.start_timeout, "--start-timeout")
     config = bus_config(args)
     if config is None:
@@ -140,9 +142,9 @@ def _bus(args: argparse.Namespace) -> dict:
 
 
 def _serve(args: argparse.Namespace, config: dict, hil: HilGroup) -> int:
-    """Serve the drives until ``--duration``; the run's figures as JSON on stderr, also when
-    SIGINT or SIGTERM stopped it (exit 130 or 143 then). The real-time priority is taken
-    here, once the HIL is built."""
+    """Serve the drives until ``--duration`` (or SIGINT or SIGTERM); the run's figures as
+    JSON on stderr, also when SIGINT or SIGTERM stopped it (exit 130 or 143 then). The
+    real-time priority is taken here, once the HIL is built."""
     apply_realtime(args, "jointsense hil", file=sys.stderr)
     hil.set_realtime(args.realtime)
     stats = serve(hil, args.duration, realtime=args.realtime, start_timeout=args.start_timeout)
