@@ -141,14 +141,17 @@ def test_a_lockstep_hil_serves_sessions_one_after_another(tmp_path, request, pro
     stats = json.loads(err.strip().splitlines()[-1])
     assert stats["refused_control"] == 0 and stats["watchdog_trips"] == 0
     assert stats["bad_frames"] == 0
-    # a later run's enable takes effect in the wall-clock tick its hello came in; when that
-    # tick's feedback went out before the hello (and the run discarded it), the tick is
-    # enabled with no set point of its own
-    assert stats["commanded"] >= 3 * 500 - 2 and stats["wall_clock_ticks"] > 0
+    assert stats["wall_clock_ticks"] > 0
     assert reports[0]["frames_before_hello"] == 0  # the lockstep start waits for the hello
     for r in reports:
         assert r["ticks"] == 500 and r["drive"]["state"] == "enabled", r
     assert all(r["frames_before_hello"] > 0 for r in reports[1:])
+    # a later run's enable can take effect in a wall-clock tick whose feedback went out
+    # before its hello: those ticks are enabled with no set point (more of them on a loaded
+    # machine), always fewer than the watchdog's 20 (no trip, above); lockstep ticks never
+    assert reports[0]["missed_ticks"] == 0
+    if profile == "jointsense":  # its heartbeat counts a session's misses: each run its own
+        assert sum(r["missed_ticks"] for r in reports) == stats["uncommanded"]
 
 
 @pytest.mark.parametrize("drive", [("odrive", "0.5"), ("odrive", "0.6"), ("mit", None)])

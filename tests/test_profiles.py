@@ -503,3 +503,36 @@ def test_bench_accuracy_runs_a_sensor_set_over_a_drive_profile() -> None:
     assert accuracy.bars_of("motor_only@odrive") == accuracy.BARS["motor_only"]
     with pytest.raises(UsageError, match="unknown sensor set"):
         accuracy.split_set("both@odrive")
+
+
+def test_a_sessions_missed_commands_are_its_own_and_survive_the_counters_wrap() -> None:
+    """The drive counts missed commands per host session in a wrapping byte; the host sums
+    its differences. A second host's run reports its own misses, not the first one's."""
+    p = Pair("jointsense")
+    try:
+        _enabled_run(p, ticks=10)
+        for k in range(290):  # 3 misses, each a tick without a set point (within the watchdog)
+            p.tick(None if k in (5, 6, 150) else 0.5)
+        assert p.client.profile.status.missed_commands == 3 == p.hil.status.missed
+        p.send("send_control", "disable")
+        for _ in range(30):  # quiet for longer than the watchdog: the session has ended
+            p.tick(None)
+        p.client = DriveClient(p.ctl_bus, p.cfg)  # a new host
+        p.client.profile.check_rates = False
+        _enabled_run(p, ticks=10)
+        for k in range(200):
+            p.tick(None if k == 20 else 0.5)
+        assert p.client.profile.status.heartbeats >= 2
+        assert p.client.profile.status.missed_commands == 1 and p.hil.status.missed == 4
+    finally:
+        p.close()
+
+
+def test_the_hosts_missed_count_reads_the_wrap_and_a_restarted_count() -> None:
+    prof = make_profile(_cfg("jointsense"))
+    since = prof._missed_since
+    assert since(250, 1) == 250  # the first heartbeat: the session's count so far
+    assert since(4, 2) == 10  # wrapped past 255
+    assert since(4, 3) == 0
+    assert since(1, 4) == 1  # fell, heartbeats in a row: the drive's count restarted
+    assert since(200, 7) == 199  # heartbeats lost in between: a large rise is a rise

@@ -62,6 +62,6 @@ def main(args: argparse.Namespace) -> int:
     missed = trips = 0
     for a in loop.axes:
         st = a.client.profile.status
-        missed += int(st.raw.get("MissedCommands", 0))  # as the drive counts them
+        missed += st.missed_commands  # as the drive counted them in this session
         trips += 1 if st.errors & 1 and a.client.profile.name == "jointsense" else 0
     return finish(out, loop, scenario, wall, missed, describe(config), "drive clock", trips)

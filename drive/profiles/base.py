@@ -32,6 +32,7 @@ class DriveState:
     error_text: str = ""
     firmware: str = ""
     heartbeats: int = 0
+    missed_commands: int = 0  # what the drive counted missed in this session (0: no counter)
     raw: dict[str, Any] = field(default_factory=dict)
 
 

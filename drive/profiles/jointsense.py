@@ -73,6 +73,7 @@ class JointsenseProfile(DriveProfile):
         self._refused_row = 0
         self.lost = 0  # feedback ticks never received (counter gaps)
         self._ctl_counter = 0
+        self._missed_last = (-1, 0)  # the last heartbeat's MissedCommands and Counter
 
     def waiting_for(self) -> str:
         if self._fb_counter < 0:
@@ -91,6 +92,19 @@ class JointsenseProfile(DriveProfile):
         self.rejected += 1
         key = f"{name}: {why}"
         self.rejections[key] = self.rejections.get(key, 0) + 1
+
+    def _missed_since(self, count: int, counter: int) -> int:
+        """Commands missed since the last heartbeat, from the drive's wrapping 8-bit count of
+        this session's (the DBC): the difference modulo 256. A fall of more than half the
+        range, heartbeats in a row, is the drive's count restarting (a heartbeat sent before
+        the drive took this session's hello carried the last session's): count from 0."""
+        last, last_counter = self._missed_last
+        self._missed_last = (count, counter)
+        if last < 0:
+            return count
+        rise = (count - last) & 0xFF
+        in_a_row = (counter - last_counter) & COUNTER_MASK == 1
+        return count if in_a_row and rise > 0x80 else rise
 
     def _e2e(self, name: str, data: bytes | bytearray) -> dict | None:
         """The signals of an E2E-protected frame, or None when it is refused (and counted)."""
@@ -158,6 +172,8 @@ class JointsenseProfile(DriveProfile):
             if sig is None:
                 return False
             st = self.status
+            st.missed_commands += self._missed_since(int(sig["MissedCommands"]),
+                                                     int(sig["Counter"]))
             st.raw = dict(sig)
             st.heartbeats += 1
             state = int(sig["State"])

@@ -29,6 +29,7 @@ class JointsenseDrive(Emulation):
         self._ctl_tick = -1  # the tick it was taken in
         self.tick0 = 0  # the tick the drive (re)started at: its counters count from there
         self.rejected = False  # a command was refused since the last feedback
+        self._missed0 = 0  # status.missed when the host's session began (MissedCommands' zero)
         self._late_tick = -1  # the last tick whose set point came after it had ended
 
     def _send(self, fid: int, name: str, signals: dict) -> None:
@@ -79,7 +80,7 @@ class JointsenseDrive(Emulation):
             self._send(self._id_hb, "Heartbeat", {
                 "State": st.state, "FaultBits": st.faults,
                 "BusVoltage": hil.params.drive.bus_voltage, "Temperature": 35,
-                "MissedCommands": st.missed & 0xFF, "Counter": st.heartbeat})
+                "MissedCommands": (st.missed - self._missed0) & 0xFF, "Counter": st.heartbeat})
         return True
 
     def _refuse(self, bits: int = 0, control: bool = False) -> None:
@@ -123,14 +124,16 @@ class JointsenseDrive(Emulation):
                 return
             sig = self.proto.decode("DriveControl", msg.data)
             counter, req = int(sig["Counter"]), int(sig["Request"])
-            if self._ctl_counter >= 0 and not 1 <= (
-                    (counter - self._ctl_counter) & COUNTER_MASK) <= 3:
+            if self._ctl_counter < 0:
+                self._missed0 = st.missed  # the first host's session
+            elif not 1 <= ((counter - self._ctl_counter) & COUNTER_MASK) <= 3:
                 if req == REQ_DISABLE:  # a stop is never refused (another host's estop)
                     hil.disable()
                     return
                 if req != REQ_NONE or not self._new_host():
                     self._refuse(FAULT_COUNTER, control=True)  # a replayed or stale frame
                     return
+                self._missed0 = st.missed  # a new host's session counts from zero
             self._ctl_counter, self._ctl_tick = counter, hil.tick
             # a lockstep HIL starts on the session's first request, not on its opening none
             st.started = st.started or req != REQ_NONE
