@@ -99,3 +99,33 @@ def test_friction_file_is_found_next_to_its_config(tmp_path) -> None:
     (tmp_path / "cfg" / "c.toml").write_text('[friction]\nfile = "friction.toml"\n')
     cfg = load_config(tmp_path / "cfg" / "c.toml")  # loaded from another working directory
     assert feedforward_from_config(cfg.friction).coulomb == 0.02
+
+
+def test_a_binary_or_folder_config_is_one_line_and_a_bom_is_read(tmp_path) -> None:
+    binary = tmp_path / "b.toml"
+    binary.write_bytes(bytes([0x5B, 0xF7, 0x00, 0xFF]) * 50)
+    for path, message in ((binary, "not a text file"), (tmp_path, "is a folder")):
+        done = _run("safety", "limits", "--config", str(path))
+        assert done.returncode == 2 and message in done.stderr, done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf[safety]\nspeed_margin = 0.8\n")
+    done = _run("safety", "limits", "--config", str(bom))
+    assert done.returncode == 0, done.stderr
+
+
+def test_an_actuators_file_is_checked_key_by_key(tmp_path) -> None:
+    from drive.profiles.mit import actuators
+    from firmware_py.errors import ConfigError
+
+    ranges = "p_max = 12.5\nv_max = 50.0\nt_max = 18.0\nkp_max = 500.0\nkd_max = 5.0\n"
+    for body, message in ((ranges + "i_max = 40.0\nwraps = \"yes\"\n", "must be true or false"),
+                          (ranges.replace("12.5", "true") + "i_max = 40.0\n", "must be a number"),
+                          (ranges, "lacks i_max"), ("", "lacks p_max")):
+        path = tmp_path / "a.toml"
+        path.write_text("[mine]\n" + body)
+        with pytest.raises(ConfigError, match=message):
+            actuators(path)
+    path.write_bytes(b"\xff\xfe[mine]")
+    with pytest.raises(ConfigError, match=r"drive\.actuators_file .*not a text file"):
+        actuators(path)

@@ -22,11 +22,15 @@ from drive.errors import ConfigError, ProtocolError
 from drive.profiles.base import Cyclic, DriveProfile, message
 from drive.protocol import codec, load_dbc
 from firmware_py.config import ControllerConfig
+from firmware_py.tomlconf import from_mapping, load_toml
 
 ENTER = bytes.fromhex("FFFFFFFFFFFFFFFC")
 EXIT = bytes.fromhex("FFFFFFFFFFFFFFFD")
 ZERO = bytes.fromhex("FFFFFFFFFFFFFFFE")
 BITS = {"Position": 16, "Velocity": 12, "Kp": 12, "Kd": 12, "Torque": 12, "Current": 12}
+
+
+RANGES = ("p_max", "v_max", "t_max", "kp_max", "kd_max", "i_max")
 
 
 @dataclass(frozen=True)
@@ -55,16 +59,18 @@ def actuators(extra: str | Path | None = None) -> dict[str, Actuator]:
         "actuators.toml").read_text())
     if extra:
         try:
-            tables.update(tomllib.loads(Path(extra).read_text()))
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError(f"drive.actuators_file {extra}: {exc}") from None
+            tables.update(load_toml(extra))
+        except ConfigError as exc:
+            raise ConfigError(f"drive.actuators_file {exc}") from None
     out = {}
     for name, t in tables.items():
-        try:
-            act = Actuator(name=name, **t)
-        except TypeError as exc:
-            raise ConfigError(f"actuator '{name}': {exc}") from None
-        for key in ("p_max", "v_max", "t_max", "kp_max", "kd_max", "i_max"):
+        if not isinstance(t, dict):
+            raise ConfigError(f"actuator '{name}' must be a table of its ranges")
+        missing = [k for k in RANGES if k not in t]
+        if missing:
+            raise ConfigError(f"actuator '{name}' lacks {', '.join(missing)}")
+        act = from_mapping(Actuator, {**t, "name": name}, f"actuator {name}")
+        for key in RANGES:
             v = getattr(act, key)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"actuator '{name}': {key} must be a number > 0")
