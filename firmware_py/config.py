@@ -60,8 +60,8 @@ class Model:
         # physical ranges: outside them the loop's gains and limits lose their meaning
         require(1.0 <= self.ratio <= 10000.0, "model.ratio must be in 1..10000")
         require(self.kt <= 10.0, "model.kt must be <= 10 N m/A")
-        require(self.j_m <= 1.0 and self.j_l <= 1000.0, "model.j_m must be <= 1 kg m^2 and "
-                "model.j_l <= 1000 kg m^2")
+        require(1e-8 <= self.j_m <= 1.0 and 1e-6 <= self.j_l <= 1000.0, "model.j_m must be "
+                "in 1e-8..1 kg m^2 and model.j_l in 1e-6..1000 kg m^2")
         require(self.k_s <= 1e9, "model.k_s must be <= 1e9 N m/rad")
         require(self.backlash <= 0.1, "model.backlash must be <= 0.1 rad")
         require(self.gravity <= 20.0, "model.gravity must be <= 20 m/s^2")
@@ -69,8 +69,8 @@ class Model:
                 f"model.gravity_offset must be within +-{MAX_GRAVITY_OFFSET:g} rad")
         require(self.link_mass <= 1000.0 and self.link_com <= 10.0 and self.link_length <= 10.0,
                 "model.link_mass must be <= 1000 kg and link_com, link_length <= 10 m")
-        require(self.motor_cpr >= 4 and self.load_cpr >= 4, "model.motor_cpr and load_cpr "
-                "must be >= 4")
+        require(4 <= self.motor_cpr <= 2**28 and 4 <= self.load_cpr <= 2**28,
+                "model.motor_cpr and load_cpr must be in 4..2^28 counts per revolution")
 
     @property
     def j(self) -> float:
@@ -148,7 +148,7 @@ class Observer:
     backlash_addon: bool = False  # add the backlash torque estimate (eq. 2.16, load encoder)
 
     def __post_init__(self) -> None:
-        require(self.bandwidth_hz > 0, "observer.bandwidth_hz must be > 0")
+        require(self.bandwidth_hz >= 0.01, "observer.bandwidth_hz must be >= 0.01 Hz")
         require(self.q_order in (1, 3), "observer.q_order must be 1 or 3")
         require(self.hosm_m > 0, "observer.hosm_m must be > 0")
         require(self.phase_current_n >= 0, "observer.phase_current_n must be >= 0")
@@ -266,9 +266,10 @@ class Safety:
     def __post_init__(self) -> None:
         for r in self.regions:
             body_region(r)
-        require(self.contact_radius > 0, "safety.contact_radius must be > 0")
-        require(self.contact_area_cm2 > 0, "safety.contact_area_cm2 must be > 0")
-        require(self.payload >= 0, "safety.payload must be >= 0")
+        require(0 < self.contact_radius <= 10.0, "safety.contact_radius must be in (0, 10] m")
+        require(0 < self.contact_area_cm2 <= 1e4, "safety.contact_area_cm2 must be in "
+                "(0, 10000] cm^2")
+        require(0 <= self.payload <= 1000.0, "safety.payload must be in 0..1000 kg")
         require(0 < self.speed_margin <= 1, "safety.speed_margin must be in (0, 1]")
         require(0 <= self.human_zeta < 5, "safety.human_zeta must be in [0, 5)")
 

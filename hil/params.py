@@ -42,12 +42,12 @@ class Motor:
     cogging_table: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
-        require(self.kt > 0, "motor.kt must be > 0")
+        require(0 < self.kt <= 10.0, "motor.kt must be in (0, 10] N m/A")
         require(self.current_limit > 0, "motor.current_limit must be > 0")
         require(self.current_bandwidth_hz > 0, "motor.current_bandwidth_hz must be > 0")
-        require(self.j_m > 0, "motor.j_m must be > 0")
+        require(1e-8 <= self.j_m <= 1.0, "motor.j_m must be in 1e-8..1 kg m^2")
         require(self.pole_pairs >= 1, "motor.pole_pairs must be >= 1")
-        require(self.encoder_cpr >= 4, "motor.encoder_cpr must be >= 4")
+        require(4 <= self.encoder_cpr <= 2**28, "motor.encoder_cpr must be in 4..2^28")
         require(self.current_noise_rms >= 0, "motor.current_noise_rms must be >= 0")
         require(self.current_lsb >= 0, "motor.current_lsb must be >= 0")
         require(self.cogging_amplitude >= 0, "motor.cogging_amplitude must be >= 0")
@@ -99,16 +99,17 @@ class Gearbox:
     fixed_ratio: float = 0.0  # > 0: the ratio of a non-Wolfrom drive (seeds 001 to 003)
 
     def __post_init__(self) -> None:
-        require(self.fixed_ratio >= 0, "gearbox.fixed_ratio must be >= 0 (0: from the teeth)")
+        require(self.fixed_ratio == 0 or 1.0 <= self.fixed_ratio <= 10000.0,
+                "gearbox.fixed_ratio must be in 1..10000 (0: from the teeth)")
         for name in ("z_s", "z_ps", "z_pa", "z_ra", "z_pb", "z_rb"):
             require(getattr(self, name) >= 6, f"gearbox.{name} must be >= 6 teeth")
         require(
             self.z_pb * self.z_ra < self.z_pa * self.z_rb,
             "gearbox tooth counts give no positive Wolfrom ratio (need z_pb*z_ra < z_pa*z_rb)",
         )
-        require(self.k_s > 0, "gearbox.k_s must be > 0")
+        require(0 < self.k_s <= 1e9, "gearbox.k_s must be in (0, 1e9] N m/rad")
         require(self.c_s >= 0, "gearbox.c_s must be >= 0")
-        require(self.backlash >= 0, "gearbox.backlash must be >= 0")
+        require(0 <= self.backlash <= 0.1, "gearbox.backlash must be in 0..0.1 rad")
 
     @property
     def ratio(self) -> float:
@@ -133,14 +134,14 @@ class Link:
     load_torque_limit: float = 200.0  # N m, the HIL's load-side actuator (characterisation)
 
     def __post_init__(self) -> None:
-        require(self.mass >= 0, "link.mass must be >= 0")
+        require(0 <= self.mass <= 1000.0, "link.mass must be in 0..1000 kg")
         require(abs(self.gravity_offset) <= math.pi, "link.gravity_offset must be within "
                 "+-pi rad")
-        require(self.com >= 0, "link.com must be >= 0")
-        require(self.length > 0, "link.length must be > 0")
-        require(self.j_l > 0, "link.j_l must be > 0")
+        require(0 <= self.com <= 10.0, "link.com must be in 0..10 m")
+        require(0 < self.length <= 10.0, "link.length must be in (0, 10] m")
+        require(1e-6 <= self.j_l <= 1000.0, "link.j_l must be in 1e-6..1000 kg m^2")
         require(self.j_l >= self.mass * self.com**2, "link.j_l is below mass*com^2 (impossible)")
-        require(self.gravity >= 0, "link.gravity must be >= 0")
+        require(0 <= self.gravity <= 20.0, "link.gravity must be in 0..20 m/s^2")
         require(self.load_encoder_cpr >= 4, "link.load_encoder_cpr must be >= 4")
         require(self.load_torque_limit >= 0, "link.load_torque_limit must be >= 0")
 
@@ -240,6 +241,8 @@ class Simulation:
     def __post_init__(self) -> None:
         require(self.loop_hz > 0, "simulation.loop_hz must be > 0")
         require(self.rate_hz >= 10000.0, "simulation.rate_hz must be >= 10000")
+        require(self.rate_hz <= 1000.0 * self.loop_hz, "simulation.rate_hz must be at most "
+                "1000 internal steps per loop tick (1000 * simulation.loop_hz)")
         ratio = self.rate_hz / self.loop_hz
         require(abs(ratio - round(ratio)) < 1e-9,
                 "simulation.rate_hz must be a multiple of simulation.loop_hz")
@@ -280,6 +283,7 @@ class DriveEmulation:
             require(0 <= getattr(self, name) <= 10000, f"drive.{name} must be in 0..10000")
         require(math.isfinite(self.gear) and self.gear > 0, "drive.gear must be > 0")
         require(0 <= self.host_id <= 0x7FF, "drive.host_id must be an 11-bit CAN ID")
+        require(0 < self.bus_voltage <= 1000.0, "drive.bus_voltage must be in (0, 1000] V")
 
 
 @dataclass(frozen=True)
@@ -296,6 +300,20 @@ class PlantParams:
     simulation: Simulation = field(default_factory=Simulation)
     drive: DriveEmulation = field(default_factory=DriveEmulation)
     faults: tuple[Injection, ...] = ()  # [[faults]] tables: injected faults (hil/faults.py)
+
+    def __post_init__(self) -> None:
+        # the twist mode (seed 000 eq. 2.2 to 2.4) under the integrator's semi-implicit Euler
+        # step h: stable below h w = 2 and h c / J = 2; half of that keeps it accurate
+        h = 1.0 / self.simulation.rate_hz
+        g = self.gearbox
+        inv_j = 1.0 / (self.link.j_l + self.subject.j_s) + 1.0 / (g.ratio**2 * self.motor.j_m)
+        w = math.sqrt(g.k_s * inv_j)
+        require(h * w <= 1.0, f"the gearbox twist mode ({w / (2 * math.pi):.4g} Hz from "
+                "gearbox.k_s, motor.j_m and link.j_l) is too fast for simulation.rate_hz "
+                f"{self.simulation.rate_hz:g}: raise rate_hz to at least "
+                f"{math.ceil(w / self.simulation.loop_hz) * self.simulation.loop_hz:g}")
+        require(h * g.c_s * inv_j <= 1.0, "gearbox.c_s damps the twist faster than one step "
+                f"of simulation.rate_hz {self.simulation.rate_hz:g} can follow")
 
     @property
     def reflected_inertia(self) -> float:

@@ -129,3 +129,20 @@ def test_an_actuators_file_is_checked_key_by_key(tmp_path) -> None:
     path.write_bytes(b"\xff\xfe[mine]")
     with pytest.raises(ConfigError, match=r"drive\.actuators_file .*not a text file"):
         actuators(path)
+
+
+@pytest.mark.parametrize(("body", "message"), [
+    ("[safety]\ncontact_radius = 1e300\n", "safety.contact_radius must be in (0, 10] m"),
+    ("[observer]\nbandwidth_hz = 1e-300\n", "observer.bandwidth_hz must be >= 0.01 Hz"),
+    ("[model]\nmotor_cpr = 100000000000000000\n", "must be in 4..2^28"),
+    ("[model]\nj_m = 1e-12\n", "model.j_m must be in 1e-8..1"),
+])
+def test_config_values_no_joint_has_are_refused_when_loaded(tmp_path, body, message) -> None:
+    """They passed the checks and then overflowed (contact_radius 1e300, a 1e-300 Hz
+    bandwidth) or ran on with a 98 % error (a 1e17-count encoder)."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(body)
+    done = _run("safety", "limits", "--config", str(cfg))
+    assert done.returncode == 2 and message in done.stderr, done.stderr
+    done = _run("safety", "limits", "--payload", "inf")
+    assert done.returncode == 2 and "'safety.payload' must be finite" in done.stderr

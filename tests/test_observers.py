@@ -611,3 +611,14 @@ def test_a_load_encoder_flickering_at_rest_is_no_collision(arithmetic: str, erro
     assert abs(est[999] - error) < 0.05  # the model error, read as a disturbance
     assert not any(flagged)
     assert max(abs(e - est[999]) for e in est[1000:]) < 2.2  # at most one count's step
+
+
+def test_flex_kf_designs_for_a_direct_drive_with_a_tiny_rotor() -> None:
+    """ratio 1, j_m 1e-8, j_l 1e-6: Van Loan's Q came out asymmetric by rounding and
+    scipy's DARE refused it with a ValueError traceback."""
+    from firmware_py.tomlconf import replace
+
+    cfg = replace(ControllerConfig(), {"observer": {"kind": "flex_kf"},
+                                       "model": {"ratio": 1.0, "j_m": 1e-8, "j_l": 1e-6}})
+    obs = make_observer(cfg)
+    assert all(math.isfinite(v) for row in obs.gain for v in row)

@@ -132,7 +132,7 @@ def test_plant_file_rejects_unknown_keys_and_impossible_values(tmp_path) -> None
     with pytest.raises(ConfigError, match=r"unknown parameter 'motor\.torque_konstant'"):
         load_plant(bad)
     bad.write_text("[gearbox]\nk_s = -5.0\n")
-    with pytest.raises(ConfigError, match="k_s must be > 0"):
+    with pytest.raises(ConfigError, match=r"k_s must be in \(0, 1e9\]"):
         load_plant(bad)
     bad.write_text("[contact]\nregion = 'elbow'\n")
     with pytest.raises(ConfigError, match="unknown body region"):
@@ -182,3 +182,29 @@ def test_mismatch_draw_changes_every_listed_parameter_both_ways() -> None:
 
         assert all(get(p) != get(nominal) for p in plants), name
         assert [get(p) / get(nominal) for p in plants] == pytest.approx(vals), name
+
+
+@pytest.mark.parametrize(("body", "message"), [
+    ("[simulation]\nrate_hz = 1e12\n", "at most 1000 internal steps per loop tick"),
+    ("[gearbox]\nk_s = 1e9\n", r"twist mode .* too fast for simulation.rate_hz 10000: raise "
+     r"rate_hz to at least 111000"),
+    ("[motor]\nj_m = 1e-15\n", "motor.j_m must be in"),
+    ("[gearbox]\nc_s = 1e5\n", "gearbox.c_s damps the twist faster"),
+    ("[gearbox]\nbacklash = 10.0\n", "gearbox.backlash must be in 0..0.1 rad"),
+    ("[gearbox]\nfixed_ratio = 1e300\n", "fixed_ratio must be in 1..10000"),
+    ("[drive]\nbus_voltage = -24.0\n", "bus_voltage must be in"),
+])
+def test_a_plant_the_integrator_cannot_follow_or_no_joint_has_is_refused(
+        tmp_path, body, message) -> None:
+    """Values that made the simulation diverge (a math domain error after seconds), hang
+    (10^9 steps a tick) or run 'clean' with a 10 rad play are refused when loaded."""
+    bad = tmp_path / "p.toml"
+    bad.write_text(body)
+    with pytest.raises(ConfigError, match=message):
+        load_plant(bad)
+
+
+def test_a_stiff_gearbox_runs_once_the_rate_follows_it(tmp_path) -> None:
+    good = tmp_path / "p.toml"
+    good.write_text("[gearbox]\nk_s = 1e9\n[simulation]\nrate_hz = 111000.0\n")
+    assert load_plant(good).simulation.substeps == 111

@@ -6,7 +6,6 @@ Sub-subcommands: ``limits`` here; other modules add theirs with :func:`add_actio
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 
 from firmware_py.config import ControllerConfig, load_config
@@ -19,6 +18,7 @@ from firmware_py.iso15066 import (
     effective_mass,
     region_limits,
 )
+from firmware_py.tomlconf import replace
 
 _actions: argparse._SubParsersAction | None = None
 
@@ -50,9 +50,8 @@ def add_action(name: str, help: str) -> argparse.ArgumentParser:
 
 def _config(args: argparse.Namespace) -> ControllerConfig:
     cfg = load_config(args.config)
-    if args.payload is not None:
-        cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety,
-                                                                  payload=args.payload))
+    if args.payload is not None:  # checked as the config file's value is (finite, >= 0)
+        cfg = replace(cfg, {"safety": {"payload": args.payload}})
     return cfg
 
 

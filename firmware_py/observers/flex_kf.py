@@ -62,6 +62,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_py.config import ControllerConfig
+from firmware_py.errors import ConfigError
 from firmware_py.friction import feedforward_from_config
 from firmware_py.fxmath import sat
 from firmware_py.observers import ObserverInput
@@ -141,13 +142,22 @@ class FlexKf:
         if fric:
             qc[i_f, i_f] = friction_rate**2 * dt
         qd = _van_loan(a, qc, dt)
+        qd = 0.5 * (qd + qd.T)  # symmetric, as a covariance is, to rounding
         lsb_m = 2.0 * math.pi / m.motor_cpr
         lsb_l = 2.0 * math.pi / m.load_cpr
         rd = np.diag([lsb_m**2 / 12.0, lsb_l**2 / 12.0][: len(rows)])
         from scipy import linalg  # design only; scipy.linalg alone, not scipy.signal
 
-        p = linalg.solve_discrete_are(ad.T, c.T, qd, rd)
-        gain = p @ c.T @ np.linalg.inv(c @ p @ c.T + rd)
+        try:
+            p = linalg.solve_discrete_are(ad.T, c.T, qd, rd)
+            gain = p @ c.T @ np.linalg.inv(c @ p @ c.T + rd)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise ConfigError(f"observer flex_kf: this model (model.k_s, j_m, j_l, ratio) "
+                              f"gives no steady-state Kalman gain at the loop rate ({exc})"
+                              ) from None
+        if not np.all(np.isfinite(gain)):
+            raise ConfigError("observer flex_kf: this model (model.k_s, j_m, j_l, ratio) gives "
+                              "no finite Kalman gain at the loop rate")
         self.dt = dt
         self.n = n
         self.i_f = i_f
