@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import socket
 import struct
 import time
@@ -61,7 +62,11 @@ def bus_argv(config: dict[str, Any]) -> list[str]:
 
 
 def open_bus(config: dict[str, Any]) -> can.BusABC:
-    """Open the bus; every failure becomes a one-line BusError."""
+    """Open the bus; every failure becomes a one-line BusError (python-can's own warnings
+    while it opens, such as a backend's missing module, are left to that line)."""
+    log = logging.getLogger("can")
+    level = log.level
+    log.setLevel(logging.ERROR)
     try:
         if config.get("interface") == "udp_multicast":  # python-can's config rules, our class
             loaded = can.util.load_config(config=dict(config))
@@ -69,7 +74,11 @@ def open_bus(config: dict[str, Any]) -> can.BusABC:
         return can.Bus(**config)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
         name = f"{config.get('interface')}:{config.get('channel')}"
-        raise BusError(f"cannot open bus {name}: {exc}") from None
+        why = ("it needs a channel (-c)" if isinstance(exc, TypeError)
+               and "'channel'" in str(exc) else exc)
+        raise BusError(f"cannot open bus {name}: {why}") from None
+    finally:
+        log.setLevel(level)
 
 
 class _EchoFilter:

@@ -196,9 +196,12 @@ def set_realtime(priority: int | None, cpus: set[int] | None) -> str:
 
 def _cpu_set(text: str) -> set[int]:
     try:
-        return {int(c) for c in text.split(",") if c.strip()}
+        cpus = [int(c) for c in text.split(",")]
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a list of CPU numbers: {text!r}") from None
+    if any(c < 0 for c in cpus) or len(set(cpus)) != len(cpus):
+        raise argparse.ArgumentTypeError(f"not a list of distinct CPU numbers: {text!r}")
+    return set(cpus)
 
 
 def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import stat
 import tomllib
 import types
 import typing
@@ -14,14 +16,21 @@ from typing import Any, TypeVar
 from firmware_py.errors import ConfigError
 
 T = TypeVar("T")
+MAX_TOML_BYTES = 16 << 20  # a parameter file is far smaller; a device or a log is not one
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
     """Read a TOML file (UTF-8, a byte-order mark allowed), turning every read, decode or
     parse failure into a ConfigError."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode) and not os.path.isdir(path):
+            raise ConfigError(f"{path}: not a regular file")  # a device or pipe: never ends
         with open(path, "rb") as f:
-            return tomllib.loads(f.read().decode("utf-8-sig"))
+            data = f.read(MAX_TOML_BYTES + 1)
+        if len(data) > MAX_TOML_BYTES:
+            raise ConfigError(f"{path}: larger than {MAX_TOML_BYTES >> 20} MiB, not a "
+                              "parameter file")
+        return tomllib.loads(data.decode("utf-8-sig"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
     except IsADirectoryError:

@@ -42,7 +42,7 @@ def test_bad_parameter_files_name_the_key(tmp_path) -> None:
     plant = tmp_path / "p.toml"
     plant.write_text("[link]\nmass = -1.0\n")
     done = _run("demo", "--plant", str(plant), "--out", str(tmp_path / "o"))
-    assert done.returncode == 2 and "link.mass must be >= 0" in done.stderr
+    assert done.returncode == 2 and "link.mass must be in 0..1000 kg" in done.stderr
     assert "Traceback" not in done.stderr
 
 
@@ -146,3 +146,27 @@ def test_config_values_no_joint_has_are_refused_when_loaded(tmp_path, body, mess
     assert done.returncode == 2 and message in done.stderr, done.stderr
     done = _run("safety", "limits", "--payload", "inf")
     assert done.returncode == 2 and "'safety.payload' must be finite" in done.stderr
+
+
+def test_files_that_are_no_parameter_file_are_refused_before_they_are_read(tmp_path) -> None:
+    import os
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)  # opening it would wait for a writer forever
+    for path in ("/dev/zero", str(fifo)):
+        done = _run("safety", "limits", "--config", path)
+        assert done.returncode == 2 and "not a regular file" in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (("demo", "-i", "virtual"), "-i virtual is a bus within one process"),
+    (("demo", "--cpus", "0,,1"), "not a list of CPU numbers"),
+    (("demo", "--cpus", "1,1"), "not a list of distinct CPU numbers"),
+    (("hil", "-i", "virtual", "--inject", "drop@1,node=99"), "node 99, which this HIL does not"),
+    (("drive", "probe", "-i", "kvaser"), "cannot open bus kvaser:None: it needs a channel"),
+    (("drive", "probe", "-i", "serial", "-c", "/nonexistent/tty"), "cannot open bus serial"),
+])
+def test_bad_buses_cpus_and_fault_nodes_are_one_line_at_once(args, message, tmp_path) -> None:
+    done = _run(*args, cwd=tmp_path)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and message in lines[0], done.stderr

@@ -7,6 +7,7 @@ import math
 import os
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from drive import interrupt
 from drive.errors import Terminated, UsageError
@@ -27,11 +28,18 @@ def seconds(value: float, flag: str, most: float = math.inf, forever: bool = Fal
     return value
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, with a usage error as one line (the full usage is ``--help``)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every subcommand registered."""
     import importlib
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="jointsense",
         description="Torque-sensorless, human-safe control of a high-ratio actuator over CAN.",
     )

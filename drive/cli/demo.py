@@ -157,6 +157,10 @@ def outputs_and_bus(args: argparse.Namespace
     flags with the controller's own (``realtime_split``)."""
     out = out_dir(args.out)
     config = bus_config(args)
+    if config is not None and config.get("interface") == "virtual":
+        raise UsageError("-i virtual is a bus within one process, and the demo's HIL is "
+                         "another: omit -i for the in-process demo, or name a bus between "
+                         "processes (udp_multicast, socketcan)")
     if config is None and args.realtime:
         raise UsageError("--realtime needs a named bus: the in-process demo runs in lockstep")
     return out, config, realtime_split(args)

@@ -81,6 +81,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
     config = _bus(args)
     nodes = parse_nodes(args.nodes) if args.nodes else [args.node]
+    _check_fault_nodes(plant.faults, nodes)
     bus = open_bus(config)
     try:
         drives = [HilDrive(bus, plant, node_id=n) for n in nodes]
@@ -120,12 +121,22 @@ def arm_main(args: argparse.Namespace) -> int:
     nodes = parse_nodes(args.nodes) if args.nodes else [1, 2]
     if len(nodes) != len(params.joints):
         raise UsageError(f"--nodes: the arm has {len(params.joints)} joints")
+    for p in params.joints:
+        _check_fault_nodes(p.faults, nodes)
     config = _bus(args)
     bus = open_bus(config)
     try:
         return _serve(args, config, arm_group(bus, params, nodes))
     finally:
         bus.shutdown()
+
+
+def _check_fault_nodes(faults: tuple, nodes: list[int]) -> None:
+    """A fault for a node (``,node=N``) names one this HIL serves."""
+    for f in faults:
+        if f.node and f.node not in nodes:
+            raise UsageError(f"fault {f.kind} is for node {f.node}, which this HIL does not "
+                             f"serve (nodes {','.join(map(str, nodes))})")
 
 
 def _bus(args: argparse.Namespace) -> dict:
