@@ -170,3 +170,15 @@ def test_bad_buses_cpus_and_fault_nodes_are_one_line_at_once(args, message, tmp_
     done = _run(*args, cwd=tmp_path)
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1 and message in lines[0], done.stderr
+
+
+@pytest.mark.parametrize("args", [("bench", "accuracy", "--short"), ("bench", "faults", "--short"),
+                                  ("safety", "campaign")])
+def test_an_out_folder_that_cannot_be_is_refused_before_the_run(args, tmp_path) -> None:
+    """These wrote --out only after minutes of runs, and a path that could not be a folder
+    ended them with a traceback, the results lost."""
+    (tmp_path / "afile").write_text("")
+    done = _run(*args, "--out", "afile", cwd=tmp_path)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1, done.stderr
+    assert "cannot create output folder afile" in lines[0]

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from drive.cli import seconds
+from drive.cli.demo import out_dir
 from drive.errors import UsageError
 from hil.presets import ARM_PRESETS
 
@@ -138,14 +139,12 @@ def run_accuracy(args: argparse.Namespace) -> int:
         cls = profile_class(args.drive)
         sets += tuple(f"{s}@{args.drive}" for s in bench.SENSOR_SETS
                       if cls.has_load_encoder or not bench.SENSOR_SETS[s])
+    if args.out is not None:  # before the run: a path that cannot be is no reason to lose it
+        out_dir(args.out)
     result = bench.benchmark(observers, short=args.short, phases=args.phases, draws=args.draws,
                              seed=args.seed, workers=args.workers, sensor_sets=sets)
     data = _jsonable(result)
     if args.out is not None:
-        try:
-            args.out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise UsageError(f"cannot create --out {args.out}: {exc.strerror}") from None
         paths = bench.plot(args.out, observers)
         (args.out / "bench.json").write_text(json.dumps(data, indent=2) + "\n")
     if args.json:
@@ -229,9 +228,10 @@ def run_faults(args: argparse.Namespace) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise UsageError("--workers must be >= 1")
+    if args.out is not None:
+        out_dir(args.out)
     result = faults.run_all(short=args.short, workers=args.workers, cross=not args.no_cross)
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "faults.json").write_text(json.dumps(_jsonable(result), indent=2) + "\n")
         (args.out / "faults.md").write_text(faults.markdown(result))
     if args.json:

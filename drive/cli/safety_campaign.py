@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+from drive.cli.demo import out_dir
 from drive.cli.safety import add_action
 from drive.errors import UsageError
 from drive.tools.campaign import MONTE_CARLO, PHASES, build_cases, run_campaign
@@ -41,6 +42,8 @@ def main(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise UsageError("--workers must be >= 1")
     base = load_config(args.config)
+    if args.out is not None:
+        out_dir(args.out)
     cases = build_cases(base, regions=args.region, observers=args.observer,
                         monte_carlo=args.monte_carlo, seed=args.seed, phases=args.phases)
 
