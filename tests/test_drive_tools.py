@@ -136,3 +136,14 @@ def test_monitor_decodes_a_bus_log(tmp_path, capsys) -> None:
 def test_drive_tools_bad_input(argv, capsys) -> None:
     assert main(argv) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_a_damaged_bus_log_names_where_it_broke(tmp_path, capsys) -> None:
+    log = tmp_path / "bus.log"
+    log.write_text("(1.000000) can0 181#0102\n(1.001000) can0 181#ZZ\n")
+    assert main(["drive", "monitor", "--log", str(log)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "after frame 1: not a frame python-can's log readers take" in err[0]
+    log.write_bytes(bytes(range(128, 256)))
+    assert main(["drive", "monitor", "--log", str(log)]) == 2  # was a UnicodeDecodeError
+    assert "not a frame" in capsys.readouterr().err

@@ -12,6 +12,7 @@ import math
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import can
 
@@ -100,11 +101,20 @@ def run_monitor(args: argparse.Namespace) -> int:
 
     view = BusView(profile=args.drive)
     if args.log is not None:
+        read = 0
+
+        def counted(reader: Any) -> Any:
+            nonlocal read
+            for msg in reader:
+                yield msg
+                read += 1
+
         try:
-            reader = can.LogReader(str(args.log))
-            view.feed_all(reader)
-        except (OSError, ValueError) as exc:
-            raise UsageError(f"cannot read {args.log}: {exc}") from None
+            view.feed_all(counted(can.LogReader(str(args.log))))
+        except (OSError, ValueError, UnicodeDecodeError) as exc:
+            where = f" after frame {read}" if read else ""
+            raise UsageError(f"cannot read {args.log}{where}: not a frame python-can's "
+                             f"log readers take ({exc})") from None
     else:
         listen_s = seconds(args.seconds, "--seconds", forever=True)
         bus = _bus(args)
