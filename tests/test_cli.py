@@ -80,7 +80,7 @@ def test_resume_with_a_damaged_csv_is_one_line(tmp_path) -> None:
     lines[2] = "x" + lines[2]  # a segment number that is not a number
     csv_path.write_text("\n".join(lines) + "\n")
     done = _run("characterise", "stiction", "--resume", str(csv_path), "--no-plot")
-    assert done.returncode == 2 and "damaged rows" in done.stderr
+    assert done.returncode == 2 and "line 3: damaged row (seg " in done.stderr
     assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1
     foreign = original.replace('"reps"', '"repeats"', 1)  # a plan of another shape
     csv_path.write_text(foreign)

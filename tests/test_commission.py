@@ -69,6 +69,136 @@ def test_commission_refuses_a_non_finite_flag(tmp_path: Path, no_rig: None,
     assert not (tmp_path / "model.toml").exists()
 
 
+def _one_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("out", ["__FILE__", "/dev/null", "/proc/x"])
+@pytest.mark.parametrize("cmd", [["commission"], *(["characterise", s] for s in (*SUBS, "chirp"))])
+def test_an_out_that_cannot_be_a_folder_is_one_line_and_never_current(
+        cmd: list[str], out: str, tmp_path: Path, no_rig: None,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    if out == "__FILE__":
+        out = str(tmp_path / "afile")
+        Path(out).write_text("kept\n")
+    assert main([*cmd, "--out", out]) == 2
+    assert f"cannot create output folder {out}" in _one_line(capsys)
+
+
+@pytest.mark.parametrize("results", ["/proc/x/f.toml", "__DIR__"])
+def test_friction_results_is_checked_before_the_sweep(
+        results: str, tmp_path: Path, no_rig: None, capsys: pytest.CaptureFixture[str]) -> None:
+    results = str(tmp_path) if results == "__DIR__" else results
+    assert main(["characterise", "friction", "--results", results, "--verify", "0", "--out",
+                 str(tmp_path / "out")]) == 2
+    assert results in _one_line(capsys)
+
+
+def test_a_results_file_that_cannot_be_written_keeps_the_data(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from drive.tools.characterise import friction
+
+    def disk_full(*a: object, **k: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(friction, "write_results", disk_full)
+    assert main(["characterise", "friction", "--speeds", "0.2", "2", "--n-speeds", "3",
+                 "--cruise", "0.8", "--verify", "0", "--no-plot", "--out", str(tmp_path)]) == 2
+    err = _one_line(capsys)
+    csv_path = tmp_path / "friction.csv"
+    assert "No space left on device" in err and str(csv_path) in err, err
+    assert set(ch.load_data(csv_path, "friction")["seg"]) == set(range(6))  # every stroke kept
+
+
+@pytest.mark.parametrize("content", [b"[]", b"{}", b"\xff\xfe\x00garbage", None,
+                                     b'{"results": {}}', b'{"results": {"link_mass": NaN, '
+                                     b'"gravity_gain_stderr": 0.001, "offset_deg": 0.0}}'])
+def test_a_damaged_stored_step_result_is_one_line_naming_it(
+        content: bytes | None, tmp_path: Path, no_rig: None,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A stored result is never used nor replaced unless it is one: the step is not rerun
+    over it (nothing measured is lost); the line says to delete it to rerun the step."""
+    stored = tmp_path / "gravity" / "result.json"
+    stored.parent.mkdir()
+    if content is None:
+        stored.mkdir()
+    else:
+        stored.write_bytes(content)
+    assert main(["commission", "--out", str(tmp_path), "--no-plot"]) == 2
+    err = _one_line(capsys)
+    assert f"{stored}: damaged step result" in err and "delete it" in err, err
+    assert stored.is_dir() if content is None else stored.read_bytes() == content
+    assert not (tmp_path / "model.toml").exists()
+
+
+def _stored_csv(path: Path, sub: str, plan: str, rows: list[str]) -> Path:
+    """A characterise CSV: ``plan`` (JSON text) on its first line, then the header, ``rows``."""
+    path.write_text(f"# jointsense characterise {sub} plan={plan}\n" + ",".join(ch.COLUMNS)
+                    + "\n" + "".join(f"{r}\n" for r in rows), encoding="utf-8")
+    return path
+
+
+ROW = "{},0.001,1,0,0.1,0.2,0.01,0.5,0.5,0,0,0"
+END = "{},,,,,,,,,,,1"
+DONE = [ROW.format(0), END.format(0), ROW.format(1), END.format(1)]  # segments 0 and 1 stored
+GRAVITY = '{"sweep_deg": 75.0, "speed": 0.3, "cycles": %s}'
+
+
+@pytest.mark.parametrize("sub, plan, needle", [
+    ("gravity", "3", "damaged plan line"),
+    ("gravity", GRAVITY % "1.5", "--cycles"),
+    ("gravity", GRAVITY % "1e8", "--cycles"),
+    ("gravity", GRAVITY % "true", "--cycles"),
+    ("gravity", '{"sweep_deg": 75.0, "speed": NaN, "cycles": 1}', "--speed"),
+    ("gravity", '{"sweep_deg": 75.0, "speed": -0.3, "cycles": 1}', "--speed"),
+    ("gravity", '{"sweep_deg": 95.0, "speed": 0.3, "cycles": 1}', "--sweep"),
+    ("friction", '{"speeds": [0.2, NaN, 2.0], "stroke_deg": 65.0, "cruise_s": 1.5, '
+                 '"accel": 8.0}', "--speeds"),
+    ("friction", '{"speeds": [0.2, 1.0, 9.0], "stroke_deg": 65.0, "cruise_s": 1.5, '
+                 '"accel": 8.0}', "--max-speed"),
+    ("friction", '{"speeds": 3, "stroke_deg": 65.0, "cruise_s": 1.5, "accel": 8.0}',
+     "--n-speeds"),
+    ("stiction", '{"side": "sideways", "reps": 1, "rate": 0.01, "angle_deg": null}', "--side"),
+    ("stiction", '{"side": "motor", "reps": 1, "rate": 0.01, "angle_deg": 200.0}', "--angle"),
+    ("inertia", '{"reps": 1, "speed": 0.3, "step": 5.0, "duration": 0.8}', "--step"),
+    ("backlash", '{"cycles": 1, "torque": -0.1, "speed": 0.5}', "--torque"),
+    ("cogging", '{"revs": 1.0, "speed": 0.25, "bins": "8", "periods": 1}', "--bins"),
+    ("chirp", '{"amplitude": Infinity, "f0": 0.5, "f1": 400.0, "duration": 8.0}',
+     "--amplitude"),
+])
+def test_a_stored_plan_passes_the_flags_checks_before_any_current(
+        sub: str, plan: str, needle: str, tmp_path: Path, no_rig: None,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """With --resume the plan stored in the CSV replaces the flags: it is refused as the same
+    value in a flag would be, even when every segment is already stored."""
+    stored = _stored_csv(tmp_path / "x.csv", sub, plan, DONE)
+    extra = ["--preset", "puma"] if sub == "chirp" else []
+    assert main(["characterise", sub, "--resume", str(stored), "--out", str(tmp_path),
+                 *extra]) == 2
+    err = _one_line(capsys)
+    assert f"{stored} line 1" in err and needle in err, err
+
+
+@pytest.mark.parametrize("rows, needle", [
+    ([ROW.format(0), "0,abc,1,0,0.1,0.2,0.01,0.5,0.5,0,0,0", END.format(0)], "line 4"),
+    ([ROW.format(0), END.format("inf")], "line 4"),
+    ([*DONE, ROW.format(7), END.format(7)], "segment 7 is not in its plan"),
+])
+def test_a_damaged_stored_row_is_one_line_naming_it(
+        rows: list[str], needle: str, tmp_path: Path, no_rig: None,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    stored = _stored_csv(tmp_path / "x.csv", "gravity", GRAVITY % "1", rows)
+    before = stored.read_bytes()
+    assert main(["characterise", "gravity", "--resume", str(stored), "--out",
+                 str(tmp_path)]) == 2
+    err = _one_line(capsys)
+    assert str(stored) in err and needle in err, err
+    assert stored.read_bytes() == before
+
+
 def _rig(limits: ch.RigLimits | None = None) -> ch.Rig:
     return ch.Rig(None, load_plant(), ControllerConfig(),
                   limits or ch.RigLimits(10.0, 3.0, -1.5, 1.5))

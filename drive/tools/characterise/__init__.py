@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus, virtual_pair
+from drive.cli.demo import out_dir
 from drive.client import DriveClient
 from drive.errors import BusError, ConfigError, UsageError
 from drive.report import headless_pyplot
@@ -83,6 +84,32 @@ def check_finite_args(args: argparse.Namespace) -> None:
         if any(isinstance(x, float) and not math.isfinite(x) for x in vals):
             raise UsageError(f"--{key.replace('_', '-')}: must be a finite number, got "
                              + " ".join(f"{x:g}" for x in vals))
+
+
+def plan_value(value: Any, flag: str, integer: bool = False) -> Any:
+    """``value`` if it has the type ``flag`` parses to (an int for an int flag, else a finite
+    number, as a float), else UsageError: a plan stored in a CSV is checked as the flags are."""
+    shown = json.dumps(value)
+    if type(value) is int and not integer and abs(value) <= 2**53:
+        value = float(value)
+    if type(value) is not (int if integer else float) or not (integer or math.isfinite(value)):
+        raise UsageError(f"{flag}: must be {'an integer' if integer else 'a finite number'}, "
+                         f"got {shown}")
+    return value
+
+
+def out_file(path: Path, flag: str) -> Path:
+    """A file written at the end of a run, checked before it starts: not a folder, and in a
+    folder that can be created and written to."""
+    if path.is_dir():
+        raise UsageError(f"{flag} {path}: is a folder, not a file")
+    try:
+        out_dir(path.parent)
+    except BusError as exc:
+        raise UsageError(f"{flag} {path}: {exc}") from None
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise UsageError(f"{flag} {path}: cannot be written")
+    return path
 
 
 def cogging_torque(cog: Cogging, theta_m: Any, omega_m: Any = 0.0) -> Any:
@@ -142,15 +169,8 @@ class RawLog:
     @classmethod
     def resume(cls, path: Path, sub: str) -> RawLog:
         """Reopen an interrupted sweep: keep its complete segments, drop a partial last one."""
-        plan, header, rows = read_csv_rows(path, sub)
-        if header != list(COLUMNS):
-            raise ConfigError(f"{path}: unexpected columns (not a characterise CSV)")
-        try:
-            done = {int(float(r[0])) for r in rows if r[-1] == "1"}
-            kept = [r for r in rows if int(float(r[0])) in done]
-        except ValueError:
-            raise ConfigError(f"{path}: damaged rows (a segment number is not a number)") from None
-        return cls(path, sub, plan, done, kept)
+        plan, rows = read_csv_rows(path, sub)
+        return cls(path, sub, plan, {int(float(r[0])) for r in rows if r[-1] == "1"}, rows)
 
     def row(self, values: Sequence[float]) -> None:
         self._w.writerow([f"{v:.9g}" for v in values] + ["0"])
@@ -171,8 +191,9 @@ class RawLog:
         self._f.close()
 
 
-def read_csv_rows(path: Path, sub: str) -> tuple[dict[str, Any], list[str], list[list[str]]]:
-    """Plan, header and rows of a characterise CSV; unreadable or foreign is a ConfigError."""
+def read_csv_rows(path: Path, sub: str) -> tuple[dict[str, Any], list[list[str]]]:
+    """Plan and the complete segments' rows of a characterise CSV (a partly written last
+    segment is left out); unreadable, foreign or damaged is a ConfigError naming the line."""
     try:
         with open(path, newline="", encoding="utf-8") as f:
             first = f.readline()
@@ -181,22 +202,39 @@ def read_csv_rows(path: Path, sub: str) -> tuple[dict[str, Any], list[str], list
                 raise ConfigError(f"{path}: not a 'characterise {sub}' CSV")
             plan = json.loads(first[len(prefix):])
             reader = csv.reader(f)
-            header = next(reader, [])
-            rows = [r for r in reader if len(r) == len(COLUMNS)]
-    except (OSError, UnicodeDecodeError) as exc:
+            if next(reader, []) != list(COLUMNS):
+                raise ConfigError(f"{path}: unexpected columns (not a characterise CSV)")
+            rows = [(reader.line_num + 1, r) for r in reader if len(r) == len(COLUMNS)]
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ConfigError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})"
                           ) from None
     except json.JSONDecodeError:
-        raise ConfigError(f"{path}: damaged plan line") from None
-    return plan, header, rows
+        raise ConfigError(f"{path} line 1: damaged plan line") from None
+    if not isinstance(plan, dict):
+        raise ConfigError(f"{path} line 1: damaged plan line (not a JSON object)")
+    segs = [(r, _segment(path, line, r)) for line, r in rows if r[-1] in ("0", "1")]
+    done = {seg for r, seg in segs if r[-1] == "1"}
+    return plan, [r for r, seg in segs if seg in done]
+
+
+def _segment(path: Path, line: int, row: list[str]) -> int:
+    """The segment number of a data row whose every cell is a number, or of an end row."""
+    for name, x in zip(COLUMNS, row if row[-1] == "0" else row[:1], strict=False):
+        try:
+            float(x)
+        except ValueError:
+            raise ConfigError(f"{path} line {line}: damaged row ({name} {x!r} is not a "
+                              "number)") from None
+    seg = float(row[0])
+    if not (seg >= 0 and seg.is_integer()):
+        raise ConfigError(f"{path} line {line}: damaged row (segment {row[0]!r})")
+    return int(seg)
 
 
 def load_data(path: Path, sub: str) -> dict[str, np.ndarray]:
     """The complete segments' rows of a CSV as float columns."""
-    _, _, rows = read_csv_rows(path, sub)
-    done = {int(float(r[0])) for r in rows if r[-1] == "1"}
-    data = np.array([[float(x) for x in r] for r in rows
-                     if r[-1] == "0" and int(float(r[0])) in done], dtype=float)
+    _, rows = read_csv_rows(path, sub)
+    data = np.array([[float(x) for x in r] for r in rows if r[-1] == "0"], dtype=float)
     data = data.reshape(-1, len(COLUMNS))
     return {name: data[:, k] for k, name in enumerate(COLUMNS)}
 
@@ -485,7 +523,7 @@ def context(args: argparse.Namespace, sub: str) -> Context:
         raise UsageError("--max-current must be > 0")
     if args.resume and not Path(args.resume).is_file():
         raise ConfigError(f"{args.resume}: no such file")
-    return Context(args, cfg, plant, bus_cfg, args.out, sub)
+    return Context(args, cfg, plant, bus_cfg, out_dir(args.out), sub)
 
 
 def rig_for(ctx: Context) -> Rig:
@@ -497,21 +535,34 @@ def rig_for(ctx: Context) -> Rig:
 
 
 SegmentFn = Callable[[Rig, dict[str, Any], int], None]
+CheckFn = Callable[[Context, dict[str, Any]], None]
 
 
 def run_plan(ctx: Context, plan: dict[str, Any], n_segments: Callable[[dict[str, Any]], int],
-             run_segment: SegmentFn) -> tuple[Path, dict[str, Any]]:
+             run_segment: SegmentFn, check: CheckFn) -> tuple[Path, dict[str, Any]]:
     """Run every not-yet-done segment of ``plan`` with a progress bar; returns (CSV, plan).
 
-    With ``--resume`` the plan stored in the CSV wins over the command-line grid."""
+    ``check`` is the flags' checks of a plan (UsageError). With ``--resume`` the plan stored
+    in the CSV wins over the command-line grid: it passes the same checks first."""
+    check(ctx, plan)
     path = ctx.csv_path()
     if ctx.args.resume:  # check the stored plan before the file is touched
-        stored = read_csv_rows(path, ctx.sub)[0]
-        if set(stored) != set(plan) or any(
-                isinstance(stored[k], str) != isinstance(plan[k], str) for k in plan):
+        stored, rows = read_csv_rows(path, ctx.sub)
+        if set(stored) != set(plan):
             raise ConfigError(f"{path}: its plan does not fit 'characterise {ctx.sub}' "
                               f"(keys {sorted(stored)})")
-    log = RawLog.resume(path, ctx.sub) if ctx.args.resume else RawLog.create(path, ctx.sub, plan)
+        try:
+            check(ctx, stored)
+        except UsageError as exc:
+            raise ConfigError(f"{path} line 1: stored plan refused: {exc}") from None
+        extra = {int(float(r[0])) for r in rows} - set(range(n_segments(stored)))
+        if extra:
+            raise ConfigError(f"{path}: segment {min(extra)} is not in its plan")
+    try:
+        log = (RawLog.resume(path, ctx.sub) if ctx.args.resume
+               else RawLog.create(path, ctx.sub, plan))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot write ({exc.strerror or exc})") from None
     plan = log.plan
     total = n_segments(plan)
     todo = [k for k in range(total) if k not in log.done]

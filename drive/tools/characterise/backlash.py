@@ -19,6 +19,7 @@ import numpy as np
 
 from drive.errors import UsageError
 from drive.tools.characterise import (
+    Context,
     PositionPID,
     Rig,
     add_subcommand,
@@ -27,6 +28,7 @@ from drive.tools.characterise import (
     context,
     identified_friction,
     load_data,
+    plan_value,
     plot,
     report,
     run_plan,
@@ -50,6 +52,14 @@ def register(subs: argparse._SubParsersAction) -> None:
     p.add_argument("--output-clamped", action="store_true",
                    help="on a real drive: the output is mechanically clamped")
     p.set_defaults(func=main)
+
+
+def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
+    """The flags' checks, on the plan from the flags or from a CSV being resumed."""
+    if (plan_value(plan["cycles"], "--cycles", integer=True) < 1
+            or plan_value(plan["torque"], "--torque") <= 0
+            or plan_value(plan["speed"], "--speed") <= 0):
+        raise UsageError("--cycles must be >= 1, --torque and --speed > 0")
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
@@ -137,10 +147,8 @@ def main(args: argparse.Namespace) -> int:
     ctx = context(args, "backlash")
     if not ctx.on_hil and not args.output_clamped:
         raise UsageError("on a real drive, clamp the output and pass --output-clamped")
-    if args.cycles < 1 or args.torque <= 0 or args.speed <= 0:
-        raise UsageError("--cycles must be >= 1, --torque and --speed > 0")
     plan = {"cycles": args.cycles, "torque": args.torque, "speed": args.speed}
-    path, plan = run_plan(ctx, plan, lambda p: p["cycles"], run_segment)
+    path, plan = run_plan(ctx, plan, lambda p: p["cycles"], run_segment, check_plan)
     model = ctx.cfg.model
     data = load_data(path, "backlash")
     res: dict[str, Any] = fit_backlash(model, data, plan["torque"], ctx.cfg.cogging,

@@ -25,10 +25,12 @@ import numpy as np
 
 from drive.errors import ConfigError, UsageError
 from drive.tools.characterise import (
+    Context,
     Rig,
     add_subcommand,
     context,
     load_data,
+    plan_value,
     plot,
     report,
     run_plan,
@@ -58,6 +60,17 @@ def register(subs: argparse._SubParsersAction) -> None:
                    help="sweep length, s (default 8)")
     # the link is held: the rig's speed limit (motor speed / ratio) only guards the motor
     p.set_defaults(func=main, max_speed=100.0)
+
+
+def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
+    """The flags' checks, on the plan from the flags or from a CSV being resumed."""
+    for name, key in (("--f0", "f0"), ("--f1", "f1"), ("--chirp-duration", "duration"),
+                      ("--amplitude", "amplitude")):
+        if not plan_value(plan[key], name) > 0:
+            raise UsageError(f"{name} must be a finite number > 0")
+    fs = ctx.cfg.loop.rate_hz
+    if not plan["f0"] < plan["f1"] <= 0.45 * fs:
+        raise UsageError(f"need --f0 < --f1 <= {0.45 * fs:g} Hz (0.45 x the loop rate)")
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
@@ -172,33 +185,28 @@ def main(args: argparse.Namespace) -> int:
         if missing:
             raise ConfigError(missing)
     fs = cfg.loop.rate_hz
-    f1 = args.f1 if args.f1 is not None else 0.4 * fs
-    for name, v in (("--f0", args.f0), ("--f1", f1), ("--chirp-duration", args.chirp_duration)):
-        if not (math.isfinite(v) and v > 0):
-            raise UsageError(f"{name} must be a finite number > 0")
-    if not args.f0 < f1 <= 0.45 * fs:
-        raise UsageError(f"need --f0 < --f1 <= {0.45 * fs:g} Hz (0.45 x the loop rate)")
     fr = cfg.friction
     amp = args.amplitude if args.amplitude is not None else max(
         0.01 * cfg.model.ratio * cfg.model.kt * cfg.limits.current,
         BREAKAWAY_MULTIPLE * cfg.model.ratio * max(fr.coulomb, fr.stiction))
-    if not (math.isfinite(amp) and amp > 0):
-        raise UsageError("--amplitude must be a finite number > 0")
     loop = make_torque_loop(cfg)
-    plan = {"amplitude": amp, "f0": args.f0, "f1": f1, "duration": args.chirp_duration}
-    run = dict(plan, _loop=loop, _cfg=cfg, _feedforward=motor_feedforward(cfg), _saturated=[0])
-    path, _ = run_plan(ctx, plan, lambda p: 1, lambda rig, p, k: run_segment(rig, run, k))
+    plan = {"amplitude": amp, "f0": args.f0, "f1": args.f1 if args.f1 is not None else 0.4 * fs,
+            "duration": args.chirp_duration}
+    run = dict(_loop=loop, _cfg=cfg, _feedforward=motor_feedforward(cfg), _saturated=[0])
+    path, plan = run_plan(ctx, plan, lambda p: 1,
+                          lambda rig, p, k: run_segment(rig, {**p, **run}, k), check_plan)
+    amp, f1 = plan["amplitude"], plan["f1"]
     _, d = next(segments(load_data(path, "chirp")))
     m = d["phase"] == 1
     start = round(SETTLE_S * fs)
     t_des, t_meas = d["w_target"][m][start:], d["pi"][m][start:]
-    fit = fit_frf(t_des, t_meas, fs, loop_dead_time(cfg), args.f0, f1)
+    fit = fit_frf(t_des, t_meas, fs, loop_dead_time(cfg), plan["f0"], f1)
     pred = analyze(ctx.plant, cfg) if ctx.on_hil else None
     results: dict[str, Any] = {
         "bandwidth_hz": fit["bandwidth_hz"], "resonance_hz": fit["resonance_hz"],
         "fit": {"gain": fit["x"][0], "tau_z_s": fit["x"][1],
                 "f_n_hz": fit["x"][2] / (2 * np.pi), "zeta": fit["x"][3]},
-        "amplitude": amp, "f0": args.f0, "f1": f1,
+        "amplitude": amp, "f0": plan["f0"], "f1": f1,
         "saturated_pct": 100.0 * run["_saturated"][0] / max(1, len(t_des)),
         # the FRF stays above -3 dB to the sweep's last bin: the bandwidth is a lower bound
         "bandwidth_limited": bool(fit["bandwidth_hz"] >= 0.999 * fit["f"][-1]),

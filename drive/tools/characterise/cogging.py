@@ -21,12 +21,14 @@ import numpy as np
 
 from drive.errors import UsageError
 from drive.tools.characterise import (
+    Context,
     Implausible,
     PositionPID,
     Rig,
     add_subcommand,
     context,
     load_data,
+    plan_value,
     plot,
     report,
     run_plan,
@@ -48,6 +50,20 @@ def register(subs: argparse._SubParsersAction) -> None:
     p.add_argument("--periods", type=int, default=1,
                    help="cogging periods per motor revolution the table spans one of (default 1)")
     p.set_defaults(func=main)
+
+
+def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
+    """The flags' checks, on the plan from the flags or from a CSV being resumed."""
+    del ctx
+    periods = plan_value(plan["periods"], "--periods", integer=True)
+    speed = plan_value(plan["speed"], "--speed")
+    bins = plan_value(plan["bins"], "--bins", integer=True)
+    if not 1 <= periods <= 1000 or speed <= 0 or bins < 16:
+        raise UsageError("--periods must be in 1..1000, --speed > 0, --bins >= 16")
+    revs = plan_value(plan["revs"], "--revs")
+    if revs * periods < min(periods, 4):
+        raise UsageError(f"--revs {revs:g} sweeps {revs * periods:g} cogging periods: "
+                         f"the table needs {min(periods, 4)} (a revolution for --periods 1)")
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
@@ -93,13 +109,8 @@ def main(args: argparse.Namespace) -> int:
     ctx = context(args, "cogging")
     periods = args.periods
     bins = args.bins if args.bins is not None else (1024 if periods == 1 else 32)
-    if not 1 <= periods <= 1000 or args.speed <= 0 or bins < 16:
-        raise UsageError("--periods must be in 1..1000, --speed > 0, --bins >= 16")
-    if args.revs * periods < min(periods, 4):
-        raise UsageError(f"--revs {args.revs:g} sweeps {args.revs * periods:g} cogging periods: "
-                         f"the table needs {min(periods, 4)} (a revolution for --periods 1)")
     plan = {"revs": args.revs, "speed": args.speed, "bins": bins, "periods": periods}
-    path, plan = run_plan(ctx, plan, lambda p: 2, run_segment)
+    path, plan = run_plan(ctx, plan, lambda p: 2, run_segment, check_plan)
     periods = plan.get("periods", 1)
     tab = table(ctx.cfg.model, load_data(path, "cogging"), plan["bins"], periods)
     spec = np.fft.rfft(tab)

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from drive.errors import UsageError
+from drive.errors import ConfigError, UsageError
 from drive.tools.characterise import (
     Context,
     Implausible,
@@ -36,6 +36,8 @@ from drive.tools.characterise import (
     finite,
     fits,
     load_data,
+    out_file,
+    plan_value,
     plot,
     report,
     rig_for,
@@ -70,17 +72,32 @@ def make_plan(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     lo, hi = args.speeds
     if not 0 < lo < hi:
         raise UsageError(f"--speeds: need 0 < MIN < MAX, got {lo:g} {hi:g}")
-    if hi > args.max_speed:
-        raise UsageError(f"--speeds: MAX {hi:g} rad/s is above --max-speed {args.max_speed:g}")
     if args.n_speeds < 3:
         raise UsageError("--n-speeds must be >= 3 (the Stribeck fit needs 6 plateaus)")
-    a_lo, a_hi = args.angle_range
-    if not (args.stroke > 0 and a_lo < -args.stroke and args.stroke < a_hi):
-        raise UsageError(f"--stroke {args.stroke:g} deg must be > 0 and inside --angle-range")
-    if args.cruise <= SETTLE_S or args.accel <= 0:
-        raise UsageError(f"--cruise must be > {SETTLE_S} s and --accel > 0")
     return {"speeds": [float(v) for v in np.geomspace(lo, hi, args.n_speeds)],
             "stroke_deg": args.stroke, "cruise_s": args.cruise, "accel": args.accel}
+
+
+def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
+    """The flags' checks, on the plan from the flags or from a CSV being resumed (its speeds:
+    at least 3, rising from above 0 to at most --max-speed)."""
+    speeds = plan["speeds"]
+    if not isinstance(speeds, list) or len(speeds) < 3:
+        raise UsageError("--n-speeds must be >= 3 (the Stribeck fit needs 6 plateaus)")
+    speeds = [plan_value(v, "--speeds") for v in speeds]
+    if not (speeds[0] > 0 and speeds == sorted(set(speeds))):  # rising
+        raise UsageError(f"--speeds: need 0 < MIN < MAX, got {speeds[0]:g} {speeds[-1]:g}")
+    args = ctx.args
+    if speeds[-1] > args.max_speed:
+        raise UsageError(f"--speeds: MAX {speeds[-1]:g} rad/s is above --max-speed "
+                         f"{args.max_speed:g}")
+    stroke_deg = plan_value(plan["stroke_deg"], "--stroke")
+    a_lo, a_hi = args.angle_range
+    if not (stroke_deg > 0 and a_lo < -stroke_deg and stroke_deg < a_hi):
+        raise UsageError(f"--stroke {stroke_deg:g} deg must be > 0 and inside --angle-range")
+    if (plan_value(plan["cruise_s"], "--cruise") <= SETTLE_S
+            or plan_value(plan["accel"], "--accel") <= 0):
+        raise UsageError(f"--cruise must be > {SETTLE_S} s and --accel > 0")
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
@@ -146,7 +163,8 @@ def verify(ctx: Context, results: Path, speed: float) -> dict[str, float]:
 def main(args: argparse.Namespace) -> int:
     ctx = context(args, "friction")
     plan = make_plan(args, ctx)
-    path, plan = run_plan(ctx, plan, lambda p: 2 * len(p["speeds"]), run_segment)
+    out = out_file(args.results or ctx.out / "friction.toml", "--results")
+    path, plan = run_plan(ctx, plan, lambda p: 2 * len(p["speeds"]), run_segment, check_plan)
     model = ctx.cfg.model
     pl = plateaus(model, load_data(path, "friction"), ctx.cfg.cogging)
     w, tau, even, dropped = fits.odd_part(pl)
@@ -163,12 +181,14 @@ def main(args: argparse.Namespace) -> int:
     if chosen.params["viscous"] > 0:
         check_plausible("friction.viscous", chosen.params["viscous"], chosen.stderr["viscous"],
                         hi=1.0, rel_se=0.25)
-    out = args.results or ctx.out / "friction.toml"
-    out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"source": f"jointsense characterise friction ({'HIL' if ctx.on_hil else 'drive'})",
             "note": "motor side; odd part; configured gravity m g l cos(theta_L) subtracted"}
-    write_results(out, chosen.to_params("motor", model.ratio), fits.fit_info(chosen, cands),
-                  meta)
+    try:
+        write_results(out, chosen.to_params("motor", model.ratio), fits.fit_info(chosen, cands),
+                      meta)
+    except OSError as exc:
+        raise ConfigError(f"--results {out}: cannot write ({exc.strerror or exc}); the measured "
+                          f"data is kept in {path} (--resume it)") from None
     ctx.files["results"] = str(out)
     results: dict[str, Any] = {k: finite(v) for k, v in chosen.params.items()}
     results.update(model=chosen.model, plateaus=len(pl), speeds=int(w.size), side="motor",

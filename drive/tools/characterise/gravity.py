@@ -24,6 +24,7 @@ import numpy as np
 
 from drive.errors import UsageError
 from drive.tools.characterise import (
+    Context,
     Implausible,
     Rig,
     SpeedPI,
@@ -32,6 +33,7 @@ from drive.tools.characterise import (
     cogging_torque,
     context,
     load_data,
+    plan_value,
     plot,
     report,
     run_plan,
@@ -52,6 +54,18 @@ def register(subs: argparse._SubParsersAction) -> None:
                    help="link speed of the sweep, rad/s (default 0.3)")
     p.add_argument("--cycles", type=int, default=1, help="up-and-down sweeps (default 1)")
     p.set_defaults(func=main)
+
+
+def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
+    """The flags' checks, on the plan from the flags or from a CSV being resumed."""
+    sweep, speed = plan_value(plan["sweep_deg"], "--sweep"), plan_value(plan["speed"], "--speed")
+    cycles = plan_value(plan["cycles"], "--cycles", integer=True)
+    a_lo, a_hi = ctx.args.angle_range
+    if not (sweep > 0 and a_lo < -sweep and sweep < a_hi):
+        raise UsageError(f"--sweep {sweep:g} deg must be > 0 and inside --angle-range")
+    if not 0 < speed <= ctx.args.max_speed / 2 or cycles < 1:
+        raise UsageError(f"--speed must be in (0, {ctx.args.max_speed / 2:g}] rad/s and "
+                         "--cycles >= 1")
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
@@ -116,14 +130,8 @@ def fit_gravity(model: Any, cog: Any, data: dict[str, np.ndarray]) -> dict[str, 
 
 def main(args: argparse.Namespace) -> int:
     ctx = context(args, "gravity")
-    a_lo, a_hi = args.angle_range
-    if not (args.sweep > 0 and a_lo < -args.sweep and args.sweep < a_hi):
-        raise UsageError(f"--sweep {args.sweep:g} deg must be > 0 and inside --angle-range")
-    if not 0 < args.speed <= args.max_speed / 2 or args.cycles < 1:
-        raise UsageError(f"--speed must be in (0, {args.max_speed / 2:g}] rad/s and "
-                         "--cycles >= 1")
     plan = {"sweep_deg": args.sweep, "speed": args.speed, "cycles": args.cycles}
-    path, plan = run_plan(ctx, plan, lambda p: 2 * p["cycles"], run_segment)
+    path, plan = run_plan(ctx, plan, lambda p: 2 * p["cycles"], run_segment, check_plan)
     model = ctx.cfg.model
     data = load_data(path, "gravity")
     g = fit_gravity(model, ctx.cfg.cogging, data)

@@ -21,6 +21,7 @@ import numpy as np
 
 from drive.errors import UsageError
 from drive.tools.characterise import (
+    Context,
     Implausible,
     Rig,
     SpeedPI,
@@ -32,6 +33,7 @@ from drive.tools.characterise import (
     hold,
     identified_friction,
     load_data,
+    plan_value,
     plot,
     report,
     run_plan,
@@ -53,6 +55,17 @@ def register(subs: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=0.8,
                    help="seconds after the step (default 0.8)")
     p.set_defaults(func=main)
+
+
+def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
+    """The flags' checks, on the plan from the flags or from a CSV being resumed."""
+    if plan_value(plan["reps"], "--reps", integer=True) < 1:
+        raise UsageError("--reps must be >= 1")
+    if not 0 < plan_value(plan["speed"], "--speed") <= ctx.args.max_speed / 2:
+        raise UsageError(f"--speed must be in (0, {ctx.args.max_speed / 2:g}] rad/s")
+    step, duration = plan_value(plan["step"], "--step"), plan_value(plan["duration"], "--duration")
+    if not 0 < step < 1.0 or duration <= 0.1:
+        raise UsageError("--step must be in (0, 1) N m and --duration > 0.1 s")
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
@@ -86,15 +99,9 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
 
 def main(args: argparse.Namespace) -> int:
     ctx = context(args, "inertia")
-    if args.reps < 1:
-        raise UsageError("--reps must be >= 1")
-    if not 0 < args.speed <= args.max_speed / 2:
-        raise UsageError(f"--speed must be in (0, {args.max_speed / 2:g}] rad/s")
-    if not 0 < args.step < 1.0 or args.duration <= 0.1:
-        raise UsageError("--step must be in (0, 1) N m and --duration > 0.1 s")
     plan = {"reps": args.reps, "speed": args.speed, "step": args.step,
             "duration": args.duration}
-    path, plan = run_plan(ctx, plan, lambda p: 2 * p["reps"], run_segment)
+    path, plan = run_plan(ctx, plan, lambda p: 2 * p["reps"], run_segment, check_plan)
     model = ctx.cfg.model
     # the configured friction (the friction and stiction steps' fit when commissioning) is
     # subtracted: a Stribeck slope near the step's speed would otherwise enter J and beta

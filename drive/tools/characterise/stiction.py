@@ -24,6 +24,7 @@ import numpy as np
 
 from drive.errors import UsageError
 from drive.tools.characterise import (
+    Context,
     Implausible,
     Rig,
     SpeedPI,
@@ -35,6 +36,7 @@ from drive.tools.characterise import (
     hold,
     load_data,
     nominal_gravity,
+    plan_value,
     plot,
     report,
     run_plan,
@@ -58,6 +60,22 @@ def register(subs: argparse._SubParsersAction) -> None:
     p.add_argument("--angle", type=float, default=None,
                    help="link angle of the ramps, deg (default: where the link is)")
     p.set_defaults(func=main)
+
+
+def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
+    """The flags' checks, on the plan from the flags or from a CSV being resumed."""
+    if plan["side"] not in ("motor", "load"):
+        raise UsageError(f"--side must be motor or load, got {plan['side']!r}")
+    if plan_value(plan["reps"], "--reps", integer=True) < 1:
+        raise UsageError("--reps must be >= 1")
+    rate = plan_value(plan["rate"], "--rate")
+    if not 0 < rate < 1.0:
+        raise UsageError(f"--rate must be in (0, 1) N m/s, got {rate:g}")
+    if plan["side"] == "load" and not ctx.on_hil:
+        raise UsageError("--side load needs the HIL's load actuator (no bus named)")
+    lo, hi = ctx.args.angle_range
+    if plan["angle_deg"] is not None and not lo < plan_value(plan["angle_deg"], "--angle") < hi:
+        raise UsageError(f"--angle {plan['angle_deg']:g} deg is outside --angle-range")
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
@@ -130,16 +148,8 @@ def breakaways(model: Any, data: dict[str, np.ndarray], side: str, cog: Any = No
 
 def main(args: argparse.Namespace) -> int:
     ctx = context(args, "stiction")
-    if args.reps < 1:
-        raise UsageError("--reps must be >= 1")
-    if not 0 < args.rate < 1.0:
-        raise UsageError(f"--rate must be in (0, 1) N m/s, got {args.rate:g}")
-    if args.side == "load" and not ctx.on_hil:
-        raise UsageError("--side load needs the HIL's load actuator (no bus named)")
-    if args.angle is not None and not args.angle_range[0] < args.angle < args.angle_range[1]:
-        raise UsageError(f"--angle {args.angle:g} deg is outside --angle-range")
     plan = {"side": args.side, "reps": args.reps, "rate": args.rate, "angle_deg": args.angle}
-    path, plan = run_plan(ctx, plan, lambda p: 2 * p["reps"], run_segment)
+    path, plan = run_plan(ctx, plan, lambda p: 2 * p["reps"], run_segment, check_plan)
     model = ctx.cfg.model
     data = load_data(path, "stiction")
     found, notes = breakaways(model, data, plan["side"], ctx.cfg.cogging)

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from drive.bus import bus_argv
+from drive.cli.demo import out_dir
 from drive.errors import ConfigError
 from firmware_py.config import ControllerConfig, load_config
 from firmware_py.errors import JointsenseError
@@ -74,8 +75,7 @@ class Commissioning:
 
     def config_file(self) -> Path:
         """The model so far, as a config file for the next step."""
-        path = self.out / "work" / "model_so_far.toml"
-        path.parent.mkdir(parents=True, exist_ok=True)
+        path = out_dir(self.out / "work") / "model_so_far.toml"
         path.write_text(dumps(self.model), encoding="utf-8")
         return path
 
@@ -155,15 +155,41 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
         c.stderr["model.backlash"] = r["backlash_std"]  # of the mean of the two directions
 
 
+def _finite(text: str) -> float:
+    """A number of a stored result (written with allow_nan=False: never nan nor inf)."""
+    v = float(text)
+    if not math.isfinite(v):
+        raise ValueError(f"{text} is not a finite number")
+    return v
+
+
+def stored_result(path: Path) -> dict[str, Any] | None:
+    """A step's stored result, None if the step has none; one that cannot be read or is not a
+    result is a ConfigError naming the file (never used, never overwritten)."""
+    if not (path.exists() or path.is_symlink()):
+        return None
+    try:
+        out = json.loads(path.read_text(encoding="utf-8"), parse_float=_finite,
+                         parse_constant=_finite)
+    except (OSError, ValueError) as exc:  # a JSON or UTF-8 error is a ValueError
+        raise damaged(path, getattr(exc, "strerror", None) or str(exc)) from None
+    if not (isinstance(out, dict) and isinstance(out.get("results"), dict)
+            and type(out.get("wall_s", 0.0)) in (int, float)):
+        raise damaged(path, "not a step result")
+    return out
+
+
+def damaged(path: Path, why: str) -> ConfigError:
+    """The one-line error of a stored step result that cannot be used."""
+    return ConfigError(f"{path}: damaged step result ({why}); delete it to rerun the step")
+
+
 def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
     """One step (or its stored result); raises StepRefused with the step's one-line reason."""
     stored = c.out / step / "result.json"
-    if stored.is_file():
-        try:
-            out = json.loads(stored.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError):
-            raise ConfigError(f"{stored}: damaged step result (delete it to rerun)") from None
-    else:
+    out = stored_result(stored)
+    from_store = out is not None
+    if out is None:
         t0 = time.perf_counter()
         try:
             if step == "floors":
@@ -173,6 +199,7 @@ def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
                     raise StepRefused("the free motion needs the output free: unclamp it and "
                                       "rerun without --output-clamped (the stored steps are "
                                       "kept)")
+                out_dir(stored.parent)  # before the free motion, not once it is measured
                 if c.bus is not None:
                     out = {"results": floors_on_bus(c.config(), c.bus, c.floors_s,
                                                     c.out / step, lockstep=c.lockstep)}
@@ -184,16 +211,24 @@ def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
             raise StepRefused(f"step {step}: {exc}") from None
         out["wall_s"] = time.perf_counter() - t0
     before = copy.deepcopy((c.model, c.stderr))
-    if step == "floors":
-        c.model["collision"]["floors"] = dict(out["results"])
-    else:
-        _apply(c, step, out)
     try:
+        if step == "floors":
+            c.model["collision"]["floors"] = dict(out["results"])
+        else:
+            _apply(c, step, out)
         c.config()  # the model so far must still be a valid controller config
-    except JointsenseError as exc:
+        if from_store and not all(v is None or type(v) in (int, float)
+                                  for v in c.stderr.values()):
+            raise TypeError("a standard error is not a number")
+    except (JointsenseError, KeyError, TypeError, ValueError, OverflowError) as exc:
         c.model, c.stderr = before
+        if from_store:  # a stored result that lacks what the step needs
+            why = f"no {exc}" if isinstance(exc, KeyError) else str(exc)
+            raise damaged(stored, why) from None
+        if not isinstance(exc, JointsenseError):
+            raise
         raise StepRefused(f"step {step}: {exc}") from None
-    if not stored.is_file():  # stored only once it is known to be usable
+    if not from_store:  # stored only once it is known to be usable
         stored.parent.mkdir(parents=True, exist_ok=True)
         stored.write_text(json.dumps(out, indent=2, allow_nan=False), encoding="utf-8")
     c.wall[step] = out.get("wall_s", 0.0)
@@ -203,8 +238,8 @@ def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
 
 def commission(c: Commissioning) -> dict[str, Any]:
     """Every step in order; writes model.toml, report.md; returns the summary."""
+    out_dir(c.out)
     plant = load_plant(c.plant_file)
-    c.out.mkdir(parents=True, exist_ok=True)
     for step in STEPS:
         run_step(c, step, plant)
     model_path = c.out / "model.toml"
