@@ -182,3 +182,15 @@ def test_an_out_folder_that_cannot_be_is_refused_before_the_run(args, tmp_path) 
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1, done.stderr
     assert "cannot create output folder afile" in lines[0]
+
+
+@pytest.mark.parametrize("args", [
+    ("gravity", "--start-timeout", "-1"), ("gravity", "--start-timeout", "0"),
+    ("gravity", "--angle-range", "-1000", "1000"), ("friction", "--verify", "-1"),
+    ("chirp", "--preset", "puma", "--plant", "p.toml"),
+])
+def test_characterise_flags_that_passed_unchecked_are_refused(args, tmp_path) -> None:
+    (tmp_path / "p.toml").write_text("[gearbox]\nk_s = 12000.0\n")
+    done = _run("characterise", *args, "--out", "o", "--no-plot", cwd=tmp_path)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and "error:" in lines[0], done.stderr

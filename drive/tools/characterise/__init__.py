@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus, virtual_pair
+from drive.cli import seconds
 from drive.cli.demo import out_dir
 from drive.client import DriveClient
 from drive.errors import BusError, ConfigError, UsageError
@@ -515,8 +516,9 @@ def context(args: argparse.Namespace, sub: str) -> Context:
         raise UsageError("--plant describes the HIL; it cannot be used with a named bus")
     plant = load_plant(args.plant)
     lo, hi = args.angle_range
-    if not lo < hi:
-        raise UsageError(f"--angle-range: MIN {lo:g} must be below MAX {hi:g}")
+    if not -360.0 <= lo < hi <= 360.0:
+        raise UsageError(f"--angle-range: need -360 <= MIN < MAX <= 360 deg, got {lo:g} {hi:g}")
+    seconds(args.start_timeout, "--start-timeout", most=600.0)
     if args.max_speed <= 0:
         raise UsageError("--max-speed must be > 0")
     if args.max_current is not None and args.max_current <= 0:

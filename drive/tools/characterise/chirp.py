@@ -171,6 +171,8 @@ def main(args: argparse.Namespace) -> int:
     if args.preset:
         if ctx.bus_cfg is not None:
             raise UsageError("--preset describes the HIL; it cannot be used with a named bus")
+        if args.plant:
+            raise UsageError("--preset is the HIL's plant: give --preset or --plant, not both")
         chosen = preset(args.preset)
         ctx.plant = chosen.plant_params()
         if not args.config:

@@ -162,6 +162,9 @@ def verify(ctx: Context, results: Path, speed: float) -> dict[str, float]:
 
 def main(args: argparse.Namespace) -> int:
     ctx = context(args, "friction")
+    if not 0.0 <= args.verify <= args.max_speed:
+        raise UsageError(f"--verify {args.verify:g} rad/s must be in 0..--max-speed "
+                         f"({args.max_speed:g}; 0 skips the check)")
     plan = make_plan(args, ctx)
     out = out_file(args.results or ctx.out / "friction.toml", "--results")
     path, plan = run_plan(ctx, plan, lambda p: 2 * len(p["speeds"]), run_segment, check_plan)
