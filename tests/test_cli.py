@@ -194,3 +194,10 @@ def test_characterise_flags_that_passed_unchecked_are_refused(args, tmp_path) ->
     done = _run("characterise", *args, "--out", "o", "--no-plot", cwd=tmp_path)
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1 and "error:" in lines[0], done.stderr
+
+
+def test_a_single_joints_plant_given_to_an_arm_says_so(tmp_path) -> None:
+    plant = tmp_path / "p.toml"
+    plant.write_text(_run("hil", "--print-plant").stdout)
+    done = _run("hil", "-i", "virtual", "--arm", "--plant", str(plant))
+    assert done.returncode == 2 and "a single joint's plant (it has 'motor')" in done.stderr

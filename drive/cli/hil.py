@@ -106,7 +106,13 @@ def arm_main(args: argparse.Namespace) -> int:
     else:
         if not args.plant:
             raise UsageError("--arm needs --plant FILE (an arm's parameters)")
-        params = from_mapping(ArmParams, load_toml(args.plant), "")
+        data = load_toml(args.plant)
+        single = [k for k in ("motor", "gearbox", "link", "simulation", "faults") if k in data]
+        if single and "joints" not in data:
+            raise UsageError(f"--arm --plant {args.plant}: a single joint's plant (it has "
+                             f"'{single[0]}'); an arm's file has 'joints' (see jointsense hil "
+                             "--preset rdht2 --print-plant)")
+        params = from_mapping(ArmParams, data, "")
     joints = tuple(replace(p, drive=drive_overrides(args, p.drive, ("0.5", "0.6")))
                    for p in params.joints)
     if args.inject:
