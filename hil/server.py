@@ -84,6 +84,7 @@ class HilDrive:
         self.applied = 0.0  # set point acting during the current tick (transport delay)
         self.latching = True  # a watchdog expiry latches a fault (else: limp until fed)
         self.expects_command = True  # lockstep: this tick waits for a set point
+        self.enabled_at_feedback = False  # the stage was on when this tick's feedback went out
         self.realtime = False  # the HIL ticks on the wall clock (drives that answer at once)
         self.trace: array | None = array("d") if trace else None
         self._sensed_tick = -1
@@ -178,6 +179,7 @@ class HilDrive:
         self.sense()
         if self.injector is not None:
             self.injector.third_party(self)
+        self.enabled_at_feedback = self.status.state == ENABLED
         self.expects_command = self.emulation.publish()
 
     def publish_truth(self) -> None:
@@ -238,11 +240,11 @@ class HilDrive:
             self.pending = None
             st.fed = False
         if st.state == ENABLED:  # a disabled stage expects no set point
-            if self.pending is None:
-                st.missed += 1
-                st.uncommanded += 1
-            else:
+            if self.pending is not None:
                 st.commanded += 1
+            elif self.enabled_at_feedback:  # enabled after its feedback went out (a hello
+                st.missed += 1  # within the tick), a tick expects no set point: the host
+                st.uncommanded += 1  # answered that feedback as a disabled drive's
         # the countdown: ticks the stage may still run; a set point of tick c keeps it on
         # through tick c + W - 1 (off at c + W, W ms after it came)
         expired = False

@@ -146,12 +146,12 @@ def test_a_lockstep_hil_serves_sessions_one_after_another(tmp_path, request, pro
     for r in reports:
         assert r["ticks"] == 500 and r["drive"]["state"] == "enabled", r
     assert all(r["frames_before_hello"] > 0 for r in reports[1:])
-    # a later run's enable can take effect in a wall-clock tick whose feedback went out
-    # before its hello: those ticks are enabled with no set point (more of them on a loaded
-    # machine), always fewer than the watchdog's 20 (no trip, above); lockstep ticks never
-    assert reports[0]["missed_ticks"] == 0
-    if profile == "jointsense":  # its heartbeat counts a session's misses: each run its own
-        assert sum(r["missed_ticks"] for r in reports) == stats["uncommanded"]
+    # a later run's hello comes within a wall-clock tick whose feedback went out with the
+    # stage off: that tick expects no set point, and every lockstep tick waits for its own,
+    # so no enabled tick goes without one (on a loaded machine 1 to 3 a session had, before
+    # a tick enabled after its feedback stopped counting as missed)
+    assert stats["uncommanded"] == 0 and stats["missed"] == 0
+    assert all(r["missed_ticks"] == 0 for r in reports), [r["missed_ticks"] for r in reports]
 
 
 @pytest.mark.parametrize("drive", [("odrive", "0.5"), ("odrive", "0.6"), ("mit", None)])

@@ -536,3 +536,23 @@ def test_the_hosts_missed_count_reads_the_wrap_and_a_restarted_count() -> None:
     assert since(4, 3) == 0
     assert since(1, 4) == 1  # fell, heartbeats in a row: the drive's count restarted
     assert since(200, 7) == 199  # heartbeats lost in between: a large rise is a rise
+
+
+def test_a_tick_enabled_after_its_feedback_went_out_expects_no_set_point() -> None:
+    """A host joining a running drive answers that tick's feedback as a disabled drive's:
+    the tick its hello came in is no missed command; the next one, enabled when its feedback
+    went out, is."""
+    p = Pair("jointsense")
+    try:
+        p.hil.publish()  # the tick's feedback goes out with the stage off
+        p.send("send_control", "start")
+        p.send("send_control", "enable")  # the hello, within that tick
+        p.hil.advance()
+        st = p.hil.status
+        assert st.state == ENABLED and st.missed == 0 and st.uncommanded == 0
+        p.tick(None)
+        assert st.missed == 1 and st.uncommanded == 1
+        p.tick(0.5)
+        assert st.commanded == 1 and st.missed == 1
+    finally:
+        p.close()
