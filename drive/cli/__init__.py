@@ -7,10 +7,11 @@ import math
 import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NoReturn
 
 from drive import interrupt
-from drive.errors import Terminated, UsageError
+from drive.errors import BusError, Terminated, UsageError
 from firmware_py.errors import JointsenseError
 
 SUBCOMMANDS = ("demo", "run", "hil", "drive", "safety", "characterise", "commission", "bench",
@@ -26,6 +27,15 @@ def seconds(value: float, flag: str, most: float = math.inf, forever: bool = Fal
         raise UsageError(f"{flag} must be a finite number of seconds > 0"
                          + (f" and <= {most:g}" if math.isfinite(most) else ""))
     return value
+
+
+def out_dir(path: Path) -> Path:
+    """Create the output folder (a clear error when it cannot be)."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BusError(f"cannot create output folder {path}: {exc.strerror}") from None
+    return path
 
 
 class Parser(argparse.ArgumentParser):

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from drive.cli.demo import out_dir
+from drive.cli import out_dir
 from firmware_py.config import load_config
 from hil.params import load_plant
 from hil.presets import PRESETS, preset

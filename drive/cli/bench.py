@@ -15,8 +15,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from drive.cli import seconds
-from drive.cli.demo import out_dir
+from drive.cli import out_dir, seconds
 from drive.errors import UsageError
 from hil.presets import ARM_PRESETS
 

@@ -12,6 +12,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from drive.bus import add_bus_arguments, bus_argv, bus_config, describe
+from drive.cli import out_dir
 from drive.errors import BusError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import Plotter, print_report, summarise, write_report
@@ -53,15 +54,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with a named bus: the HIL ticks on the wall clock")
     add_realtime_arguments(p)
     p.set_defaults(func=main)
-
-
-def out_dir(path: Path) -> Path:
-    """Create the output folder (a clear error when it cannot be)."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise BusError(f"cannot create output folder {path}: {exc.strerror}") from None
-    return path
 
 
 def with_drive(args: argparse.Namespace, cfg: ControllerConfig,

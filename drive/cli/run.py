@@ -8,8 +8,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from drive.bus import add_bus_arguments, bus_config, describe
-from drive.cli import seconds
-from drive.cli.demo import finish, out_dir
+from drive.cli import out_dir, seconds
+from drive.cli.demo import finish
 from drive.errors import ConfigError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.scenario import SCENARIOS, hold

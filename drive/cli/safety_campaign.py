@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from drive.cli.demo import out_dir
+from drive.cli import out_dir
 from drive.cli.safety import add_action
 from drive.errors import UsageError
 from drive.tools.campaign import MONTE_CARLO, PHASES, build_cases, run_campaign

@@ -27,8 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus, virtual_pair
-from drive.cli import seconds
-from drive.cli.demo import out_dir
+from drive.cli import out_dir, seconds
 from drive.client import DriveClient
 from drive.errors import BusError, ConfigError, UsageError
 from drive.report import headless_pyplot

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from drive.bus import bus_argv
-from drive.cli.demo import out_dir
+from drive.cli import out_dir
 from drive.errors import ConfigError
 from firmware_py.config import ControllerConfig, load_config
 from firmware_py.errors import JointsenseError
