@@ -242,9 +242,11 @@ class HilDrive:
         if st.state == ENABLED:  # a disabled stage expects no set point
             if self.pending is not None:
                 st.commanded += 1
-            elif self.enabled_at_feedback:  # enabled after its feedback went out (a hello
-                st.missed += 1  # within the tick), a tick expects no set point: the host
-                st.uncommanded += 1  # answered that feedback as a disabled drive's
+            # a tick enabled after its feedback went out (a hello within it) expects no set
+            # point: the host answered that feedback as a disabled drive's
+            elif self.enabled_at_feedback:
+                st.missed += 1
+                st.uncommanded += 1
         # the countdown: ticks the stage may still run; a set point of tick c keeps it on
         # through tick c + W - 1 (off at c + W, W ms after it came)
         expired = False
