@@ -138,6 +138,17 @@ def test_drive_tools_bad_input(argv, capsys) -> None:
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("extra, expect", [
+    (["--node", "999"], "--node 999: jointsense node IDs are 1..31"),
+    (["--node", "40"], "--node 40: jointsense node IDs are 1..31"),
+    (["--drive", "odrive", "--node", "64"], "--node 64: odrive node IDs are 0..63"),
+    (["--drive", "mit", "--node", "0"], "--node 0: mit node IDs are 1..127")])
+def test_a_node_flag_is_judged_by_the_profiles_range(extra, expect, capsys) -> None:
+    assert main(["drive", "enable", "-i", "virtual", "-c", "nodes", *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0]  # was the config's 0..127, "loop.node_id"
+
+
 def test_a_damaged_bus_log_names_where_it_broke(tmp_path, capsys) -> None:
     log = tmp_path / "bus.log"
     log.write_text("(1.000000) can0 181#0102\n(1.001000) can0 181#ZZ\n")

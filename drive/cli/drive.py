@@ -19,7 +19,14 @@ import can
 from drive.bus import add_bus_arguments, bus_config, open_bus
 from drive.cli import seconds
 from drive.errors import BusError, UsageError
-from drive.profiles import PROFILES, add_drive_arguments, drive_overrides, for_profile, make_profile
+from drive.profiles import (
+    PROFILES,
+    add_drive_arguments,
+    drive_overrides,
+    for_profile,
+    make_profile,
+    profile_class,
+)
 from firmware_py.config import load_config
 
 REQUESTS = {"enable": "enable", "disable": "disable", "clear-errors": "clear_errors",
@@ -149,6 +156,9 @@ def run_switch(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     cfg = replace(cfg, drive=drive_overrides(args, cfg.drive, ("0.5", "0.6")))
     if args.node is not None:
+        lo, hi = profile_class(cfg.drive.profile).nodes
+        if not lo <= args.node <= hi:
+            raise UsageError(f"--node {args.node}: {cfg.drive.profile} node IDs are {lo}..{hi}")
         cfg = replace(cfg, loop=replace(cfg.loop, node_id=args.node))
     profile = make_profile(for_profile(replace(cfg, drive=replace(cfg.drive,
                                                                   watchdog_confirmed=True))))
