@@ -24,6 +24,7 @@ def _run(*args: str, cwd=None) -> subprocess.CompletedProcess:
     (("hil", "-i", "virtual", "--start-timeout", "inf"), "--start-timeout must be a finite"),
     (("run", "-i", "virtual", "--duration", "0"), "--duration must be a finite number of"),
     (("run", "-i", "virtual", "--start-timeout", "601"), "seconds > 0 and <= 600"),
+    (("hil", "-i", "virtual", "--start-timeout", "601"), "seconds > 0 and <= 600"),
     (("hil", "-i", "virtual", "--preset", "rdht2", "--hold-output"), "not an arm"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path) -> None:

@@ -18,6 +18,9 @@ SUBCOMMANDS = ("demo", "run", "hil", "drive", "safety", "characterise", "commiss
                "analyze")
 
 
+START_TIMEOUT_MOST_S = 600.0  # every --start-timeout: a peer that has not come in 10 min never will
+
+
 def seconds(value: float, flag: str, most: float = math.inf, forever: bool = False) -> float:
     """A flag's duration: > 0, at most ``most`` s and finite (inf too with ``forever``); nan
     is refused."""

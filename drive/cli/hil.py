@@ -8,7 +8,7 @@ import sys
 from dataclasses import replace
 
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus
-from drive.cli import seconds
+from drive.cli import START_TIMEOUT_MOST_S, seconds
 from drive.errors import UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import EXIT_CODES
@@ -149,7 +149,7 @@ def _bus(args: argparse.Namespace) -> dict:
     """The named bus, after the checks of the run's flags."""
     if args.duration is not None:
         seconds(args.duration, "--duration")
-    seconds(args.start_timeout, "--start-timeout")
+    seconds(args.start_timeout, "--start-timeout", most=START_TIMEOUT_MOST_S)
     config = bus_config(args)
     if config is None:
         raise UsageError("name a bus (-i/-c, or python-can's environment/config); "

@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from drive.bus import add_bus_arguments, bus_config, describe
-from drive.cli import out_dir, seconds
+from drive.cli import START_TIMEOUT_MOST_S, out_dir, seconds
 from drive.cli.demo import finish
 from drive.errors import ConfigError, UsageError
 from drive.profiles import add_drive_arguments, drive_overrides
@@ -49,7 +49,7 @@ def main(args: argparse.Namespace) -> int:
     seconds(args.duration, "--duration")
     if not math.isfinite(args.position):
         raise UsageError("--position must be a finite angle in deg")
-    seconds(args.start_timeout, "--start-timeout", most=600.0)
+    seconds(args.start_timeout, "--start-timeout", most=START_TIMEOUT_MOST_S)
     scenario = SCENARIOS[args.scenario]() if args.scenario else hold(args.duration, args.position)
     config = bus_config(args)
     if config is None:

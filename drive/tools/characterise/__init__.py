@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from drive.bus import add_bus_arguments, bus_config, describe, open_bus, virtual_pair
-from drive.cli import out_dir, seconds
+from drive.cli import START_TIMEOUT_MOST_S, out_dir, seconds
 from drive.client import DriveClient
 from drive.errors import BusError, ConfigError, UsageError
 from drive.report import headless_pyplot
@@ -517,7 +517,7 @@ def context(args: argparse.Namespace, sub: str) -> Context:
     lo, hi = args.angle_range
     if not -360.0 <= lo < hi <= 360.0:
         raise UsageError(f"--angle-range: need -360 <= MIN < MAX <= 360 deg, got {lo:g} {hi:g}")
-    seconds(args.start_timeout, "--start-timeout", most=600.0)
+    seconds(args.start_timeout, "--start-timeout", most=START_TIMEOUT_MOST_S)
     if args.max_speed <= 0:
         raise UsageError("--max-speed must be > 0")
     if args.max_current is not None and args.max_current <= 0:
