@@ -216,6 +216,7 @@ def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> int:
 @pytest.mark.parametrize("argv", [
     ["--monte-carlo", "-1"],
     ["--scheduler", "tcp://127.0.0.1:9", "--region", "neck", "--observer", "lpf_dob"],
+    ["--observer", "bogus"],
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, tmp_path, capsys) -> None:
     rc = _cli(["safety", "campaign", "--out", str(tmp_path), *argv], capsys)
@@ -223,6 +224,8 @@ def test_bad_input_is_one_line_and_exit_2(argv, tmp_path, capsys) -> None:
     text = (out.out + out.err).strip()
     assert rc == 2
     assert len(text.splitlines()) == 1 and "error" in text
+    if "bogus" in argv:  # named as the flag's value, not as the config key observer.kind
+        assert "unknown observer 'bogus' (one of: lpf_dob, medob, hosm, flex_kf)" in text
 
 
 def test_reflected_mass_binds() -> None:

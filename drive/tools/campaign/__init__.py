@@ -132,6 +132,9 @@ def build_cases(base: ControllerConfig, regions: Iterable[str] | None = None,
         raise UsageError("--phases must be >= 1")
     regions = list(regions) if regions is not None else permitted_regions()
     observers = list(observers) if observers is not None else available_observers(base)
+    for obs in observers:
+        if obs not in OBSERVERS:
+            raise UsageError(f"unknown observer {obs!r} (one of: {', '.join(OBSERVERS)})")
     if not observers:
         raise ConfigError("no observer is available")
     cases = []
