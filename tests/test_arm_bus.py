@@ -103,3 +103,61 @@ def test_arm_demo_across_processes_is_the_in_process_run(tmp_path, monkeypatch, 
     for c in xp.dtype.names:
         if c not in ("true_fx", "true_fy"):
             assert np.array_equal(xp[c], ip[c], equal_nan=True), c
+
+
+def test_run_holds_the_arm_at_a_point_against_a_hil_process(tmp_path, netns) -> None:
+    """``jointsense run --xy`` drives the arm (controller.kind = 'opspace') against
+    ``jointsense hil --preset rdht2`` in another process, lockstep: the end effector goes
+    3 cm from its start pose to the point and holds it there, with no missed tick."""
+    import math
+    import signal
+
+    from drive.tools.bench.loop import BUS
+    from firmware_py.arm import fk
+
+    pr = arm_preset("rdht2")
+    cfg = tmp_path / "arm.toml"
+    cfg.write_text(dumps(pr.config))
+    x0, y0 = fk(pr.geometry, tuple(math.radians(d) for d in pr.initial_deg))
+    target = (x0 - 0.03, y0)
+    hil = subprocess.Popen(netns.cmd("hil", *BUS, "--preset", "rdht2", "--start-timeout", "60"),
+                           stderr=subprocess.PIPE, text=True)  # no duration: until SIGINT
+    try:
+        done = subprocess.run(netns.cmd("run", *BUS, "--lockstep", "--config", str(cfg),
+                                        "--xy", repr(target[0]), repr(target[1]),
+                                        "--duration", "1.5", "--start-timeout", "60",
+                                        "--out", str(tmp_path / "o")),
+                              capture_output=True, text=True, timeout=300)
+    finally:
+        hil.send_signal(signal.SIGINT)
+        _, err = hil.communicate(timeout=60)
+    assert "Traceback" not in done.stderr + err, done.stderr + err
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert done.returncode == 0, report["result_text"]
+    assert report["ticks"] == 1500 and report["missed_ticks"] == 0
+    end = report["arm"]["end_effector_m"]
+    assert math.dist(end, target) < 2e-3, (end, target)  # from 30 mm away
+    assert math.dist(report["arm"]["setpoint_m"], target) < 1e-12
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    ([], "give --xy X Y (m)"),
+    (["--xy", "1.0", "1.0"], "--xy 1 1: this arm reaches 0.01 to 0.63 m from its base"),
+    (["--xy", "nan", "0.3"], "this arm reaches"),
+    (["--xy", "0.0", "0.0"], "this arm reaches"),  # the base: refused, not moved to r_min
+    (["--xy", "0.2", "0.3", "--scenario", "demo"], "give one of them"),
+    (["--position", "10"], "--position is a joint's angle"),
+])
+def test_bad_arm_set_points_for_run_are_one_line(tmp_path, capsys, flags, message) -> None:
+    cfg = tmp_path / "arm.toml"
+    cfg.write_text(dumps(arm_preset("rdht2").config))
+    assert main(["run", "-i", "virtual", "-c", "arm", "--config", str(cfg), *flags,
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "o").exists()  # refused before anything ran
+
+
+def test_a_joint_takes_no_cartesian_point(tmp_path, capsys) -> None:
+    assert main(["run", "-i", "virtual", "--xy", "0.2", "0.3", "--out", str(tmp_path)]) == 2
+    assert "--xy is an arm's end-effector point" in capsys.readouterr().err
