@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import random
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,7 @@ from drive.cli import main
 from drive.tools.characterise import LimitExceeded, Rig, RigLimits, SpeedPI, stroke
 from firmware_py.config import ControllerConfig
 from firmware_py.friction import load_results
+from firmware_py.tomlconf import as_dict, dumps
 from hil.params import load_plant
 
 
@@ -106,6 +108,44 @@ def test_a_small_backlash_is_not_read_large(seed: int, tmp_path: Path,
                             str(tmp_path), "--json", "--no-plot"])
     assert abs(out["error_pct"]["backlash"]) < 10.0, out
     assert abs(out["error_pct"]["k_s"]) < 2.0, out
+
+
+@pytest.mark.parametrize("stiffer", [0.5, 1.0, 2.0])
+def test_a_harmonic_drive_without_backlash_reads_none(stiffer: float, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """The seed-002 PUMA joint (preset ``puma``), its k_s x0.5 to x2: no backlash, and a
+    gearbox 14 to 55 times stiffer at the motor than the default, so a flank passes within
+    10 to 40 ticks of the reversal. A fixed 50 ms settle left too few flank samples ("too few
+    samples on a flank"), and a gap of about one motor count failed the 20 % standard-error
+    rule."""
+    from hil.presets import preset
+
+    pr = preset("puma")
+    p = pr.plant_params()
+    plant, cfg = tmp_path / "plant.toml", tmp_path / "cfg.toml"
+    plant.write_text(dumps(as_dict(replace(p, gearbox=replace(p.gearbox,
+                                                              k_s=p.gearbox.k_s * stiffer)))))
+    cfg.write_text(dumps(as_dict(pr.controller_config())))
+    out = run_json(capsys, ["characterise", "backlash", "--plant", str(plant), "--config",
+                            str(cfg), "--torque", "0.18", "--out", str(tmp_path), "--json",
+                            "--no-plot"])
+    res = out["results"]
+    count = 2 * math.pi / 16384 / 53.7  # one motor count at the link
+    assert res["backlash"] == 0.0 and "none resolved" in res["notes"][0], res
+    assert abs(res["backlash_fit"]) <= res["backlash_std"] <= 4 * count, res
+    assert abs(out["error_pct"]["k_s"]) < 5.0, out
+
+
+def test_a_gap_of_a_few_counts_is_still_measured(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """Ten motor counts of gap at the link (1.7e-5 rad, 0.06x the default) is a gap, not
+    "none resolved"."""
+    plant = tmp_path / "plant.toml"
+    plant.write_text("[gearbox]\nbacklash = 1.73e-5\n")
+    out = run_json(capsys, ["characterise", "backlash", "--plant", str(plant), "--out",
+                            str(tmp_path), "--json", "--no-plot"])
+    assert "notes" not in out["results"], out
+    assert abs(out["error_pct"]["backlash"]) < 20.0, out
 
 
 def test_resume_continues_an_interrupted_sweep(tmp_path: Path,

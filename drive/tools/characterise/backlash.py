@@ -37,9 +37,13 @@ from drive.tools.characterise import (
 MARGIN = 0.15  # of --torque: samples this far from the gap's friction torque are on a flank
 REACH = 0.45  # of --torque: flank samples used, up to this far from the gap's torque
 SMOOTH = 25  # samples of the moving mean that sorts samples onto the flanks
-SETTLE_S = 0.05  # s after each reversal left out of the fit
+SETTLE_S = 0.05  # s after each reversal left out of the fit, at most
+# of a sweep's duration, at most, left out after its reversal: a stiff gearbox (a harmonic
+# drive) unloads the last flank within a few ticks of it
+SETTLE_FRACTION = 0.2
 FOLLOW = 0.05  # of --torque: the measured current's largest mean distance from the command
 RESELECT = 2  # passes that select the flank samples by angle from the previous pass's line
+ZERO_STD_COUNTS = 2.0  # motor counts: the largest standard error that can read a gap as none
 
 
 def register(subs: argparse._SubParsersAction) -> None:
@@ -92,7 +96,8 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any =
     MARGIN and REACH times ``torque`` above or below g are on the + or - flank, first by the
     smoothed torque, then RESELECT times by angle through the last line. A line per flank,
     evaluated at g, gives the flank's contact angle; the gap between them is i b. The first
-    SETTLE_S after each reversal (stick and release) are left out."""
+    SETTLE_S after each reversal (stick and release), at most SETTLE_FRACTION of a sweep, are
+    left out, and samples where the angle has not advanced with the sweep over SMOOTH samples."""
     # the commanded current: the current loop follows it within a fraction of a tick, and the
     # measured current's noise would set the error of a small gap (+-15 % at 6e-5 rad)
     tau, th = model.kt * d["iq_cmd"], d["motor_angle"]
@@ -103,8 +108,15 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any =
     turn = np.concatenate([[True], s[1:] != s[:-1]])
     idx = np.arange(s.size)
     since = idx - np.maximum.accumulate(np.where(turn, idx, 0))
-    ok = ((d["phase"] == 1) & (np.sign(d["motor_speed"]) == s)
-          & (since * np.median(np.diff(d["t"])) > SETTLE_S) & (np.abs(tau) < 0.97 * torque))
+    h = float(np.median(np.diff(d["t"])))
+    sweeps = np.diff(np.flatnonzero(turn))  # samples per sweep (the last one is open)
+    settle = min(SETTLE_S, SETTLE_FRACTION * h * float(np.median(sweeps))) if sweeps.size \
+        else SETTLE_S
+    # moving with the sweep: the angle has advanced over the last SMOOTH samples (a slow sweep
+    # moves a count only every few ticks; the samples of one tick's count would be a biased few)
+    back = np.concatenate([np.full(SMOOTH, th[0]), th[:-SMOOTH]])
+    ok = ((d["phase"] == 1) & (np.sign(th - back) == s)
+          & (since * h > settle) & (np.abs(tau) < 0.97 * torque))
     gaps, slopes, r2s = [], [], []
     for sd in (1.0, -1.0):
         k = ok & (s == sd)
@@ -153,8 +165,19 @@ def main(args: argparse.Namespace) -> int:
     data = load_data(path, "backlash")
     res: dict[str, Any] = fit_backlash(model, data, plan["torque"], ctx.cfg.cogging,
                                        identified_friction(ctx.cfg))
-    check_plausible("backlash", res["backlash"], res["backlash_std"],  # = the mean's se (n = 2)
-                    lo=0.0, hi=0.05, rel_se=0.2)
+    count = 2.0 * math.pi / model.motor_cpr / model.ratio  # one motor count at the link
+    bound = 2.0 * max(res["backlash_std"], count)
+    if abs(res["backlash"]) <= bound and res["backlash_std"] <= ZERO_STD_COUNTS * count:
+        # no gap the motor encoder resolves (a harmonic drive, a direct drive): 0 within two
+        # standard errors (or counts), which is its uncertainty; a relative error of a value
+        # this small means nothing
+        res["notes"] = [f"backlash {res['backlash']:.3g} rad (std {res['backlash_std']:.2g}) "
+                        f"is 0 within {bound:.2g} rad at the link (one motor count "
+                        f"{count:.3g} rad): none resolved, written as 0"]
+        res["backlash_fit"], res["backlash"], res["backlash_std"] = res["backlash"], 0.0, bound
+    else:
+        check_plausible("backlash", res["backlash"], res["backlash_std"],  # the mean's se (n = 2)
+                        lo=0.0, hi=0.05, rel_se=0.2)
     check_plausible("k_s", res["k_s"], lo=0.0, hi=1e7)
     res["backlash_arcmin"] = math.degrees(res["backlash"]) * 60.0
     res["unit"] = "backlash rad at the link, k_s N m/rad"

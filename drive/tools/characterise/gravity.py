@@ -142,8 +142,9 @@ def main(args: argparse.Namespace) -> int:
                     r2=g["r2"], r2_min=0.95)
     if abs(g["offset"]) > MAX_GRAVITY_OFFSET:
         raise Implausible(f"gravity: angle offset {math.degrees(g['offset']):.1f} deg is above "
-                          f"{math.degrees(MAX_GRAVITY_OFFSET):g} deg: re-zero the load encoder "
-                          "(0 = horizontal)")
+                          f"{math.degrees(MAX_GRAVITY_OFFSET):g} deg: re-zero the angle "
+                          "(0 = horizontal), or the joint has a torque that varies with angle "
+                          "besides gravity (a spring)")
     link_mass = g["mgl"] / (model.gravity * model.link_com) if model.link_com > 0 else 0.0
     res: dict[str, Any] = {"gravity_gain": g["mgl"], "gravity_gain_stderr": g["mgl_se"],
                            "offset_deg": math.degrees(g["offset"]), "sign": g["sign"],
