@@ -285,6 +285,43 @@ def test_gravity_fit_recovers_mgl_and_offset_free_of_friction() -> None:
     assert g["friction_at_speed"] == pytest.approx(fric, rel=0.02) and g["sign"] == 1
 
 
+@pytest.mark.parametrize(("mass", "verdict"), [(0.0, "none"), (0.05, "refused"),
+                                               (0.2, "measured")])
+def test_a_joint_without_gravity_reads_none(tmp_path: Path, mass: float, verdict: str) -> None:
+    """A horizontal axis (the seed-001 ``artisan`` joint has no link mass): m g l_c within 3
+    standard errors of 0 is no gravity, link mass 0; it had refused the step ("standard error
+    above 3 % of the value"). 0.05 kg (0.12 N m, 10 standard errors) is a gravity, not none,
+    that one sweep measures to 10 % only: refused as before; 0.2 kg is measured."""
+    from drive.tools.characterise import Implausible
+    from drive.tools.commission import _run_sub
+
+    plant = tmp_path / "plant.toml"
+    plant.write_text(f"[link]\nmass = {mass!r}\n")
+    argv = ["characterise", "gravity", "--plant", str(plant), "--out", str(tmp_path / "g"),
+            "--json", "--no-plot"]
+    if verdict == "refused":
+        with pytest.raises(Implausible, match="standard error"):
+            _run_sub(argv)
+        return
+    r = _run_sub(argv)["results"]
+    if verdict == "none":
+        assert r["gravity_gain"] == 0.0 and r["link_mass"] == 0.0, r
+        assert abs(r["gravity_gain_fit"]) <= r["gravity_gain_stderr"] < 0.05, r
+        assert "no gravity" in r["notes"][0]
+    else:
+        assert "notes" not in r and r["link_mass"] == pytest.approx(mass, rel=0.03), r
+
+
+def test_gravity_on_a_config_without_a_lever_is_one_line(tmp_path: Path, capsys) -> None:
+    """model.link_com = 0 in the base config and a joint with gravity: the step refuses and
+    names the key (it was a ZeroDivisionError traceback when the result was applied)."""
+    base = tmp_path / "base.toml"
+    base.write_text("[model]\nlink_com = 0.0\n")
+    assert main(["commission", "--config", str(base), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "set model.link_com" in err[0], err
+
+
 @pytest.mark.parametrize("load_encoder", [True, False])
 def test_the_identified_angle_offset_is_written_and_takes_gravity_out(
         tmp_path: Path, load_encoder: bool) -> None:

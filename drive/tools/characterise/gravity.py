@@ -42,6 +42,9 @@ from drive.tools.characterise import (
 from drive.tools.characterise.fits import _cov_stderr
 from firmware_py.config import MAX_GRAVITY_OFFSET
 
+NONE_SE = 3.0  # standard errors of m g l_c within which it is none
+NONE_FRICTION = 0.5  # of the sweep's friction at the link: the largest bound that reads as none
+
 SETTLE_S = 0.3  # s of cruise left out after the cruise starts
 MIN_REVS = 16  # whole motor revolutions (both directions) for the fit on revolution means
 
@@ -135,23 +138,41 @@ def main(args: argparse.Namespace) -> int:
     model = ctx.cfg.model
     data = load_data(path, "gravity")
     g = fit_gravity(model, ctx.cfg.cogging, data)
-    if g["sign"] < 0:
-        raise Implausible("gravity pulls the link the wrong way (negative m g l_c): check the "
-                          "load encoder's direction and zero")
-    check_plausible("gravity m g l_c", g["mgl"], g["mgl_se"], hi=200.0, rel_se=0.03,
-                    r2=g["r2"], r2_min=0.95)
-    if abs(g["offset"]) > MAX_GRAVITY_OFFSET:
-        raise Implausible(f"gravity: angle offset {math.degrees(g['offset']):.1f} deg is above "
-                          f"{math.degrees(MAX_GRAVITY_OFFSET):g} deg: re-zero the angle "
-                          "(0 = horizontal), or the joint has a torque that varies with angle "
-                          "besides gravity (a spring)")
-    link_mass = g["mgl"] / (model.gravity * model.link_com) if model.link_com > 0 else 0.0
-    res: dict[str, Any] = {"gravity_gain": g["mgl"], "gravity_gain_stderr": g["mgl_se"],
-                           "offset_deg": math.degrees(g["offset"]), "sign": g["sign"],
-                           "link_mass": link_mass, "link_com": model.link_com,
-                           "gravity": model.gravity, "friction_at_speed": g["friction_at_speed"],
-                           "even_offset": g["even_offset"], "r2": g["r2"], "rmse": g["rmse"],
-                           "samples": g["samples"], "unit": "m g l_c in N m at the link"}
+    common = {"link_com": model.link_com, "gravity": model.gravity,
+              "friction_at_speed": g["friction_at_speed"], "even_offset": g["even_offset"],
+              "r2": g["r2"], "rmse": g["rmse"], "samples": g["samples"],
+              "unit": "m g l_c in N m at the link"}
+    bound = NONE_SE * g["mgl_se"]
+    if g["mgl"] <= bound <= NONE_FRICTION * abs(g["friction_at_speed"]) * model.ratio:
+        # no gravity the sweep resolves (a horizontal axis): none, the bound its uncertainty
+        note = (f"m g l_c {g['mgl']:.3g} N m is 0 within {bound:.2g} N m ({NONE_SE:g} "
+                "standard errors), below half the sweep's friction: no gravity, link mass 0")
+        res: dict[str, Any] = {"gravity_gain": 0.0, "gravity_gain_stderr": bound,
+                               "gravity_gain_fit": g["mgl"], "offset_deg": 0.0, "sign": 1,
+                               "link_mass": 0.0, **common, "notes": [note]}
+        text = [f"gravity: none ({note})"]
+    else:
+        if g["sign"] < 0:
+            raise Implausible("gravity pulls the link the wrong way (negative m g l_c): check "
+                              "the load encoder's direction and zero")
+        check_plausible("gravity m g l_c", g["mgl"], g["mgl_se"], hi=200.0, rel_se=0.03,
+                        r2=g["r2"], r2_min=0.95)
+        if abs(g["offset"]) > MAX_GRAVITY_OFFSET:
+            raise Implausible(f"gravity: angle offset {math.degrees(g['offset']):.1f} deg is "
+                              f"above {math.degrees(MAX_GRAVITY_OFFSET):g} deg: re-zero the "
+                              "angle (0 = horizontal), or the joint has a torque that varies "
+                              "with angle besides gravity (a spring)")
+        if not model.link_com * model.gravity > 0:
+            raise Implausible(f"gravity: m g l_c = {g['mgl']:.4g} N m, but the config's "
+                              "model.link_com x gravity is 0, so no link mass holds it: set "
+                              "model.link_com (m) in --config")
+        link_mass = g["mgl"] / (model.gravity * model.link_com)
+        res = {"gravity_gain": g["mgl"], "gravity_gain_stderr": g["mgl_se"],
+               "offset_deg": math.degrees(g["offset"]), "sign": g["sign"],
+               "link_mass": link_mass, **common}
+        text = [f"gravity: m g l_c = {g['mgl']:.5g} +- {g['mgl_se']:.2g} N m at the link, "
+                f"offset {res['offset_deg']:.3f} deg (r2 {g['r2']:.4f}, {g['samples']} "
+                f"samples); link_mass {link_mass:.4g} kg at link_com {model.link_com:g} m"]
 
     def draw(fig: Any) -> None:
         ax = fig.add_subplot(111)
@@ -160,18 +181,16 @@ def main(args: argparse.Namespace) -> int:
         ax.plot(np.degrees(th), model.kt * data["iq"][on] * model.ratio, ",", alpha=0.5,
                 label="k_t i_q i (sweeps)")
         ts = np.linspace(th.min(), th.max(), 200)
-        ax.plot(np.degrees(ts), g["mgl"] * np.cos(ts + g["offset"]), "k", lw=1.5,
-                label="fitted gravity")
+        ax.plot(np.degrees(ts), res["gravity_gain"] * np.cos(ts + math.radians(
+            res["offset_deg"])), "k", lw=1.5, label="identified gravity")
         ax.set_xlabel("link angle, deg")
         ax.set_ylabel("torque at the link, N m")
-        ax.set_title(f"m g l_c = {g['mgl']:.4g} N m, offset {res['offset_deg']:.2f} deg")
+        ax.set_title(f"m g l_c = {res['gravity_gain']:.4g} N m, offset "
+                     f"{res['offset_deg']:.2f} deg")
         ax.legend()
         ax.grid(True)
 
     plot(ctx, "gravity", draw)
     p = ctx.plant
     truth = {"gravity_gain": p.link.mass * p.link.gravity * p.link.com}
-    text = [f"gravity: m g l_c = {g['mgl']:.5g} +- {g['mgl_se']:.2g} N m at the link, offset "
-            f"{res['offset_deg']:.3f} deg (r2 {g['r2']:.4f}, {g['samples']} samples); link_mass "
-            f"{link_mass:.4g} kg at link_com {model.link_com:g} m"]
     return report(ctx, res, truth, text)

@@ -126,7 +126,9 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
     if step == "gravity":
         m["link_mass"] = r["link_mass"]
         m["gravity_offset"] = math.radians(r["offset_deg"])
-        c.stderr["model.link_mass"] = r["gravity_gain_stderr"] / (m["gravity"] * m["link_com"])
+        if m["gravity"] * m["link_com"] > 0:  # else no gravity, and no lever to carry it
+            c.stderr["model.link_mass"] = r["gravity_gain_stderr"] / (m["gravity"]
+                                                                       * m["link_com"])
     elif step == "cogging":
         se = r["rms_beyond_harmonic"] * math.sqrt(2.0 / r["bins"])  # of one harmonic's fit
         if r["cogging_amplitude"] > COGGING_SNR * se:
