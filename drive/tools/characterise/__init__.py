@@ -587,6 +587,9 @@ def run_plan(ctx: Context, plan: dict[str, Any], n_segments: Callable[[dict[str,
     return path, plan
 
 
+ACCEL_SHARE = 0.3  # of the current limit, the most a stroke's acceleration may take
+
+
 def stroke(rig: Rig, pi: SpeedPI, target: float, speed: float, accel: float,
            cruise_s: float = math.inf, ff: Callable[[float], float] | None = None) -> None:
     """Trapezoidal speed-controlled move of the link to ``target`` rad.
@@ -594,8 +597,11 @@ def stroke(rig: Rig, pi: SpeedPI, target: float, speed: float, accel: float,
     The speed reference rises at ``accel``, cruises at ``speed`` and brakes on the distance
     left (v = sqrt(2 a d)); after ``cruise_s`` at full speed it brakes early. While cruising,
     ``rig.w_target`` holds the motor-side plateau speed (0 otherwise), which is what
-    ``steady_plateaus`` keys on. ``ff(v_ref)`` may add a motor-side feedforward torque."""
+    ``steady_plateaus`` keys on. ``ff(v_ref)`` may add a motor-side feedforward torque.
+    ``accel`` is capped at what ACCEL_SHARE of the current limit gives the model's inertia (a
+    high ratio's reflected rotor)."""
     ratio = rig.model.ratio
+    accel = min(accel, ACCEL_SHARE * rig.model.kt * rig.limits.current * ratio / rig.model.j)
     d = 1.0 if target > rig.now.load_angle else -1.0
     v = 0.0
     cruised = 0.0
