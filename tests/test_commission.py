@@ -322,6 +322,54 @@ def test_gravity_on_a_config_without_a_lever_is_one_line(tmp_path: Path, capsys)
     assert len(err) == 1 and "set model.link_com" in err[0], err
 
 
+def _ratio_joint(tmp_path: Path, ratio: float) -> tuple[Path, Path]:
+    """The default joint on a ratio-``ratio`` gearbox, and a base config that says so."""
+    plant, base = tmp_path / "plant.toml", tmp_path / "base.toml"
+    plant.write_text(f"[gearbox]\nfixed_ratio = {ratio!r}\n")
+    base.write_text(f"[model]\nratio = {ratio!r}\n")
+    return plant, base
+
+
+def test_a_high_ratio_sweeps_within_the_current_limit(tmp_path: Path) -> None:
+    """600:1 reflects 35 times the default's inertia at the link: the gravity step's 4 rad/s^2
+    approach asked 11.1 A of a 10 A limit and tripped. A stroke's acceleration is now capped
+    at 30 % of the current limit on the model's inertia."""
+    from drive.tools.commission import _run_sub
+
+    plant, base = _ratio_joint(tmp_path, 600.0)
+    r = _run_sub(["characterise", "gravity", "--plant", str(plant), "--config", str(base),
+                  "--out", str(tmp_path / "g"), "--json", "--no-plot"])
+    assert abs(r["error_pct"]["gravity_gain"]) < 3.0, r
+
+
+def test_a_low_ratio_inertia_step_stays_in_range(tmp_path: Path) -> None:
+    """30:1, where gravity at the motor is 7 times the default's: the open-loop torque step
+    held the level of its start angle, the link's gravity grew 3 times the step over the
+    stroke and ran it to the -90 deg limit. The step now feeds the configured gravity forward."""
+    from drive.tools.commission import _run_sub
+
+    plant, base = _ratio_joint(tmp_path, 30.0)
+    r = _run_sub(["characterise", "inertia", "--plant", str(plant), "--config", str(base),
+                  "--out", str(tmp_path / "i"), "--json", "--no-plot"])
+    assert abs(r["error_pct"]["j"]) < 5.0, r
+
+
+def test_backlash_flanks_too_short_are_swept_again_harder(tmp_path: Path) -> None:
+    """30:1 is 55 times stiffer at the motor than the default: at the first reversal torque a
+    flank spans 4 motor counts and the fit refuses; commission sweeps again at 3 times the
+    torque, keeps the first sweep's CSV and says so."""
+    from drive.tools.commission import Commissioning, _run_backlash
+
+    plant, base = _ratio_joint(tmp_path, 30.0)
+    c = Commissioning(out=tmp_path / "c", base=load_config(base), plant_file=str(plant),
+                      no_plot=True)
+    out = _run_backlash(c)
+    notes = out["results"]["notes"]
+    assert len(notes) == 1 and "swept again at 0.3 N m" in notes[0], notes
+    assert (tmp_path / "c" / "backlash" / "backlash.try1.csv").is_file()
+    assert abs(out["error_pct"]["backlash"]) < 20.0 and abs(out["error_pct"]["k_s"]) < 10.0
+
+
 @pytest.mark.parametrize("load_encoder", [True, False])
 def test_the_identified_angle_offset_is_written_and_takes_gravity_out(
         tmp_path: Path, load_encoder: bool) -> None:

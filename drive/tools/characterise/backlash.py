@@ -46,6 +46,11 @@ RESELECT = 2  # passes that select the flank samples by angle from the previous 
 ZERO_STD_COUNTS = 2.0  # motor counts: the largest standard error that can read a gap as none
 
 
+class SparseFlanks(UsageError):
+    """Too few samples on a flank: a gearbox stiff at the motor (a low ratio, a harmonic drive)
+    crosses it within a few motor counts at this reversal torque."""
+
+
 def register(subs: argparse._SubParsersAction) -> None:
     p = add_subcommand(subs, "backlash", "backlash with the output held", __doc__)
     p.add_argument("--cycles", type=int, default=3, help="back-and-forth cycles (default 3)")
@@ -137,7 +142,8 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any =
             kk = k & (sel > lo) & (sel < hi)
             for n in range(RESELECT + 1):
                 if kk.sum() < 20:
-                    raise UsageError("backlash: too few samples on a flank (raise --torque?)")
+                    raise SparseFlanks("backlash: too few samples on a flank (raise "
+                                       "--torque?)")
                 a, c = np.polyfit(th[kk], tau[kk], 1)  # the angle is the exact one
                 if not a > 0:
                     raise UsageError("backlash: a flank's torque does not rise with the angle")

@@ -38,6 +38,12 @@ from firmware_py.tomlconf import as_dict, dumps, from_mapping
 from hil.params import PlantParams, load_plant
 
 STEPS = ("gravity", "cogging", "friction", "stiction", "inertia", "backlash", "floors")
+# the backlash step's reversal torque: 3x the identified stiction (at least 0.1 N m at the
+# motor), then BACKLASH_ESCALATE times more while its flanks span too few motor counts (a gearbox
+# stiff at the motor), at most BACKLASH_CURRENT_SHARE of the current limit
+BACKLASH_ESCALATE = 3.0
+BACKLASH_TRIES = 3
+BACKLASH_CURRENT_SHARE = 0.5
 COGGING_SNR = 5.0  # a harmonic below this many standard errors is noise, not cogging
 
 
@@ -80,8 +86,8 @@ class Commissioning:
         return path
 
 
-def _sub_argv(c: Commissioning, step: str) -> list[str]:
-    """The characterise command line of one step."""
+def _sub_argv(c: Commissioning, step: str, escalation: int = 0) -> list[str]:
+    """The characterise command line of one step (``escalation``: the backlash step's retry)."""
     cfg = c.config()
     folder = c.out / step
     argv = ["characterise", step, "--config", str(c.config_file()), "--out", str(folder),
@@ -102,10 +108,44 @@ def _sub_argv(c: Commissioning, step: str) -> list[str]:
         rate = min(0.5, max(0.01, 1.8 * fr.coulomb / 3.0))
         argv += ["--angle", "80", "--reps", "2", "--rate", repr(rate)]
     elif step == "backlash":
-        argv += ["--torque", repr(max(0.1, 3.0 * fr.stiction))]
+        argv += ["--torque", repr(backlash_torque(cfg, escalation))]
         if c.output_clamped:
             argv.append("--output-clamped")
     return argv
+
+
+def backlash_torque(cfg: ControllerConfig, escalation: int) -> float:
+    """The backlash step's reversal torque (N m at the motor) after ``escalation`` retries."""
+    top = BACKLASH_CURRENT_SHARE * cfg.model.kt * cfg.limits.current
+    return min(max(0.1, 3.0 * cfg.friction.stiction) * BACKLASH_ESCALATE ** escalation, top)
+
+
+def _run_backlash(c: Commissioning) -> dict[str, Any]:
+    """The backlash step, swept again at a higher reversal torque while its flanks have too
+    few samples; each earlier sweep's CSV is kept as ``backlash.tryN.csv`` and named in the
+    result's notes (a resumed run counts the kept ones)."""
+    from drive.tools.characterise.backlash import SparseFlanks
+
+    folder = c.out / "backlash"
+    k = len(list(folder.glob("backlash.try*.csv")))
+    notes = [f"{k} earlier sweep(s) with too few flank samples kept as backlash.try*.csv"
+             ] if k else []
+    while True:
+        try:
+            out = _run_sub(_sub_argv(c, "backlash", k))
+        except SparseFlanks as exc:
+            cfg = c.config()
+            if k + 1 >= BACKLASH_TRIES or backlash_torque(cfg, k + 1) <= backlash_torque(cfg, k):
+                raise
+            kept = folder / f"backlash.try{k + 1}.csv"
+            (folder / "backlash.csv").rename(kept)
+            notes.append(f"{exc} at {backlash_torque(cfg, k):.3g} N m: swept again at "
+                         f"{backlash_torque(cfg, k + 1):.3g} N m ({kept.name} kept)")
+            k += 1
+            continue
+        res = out["results"]
+        res["notes"] = notes + res.get("notes", [])
+        return out
 
 
 def _run_sub(argv: list[str]) -> dict[str, Any]:
@@ -207,6 +247,8 @@ def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
                                                     c.out / step, lockstep=c.lockstep)}
                 else:
                     out = {"results": calibrate_floors(c.config(), plant, seconds=c.floors_s)}
+            elif step == "backlash":
+                out = _run_backlash(c)
             else:
                 out = _run_sub(_sub_argv(c, step))
         except JointsenseError as exc:
