@@ -285,31 +285,28 @@ def test_gravity_fit_recovers_mgl_and_offset_free_of_friction() -> None:
     assert g["friction_at_speed"] == pytest.approx(fric, rel=0.02) and g["sign"] == 1
 
 
-@pytest.mark.parametrize(("mass", "verdict"), [(0.0, "none"), (0.05, "refused"),
-                                               (0.2, "measured")])
-def test_a_joint_without_gravity_reads_none(tmp_path: Path, mass: float, verdict: str) -> None:
+@pytest.mark.parametrize("mass", [0.0, 0.02, 0.05, 0.2])
+def test_a_joint_without_gravity_reads_none(tmp_path: Path, mass: float) -> None:
     """A horizontal axis (the seed-001 ``artisan`` joint has no link mass): m g l_c within 3
     standard errors of 0 is no gravity, link mass 0; it had refused the step ("standard error
-    above 3 % of the value"). 0.05 kg (0.12 N m, 10 standard errors) is a gravity, not none,
-    that one sweep measures to 10 % only: refused as before; 0.2 kg is measured."""
-    from drive.tools.characterise import Implausible
+    above 3 % of the value"). A light link, 0.02 or 0.05 kg (0.05 or 0.12 N m, 4 or 10
+    standard errors, against 3.7 N m of friction at the link), is a gravity, not none: its
+    standard error of 0.012 N m is 10 % of the value but 0.3 % of the friction, and it is
+    measured (it was refused)."""
     from drive.tools.commission import _run_sub
 
     plant = tmp_path / "plant.toml"
     plant.write_text(f"[link]\nmass = {mass!r}\n")
-    argv = ["characterise", "gravity", "--plant", str(plant), "--out", str(tmp_path / "g"),
-            "--json", "--no-plot"]
-    if verdict == "refused":
-        with pytest.raises(Implausible, match="standard error"):
-            _run_sub(argv)
-        return
-    r = _run_sub(argv)["results"]
-    if verdict == "none":
+    r = _run_sub(["characterise", "gravity", "--plant", str(plant), "--out",
+                  str(tmp_path / "g"), "--json", "--no-plot"])["results"]
+    if mass == 0.0:
         assert r["gravity_gain"] == 0.0 and r["link_mass"] == 0.0, r
         assert abs(r["gravity_gain_fit"]) <= r["gravity_gain_stderr"] < 0.05, r
         assert "no gravity" in r["notes"][0]
     else:
-        assert "notes" not in r and r["link_mass"] == pytest.approx(mass, rel=0.03), r
+        assert "notes" not in r, r
+        assert r["link_mass"] == pytest.approx(mass, abs=3.0 * r["gravity_gain_stderr"] / (
+            9.81 * 0.25)), r
 
 
 def test_gravity_on_a_config_without_a_lever_is_one_line(tmp_path: Path, capsys) -> None:

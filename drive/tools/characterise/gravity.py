@@ -44,6 +44,7 @@ from firmware_py.config import MAX_GRAVITY_OFFSET
 
 NONE_SE = 3.0  # standard errors of m g l_c within which it is none
 NONE_FRICTION = 0.5  # of the sweep's friction at the link: the largest bound that reads as none
+SE_FRICTION = 0.01  # of the sweep's friction at the link: a standard error always accepted
 
 SETTLE_S = 0.3  # s of cruise left out after the cruise starts
 MIN_REVS = 16  # whole motor revolutions (both directions) for the fit on revolution means
@@ -155,7 +156,11 @@ def main(args: argparse.Namespace) -> int:
         if g["sign"] < 0:
             raise Implausible("gravity pulls the link the wrong way (negative m g l_c): check "
                               "the load encoder's direction and zero")
-        check_plausible("gravity m g l_c", g["mgl"], g["mgl_se"], hi=200.0, rel_se=0.03,
+        # 3 % of the value, or for a light link SE_FRICTION of the sweep's friction at the link
+        # (what the compensation's error is next to): a relative error of a small value
+        friction_link = abs(g["friction_at_speed"]) * model.ratio
+        check_plausible("gravity m g l_c", g["mgl"], g["mgl_se"], hi=200.0,
+                        rel_se=max(0.03, SE_FRICTION * friction_link / max(g["mgl"], 1e-300)),
                         r2=g["r2"], r2_min=0.95)
         if abs(g["offset"]) > MAX_GRAVITY_OFFSET:
             raise Implausible(f"gravity: angle offset {math.degrees(g['offset']):.1f} deg is "
