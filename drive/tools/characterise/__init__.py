@@ -324,7 +324,9 @@ class Rig:
                                     f"{load_torque} N m)")
             iq, load_torque = 0.0, 0.0
         if not self._stopping and abs(iq) > lim.current:
-            raise LimitExceeded(f"current command {iq:.3g} A exceeds the limit {lim.current:g} A")
+            raise LimitExceeded(f"current command {iq:.3g} A exceeds the limit {lim.current:g} A "
+                                "(is the link blocked, or the config's inertia, model.j_m, "
+                                "well below the joint's?)")
         iq = max(-lim.current, min(lim.current, iq))
         if load_torque and self.hil is None:
             raise UsageError("a load-side torque needs the HIL's load actuator (no bus named)")
