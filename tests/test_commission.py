@@ -327,6 +327,16 @@ def _ratio_joint(tmp_path: Path, ratio: float) -> tuple[Path, Path]:
     return plant, base
 
 
+def test_a_rotor_far_above_the_model_trips_with_a_hint(tmp_path: Path, capsys) -> None:
+    """A rotor 3 times the config's j_m: the first stroke needs more than the current limit;
+    the refusal is one line that names model.j_m as a cause to check."""
+    plant = tmp_path / "plant.toml"
+    plant.write_text("[motor]\nj_m = 6e-4\n")
+    assert main(["commission", "--plant", str(plant), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "exceeds the limit" in err[0] and "model.j_m" in err[0], err
+
+
 def test_a_high_ratio_sweeps_within_the_current_limit(tmp_path: Path) -> None:
     """600:1 reflects 35 times the default's inertia at the link: the gravity step's 4 rad/s^2
     approach asked 11.1 A of a 10 A limit and tripped. A stroke's acceleration is now capped
