@@ -509,6 +509,24 @@ def test_commission_a_seeded_small_draw(tmp_path: Path) -> None:
     assert "## gravity" in report and "gravity/gravity.png" in report
 
 
+def test_a_ratio_draw_keeps_the_other_draws_and_tells_the_config(capsys) -> None:
+    """``bench commission --ratio LO HI``: the ratio comes from a stream of its own (the
+    plant is the seed's draw but for its gearbox), and the plant's base config states it."""
+    import random
+
+    res = bench.run(1, 1, workers=1, ratio=(100.0, 100.0))
+    row = res["rows"][0]
+    plain = bench.draw_plant(random.Random(1))
+    assert row["ratio"] == pytest.approx(100.0) and row["refused"] is None, row
+    assert row["truth"]["coulomb"] == plain["gearbox"]["friction"]["coulomb"]
+    for k, bar in bench.BAR_PCT.items():
+        e = row["error_pct"][k]
+        assert e is None or abs(e) <= bar, (k, e)
+    for bad in (["0", "5"], ["50", "20"], ["nan", "5"]):
+        assert main(["bench", "commission", "--plants", "1", "--ratio", *bad]) == 2
+        assert "--ratio" in capsys.readouterr().err
+
+
 def test_end_to_end_summary_counts_the_plants_and_names_the_misses() -> None:
     from drive.tools.bench.accuracy import OUR_BAR, TARGETS
 

@@ -98,6 +98,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     com.add_argument("--keep", type=Path, metavar="DIR",
                      help="keep each plant's commissioning folder (reports, PNGs) in DIR; "
                      "a rerun with the same DIR resumes from the stored steps")
+    com.add_argument("--ratio", type=float, nargs=2, metavar=("LO", "HI"),
+                     help="also draw the gear ratio, log-uniform in LO..HI (each plant's base "
+                     "config says its ratio; default: the Wolfrom 222:1 on every plant)")
     com.add_argument("--accuracy-phases", type=int, default=4, metavar="K",
                      help="end to end: the accuracy scenarios on each commissioned plant at K "
                      "contact phases (default 4; 0 skips them)")
@@ -168,7 +171,8 @@ def run_commission(args: argparse.Namespace) -> int:
         print(f"bench commission: {done}/{total} plants", file=sys.stderr, flush=True)
 
     res = cb.run(args.plants, args.seed, workers=args.workers, scheduler=args.scheduler,
-                 keep=args.keep, progress=progress, accuracy_phases=args.accuracy_phases)
+                 keep=args.keep, progress=progress, accuracy_phases=args.accuracy_phases,
+                 ratio=tuple(args.ratio) if args.ratio else None)
     if args.json:
         print(json.dumps(_jsonable(res), indent=2))
     else:

@@ -5,13 +5,16 @@ Coulomb and viscous 0.4x to 3x; stiction/Coulomb 1.05 to 1.8; Stribeck speed 5 t
 j_m 0.5x to 1.5x; link mass 0.4 to 2.5 kg and length 0.3 to 0.7 m (a uniform rod: l_c = L/2,
 j_l = m L^2 / 3, so j_l and gravity follow; draws with gravity outside 0.3x to 2x the default's
 are drawn again); backlash 0.2x to 4x; k_s 0.4x to 2.5x; cogging 0 to 40 % of Coulomb at 24 to
-96 periods per revolution; sensor noise as the default plant.
+96 periods per revolution; sensor noise as the default plant. With ``ratio`` (``--ratio LO
+HI``) the gear ratio too, log-uniform, from a stream of its own (the other draws stay those of
+the seed), and each plant's base config states it (a ratio is known from the gearbox).
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import json
+import math
 import os
 import random
 import statistics
@@ -25,6 +28,7 @@ from drive.tools.campaign import Progress, _collect
 from drive.tools.cluster import connect
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import JointsenseError
+from firmware_py.tomlconf import replace
 from hil.params import PlantParams
 
 BAR_PCT = {"coulomb": 5.0, "viscous": 5.0, "stiction": 10.0, "inertia": 5.0, "gravity": 3.0,
@@ -72,7 +76,7 @@ def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
 
     plant = from_mapping(PlantParams, tables, "")
     truth = truth_of(plant)
-    row: dict[str, Any] = {"plant": index, "truth": truth,
+    row: dict[str, Any] = {"plant": index, "truth": truth, "ratio": plant.gearbox.ratio,
                            "gravity_over_stiction": truth["gravity"] / plant.gearbox.ratio
                            / truth["stiction"],
                            "cogging_over_coulomb": truth["cogging"] / truth["coulomb"]}
@@ -111,34 +115,46 @@ def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
 
 def run(n: int, seed: int, base: ControllerConfig | None = None, workers: int | None = None,
         scheduler: str | None = None, keep: Path | None = None,
-        progress: Progress | None = None, accuracy_phases: int = 0) -> dict[str, Any]:
+        progress: Progress | None = None, accuracy_phases: int = 0,
+        ratio: tuple[float, float] | None = None) -> dict[str, Any]:
     """Draw and commission ``n`` plants (process pool, or a Dask cluster at ``scheduler``);
-    with ``accuracy_phases``, the end-to-end accuracy on each commissioned plant too."""
+    with ``accuracy_phases``, the end-to-end accuracy on each commissioned plant too; with
+    ``ratio`` (lo, hi), each plant's gear ratio drawn log-uniform too."""
     if n < 1:
         raise UsageError("--plants must be >= 1")
     rng = random.Random(seed)
     draws = [draw_plant(rng) for _ in range(n)]
     base = base or ControllerConfig()
+    bases = [base] * n
+    if ratio is not None:
+        lo, hi = ratio
+        if not (math.isfinite(lo) and math.isfinite(hi) and 1.0 <= lo <= hi <= 10000.0):
+            raise UsageError(f"--ratio {lo:g} {hi:g}: need 1 <= LO <= HI <= 10000")
+        rr = random.Random(f"{seed}:ratio")
+        for k, t in enumerate(draws):
+            r = math.exp(rr.uniform(math.log(lo), math.log(hi)))
+            t["gearbox"]["fixed_ratio"] = r
+            bases[k] = replace(base, {"model": {"ratio": r}})
     t0 = time.perf_counter()
     if scheduler:
-        rows = _run_dask(draws, base, scheduler, keep, progress, accuracy_phases)
+        rows = _run_dask(draws, bases, scheduler, keep, progress, accuracy_phases)
     else:
         w = max(1, min(workers or os.cpu_count() or 1, n))
         with concurrent.futures.ProcessPoolExecutor(max_workers=w) as pool:
-            futs = {pool.submit(commission_one, i, t, base, keep, accuracy_phases): i
-                    for i, t in enumerate(draws)}
+            futs = {pool.submit(commission_one, i, t, b, keep, accuracy_phases): i
+                    for i, (t, b) in enumerate(zip(draws, bases, strict=True))}
             rows = _collect(futs, n, concurrent.futures.as_completed(futs), progress)
     return summarise(rows, seed, time.perf_counter() - t0)
 
 
-def _run_dask(draws: list[dict[str, Any]], base: ControllerConfig, address: str,
+def _run_dask(draws: list[dict[str, Any]], bases: list[ControllerConfig], address: str,
               keep: Path | None, progress: Progress | None,
               accuracy_phases: int = 0) -> list[dict[str, Any]]:
     client, as_completed = connect(address)
     try:
-        futs = {client.submit(commission_one, i, t, base, keep, accuracy_phases,
+        futs = {client.submit(commission_one, i, t, b, keep, accuracy_phases,
                               pure=False): i
-                for i, t in enumerate(draws)}
+                for i, (t, b) in enumerate(zip(draws, bases, strict=True))}
         return _collect(futs, len(draws), as_completed(list(futs)), progress)
     finally:
         client.close()
