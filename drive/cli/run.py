@@ -16,7 +16,7 @@ from drive.scenario import SCENARIOS, ArmScenario, Scenario, arm_demo, hold
 from drive.schedule import add_realtime_arguments, apply_realtime, check_realtime
 from drive.sim import run_controller_on_bus
 from firmware_py.config import SystemConfig, load_system
-from firmware_py.controllers.opspace import REACH_MARGIN, OpSpaceConfig
+from firmware_py.controllers.opspace import OpSpaceConfig, reach
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -90,8 +90,7 @@ def arm_scenario(args: argparse.Namespace, system: SystemConfig) -> ArmScenario:
                          "(m) to hold the end effector there, or --scenario demo")
     scenario = arm_demo() if args.scenario else ArmScenario(
         name="hold", duration_s=args.duration, centre=(args.xy[0], args.xy[1]))
-    geo = OpSpaceConfig.from_table(system.opspace).geometry
-    lo, hi = abs(geo.l1 - geo.l2) + REACH_MARGIN, geo.l1 + geo.l2 - REACH_MARGIN
+    lo, hi = reach(OpSpaceConfig.from_table(system.opspace).geometry)
     r = math.hypot(*scenario.centre)
     if not (math.isfinite(r) and lo <= r - scenario.radius and r + scenario.radius <= hi):
         what = "--xy {:g} {:g}".format(*args.xy) if args.xy else "the arm demo's circle"

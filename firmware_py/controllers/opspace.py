@@ -101,6 +101,12 @@ class OpSpaceConfig:
         return from_mapping(cls, table, "opspace")
 
 
+def reach(geo: ArmGeometry) -> Pair:
+    """(r_min, r_max): the distances from the base that the reference may take, REACH_MARGIN
+    inside the annulus the two links reach."""
+    return abs(geo.l1 - geo.l2) + REACH_MARGIN, geo.l1 + geo.l2 - REACH_MARGIN
+
+
 def dls_force(jac: arm.Mat2, tau: Pair, lam: float, sm: float) -> Pair:
     """F = J^-T tau by damped least squares, (J J^T + l^2 I) F = J tau, with the damping
     l^2 = lam^2 - sigma_min^2 only inside sigma_min < lam (the exact inverse outside), so the
@@ -197,8 +203,7 @@ class ArmController:
         self.supervisor_speed = 1.02 * self.v_lim
         self.a_max = self.cfg.max_accel
         self.track_w = math.sqrt(self.a_max / LINEAR_ZONE)  # where k d meets sqrt(a_max d)
-        self.r_min = abs(self.geo.l1 - self.geo.l2) + REACH_MARGIN
-        self.r_max = self.geo.l1 + self.geo.l2 - REACH_MARGIN
+        self.r_min, self.r_max = reach(self.geo)
         self.pos_lim = tuple((math.radians(a.limits.position_min_deg) - math.radians(5.0),
                               math.radians(a.limits.position_max_deg) + math.radians(5.0))
                              for a in axes)
