@@ -144,7 +144,8 @@ def main(args: argparse.Namespace) -> int:
               "r2": g["r2"], "rmse": g["rmse"], "samples": g["samples"],
               "unit": "m g l_c in N m at the link"}
     bound = NONE_SE * g["mgl_se"]
-    if g["mgl"] <= bound <= NONE_FRICTION * abs(g["friction_at_speed"]) * model.ratio:
+    friction_link = abs(g["friction_at_speed"]) * model.ratio  # what gravity is judged next to
+    if g["mgl"] <= bound <= NONE_FRICTION * friction_link:
         # no gravity the sweep resolves (a horizontal axis): none, the bound its uncertainty
         note = (f"m g l_c {g['mgl']:.3g} N m is 0 within {bound:.2g} N m ({NONE_SE:g} "
                 "standard errors), below half the sweep's friction: no gravity, link mass 0")
@@ -158,7 +159,6 @@ def main(args: argparse.Namespace) -> int:
                               "the load encoder's direction and zero")
         # 3 % of the value, or for a light link SE_FRICTION of the sweep's friction at the link
         # (what the compensation's error is next to): a relative error of a small value
-        friction_link = abs(g["friction_at_speed"]) * model.ratio
         check_plausible("gravity m g l_c", g["mgl"], g["mgl_se"], hi=200.0,
                         rel_se=max(0.03, SE_FRICTION * friction_link / max(g["mgl"], 1e-300)),
                         r2=g["r2"], r2_min=0.95)

@@ -79,17 +79,21 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     for j in range(n_ramp):
         hold(rig, pi, rig.dt, d * v * (j + 1) / n_ramp)
     hold(rig, pi, 0.3, d * v)
-    levels = []  # the level less the configured gravity: open loop, the gravity is fed forward
-    for _ in range(round(0.2 / rig.dt)):  # (a low ratio's gravity change would run the link
-        hold(rig, pi, rig.dt, d * v)  # away over the stroke: 3x the step at 30:1)
-        levels.append(rig.iq_cmd - rig.iq_for(rig.gravity_motor(rig.now.load_angle)))
+    def gravity_iq() -> float:  # open loop, the configured gravity is fed forward (a low
+        # ratio's gravity change would run the link away over the stroke: 3x the step at 30:1)
+        return rig.iq_for(rig.gravity_motor(rig.now.load_angle))
+
+    levels = []  # the level less that gravity
+    for _ in range(round(0.2 / rig.dt)):
+        hold(rig, pi, rig.dt, d * v)
+        levels.append(rig.iq_cmd - gravity_iq())
     level = float(np.mean(levels))
     rig.phase, rig.pi = 1, 0.0
     for _ in range(round(0.2 / rig.dt)):
-        rig.step(level + rig.iq_for(rig.gravity_motor(rig.now.load_angle)))
+        rig.step(level + gravity_iq())
     step = level + d * rig.iq_for(plan["step"])
     for _ in range(round(plan["duration"] / rig.dt)):
-        now = rig.step(step + rig.iq_for(rig.gravity_motor(rig.now.load_angle)))
+        now = rig.step(step + gravity_iq())
         if abs(now.load_angle) > math.radians(ROOM_DEG):
             break
     rig.phase = 2
