@@ -166,8 +166,9 @@ def _clamp_run(flag_tick: int) -> bench.Run:
     t = np.arange(n // sub) * 1e-3
     est = np.zeros(t.size)
     return bench.Run(t=t, est=est, collision=np.zeros(t.size), true_angle=np.zeros(t.size),
-                     ref_pos=np.zeros(t.size), t10k=np.arange(n) * 1e-4, truth=truth,
-                     substeps=sub, first_collision_s=flag_tick * 1e-3, final_angle=0.0)
+                     true_motor_torque=np.zeros(t.size), ref_pos=np.zeros(t.size),
+                     t10k=np.arange(n) * 1e-4, truth=truth, substeps=sub,
+                     first_collision_s=flag_tick * 1e-3, final_angle=0.0)
 
 
 @pytest.mark.parametrize("tick, delay", [(862, 0.0013), (861, 0.0003), (860, -0.0007)])
@@ -187,3 +188,15 @@ def test_a_flag_on_the_tick_whose_state_is_the_first_touch_is_before_contact() -
     r.first_collision_s = 0.861
     d = bench.detection_delay(r, bench.contact_sample(r))
     assert d == 0.0 and bench.badness("detection_delay_s", d) == math.inf
+
+
+@pytest.mark.parametrize("plant, bound", [(None, (0.0, 0.0)),
+                                          ({"motor": {"kt": 0.063}}, (5.0, 15.0)),
+                                          ({"link": {"gravity": 9.81 * 1.1}}, (1.0, 5.0))])
+def test_the_scale_bound_accounts_for_a_k_t_or_gravity_mismatch(plant: dict | None,
+                                                                 bound: tuple) -> None:
+    """A plant that differs from the model only in K_t or gravity: the push estimate is off
+    by what the scale bound says (within 0.3 points), and the bound is 0 on the nominal."""
+    r = bench.job(("push", "motor_only", "lpf_dob", plant, 0.0, True, {"lpf_dob": 0.6}))
+    assert bound[0] <= r["scale_bound_pct"] <= bound[1]
+    assert r["constant_torque_error_pct"] == pytest.approx(r["scale_bound_pct"], abs=0.3)

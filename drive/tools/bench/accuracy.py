@@ -58,8 +58,10 @@ OUR_BAR = {"impact_duration_error_pct": 25.0, "position_error_pct": 0.5,
            "constant_torque_error_pct": 2.5, "detection_delay_s": 0.020}
 BARS = {"load_encoder": OUR_BAR, "motor_only": TARGETS}
 # reported, no bar; impact_torque_sampling_pct is the truth's own: its tick-mean peak against
-# what exact angle samples resolve of it (no estimator enters)
-INFO = ("impact_torque_error_raw_pct", "impact_torque_sampling_pct", "push_position_error_pct")
+# what exact angle samples resolve of it, and constant_torque_scale_bound_pct what the model's
+# K_t and gravity alone put on a current-based push estimate (no estimator enters either)
+INFO = ("impact_torque_error_raw_pct", "impact_torque_sampling_pct", "push_position_error_pct",
+        "constant_torque_scale_bound_pct")
 METRICS = (*OUR_BAR, *INFO)
 PHASES = 8
 DRAWS = 16
@@ -148,6 +150,23 @@ def constant_error(t_est: np.ndarray, y_est: np.ndarray, true_torque: float, t0:
     if not np.any(m):
         raise ValueError("no estimate samples in the averaging window")
     return pct_error(float(np.mean(y_est[m])), true_torque)
+
+
+def scale_bound(r: Run, cfg: ControllerConfig, plant: PlantParams, t0: float, t1: float,
+                true_torque: float) -> float:
+    """|mean over [t0, t1) of what the model's ratio, K_t and gravity alone put on the current
+    route's balance (seed 000 eq. 2.3), N K_t i - tau_g, every other term exact| / |true| * 100
+    (docs/metrics.md, "Scale bound"): 0 on the nominal plant."""
+    m = (r.t >= t0) & (r.t < t1)
+    if not np.any(m):
+        raise ValueError("no samples in the averaging window")
+    mod = cfg.model
+    tau_m = r.true_motor_torque[m]  # the plant's K_t times its current
+    model_side = mod.ratio * mod.kt / plant.motor.kt * tau_m \
+        - mod.gravity_gain * np.cos(r.true_angle[m] + mod.gravity_offset)
+    plant_side = plant.gearbox.ratio * tau_m - np.array(
+        [plant.gravity_torque(float(a)) for a in r.true_angle[m]])
+    return abs(float(np.mean(model_side - plant_side))) / abs(true_torque) * 100.0
 
 
 def tick_mean(truth: np.ndarray, substeps: int) -> np.ndarray:
@@ -255,6 +274,7 @@ class Run:
     est: np.ndarray
     collision: np.ndarray
     true_angle: np.ndarray
+    true_motor_torque: np.ndarray
     ref_pos: np.ndarray
     t10k: np.ndarray
     truth: np.ndarray
@@ -271,7 +291,8 @@ def run(plant: PlantParams, cfg: ControllerConfig, scenario: Scenario) -> Run:
     t10k = np.arange(truth.size) / (plant.simulation.loop_hz * sub)
     k = res.loop.stats.first_collision_tick
     return Run(t=data["t"], est=data["cmd_tau_d_hat"], collision=data["cmd_collision"],
-               true_angle=data["true_load_angle"], ref_pos=data["cmd_ref_pos"], t10k=t10k,
+               true_angle=data["true_load_angle"], true_motor_torque=data["true_motor_torque"],
+               ref_pos=data["cmd_ref_pos"], t10k=t10k,
                truth=truth, substeps=sub, first_collision_s=k * cfg.dt if k >= 0 else math.nan,
                final_angle=float(res.hil.x.th_l))
 
@@ -360,6 +381,8 @@ def job(task: tuple[Any, ...]) -> dict[str, float]:
         t0, t1, torque = push_window(scen, plant)
         if name == "push":
             out["constant_torque_error_pct"] = constant_error(r.t, r.est, torque, t0, t1)
+            out["scale_bound_pct"] = scale_bound(r, cfg, scen.plant_params(plant), t0, t1,
+                                                 torque)
         else:  # deviation from the reference against the compliance A_d tau (eq. 3.11)
             m = (r.t >= t0) & (r.t < t1)
             dev = float(np.mean(r.ref_pos[m] - r.true_angle[m]))
@@ -390,6 +413,7 @@ def _metrics_of(runs: dict[str, dict[str, float]]) -> dict[str, float]:
             "impact_torque_sampling_pct": hand["peak_sampling"],
             "device_impact_torque_error_pct": dev["peak_raw"],
             "constant_torque_error_pct": runs["push"]["constant_torque_error_pct"],
+            "constant_torque_scale_bound_pct": runs["push"]["scale_bound_pct"],
             "detection_delay_s": worst("detection_delay_s", [hand["delay"], dev["delay"]]),
             "push_position_error_pct": runs["push_type1"]["push_position_error_pct"]}
 
@@ -461,7 +485,12 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
                          "free_hand_true_peak_tick_nm": [h.get("true_peak_tick", math.nan)
                                                          for h in hand],
                          "free_hand_est_peak_nm": [h["est_peak"] for h in hand],
-                         "contact_sample_in_tick": [h["contact_sample"] % 10 for h in hand]}
+                         "contact_sample_in_tick": [h["contact_sample"] % 10 for h in hand],
+                         # per mismatched plant, in draw order (hil.mismatch.factors)
+                         "push_error_pct_per_draw": [m["constant_torque_error_pct"]
+                                                     for m in per_draw],
+                         "push_scale_bound_pct_per_draw": [
+                             m["constant_torque_scale_bound_pct"] for m in per_draw]}
     best = {ss: pick_best(results[ss], bars_of(ss)) for ss in sensor_sets if results[ss]}
     return {"results": results, "best": best, "targets": dict(TARGETS),
             "our_bar": dict(OUR_BAR), "bars": {ss: bars_of(ss) for ss in sensor_sets},
@@ -563,7 +592,8 @@ LABELS = {"impact_duration_error_pct": "impact duration",
           "detection_delay_s": "detection delay",
           "impact_torque_error_raw_pct": "hand peak (raw), info",
           "impact_torque_sampling_pct": "hand peak sampling, info",
-          "push_position_error_pct": "type-1 push give, info"}
+          "push_position_error_pct": "type-1 push give, info",
+          "constant_torque_scale_bound_pct": "push scale bound, info"}
 
 
 def format_table(result: dict[str, Any]) -> str:
