@@ -76,7 +76,7 @@ def summarise(loop: ControlLoop, scenario: Any, wall_s: float, missed: int,
         "wall_s": wall_s,
         "sim_s": sim_s,
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
-        "late_ticks": _finite(timing) if timing else None,
+        "late_ticks": jsonable(timing) if timing else None,
     })
     return out
 
@@ -131,9 +131,17 @@ def _sum_dicts(dicts: Any) -> dict[str, int]:
     return out
 
 
-def _finite(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
-            for k, v in d.items()}
+def jsonable(v: Any) -> Any:
+    """``v`` with numpy scalars as Python ones and non-finite floats as None, for JSON."""
+    if isinstance(v, dict):
+        return {k: jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if hasattr(v, "item"):
+        return jsonable(v.item())
+    return v
 
 
 def print_report(report: dict[str, Any]) -> None:

@@ -6,6 +6,7 @@ stiction)."""
 from __future__ import annotations
 
 import concurrent.futures
+import json
 import math
 from pathlib import Path
 
@@ -491,8 +492,12 @@ def test_commission_a_seeded_small_draw(tmp_path: Path) -> None:
     base = ControllerConfig()
     with concurrent.futures.ProcessPoolExecutor(max_workers=2) as pool:
         rows = list(pool.map(bench.commission_one, range(2), plants, [base] * 2,
-                             [tmp_path] * 2))
+                             [tmp_path] * 2, [0, 1]))  # the heavy one end to end too
     strong, heavy = rows
+    # each row as written while the benchmark runs (an interrupted one keeps its plants)
+    kept = json.loads((tmp_path / "plant001" / "row.json").read_text())
+    assert set(kept["accuracy"]) == {"load_encoder", "motor_only"}
+    assert kept["accuracy"]["motor_only"]["best"] in ("lpf_dob", "hosm", "flex_kf")
     assert strong["cogging_over_coulomb"] >= 0.39 and strong["truth"]["cogging"] > 0.01
     assert heavy["gravity_over_stiction"] > 1.0
     for r in rows:

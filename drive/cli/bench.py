@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
-from typing import Any
 
 from drive.cli import out_dir, seconds
 from drive.errors import UsageError
+from drive.report import jsonable
 from hil.presets import ARM_PRESETS
 
 
@@ -107,18 +106,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     com.set_defaults(func=run_commission)
 
 
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if hasattr(v, "item"):
-        return _jsonable(v.item())
-    return v
-
-
 def run_accuracy(args: argparse.Namespace) -> int:
     if args.preset:
         return run_arm_accuracy(args)
@@ -145,7 +132,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
         out_dir(args.out)
     result = bench.benchmark(observers, short=args.short, phases=args.phases, draws=args.draws,
                              seed=args.seed, workers=args.workers, sensor_sets=sets)
-    data = _jsonable(result)
+    data = jsonable(result)
     if args.out is not None:
         paths = bench.plot(args.out, observers)
         (args.out / "bench.json").write_text(json.dumps(data, indent=2) + "\n")
@@ -174,7 +161,7 @@ def run_commission(args: argparse.Namespace) -> int:
                  keep=args.keep, progress=progress, accuracy_phases=args.accuracy_phases,
                  ratio=tuple(args.ratio) if args.ratio else None)
     if args.json:
-        print(json.dumps(_jsonable(res), indent=2))
+        print(json.dumps(jsonable(res), indent=2))
     else:
         print(cb.format_table(res))
     return 0
@@ -186,7 +173,7 @@ def run_arm_accuracy(args: argparse.Namespace) -> int:
     if not 1 <= args.phases <= 64:
         raise UsageError("--phases must be in 1..64")
     result = arm_accuracy.benchmark(args.preset, args.phases)
-    print(json.dumps(_jsonable(result), indent=2) if args.json
+    print(json.dumps(jsonable(result), indent=2) if args.json
           else arm_accuracy.format_table(result))
     return 0
 
@@ -235,10 +222,10 @@ def run_faults(args: argparse.Namespace) -> int:
         out_dir(args.out)
     result = faults.run_all(short=args.short, workers=args.workers, cross=not args.no_cross)
     if args.out is not None:
-        (args.out / "faults.json").write_text(json.dumps(_jsonable(result), indent=2) + "\n")
+        (args.out / "faults.json").write_text(json.dumps(jsonable(result), indent=2) + "\n")
         (args.out / "faults.md").write_text(faults.markdown(result))
     if args.json:
-        print(json.dumps(_jsonable(result), indent=2))
+        print(json.dumps(jsonable(result), indent=2))
     else:
         print(faults.markdown(result))
     return 0 if result["passed"] else 1
@@ -248,7 +235,7 @@ def run_fixedpoint(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise UsageError("--seeds must be >= 1")
     out = fixedpoint.run_all(args.seeds, args.short)
-    print(json.dumps(_jsonable(out), indent=2) if args.json else fixedpoint.format_table(out))
+    print(json.dumps(jsonable(out), indent=2) if args.json else fixedpoint.format_table(out))
     return 0
 
 
@@ -263,5 +250,5 @@ def run_loop(args: argparse.Namespace) -> int:
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         raise UsageError("--rt-priority must be in 1..99")
     out = loop.run_all(args.seconds, args.rate, args.repeats, args.rt_priority)
-    print(json.dumps(_jsonable(out), indent=2) if args.json else loop.format_table(out))
+    print(json.dumps(jsonable(out), indent=2) if args.json else loop.format_table(out))
     return 0

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from drive.errors import UsageError
+from drive.report import jsonable
 from drive.tools.campaign import Progress, _collect
 from drive.tools.cluster import connect
 from firmware_py.config import ControllerConfig
@@ -109,7 +110,8 @@ def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
     if truth["cogging"] < COGGING_MIN_FRACTION * truth["coulomb"]:
         row["error_pct"]["cogging"] = None  # too small to score
     if keep:  # each row as it completes, so an interrupted benchmark keeps its plants
-        (keep / f"plant{index:03d}" / "row.json").write_text(json.dumps(row, indent=1))
+        (keep / f"plant{index:03d}" / "row.json").write_text(json.dumps(jsonable(row),
+                                                                         indent=1))
     return row
 
 
