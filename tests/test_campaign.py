@@ -2,18 +2,25 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import multiprocessing
+import os
 import sys
+import time
+from typing import Any
 
 import numpy as np
 import pytest
 
+from drive import interrupt
 from drive.cli import build_parser
 from drive.cli import main as cli_main
 from drive.scenario import Scenario
 from drive.sim import run_in_process
 from drive.tools import campaign
+from drive.tools.cluster import process_pool
 from firmware_py.config import ControllerConfig
 from firmware_py.iso15066 import LinkGeometry, body_region, effective_mass, region_limits
 from firmware_py.safety import clamp_speed_limit, clamping_config, live_limits, live_speed_limit
@@ -336,3 +343,43 @@ def test_force_after_detection_skips_only_a_fall_under_way(force, expected) -> N
                       contact_start_s=0.0)
     assert rec.after(2e-4) == expected
     assert rec.after(1.0) == 0.0  # the record ends before the detection
+
+
+def _running(pid: int | None) -> bool:
+    """Whether the process exists (not via Process.is_alive: the pool's manager thread may
+    reap it first, and is_alive then still says "started")."""
+    try:
+        os.kill(pid or 0, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _minute_of_work(k: int, started: Any) -> int:
+    """A task long enough that running the queue out would show, which takes a
+    KeyboardInterrupt as a stop request and goes on, as the lockstep runner does."""
+    started.put(k)
+    end = time.monotonic() + 60.0
+    while time.monotonic() < end:
+        with contextlib.suppress(KeyboardInterrupt):
+            time.sleep(end - time.monotonic())
+    return k
+
+
+def test_an_interrupted_pool_stops_its_workers_and_starts_no_more_tasks() -> None:
+    """Ctrl-C in a fan-out (campaign, benchmarks) ends it at once: the queued tasks are
+    cancelled and the running ones' workers stopped, not the queue run out first."""
+    with multiprocessing.Manager() as mgr:
+        started = mgr.Queue()
+        before = set(multiprocessing.active_children())
+        t0 = time.monotonic()
+        # under the CLI's handlers (interrupt.handled), which the forked workers inherit
+        with interrupt.handled(), pytest.raises(KeyboardInterrupt), process_pool(2) as pool:
+            futs = [pool.submit(_minute_of_work, k, started) for k in range(6)]
+            workers = set(multiprocessing.active_children()) - before
+            started.get(timeout=30.0), started.get(timeout=30.0)  # both workers in a task
+            raise KeyboardInterrupt
+        assert time.monotonic() - t0 < 30.0
+    assert len(workers) == 2 and not any(_running(p.pid) for p in workers)
+    # no task ran to its end (one that did would have a result)
+    assert not any(f.done() and not f.cancelled() and f.exception() is None for f in futs)

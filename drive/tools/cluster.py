@@ -1,7 +1,12 @@
-"""A Dask cluster for the tools that fan out over many runs (campaign, bench commission)."""
+"""Where the tools that fan out over many runs (campaign, the benchmarks) run them: a local
+process pool, or a Dask cluster."""
 
 from __future__ import annotations
 
+import contextlib
+import signal
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 from drive.errors import UsageError
@@ -18,3 +23,30 @@ def connect(address: str) -> tuple[Any, Any]:
         return Client(address, timeout="5s"), as_completed
     except (OSError, TimeoutError) as exc:
         raise UsageError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+
+
+def _plain_signals() -> None:
+    """A worker leaves Ctrl-C to its parent and dies of SIGTERM. Forked, it would inherit
+    the CLI's handlers, which turn both into an exception in the task at hand: the worker
+    would report it as that task's error and go on to the next task."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+@contextlib.contextmanager
+def process_pool(workers: int | None) -> Iterator[ProcessPoolExecutor]:
+    """A local process pool. If its block raises (Ctrl-C, SIGTERM, a task's error), the tasks
+    not started are cancelled and the workers stopped, instead of the queue being run out
+    before the error reaches the user."""
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_plain_signals)
+    try:
+        yield pool
+    except BaseException:
+        procs = list((pool._processes or {}).values())  # no public handle before 3.14
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.join()
+        pool.shutdown(cancel_futures=True)  # the pool is broken: every future ends at once
+        raise
+    pool.shutdown(wait=True)

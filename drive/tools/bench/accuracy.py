@@ -10,7 +10,6 @@ definitions are in ``docs/metrics.md``; the functions here are the reference for
 
 from __future__ import annotations
 
-import concurrent.futures
 import math
 import os
 import statistics
@@ -24,6 +23,7 @@ from drive.errors import UsageError
 from drive.report import headless_pyplot
 from drive.scenario import Scenario
 from drive.sim import run_signals
+from drive.tools.cluster import process_pool
 from drive.tools.commission.floors import calibrate_floors
 from firmware_py.config import ControllerConfig
 from firmware_py.tomlconf import replace
@@ -421,7 +421,7 @@ def _metrics_of(runs: dict[str, dict[str, float]]) -> dict[str, float]:
 def _pool_map(fn: Any, tasks: list[Any], workers: int) -> list[Any]:
     if workers <= 1:
         return [fn(t) for t in tasks]
-    with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
+    with process_pool(workers) as pool:
         return list(pool.map(fn, tasks, chunksize=1))
 
 

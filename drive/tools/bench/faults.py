@@ -20,12 +20,12 @@ import subprocess
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from drive.record import spilled_rows
+from drive.tools.cluster import process_pool
 
 START_S = 0.3
 CASES: tuple[tuple[str, str], ...] = (
@@ -256,7 +256,7 @@ CROSS = ("kill_hil", "kill_controller", "flood", "foreign_datagram")
 def run_all(short: bool = False, workers: int | None = None,
             cross: bool = True) -> dict[str, Any]:
     cases = [c for c in CASES if not short or c[0] in SHORT]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with process_pool(workers) as pool:
         results = list(pool.map(run_case, *zip(*cases, strict=True)))
     if cross:
         results += [crossprocess_case(k) for k in (CROSS[:2] if short else CROSS)]

@@ -27,7 +27,7 @@ from drive.errors import UsageError
 from drive.report import headless_pyplot
 from drive.scenario import Scenario
 from drive.sim import run_signals
-from drive.tools.cluster import connect
+from drive.tools.cluster import connect, process_pool
 from drive.tools.commission.floors import calibrate_floors
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import ConfigError
@@ -367,7 +367,7 @@ def _run_unique(cases: list[Case], base: ControllerConfig, workers: int | None,
             if progress:
                 progress(i + 1, len(cases))
         return rows
-    with concurrent.futures.ProcessPoolExecutor(max_workers=n) as pool:
+    with process_pool(n) as pool:
         futs = {pool.submit(run_case, c, base, png): i for i, c in enumerate(cases)}
         return _collect(futs, len(cases), concurrent.futures.as_completed(futs), progress)
 

@@ -26,7 +26,7 @@ from typing import Any
 from drive.errors import UsageError
 from drive.report import jsonable
 from drive.tools.campaign import Progress, _collect
-from drive.tools.cluster import connect
+from drive.tools.cluster import connect, process_pool
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import JointsenseError
 from firmware_py.tomlconf import replace
@@ -142,7 +142,7 @@ def run(n: int, seed: int, base: ControllerConfig | None = None, workers: int | 
         rows = _run_dask(draws, bases, scheduler, keep, progress, accuracy_phases)
     else:
         w = max(1, min(workers or os.cpu_count() or 1, n))
-        with concurrent.futures.ProcessPoolExecutor(max_workers=w) as pool:
+        with process_pool(w) as pool:
             futs = {pool.submit(commission_one, i, t, b, keep, accuracy_phases): i
                     for i, (t, b) in enumerate(zip(draws, bases, strict=True))}
             rows = _collect(futs, n, concurrent.futures.as_completed(futs), progress)
