@@ -55,3 +55,11 @@ def handled() -> Iterator[None]:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+def plain_signals() -> None:
+    """For a forked worker (plots, a process pool): leave Ctrl-C to the parent and die of
+    SIGTERM. The handlers it inherits would turn both into an exception in whatever it runs,
+    which a lockstep run takes as a stop request and carries on from."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)

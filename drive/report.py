@@ -6,12 +6,12 @@ import json
 import math
 import multiprocessing
 import os
-import signal
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from drive.interrupt import plain_signals
 from drive.loop import ControlLoop
 from firmware_py.observers import resolved_kind
 
@@ -261,8 +261,7 @@ PlotJob = tuple[Path, Path, float, str]  # plot_signals' arguments
 
 
 def _plot_worker(conn: Connection) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the process group
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    plain_signals()  # Ctrl-C reaches the process group; the run is plotted even so
     os.nice(10)
     headless_pyplot()
     try:

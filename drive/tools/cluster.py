@@ -4,12 +4,12 @@ process pool, or a Dask cluster."""
 from __future__ import annotations
 
 import contextlib
-import signal
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 from drive.errors import UsageError
+from drive.interrupt import plain_signals
 
 
 def connect(address: str) -> tuple[Any, Any]:
@@ -25,20 +25,12 @@ def connect(address: str) -> tuple[Any, Any]:
         raise UsageError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
 
 
-def _plain_signals() -> None:
-    """A worker leaves Ctrl-C to its parent and dies of SIGTERM. Forked, it would inherit
-    the CLI's handlers, which turn both into an exception in the task at hand: the worker
-    would report it as that task's error and go on to the next task."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
-
 @contextlib.contextmanager
 def process_pool(workers: int | None) -> Iterator[ProcessPoolExecutor]:
     """A local process pool. If its block raises (Ctrl-C, SIGTERM, a task's error), the tasks
     not started are cancelled and the workers stopped, instead of the queue being run out
     before the error reaches the user."""
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=_plain_signals)
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=plain_signals)
     try:
         yield pool
     except BaseException:
