@@ -374,11 +374,17 @@ def _run_unique(cases: list[Case], base: ControllerConfig, workers: int | None,
 
 def _collect(futs: dict[Any, int], n: int, done: Iterable[Any],
              progress: Progress | None) -> list[dict[str, Any]]:
+    """The tasks' rows in submission order. On Ctrl-C or SIGTERM the rows finished so far go
+    with the KeyboardInterrupt (``partial_rows``), so that the caller can still report them."""
     rows: list[dict[str, Any] | None] = [None] * n
-    for k, fut in enumerate(done):
-        rows[futs[fut]] = fut.result()
-        if progress:
-            progress(k + 1, n)
+    try:
+        for k, fut in enumerate(done):
+            rows[futs[fut]] = fut.result()
+            if progress:
+                progress(k + 1, n)
+    except KeyboardInterrupt as exc:
+        exc.partial_rows = [r for r in rows if r is not None]  # type: ignore[attr-defined]
+        raise
     return [r for r in rows if r is not None]
 
 
