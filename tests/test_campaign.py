@@ -383,3 +383,18 @@ def test_an_interrupted_pool_stops_its_workers_and_starts_no_more_tasks() -> Non
     assert len(workers) == 2 and not any(_running(p.pid) for p in workers)
     # no task ran to its end (one that did would have a result)
     assert not any(f.done() and not f.cancelled() and f.exception() is None for f in futs)
+
+
+def test_a_campaign_that_misses_a_bar_exits_1(tmp_path, capsys) -> None:
+    """Every case may hold the ISO limit and the campaign still fail: without the stall
+    channel, lpf_dob leaves the abdomen clamp under the 10 % margin. That is exit 1 with the
+    bar named; the default configuration passes with exit 0."""
+    argv = ["safety", "campaign", "--region", "abdomen", "--observer", "lpf_dob",
+            "--monte-carlo", "0", "--phases", "1", "--workers", "1"]
+    cfg = tmp_path / "nostall.toml"
+    cfg.write_text("[collision]\nstall_fraction = 0.0\n")
+    assert _cli([*argv, "--out", str(tmp_path / "a"), "--config", str(cfg)], capsys) == 1
+    err = capsys.readouterr().err
+    assert "FAILED: 0 of 4 cases fail; bars missed: nominal_margin_ge_10pct" in err
+    assert _cli([*argv, "--out", str(tmp_path / "b")], capsys) == 0
+    assert "FAILED" not in capsys.readouterr().err

@@ -53,12 +53,18 @@ def main(args: argparse.Namespace) -> int:
 
     result = run_campaign(base, args.out, cases, args.workers, args.scheduler, progress)
     s = result["summary"]
+    missed = [name for name, value in s["bars"].items() if value is False]
     if args.json:
         print(json.dumps(result, indent=2))
-        return 0
-    print(file=sys.stderr)
-    print(f"{s['passed']}/{s['cases']} cases pass, {s['wall_s']:.1f} s wall on {s['workers']}")
-    for name, value in s["bars"].items():
-        print(f"  {name}: {value}")
-    print(f"report: {s['report']}")
+    else:
+        print(file=sys.stderr)
+        print(f"{s['passed']}/{s['cases']} cases pass, {s['wall_s']:.1f} s wall on "
+              f"{s['workers']}")
+        for name, value in s["bars"].items():
+            print(f"  {name}: {value}")
+        print(f"report: {s['report']}")
+    if s["failures"] or missed:  # a verification that misses is not a success
+        print(f"jointsense safety campaign: FAILED: {s['failures']} of {s['cases']} cases "
+              f"fail; bars missed: {', '.join(missed) or 'none'}", file=sys.stderr)
+        return 1
     return 0
