@@ -128,10 +128,20 @@ def run_signals(plant: PlantParams | Sequence[PlantParams],
                 cfg: ControllerConfig | SystemConfig, scenario: Any, trace: bool = False,
                 hil: Callable[[can.BusABC], HilGroup] | None = None) -> tuple[RunResult, Any]:
     """A lockstep run whose signals a tool reads and throws away: (the result, the signals
-    as a numpy record array with ``signals.csv``'s columns); no CSV or bus log is written."""
+    as a numpy record array with ``signals.csv``'s columns); no CSV or bus log is written.
+    A run stopped by Ctrl-C or SIGTERM raises it again (``unless_stopped``)."""
     with tempfile.TemporaryDirectory(prefix="jointsense-run-") as d:
         res = run_in_process(plant, cfg, scenario, Path(d), trace=trace, hil=hil, scratch=True)
-        return res, spilled_table(Path(d) / "signals.csv")
+        return unless_stopped(res), spilled_table(Path(d) / "signals.csv")
+
+
+def unless_stopped(res: RunResult) -> RunResult:
+    """``res``, or the interrupt that stopped the run raised again. A run ends cleanly at
+    Ctrl-C or SIGTERM, records kept; a tool that makes many runs must then stop too, not
+    judge the stopped run and go on to the next one."""
+    if res.loop.stopped:
+        raise Terminated() if res.loop.stopped == "SIGTERM" else KeyboardInterrupt()
+    return res
 
 
 def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig,

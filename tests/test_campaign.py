@@ -7,6 +7,7 @@ import dataclasses
 import math
 import multiprocessing
 import os
+import re
 import sys
 import time
 from typing import Any
@@ -398,3 +399,35 @@ def test_a_campaign_that_misses_a_bar_exits_1(tmp_path, capsys) -> None:
     assert "FAILED: 0 of 4 cases fail; bars missed: nominal_margin_ge_10pct" in err
     assert _cli([*argv, "--out", str(tmp_path / "b")], capsys) == 0
     assert "FAILED" not in capsys.readouterr().err
+
+
+def test_ctrl_c_inside_a_run_stops_the_campaign_and_reports_what_ran(tmp_path, capsys,
+                                                                    monkeypatch) -> None:
+    """Ctrl-C arriving within a case's run (one process) used to stop that run only: the
+    campaign judged the stopped run and went on, and exited 0. Now it stops there, reports
+    the cases finished, marked as no verdict, and exits 130."""
+    import signal
+
+    from drive import sim
+
+    runs = []
+
+    class CtrlCOnTheThirdRun(sim.ControlLoop):
+        def __init__(self, *a, **k) -> None:
+            super().__init__(*a, **k)
+            runs.append(self)
+
+        def service(self, timeout: float) -> bool:
+            if len(runs) == 3 and self.k == 100:
+                signal.raise_signal(signal.SIGINT)
+            return super().service(timeout)
+
+    monkeypatch.setattr(sim, "ControlLoop", CtrlCOnTheThirdRun)
+    argv = ["safety", "campaign", "--region", "abdomen", "--observer", "lpf_dob",
+            "--monte-carlo", "0", "--phases", "2", "--workers", "1", "--out", str(tmp_path)]
+    assert cli_main(argv) == 130
+    assert len(runs) == 3  # the floors' free motion, two cases' runs; none after the stop
+    head = re.search(r"interrupted after (\d+) of 8 cases: no verdict", capsys.readouterr().out)
+    assert head and 0 < int(head.group(1)) < 8
+    assert f"**Interrupted after {head.group(1)} of 8 cases: no verdict.**" in (
+        tmp_path / "report.md").read_text()

@@ -29,7 +29,7 @@ from drive.errors import BusError
 from drive.loop import ControlLoop
 from drive.scenario import demo
 from drive.schedule import realtime_flags, split_cpus
-from drive.sim import run_in_process
+from drive.sim import run_in_process, unless_stopped
 from drive.tools.bench.step import OBSERVERS, profile_bus_load, recorded_feedback
 from firmware_py.config import ControllerConfig
 from firmware_py.step import Command, Controller
@@ -98,7 +98,8 @@ def overhead(out_dir: Path) -> dict[str, float]:
     sim.ControlLoop = _TimedLoop  # type: ignore[misc]
     try:
         sc = demo()
-        r = run_in_process(sc.plant_params(PlantParams()), ControllerConfig(), sc, out_dir)
+        r = unless_stopped(run_in_process(sc.plant_params(PlantParams()), ControllerConfig(),
+                                          sc, out_dir))
     finally:
         sim.ControlLoop = original  # type: ignore[misc]
     return _dist_us(r.loop.tick_ns)  # type: ignore[attr-defined]
@@ -113,8 +114,8 @@ def rtf_in_process(repeats: int) -> dict[str, float]:
     demo_rtf = []
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as d:
-            demo_rtf.append(run_in_process(plant, ControllerConfig(), sc, Path(d))
-                            .realtime_factor)
+            demo_rtf.append(unless_stopped(run_in_process(plant, ControllerConfig(), sc,
+                                                          Path(d))).realtime_factor)
     base = ControllerConfig()
     case = campaign.build_cases(base, regions=["hand_fingers"], contacts=["free"],
                                 observers=["flex_kf"])[0]

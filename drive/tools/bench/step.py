@@ -17,7 +17,7 @@ import numpy as np
 from drive.profiles import PROFILES, for_profile, make_profile
 from drive.protocol import NodeProtocol, bus_load
 from drive.scenario import demo
-from drive.sim import run_in_process
+from drive.sim import run_in_process, unless_stopped
 from firmware_py.config import ControllerConfig
 from firmware_py.step import Command, Controller, Feedback, Setpoint
 from firmware_py.tomlconf import replace
@@ -31,7 +31,8 @@ def recorded_feedback() -> tuple[list[Feedback], list[Setpoint]]:
     """The feedback and set points of one lockstep demo (5000 ticks)."""
     sc = demo()
     with tempfile.TemporaryDirectory() as tmp:
-        run_in_process(sc.plant_params(PlantParams()), ControllerConfig(), sc, Path(tmp))
+        unless_stopped(run_in_process(sc.plant_params(PlantParams()), ControllerConfig(), sc,
+                                      Path(tmp)))
         d = np.genfromtxt(Path(tmp) / "signals.csv", delimiter=",", names=True)
     fbs = [Feedback(tick=int(r["tick"]) & 0xFF, motor_angle=float(r["motor_angle"]),
                     motor_speed=float(r["motor_speed"]), iq=float(r["iq"]),
@@ -114,7 +115,8 @@ def loop_rtf(repeats: int = 3) -> dict[str, float]:
     """Real-time factor of the in-process lockstep demo (HIL + bus + controller)."""
     sc = demo()
     plant = sc.plant_params(PlantParams())
-    rtf = [run_in_process(plant, ControllerConfig(), sc).realtime_factor for _ in range(repeats)]
+    rtf = [unless_stopped(run_in_process(plant, ControllerConfig(), sc)).realtime_factor
+           for _ in range(repeats)]
     return {"realtime_factor_median": statistics.median(rtf), "runs": float(repeats)}
 
 

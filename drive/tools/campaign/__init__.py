@@ -340,11 +340,24 @@ def run_cases(cases: list[Case], base: ControllerConfig, workers: int | None = N
     for i, k in enumerate(keys):
         first.setdefault(k, i)
     unique = [cases[i] for i in first.values()]
-    rows = _run_unique(unique, base, workers, scheduler, png, progress)
-    by_key = dict(zip(first, rows, strict=True))
+    key_of = {cases[i].id: k for k, i in first.items()}
+    try:
+        rows = _run_unique(unique, base, workers, scheduler, png, progress)
+    except KeyboardInterrupt as exc:  # the cases of the runs finished so far go with it
+        done = getattr(exc, "partial_rows", [])
+        exc.partial_rows = _labelled(cases, keys, {key_of[r["id"]]: r for r in done})
+        raise
+    return _labelled(cases, keys, dict(zip(first, rows, strict=True)))
+
+
+def _labelled(cases: list[Case], keys: list[tuple[Any, ...]],
+              by_key: dict[tuple[Any, ...], dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each case whose run is in ``by_key`` with that run's row, under the case's labels."""
     out = []
     for c, k in zip(cases, keys, strict=True):
-        row = by_key[k]
+        row = by_key.get(k)
+        if row is None:
+            continue
         if row["id"] != c.id:  # the same run under another case's labels
             row = {**row, "id": c.id, "speed_label": c.speed_label,
                    "commanded_rad_s": c.commanded, "nominal": c.nominal, "shared_run": True}
@@ -361,11 +374,15 @@ def _run_unique(cases: list[Case], base: ControllerConfig, workers: int | None,
     if n < 1:
         raise UsageError("--workers must be >= 1")
     if n == 1:
-        rows = []
-        for i, c in enumerate(cases):
-            rows.append(run_case(c, base, png))
-            if progress:
-                progress(i + 1, len(cases))
+        rows: list[dict[str, Any]] = []
+        try:
+            for i, c in enumerate(cases):
+                rows.append(run_case(c, base, png))
+                if progress:
+                    progress(i + 1, len(cases))
+        except KeyboardInterrupt as exc:  # as _collect does
+            exc.partial_rows = rows  # type: ignore[attr-defined]
+            raise
         return rows
     with process_pool(n) as pool:
         futs = {pool.submit(run_case, c, base, png): i for i, c in enumerate(cases)}
@@ -454,6 +471,8 @@ def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
     b = summary["bars"]
     lines = [
         "# ISO/TS 15066 collision campaign", "",
+        *([f"**Interrupted {summary['interrupted']}.**", ""] if "interrupted" in summary
+          else []),
         f"{summary['passed']} of {summary['cases']} cases pass ({summary['runs']} distinct "
         f"runs); wall time {summary['wall_s']:.1f} s on {summary['workers']}. Nominal plant: "
         f"{summary['phases']} contact phases per case, spread over one loop tick; "
@@ -550,11 +569,22 @@ def run_campaign(base: ControllerConfig, out: Path | None, cases: list[Case],
     ``out``; the JSON summary, which names the floors used."""
     t0 = time.perf_counter()
     base = calibrated(base, (c.observer for c in cases))
-    rows = run_cases(cases, base, workers, scheduler, png=out is not None, progress=progress)
-    wall = time.perf_counter() - t0
     where = f"Dask scheduler {scheduler}" if scheduler else \
         f"{workers or os.cpu_count() or 1} processes ({os.cpu_count()} cores)"
-    summary = summarise(rows, wall, where)
+    try:
+        rows = run_cases(cases, base, workers, scheduler, png=out is not None,
+                         progress=progress)
+    except KeyboardInterrupt as exc:  # report the cases run so far, marked as no verdict
+        rows = getattr(exc, "partial_rows", [])
+        if rows:
+            summary = summarise(rows, time.perf_counter() - t0, where)
+            summary["floors"] = dict(base.collision.floors)
+            summary["interrupted"] = f"after {len(rows)} of {len(cases)} cases: no verdict"
+            if out is not None:
+                summary["report"] = str(write_report(out, rows, summary))
+            exc.partial = to_json(rows, summary)  # type: ignore[attr-defined]
+        raise
+    summary = summarise(rows, time.perf_counter() - t0, where)
     summary["floors"] = dict(base.collision.floors)
     if out is not None:
         summary["report"] = str(write_report(out, rows, summary))
