@@ -8,6 +8,7 @@ from __future__ import annotations
 import concurrent.futures
 import json
 import math
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -626,28 +627,29 @@ def test_floors_on_a_bus_are_the_in_process_floors(tmp_path: Path, netns) -> Non
     assert "[collision.floors]" in text and text == (local / "model.toml").read_text()
 
 
+_ROW = {"plant": 0, "refused": None, "wall_s": 20.0,
+        "error_pct": {k: 0.5 * bar for k, bar in bench.BAR_PCT.items()}}
+
+
+def _first_plant_only(index: int, *_: object) -> dict:
+    """commission_one's stand-in: plant 0 at once, every other one for a minute."""
+    if index:
+        time.sleep(60.0)
+    return _ROW
+
+
 def test_an_interrupted_benchmark_still_reports_the_plants_it_finished(
         monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     """Ctrl-C while the second plant runs: the first plant's row is reported, marked as
     interrupted, and the exit status is still 130."""
-    from concurrent.futures import Future
+    real = concurrent.futures.as_completed
 
-    from drive.tools import campaign
+    def first_then_ctrl_c(fs: object) -> Iterator[concurrent.futures.Future]:
+        yield next(real(fs))  # type: ignore[arg-type]
+        raise KeyboardInterrupt  # Ctrl-C while the second plant runs
 
-    row = {"plant": 0, "refused": None, "wall_s": 20.0,
-           "error_pct": {k: 0.5 * bar for k, bar in bench.BAR_PCT.items()}}
-
-    def run(*_: object, **__: object) -> dict:
-        first, second = Future(), Future()
-        first.set_result(row)
-
-        def done() -> Iterator[Future]:
-            yield first
-            raise KeyboardInterrupt  # Ctrl-C while the second plant runs
-
-        return campaign._collect({first: 0, second: 1}, 2, done(), None)
-
-    monkeypatch.setattr(bench, "run", run)
+    monkeypatch.setattr(bench, "commission_one", _first_plant_only)
+    monkeypatch.setattr(concurrent.futures, "as_completed", first_then_ctrl_c)
     assert main(["bench", "commission", "--plants", "2", "--json"]) == 130
     out = json.loads(capsys.readouterr().out)
     assert out["interrupted"] == "after 1 of 2 plants"

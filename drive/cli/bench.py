@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 from drive.cli import out_dir, seconds
@@ -158,18 +157,15 @@ def run_commission(args: argparse.Namespace) -> int:
     def progress(done: int, total: int) -> None:
         print(f"bench commission: {done}/{total} plants", file=sys.stderr, flush=True)
 
-    t0 = time.perf_counter()
     try:
         res = cb.run(args.plants, args.seed, workers=args.workers, scheduler=args.scheduler,
                      keep=args.keep, progress=progress, accuracy_phases=args.accuracy_phases,
                      ratio=tuple(args.ratio) if args.ratio else None)
     except KeyboardInterrupt as exc:  # the plants finished so far are reported, then 130/143
-        rows = getattr(exc, "partial_rows", None)
-        if rows:
-            res = cb.summarise(rows, args.seed, time.perf_counter() - t0)
-            res["interrupted"] = f"after {len(rows)} of {args.plants} plants"
-            print(json.dumps(jsonable(res), indent=2) if args.json else
-                  f"interrupted {res['interrupted']}\n" + cb.format_table(res), flush=True)
+        part = getattr(exc, "partial", None)
+        if part is not None:
+            print(json.dumps(jsonable(part), indent=2) if args.json else
+                  f"interrupted {part['interrupted']}\n" + cb.format_table(part), flush=True)
         raise
     print(json.dumps(jsonable(res), indent=2) if args.json else cb.format_table(res))
     return 0

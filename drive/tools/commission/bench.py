@@ -138,14 +138,22 @@ def run(n: int, seed: int, base: ControllerConfig | None = None, workers: int | 
             t["gearbox"]["fixed_ratio"] = r
             bases[k] = replace(base, {"model": {"ratio": r}})
     t0 = time.perf_counter()
-    if scheduler:
-        rows = _run_dask(draws, bases, scheduler, keep, progress, accuracy_phases)
-    else:
-        w = max(1, min(workers or os.cpu_count() or 1, n))
-        with process_pool(w) as pool:
-            futs = {pool.submit(commission_one, i, t, b, keep, accuracy_phases): i
-                    for i, (t, b) in enumerate(zip(draws, bases, strict=True))}
-            rows = _collect(futs, n, concurrent.futures.as_completed(futs), progress)
+    try:
+        if scheduler:
+            rows = _run_dask(draws, bases, scheduler, keep, progress, accuracy_phases)
+        else:
+            w = max(1, min(workers or os.cpu_count() or 1, n))
+            with process_pool(w) as pool:
+                futs = {pool.submit(commission_one, i, t, b, keep, accuracy_phases): i
+                        for i, (t, b) in enumerate(zip(draws, bases, strict=True))}
+                rows = _collect(futs, n, concurrent.futures.as_completed(futs), progress)
+    except KeyboardInterrupt as exc:  # the plants finished so far go with it, marked
+        done = getattr(exc, "partial_rows", [])
+        if done:
+            part = summarise(done, seed, time.perf_counter() - t0)
+            part["interrupted"] = f"after {len(done)} of {n} plants"
+            exc.partial = part  # type: ignore[attr-defined]
+        raise
     return summarise(rows, seed, time.perf_counter() - t0)
 
 
