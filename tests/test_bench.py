@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 
 import numpy as np
@@ -200,3 +201,29 @@ def test_the_scale_bound_accounts_for_a_k_t_or_gravity_mismatch(plant: dict | No
     r = bench.job(("push", "motor_only", "lpf_dob", plant, 0.0, True, {"lpf_dob": 0.6}))
     assert bound[0] <= r["scale_bound_pct"] <= bound[1]
     assert r["constant_torque_error_pct"] == pytest.approx(r["scale_bound_pct"], abs=0.3)
+
+
+def test_an_interrupted_benchmark_reports_the_observers_whose_runs_all_finished(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """Ctrl-C in flex_kf's runs, after lpf_dob's: lpf_dob's figures are those of a full run
+    of lpf_dob alone, flex_kf is not reported, no best is named, and the exit is 130."""
+    monkeypatch.setattr(bench, "_floor_job", lambda task: 1.0)  # floors are not the point
+    args = ("--short", "--phases", "1", "--draws", "1", "--workers", "1", "--json")
+    assert main(["bench", "accuracy", "--observers", "lpf_dob", *args]) == 0
+    alone = json.loads(capsys.readouterr().out)
+    real, calls = bench.job, []
+
+    def job(task: tuple) -> dict:
+        calls.append(task)
+        if task[2] == "flex_kf":
+            raise KeyboardInterrupt  # Ctrl-C in flex_kf's first run
+        return real(task)
+
+    monkeypatch.setattr(bench, "job", job)
+    argv = ["bench", "accuracy", "--observers", "lpf_dob,flex_kf", *args]
+    assert main(argv) == 130
+    part = json.loads(capsys.readouterr().out)
+    assert len(calls) == 11 and part["best"] == {}
+    assert part["interrupted"] == "after 10 of 40 runs: figures for lpf_dob (load_encoder); no best"
+    assert set(part["results"]["load_encoder"]) == {"lpf_dob"} and not part["results"]["motor_only"]
+    assert part["results"]["load_encoder"]["lpf_dob"] == alone["results"]["load_encoder"]["lpf_dob"]

@@ -381,3 +381,31 @@ def test_the_receive_path_never_raises(msgs) -> None:
     finally:
         ctl.shutdown()
         other.shutdown()
+
+
+def test_an_interrupted_fault_matrix_reports_the_cases_it_finished(
+        monkeypatch: pytest.MonkeyPatch, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Ctrl-C in the second case: the first case's row is printed and written to --out,
+    marked as interrupted with no verdict, and the exit is 130."""
+    from drive.tools.bench import faults
+
+    real, calls = faults.run_case, []
+
+    def run_case(kind: str, spec: str) -> dict:
+        calls.append(kind)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        return real(kind, spec)
+
+    monkeypatch.setattr(faults, "run_case", run_case)
+    argv = ["bench", "faults", "--short", "--no-cross", "--workers", "1", "--json",
+            "--out", str(tmp_path)]
+    assert main(argv) == 130
+    out = json.loads(capsys.readouterr().out)
+    n = sum(kind in faults.SHORT for kind, _ in faults.CASES)
+    assert out["interrupted"] == f"after 1 of {n} cases: no verdict"
+    assert out["passed"] is None and [r["type"] for r in out["faults"]] == ["drop"]
+    assert out["faults"][0]["detected"] and not out["faults"][0]["crashed"]
+    md = (tmp_path / "faults.md").read_text()
+    assert f"**Interrupted after 1 of {n} cases: no verdict.**" in md
+    assert "| drop |" in md and json.loads((tmp_path / "faults.json").read_text()) == out

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from drive import interrupt
 from drive.errors import BusError, Terminated, UsageError
@@ -46,6 +47,19 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+@contextlib.contextmanager
+def reported_if_interrupted(show: Callable[[Any], None]) -> Iterator[None]:
+    """Ctrl-C or SIGTERM in the block: ``show`` what the tool finished (the interrupt's
+    ``partial``, where the tool attached one), then the interrupt goes on (exit 130/143)."""
+    try:
+        yield
+    except KeyboardInterrupt as exc:
+        part = getattr(exc, "partial", None)
+        if part is not None:
+            show(part)
+        raise
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -13,7 +13,7 @@ import argparse
 import json
 from pathlib import Path
 
-from drive.cli import out_dir, seconds
+from drive.cli import out_dir, reported_if_interrupted, seconds
 from drive.errors import UsageError
 from drive.report import jsonable
 from hil.presets import ARM_PRESETS
@@ -130,19 +130,28 @@ def run_accuracy(args: argparse.Namespace) -> int:
                       if cls.has_load_encoder or not bench.SENSOR_SETS[s])
     if args.out is not None:  # before the run: a path that cannot be is no reason to lose it
         out_dir(args.out)
-    result = bench.benchmark(observers, short=args.short, phases=args.phases, draws=args.draws,
-                             seed=args.seed, workers=args.workers, sensor_sets=sets)
+    with reported_if_interrupted(lambda part: _print_accuracy(args, part, [])):
+        result = bench.benchmark(observers, short=args.short, phases=args.phases,
+                                 draws=args.draws, seed=args.seed, workers=args.workers,
+                                 sensor_sets=sets)
+    paths = bench.plot(args.out, observers) if args.out is not None else []
+    _print_accuracy(args, result, paths)
+    return 0
+
+
+def _print_accuracy(args: argparse.Namespace, result: dict, paths: list[Path]) -> None:
+    """The table or JSON, and bench.json under ``--out``."""
+    from drive.tools.bench import accuracy as bench
+
     data = jsonable(result)
     if args.out is not None:
-        paths = bench.plot(args.out, observers)
         (args.out / "bench.json").write_text(json.dumps(data, indent=2) + "\n")
     if args.json:
-        print(json.dumps(data, indent=2))
-    else:
-        print(bench.format_table(result))
-        if args.out is not None:
-            print(f"wrote {args.out}/bench.json and {', '.join(p.name for p in paths)}")
-    return 0
+        print(json.dumps(data, indent=2), flush=True)
+        return
+    print(bench.format_table(result), flush=True)
+    if args.out is not None:
+        print(f"wrote {args.out}/bench.json" + "".join(f", {p.name}" for p in paths))
 
 
 def run_commission(args: argparse.Namespace) -> int:
@@ -157,17 +166,16 @@ def run_commission(args: argparse.Namespace) -> int:
     def progress(done: int, total: int) -> None:
         print(f"bench commission: {done}/{total} plants", file=sys.stderr, flush=True)
 
-    try:
+    def show(res: dict) -> None:
+        head = f"interrupted {res['interrupted']}\n" if "interrupted" in res else ""
+        print(json.dumps(jsonable(res), indent=2) if args.json else head + cb.format_table(res),
+              flush=True)
+
+    with reported_if_interrupted(show):
         res = cb.run(args.plants, args.seed, workers=args.workers, scheduler=args.scheduler,
                      keep=args.keep, progress=progress, accuracy_phases=args.accuracy_phases,
                      ratio=tuple(args.ratio) if args.ratio else None)
-    except KeyboardInterrupt as exc:  # the plants finished so far are reported, then 130/143
-        part = getattr(exc, "partial", None)
-        if part is not None:
-            print(json.dumps(jsonable(part), indent=2) if args.json else
-                  f"interrupted {part['interrupted']}\n" + cb.format_table(part), flush=True)
-        raise
-    print(json.dumps(jsonable(res), indent=2) if args.json else cb.format_table(res))
+    show(res)
     return 0
 
 
@@ -224,22 +232,33 @@ def run_faults(args: argparse.Namespace) -> int:
         raise UsageError("--workers must be >= 1")
     if args.out is not None:
         out_dir(args.out)
-    result = faults.run_all(short=args.short, workers=args.workers, cross=not args.no_cross)
+    with reported_if_interrupted(lambda part: _print_faults(args, part)):
+        result = faults.run_all(short=args.short, workers=args.workers, cross=not args.no_cross)
+    _print_faults(args, result)
+    return 0 if result["passed"] else 1
+
+
+def _print_faults(args: argparse.Namespace, result: dict) -> None:
+    """The matrix as Markdown or JSON, and faults.json and faults.md under ``--out``."""
+    from drive.tools.bench import faults
+
     if args.out is not None:
         (args.out / "faults.json").write_text(json.dumps(jsonable(result), indent=2) + "\n")
         (args.out / "faults.md").write_text(faults.markdown(result))
-    if args.json:
-        print(json.dumps(jsonable(result), indent=2))
-    else:
-        print(faults.markdown(result))
-    return 0 if result["passed"] else 1
+    print(json.dumps(jsonable(result), indent=2) if args.json else faults.markdown(result),
+          flush=True)
 def run_fixedpoint(args: argparse.Namespace) -> int:
     from drive.tools.bench import fixedpoint
 
     if args.seeds < 1:
         raise UsageError("--seeds must be >= 1")
-    out = fixedpoint.run_all(args.seeds, args.short)
-    print(json.dumps(jsonable(out), indent=2) if args.json else fixedpoint.format_table(out))
+    def show(res: dict) -> None:
+        print(json.dumps(jsonable(res), indent=2) if args.json
+              else fixedpoint.format_table(res), flush=True)
+
+    with reported_if_interrupted(show):
+        out = fixedpoint.run_all(args.seeds, args.short)
+    show(out)
     return 0
 
 

@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from drive.cli import out_dir
+from drive.cli import out_dir, reported_if_interrupted
 from drive.cli.safety import add_action
 from drive.errors import UsageError
 from drive.tools.campaign import MONTE_CARLO, PHASES, build_cases, run_campaign
@@ -51,16 +51,14 @@ def main(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"\r{done}/{total} cases", end="", file=sys.stderr, flush=True)
 
-    try:
+    def interrupted(part: dict) -> None:
+        s = part["summary"]
+        print(json.dumps(part, indent=2) if args.json else
+              f"\ninterrupted {s['interrupted']}; {s['passed']}/{s['cases']} of them pass; "
+              f"report: {s.get('report')}", flush=True)
+
+    with reported_if_interrupted(interrupted):
         result = run_campaign(base, args.out, cases, args.workers, args.scheduler, progress)
-    except KeyboardInterrupt as exc:  # what ran is reported, then 130/143
-        part = getattr(exc, "partial", None)
-        if part is not None:
-            s = part["summary"]
-            print(json.dumps(part, indent=2) if args.json else
-                  f"\ninterrupted {s['interrupted']}; {s['passed']}/{s['cases']} of them pass; "
-                  f"report: {s.get('report')}", flush=True)
-        raise
     s = result["summary"]
     missed = [name for name, value in s["bars"].items() if value is False]
     if args.json:

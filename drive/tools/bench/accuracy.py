@@ -11,7 +11,6 @@ definitions are in ``docs/metrics.md``; the functions here are the reference for
 from __future__ import annotations
 
 import math
-import os
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ from drive.errors import UsageError
 from drive.report import headless_pyplot
 from drive.scenario import Scenario
 from drive.sim import run_signals
-from drive.tools.cluster import process_pool
+from drive.tools.cluster import fan_out
 from drive.tools.commission.floors import calibrate_floors
 from firmware_py.config import ControllerConfig
 from firmware_py.tomlconf import replace
@@ -418,18 +417,13 @@ def _metrics_of(runs: dict[str, dict[str, float]]) -> dict[str, float]:
             "push_position_error_pct": runs["push_type1"]["push_position_error_pct"]}
 
 
-def _pool_map(fn: Any, tasks: list[Any], workers: int) -> list[Any]:
-    if workers <= 1:
-        return [fn(t) for t in tasks]
-    with process_pool(workers) as pool:
-        return list(pool.map(fn, tasks, chunksize=1))
-
-
 def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
               phases: int = PHASES, draws: int = DRAWS, seed: int = SEED,
               sensor_sets: tuple[str, ...] = tuple(SENSOR_SETS),
               workers: int | None = None) -> dict[str, Any]:
-    """The benchmark's JSON object (see docs/metrics.md)."""
+    """The benchmark's JSON object (see docs/metrics.md). Interrupted (Ctrl-C, SIGTERM), the
+    KeyboardInterrupt carries as ``partial`` the same object over the observers whose runs
+    all finished, with no ``best``."""
     for o in observers:
         if o not in OBSERVERS:
             raise UsageError(f"unknown observer {o!r}; choose from {', '.join(OBSERVERS)}")
@@ -441,40 +435,80 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
         raise UsageError("--phases must be >= 1")
     if draws < 1:
         raise UsageError("--draws must be >= 1")
-    n = workers or os.cpu_count() or 1
     pairs = [(ss, o) for ss in sensor_sets for o in observers_for(ss, observers)]
-    fl = dict(zip(pairs, _pool_map(_floor_job, pairs, n), strict=True))
-    floors = {ss: {o: fl[(s2, o)] for s2, o in pairs if s2 == ss} for ss in sensor_sets}
     plants = mismatch.draws(draws, seed)
-    tasks: list[tuple[Any, ...]] = []
-    for ss, o in pairs:
-        f = floors[ss]
-        for name in ("free_move", "push", "push_type1"):
-            tasks.append((name, ss, o, None, 0.0, short, f))
-        for j in range(phases):
-            for name in ("free_hand", "device"):
-                tasks.append((name, ss, o, None, j / phases, short, f))
-        for k, d in enumerate(plants):
-            for name in ("free_move", "free_hand", "device", "push", "push_type1"):
-                tasks.append((name, ss, o, d, k / draws, short, f))
-    done = dict(zip([(t[0], t[1], t[2], id(t[3]), t[4]) for t in tasks],
-                    _pool_map(job, tasks, n), strict=True))
+    setup = {"plant": "nominal plant = the controller's nominal model; phases on it",
+             "phases": phases, "draws": draws, "seed": seed,
+             "mismatch": f"{draws} plants, hil.mismatch (Latin hypercube): +-10 % on "
+                         + ", ".join(p for p in mismatch.PARAMS if p != "backlash")
+                         + "; backlash x0.5 to x2; draw k at phase k/draws",
+             "truth": "HIL tau_d at 10 kHz (raw) and its mean over each 1 ms tick",
+             "estimate": "cmd tau_d_hat at 1 kHz",
+             "impact": f"link at {IMPACT_SPEED} m/s at {LEVER} m into hand_fingers",
+             "floors": "drive.tools.commission.floors: peak + 3 rms of |tau_d_hat| past the "
+                       "step's allowance on a free motion of the nominal plant, per sensor set",
+             "bar_value": "the worse of the worst phase and the median mismatch",
+             "short": short}
+    floors: dict[str, dict[str, float]] = {ss: {} for ss in sensor_sets}
+    done: dict[tuple[Any, ...], dict[str, float]] = {}
+    keys: list[tuple[Any, ...]] = []
+    n_runs = len(pairs) * (3 + 2 * phases + 5 * draws)
+    try:
+        fl = fan_out(_floor_job, [(p,) for p in pairs], workers)
+        for (ss, o), f in zip(pairs, fl, strict=True):
+            floors[ss][o] = f
+        tasks: list[tuple[Any, ...]] = []
+        for ss, o in pairs:
+            f = floors[ss]
+            for name in ("free_move", "push", "push_type1"):
+                tasks.append((name, ss, o, None, 0.0, short, f))
+            for j in range(phases):
+                for name in ("free_hand", "device"):
+                    tasks.append((name, ss, o, None, j / phases, short, f))
+            for k, d in enumerate(plants):
+                for name in ("free_move", "free_hand", "device", "push", "push_type1"):
+                    tasks.append((name, ss, o, d, k / draws, short, f))
+        keys = [(t[0], t[1], t[2], id(t[3]), t[4]) for t in tasks]
+        done = dict(zip(keys, fan_out(job, [(t,) for t in tasks], workers), strict=True))
+    except KeyboardInterrupt as exc:  # the observers whose runs all finished are reported
+        done = {k: r for k, r in zip(keys, getattr(exc, "partial_rows", []), strict=False)
+                if r is not None}
+        part = _aggregate(pairs, sensor_sets, done, plants, phases, draws, floors, setup)
+        ran = [f"{o} ({ss})" for ss, r in part["results"].items() for o in r]
+        part["interrupted"] = (f"after {len(done)} of {n_runs} runs: figures for "
+                               f"{', '.join(ran) or 'no observer'}; no best")
+        part["best"] = {}
+        exc.partial = part  # type: ignore[attr-defined]
+        raise
+    return _aggregate(pairs, sensor_sets, done, plants, phases, draws, floors, setup)
+
+
+def _aggregate(pairs: list[tuple[str, str]], sensor_sets: tuple[str, ...],
+               done: dict[tuple[Any, ...], dict[str, float]], plants: list[Any], phases: int,
+               draws: int, floors: dict[str, dict[str, float]],
+               setup: dict[str, Any]) -> dict[str, Any]:
+    """The benchmark's JSON object from the runs ``done``, over the pairs all of whose runs
+    are in it."""
     results: dict[str, dict[str, Any]] = {ss: {} for ss in sensor_sets}
     detail: dict[str, dict[str, Any]] = {ss: {} for ss in sensor_sets}
     for ss, o in pairs:
         def get(name: str, d: Any, ph: float, ss: str = ss, o: str = o) -> dict[str, float]:
             return done[(name, ss, o, id(d), ph)]
 
-        nominal = {nm: get(nm, None, 0.0) for nm in ("free_move", "push", "push_type1")}
-        per_phase = [_metrics_of({**nominal, "free_hand": get("free_hand", None, j / phases),
-                                  "device": get("device", None, j / phases)})
-                     for j in range(phases)]
-        per_draw = [_metrics_of({nm: get(nm, d, k / draws) for nm in
-                                 ("free_move", "free_hand", "device", "push", "push_type1")})
-                    for k, d in enumerate(plants)]
+        try:
+            nominal = {nm: get(nm, None, 0.0) for nm in ("free_move", "push", "push_type1")}
+            hand = [get("free_hand", None, j / phases) for j in range(phases)]
+            per_phase = [_metrics_of({**nominal, "free_hand": hand[j],
+                                      "device": get("device", None, j / phases)})
+                         for j in range(phases)]
+            per_draw = [_metrics_of({nm: get(nm, d, k / draws) for nm in
+                                     ("free_move", "free_hand", "device", "push",
+                                      "push_type1")})
+                        for k, d in enumerate(plants)]
+        except KeyError:  # a run of this pair did not finish (interrupted)
+            continue
         results[ss][o] = {key: summary(key, [m[key] for m in per_phase],
                                        [m[key] for m in per_draw]) for key in METRICS}
-        hand = [get("free_hand", None, j / phases) for j in range(phases)]
         false = false_triggers(
             [get(nm, d, ph) for nm, d, ph in [("free_move", None, 0.0), ("push", None, 0.0)]
              + [("free_move", d, k / draws) for k, d in enumerate(plants)]
@@ -494,20 +528,7 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
     best = {ss: pick_best(results[ss], bars_of(ss)) for ss in sensor_sets if results[ss]}
     return {"results": results, "best": best, "targets": dict(TARGETS),
             "our_bar": dict(OUR_BAR), "bars": {ss: bars_of(ss) for ss in sensor_sets},
-            "floors": floors, "detail": detail,
-            "setup": {"plant": "nominal plant = the controller's nominal model; phases on it",
-                      "phases": phases, "draws": draws, "seed": seed,
-                      "mismatch": f"{draws} plants, hil.mismatch (Latin hypercube): +-10 % on "
-                                  + ", ".join(p for p in mismatch.PARAMS if p != "backlash")
-                                  + "; backlash x0.5 to x2; draw k at phase k/draws",
-                      "truth": "HIL tau_d at 10 kHz (raw) and its mean over each 1 ms tick",
-                      "estimate": "cmd tau_d_hat at 1 kHz",
-                      "impact": f"link at {IMPACT_SPEED} m/s at {LEVER} m into hand_fingers",
-                      "floors": "drive.tools.commission.floors: peak + 3 rms of |tau_d_hat| "
-                                "past the step's allowance on a free motion of the nominal "
-                                "plant, per sensor set",
-                      "bar_value": "the worse of the worst phase and the median mismatch",
-                      "short": short}}
+            "floors": floors, "detail": detail, "setup": setup}
 
 
 def on_plant(draw: dict[str, Any] | None, base: ControllerConfig, phases: int = 4,
@@ -602,7 +623,11 @@ def format_table(result: dict[str, Any]) -> str:
     s = result["setup"]
     lines = [f"{s['phases']} contact phases on the nominal plant; {s['draws']} mismatched "
              "plants; cell = worst phase / median mismatch / worst mismatch"]
+    if "interrupted" in result:
+        lines.insert(0, f"INTERRUPTED {result['interrupted']}")
     for ss, res in result["results"].items():
+        if not res:
+            continue
         bar = result["bars"][ss]
         names = list(res)
         w = 30
@@ -626,7 +651,8 @@ def format_table(result: dict[str, Any]) -> str:
         det = result["detail"][ss]
         lines.append("false triggers: " + ", ".join(f"{n} {det[n]['false_triggers']}"
                                                     for n in names))
-        lines.append(f"best ({ss}): {result['best'][ss]}")
+        if ss in result["best"]:
+            lines.append(f"best ({ss}): {result['best'][ss]}")
     return "\n".join(lines)
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from drive.record import spilled_rows
-from drive.tools.cluster import process_pool
+from drive.tools.cluster import fan_out, finished
 
 START_S = 0.3
 CASES: tuple[tuple[str, str], ...] = (
@@ -178,16 +178,22 @@ def _crossprocess(ns, kind: str, seconds: float, at_s: float, rec: dict) -> dict
         ctl = subprocess.Popen(ns.cmd("run", *BUS, "--position", "20", "--duration",
                                       str(seconds), "--start-timeout", "20", "--out", str(out)),
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        _wait_until_stepping(out / "signals.csv", ctl, 120.0)
-        time.sleep(at_s)  # the fault at about at_s into the run
-        if kind == "kill_hil":
-            hil.send_signal(signal.SIGKILL)
-        elif kind == "kill_controller":
-            ctl.send_signal(signal.SIGKILL)
-        elif kind in ("flood", "foreign_datagram"):
-            _stranger(ns, kind)
-        _, ctl_err = ctl.communicate(timeout=60)
-        hil_err = hil.communicate(timeout=60)[1]
+        try:
+            _wait_until_stepping(out / "signals.csv", ctl, 120.0)
+            time.sleep(at_s)  # the fault at about at_s into the run
+            if kind == "kill_hil":
+                hil.send_signal(signal.SIGKILL)
+            elif kind == "kill_controller":
+                ctl.send_signal(signal.SIGKILL)
+            elif kind in ("flood", "foreign_datagram"):
+                _stranger(ns, kind)
+            _, ctl_err = ctl.communicate(timeout=60)
+            hil_err = hil.communicate(timeout=60)[1]
+        finally:  # interrupted or timed out: neither process outlives the case
+            for proc in (ctl, hil):
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.communicate()
         report = json.loads((out / "report.json").read_text()) if (
             out / "report.json").exists() else {}
         rows = (out / "signals.csv").read_text().count("\n") - 1 if (
@@ -255,11 +261,21 @@ CROSS = ("kill_hil", "kill_controller", "flood", "foreign_datagram")
 
 def run_all(short: bool = False, workers: int | None = None,
             cross: bool = True) -> dict[str, Any]:
+    """The matrix. Interrupted (Ctrl-C, SIGTERM), the KeyboardInterrupt carries as ``partial``
+    the cases finished so far, with no verdict."""
     cases = [c for c in CASES if not short or c[0] in SHORT]
-    with process_pool(workers) as pool:
-        results = list(pool.map(run_case, *zip(*cases, strict=True)))
-    if cross:
-        results += [crossprocess_case(k) for k in (CROSS[:2] if short else CROSS)]
+    kinds = (CROSS[:2] if short else CROSS) if cross else ()
+    results: list[dict[str, Any]] = []
+    try:
+        results = fan_out(run_case, cases, workers)
+        for k in kinds:
+            results.append(crossprocess_case(k))
+    except KeyboardInterrupt as exc:
+        done = results or finished(exc)
+        exc.partial = {"faults": done, "start_s": START_S, "passed": None,  # type: ignore
+                       "interrupted": f"after {len(done)} of {len(cases) + len(kinds)} "
+                                      "cases: no verdict"}
+        raise
     return {"faults": results, "start_s": START_S,
             "passed": all(_passes(r) for r in results if "skipped" not in r)}
 
@@ -280,7 +296,9 @@ def _passes(r: dict) -> bool:
 
 
 def markdown(result: dict[str, Any]) -> str:
-    lines = ["# Fault matrix", "", f"Faults start at {result['start_s']} s of the demo "
+    lines = ["# Fault matrix", "", *([f"**Interrupted {result['interrupted']}.**", ""]
+                                      if "interrupted" in result else []),
+             f"Faults start at {result['start_s']} s of the demo "
              "(mid-move) in-process; cross-process cases run in real time in a namespace.", "",
              "| type | setting | where | detected | detect ms | acted on | crashed | records "
              "| exit | safe state ms | fault | pass |",

@@ -149,22 +149,27 @@ def _setup(v: dict[str, Any], base: ControllerConfig, plant: PlantParams
 
 
 def shadow_sweep(seeds: int = 1, short: bool = False) -> list[dict[str, Any]]:
-    """Shadow runs of the demo and the accuracy scenarios for every variant."""
+    """Shadow runs of the demo and the accuracy scenarios for every variant; interrupted,
+    the rows finished go with the KeyboardInterrupt (``partial_rows``)."""
     scen = {"demo": demo(), **accuracy.scenarios(short)}
-    rows = []
-    for v in variants(seeds):
-        ss = "load_encoder" if v["load_encoder"] else "motor_only"
-        for name, sc in scen.items():
-            base = (accuracy.bench_config(v["observer"], ss) if name != "demo"
-                    else ControllerConfig())
-            plant = accuracy.bench_plant(ss) if name != "demo" else PlantParams()
-            cfg, p = _setup(v, base, plant)
-            r = shadow_run(p, cfg, sc)
-            rows.append({**v, "scenario": name, "ticks": r.ticks, "max_pct": r.max_pct,
-                         "rms_pct": r.rms_pct, "overflows": r.overflows,
-                         "saturations": r.saturations, "detect_tick_float": r.detect_float,
-                         "detect_tick_fixed": r.detect_fixed,
-                         "same_tick": r.detect_float == r.detect_fixed})
+    rows: list[dict[str, Any]] = []
+    try:
+        for v in variants(seeds):
+            ss = "load_encoder" if v["load_encoder"] else "motor_only"
+            for name, sc in scen.items():
+                base = (accuracy.bench_config(v["observer"], ss) if name != "demo"
+                        else ControllerConfig())
+                plant = accuracy.bench_plant(ss) if name != "demo" else PlantParams()
+                cfg, p = _setup(v, base, plant)
+                r = shadow_run(p, cfg, sc)
+                rows.append({**v, "scenario": name, "ticks": r.ticks, "max_pct": r.max_pct,
+                             "rms_pct": r.rms_pct, "overflows": r.overflows,
+                             "saturations": r.saturations, "detect_tick_float": r.detect_float,
+                             "detect_tick_fixed": r.detect_fixed,
+                             "same_tick": r.detect_float == r.detect_fixed})
+    except KeyboardInterrupt as exc:
+        exc.partial_rows = rows  # type: ignore[attr-defined]
+        raise
     return rows
 
 
@@ -194,26 +199,43 @@ def step_cost(n: int = 2000) -> dict[str, float]:
     return {"us_per_tick": (time.perf_counter() - t0) / n * 1e6}
 
 
+def _shadow_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The worst deviation, overflows, saturations and detection ticks over ``rows``."""
+    out: dict[str, Any] = {f"{k}_{s}": max((r[k][s] for r in rows), default=math.nan)
+                           for k in ("max_pct", "rms_pct") for s in SIGNALS}
+    return {**out, "overflows": sum(r["overflows"] for r in rows),
+            "saturations": sum(r["saturations"] for r in rows),
+            "same_tick_everywhere": all(r["same_tick"] for r in rows),
+            "runs": len(rows), "goal_pct": GOAL_PCT}
+
+
 def run_all(seeds: int = 1, short: bool = False) -> dict[str, Any]:
-    rows = shadow_sweep(seeds, short)
-    worst = {f"{k}_{s}": max(r[k][s] for r in rows) for k in ("max_pct", "rms_pct")
-             for s in SIGNALS}
-    summary = {**worst, "overflows": sum(r["overflows"] for r in rows),
-               "saturations": sum(r["saturations"] for r in rows),
-               "same_tick_everywhere": all(r["same_tick"] for r in rows),
-               "runs": len(rows)}
-    closed = closed_loop(short)
+    """The bench's JSON object. Interrupted (Ctrl-C, SIGTERM), the KeyboardInterrupt carries
+    as ``partial`` the shadow runs finished so far, with no closed-loop verdict."""
+    rows: list[dict[str, Any]] = []
+    setup = {"seeds": seeds, "short": short,
+             "shadow": "float step drives the plant; fixed step on the same inputs",
+             "closed_loop": "fixed step drives the plant (accuracy scenarios)"}
+    try:
+        rows = shadow_sweep(seeds, short)
+        closed = closed_loop(short)
+        fixed_step = step_cost()
+    except KeyboardInterrupt as exc:
+        rows = rows or getattr(exc, "partial_rows", [])
+        n = len(variants(seeds)) * (1 + len(accuracy.scenarios(short)))
+        exc.partial = {"summary": _shadow_summary(rows), "shadow": rows,  # type: ignore
+                       "full_scale": full_scale(ControllerConfig()), "setup": setup,
+                       "interrupted": f"after {len(rows)} of {n} shadow runs: no closed-loop "
+                                      "verdict"}
+        raise
+    summary = _shadow_summary(rows)
     # the fixed step meets every bar the float step meets
     summary["bars_met_fixed"] = all(v["fixed"]["meets_bar"][k] or not ok
                                     for per in closed.values() for v in per.values()
                                     for k, ok in v["float"]["meets_bar"].items())
-    summary["goal_pct"] = GOAL_PCT
     return {"summary": summary, "shadow": rows, "closed_loop": closed,
-            "fixed_step": step_cost(),
-            "full_scale": full_scale(ControllerConfig()),
-            "setup": {"seeds": seeds, "short": short,
-                      "shadow": "float step drives the plant; fixed step on the same inputs",
-                      "closed_loop": "fixed step drives the plant (accuracy scenarios)"}}
+            "fixed_step": fixed_step, "full_scale": full_scale(ControllerConfig()),
+            "setup": setup}
 
 
 def format_table(out: dict[str, Any]) -> str:
@@ -225,10 +247,12 @@ def format_table(out: dict[str, Any]) -> str:
              f"  tau_d_hat  max {s['max_pct_tau_d_hat']:.4f} %  rms "
              f"{s['rms_pct_tau_d_hat']:.4f} %   (goal <= {s['goal_pct']} %)",
              f"  overflows {s['overflows']}, saturations {s['saturations']}, detection on the "
-             f"same tick in every run: {'yes' if s['same_tick_everywhere'] else 'NO'}",
-             f"closed loop (accuracy scenarios, each step driving the nominal plant, worst of "
-             f"{CLOSED_PHASES} phases): the fixed step meets every bar the float step meets: "
-             f"{'yes' if s['bars_met_fixed'] else 'NO'}"]
+             f"same tick in every run: {'yes' if s['same_tick_everywhere'] else 'NO'}"]
+    if "interrupted" in out:
+        return "\n".join([f"INTERRUPTED {out['interrupted']}", *lines])
+    lines.append(f"closed loop (accuracy scenarios, each step driving the nominal plant, worst "
+                 f"of {CLOSED_PHASES} phases): the fixed step meets every bar the float step "
+                 f"meets: {'yes' if s['bars_met_fixed'] else 'NO'}")
     for ss, per in out["closed_loop"].items():
         for kind, res in per.items():
             for arith in ("float", "fixed"):

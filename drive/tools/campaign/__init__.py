@@ -9,14 +9,13 @@ run once). The report is Markdown with one PNG per case.
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import io
 import json
 import math
 import os
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +26,7 @@ from drive.errors import UsageError
 from drive.report import headless_pyplot
 from drive.scenario import Scenario
 from drive.sim import run_signals
-from drive.tools.cluster import connect, process_pool
+from drive.tools.cluster import Progress, collect, connect, fan_out, finished
 from drive.tools.commission.floors import calibrate_floors
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import ConfigError
@@ -318,9 +317,6 @@ def _plot(case: Case, rec: ForceRecord, sig: Any, out: dict[str, Any], closed: f
 
 # --- Execution -------------------------------------------------------------------------------
 
-Progress = Callable[[int, int], None]
-
-
 def run_key(case: Case, base: ControllerConfig) -> tuple[Any, ...]:
     """What a run depends on: the commanded speed only through min(commanded, live limit)
     (the shaper and the approach both cap it there), so two cases with the same key are the
@@ -344,8 +340,7 @@ def run_cases(cases: list[Case], base: ControllerConfig, workers: int | None = N
     try:
         rows = _run_unique(unique, base, workers, scheduler, png, progress)
     except KeyboardInterrupt as exc:  # the cases of the runs finished so far go with it
-        done = getattr(exc, "partial_rows", [])
-        exc.partial_rows = _labelled(cases, keys, {key_of[r["id"]]: r for r in done})
+        exc.partial_rows = _labelled(cases, keys, {key_of[r["id"]]: r for r in finished(exc)})
         raise
     return _labelled(cases, keys, dict(zip(first, rows, strict=True)))
 
@@ -370,39 +365,9 @@ def _run_unique(cases: list[Case], base: ControllerConfig, workers: int | None,
                 progress: Progress | None) -> list[dict[str, Any]]:
     if scheduler:
         return _run_dask(cases, base, scheduler, png, progress)
-    n = workers or os.cpu_count() or 1
-    if n < 1:
+    if workers is not None and workers < 1:
         raise UsageError("--workers must be >= 1")
-    if n == 1:
-        rows: list[dict[str, Any]] = []
-        try:
-            for i, c in enumerate(cases):
-                rows.append(run_case(c, base, png))
-                if progress:
-                    progress(i + 1, len(cases))
-        except KeyboardInterrupt as exc:  # as _collect does
-            exc.partial_rows = rows  # type: ignore[attr-defined]
-            raise
-        return rows
-    with process_pool(n) as pool:
-        futs = {pool.submit(run_case, c, base, png): i for i, c in enumerate(cases)}
-        return _collect(futs, len(cases), concurrent.futures.as_completed(futs), progress)
-
-
-def _collect(futs: dict[Any, int], n: int, done: Iterable[Any],
-             progress: Progress | None) -> list[dict[str, Any]]:
-    """The tasks' rows in submission order. On Ctrl-C or SIGTERM the rows finished so far go
-    with the KeyboardInterrupt (``partial_rows``), so that the caller can still report them."""
-    rows: list[dict[str, Any] | None] = [None] * n
-    try:
-        for k, fut in enumerate(done):
-            rows[futs[fut]] = fut.result()
-            if progress:
-                progress(k + 1, n)
-    except KeyboardInterrupt as exc:
-        exc.partial_rows = [r for r in rows if r is not None]  # type: ignore[attr-defined]
-        raise
-    return [r for r in rows if r is not None]
+    return fan_out(run_case, [(c, base, png) for c in cases], workers, progress)
 
 
 def _run_dask(cases: list[Case], base: ControllerConfig, address: str, png: bool,
@@ -411,7 +376,7 @@ def _run_dask(cases: list[Case], base: ControllerConfig, address: str, png: bool
     try:
         futs = {client.submit(run_case, c, base, png, pure=False): i for i, c in
                 enumerate(cases)}
-        return _collect(futs, len(cases), as_completed(list(futs)), progress)
+        return collect(futs, len(cases), as_completed(list(futs)), progress)
     finally:
         client.close()
 

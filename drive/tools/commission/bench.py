@@ -12,7 +12,6 @@ the seed), and each plant's base config states it (a ratio is known from the gea
 
 from __future__ import annotations
 
-import concurrent.futures
 import json
 import math
 import os
@@ -25,8 +24,7 @@ from typing import Any
 
 from drive.errors import UsageError
 from drive.report import jsonable
-from drive.tools.campaign import Progress, _collect
-from drive.tools.cluster import connect, process_pool
+from drive.tools.cluster import Progress, collect, connect, fan_out, finished
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import JointsenseError
 from firmware_py.tomlconf import replace
@@ -143,12 +141,11 @@ def run(n: int, seed: int, base: ControllerConfig | None = None, workers: int | 
             rows = _run_dask(draws, bases, scheduler, keep, progress, accuracy_phases)
         else:
             w = max(1, min(workers or os.cpu_count() or 1, n))
-            with process_pool(w) as pool:
-                futs = {pool.submit(commission_one, i, t, b, keep, accuracy_phases): i
-                        for i, (t, b) in enumerate(zip(draws, bases, strict=True))}
-                rows = _collect(futs, n, concurrent.futures.as_completed(futs), progress)
+            rows = fan_out(commission_one, [(i, t, b, keep, accuracy_phases) for i, (t, b)
+                                            in enumerate(zip(draws, bases, strict=True))],
+                           w, progress)
     except KeyboardInterrupt as exc:  # the plants finished so far go with it, marked
-        done = getattr(exc, "partial_rows", [])
+        done = finished(exc)
         if done:
             part = summarise(done, seed, time.perf_counter() - t0)
             part["interrupted"] = f"after {len(done)} of {n} plants"
@@ -165,7 +162,7 @@ def _run_dask(draws: list[dict[str, Any]], bases: list[ControllerConfig], addres
         futs = {client.submit(commission_one, i, t, b, keep, accuracy_phases,
                               pure=False): i
                 for i, (t, b) in enumerate(zip(draws, bases, strict=True))}
-        return _collect(futs, len(draws), as_completed(list(futs)), progress)
+        return collect(futs, len(draws), as_completed(list(futs)), progress)
     finally:
         client.close()
 
