@@ -188,12 +188,16 @@ class PairBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self._is_shutdown:
             raise can.CanOperationError("Cannot operate on a closed bus")
-        self._outbox.put(can.Message(
-            timestamp=time.time(), arbitration_id=msg.arbitration_id,
-            is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-            is_error_frame=msg.is_error_frame, channel=self._channel, dlc=msg.dlc,
-            data=msg.data, is_fd=msg.is_fd, is_rx=True, bitrate_switch=msg.bitrate_switch,
-            error_state_indicator=msg.error_state_indicator))
+        self._outbox.put(can.Message(  # positional: Message's own order, for speed
+            time.time(), msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
+            msg.is_error_frame, self._channel, msg.dlc, msg.data, msg.is_fd, True,
+            msg.bitrate_switch, msg.error_state_indicator))
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """``BusABC.recv``; with no filter set, without its per-frame debug log call."""
+        if self._filters:
+            return super().recv(timeout)
+        return self._recv_internal(timeout)[0]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         try:

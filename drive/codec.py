@@ -138,3 +138,20 @@ def compile_message(msg: Message) -> Codec:
     f = _generate(msg)
     return Codec(msg, names, True, f["encode_values"], f["decode_values"], f["encode"],
                  f["decode"])
+
+
+def compile_saturating(msg: Message, encode_values: Callable[..., bytes]
+                       ) -> Callable[[dict[str, Any]], bytes]:
+    """An encoder of ``msg`` from a dict that first clamps every value with a DBC range to
+    that range (a NaN passes, for ``encode_values`` to refuse), generated once."""
+    env: dict[str, Any] = {"encode_values": encode_values}
+    src = ["def encode(signals):"]
+    for k, sig in enumerate(msg.signals):
+        src.append(f"    v{k} = signals[{sig.name!r}]")
+        if sig.minimum is not None and sig.maximum is not None:
+            env[f"lo{k}"], env[f"hi{k}"] = sig.minimum, sig.maximum  # exact: a 64-bit field
+            src.append(f"    v{k} = lo{k} if v{k} < lo{k} else hi{k} if v{k} > hi{k} else v{k}")
+    src.append("    return encode_values(" + ", ".join(f"v{k}" for k in
+                                                  range(len(msg.signals))) + ")")
+    exec(compile("\n".join(src), f"<saturating {msg.name}>", "exec"), env)
+    return env["encode"]

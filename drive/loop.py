@@ -16,13 +16,13 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import can
 import cantools
-from cantools.database.can import Message
 
 from drive import interrupt
 from drive.client import DriveClient
@@ -30,7 +30,7 @@ from drive.errors import BusError, ConfigError, ProtocolError
 from drive.guard import FeedbackGuard, GuardState
 from drive.profiles import for_profile
 from drive.protocol import codec, database, truth_ids
-from drive.record import ARM_COLS, ARM_TRUTH_COLS, BusRecorder, SignalRecorder
+from drive.record import ARM_COLS, ARM_TRUTH_COLS, TRUTH_COLS, BusRecorder, SignalRecorder
 from drive.schedule import WARMUP_TICKS
 from firmware_py.config import ControllerConfig, SystemConfig
 from firmware_py.step import FAULT, Command, Feedback, JointGroup, Setpoint
@@ -69,6 +69,37 @@ class FaultRecord:
     t: float
     reason: str
     axis: str = ""  # the axis it came from ("" when the loop has one axis)
+
+
+# the recorder's truth column of each HIL truth signal (HilTruth, HilTruthState)
+TRUTH_SIGNALS = {"ExternalTorque": "true_tau_d", "ExternalTorquePeak": "true_tau_d_peak",
+                 "ContactForce": "true_contact_force", "ContactActive": "true_contact",
+                 "LoadAngle": "true_load_angle", "MotorTorque": "true_motor_torque"}
+
+
+@dataclass(frozen=True)
+class TruthFrame:
+    """How the loop reads one HIL truth frame: its length and decoder, where its tick, contact
+    force and load angle are among the decoded values, and which recorder columns
+    (``TRUTH_COLS`` indices, ``cols``) its other values (``signals``) fill."""
+
+    length: int
+    decode_values: Callable[[bytes], tuple]
+    tick: int
+    force: int | None
+    load_angle: int | None
+    signals: tuple[int, ...]
+    cols: tuple[int, ...]
+
+    @classmethod
+    def of(cls, name: str) -> TruthFrame:
+        msg = database().get_message_by_name(name)
+        names = [s.name for s in msg.signals]
+        sig = [i for i, n in enumerate(names) if n in TRUTH_SIGNALS]
+        return cls(msg.length, codec(msg).decode_values, names.index("Tick"),
+                   names.index("ContactForce") if "ContactForce" in names else None,
+                   names.index("LoadAngle") if "LoadAngle" in names else None, tuple(sig),
+                   tuple(TRUTH_COLS.index(TRUTH_SIGNALS[names[i]]) for i in sig))
 
 
 class Axis:
@@ -158,8 +189,8 @@ class ControlLoop:
         # frame ID -> the axes that decode it: one, or several of a profile whose drives share
         # a reply ID and name themselves in the payload (MIT)
         self._rx: dict[int, tuple[Axis, ...]] = {}
-        self._truth: dict[int, tuple[Axis, Message]] = {}
-        self._truth_queue: list[tuple[tuple[Axis, Message], can.Message]] = []
+        self._truth: dict[int, tuple[Axis, TruthFrame]] = {}
+        self._truth_queue: list[tuple[tuple[Axis, TruthFrame], can.Message]] = []
         tx: set[int] = set()
         for a in self.axes:
             shared = {fid for fid in a.client.rx_ids & set(self._rx)
@@ -172,7 +203,7 @@ class ControlLoop:
             for fid in a.client.rx_ids:
                 self._rx[fid] = (*self._rx.get(fid, ()), a)
             tx |= a.client.tx_ids
-            self._truth.update({fid: (a, database().get_message_by_name(name))
+            self._truth.update({fid: (a, TruthFrame.of(name))
                                 for name, fid in a.truth_ids.items()})
         self._tx = frozenset(tx)
         first = self.axes[0]
@@ -401,21 +432,24 @@ class ControlLoop:
             self._truth_frame(*hit, msg)
         self._truth_queue.clear()
 
-    def _truth_frame(self, a: Axis, truth: Message, msg: can.Message) -> None:
-        if len(msg.data) == truth.length:
-            sig = codec(truth).decode(bytes(msg.data))
-            st = a.stats
-            if truth.name == "HilTruth":
-                force = float(sig["ContactForce"])
-                st.peak_contact_force = max(st.peak_contact_force, force)
-                self.stats.peak_contact_force = max(self.stats.peak_contact_force, force)
-            else:
-                st.true_load_angle = float(sig["LoadAngle"])
-                if a is self.axes[0]:
-                    self.stats.true_load_angle = st.true_load_angle
-            if self.signals is not None:
-                self.signals.truth(int(sig["Tick"]), _truth_columns(truth.name, sig),
-                                   self._axis_index(a))
+    def _truth_frame(self, a: Axis, truth: TruthFrame, msg: can.Message) -> None:
+        if len(msg.data) != truth.length:
+            return
+        values = truth.decode_values(bytes(msg.data))
+        st = a.stats
+        if truth.force is not None:
+            force = values[truth.force]
+            if force > st.peak_contact_force:
+                st.peak_contact_force = force
+            if force > self.stats.peak_contact_force:
+                self.stats.peak_contact_force = force
+        else:
+            st.true_load_angle = values[truth.load_angle]
+            if a is self.axes[0]:
+                self.stats.true_load_angle = st.true_load_angle
+        if self.signals is not None:
+            self.signals.truth(values[truth.tick], truth.cols,
+                               [values[i] for i in truth.signals], self._axis_index(a))
 
     def _axis_index(self, a: Axis) -> int:
         return 0 if self.n == 1 else self.axes.index(a)
@@ -555,12 +589,3 @@ def arm_values(x: Any, sp: Any) -> tuple[float, ...]:
     """The arm's own signals of a tick, in ``ARM_COLS`` order."""
     return (sp.x, sp.y, *x.p, *x.p_ref, *x.f_hat, x.sigma_min, float(x.dls_active))
 
-
-def _truth_columns(name: str, sig: dict) -> dict[str, float]:
-    if name == "HilTruth":
-        return {"true_tau_d": float(sig["ExternalTorque"]),
-                "true_tau_d_peak": float(sig["ExternalTorquePeak"]),
-                "true_contact_force": float(sig["ContactForce"]),
-                "true_contact": float(sig["ContactActive"])}
-    return {"true_load_angle": float(sig["LoadAngle"]),
-            "true_motor_torque": float(sig["MotorTorque"])}

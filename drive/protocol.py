@@ -16,7 +16,7 @@ from typing import Any
 import cantools
 from cantools.database.can import Database, Message
 
-from drive.codec import Codec, compile_message
+from drive.codec import Codec, compile_message, compile_saturating
 from drive.errors import ProtocolError
 
 DBC_NODE = 1
@@ -187,18 +187,7 @@ def codec(msg: Message) -> Codec:
 def saturating_encoder(msg: Message) -> Callable[[dict[str, Any]], bytes]:
     """A hot-path encoder of ``msg`` that clamps every value to its DBC range (measurements
     saturate like a real sensor instead of wrapping or failing)."""
-    ranges = tuple((s.name, float(s.minimum), float(s.maximum)) for s in msg.signals
-                   if s.minimum is not None and s.maximum is not None)
-
-    fast = codec(msg).encode
-
-    def encode(signals: dict[str, Any]) -> bytes:
-        for sig, lo, hi in ranges:
-            v = signals[sig]
-            signals[sig] = lo if v < lo else hi if v > hi else v
-        return fast(signals)
-
-    return encode
+    return compile_saturating(msg, codec(msg).encode_values)
 
 
 def frame_bits(dlc: int) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import operator
 import struct
 from array import array
 from collections.abc import Iterator, Sequence
@@ -38,6 +39,7 @@ ARM_TRUTH_COLS = ("true_fx", "true_fy")
 INT_COLUMNS = frozenset(("tick", "drive_fault", "cmd_mode", "cmd_collision",
                          "cmd_speed_limited", "cmd_saturated", "cmd_reaction", "cmd_fault",
                          "dls_active"))
+_FEEDBACK_OF, _COMMAND_OF = operator.attrgetter(*FEEDBACK_COLS), operator.attrgetter(*COMMAND_COLS)
 _EOL = "\r\n"  # the csv module's line ending, as the file always had
 BLOCK_VALUES = 50 * len(COLUMNS)  # values spilled per block: 50 rows of one axis
 FORMAT_ROWS = 2000  # rows read back and formatted at a time on close
@@ -120,8 +122,8 @@ class SignalRecorder:
         buf.append(t)
         for j, fb in enumerate(fbs):
             buf.append(sps[j].position if sps is not None else math.nan)
-            buf.extend([getattr(fb, c) for c in FEEDBACK_COLS])
-            buf.extend([getattr(cmds[j], c) for c in COMMAND_COLS])
+            buf.extend(_FEEDBACK_OF(fb))
+            buf.extend(_COMMAND_OF(cmds[j]))
             buf.extend(self._no_truth)
         if extra is not None:
             buf.extend(extra)
@@ -129,24 +131,24 @@ class SignalRecorder:
         self._buffered += 1
         self._pending_tick = tick8 = tick & 0xFF
         if self._early:  # truth of this tick that came before its row (an axis before the last)
-            for t8, values, axis in self._early:
+            for t8, cols, values, axis in self._early:
                 if t8 == tick8:
-                    self._attach(values, axis)
+                    self._attach(cols, values, axis)
             self._early.clear()
 
-    def truth(self, tick8: int, values: dict[str, float], axis: int = 0) -> None:
-        """Attach HIL truth (decoded HilTruth / HilTruthState signals of ``axis``) to the
-        staged row, or to the next row when it is that row's truth."""
+    def truth(self, tick8: int, cols: tuple[int, ...], values: Sequence[float],
+              axis: int = 0) -> None:
+        """Attach HIL truth of ``axis`` (``values`` of the ``TRUTH_COLS`` indexed by ``cols``)
+        to the staged row, or to the next row when it is that row's truth."""
         if not self._buffered or tick8 != self._pending_tick:
-            self._early.append((tick8, values, axis))
+            self._early.append((tick8, cols, values, axis))
             return
-        self._attach(values, axis)
+        self._attach(cols, values, axis)
 
-    def _attach(self, values: dict[str, float], axis: int) -> None:
-        base = len(self._buf) - self._n + self._truth_at[axis]
-        for i, name in enumerate(TRUTH_COLS):
-            if name in values:
-                self._buf[base + i] = values[name]
+    def _attach(self, cols: tuple[int, ...], values: Sequence[float], axis: int) -> None:
+        buf, base = self._buf, len(self._buf) - self._n + self._truth_at[axis]
+        for i, v in zip(cols, values, strict=True):
+            buf[base + i] = v
 
     def extra_truth(self, values: dict[str, float]) -> None:
         """Attach the runner's truth of the staged row (the ``extra_truth`` columns)."""
@@ -183,9 +185,11 @@ class SignalRecorder:
                     buf.fromfile(spill, FORMAT_ROWS * n)
                 if not buf:
                     break
-                cols = [[str(int(v)) for v in buf[i::n]] if i in ints
-                        else [repr(v) if v == v else "" for v in buf[i::n]] for i in range(n)]
-                self._f.write(_EOL.join(map(",".join, zip(*cols, strict=True))) + _EOL)
+                cols = [list(map(str, map(int, buf[i::n]))) if i in ints
+                        else list(map(repr, buf[i::n])) for i in range(n)]
+                # a NaN is an empty field ("nan" is no other float's repr, nor in one)
+                self._f.write(_EOL.join(map(",".join, zip(*cols, strict=True)))
+                              .replace("nan", "") + _EOL)
         self._f.close()
         self._spill_path.unlink()
 

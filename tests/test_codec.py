@@ -132,3 +132,30 @@ def test_big_endian_signals_are_packed_like_cantools() -> None:
         data = msg.encode(v, strict=False)
         assert all(_same(codec.decode(data)[k], x) for k, x in
                    msg.decode(data, decode_choices=False).items())
+
+
+@pytest.mark.parametrize("msg", [m for _, m in MESSAGES if m.signals
+                                 and not (m.is_multiplexed() or m.is_container)], ids=[
+    f"{dbc}:{m.name}" for dbc, m in MESSAGES if m.signals
+    and not (m.is_multiplexed() or m.is_container)])
+@settings(max_examples=50, deadline=None)
+@given(data=st.data())
+def test_the_saturating_encoder_is_cantools_on_the_values_clamped_to_the_dbc_range(
+        msg, data) -> None:
+    """Values up to twice their range's span beyond it: the frame is cantools' own of the
+    value clamped to [minimum, maximum]."""
+    from drive.protocol import saturating_encoder
+
+    values, clamped = {}, {}
+    for sig in msg.signals:
+        lo, hi = sig.minimum, sig.maximum
+        if lo is None or hi is None:
+            v = sig.scale * _raw(sig, data.draw) + sig.offset
+            values[sig.name] = clamped[sig.name] = v
+            continue
+        span = float(hi - lo) or 1.0
+        v = data.draw(st.floats(float(lo) - 2 * span, float(hi) + 2 * span))
+        values[sig.name], clamped[sig.name] = v, min(max(v, lo), hi)
+    got = _outcome(saturating_encoder(msg), dict(values))
+    want = _outcome(lambda v: msg.encode(v, strict=False), clamped)
+    assert got == want

@@ -10,6 +10,8 @@ import time
 import can
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drive.bus import virtual_pair
 from drive.cli import main
@@ -490,3 +492,31 @@ def test_clear_fault_clears_latched_bits_in_any_state(plant, buses) -> None:
     assert hil.status.faults & 0x2
     hil.handle(_control(3))
     assert hil.status.faults == 0 and hil.status.state == 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(values=st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=4, max_size=4))
+def test_the_csv_keeps_every_float_exactly_and_a_missing_value_empty(tmp_path_factory,
+                                                                     values) -> None:
+    """A recorded float reads back bit for bit; NaN (and a truth that never came) is an
+    empty field; integer columns are integers."""
+    from drive.record import COLUMNS, TRUTH_COLS, SignalRecorder
+    from firmware_py.step import Command, Feedback, Setpoint
+
+    path = tmp_path_factory.mktemp("rec") / "signals.csv"
+    rec = SignalRecorder(path)
+    fb = Feedback(motor_angle=values[0], motor_speed=values[1], drive_fault=1)
+    cmd = Command(iq_ref=values[2], collision=True)
+    rec.tick(7, 0.007, [fb], [Setpoint(position=values[3])], [cmd])
+    rec.truth(7, (TRUTH_COLS.index("true_tau_d"),), [values[0]])
+    rec.close()
+    header, row = (line.split(",") for line in path.read_text().splitlines())
+    got = dict(zip(header, row, strict=True))
+    assert header == list(COLUMNS) and got["tick"] == "7" and got["drive_fault"] == "1"
+    assert got["cmd_collision"] == "1" and got["true_load_angle"] == ""
+    for name, v in [("motor_angle", values[0]), ("motor_speed", values[1]),
+                    ("cmd_iq_ref", values[2]), ("sp_position", values[3]),
+                    ("true_tau_d", values[0])]:
+        assert got[name] == ("" if math.isnan(v) else repr(v)), name
+        if not math.isnan(v):
+            assert float(got[name]) == v
