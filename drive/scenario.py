@@ -8,11 +8,21 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from drive.errors import UsageError
 from firmware_py.arm import fk
 from firmware_py.controllers.opspace import CartesianSetpoint
 from firmware_py.step import Setpoint
 from firmware_py.tomlconf import replace
 from hil.params import PlantParams
+
+MAX_PHASES = 64  # contact phases over one loop tick that a sweep (--phases) may ask for
+
+
+def check_phases(phases: int, flag: str = "--phases", least: int = 1) -> int:
+    """``phases`` when it is a count of contact phases a sweep takes, else a UsageError."""
+    if not least <= phases <= MAX_PHASES:
+        raise UsageError(f"{flag} must be in {least}..{MAX_PHASES}")
+    return phases
 
 
 @dataclass(frozen=True)

@@ -91,7 +91,11 @@ def test_the_plots_are_drawn_here_when_the_worker_is_gone(plant, cfg, tmp_path) 
                                   ["bench", "loop", "--seconds", "0"],
                                   ["bench", "loop", "--rate", "0"],
                                   ["bench", "loop", "--repeats", "0"],
-                                  ["bench", "fixedpoint", "--seeds", "0"]])
+                                  ["bench", "fixedpoint", "--seeds", "0"],
+                                  ["bench", "accuracy", "--phases", "0"],
+                                  ["bench", "accuracy", "--phases", "65"],
+                                  ["bench", "commission", "--accuracy-phases", "100000"],
+                                  ["safety", "campaign", "--phases", "1000000"]])
 def test_bench_flags_out_of_range_are_one_line_errors(argv, capsys) -> None:
     from drive.cli import main
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from drive.cli import out_dir, reported_if_interrupted, seconds
 from drive.errors import UsageError
 from drive.report import jsonable
+from drive.scenario import check_phases
 from hil.presets import ARM_PRESETS
 
 
@@ -159,8 +160,7 @@ def run_commission(args: argparse.Namespace) -> int:
 
     if args.plants < 1 or (args.workers is not None and args.workers < 1):
         raise UsageError("--plants and --workers must be >= 1")
-    if args.accuracy_phases < 0:
-        raise UsageError("--accuracy-phases must be >= 0")
+    check_phases(args.accuracy_phases, "--accuracy-phases", least=0)
     import sys
 
     def progress(done: int, total: int) -> None:
@@ -182,8 +182,7 @@ def run_commission(args: argparse.Namespace) -> int:
 def run_arm_accuracy(args: argparse.Namespace) -> int:
     from drive.tools.bench import arm_accuracy
 
-    if not 1 <= args.phases <= 64:
-        raise UsageError("--phases must be in 1..64")
+    check_phases(args.phases)
     result = arm_accuracy.benchmark(args.preset, args.phases)
     print(json.dumps(jsonable(result), indent=2) if args.json
           else arm_accuracy.format_table(result))

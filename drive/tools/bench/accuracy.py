@@ -20,7 +20,7 @@ import numpy as np
 
 from drive.errors import UsageError
 from drive.report import headless_pyplot
-from drive.scenario import Scenario
+from drive.scenario import Scenario, check_phases
 from drive.sim import run_signals
 from drive.tools.cluster import fan_out
 from drive.tools.commission.floors import calibrate_floors
@@ -431,8 +431,7 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
         split_set(ss)
     if not observers or not sensor_sets:
         raise UsageError("no observer to benchmark")
-    if phases < 1:
-        raise UsageError("--phases must be >= 1")
+    check_phases(phases)
     if draws < 1:
         raise UsageError("--draws must be >= 1")
     pairs = [(ss, o) for ss in sensor_sets for o in observers_for(ss, observers)]

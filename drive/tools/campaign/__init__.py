@@ -24,7 +24,7 @@ import numpy as np
 
 from drive.errors import UsageError
 from drive.report import headless_pyplot
-from drive.scenario import Scenario
+from drive.scenario import Scenario, check_phases
 from drive.sim import run_signals
 from drive.tools.cluster import Progress, collect, connect, fan_out, finished
 from drive.tools.commission.floors import calibrate_floors
@@ -127,8 +127,7 @@ def build_cases(base: ControllerConfig, regions: Iterable[str] | None = None,
     (``hil.mismatch``, seeded), draw k at phase (k - 1) / monte_carlo."""
     if monte_carlo < 0:
         raise UsageError("--monte-carlo must be >= 0")
-    if phases < 1:
-        raise UsageError("--phases must be >= 1")
+    check_phases(phases)
     regions = list(regions) if regions is not None else permitted_regions()
     observers = list(observers) if observers is not None else available_observers(base)
     for obs in observers:
