@@ -202,3 +202,10 @@ def test_a_single_joints_plant_given_to_an_arm_says_so(tmp_path) -> None:
     plant.write_text(_run("hil", "--print-plant").stdout)
     done = _run("hil", "-i", "virtual", "--arm", "--plant", str(plant))
     assert done.returncode == 2 and "a single joint's plant (it has 'motor')" in done.stderr
+
+
+def test_version_is_the_installed_packages() -> None:
+    from importlib.metadata import version
+
+    done = _run("--version")
+    assert done.returncode == 0 and done.stdout.strip() == f"jointsense {version('jointsense')}"

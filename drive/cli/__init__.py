@@ -62,6 +62,16 @@ def reported_if_interrupted(show: Callable[[Any], None]) -> Iterator[None]:
         raise
 
 
+def _version() -> str:
+    """The installed package's version ("unknown" when run from a bare source tree)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jointsense")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every subcommand registered."""
     import importlib
@@ -70,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="jointsense",
         description="Torque-sensorless, human-safe control of a high-ratio actuator over CAN.",
     )
+    parser.add_argument("--version", action="version", version=f"jointsense {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in SUBCOMMANDS:
         importlib.import_module(f"drive.cli.{name}").register(sub)

@@ -1,6 +1,8 @@
 """``jointsense bench accuracy``: observer accuracy against the thesis's table 1.1 targets;
 ``jointsense bench step``: time and memory of the hot paths; ``jointsense bench faults``: the
-fault matrix; ``jointsense bench commission``: identification error over randomly drawn plants.
+fault matrix; ``jointsense bench commission``: identification error over randomly drawn plants;
+``jointsense bench loop``: loop speed and real-time timing; ``jointsense bench fixedpoint``: the
+fixed-point step against the float step.
 
 Runs lockstep HIL scenarios per observer and sensor set (free move, free-hand impact and
 collision-test device impact at K contact phases, static push, type-1 push) on the nominal
@@ -21,8 +23,9 @@ from hil.presets import ARM_PRESETS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("bench", help="benchmarks (observer accuracy, step timing)",
-                                   description=__doc__)
+    parser = subparsers.add_parser(
+        "bench", help="benchmarks (accuracy, commissioning, faults, step, loop, fixed point)",
+        description=__doc__)
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     acc = actions.add_parser("accuracy", help="estimation accuracy vs thesis table 1.1",
                              description=__doc__)
