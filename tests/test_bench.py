@@ -131,9 +131,10 @@ def test_phase_sweep_moves_the_contact_within_a_tick(reduced: dict) -> None:
 def test_cli_rejects_unknown_observer(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "accuracy", "--observers", "nope"]) == 2
     assert "unknown" in capsys.readouterr().err
-    for bad in (["--phases", "0"], ["--draws", "0"], ["--workers", "0"]):
+    for bad, why in ((["--phases", "0"], "must be in 1..64"), (["--draws", "0"], "must be >= 1"),
+                     (["--workers", "0"], "must be >= 1")):
         assert main(["bench", "accuracy", *bad]) == 2
-        assert "must be >= 1" in capsys.readouterr().err
+        assert why in capsys.readouterr().err
 
 
 def test_a_spike_within_a_tick_is_seen_by_samples_as_by_its_split() -> None:
