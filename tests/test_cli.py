@@ -209,3 +209,15 @@ def test_version_is_the_installed_packages() -> None:
 
     done = _run("--version")
     assert done.returncode == 0 and done.stdout.strip() == f"jointsense {version('jointsense')}"
+
+
+def test_progress_off_a_terminal_is_a_line_at_every_tenth(capsys) -> None:
+    from drive.cli import progress
+
+    show = progress("bench accuracy: runs")
+    for k in range(1, 24):
+        show(k, 23)
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert captured.out == "" and len(lines) == 10 and lines[-1] == "bench accuracy: runs: 23/23"
+    assert all(line.startswith("bench accuracy: runs: ") for line in lines)

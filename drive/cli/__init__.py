@@ -62,6 +62,21 @@ def reported_if_interrupted(show: Callable[[Any], None]) -> Iterator[None]:
         raise
 
 
+def progress(what: str) -> Callable[[int, int], None]:
+    """A fan-out's progress on stderr (stdout stays the result), ``what: k/n``: rewritten in
+    place on a terminal, else a line at every tenth of the way."""
+    tty = sys.stderr.isatty()
+
+    def show(done: int, total: int) -> None:
+        if tty:
+            print(f"\r{what}: {done}/{total}", end="\n" if done >= total else "",
+                  file=sys.stderr, flush=True)
+        elif done * 10 // total != (done - 1) * 10 // total or done == total:
+            print(f"{what}: {done}/{total}", file=sys.stderr, flush=True)
+
+    return show
+
+
 def _version() -> str:
     """The installed package's version ("unknown" when run from a bare source tree)."""
     from importlib.metadata import PackageNotFoundError, version

@@ -15,7 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
-from drive.cli import out_dir, reported_if_interrupted, seconds
+from drive.cli import out_dir, progress, reported_if_interrupted, seconds
 from drive.errors import UsageError
 from drive.report import jsonable
 from drive.scenario import check_phases
@@ -137,7 +137,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
     with reported_if_interrupted(lambda part: _print_accuracy(args, part, [])):
         result = bench.benchmark(observers, short=args.short, phases=args.phases,
                                  draws=args.draws, seed=args.seed, workers=args.workers,
-                                 sensor_sets=sets)
+                                 sensor_sets=sets, progress=progress("bench accuracy: runs"))
     paths = bench.plot(args.out, observers) if args.out is not None else []
     _print_accuracy(args, result, paths)
     return 0
@@ -164,11 +164,6 @@ def run_commission(args: argparse.Namespace) -> int:
     if args.plants < 1 or (args.workers is not None and args.workers < 1):
         raise UsageError("--plants and --workers must be >= 1")
     check_phases(args.accuracy_phases, "--accuracy-phases", least=0)
-    import sys
-
-    def progress(done: int, total: int) -> None:
-        print(f"bench commission: {done}/{total} plants", file=sys.stderr, flush=True)
-
     def show(res: dict) -> None:
         head = f"interrupted {res['interrupted']}\n" if "interrupted" in res else ""
         print(json.dumps(jsonable(res), indent=2) if args.json else head + cb.format_table(res),
@@ -176,7 +171,8 @@ def run_commission(args: argparse.Namespace) -> int:
 
     with reported_if_interrupted(show):
         res = cb.run(args.plants, args.seed, workers=args.workers, scheduler=args.scheduler,
-                     keep=args.keep, progress=progress, accuracy_phases=args.accuracy_phases,
+                     keep=args.keep, progress=progress("bench commission: plants"),
+                     accuracy_phases=args.accuracy_phases,
                      ratio=tuple(args.ratio) if args.ratio else None)
     show(res)
     return 0
@@ -235,7 +231,8 @@ def run_faults(args: argparse.Namespace) -> int:
     if args.out is not None:
         out_dir(args.out)
     with reported_if_interrupted(lambda part: _print_faults(args, part)):
-        result = faults.run_all(short=args.short, workers=args.workers, cross=not args.no_cross)
+        result = faults.run_all(short=args.short, workers=args.workers, cross=not args.no_cross,
+                                progress=progress("bench faults: cases"))
     _print_faults(args, result)
     return 0 if result["passed"] else 1
 

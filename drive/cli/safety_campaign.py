@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from drive.cli import out_dir, reported_if_interrupted
+from drive.cli import out_dir, progress, reported_if_interrupted
 from drive.cli.safety import add_action
 from drive.errors import UsageError
 from drive.tools.campaign import MONTE_CARLO, PHASES, build_cases, run_campaign
@@ -47,10 +47,6 @@ def main(args: argparse.Namespace) -> int:
     cases = build_cases(base, regions=args.region, observers=args.observer,
                         monte_carlo=args.monte_carlo, seed=args.seed, phases=args.phases)
 
-    def progress(done: int, total: int) -> None:
-        if not args.json:
-            print(f"\r{done}/{total} cases", end="", file=sys.stderr, flush=True)
-
     def interrupted(part: dict) -> None:
         s = part["summary"]
         print(json.dumps(part, indent=2) if args.json else
@@ -58,13 +54,13 @@ def main(args: argparse.Namespace) -> int:
               f"report: {s.get('report')}", flush=True)
 
     with reported_if_interrupted(interrupted):
-        result = run_campaign(base, args.out, cases, args.workers, args.scheduler, progress)
+        result = run_campaign(base, args.out, cases, args.workers, args.scheduler,
+                              progress("safety campaign: cases"))
     s = result["summary"]
     missed = [name for name, value in s["bars"].items() if value is False]
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        print(file=sys.stderr)
         print(f"{s['passed']}/{s['cases']} cases pass, {s['wall_s']:.1f} s wall on "
               f"{s['workers']}")
         for name, value in s["bars"].items():

@@ -22,7 +22,7 @@ from drive.errors import UsageError
 from drive.report import headless_pyplot
 from drive.scenario import Scenario, check_phases
 from drive.sim import run_signals
-from drive.tools.cluster import fan_out
+from drive.tools.cluster import Progress, fan_out
 from drive.tools.commission.floors import calibrate_floors
 from firmware_py.config import ControllerConfig
 from firmware_py.tomlconf import replace
@@ -420,8 +420,10 @@ def _metrics_of(runs: dict[str, dict[str, float]]) -> dict[str, float]:
 def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
               phases: int = PHASES, draws: int = DRAWS, seed: int = SEED,
               sensor_sets: tuple[str, ...] = tuple(SENSOR_SETS),
-              workers: int | None = None) -> dict[str, Any]:
-    """The benchmark's JSON object (see docs/metrics.md). Interrupted (Ctrl-C, SIGTERM), the
+              workers: int | None = None,
+              progress: Progress | None = None) -> dict[str, Any]:
+    """The benchmark's JSON object (see docs/metrics.md); ``progress`` is told of the runs
+    (after the floors). Interrupted (Ctrl-C, SIGTERM), the
     KeyboardInterrupt carries as ``partial`` the same object over the observers whose runs
     all finished, with no ``best``."""
     for o in observers:
@@ -468,7 +470,8 @@ def benchmark(observers: tuple[str, ...] = OBSERVERS, short: bool = False,
                 for name in ("free_move", "free_hand", "device", "push", "push_type1"):
                     tasks.append((name, ss, o, d, k / draws, short, f))
         keys = [(t[0], t[1], t[2], id(t[3]), t[4]) for t in tasks]
-        done = dict(zip(keys, fan_out(job, [(t,) for t in tasks], workers), strict=True))
+        done = dict(zip(keys, fan_out(job, [(t,) for t in tasks], workers, progress),
+                        strict=True))
     except KeyboardInterrupt as exc:  # the observers whose runs all finished are reported
         done = {k: r for k, r in zip(keys, getattr(exc, "partial_rows", []), strict=False)
                 if r is not None}

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from drive.record import spilled_rows
-from drive.tools.cluster import fan_out, finished
+from drive.tools.cluster import Progress, fan_out, finished
 
 START_S = 0.3
 CASES: tuple[tuple[str, str], ...] = (
@@ -259,15 +259,15 @@ def _last_json(text: str) -> dict:
 CROSS = ("kill_hil", "kill_controller", "flood", "foreign_datagram")
 
 
-def run_all(short: bool = False, workers: int | None = None,
-            cross: bool = True) -> dict[str, Any]:
-    """The matrix. Interrupted (Ctrl-C, SIGTERM), the KeyboardInterrupt carries as ``partial``
-    the cases finished so far, with no verdict."""
+def run_all(short: bool = False, workers: int | None = None, cross: bool = True,
+            progress: Progress | None = None) -> dict[str, Any]:
+    """The matrix (``progress``: told of the in-process cases). Interrupted (Ctrl-C,
+    SIGTERM), the KeyboardInterrupt carries as ``partial`` the cases finished, no verdict."""
     cases = [c for c in CASES if not short or c[0] in SHORT]
     kinds = (CROSS[:2] if short else CROSS) if cross else ()
     results: list[dict[str, Any]] = []
     try:
-        results = fan_out(run_case, cases, workers)
+        results = fan_out(run_case, cases, workers, progress)
         for k in kinds:
             results.append(crossprocess_case(k))
     except KeyboardInterrupt as exc:
