@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -122,6 +123,30 @@ def test_bench_loop_json_has_the_issue_keys_and_says_why_it_skips(monkeypatch) -
         assert 1.95 * load["1000"] < load["2000"] <= 2.0 * load["1000"]
     text = loop.format_table(out)
     assert "real time 1000 Hz: skipped (needs root for a network namespace)" in text
+
+
+def test_an_interrupted_bench_loop_prints_the_sections_it_finished(monkeypatch, capsys) -> None:
+    """Ctrl-C in the lockstep runs: the step and plant figures are printed, marked as
+    interrupted, and the exit is 130."""
+    from drive.cli import main
+    from drive.tools.bench import loop
+
+    dist = {"median": 1.0, "p99": 2.0, "max": 3.0, "n": 1}
+    monkeypatch.setattr(loop, "step_timing", lambda: {"none": dist})
+    monkeypatch.setattr(loop, "plant_timing", lambda: {"sticking": {**dist, "moving_pct": 0.0}})
+    monkeypatch.setattr(loop, "overhead", lambda tmp: dist)
+
+    def ctrl_c(n: int) -> dict:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop, "rtf_in_process", ctrl_c)
+    assert main(["bench", "loop", "--json"]) == 130
+    out = json.loads(capsys.readouterr().out)
+    assert out["interrupted"] == "after step_us, plant_us, overhead_us"
+    assert out["overhead_us"]["p99"] == 2.0 and "lockstep_rtf" not in out
+    assert main(["bench", "loop"]) == 130
+    text = capsys.readouterr().out
+    assert text.startswith("INTERRUPTED after step_us") and "loop overhead" in text
 
 
 def test_report_carries_the_late_tick_statistics(plant, cfg, capsys) -> None:

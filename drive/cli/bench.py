@@ -271,6 +271,11 @@ def run_loop(args: argparse.Namespace) -> int:
         raise UsageError("--repeats must be >= 1")
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         raise UsageError("--rt-priority must be in 1..99")
-    out = loop.run_all(args.seconds, args.rate, args.repeats, args.rt_priority)
-    print(json.dumps(jsonable(out), indent=2) if args.json else loop.format_table(out))
+    def show(res: dict) -> None:
+        print(json.dumps(jsonable(res), indent=2) if args.json else loop.format_table(res),
+              flush=True)
+
+    with reported_if_interrupted(show):
+        out = loop.run_all(args.seconds, args.rate, args.repeats, args.rt_priority)
+    show(out)
     return 0

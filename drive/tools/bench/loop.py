@@ -229,50 +229,67 @@ def _why(run: subprocess.CompletedProcess) -> str:
 
 def run_all(seconds: float = 60.0, rate_hz: int | None = None, repeats: int = 3,
             rt_priority: int | None = None) -> dict[str, Any]:
-    out: dict[str, Any] = {"step_us": step_timing(), "plant_us": plant_timing()}
-    with tempfile.TemporaryDirectory(prefix="jointsense-bench-loop-") as d:
-        tmp = Path(d)
-        out["overhead_us"] = overhead(tmp)
-        inp = rtf_in_process(repeats)
-        out["lockstep_rtf"] = {"in_process": inp["demo"],
-                               "campaign_case_in_process": inp["campaign_case"],
-                               "campaign_case": inp["campaign_case_id"],
-                               "cross_process": None, "repeats": repeats}
-        rates = (1000, 2000) if rate_hz is None else (rate_hz,)
-        out["realtime"] = {str(r): None for r in rates}
-        why = netns_unavailable()
-        out["skipped"] = why
-        if why is None:
-            with Namespace() as ns:
-                out["lockstep_rtf"]["cross_process"] = rtf_cross_process(ns, repeats, tmp)
-                for r in rates:
-                    out["realtime"][str(r)] = realtime(ns, r, seconds, tmp, rt_priority)
-    loads = {r: profile_bus_load(r) for r in (1000, 2000)}
-    out["bus_load"] = {name: {str(r): loads[r][name]["total_pct"] for r in loads}
-                       for name in loads[1000]}
+    """Every figure of the bench. Interrupted (Ctrl-C, SIGTERM), the KeyboardInterrupt carries
+    as ``partial`` the sections finished so far."""
+    out: dict[str, Any] = {}
+    try:
+        out["step_us"] = step_timing()
+        out["plant_us"] = plant_timing()
+        with tempfile.TemporaryDirectory(prefix="jointsense-bench-loop-") as d:
+            tmp = Path(d)
+            out["overhead_us"] = overhead(tmp)
+            inp = rtf_in_process(repeats)
+            out["lockstep_rtf"] = {"in_process": inp["demo"],
+                                   "campaign_case_in_process": inp["campaign_case"],
+                                   "campaign_case": inp["campaign_case_id"],
+                                   "cross_process": None, "repeats": repeats}
+            rates = (1000, 2000) if rate_hz is None else (rate_hz,)
+            out["realtime"] = {str(r): None for r in rates}
+            why = netns_unavailable()
+            out["skipped"] = why
+            if why is None:
+                with Namespace() as ns:
+                    out["lockstep_rtf"]["cross_process"] = rtf_cross_process(ns, repeats, tmp)
+                    for r in rates:
+                        out["realtime"][str(r)] = realtime(ns, r, seconds, tmp, rt_priority)
+        loads = {r: profile_bus_load(r) for r in (1000, 2000)}
+        out["bus_load"] = {name: {str(r): loads[r][name]["total_pct"] for r in loads}
+                           for name in loads[1000]}
+    except KeyboardInterrupt as exc:
+        done = [k for k in ("step_us", "plant_us", "overhead_us", "lockstep_rtf") if k in out]
+        done += [f"real time {k} Hz" for k, v in out.get("realtime", {}).items() if v]
+        out["interrupted"] = f"after {', '.join(done) or 'no section'}"
+        exc.partial = out  # type: ignore[attr-defined]
+        raise
     return out
 
 
 def format_table(out: dict[str, Any]) -> str:
+    """The bench's table; an interrupted bench's sections so far."""
     f = lambda v, s=".1f": "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) \
         else format(v, s)  # noqa: E731
-    lines = [f"{'per tick (us)':<34}{'median':>9}{'p99':>9}{'max':>9}"]
-    for kind, d in out["step_us"].items():
+    lines = [f"INTERRUPTED {out['interrupted']}"] if "interrupted" in out else []
+    lines.append(f"{'per tick (us)':<34}{'median':>9}{'p99':>9}{'max':>9}")
+    for kind, d in out.get("step_us", {}).items():
         lines.append(f"  step, observer {kind:<18}{d['median']:>9.1f}{d['p99']:>9.1f}"
                      f"{d['max']:>9.1f}")
-    for branch, d in out["plant_us"].items():
+    for branch, d in out.get("plant_us", {}).items():
         lines.append(f"  plant, {branch:<10} ({d['moving_pct']:3.0f} % moving) "
                      f"{d['median']:>6.1f}{d['p99']:>9.1f}{d['max']:>9.1f}")
-    o = out["overhead_us"]
-    lines.append(f"  loop overhead (feedback->set point){o['median']:>7.1f}{o['p99']:>9.1f}"
-                 f"{o['max']:>9.1f}")
-    r = out["lockstep_rtf"]
-    lines.append(f"lockstep real-time factor (median of {r['repeats']}): demo in-process "
-                 f"{f(r['in_process'])}, across processes {f(r['cross_process'])}; campaign "
-                 f"case {r['campaign_case']} in-process {f(r['campaign_case_in_process'])}")
-    for rate, d in out["realtime"].items():
+    if "overhead_us" in out:
+        o = out["overhead_us"]
+        lines.append(f"  loop overhead (feedback->set point){o['median']:>7.1f}"
+                     f"{o['p99']:>9.1f}{o['max']:>9.1f}")
+    if "lockstep_rtf" in out:
+        r = out["lockstep_rtf"]
+        lines.append(f"lockstep real-time factor (median of {r['repeats']}): demo in-process "
+                     f"{f(r['in_process'])}, across processes {f(r['cross_process'])}; "
+                     f"campaign case {r['campaign_case']} in-process "
+                     f"{f(r['campaign_case_in_process'])}")
+    for rate, d in out.get("realtime", {}).items():
         if d is None:
-            lines.append(f"real time {rate} Hz: skipped ({out['skipped']})")
+            lines.append(f"real time {rate} Hz: "
+                         + (f"skipped ({out['skipped']})" if out.get("skipped") else "not run"))
         elif "error" in d:
             lines.append(f"real time {rate} Hz: failed: {d['error']}")
         else:
@@ -280,7 +297,7 @@ def format_table(out: dict[str, Any]) -> str:
                          f"{d['on_time_pct']:.3f} %, missed {d['missed']}, HIL tick lateness "
                          f"p50 {d['late_p50_us']:.0f} p99 {d['late_p99_us']:.0f} max "
                          f"{d['late_max_us']:.0f} us, watchdog trips {d['watchdog_trips']}")
-    for prof, d in out["bus_load"].items():
+    for prof, d in out.get("bus_load", {}).items():
         lines.append(f"bus load {prof} at 1 Mbit/s: " + ", ".join(
             f"{v:.1f} % at {k} Hz" for k, v in d.items()))
     return "\n".join(lines)
