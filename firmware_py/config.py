@@ -260,6 +260,9 @@ class Safety:
     payload: float = 0.0  # kg
     speed_limit: bool = True
     speed_margin: float = 0.85  # the live limit is this fraction of the closed-form limit
+    # the same where a body part can be pinned and the stall channel is off (no load encoder,
+    # collision.stall_fraction = 0, or the fixed-point step): a clamp is detected later
+    speed_margin_without_stall: float = 0.75
     clamping: bool = False  # the regions can be pinned against a fixed surface (mu = m_R)
     human_zeta: float = 0.4  # damping ratio of the human body model (seed 000 section 3.2)
 
@@ -271,6 +274,8 @@ class Safety:
                 "(0, 10000] cm^2")
         require(0 <= self.payload <= 1000.0, "safety.payload must be in 0..1000 kg")
         require(0 < self.speed_margin <= 1, "safety.speed_margin must be in (0, 1]")
+        require(0 < self.speed_margin_without_stall <= 1,
+                "safety.speed_margin_without_stall must be in (0, 1]")
         require(0 <= self.human_zeta < 5, "safety.human_zeta must be in [0, 5)")
 
 

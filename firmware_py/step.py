@@ -32,7 +32,7 @@ from firmware_py.modes import (
 from firmware_py.observers import ObserverInput, make_observer, resolved_kind
 from firmware_py.observers.backlash import BacklashTorque
 from firmware_py.observers.phase_current import PhaseCurrentTorque
-from firmware_py.safety import live_speed_limit
+from firmware_py.safety import live_speed_limit, stall_channel
 
 INF = math.inf
 TAPER_S = 0.02  # s, time constant of the approach to the speed limit
@@ -163,8 +163,7 @@ class Controller:
         self.use_load_encoder = cfg.loop.use_load_encoder
         # where a body part can be pinned, a link stalled against its moving reference is a
         # collision too (load encoder only): it shows a clamp within a tick of contact
-        stall = cfg.collision.stall_fraction if cfg.safety.clamping else 0.0
-        self.stall_fraction = stall if self.use_load_encoder else 0.0
+        self.stall_fraction = cfg.collision.stall_fraction if stall_channel(cfg) else 0.0
         self._inp = ObserverInput()  # scratch, fully overwritten every tick before use
         # the law is chosen once here: None is the sensorless impedance law below
         self.torque_loop = make_torque_loop(cfg)

@@ -24,7 +24,13 @@ from drive.tools import campaign
 from drive.tools.cluster import process_pool
 from firmware_py.config import ControllerConfig
 from firmware_py.iso15066 import LinkGeometry, body_region, effective_mass, region_limits
-from firmware_py.safety import clamp_speed_limit, clamping_config, live_limits, live_speed_limit
+from firmware_py.safety import (
+    clamp_speed_limit,
+    clamping_config,
+    live_limits,
+    live_speed_limit,
+    stall_channel,
+)
 from firmware_py.step import Controller
 from firmware_py.tomlconf import replace
 from hil.instrument import CollisionTestDevice, ForceRecord, force_record, judge
@@ -252,10 +258,12 @@ def _abdomen_clamp(base: ControllerConfig, region: str = "abdomen") -> dict:
 
 def test_stall_detection_keeps_the_abdomen_clamp_margin() -> None:
     """Clamping the softest device with the rigid lpf_dob: its 20 Hz Q needs about 7 ms to
-    detect and leaves under 10 % margin after detection; the stall channel of a clamping
-    workspace detects within two ticks and keeps >= 10 %."""
+    detect and, at the speed margin of a joint with the stall channel, leaves under 10 %
+    margin after detection; the stall channel of a clamping workspace detects within two
+    ticks and keeps >= 10 %."""
     base = ControllerConfig()
-    off = _abdomen_clamp(replace(base, {"collision": {"stall_fraction": 0.0}}))
+    off = _abdomen_clamp(replace(base, {"collision": {"stall_fraction": 0.0},
+                                        "safety": {"speed_margin_without_stall": 0.85}}))
     on = _abdomen_clamp(base)
     assert off["detect_s"] > 0.005 and off["margins_pct"]["after_detect"] < 10.0
     assert 0.0 < on["detect_s"] <= 0.002 and not on["false_trigger"]
@@ -263,6 +271,35 @@ def test_stall_detection_keeps_the_abdomen_clamp_margin() -> None:
     # a stall is seen before the estimate rises: the retract still goes away from the body
     chest = _abdomen_clamp(base, "chest")
     assert chest["passed"] and campaign.force_margin(chest) >= 10.0
+
+
+@pytest.mark.parametrize("change", [{"loop": {"use_load_encoder": False}},
+                                    {"collision": {"stall_fraction": 0.0}},
+                                    {"loop": {"arithmetic": "fixed"}}])
+def test_a_clamp_without_the_stall_channel_is_approached_slower(change: dict) -> None:
+    """No load encoder (an ODrive-like joint), the stall channel off, or the fixed-point step
+    (which has none): a clamp is detected later, so the live limit of a clamping workspace
+    takes safety.speed_margin_without_stall; a free workspace keeps safety.speed_margin."""
+    clamp = clamping_config(ControllerConfig())
+    assert stall_channel(clamp)
+    without = replace(clamp, change)
+    assert not stall_channel(without)
+    s = clamp.safety
+    assert live_speed_limit(without) == pytest.approx(
+        live_speed_limit(clamp) * s.speed_margin_without_stall / s.speed_margin)
+    free = replace(ControllerConfig(), change)
+    assert live_speed_limit(free) == pytest.approx(live_speed_limit(ControllerConfig()))
+
+
+def test_a_motor_encoder_only_joint_keeps_the_abdomen_clamp_margin() -> None:
+    """Without the load encoder there is no stall channel and lpf_dob detects the abdomen
+    clamp after about 7 ms: at the 0.85 speed margin that leaves under 10 % after detection
+    (5.4 % measured), at the default 0.75 for such a joint at least 10 %."""
+    base = replace(ControllerConfig(), {"loop": {"use_load_encoder": False}})
+    fast = _abdomen_clamp(replace(base, {"safety": {"speed_margin_without_stall": 0.85}}))
+    slow = _abdomen_clamp(base)
+    assert fast["detect_s"] > 0.005 and fast["margins_pct"]["after_detect"] < 10.0
+    assert slow["passed"] and slow["margins_pct"]["after_detect"] >= 10.0
 
 
 def test_stall_detection_stays_quiet_in_free_motion() -> None:
@@ -388,12 +425,13 @@ def test_an_interrupted_pool_stops_its_workers_and_starts_no_more_tasks() -> Non
 
 def test_a_campaign_that_misses_a_bar_exits_1(tmp_path, capsys) -> None:
     """Every case may hold the ISO limit and the campaign still fail: without the stall
-    channel, lpf_dob leaves the abdomen clamp under the 10 % margin. That is exit 1 with the
-    bar named; the default configuration passes with exit 0."""
+    channel and at its speed margin, lpf_dob leaves the abdomen clamp under the 10 % margin.
+    That is exit 1 with the bar named; the default configuration passes with exit 0."""
     argv = ["safety", "campaign", "--region", "abdomen", "--observer", "lpf_dob",
             "--monte-carlo", "0", "--phases", "1", "--workers", "1"]
     cfg = tmp_path / "nostall.toml"
-    cfg.write_text("[collision]\nstall_fraction = 0.0\n")
+    cfg.write_text("[collision]\nstall_fraction = 0.0\n\n[safety]\n"
+                   "speed_margin_without_stall = 0.85\n")
     assert _cli([*argv, "--out", str(tmp_path / "a"), "--config", str(cfg)], capsys) == 1
     err = capsys.readouterr().err
     assert "FAILED: 0 of 4 cases fail; bars missed: nominal_margin_ge_10pct" in err

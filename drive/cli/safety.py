@@ -18,6 +18,7 @@ from firmware_py.iso15066 import (
     effective_mass,
     region_limits,
 )
+from firmware_py.safety import clamping_config, speed_margin
 from firmware_py.tomlconf import replace
 
 _actions: argparse._SubParsersAction | None = None
@@ -88,6 +89,7 @@ def run_limits(args: argparse.Namespace) -> int:
     geom = LinkGeometry.from_config(cfg)
     mass = effective_mass(geom)
     zeta, clamped = cfg.safety.human_zeta, args.clamped
+    margin = speed_margin(clamping_config(cfg) if clamped else cfg)
     if args.region is not None:
         rows = {args.region: region_limits(body_region(args.region), geom, zeta, clamped)}
     else:
@@ -95,7 +97,7 @@ def run_limits(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({
             "inputs": {**geom.as_dict(), "human_zeta": zeta, "clamped": clamped,
-                       "speed_margin": cfg.safety.speed_margin},
+                       "speed_margin": margin},
             "effective_mass": mass.as_dict(),
             "regions": {name: lim.as_dict() for name, lim in rows.items()},
         }, indent=2))
@@ -110,6 +112,7 @@ def run_limits(args: argparse.Namespace) -> int:
     print(_table(rows, geom))
     print("(F) force, (p) pressure limit binds in eq. 3.1; (d) the damped contact's peak "
           "binds: v_allowed = v_rel_max / peak x")
-    print(f"w_link = v_allowed / r; the controller shapes at {cfg.safety.speed_margin:g} x "
-          "w_link (safety.speed_margin)")
+    which = "safety.speed_margin" if margin == cfg.safety.speed_margin else \
+        "safety.speed_margin_without_stall: clamped, no stall channel"
+    print(f"w_link = v_allowed / r; the controller shapes at {margin:g} x w_link ({which})")
     return 0
