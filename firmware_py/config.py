@@ -261,7 +261,7 @@ class Safety:
     speed_limit: bool = True
     speed_margin: float = 0.85  # the live limit is this fraction of the closed-form limit
     # the same where a body part can be pinned and the stall channel is off (no load encoder,
-    # collision.stall_fraction = 0, or the fixed-point step): a clamp is detected later
+    # or collision.stall_fraction = 0): a clamp is detected later
     speed_margin_without_stall: float = 0.75
     clamping: bool = False  # the regions can be pinned against a fixed surface (mu = m_R)
     human_zeta: float = 0.4  # damping ratio of the human body model (seed 000 section 3.2)

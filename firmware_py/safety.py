@@ -11,8 +11,8 @@ from firmware_py.iso15066 import body_region, link_speed_limit
 
 def stall_channel(cfg: ControllerConfig) -> bool:
     """Whether the step flags a stalled link as a collision: where a body part can be pinned,
-    with the load encoder, ``collision.stall_fraction`` > 0, on the float step."""
-    return (cfg.safety.clamping and cfg.loop.use_load_encoder and cfg.loop.arithmetic == "float"
+    with the load encoder and ``collision.stall_fraction`` > 0."""
+    return (cfg.safety.clamping and cfg.loop.use_load_encoder
             and cfg.collision.stall_fraction > 0.0)
 
 

@@ -274,12 +274,11 @@ def test_stall_detection_keeps_the_abdomen_clamp_margin() -> None:
 
 
 @pytest.mark.parametrize("change", [{"loop": {"use_load_encoder": False}},
-                                    {"collision": {"stall_fraction": 0.0}},
-                                    {"loop": {"arithmetic": "fixed"}}])
+                                    {"collision": {"stall_fraction": 0.0}}])
 def test_a_clamp_without_the_stall_channel_is_approached_slower(change: dict) -> None:
-    """No load encoder (an ODrive-like joint), the stall channel off, or the fixed-point step
-    (which has none): a clamp is detected later, so the live limit of a clamping workspace
-    takes safety.speed_margin_without_stall; a free workspace keeps safety.speed_margin."""
+    """No load encoder (an ODrive-like joint) or the stall channel off: a clamp is detected
+    later, so the live limit of a clamping workspace takes safety.speed_margin_without_stall;
+    a free workspace keeps safety.speed_margin."""
     clamp = clamping_config(ControllerConfig())
     assert stall_channel(clamp)
     without = replace(clamp, change)
@@ -289,6 +288,17 @@ def test_a_clamp_without_the_stall_channel_is_approached_slower(change: dict) ->
         live_speed_limit(clamp) * s.speed_margin_without_stall / s.speed_margin)
     free = replace(ControllerConfig(), change)
     assert live_speed_limit(free) == pytest.approx(live_speed_limit(ControllerConfig()))
+
+
+def test_the_fixed_point_step_detects_a_clamp_by_its_stall_on_the_float_steps_tick() -> None:
+    """The integer twin has the stall channel too: the abdomen clamp with lpf_dob is flagged
+    within two ticks, on the float step's tick, and keeps >= 10 % after detection."""
+    base = ControllerConfig()
+    fixed = replace(base, {"loop": {"arithmetic": "fixed"}})
+    assert stall_channel(clamping_config(fixed))
+    f, i = _abdomen_clamp(base), _abdomen_clamp(fixed)
+    assert 0.0 < i["detect_s"] <= 0.002 and i["detect_s"] == pytest.approx(f["detect_s"])
+    assert i["passed"] and i["margins_pct"]["after_detect"] >= 10.0
 
 
 def test_a_motor_encoder_only_joint_keeps_the_abdomen_clamp_margin() -> None:

@@ -50,6 +50,7 @@ from firmware_py.modes import (
 from firmware_py.observers import resolved_kind
 from firmware_py.step import (
     RETRACT,
+    STALL_MIN_SPEED,
     TAPER_S,
     TURN_TICKS,
     Command,
@@ -120,6 +121,8 @@ class FixedState:
     fault: int = 0
     acc_hold: int = 0  # ACC_L
     enabled_ticks: int = 0
+    theta_l_prev: int = 0  # ANG_L, the last tick's (stall detection)
+    theta_l_prev_valid: bool = False
     obs: Any = None
     obs_ready: bool = False
 
@@ -185,6 +188,8 @@ class FixedCore:
         self.dead_zone = word(c.dead_zone, SPD_M)
         self.inv_dead_zone = gain(c.inv_dead_zone, SPD_M.frac, UNIT.frac)
         self.stiction_link = word(c.stiction_link, TQ_L)
+        self.stall_fraction = word(c.stall_fraction, UNIT)  # 0: no stall channel
+        self.stall_min = word(STALL_MIN_SPEED, SPD_L)
         self.acc_decay = word(c.acc_decay, UNIT)
         self.fault_speed = word(1.5 * c.speed_limit, SPD_L)
         self.supervisor_speed = word(c.supervisor_speed, SPD_L)
@@ -256,21 +261,32 @@ class FixedCore:
             covered = 0 if over <= 0 else ONE if over >= self.dead_zone else \
                 alu.mulg(self.inv_dead_zone, over)
             thr = alu.add(thr, alu.mul(self.stiction_link, ONE - covered, UNIT.frac))
+        stalled = False
+        v = x.ref_vel  # the link moves at less than (1 - fraction) of its reference speed:
+        if self.stall_fraction and x.theta_l_prev_valid and (v > self.stall_min or
+                                                              v < -self.stall_min):
+            d = alu.mulg(self.dt_pos, v)  # (v - w_L) sign(v) > f |v|, times the tick
+            lag = alu.sub(d, alu.sub(theta_l, x.theta_l_prev))
+            stalled = (lag if v > 0 else -lag) > alu.mul(self.stall_fraction,
+                                                         d if d > 0 else -d, UNIT.frac)
+        x.theta_l_prev, x.theta_l_prev_valid = theta_l, True
         was = x.collision
         x.enabled_ticks = x.enabled_ticks + 1 if x.mode in (ENABLED, RUNNING) else 0
         abs_tau = -tau_d_hat if tau_d_hat < 0 else tau_d_hat
         over = abs_tau > thr
         if x.enabled_ticks <= self.warmup_ticks:
             x.collision = False
-        elif over:
+        elif over or stalled:
             x.collision = True
         elif abs_tau < self.release_level:
             x.collision = False
+        sgn_tau = 1 if tau_d_hat > 0 else -1 if tau_d_hat < 0 else 0
+        # a stall opposes the reference's motion; the estimate may not show it yet
+        push = (1 if v > 0 else -1 if v < 0 else 0) if stalled and not over else sgn_tau
         if x.mode >= ENABLED and x.mode != FAULT:
-            push = 1 if tau_d_hat > 0 else -1 if tau_d_hat < 0 else 0
             heading = (1 if x.goal > theta_l else -1 if x.goal < theta_l else 0) \
                 if x.reaction == RETRACT else 0
-            against = over and push == heading != 0
+            against = over and sgn_tau == heading != 0
             x.against_ticks = x.against_ticks + 1 if against else 0
             if x.collision and self.reaction_code and (  # as the float step
                     (not was and x.reaction == 0) or x.against_ticks >= TURN_TICKS):
@@ -280,7 +296,7 @@ class FixedCore:
                 x.ref_vel = 0
                 x.ref_pos = theta_l
                 if x.reaction == RETRACT:
-                    away = self.retract if tau_d_hat > 0 else -self.retract if tau_d_hat else 0
+                    away = self.retract if push > 0 else -self.retract if push else 0
                     x.goal = alu.sub(theta_l, away)
                 else:
                     x.goal = theta_l
