@@ -24,6 +24,7 @@ from drive.loop import ControlLoop
 from drive.protocol import NodeProtocol
 from drive.scenario import Scenario, demo
 from drive.tools.bench import accuracy
+from drive.tools.cluster import fan_out, finished
 from firmware_py.config import ControllerConfig
 from firmware_py.fixed import FixedController
 from firmware_py.step import Command, Controller, Feedback, Setpoint
@@ -149,28 +150,24 @@ def _setup(v: dict[str, Any], base: ControllerConfig, plant: PlantParams
 
 
 def shadow_sweep(seeds: int = 1, short: bool = False) -> list[dict[str, Any]]:
-    """Shadow runs of the demo and the accuracy scenarios for every variant; interrupted,
-    the rows finished go with the KeyboardInterrupt (``partial_rows``)."""
+    """Shadow runs of the demo and the accuracy scenarios for every variant, in this process;
+    interrupted, as ``fan_out``."""
     scen = {"demo": demo(), **accuracy.scenarios(short)}
-    rows: list[dict[str, Any]] = []
-    try:
-        for v in variants(seeds):
-            ss = "load_encoder" if v["load_encoder"] else "motor_only"
-            for name, sc in scen.items():
-                base = (accuracy.bench_config(v["observer"], ss) if name != "demo"
-                        else ControllerConfig())
-                plant = accuracy.bench_plant(ss) if name != "demo" else PlantParams()
-                cfg, p = _setup(v, base, plant)
-                r = shadow_run(p, cfg, sc)
-                rows.append({**v, "scenario": name, "ticks": r.ticks, "max_pct": r.max_pct,
-                             "rms_pct": r.rms_pct, "overflows": r.overflows,
-                             "saturations": r.saturations, "detect_tick_float": r.detect_float,
-                             "detect_tick_fixed": r.detect_fixed,
-                             "same_tick": r.detect_float == r.detect_fixed})
-    except KeyboardInterrupt as exc:
-        exc.partial_rows = rows  # type: ignore[attr-defined]
-        raise
-    return rows
+    return fan_out(_shadow_row, [(v, name, sc) for v in variants(seeds)
+                                 for name, sc in scen.items()], 1)
+
+
+def _shadow_row(v: dict[str, Any], name: str, sc: Scenario) -> dict[str, Any]:
+    """One shadow run of scenario ``name`` for variant ``v``."""
+    ss = "load_encoder" if v["load_encoder"] else "motor_only"
+    base = accuracy.bench_config(v["observer"], ss) if name != "demo" else ControllerConfig()
+    plant = accuracy.bench_plant(ss) if name != "demo" else PlantParams()
+    cfg, p = _setup(v, base, plant)
+    r = shadow_run(p, cfg, sc)
+    return {**v, "scenario": name, "ticks": r.ticks, "max_pct": r.max_pct,
+            "rms_pct": r.rms_pct, "overflows": r.overflows, "saturations": r.saturations,
+            "detect_tick_float": r.detect_float, "detect_tick_fixed": r.detect_fixed,
+            "same_tick": r.detect_float == r.detect_fixed}
 
 
 def closed_loop(short: bool = False) -> dict[str, dict[str, dict[str, Any]]]:
@@ -221,7 +218,7 @@ def run_all(seeds: int = 1, short: bool = False) -> dict[str, Any]:
         closed = closed_loop(short)
         fixed_step = step_cost()
     except KeyboardInterrupt as exc:
-        rows = rows or getattr(exc, "partial_rows", [])
+        rows = rows or finished(exc)
         n = len(variants(seeds)) * (1 + len(accuracy.scenarios(short)))
         exc.partial = {"summary": _shadow_summary(rows), "shadow": rows,  # type: ignore
                        "full_scale": full_scale(ControllerConfig()), "setup": setup,
