@@ -18,11 +18,10 @@ from hil.params import PlantParams
 MAX_PHASES = 64  # contact phases over one loop tick that a sweep (--phases) may ask for
 
 
-def check_phases(phases: int, flag: str = "--phases", least: int = 1) -> int:
-    """``phases`` when it is a count of contact phases a sweep takes, else a UsageError."""
+def check_phases(phases: int, flag: str = "--phases", least: int = 1) -> None:
+    """A UsageError unless ``phases`` is a count of contact phases a sweep takes."""
     if not least <= phases <= MAX_PHASES:
         raise UsageError(f"{flag} must be in {least}..{MAX_PHASES}")
-    return phases
 
 
 @dataclass(frozen=True)

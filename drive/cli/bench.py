@@ -12,7 +12,9 @@ plant and on seeded mismatched plants; see docs/metrics.md.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 from drive.cli import out_dir, progress, reported_if_interrupted, seconds
@@ -147,15 +149,16 @@ def _print_accuracy(args: argparse.Namespace, result: dict, paths: list[Path]) -
     """The table or JSON, and bench.json under ``--out``."""
     from drive.tools.bench import accuracy as bench
 
-    data = jsonable(result)
     if args.out is not None:
-        (args.out / "bench.json").write_text(json.dumps(data, indent=2) + "\n")
-    if args.json:
-        print(json.dumps(data, indent=2), flush=True)
-        return
-    print(bench.format_table(result), flush=True)
-    if args.out is not None:
+        (args.out / "bench.json").write_text(json.dumps(jsonable(result), indent=2) + "\n")
+    _emit(args, result, bench.format_table)
+    if args.out is not None and not args.json:
         print(f"wrote {args.out}/bench.json" + "".join(f", {p.name}" for p in paths))
+
+
+def _emit(args: argparse.Namespace, result: dict, table: Callable[[dict], str]) -> None:
+    """``result`` on stdout: JSON under ``--json``, else as ``table`` renders it."""
+    print(json.dumps(jsonable(result), indent=2) if args.json else table(result), flush=True)
 
 
 def run_commission(args: argparse.Namespace) -> int:
@@ -164,11 +167,7 @@ def run_commission(args: argparse.Namespace) -> int:
     if args.plants < 1 or (args.workers is not None and args.workers < 1):
         raise UsageError("--plants and --workers must be >= 1")
     check_phases(args.accuracy_phases, "--accuracy-phases", least=0)
-    def show(res: dict) -> None:
-        head = f"interrupted {res['interrupted']}\n" if "interrupted" in res else ""
-        print(json.dumps(jsonable(res), indent=2) if args.json else head + cb.format_table(res),
-              flush=True)
-
+    show = functools.partial(_emit, args, table=cb.format_table)
     with reported_if_interrupted(show):
         res = cb.run(args.plants, args.seed, workers=args.workers, scheduler=args.scheduler,
                      keep=args.keep, progress=progress("bench commission: plants"),
@@ -182,9 +181,7 @@ def run_arm_accuracy(args: argparse.Namespace) -> int:
     from drive.tools.bench import arm_accuracy
 
     check_phases(args.phases)
-    result = arm_accuracy.benchmark(args.preset, args.phases)
-    print(json.dumps(jsonable(result), indent=2) if args.json
-          else arm_accuracy.format_table(result))
+    _emit(args, arm_accuracy.benchmark(args.preset, args.phases), arm_accuracy.format_table)
     return 0
 
 
@@ -244,17 +241,15 @@ def _print_faults(args: argparse.Namespace, result: dict) -> None:
     if args.out is not None:
         (args.out / "faults.json").write_text(json.dumps(jsonable(result), indent=2) + "\n")
         (args.out / "faults.md").write_text(faults.markdown(result))
-    print(json.dumps(jsonable(result), indent=2) if args.json else faults.markdown(result),
-          flush=True)
+    _emit(args, result, faults.markdown)
+
+
 def run_fixedpoint(args: argparse.Namespace) -> int:
     from drive.tools.bench import fixedpoint
 
     if args.seeds < 1:
         raise UsageError("--seeds must be >= 1")
-    def show(res: dict) -> None:
-        print(json.dumps(jsonable(res), indent=2) if args.json
-              else fixedpoint.format_table(res), flush=True)
-
+    show = functools.partial(_emit, args, table=fixedpoint.format_table)
     with reported_if_interrupted(show):
         out = fixedpoint.run_all(args.seeds, args.short)
     show(out)
@@ -271,10 +266,7 @@ def run_loop(args: argparse.Namespace) -> int:
         raise UsageError("--repeats must be >= 1")
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         raise UsageError("--rt-priority must be in 1..99")
-    def show(res: dict) -> None:
-        print(json.dumps(jsonable(res), indent=2) if args.json else loop.format_table(res),
-              flush=True)
-
+    show = functools.partial(_emit, args, table=loop.format_table)
     with reported_if_interrupted(show):
         out = loop.run_all(args.seconds, args.rate, args.repeats, args.rt_priority)
     show(out)

@@ -221,10 +221,12 @@ def end_to_end(acc: dict[int, dict[str, Any]]) -> dict[str, Any]:
 
 
 def format_table(res: dict[str, Any]) -> str:
-    lines = [f"{res['plants']} plants (seed {res['seed']}), wall {res['wall_s']:.0f} s, "
-             f"commission median {res['commission_wall_s_median']:.0f} s per plant",
-             f"{'parameter':<10}{'bar %':>7}{'median %':>10}{'p95 %':>8}{'worst %':>9}"
-             f"{'refused':>9}{'in bar':>8}{'silent':>8}"]
+    """The per-parameter table; an interrupted benchmark's first line says so."""
+    lines = [f"interrupted {res['interrupted']}"] if "interrupted" in res else []
+    lines += [f"{res['plants']} plants (seed {res['seed']}), wall {res['wall_s']:.0f} s, "
+              f"commission median {res['commission_wall_s_median']:.0f} s per plant",
+              f"{'parameter':<10}{'bar %':>7}{'median %':>10}{'p95 %':>8}{'worst %':>9}"
+              f"{'refused':>9}{'in bar':>8}{'silent':>8}"]
 
     def f(v: float | None) -> str:
         return "-" if v is None else f"{v:.2f}"
