@@ -4,13 +4,30 @@ from __future__ import annotations
 
 import os
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
 
 from firmware_py.config import ControllerConfig
 from hil.params import PlantParams
+
+
+@pytest.fixture
+def ctrl_c_after_first(monkeypatch: pytest.MonkeyPatch) -> Callable[[Any, str], None]:
+    """Patch ``module.name`` so that its first call runs and the second is a Ctrl-C."""
+    def patch(module: Any, name: str) -> None:
+        real, calls = getattr(module, name), []
+
+        def once(*args: Any, **kwargs: Any) -> Any:
+            calls.append(args)
+            if len(calls) > 1:
+                raise KeyboardInterrupt
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(module, name, once)
+
+    return patch
 
 
 @pytest.fixture

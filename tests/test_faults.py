@@ -384,20 +384,12 @@ def test_the_receive_path_never_raises(msgs) -> None:
 
 
 def test_an_interrupted_fault_matrix_reports_the_cases_it_finished(
-        monkeypatch: pytest.MonkeyPatch, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+        ctrl_c_after_first, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     """Ctrl-C in the second case: the first case's row is printed and written to --out,
     marked as interrupted with no verdict, and the exit is 130."""
     from drive.tools.bench import faults
 
-    real, calls = faults.run_case, []
-
-    def run_case(kind: str, spec: str) -> dict:
-        calls.append(kind)
-        if len(calls) > 1:
-            raise KeyboardInterrupt
-        return real(kind, spec)
-
-    monkeypatch.setattr(faults, "run_case", run_case)
+    ctrl_c_after_first(faults, "run_case")
     argv = ["bench", "faults", "--short", "--no-cross", "--workers", "1", "--json",
             "--out", str(tmp_path)]
     assert main(argv) == 130

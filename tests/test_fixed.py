@@ -252,20 +252,12 @@ def test_bench_fixedpoint_runs_and_the_fixed_step_meets_the_float_steps_bars(
 
 
 def test_an_interrupted_bench_fixedpoint_reports_the_shadow_runs_it_finished(
-        monkeypatch, capsys) -> None:
+        ctrl_c_after_first, capsys) -> None:
     """Ctrl-C in the second shadow run: the first run's row and summary are printed, marked
     as interrupted with no closed-loop verdict, and the exit is 130."""
     from drive.tools.bench import fixedpoint
 
-    real, calls = fixedpoint.shadow_run, []
-
-    def shadow_run(*args, **kwargs):
-        calls.append(args)
-        if len(calls) > 1:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(fixedpoint, "shadow_run", shadow_run)
+    ctrl_c_after_first(fixedpoint, "shadow_run")
     assert main(["bench", "fixedpoint", "--short", "--json"]) == 130
     out = json.loads(capsys.readouterr().out)
     n = len(fixedpoint.variants(1)) * (1 + len(fixedpoint.accuracy.scenarios(True)))

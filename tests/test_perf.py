@@ -105,13 +105,21 @@ def test_bench_flags_out_of_range_are_one_line_errors(argv, capsys) -> None:
     assert err.count("\n") == 1 and "error:" in err
 
 
+_DIST = {"median": 1.0, "p99": 2.0, "max": 3.0, "n": 1}
+
+
+def _stub_timings(monkeypatch, loop) -> None:
+    """bench loop's step, plant and overhead timings as fixed figures (p99 2 us)."""
+    monkeypatch.setattr(loop, "step_timing", lambda: {"none": _DIST})
+    monkeypatch.setattr(loop, "plant_timing",
+                        lambda: {"sticking": {**_DIST, "moving_pct": 0.0}})
+    monkeypatch.setattr(loop, "overhead", lambda tmp: _DIST)
+
+
 def test_bench_loop_json_has_the_issue_keys_and_says_why_it_skips(monkeypatch) -> None:
     from drive.tools.bench import loop
 
-    dist = {"median": 1.0, "p99": 2.0, "max": 3.0, "n": 1}
-    monkeypatch.setattr(loop, "step_timing", lambda: {"none": dist})
-    monkeypatch.setattr(loop, "plant_timing", lambda: {"sticking": {**dist, "moving_pct": 0.0}})
-    monkeypatch.setattr(loop, "overhead", lambda tmp: dist)
+    _stub_timings(monkeypatch, loop)
     monkeypatch.setattr(loop, "rtf_in_process", lambda n: {"demo": 9.0, "campaign_case": 8.0,
                                                            "campaign_case_id": "c"})
     monkeypatch.setattr(loop, "netns_unavailable", lambda: "needs root for a network namespace")
@@ -131,10 +139,7 @@ def test_an_interrupted_bench_loop_prints_the_sections_it_finished(monkeypatch, 
     from drive.cli import main
     from drive.tools.bench import loop
 
-    dist = {"median": 1.0, "p99": 2.0, "max": 3.0, "n": 1}
-    monkeypatch.setattr(loop, "step_timing", lambda: {"none": dist})
-    monkeypatch.setattr(loop, "plant_timing", lambda: {"sticking": {**dist, "moving_pct": 0.0}})
-    monkeypatch.setattr(loop, "overhead", lambda tmp: dist)
+    _stub_timings(monkeypatch, loop)
 
     def ctrl_c(n: int) -> dict:
         raise KeyboardInterrupt
