@@ -166,6 +166,23 @@ def test_resume_continues_an_interrupted_sweep(tmp_path: Path,
         assert resumed["results"][key] == pytest.approx(full["results"][key], rel=0.02)
 
 
+def test_gravity_resumed_after_its_first_sweep_fits_as_the_whole_run(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The resumed second sweep's clock starts again at 0: its cruise must still count (a
+    settle time measured across segments refused every sample of it)."""
+    flags = ["--no-plot", "--json"]
+    full = run_json(capsys, ["characterise", "gravity", "--out", str(tmp_path / "a"), *flags])
+    lines = Path(full["files"]["csv"]).read_text().splitlines()
+    first_end = next(k for k, line in enumerate(lines) if line.startswith("0,,"))
+    cut = tmp_path / "cut.csv"  # the first sweep done, the second a quarter written
+    cut.write_text("\n".join(lines[: first_end + 1 + (len(lines) - first_end) // 4]) + "\n")
+    resumed = run_json(capsys, ["characterise", "gravity", "--out", str(tmp_path / "b"),
+                                "--resume", str(cut), *flags])
+    assert resumed["results"]["gravity_gain"] == pytest.approx(full["results"]["gravity_gain"],
+                                                          rel=0.01)
+    assert resumed["results"]["samples"] >= 0.95 * full["results"]["samples"]
+
+
 def test_limit_and_ctrl_c_bring_the_actuator_to_a_safe_stop() -> None:
     cfg = ControllerConfig()
     rig = Rig(None, load_plant(), cfg, RigLimits(10.0, 0.5, -1.5, 1.5))

@@ -279,7 +279,8 @@ def test_gravity_fit_recovers_mgl_and_offset_free_of_friction() -> None:
     mgl, off, fric = 6.0, math.radians(2.0), 0.03
     tau = mgl * np.cos(th + off) / model.ratio + np.sign(w_target) * fric
     rng = np.random.default_rng(1)
-    data = {"t": np.arange(th.size) * 1e-3, "phase": np.ones(th.size), "w_target": w_target,
+    data = {"seg": (w_target < 0).astype(float), "t": np.arange(th.size) * 1e-3,
+            "phase": np.ones(th.size), "w_target": w_target,
             "load_angle": th, "motor_angle": th * model.ratio,
             "iq": (tau + rng.normal(0, 1e-3, th.size)) / model.kt}
     g = fit_gravity(model, ControllerConfig().cogging, data)

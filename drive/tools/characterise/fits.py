@@ -362,6 +362,12 @@ def _rolling(x: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
     return mean, std
 
 
+def since_start(t: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """At each sample, the time since the latest sample where ``start`` is true (``start[0]``
+    is); the clock may restart between runs, as a resumed sweep's segments do."""
+    return t - t[np.maximum.accumulate(np.where(start, np.arange(t.size), 0))]
+
+
 def steady_plateaus(t: Any, w: Any, tau: Any, w_target: Any, theta: Any = None, *,
                     settle_s: float = 0.3, window_s: float = 0.1, tol_rel: float = 0.05,
                     tol_abs: float = 0.5, std_rel: float = 0.05, std_abs: float = 0.5,
@@ -387,12 +393,11 @@ def steady_plateaus(t: Any, w: Any, tau: Any, w_target: Any, theta: Any = None, 
         raise FitError("t must be increasing with at least 3 samples")
     dt = float(np.median(np.diff(t)))
     m = max(3, round(window_s / dt))
-    change = np.concatenate([[True], tgt[1:] != tgt[:-1]])
-    t_change = np.maximum.accumulate(np.where(change, t, -np.inf))
+    since = since_start(t, np.concatenate([[True], tgt[1:] != tgt[:-1]]))
     mean, std = _rolling(w, m)
     a = np.abs(tgt)
     with np.errstate(invalid="ignore"):
-        ok = ((t - t_change >= settle_s) & (tgt != 0)
+        ok = ((since >= settle_s) & (tgt != 0)
               & (np.abs(mean - tgt) < np.maximum(tol_abs, tol_rel * a))
               & (std < np.maximum(std_abs, std_rel * a)))
     runs: list[tuple[int, int]] = []

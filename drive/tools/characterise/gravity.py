@@ -39,7 +39,7 @@ from drive.tools.characterise import (
     run_plan,
     stroke,
 )
-from drive.tools.characterise.fits import _cov_stderr
+from drive.tools.characterise.fits import _cov_stderr, since_start
 from firmware_py.config import MAX_GRAVITY_OFFSET
 
 NONE_SE = 3.0  # standard errors of m g l_c within which it is none
@@ -101,11 +101,11 @@ def revolution_means(motor_angle: np.ndarray, up: np.ndarray, *signals: np.ndarr
 
 def fit_gravity(model: Any, cog: Any, data: dict[str, np.ndarray]) -> dict[str, Any]:
     """The fit of the module docstring on the cruising samples (after SETTLE_S)."""
-    w = data["w_target"]
+    w, seg = data["w_target"], data["seg"]
     on = (data["phase"] == 1) & (w != 0)
-    change = np.concatenate([[True], w[1:] != w[:-1]])
-    t_change = np.maximum.accumulate(np.where(change, data["t"], -np.inf))
-    m = on & (data["t"] - t_change >= SETTLE_S)
+    # a resumed sweep's segments restart the clock: a cruise starts at a new target or segment
+    start = np.concatenate([[True], (w[1:] != w[:-1]) | (seg[1:] != seg[:-1])])
+    m = on & (since_start(data["t"], start) >= SETTLE_S)
     if m.sum() < 200 or not ((w[m] > 0).any() and (w[m] < 0).any()):
         raise Implausible("gravity: too few cruising samples in both directions (widen "
                           "--sweep or lower --speed)")
