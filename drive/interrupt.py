@@ -41,6 +41,11 @@ def atomic() -> Iterator[None]:
         _raise(signum)
 
 
+def stop_name(exc: BaseException) -> str:
+    """SIGTERM or SIGINT, from the interrupt that stopped a run."""
+    return "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+
+
 @contextlib.contextmanager
 def handled() -> Iterator[None]:
     """Install the handlers for the duration (main thread only; elsewhere a no-op)."""

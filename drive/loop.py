@@ -574,15 +574,20 @@ class ControlLoop:
             self.on_frame(msg)
 
     def close(self) -> None:
-        """Flush and close every record (safe to call twice)."""
-        self._take_truth()
-        if self.signals is not None:
-            self.signals.close()
-            self.signals = None
-        if self.buslog is not None:
-            self._log_received()
-            self.buslog.close()
-            self.buslog = None
+        """Flush and close every record (safe to call twice). A Ctrl-C or SIGTERM while they
+        are written waits until they are complete, then stops the run (``stopped``)."""
+        try:
+            with interrupt.atomic():
+                self._take_truth()
+                if self.signals is not None:
+                    self.signals.close()
+                    self.signals = None
+                if self.buslog is not None:
+                    self._log_received()
+                    self.buslog.close()
+                    self.buslog = None
+        except KeyboardInterrupt as exc:
+            self.stopped = self.stopped or interrupt.stop_name(exc)
 
 
 def arm_values(x: Any, sp: Any) -> tuple[float, ...]:

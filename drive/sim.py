@@ -15,6 +15,7 @@ from typing import Any
 
 import can
 
+from drive import interrupt
 from drive.bus import LOCKSTEP_SPIN_S, open_bus, set_spin, virtual_pair
 from drive.errors import ConfigError, Terminated
 from drive.loop import ControlLoop
@@ -111,7 +112,7 @@ def run_in_process(plant: PlantParams | Sequence[PlantParams],
                         break
                 loop.drain()
             except KeyboardInterrupt as exc:
-                loop.stopped = stop_name(exc)
+                loop.stopped = interrupt.stop_name(exc)
             finally:
                 with contextlib.suppress(can.CanError):
                     loop.goodbye()
@@ -196,7 +197,7 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig
                 wall = time.perf_counter() - t0
                 loop.drain(DRAIN_S if lockstep else 0.0)  # the last tick's truth, when it lags
             except KeyboardInterrupt as exc:
-                loop.stopped = stop_name(exc)
+                loop.stopped = interrupt.stop_name(exc)
             finally:
                 wall = wall or time.perf_counter() - t0
                 with contextlib.suppress(can.CanError):
@@ -205,8 +206,3 @@ def run_controller_on_bus(bus_config: dict, cfg: ControllerConfig | SystemConfig
     finally:
         bus.shutdown()
     return loop, wall
-
-
-def stop_name(exc: BaseException) -> str:
-    """SIGTERM or SIGINT, from the interrupt that stopped a run."""
-    return "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"

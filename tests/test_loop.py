@@ -5,6 +5,8 @@ from __future__ import annotations
 import hashlib
 import itertools
 import math
+import os
+import signal
 import time
 
 import can
@@ -13,12 +15,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drive import interrupt
 from drive.bus import virtual_pair
 from drive.cli import main
 from drive.errors import BusError
 from drive.loop import ControlLoop
 from drive.protocol import NodeProtocol
-from drive.record import COMMAND_COLS
+from drive.record import COMMAND_COLS, BusRecorder
 from drive.scenario import demo, hold
 from drive.schedule import WARMUP_TICKS
 from drive.sim import run_in_process, run_signals
@@ -357,6 +360,35 @@ def test_records_survive_an_interrupt(plant, cfg, tmp_path, monkeypatch) -> None
     rows = (tmp_path / "signals.csv").read_text().splitlines()
     assert len(rows) == 1 + 699  # header + every tick stepped before the interrupt
     assert (tmp_path / "bus.log").read_text().count("\n") > 699 * 3
+
+
+@pytest.mark.parametrize("signum, name", [(signal.SIGINT, "SIGINT"),
+                                           (signal.SIGTERM, "SIGTERM")])
+def test_a_signal_while_the_records_are_written_waits_for_them(plant, cfg, tmp_path,
+                                                               monkeypatch, signum,
+                                                               name) -> None:
+    """Ctrl-C or SIGTERM during the write-out of signals.csv and bus.log (the CLI's handlers
+    installed) completes both files, then stops the run: nothing recorded is lost."""
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    whole.mkdir()
+    cut.mkdir()
+    assert not run_in_process(plant, cfg, hold(0.3, 10.0), whole).loop.stopped
+    real = BusRecorder._frames
+
+    def signalled(self):
+        os.kill(os.getpid(), signum)  # the handler runs at once, mid write-out
+        yield from real(self)
+
+    monkeypatch.setattr(BusRecorder, "_frames", signalled)
+    with interrupt.handled():
+        try:
+            result = run_in_process(plant, cfg, hold(0.3, 10.0), cut)
+        except KeyboardInterrupt:  # SIGTERM's Terminated too
+            pytest.fail("the signal tore the write-out")
+    assert result.loop.stopped == name
+    for f in ("signals.csv", "bus.log"):
+        assert _digest(cut / f) == _digest(whole / f), f
+    assert not list(cut.glob("*.bin"))
 
 
 def test_scratch_signals_equal_the_csv_a_recorded_run_writes(plant, cfg, tmp_path) -> None:
