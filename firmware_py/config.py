@@ -109,8 +109,10 @@ class Trajectory:
     max_accel: float = 4.0  # rad/s^2 at the link
 
     def __post_init__(self) -> None:
-        require(self.max_speed > 0, "trajectory.max_speed must be > 0")
-        require(self.max_accel > 0, "trajectory.max_accel must be > 0")
+        require(1e-3 <= self.max_speed <= 100.0, "trajectory.max_speed must be in "
+                "0.001..100 rad/s")
+        require(1e-3 <= self.max_accel <= 1e4, "trajectory.max_accel must be in "
+                "0.001..10000 rad/s^2")
 
 
 @dataclass(frozen=True)
@@ -124,9 +126,9 @@ class Impedance:
 
     def __post_init__(self) -> None:
         require(self.type in (1, 2), "impedance.type must be 1 or 2")
-        require(self.a_d > 0, "impedance.a_d must be > 0")
-        require(self.r_d > 0, "impedance.r_d must be > 0")
-        require(self.zeta_d > 0, "impedance.zeta_d must be > 0")
+        require(1e-8 <= self.a_d <= 10.0, "impedance.a_d must be in 1e-8..10 rad/N m")
+        require(0.01 <= self.r_d <= 100.0, "impedance.r_d must be in 0.01..100")
+        require(0 < self.zeta_d <= 10.0, "impedance.zeta_d must be in (0, 10]")
 
     def gains(self, j: float) -> tuple[float, float, float]:
         """(J_d, C_d, K_d) from (A_d, r_d, zeta_d) for reflected inertia J (eq. 3.13 to 3.15)."""
@@ -151,7 +153,8 @@ class Observer:
         require(self.bandwidth_hz >= 0.01, "observer.bandwidth_hz must be >= 0.01 Hz")
         require(self.q_order in (1, 3), "observer.q_order must be 1 or 3")
         require(self.hosm_m > 0, "observer.hosm_m must be > 0")
-        require(self.phase_current_n >= 0, "observer.phase_current_n must be >= 0")
+        require(0 <= self.phase_current_n <= 1000, "observer.phase_current_n must be in "
+                "0..1000")
 
 
 @dataclass(frozen=True)
@@ -197,7 +200,7 @@ class Cogging:
     file: str = ""  # a characterise cogging_table.csv
 
     def __post_init__(self) -> None:
-        require(self.amplitude >= 0, "cogging.amplitude must be >= 0")
+        require(0 <= self.amplitude < 1.0, "cogging.amplitude must be in [0, 1) N m")
         require(self.periods >= 1, "cogging.periods must be >= 1")
         require(len(self.table) == 0 or len(self.table) >= 4,
                 "cogging.table needs at least 4 entries (or none)")
@@ -245,7 +248,7 @@ class Collision:
         require(self.speed_gain >= 0, "collision.speed_gain must be >= 0")
         require(self.accel_gain >= 0, "collision.accel_gain must be >= 0")
         require(self.compliant_a_d > 0, "collision.compliant_a_d must be > 0")
-        require(self.release_s >= 0, "collision.release_s must be >= 0")
+        require(0 <= self.release_s <= 60.0, "collision.release_s must be in 0..60 s")
         require(0 < self.retract_deg <= 90.0, "collision.retract_deg must be in (0, 90] deg: "
                 "the retraction is always away from the contact")
 
@@ -269,9 +272,10 @@ class Safety:
     def __post_init__(self) -> None:
         for r in self.regions:
             body_region(r)
-        require(0 < self.contact_radius <= 10.0, "safety.contact_radius must be in (0, 10] m")
-        require(0 < self.contact_area_cm2 <= 1e4, "safety.contact_area_cm2 must be in "
-                "(0, 10000] cm^2")
+        require(0.01 <= self.contact_radius <= 10.0, "safety.contact_radius must be in "
+                "0.01..10 m")
+        require(0.01 <= self.contact_area_cm2 <= 1e4, "safety.contact_area_cm2 must be in "
+                "0.01..10000 cm^2")
         require(0 <= self.payload <= 1000.0, "safety.payload must be in 0..1000 kg")
         require(0 < self.speed_margin <= 1, "safety.speed_margin must be in (0, 1]")
         require(0 < self.speed_margin_without_stall <= 1,
@@ -402,6 +406,18 @@ class ControllerConfig:
         require(self.observer.bandwidth_hz < nyquist, f"observer.bandwidth_hz "
                 f"{self.observer.bandwidth_hz:g} must be below the loop's Nyquist frequency "
                 f"{nyquist:g} Hz")
+        # the most the motor gives at the link, and at the motor: a threshold above it could
+        # never see a clamp, a friction level above it is no joint that moves
+        peak_m = self.model.kt * self.limits.current
+        peak = peak_m * self.model.ratio
+        require(self.collision.threshold < peak, f"collision.threshold "
+                f"{self.collision.threshold:g} N m is not below the most the joint exerts, "
+                f"{peak:.4g} N m (model.kt x limits.current x model.ratio): no clamp would "
+                "be detected")
+        fr = self.friction
+        for name in ("coulomb", "stiction"):
+            require(getattr(fr, name) < peak_m, f"friction.{name} {getattr(fr, name):g} N m "
+                    f"is not below the motor's {peak_m:.4g} N m (model.kt x limits.current)")
         c = self.controller
         if c.kind != "impedance" and c.torque_source == "spring":
             require(self.loop.use_load_encoder, f"controller.kind = '{c.kind}' with "

@@ -17,6 +17,7 @@ from firmware_py.errors import ConfigError
 
 T = TypeVar("T")
 MAX_TOML_BYTES = 16 << 20  # a parameter file is far smaller; a device or a log is not one
+MAX_MAGNITUDE = 1e12  # of any number in a parameter file: beyond every physical range here
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
@@ -53,6 +54,10 @@ def from_mapping(cls: type[T], data: dict[str, Any], where: str = "") -> T:
         if key not in fields:
             raise ConfigError(f"unknown parameter '{name}'")
         kwargs[key] = _coerce(hints[key], value, name)
+    for key, f in fields.items():
+        if key not in kwargs and f.default is f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"'{where}.{key}' is required" if where else
+                              f"'{key}' is required")
     return cls(**kwargs)  # __post_init__ checks name their own keys
 
 
@@ -107,12 +112,16 @@ def _coerce(hint: Any, value: Any, name: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"'{name}' must be a number, got {value!r}")
-        if not math.isfinite(value):
+        if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(f"'{name}' must be finite")
+        if abs(value) > MAX_MAGNITUDE:  # an int of any size compares exactly
+            raise ConfigError(f"'{name}' is out of range (|value| <= {MAX_MAGNITUDE:g})")
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"'{name}' must be an integer, got {value!r}")
+        if abs(value) > MAX_MAGNITUDE:
+            raise ConfigError(f"'{name}' is out of range (|value| <= {MAX_MAGNITUDE:g})")
         return value
     if hint is bool:
         if not isinstance(value, bool):

@@ -15,6 +15,8 @@ from firmware_py.iso15066 import body_region
 from firmware_py.tomlconf import from_mapping, load_toml, require
 from hil.faults import Injection
 
+MAX_TIME_S = 1e6  # s: the latest a scenario's event may be (11.6 days)
+
 
 def wolfrom_ratio(z_s: int, z_ps: int, z_pa: int, z_ra: int, z_pb: int, z_rb: int) -> float:
     """Sun-in, ring-Rb-out ratio of the three-stage Wolfrom gearbox (seed 000 eq. 2.1)."""
@@ -43,14 +45,21 @@ class Motor:
 
     def __post_init__(self) -> None:
         require(0 < self.kt <= 10.0, "motor.kt must be in (0, 10] N m/A")
-        require(self.current_limit > 0, "motor.current_limit must be > 0")
-        require(self.current_bandwidth_hz > 0, "motor.current_bandwidth_hz must be > 0")
+        require(0 < self.current_limit <= 1000.0, "motor.current_limit must be in (0, 1000] A")
+        require(0 < self.current_bandwidth_hz <= 1e5, "motor.current_bandwidth_hz must be in "
+                "(0, 100000] Hz")
         require(1e-8 <= self.j_m <= 1.0, "motor.j_m must be in 1e-8..1 kg m^2")
         require(self.pole_pairs >= 1, "motor.pole_pairs must be >= 1")
         require(4 <= self.encoder_cpr <= 2**28, "motor.encoder_cpr must be in 4..2^28")
-        require(self.current_noise_rms >= 0, "motor.current_noise_rms must be >= 0")
-        require(self.current_lsb >= 0, "motor.current_lsb must be >= 0")
-        require(self.cogging_amplitude >= 0, "motor.cogging_amplitude must be >= 0")
+        require(0 <= self.current_noise_rms <= self.current_limit, "motor.current_noise_rms "
+                "must be in 0..motor.current_limit")
+        require(0 <= self.current_lsb <= 0.1 * self.current_limit, "motor.current_lsb must be "
+                "in 0..0.1 x motor.current_limit")
+        peak = self.kt * self.current_limit  # a cogging torque above it holds the rotor
+        require(0 <= self.cogging_amplitude < peak, "motor.cogging_amplitude must be in 0.."
+                f"{peak:.4g} N m (below motor.kt x motor.current_limit)")
+        require(all(abs(v) < peak for v in self.cogging_table), "motor.cogging_table entries "
+                f"must be below {peak:.4g} N m (motor.kt x motor.current_limit) in magnitude")
         require(self.cogging_periods >= 1, "motor.cogging_periods must be >= 1")
         require(len(self.cogging_table) != 1, "motor.cogging_table needs 0 or >= 2 entries")
 
@@ -169,7 +178,10 @@ class Contact:
 
     def __post_init__(self) -> None:
         body_region(self.region)  # raises ConfigError on an unknown region
-        require(self.lever > 0, "contact.lever must be > 0")
+        require(0 < self.lever <= 10.0, "contact.lever must be in (0, 10] m")
+        require(0 <= self.speed <= 10.0, "contact.speed must be in 0..10 m/s")
+        require(abs(self.surface_deg) <= 360.0, "contact.surface_deg must be within +-360 deg")
+        require(0 <= self.start_s <= MAX_TIME_S, f"contact.start_s must be in 0..{MAX_TIME_S:g} s")
         require(self.zeta >= 0, "contact.zeta must be >= 0")
         require(self.pad_damping >= 0, "contact.pad_damping must be >= 0")
         require(self.end_s > self.start_s, "contact.end_s must be after contact.start_s")
@@ -185,8 +197,10 @@ class Push:
     ramp_s: float = 0.1
 
     def __post_init__(self) -> None:
-        require(self.hold_s >= 0, "push.hold_s must be >= 0")
-        require(self.ramp_s > 0, "push.ramp_s must be > 0")
+        require(abs(self.torque) <= 1000.0, "push.torque must be within +-1000 N m")
+        require(0 <= self.start_s <= MAX_TIME_S, f"push.start_s must be in 0..{MAX_TIME_S:g} s")
+        require(0 <= self.hold_s <= MAX_TIME_S, f"push.hold_s must be in 0..{MAX_TIME_S:g} s")
+        require(0 < self.ramp_s <= MAX_TIME_S, f"push.ramp_s must be in (0, {MAX_TIME_S:g}] s")
 
 
 @dataclass(frozen=True)
@@ -217,8 +231,9 @@ class Subject:
 
     def __post_init__(self) -> None:
         require(self.j_s >= 0, "subject.j_s must be >= 0")
-        require(self.amplitude_deg >= 0, "subject.amplitude_deg must be >= 0")
-        require(self.frequency_hz > 0, "subject.frequency_hz must be > 0")
+        require(0 <= self.amplitude_deg <= 180.0, "subject.amplitude_deg must be in 0..180")
+        require(0 < self.frequency_hz <= 100.0, "subject.frequency_hz must be in (0, 100] Hz")
+        require(0 <= self.start_s <= MAX_TIME_S, f"subject.start_s must be in 0..{MAX_TIME_S:g} s")
         require(self.stiffness >= 0, "subject.stiffness must be >= 0")
         require(self.damping >= 0, "subject.damping must be >= 0")
 
@@ -312,6 +327,11 @@ class PlantParams:
                 "gearbox.k_s, motor.j_m and link.j_l) is too fast for simulation.rate_hz "
                 f"{self.simulation.rate_hz:g}: raise rate_hz to at least "
                 f"{math.ceil(w / self.simulation.loop_hz) * self.simulation.loop_hz:g}")
+        peak = self.motor.kt * self.motor.current_limit
+        for name in ("coulomb", "stiction"):
+            require(getattr(g.friction, name) < peak, f"gearbox.friction.{name} "
+                    f"{getattr(g.friction, name):g} N m is not below the motor's {peak:.4g} N m "
+                    "(motor.kt x motor.current_limit): the joint could never move")
         require(h * g.c_s * inv_j <= 1.0, "gearbox.c_s damps the twist faster than one step "
                 f"of simulation.rate_hz {self.simulation.rate_hz:g} can follow")
 

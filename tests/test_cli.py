@@ -133,14 +133,27 @@ def test_an_actuators_file_is_checked_key_by_key(tmp_path) -> None:
 
 
 @pytest.mark.parametrize(("body", "message"), [
-    ("[safety]\ncontact_radius = 1e300\n", "safety.contact_radius must be in (0, 10] m"),
+    ("[safety]\ncontact_radius = 1e300\n", "'safety.contact_radius' is out of range"),
+    ("[safety]\ncontact_radius = 1e-300\n", "safety.contact_radius must be in 0.01..10 m"),
+    ("[safety]\ncontact_area_cm2 = 1e-308\n", "safety.contact_area_cm2 must be in 0.01.."),
     ("[observer]\nbandwidth_hz = 1e-300\n", "observer.bandwidth_hz must be >= 0.01 Hz"),
-    ("[model]\nmotor_cpr = 100000000000000000\n", "must be in 4..2^28"),
+    ("[observer]\nphase_current_n = 1000000000000\n", "observer.phase_current_n must be in"),
+    ("[model]\nmotor_cpr = 100000000000000000\n", "'model.motor_cpr' is out of range"),
+    ("[model]\nkt = 1" + "0" * 400 + "\n", "'model.kt' is out of range"),
     ("[model]\nj_m = 1e-12\n", "model.j_m must be in 1e-8..1"),
+    ("[collision]\nthreshold = 1e308\n", "'collision.threshold' is out of range"),
+    ("[collision]\nthreshold = 500.0\n", "no clamp would be detected"),
+    ("[collision]\nrelease_s = 1e9\n", "collision.release_s must be in 0..60 s"),
+    ("[friction]\ncoulomb = 0.8\n", "friction.coulomb 0.8 N m is not below the motor's"),
+    ("[impedance]\na_d = 1e-308\n", "impedance.a_d must be in 1e-8..10"),
+    ("[impedance]\nzeta_d = 1e6\n", "impedance.zeta_d must be in (0, 10]"),
+    ("[trajectory]\nmax_speed = 1e-308\n", "trajectory.max_speed must be in 0.001..100"),
+    ("[cogging]\namplitude = 5.0\n", "cogging.amplitude must be in [0, 1) N m"),
 ])
 def test_config_values_no_joint_has_are_refused_when_loaded(tmp_path, body, message) -> None:
     """They passed the checks and then overflowed (contact_radius 1e300, a 1e-300 Hz
-    bandwidth) or ran on with a 98 % error (a 1e17-count encoder)."""
+    bandwidth), ran on with a 98 % error (a 1e17-count encoder), faulted only once running
+    (a_d 1e-308) or ran "clean" with detection off (a threshold no joint reaches)."""
     cfg = tmp_path / "c.toml"
     cfg.write_text(body)
     done = _run("safety", "limits", "--config", str(cfg))

@@ -619,6 +619,8 @@ def test_flex_kf_designs_for_a_direct_drive_with_a_tiny_rotor() -> None:
     from firmware_py.tomlconf import replace
 
     cfg = replace(ControllerConfig(), {"observer": {"kind": "flex_kf"},
-                                       "model": {"ratio": 1.0, "j_m": 1e-8, "j_l": 1e-6}})
+                                       "model": {"ratio": 1.0, "j_m": 1e-8, "j_l": 1e-6},
+                                       # below the 0.7 N m this direct drive exerts
+                                       "collision": {"threshold": 0.5, "hysteresis": 0.1}})
     obs = make_observer(cfg)
     assert all(math.isfinite(v) for row in obs.gain for v in row)

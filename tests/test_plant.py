@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.errors import ConfigError
+from firmware_py.errors import ConfigError, JointsenseError
 from firmware_py.iso15066 import body_regions
 from firmware_py.tomlconf import replace
 from hil.params import PlantParams, load_plant, wolfrom_ratio
@@ -191,16 +191,29 @@ def test_mismatch_draw_changes_every_listed_parameter_both_ways() -> None:
     ("[motor]\nj_m = 1e-15\n", "motor.j_m must be in"),
     ("[gearbox]\nc_s = 1e5\n", "gearbox.c_s damps the twist faster"),
     ("[gearbox]\nbacklash = 10.0\n", "gearbox.backlash must be in 0..0.1 rad"),
-    ("[gearbox]\nfixed_ratio = 1e300\n", "fixed_ratio must be in 1..10000"),
+    ("[gearbox]\nfixed_ratio = 1e300\n", "'gearbox.fixed_ratio' is out of range"),
+    ("[gearbox]\nfixed_ratio = 20000.0\n", "fixed_ratio must be in 1..10000"),
     ("[drive]\nbus_voltage = -24.0\n", "bus_voltage must be in"),
+    ("[gearbox.friction]\ncoulomb = 2.0\n", "coulomb 2 N m is not below the motor's 0.7 N m"),
+    ("[motor]\ncurrent_noise_rms = 1e9\n", "current_noise_rms must be in 0..motor.current"),
+    ("[motor]\ncurrent_lsb = 5.0\n", "current_lsb must be in 0..0.1 x"),
+    ("[motor]\ncogging_table = [1.0, -1.0, 1.0]\n", "cogging_table entries must be below"),
+    ("[motor]\ncurrent_bandwidth_hz = 1e9\n", "current_bandwidth_hz must be in"),
+    ("[push]\ntorque = 1e9\n", "push.torque must be within"),
+    ("[subject]\nfrequency_hz = 1e9\n", "subject.frequency_hz must be in"),
+    ("[[faults]]\nkind = \"drop\"\n", "'faults.start_s' is required"),
+    ("[[faults]]\nkind = \"drop\"\nstart_s = 1e9\n", "at most 1e\\+06 s"),
+    ("[[faults]]\nkind = \"flood\"\nstart_s = 1.0\nvalue = 1e9\n", "value must be in 0..100"),
+    ("[[faults]]\nkind = \"delay\"\nstart_s = 1.0\nvalue = -5.0\n", "value must be in 0..1000"),
 ])
 def test_a_plant_the_integrator_cannot_follow_or_no_joint_has_is_refused(
         tmp_path, body, message) -> None:
     """Values that made the simulation diverge (a math domain error after seconds), hang
-    (10^9 steps a tick) or run 'clean' with a 10 rad play are refused when loaded."""
+    (10^9 steps a tick, a flood of 10^9 frames), overflow, or run 'clean' with a 10 rad play
+    or a link that never moves are refused when loaded."""
     bad = tmp_path / "p.toml"
     bad.write_text(body)
-    with pytest.raises(ConfigError, match=message):
+    with pytest.raises(JointsenseError, match=message):  # a fault's own check: a UsageError
         load_plant(bad)
 
 
