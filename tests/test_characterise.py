@@ -207,6 +207,32 @@ def test_limit_and_ctrl_c_bring_the_actuator_to_a_safe_stop() -> None:
 
 
 @pytest.mark.parametrize("argv, needle", [
+    (["gravity", "--cycles", "1000000000"], "--cycles: must be at most 1e+06"),
+    (["stiction", "--reps", "1000000"], "the plan has 2000000 segments, at most 10000"),
+    (["inertia", "--duration", "1e9"], "--duration: must be at most 60"),
+    (["cogging", "--revs", "1e308"], "--revs: must be at most 1000"),
+    (["backlash", "--torque", "5"], "above the 0.7 N m of limits.current"),
+    (["backlash", "--speed", "5000"], "5000 rad/s at the motor is above --max-speed"),
+    (["gravity", "--max-current", "1e308"], "--max-current must be in (0, 10] A"),
+    (["gravity", "--max-speed", "1e308"], "--max-speed must be in (0, 100] rad/s"),
+])
+def test_a_plan_no_rig_could_run_is_refused_before_anything_moves(
+        argv: list[str], needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """10^9 sweeps ran out of memory; a torque or speed above the limits, or limits of
+    1e308, ran until the rig tripped, or never did."""
+    import drive.tools.characterise as ch
+
+    def no_rig(ctx: object) -> None:
+        raise AssertionError("a rig was built")
+
+    monkeypatch.setattr(ch, "rig_for", no_rig)
+    assert main(["characterise", *argv, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and "\n" not in err, err
+
+
+@pytest.mark.parametrize("argv, needle", [
     (["friction", "--speeds", "2", "1"], "--speeds"),
     (["friction", "--speeds", "0.1", "9"], "--max-speed"),
     (["stiction", "-i", "socketcan", "-c", "nonexistent"], "cannot open bus"),

@@ -26,6 +26,12 @@ def _run(*args: str, cwd=None) -> subprocess.CompletedProcess:
     (("run", "-i", "virtual", "--start-timeout", "601"), "seconds > 0 and <= 600"),
     (("hil", "-i", "virtual", "--start-timeout", "601"), "seconds > 0 and <= 600"),
     (("hil", "-i", "virtual", "--preset", "rdht2", "--hold-output"), "not an arm"),
+    (("run", "-i", "virtual", "--duration=1e308"), "seconds > 0 and <= 1e+06"),
+    (("hil", "-i", "virtual", "--duration=1e308"), "seconds > 0 and <= 1e+06"),
+    (("drive", "enable", "-i", "virtual", "--timeout=1e308"), "seconds > 0 and <= 600"),
+    (("drive", "probe", "-i", "virtual", "--seconds=1e308"), "seconds > 0 and <= 1e+06"),
+    (("demo", "--out", "/proc/self"), "cannot write in output folder /proc/self"),
+    (("drive", "monitor", "--log", "/nonexistent.log"), "--log /nonexistent.log: no such file"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path) -> None:
     done = _run(*args, cwd=tmp_path)

@@ -7,6 +7,7 @@ import contextlib
 import math
 import os
 import sys
+import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
@@ -19,10 +20,12 @@ SUBCOMMANDS = ("demo", "run", "hil", "drive", "safety", "characterise", "commiss
                "analyze")
 
 
+MAX_SECONDS = 1e6  # any duration flag: 11.6 days (longer is a typo, and overflows tick counts)
 START_TIMEOUT_MOST_S = 600.0  # every --start-timeout: a peer that has not come in 10 min never will
 
 
-def seconds(value: float, flag: str, most: float = math.inf, forever: bool = False) -> float:
+def seconds(value: float, flag: str, most: float = MAX_SECONDS, forever: bool = False
+            ) -> float:
     """A flag's duration: > 0, at most ``most`` s and finite (inf too with ``forever``); nan
     is refused."""
     if forever and value == math.inf:
@@ -34,11 +37,17 @@ def seconds(value: float, flag: str, most: float = math.inf, forever: bool = Fal
 
 
 def out_dir(path: Path) -> Path:
-    """Create the output folder (a clear error when it cannot be)."""
+    """Create the output folder and check that a file can be written in it (a clear error
+    when it cannot be, before anything runs)."""
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise BusError(f"cannot create output folder {path}: {exc.strerror}") from None
+    try:
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise BusError(f"cannot write in output folder {path}: {exc.strerror}") from None
     return path
 
 

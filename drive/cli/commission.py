@@ -36,8 +36,8 @@ def main(args: argparse.Namespace) -> int:
     from drive.tools.commission import Commissioning, commission
     from firmware_py.config import load_config
 
-    if not (math.isfinite(args.floors_seconds) and args.floors_seconds > 1.5):
-        raise UsageError("--floors-seconds must be a finite number > 1.5")
+    if not (math.isfinite(args.floors_seconds) and 1.5 < args.floors_seconds <= 600.0):
+        raise UsageError("--floors-seconds must be a finite number in (1.5, 600]")
     bus_cfg = bus_config(args)
     if bus_cfg is not None and args.plant:
         raise UsageError("--plant describes the HIL; it cannot be used with a named bus")

@@ -17,7 +17,7 @@ from typing import Any
 import can
 
 from drive.bus import add_bus_arguments, bus_config, open_bus
-from drive.cli import seconds
+from drive.cli import START_TIMEOUT_MOST_S, seconds
 from drive.errors import BusError, UsageError
 from drive.profiles import (
     PROFILES,
@@ -108,6 +108,9 @@ def run_monitor(args: argparse.Namespace) -> int:
 
     view = BusView(profile=args.drive)
     if args.log is not None:
+        if not args.log.is_file():
+            raise UsageError(f"--log {args.log}: " + ("is a folder, not a bus log"
+                                                      if args.log.is_dir() else "no such file"))
         read = 0
 
         def counted(reader: Any) -> Any:
@@ -152,7 +155,7 @@ def run_monitor(args: argparse.Namespace) -> int:
 def run_switch(args: argparse.Namespace) -> int:
     from drive.tools.inspect import switch
 
-    timeout = seconds(args.timeout, "--timeout")
+    timeout = seconds(args.timeout, "--timeout", most=START_TIMEOUT_MOST_S)
     cfg = load_config(args.config)
     cfg = replace(cfg, drive=drive_overrides(args, cfg.drive, ("0.5", "0.6")))
     if args.node is not None:

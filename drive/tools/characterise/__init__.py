@@ -45,6 +45,9 @@ from hil.server import HilDrive
 COLUMNS = ("seg", "t", "phase", "w_target", "motor_angle", "motor_speed", "load_angle",
            "iq_cmd", "iq", "load_torque", "pi", "end")
 FLUSH_EVERY = 500  # rows
+MAX_PLAN_VALUE = 1e6  # of any number in a plan (s, rad/s, deg, N m, counts)
+MAX_SEGMENTS = 10000  # segments of one plan
+MAX_LOAD_SPEED = 100.0  # rad/s, --max-speed at most (limits.load_speed's own bound)
 TWO_PI = 2.0 * math.pi
 
 
@@ -86,15 +89,19 @@ def check_finite_args(args: argparse.Namespace) -> None:
                              + " ".join(f"{x:g}" for x in vals))
 
 
-def plan_value(value: Any, flag: str, integer: bool = False) -> Any:
+def plan_value(value: Any, flag: str, integer: bool = False, most: float = MAX_PLAN_VALUE
+               ) -> Any:
     """``value`` if it has the type ``flag`` parses to (an int for an int flag, else a finite
-    number, as a float), else UsageError: a plan stored in a CSV is checked as the flags are."""
+    number, as a float) and is at most ``most`` in magnitude, else UsageError: a plan stored
+    in a CSV is checked as the flags are."""
     shown = json.dumps(value)
     if type(value) is int and not integer and abs(value) <= 2**53:
         value = float(value)
     if type(value) is not (int if integer else float) or not (integer or math.isfinite(value)):
         raise UsageError(f"{flag}: must be {'an integer' if integer else 'a finite number'}, "
                          f"got {shown}")
+    if abs(value) > most:
+        raise UsageError(f"{flag}: must be at most {most:g}, got {shown}")
     return value
 
 
@@ -520,10 +527,11 @@ def context(args: argparse.Namespace, sub: str) -> Context:
     if not -360.0 <= lo < hi <= 360.0:
         raise UsageError(f"--angle-range: need -360 <= MIN < MAX <= 360 deg, got {lo:g} {hi:g}")
     seconds(args.start_timeout, "--start-timeout", most=START_TIMEOUT_MOST_S)
-    if args.max_speed <= 0:
-        raise UsageError("--max-speed must be > 0")
-    if args.max_current is not None and args.max_current <= 0:
-        raise UsageError("--max-current must be > 0")
+    if not 0 < args.max_speed <= MAX_LOAD_SPEED:
+        raise UsageError(f"--max-speed must be in (0, {MAX_LOAD_SPEED:g}] rad/s")
+    if args.max_current is not None and not 0 < args.max_current <= cfg.limits.current:
+        raise UsageError(f"--max-current must be in (0, {cfg.limits.current:g}] A (the "
+                         "config's limits.current)")
     if args.resume and not Path(args.resume).is_file():
         raise ConfigError(f"{args.resume}: no such file")
     return Context(args, cfg, plant, bus_cfg, out_dir(args.out), sub)
@@ -538,6 +546,27 @@ def rig_for(ctx: Context) -> Rig:
 
 
 SegmentFn = Callable[[Rig, dict[str, Any], int], None]
+
+
+def check_motor(ctx: Context, torque: float, speed: float, torque_flag: str = "--torque"
+                ) -> None:
+    """A plan's motor-side torque (N m) within what the config's current limit gives, and
+    its motor speed within --max-speed at the motor: refused before anything moves."""
+    m, lim = ctx.cfg.model, ctx.cfg.limits
+    peak, top = m.kt * lim.current, ctx.args.max_speed * m.ratio
+    if torque > peak:
+        raise UsageError(f"{torque_flag}: {torque:g} N m at the motor is above the "
+                         f"{peak:.4g} N m of limits.current (model.kt x limits.current)")
+    if speed > top:
+        raise UsageError(f"--speed: {speed:g} rad/s at the motor is above --max-speed "
+                         f"({top:.4g} rad/s at the motor)")
+
+
+def check_segments(n: int) -> None:
+    """A plan's segment count, at most MAX_SEGMENTS (a plan of 10^9 sweeps is a typo)."""
+    if n > MAX_SEGMENTS:
+        raise UsageError(f"the plan has {n} segments, at most {MAX_SEGMENTS} (lower --cycles "
+                         "or --reps)")
 CheckFn = Callable[[Context, dict[str, Any]], None]
 
 
@@ -548,6 +577,7 @@ def run_plan(ctx: Context, plan: dict[str, Any], n_segments: Callable[[dict[str,
     ``check`` is the flags' checks of a plan (UsageError). With ``--resume`` the plan stored
     in the CSV wins over the command-line grid: it passes the same checks first."""
     check(ctx, plan)
+    check_segments(n_segments(plan))
     path = ctx.csv_path()
     if ctx.args.resume:  # check the stored plan before the file is touched
         stored, rows = read_csv_rows(path, ctx.sub)
@@ -556,6 +586,7 @@ def run_plan(ctx: Context, plan: dict[str, Any], n_segments: Callable[[dict[str,
                               f"(keys {sorted(stored)})")
         try:
             check(ctx, stored)
+            check_segments(n_segments(stored))
         except UsageError as exc:
             raise ConfigError(f"{path} line 1: stored plan refused: {exc}") from None
         extra = {int(float(r[0])) for r in rows} - set(range(n_segments(stored)))

@@ -23,6 +23,7 @@ from drive.tools.characterise import (
     PositionPID,
     Rig,
     add_subcommand,
+    check_motor,
     check_plausible,
     cogging_torque,
     context,
@@ -69,6 +70,7 @@ def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
             or plan_value(plan["torque"], "--torque") <= 0
             or plan_value(plan["speed"], "--speed") <= 0):
         raise UsageError("--cycles must be >= 1, --torque and --speed > 0")
+    check_motor(ctx, plan["torque"], plan["speed"])
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:

@@ -28,6 +28,7 @@ from drive.tools.characterise import (
     Context,
     Rig,
     add_subcommand,
+    check_motor,
     context,
     load_data,
     plan_value,
@@ -64,10 +65,12 @@ def register(subs: argparse._SubParsersAction) -> None:
 
 def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
     """The flags' checks, on the plan from the flags or from a CSV being resumed."""
-    for name, key in (("--f0", "f0"), ("--f1", "f1"), ("--chirp-duration", "duration"),
-                      ("--amplitude", "amplitude")):
+    for name, key in (("--f0", "f0"), ("--f1", "f1"), ("--amplitude", "amplitude")):
         if not plan_value(plan[key], name) > 0:
             raise UsageError(f"{name} must be a finite number > 0")
+    if not plan_value(plan["duration"], "--chirp-duration", most=600.0) > 0:
+        raise UsageError("--chirp-duration must be in (0, 600] s")
+    check_motor(ctx, plan["amplitude"] / ctx.cfg.model.ratio, 0.0, "--amplitude")
     fs = ctx.cfg.loop.rate_hz
     if not plan["f0"] < plan["f1"] <= 0.45 * fs:
         raise UsageError(f"need --f0 < --f1 <= {0.45 * fs:g} Hz (0.45 x the loop rate)")

@@ -26,6 +26,7 @@ from drive.tools.characterise import (
     PositionPID,
     Rig,
     add_subcommand,
+    check_motor,
     context,
     load_data,
     plan_value,
@@ -54,13 +55,13 @@ def register(subs: argparse._SubParsersAction) -> None:
 
 def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
     """The flags' checks, on the plan from the flags or from a CSV being resumed."""
-    del ctx
     periods = plan_value(plan["periods"], "--periods", integer=True)
     speed = plan_value(plan["speed"], "--speed")
     bins = plan_value(plan["bins"], "--bins", integer=True)
     if not 1 <= periods <= 1000 or speed <= 0 or bins < 16:
         raise UsageError("--periods must be in 1..1000, --speed > 0, --bins >= 16")
-    revs = plan_value(plan["revs"], "--revs")
+    check_motor(ctx, 0.0, speed)
+    revs = plan_value(plan["revs"], "--revs", most=1000.0)
     if revs * periods < min(periods, 4):
         raise UsageError(f"--revs {revs:g} sweeps {revs * periods:g} cogging periods: "
                          f"the table needs {min(periods, 4)} (a revolution for --periods 1)")

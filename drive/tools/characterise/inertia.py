@@ -63,9 +63,10 @@ def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
         raise UsageError("--reps must be >= 1")
     if not 0 < plan_value(plan["speed"], "--speed") <= ctx.args.max_speed / 2:
         raise UsageError(f"--speed must be in (0, {ctx.args.max_speed / 2:g}] rad/s")
-    step, duration = plan_value(plan["step"], "--step"), plan_value(plan["duration"], "--duration")
+    step = plan_value(plan["step"], "--step")
+    duration = plan_value(plan["duration"], "--duration", most=60.0)
     if not 0 < step < 1.0 or duration <= 0.1:
-        raise UsageError("--step must be in (0, 1) N m and --duration > 0.1 s")
+        raise UsageError("--step must be in (0, 1) N m and --duration in (0.1, 60] s")
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
