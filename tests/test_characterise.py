@@ -215,12 +215,14 @@ def test_limit_and_ctrl_c_bring_the_actuator_to_a_safe_stop() -> None:
     (["backlash", "--speed", "5000"], "5000 rad/s at the motor is above --max-speed"),
     (["gravity", "--max-current", "1e308"], "--max-current must be in (0, 10] A"),
     (["gravity", "--max-speed", "1e308"], "--max-speed must be in (0, 100] rad/s"),
+    (["friction", "--accel", "100"], "--accel 100 rad/s^2 is above the 4.486 rad/s^2"),
 ])
 def test_a_plan_no_rig_could_run_is_refused_before_anything_moves(
         argv: list[str], needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
         monkeypatch: pytest.MonkeyPatch) -> None:
     """10^9 sweeps ran out of memory; a torque or speed above the limits, or limits of
-    1e308, ran until the rig tripped, or never did."""
+    1e308, ran until the rig tripped, or never did; an acceleration above what the current
+    limit gives was cut to it in silence."""
     import drive.tools.characterise as ch
 
     def no_rig(ctx: object) -> None:

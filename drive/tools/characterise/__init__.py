@@ -623,6 +623,12 @@ def run_plan(ctx: Context, plan: dict[str, Any], n_segments: Callable[[dict[str,
 ACCEL_SHARE = 0.3  # of the current limit, the most a stroke's acceleration may take
 
 
+def accel_most(model: Model, current: float) -> float:
+    """The link acceleration, rad/s^2, that ACCEL_SHARE of ``current`` gives the model's
+    inertia (a high ratio's reflected rotor): the most a stroke asks for."""
+    return ACCEL_SHARE * model.kt * current * model.ratio / model.j
+
+
 def stroke(rig: Rig, pi: SpeedPI, target: float, speed: float, accel: float,
            cruise_s: float = math.inf, ff: Callable[[float], float] | None = None) -> None:
     """Trapezoidal speed-controlled move of the link to ``target`` rad.
@@ -631,10 +637,10 @@ def stroke(rig: Rig, pi: SpeedPI, target: float, speed: float, accel: float,
     left (v = sqrt(2 a d)); after ``cruise_s`` at full speed it brakes early. While cruising,
     ``rig.w_target`` holds the motor-side plateau speed (0 otherwise), which is what
     ``steady_plateaus`` keys on. ``ff(v_ref)`` may add a motor-side feedforward torque.
-    ``accel`` is capped at what ACCEL_SHARE of the current limit gives the model's inertia (a
-    high ratio's reflected rotor)."""
+    The tools' own moves (``accel`` 4 for a return) are capped at ``accel_most``; a flag's
+    acceleration is checked against it before anything moves."""
     ratio = rig.model.ratio
-    accel = min(accel, ACCEL_SHARE * rig.model.kt * rig.limits.current * ratio / rig.model.j)
+    accel = min(accel, accel_most(rig.model, rig.limits.current))
     d = 1.0 if target > rig.now.load_angle else -1.0
     v = 0.0
     cruised = 0.0

@@ -26,10 +26,12 @@ import numpy as np
 
 from drive.errors import ConfigError, UsageError
 from drive.tools.characterise import (
+    ACCEL_SHARE,
     Context,
     Implausible,
     Rig,
     SpeedPI,
+    accel_most,
     add_subcommand,
     check_plausible,
     context,
@@ -49,6 +51,7 @@ from drive.tools.characterise import (
 from firmware_py.friction import feedforward_from_config, write_results
 
 SETTLE_S = 0.2  # plateau settle time after the cruise starts (steady_plateaus settle_s)
+DEFAULT_ACCEL = 8.0  # rad/s^2 at the link, where the current limit allows it
 
 
 def register(subs: argparse._SubParsersAction) -> None:
@@ -60,7 +63,8 @@ def register(subs: argparse._SubParsersAction) -> None:
     p.add_argument("--stroke", type=float, default=65.0, help="+-stroke, deg (default 65)")
     p.add_argument("--cruise", type=float, default=1.5,
                    help="longest cruise per stroke, s (default 1.5)")
-    p.add_argument("--accel", type=float, default=8.0, help="link accel, rad/s^2 (default 8)")
+    p.add_argument("--accel", type=float, help="link accel, rad/s^2 (default 8, or what 30 %% "
+                   "of the current limit gives the model's inertia if that is less)")
     p.add_argument("--results", type=Path, help="results file (default OUT/friction.toml)")
     p.add_argument("--verify", type=float, metavar="SPEED", default=0.5,
                    help="link speed of the feedforward check strokes, rad/s (default 0.5; "
@@ -75,7 +79,9 @@ def make_plan(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     if args.n_speeds < 3:
         raise UsageError("--n-speeds must be >= 3 (the Stribeck fit needs 6 plateaus)")
     return {"speeds": [float(v) for v in np.geomspace(lo, hi, args.n_speeds)],
-            "stroke_deg": args.stroke, "cruise_s": args.cruise, "accel": args.accel}
+            "stroke_deg": args.stroke, "cruise_s": args.cruise,
+            "accel": args.accel if args.accel is not None else min(DEFAULT_ACCEL,
+                                                                   rig_accel_most(ctx))}
 
 
 def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
@@ -98,6 +104,10 @@ def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
     if (plan_value(plan["cruise_s"], "--cruise") <= SETTLE_S
             or plan_value(plan["accel"], "--accel") <= 0):
         raise UsageError(f"--cruise must be > {SETTLE_S} s and --accel > 0")
+    if plan["accel"] > rig_accel_most(ctx):
+        raise UsageError(f"--accel {plan['accel']:g} rad/s^2 is above the "
+                         f"{rig_accel_most(ctx):.4g} rad/s^2 that {ACCEL_SHARE:.0%} of the "
+                         "current limit gives the model's inertia")
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
@@ -133,7 +143,12 @@ def plateaus(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None) -> fi
                            for f in dataclasses.fields(fits.Plateaus)))
 
 
-def verify(ctx: Context, results: Path, speed: float) -> dict[str, float]:
+def rig_accel_most(ctx: Context) -> float:
+    """``accel_most`` for the rig's current limit (--max-current, else limits.current)."""
+    return accel_most(ctx.cfg.model, ctx.args.max_current or ctx.cfg.limits.current)
+
+
+def verify(ctx: Context, results: Path, speed: float, accel: float) -> dict[str, float]:
     """PI correction RMS on cruise, without and with the results file's feedforward."""
     ff = feedforward_from_config(dataclasses.replace(ctx.cfg.friction, file=str(results)))
     end = math.radians(ctx.args.stroke)
@@ -150,9 +165,9 @@ def verify(ctx: Context, results: Path, speed: float) -> dict[str, float]:
 
         with rig.session():
             pi = SpeedPI(rig.model, rig.dt)
-            stroke(rig, pi, -end, 1.0, ctx.args.accel)
+            stroke(rig, pi, -end, 1.0, accel)
             for d in (1.0, -1.0):
-                stroke(rig, pi, d * end, speed, ctx.args.accel, ctx.args.cruise, ffun)
+                stroke(rig, pi, d * end, speed, accel, ctx.args.cruise, ffun)
         ctx.sim_s += rig.ticks * rig.dt
         skip = round(SETTLE_S / rig.dt)
         rms[name] = float(np.sqrt(np.mean(np.square(corr[skip:])))) / rig.model.kt
@@ -199,7 +214,7 @@ def main(args: argparse.Namespace) -> int:
                    stderr={k: finite(v) for k, v in chosen.stderr.items()}, fit=chosen.stats(),
                    candidates={n: r.stats() for n, r in cands.items()})
     if args.verify > 0:
-        results["feedforward_check"] = verify(ctx, out, args.verify)
+        results["feedforward_check"] = verify(ctx, out, args.verify, plan["accel"])
 
     def draw(fig: Any) -> None:
         ax = fig.add_subplot(111)

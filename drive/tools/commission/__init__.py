@@ -32,6 +32,7 @@ from typing import Any
 from drive.bus import bus_argv
 from drive.cli import out_dir
 from drive.errors import ConfigError
+from drive.tools.characterise import accel_most
 from firmware_py.config import ControllerConfig, load_config
 from firmware_py.errors import JointsenseError
 from firmware_py.tomlconf import as_dict, dumps, from_mapping
@@ -102,7 +103,8 @@ def _sub_argv(c: Commissioning, step: str, escalation: int = 0) -> list[str]:
     fr = cfg.friction
     if step == "friction":
         # half the default acceleration: a heavy, high-friction joint stays within its current
-        argv += ["--verify", "0", "--accel", "4"]
+        accel = min(4.0, accel_most(cfg.model, cfg.limits.current))
+        argv += ["--verify", "0", "--accel", repr(accel)]
     elif step == "stiction":
         # a ramp reaches 1.8x Coulomb within about 3 s; near vertical gravity is small
         rate = min(0.5, max(0.01, 1.8 * fr.coulomb / 3.0))
