@@ -128,6 +128,16 @@ def test_monitor_decodes_a_bus_log(tmp_path, capsys) -> None:
     assert len(rows) == 1 and rows[0]["profile"] == "odrive" and rows[0]["node"] == 1
     assert rows[0]["rates_hz"]["0x029"] == pytest.approx(1000.0, rel=0.01)  # sim-time stamps
     assert rows[0]["state"] == "enabled" and rows[0]["errors"] == 0
+    # frames no bus carries (a nan or negative time, 9 data bytes) are counted, never read
+    log = tmp_path / "bus.log"
+    clean = log.read_text()
+    log.write_text(clean + "(nan) can0 029#0000803F00000000 R\n(-1.0) can0 029#00 R\n"
+                   "(1.0) can0 029#001122334455667788 R\n"
+                   + next(f for f in reversed(clean.splitlines(True)) if " 029#" in f))
+    assert main(["drive", "monitor", "--log", str(log), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["malformed_frames"] == 3
+    assert out["nodes"][0]["frames"] == rows[0]["frames"] + 1  # the clean frame appended
 
 
 @pytest.mark.parametrize("argv", [["drive", "probe", "--seconds", "nan"],

@@ -93,13 +93,15 @@ def run_probe(args: argparse.Namespace) -> int:
         bus.shutdown()
     rows = view.rows()
     if args.json:
-        print(json.dumps({"nodes": rows, "unknown_frames": view.unknown}, indent=2))
+        print(json.dumps({"nodes": rows, "unknown_frames": view.unknown,
+                          "malformed_frames": view.malformed}, indent=2))
     else:
         from rich.console import Console
 
         Console().print(table(rows, "drives on the bus"))
-        print(f"{len(rows)} drive(s); {view.unknown} frame(s) of no known drive; MIT "
-              "actuators send nothing unprompted and are not listed")
+        print(f"{len(rows)} drive(s); {view.unknown} frame(s) of no known drive, "
+              f"{view.malformed} malformed; MIT actuators send nothing unprompted and are not "
+              "listed")
     return 0
 
 
@@ -144,11 +146,15 @@ def run_monitor(args: argparse.Namespace) -> int:
         finally:
             bus.shutdown()
     if args.json:
-        print(json.dumps({"nodes": view.rows(), "unknown_frames": view.unknown}, indent=2))
+        print(json.dumps({"nodes": view.rows(), "unknown_frames": view.unknown,
+                          "malformed_frames": view.malformed}, indent=2))
     else:
         from rich.console import Console
 
         Console().print(table(view.rows(), str(args.log or "drives")))
+        if view.malformed:
+            print(f"{view.malformed} malformed frame(s) skipped (an ID, length or time no CAN "
+                  "bus carries)")
     return 0
 
 

@@ -69,6 +69,7 @@ class BusView:
         self.nodes: dict[tuple[str, int], NodeView] = {}
         self.unknown = 0  # frames no known drive explains
         self.truth = 0  # HIL truth frames seen
+        self.malformed = 0  # frames no CAN bus carries (a log's garbage): counted, not read
         self._requested: set[int] = set()
         self._owner: dict[int, NodeView] = {}
 
@@ -101,6 +102,9 @@ class BusView:
 
     def feed(self, msg: can.Message) -> None:
         """Take one frame; never raises on any content."""
+        if not possible(msg):
+            self.malformed += 1
+            return
         fid = msg.arbitration_id
         if fid >= TRUTH_BASE and not msg.is_extended_id:
             self.truth += 1  # the HIL's ground truth: test instrumentation, no drive
@@ -142,6 +146,15 @@ class BusView:
 
     def rows(self) -> list[dict]:
         return [self.nodes[k].row() for k in sorted(self.nodes)]
+
+
+def possible(msg: can.Message) -> bool:
+    """A frame a CAN bus can carry: an 11- or 29-bit ID, at most 8 data bytes (64 on CAN FD)
+    and a finite time at or after 0."""
+    t = msg.timestamp
+    return (0 <= msg.arbitration_id < (1 << (29 if msg.is_extended_id else 11))
+            and len(msg.data) <= (64 if msg.is_fd else 8)
+            and isinstance(t, int | float) and math.isfinite(t) and t >= 0)
 
 
 EXPECT = {"enable": "enabled", "disable": "disabled"}
