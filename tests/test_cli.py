@@ -89,6 +89,13 @@ def test_resume_with_a_damaged_csv_is_one_line(tmp_path) -> None:
     done = _run("characterise", "stiction", "--resume", str(csv_path), "--no-plot")
     assert done.returncode == 2 and "line 3: damaged row (seg " in done.stderr
     assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    cells = original.splitlines()[5].split(",")
+    cells[4] = "nan"  # a motor angle the rig never logs
+    csv_path.write_text("\n".join([*original.splitlines()[:5], ",".join(cells),
+                                   *original.splitlines()[6:]]) + "\n")
+    done = _run("characterise", "stiction", "--resume", str(csv_path), "--no-plot")
+    assert done.returncode == 2 and "line 6: damaged row (motor_angle 'nan' is not a " \
+        "finite number)" in done.stderr, done.stderr
     foreign = original.replace('"reps"', '"repeats"', 1)  # a plan of another shape
     csv_path.write_text(foreign)
     done = _run("characterise", "stiction", "--resume", str(csv_path), "--no-plot")

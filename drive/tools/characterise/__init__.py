@@ -225,13 +225,16 @@ def read_csv_rows(path: Path, sub: str) -> tuple[dict[str, Any], list[list[str]]
 
 
 def _segment(path: Path, line: int, row: list[str]) -> int:
-    """The segment number of a data row whose every cell is a number, or of an end row."""
+    """The segment number of a data row whose every cell is a finite number (the rig logs
+    nothing else), or of an end row."""
     for name, x in zip(COLUMNS, row if row[-1] == "0" else row[:1], strict=False):
         try:
-            float(x)
+            finite_cell = math.isfinite(float(x))
         except ValueError:
+            finite_cell = False
+        if not finite_cell:
             raise ConfigError(f"{path} line {line}: damaged row ({name} {x!r} is not a "
-                              "number)") from None
+                              "finite number)")
     seg = float(row[0])
     if not (seg >= 0 and seg.is_integer()):
         raise ConfigError(f"{path} line {line}: damaged row (segment {row[0]!r})")
