@@ -32,6 +32,7 @@ def _run(*args: str, cwd=None) -> subprocess.CompletedProcess:
     (("drive", "probe", "-i", "virtual", "--seconds=1e308"), "seconds > 0 and <= 1e+06"),
     (("demo", "--out", "/proc/self"), "cannot write in output folder /proc/self"),
     (("drive", "monitor", "--log", "/nonexistent.log"), "--log /nonexistent.log: no such file"),
+    (("hil", "-i", "virtual", "--nodes="), "--nodes : expected node IDs separated by commas"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path) -> None:
     done = _run(*args, cwd=tmp_path)

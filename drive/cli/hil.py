@@ -80,7 +80,7 @@ def main(args: argparse.Namespace) -> int:
         sys.stdout.write(dumps(as_dict(plant)))
         return 0
     config = _bus(args)
-    nodes = parse_nodes(args.nodes) if args.nodes else [args.node]
+    nodes = parse_nodes(args.nodes) if args.nodes is not None else [args.node]
     _check_fault_nodes(plant.faults, nodes)
     bus = open_bus(config)
     try:
@@ -124,7 +124,7 @@ def arm_main(args: argparse.Namespace) -> int:
         return 0
     if args.hold_output:
         raise UsageError("--hold-output holds a single joint's link, not an arm")
-    nodes = parse_nodes(args.nodes) if args.nodes else [1, 2]
+    nodes = parse_nodes(args.nodes) if args.nodes is not None else [1, 2]
     if len(nodes) != len(params.joints):
         raise UsageError(f"--nodes: the arm has {len(params.joints)} joints")
     for p in params.joints:
