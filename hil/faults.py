@@ -32,7 +32,7 @@ THIRD_PARTY = ("foreign", "flood", "setpoint_forge", "control_garbage")  # frame
 SENSOR_FAULTS = ("stuck_motor", "stuck_load", "jump", "current_saturation", "current_offset")
 DRIVE_FAULTS = ("drive_fault", "drive_reset", "kill_hil", "kill_controller")
 KINDS = FRAME_FAULTS + THIRD_PARTY + SENSOR_FAULTS + DRIVE_FAULTS
-MAX_FAULT_S = 1e6  # s: the latest a fault may start, and the longest it may last
+MAX_TIME_S = 1e6  # s: the latest a scenario's event (a fault, a push) may start, 11.6 days
 MAX_VALUE = 1000.0  # of any fault's size (ticks, frames, rad or A)
 # the sizes a fault type takes: ticks, frames per tick (a CAN bus carries about 8 in 1 ms)
 VALUE_RANGE = {"delay": (0.0, 1000.0), "replay": (0.0, 1000.0), "flood": (0.0, 100.0),
@@ -63,10 +63,9 @@ class Injection:
                 raise UsageError(f"fault {self.kind}: {name} must be a finite number >= 0")
         if not 0 < self.rate <= 1:
             raise UsageError(f"fault {self.kind}: rate must be in (0, 1]")
-        if not (isinstance(self.start_s, int | float) and self.start_s <= MAX_FAULT_S
-                and self.duration_s <= MAX_FAULT_S):
+        if max(self.start_s, self.duration_s) > MAX_TIME_S:
             raise UsageError(f"fault {self.kind}: start_s and duration_s must be at most "
-                             f"{MAX_FAULT_S:g} s")
+                             f"{MAX_TIME_S:g} s")
         lo, hi = VALUE_RANGE.get(self.kind, (-MAX_VALUE, MAX_VALUE))
         if not (math.isfinite(self.value) and lo <= self.value <= hi):
             raise UsageError(f"fault {self.kind}: value must be in {lo:g}..{hi:g} (0: the "

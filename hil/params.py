@@ -13,9 +13,7 @@ from typing import Literal
 
 from firmware_py.iso15066 import body_region
 from firmware_py.tomlconf import from_mapping, load_toml, require
-from hil.faults import Injection
-
-MAX_TIME_S = 1e6  # s: the latest a scenario's event may be (11.6 days)
+from hil.faults import MAX_TIME_S, Injection
 
 
 def wolfrom_ratio(z_s: int, z_ps: int, z_pa: int, z_ra: int, z_pb: int, z_rb: int) -> float:
