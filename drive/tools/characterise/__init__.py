@@ -540,15 +540,21 @@ def context(args: argparse.Namespace, sub: str) -> Context:
     return Context(args, cfg, plant, bus_cfg, out_dir(args.out), sub)
 
 
+def rig_current(ctx: Context) -> float:
+    """The rig's current limit, A: --max-current, else the config's limits.current."""
+    return ctx.args.max_current or ctx.cfg.limits.current
+
+
 def rig_for(ctx: Context) -> Rig:
     a = ctx.args
-    limits = RigLimits(current=a.max_current or ctx.cfg.limits.current, load_speed=a.max_speed,
+    limits = RigLimits(current=rig_current(ctx), load_speed=a.max_speed,
                        angle_min=math.radians(a.angle_range[0]),
                        angle_max=math.radians(a.angle_range[1]))
     return Rig(ctx.bus_cfg, ctx.plant, ctx.cfg, limits, a.start_timeout)
 
 
 SegmentFn = Callable[[Rig, dict[str, Any], int], None]
+CheckFn = Callable[[Context, dict[str, Any]], None]
 
 
 def check_motor(ctx: Context, torque: float, speed: float, torque_flag: str = "--torque"
@@ -570,7 +576,6 @@ def check_segments(n: int) -> None:
     if n > MAX_SEGMENTS:
         raise UsageError(f"the plan has {n} segments, at most {MAX_SEGMENTS} (lower --cycles "
                          "or --reps)")
-CheckFn = Callable[[Context, dict[str, Any]], None]
 
 
 def run_plan(ctx: Context, plan: dict[str, Any], n_segments: Callable[[dict[str, Any]], int],

@@ -42,6 +42,7 @@ from drive.tools.characterise import (
     plan_value,
     plot,
     report,
+    rig_current,
     rig_for,
     run_plan,
     segments,
@@ -80,8 +81,8 @@ def make_plan(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         raise UsageError("--n-speeds must be >= 3 (the Stribeck fit needs 6 plateaus)")
     return {"speeds": [float(v) for v in np.geomspace(lo, hi, args.n_speeds)],
             "stroke_deg": args.stroke, "cruise_s": args.cruise,
-            "accel": args.accel if args.accel is not None else min(DEFAULT_ACCEL,
-                                                                   rig_accel_most(ctx))}
+            "accel": args.accel if args.accel is not None else min(
+                DEFAULT_ACCEL, accel_most(ctx.cfg.model, rig_current(ctx)))}
 
 
 def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
@@ -104,10 +105,10 @@ def check_plan(ctx: Context, plan: dict[str, Any]) -> None:
     if (plan_value(plan["cruise_s"], "--cruise") <= SETTLE_S
             or plan_value(plan["accel"], "--accel") <= 0):
         raise UsageError(f"--cruise must be > {SETTLE_S} s and --accel > 0")
-    if plan["accel"] > rig_accel_most(ctx):
-        raise UsageError(f"--accel {plan['accel']:g} rad/s^2 is above the "
-                         f"{rig_accel_most(ctx):.4g} rad/s^2 that {ACCEL_SHARE:.0%} of the "
-                         "current limit gives the model's inertia")
+    most = accel_most(ctx.cfg.model, rig_current(ctx))
+    if plan["accel"] > most:
+        raise UsageError(f"--accel {plan['accel']:g} rad/s^2 is above the {most:.4g} rad/s^2 "
+                         f"that {ACCEL_SHARE:.0%} of the current limit gives the model's inertia")
 
 
 def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
@@ -141,11 +142,6 @@ def plateaus(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None) -> fi
         raise fits.FitError("no steady plateau in the recording")
     return fits.Plateaus(*(np.concatenate([getattr(p, f.name) for p in parts])
                            for f in dataclasses.fields(fits.Plateaus)))
-
-
-def rig_accel_most(ctx: Context) -> float:
-    """``accel_most`` for the rig's current limit (--max-current, else limits.current)."""
-    return accel_most(ctx.cfg.model, ctx.args.max_current or ctx.cfg.limits.current)
 
 
 def verify(ctx: Context, results: Path, speed: float, accel: float) -> dict[str, float]:
