@@ -450,6 +450,12 @@ def test_bus_load_per_profile() -> None:
     (["demo", "--drive", "odrive", "--firmware", "0.4"], "unknown firmware '0.4'"),
     (["demo", "--drive", "mit", "--actuator", "AK99"], "unknown MIT actuator model 'AK99'"),
     (["demo", "--drive", "mit", "--actuator", "AK80-9"], "beyond its +-12.5 rad position"),
+    (["demo", "--firmware", "0.5"], "--firmware applies to the odrive profile only, and "
+     "this drive is jointsense"),
+    (["demo", "--drive", "odrive", "--actuator", "AK80-9"], "--actuator applies to the mit "
+     "profile only"),
+    (["hil", "--drive", "mit", "--firmware", "0.6", "-i", "virtual", "-c", "x", "--duration",
+      "0.01"], "--firmware applies to the odrive profile only, and this drive is mit"),
     (["hil", "--drive", "mit", "--actuator", "AK99", "-i", "virtual", "-c", "x",
       "--duration", "0.01", "--start-timeout", "0.01"], "unknown MIT actuator model"),
     (["run", "-i", "virtual", "-c", "nobody-here", "--drive", "odrive", "--start-timeout",

@@ -78,4 +78,10 @@ def drive_overrides(args: argparse.Namespace, current: Any, firmwares: tuple[str
         changes["firmware"] = args.firmware
     if args.actuator is not None:
         changes["actuator"] = args.actuator
+    profile = changes.get("profile", current.profile)
+    for flag, value, owner in (("--firmware", args.firmware, "odrive"),
+                               ("--actuator", args.actuator, "mit")):
+        if value is not None and profile != owner:
+            raise ConfigError(f"{flag} applies to the {owner} profile only, and this drive "
+                              f"is {profile} (name it with --drive {owner})")
     return replace(current, **changes) if changes else current
