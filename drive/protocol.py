@@ -21,8 +21,6 @@ from drive.errors import ProtocolError
 
 DBC_NODE = 1
 TRUTH_MESSAGES = ("HilTruth", "HilTruthState")
-CONTROLLER_TX = ("DriveControl", "Setpoint", "Telemetry")
-DRIVE_TX = ("Heartbeat", "Feedback", "FeedbackAux", "SensorTorque")
 E2E_MESSAGES = ("Heartbeat", "DriveControl", "Setpoint", "Feedback", "FeedbackAux",
                 "SensorTorque")
 COUNTER_MASK = 0xF  # E2E counters are 4 bits (AUTOSAR E2E profile 1 layout)

@@ -53,10 +53,9 @@ class PowTable:
     The table is uniform in |x|^(1/2) over [0, x_max], so the steep part near zero keeps its
     resolution; inputs beyond x_max saturate."""
 
-    __slots__ = ("_n", "_p", "_scale", "_table", "_x_max")
+    __slots__ = ("_n", "_scale", "_table", "_x_max")
 
     def __init__(self, p: float, x_max: float, n: int = 2048) -> None:
-        self._p = p
         self._x_max = x_max
         self._n = n
         self._scale = n / math.sqrt(x_max)

@@ -36,7 +36,6 @@ from firmware_py.safety import live_speed_limit, stall_channel
 
 INF = math.inf
 TAPER_S = 0.02  # s, time constant of the approach to the speed limit
-MODE_NAMES = ("disabled", "enabled", "running", "fault")
 REACTIONS = ("none", "compliant", "float", "stop_hold", "retract")
 RETRACT = REACTIONS.index("retract")
 TURN_TICKS = 5  # ticks a retract heads into the estimate's push before it turns

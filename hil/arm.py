@@ -188,7 +188,7 @@ class ArmPlant:
         h, v_h, t = state.h, state.v_h, state.t
         peak0 = peak1 = fpeak = 0.0
         touched = False
-        fx = fy = tau_d0 = tau_d1 = tau_s0 = tau_s1 = fr0 = fr1 = 0.0
+        fx = fy = tau_d0 = tau_d1 = tau_s0 = tau_s1 = 0.0
         tr0, tr1 = trace if trace is not None else (None, None)
         accel = geo.dynamics.acceleration
         twist0, twist1, step0, step1 = (u0.twist_torque, u1.twist_torque, u0.motor_step,
@@ -239,8 +239,8 @@ class ArmPlant:
             if tr1 is not None:
                 tr1.append(tau_d1)
             # the units' motor sides (seed 003 eq. 3, 4: M_m, D_m, K_m)
-            x0.w_m, fr0 = step0(x0.th_m, x0.w_m, kt0 * x0.iq, tau_s0)
-            x1.w_m, fr1 = step1(x1.th_m, x1.w_m, kt1 * x1.iq, tau_s1)
+            x0.w_m = step0(x0.th_m, x0.w_m, kt0 * x0.iq, tau_s0)
+            x1.w_m = step1(x1.th_m, x1.w_m, kt1 * x1.iq, tau_s1)
             x0.th_m += dt * x0.w_m
             x1.th_m += dt * x1.w_m
             # the links, seed 003 eq. 4: M_r q'' = T_r + J^T F - C_r q' - G_r
@@ -254,10 +254,9 @@ class ArmPlant:
         state.h, state.v_h = h, v_h
         state.tick += 1
         state.t = state.tick * self.tick_dt
-        for x, tau_d, peak, tau_s, fr in ((x0, tau_d0, peak0, tau_s0, fr0),
-                                          (x1, tau_d1, peak1, tau_s1, fr1)):
+        for x, tau_d, peak, tau_s in ((x0, tau_d0, peak0, tau_s0), (x1, tau_d1, peak1, tau_s1)):
             x.tick, x.t = state.tick, state.t
             x.tau_d, x.tau_d_peak, x.force_peak, x.contact = tau_d, peak, fpeak, touched
-            x.tau_fric, x.tau_s = fr, tau_s
+            x.tau_s = tau_s
         state.f_ext = (fx, fy)
         state.p_e = arm.fk(geo, (q0, q1))

@@ -51,7 +51,6 @@ class PlantState:
     tau_d_peak: float = 0.0
     force_peak: float = 0.0
     contact: bool = False
-    tau_fric: float = 0.0
     tau_s: float = 0.0
     rng: random.Random = field(default_factory=random.Random)
 
@@ -96,7 +95,7 @@ class Plant:
         self._twist = (g.ratio, 0.5 * g.backlash, g.k_s, g.c_s)
         self._motor = (1.0 / g.ratio, fr.mesh_loss_forward, fr.mesh_loss_backward, fr.coulomb,
                        fr.stiction, fr.viscous, 1.0 / fr.stribeck_speed, fr.quadratic,
-                       fr.spring_rate, fr.theta_0, m.j_m, self.dt / m.j_m)
+                       fr.spring_rate, fr.theta_0, self.dt / m.j_m)
 
     def cogging(self, th_m: float) -> float:
         """Cogging torque at the motor: the sinusoid plus the table (seed 003 section III-A)."""
@@ -150,12 +149,11 @@ class Plant:
             return ks * (tw + half_bl) + cs * (w_m / ratio - w_l)
         return 0.0
 
-    def motor_step(self, th_m: float, w_m: float, tau_m: float, tau_s: float
-                   ) -> tuple[float, float]:
-        """One internal step of the motor side: (new motor speed, friction torque), with
+    def motor_step(self, th_m: float, w_m: float, tau_m: float, tau_s: float) -> float:
+        """One internal step of the motor side: the new motor speed, with
         Karnopp stick-slip (seed 000 eq. 2.2, seed 002 eq. 16), cogging and the seed 003 eq. 3
         quadratic viscosity and spring rate; ``tau_s`` is the transmitted (twist) torque."""
-        inv_ratio, l_fwd, l_bwd, coul, stic, visc, inv_ws, quad, spring, th_0, jm, dt_jm = \
+        inv_ratio, l_fwd, l_bwd, coul, stic, visc, inv_ws, quad, spring, th_0, dt_jm = \
             self._motor
         tau_trans = tau_s * inv_ratio
         loss = l_fwd if tau_s * w_m > 0.0 else l_bwd
@@ -169,7 +167,7 @@ class Plant:
             tau_net -= spring * (th_m - th_0)
         if w_m == 0.0:
             tau_fr = tau_net if abs(tau_net) <= stic else math.copysign(stic, tau_net)
-            return dt_jm * (tau_net - tau_fr), tau_fr
+            return dt_jm * (tau_net - tau_fr)
         r = w_m * inv_ws
         level = coul + (stic - coul) * math.exp(-r * r)
         tau_fr = visc * w_m + (level if w_m > 0.0 else -level)
@@ -177,8 +175,8 @@ class Plant:
             tau_fr += quad * abs(w_m) * w_m
         w_new = w_m + dt_jm * (tau_net - tau_fr)
         if w_new * w_m < 0.0:  # friction cannot reverse the motion: stick this step
-            return 0.0, tau_net + jm * w_m / self.dt
-        return w_new, tau_fr
+            return 0.0
+        return w_new
 
     def advance(self, x: PlantState, u: PlantInput, trace: array | None = None) -> None:
         """Integrate one loop tick (``substeps`` internal steps) in place.
@@ -198,7 +196,7 @@ class Plant:
         peak = 0.0
         fpeak = 0.0
         touched = False
-        tau_d = tau_fr = tau_s = 0.0
+        tau_d = tau_s = 0.0
         twist, motor_step, iq_alpha = self.twist_torque, self.motor_step, self.iq_alpha
         for _ in range(self.substeps):
             iq += (iq_ref - iq) * iq_alpha
@@ -229,7 +227,7 @@ class Plant:
                 peak = tau_d
             if trace is not None:
                 trace.append(tau_d)
-            w_m, tau_fr = motor_step(th_m, w_m, tau_m, tau_s)
+            w_m = motor_step(th_m, w_m, tau_m, tau_s)
             th_m += dt * w_m
             # link side, seed 000 eq. 2.3
             if u.hold_output:
@@ -243,7 +241,7 @@ class Plant:
         x.tick += 1
         x.t = x.tick * self.tick_dt
         x.tau_d, x.tau_d_peak, x.force_peak, x.contact = tau_d, peak, fpeak, touched
-        x.tau_fric, x.tau_s = tau_fr, tau_s
+        x.tau_s = tau_s
 
     def sense(self, x: PlantState, out: Sensors) -> None:
         """Sample the drive's sensors at the current tick into ``out`` (advances x.counts_m)."""

@@ -8,7 +8,6 @@ import math
 import multiprocessing
 import os
 import re
-import sys
 import time
 from typing import Any
 
@@ -16,18 +15,22 @@ import numpy as np
 import pytest
 
 from drive import interrupt
-from drive.cli import build_parser
 from drive.cli import main as cli_main
 from drive.scenario import Scenario
 from drive.sim import run_in_process
 from drive.tools import campaign
 from drive.tools.cluster import process_pool
 from firmware_py.config import ControllerConfig
-from firmware_py.iso15066 import LinkGeometry, body_region, effective_mass, region_limits
+from firmware_py.iso15066 import (
+    LinkGeometry,
+    body_region,
+    damped_peak_factor,
+    effective_mass,
+    region_limits,
+)
 from firmware_py.safety import (
     clamp_speed_limit,
     clamping_config,
-    live_limits,
     live_speed_limit,
     stall_channel,
 )
@@ -46,24 +49,28 @@ def test_clamp_limit_by_hand() -> None:
     cfg = _region_cfg("hand_fingers")
     m_r = cfg.model.j / 0.5**2
     assert clamp_speed_limit(cfg) == pytest.approx(280.0 / math.sqrt(m_r * 75e3) / 0.5)
-    lim = live_limits(cfg)
-    assert lim.quasi_static_torque == pytest.approx(140.0 * 0.5)
-    assert lim.clamp_speed < lim.transient_speed
+    assert clamp_speed_limit(cfg) < live_speed_limit(cfg) / cfg.safety.speed_margin
 
 
 def test_step_speed_limit_is_closed_form() -> None:
-    """The step enforces speed_margin x v_allowed / r for every permitted region; with no
-    margin, that is eq. 3.1's v_rel_max wherever the contact damping does not bind."""
+    """The step enforces speed_margin x v / r for every permitted region, v worked here from
+    the body model's row: eq. 3.1, min(F_T, p_T A) / sqrt(mu K) with mu of eq. 3.2, over the
+    damped contact's peak factor at zeta sqrt(m_H / mu) where that exceeds 1."""
     for name in campaign.permitted_regions():
         cfg = _region_cfg(name)
-        lim = region_limits(name, LinkGeometry.from_config(cfg))
+        reg, r = body_region(name), cfg.safety.contact_radius
+        m_r = effective_mass(LinkGeometry.from_config(cfg)).value
+        mu = 1.0 / (1.0 / reg.m_h + 1.0 / m_r)
+        f_max = min(reg.f_transient, reg.p_transient * cfg.safety.contact_area_cm2)
+        v_rel = f_max / math.sqrt(mu * reg.k)
+        zeta = cfg.safety.human_zeta * math.sqrt(reg.m_h / mu)
+        v = v_rel / max(1.0, damped_peak_factor(zeta))
         ctl = Controller(cfg)
-        assert ctl.speed_limit * 0.5 == pytest.approx(cfg.safety.speed_margin * lim.v_allowed,
-                                                      rel=1e-9)
+        assert ctl.speed_limit * r == pytest.approx(cfg.safety.speed_margin * v, rel=1e-9)
         assert ctl.v_max <= ctl.speed_limit
         bare = Controller(replace(cfg, {"safety": {"speed_margin": 1.0}}))
-        if lim.peak_factor <= 1.0:
-            assert bare.speed_limit * 0.5 == pytest.approx(lim.v_rel_max, rel=1e-9)
+        assert bare.speed_limit * r == pytest.approx(v, rel=1e-9)
+        assert v <= v_rel
 
 
 def test_instrument_pass_rule_on_a_real_run() -> None:
@@ -209,31 +216,13 @@ def test_a_pre_contact_trigger_fails_the_case() -> None:
     assert s["false_triggers"] == [case.id] and not s["bars"]["no_false_trigger"]
 
 
-def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> int:
-    """``jointsense ARGV``; registers ``campaign`` first while drive/cli/safety.py lacks it."""
-    from drive.cli import safety as safety_cli
-    from drive.cli import safety_campaign
-    from firmware_py.errors import JointsenseError
-
-    parser = build_parser()
-    if "campaign" in safety_cli._actions.choices:
-        return cli_main(argv)
-    safety_campaign.register()
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except JointsenseError as exc:  # what drive.cli.main does
-        print(f"jointsense {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-
-
 @pytest.mark.parametrize("argv", [
     ["--monte-carlo", "-1"],
     ["--scheduler", "tcp://127.0.0.1:9", "--region", "neck", "--observer", "lpf_dob"],
     ["--observer", "bogus"],
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, tmp_path, capsys) -> None:
-    rc = _cli(["safety", "campaign", "--out", str(tmp_path), *argv], capsys)
+    rc = cli_main(["safety", "campaign", "--out", str(tmp_path), *argv])
     out = capsys.readouterr()
     text = (out.out + out.err).strip()
     assert rc == 2
@@ -442,10 +431,10 @@ def test_a_campaign_that_misses_a_bar_exits_1(tmp_path, capsys) -> None:
     cfg = tmp_path / "nostall.toml"
     cfg.write_text("[collision]\nstall_fraction = 0.0\n\n[safety]\n"
                    "speed_margin_without_stall = 0.85\n")
-    assert _cli([*argv, "--out", str(tmp_path / "a"), "--config", str(cfg)], capsys) == 1
+    assert cli_main([*argv, "--out", str(tmp_path / "a"), "--config", str(cfg)]) == 1
     err = capsys.readouterr().err
     assert "FAILED: 0 of 4 cases fail; bars missed: nominal_margin_ge_10pct" in err
-    assert _cli([*argv, "--out", str(tmp_path / "b")], capsys) == 0
+    assert cli_main([*argv, "--out", str(tmp_path / "b")]) == 0
     assert "FAILED" not in capsys.readouterr().err
 
 

@@ -117,7 +117,6 @@ class ODriveProfile(DriveProfile):
         self._iq_age = IQ_STALE_TICKS + 1
         self._enc_frames = 0
         self._stamps: deque[float] = deque(maxlen=MIN_RATE_FRAMES)
-        self.iq_setpoint = math.nan
         self.bus_voltage = math.nan
         self.torque_estimate = math.nan
         self.warned_watchdog = cfg.drive.watchdog_confirmed
@@ -162,7 +161,6 @@ class ODriveProfile(DriveProfile):
             sig = self._decode("Get_Iq", data)
             if sig is not None:
                 self.fb.iq = float(sig["Iq_Measured"])
-                self.iq_setpoint = float(sig["Iq_Setpoint"])
                 self._iq_age = 0
         elif fid == self.ids["Get_Bus_Voltage_Current"]:
             sig = self._decode("Get_Bus_Voltage_Current", data)

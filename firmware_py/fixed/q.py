@@ -154,7 +154,6 @@ TQ_M = QFormat("motor torque", 28, "N m")  # +-8 N m (tau_m, tau_f, the friction
 MOM_L = QFormat("link momentum", 21, "N m s")  # +-1024 N m s (J omega_L of lpf_dob)
 CUR = QFormat("current", 24, "A")  # +-128 A
 UNIT = QFormat("dimensionless", ONE_FRAC, "")  # +-2 (cos, blends)
-FORMATS = (ANG_M, KF_ANG_M, SPD_M, ANG_L, SPD_L, ACC_L, TQ_L, TQ_M, MOM_L, CUR, UNIT)
 
 
 def word(v: float, fmt: QFormat) -> int:

@@ -157,9 +157,6 @@ def possible(msg: can.Message) -> bool:
             and isinstance(t, int | float) and math.isfinite(t) and t >= 0)
 
 
-EXPECT = {"enable": "enabled", "disable": "disabled"}
-
-
 def switch(bus: can.BusABC, profile: DriveProfile, request: str, timeout: float) -> str:
     """Send ``request`` (enable, disable, clear_errors, estop) and read the drive's state back:
     the first state report after the frames went out. Returns a one-line confirmation;
