@@ -87,13 +87,19 @@ def _arm_summary(loop: ControlLoop) -> dict[str, Any]:
     x, sp = loop.state, loop.sp
     err = math.hypot(x.p[0] - x.p_ref[0], x.p[1] - x.p_ref[1])
     return {"end_effector_m": list(x.p), "reference_m": list(x.p_ref),
-            "setpoint_m": [sp.x, sp.y], "error_to_reference_mm": _num(1e3 * err),
-            "force_estimate_n": list(x.f_hat), "sigma_min_m": _num(x.sigma_min),
+            "setpoint_m": [sp.x, sp.y], "error_to_reference_mm": finite(1e3 * err),
+            "force_estimate_n": list(x.f_hat), "sigma_min_m": finite(x.sigma_min),
             "dls_active": bool(x.dls_active)}
 
 
-def _num(v: float) -> float | None:
-    return v if math.isfinite(v) else None
+def dash(v: float | None, spec: str, scale: float = 1.0) -> str:
+    """``scale`` x ``v`` formatted by ``spec``, or "-" where there is none (None, inf, nan)."""
+    return "-" if v is None or not math.isfinite(v) else format(scale * v, spec)
+
+
+def finite(v: float) -> float | None:
+    """A JSON-safe number: ``v`` as a float, or None where it is inf or nan."""
+    return float(v) if math.isfinite(v) else None
 
 
 def _axis_summary(loop: ControlLoop, a: Any, cmd: Any, scenario: Any) -> dict[str, Any]:

@@ -15,7 +15,7 @@ import math
 import os
 import time
 from array import array
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import TextIO
 
 from drive.errors import UsageError
@@ -105,11 +105,11 @@ class TickScheduler:
                     "late_p99_us": math.nan, "late_max_us": math.nan, "late": 0, "missed": 0}
         s = sorted(self._lateness)
         return {"ticks": n, "on_time_pct": 100.0 * (n - self.late) / n,
-                "late_p50_us": 1e6 * _quantile(s, 0.50), "late_p99_us": 1e6 * _quantile(s, 0.99),
+                "late_p50_us": 1e6 * quantile(s, 0.50), "late_p99_us": 1e6 * quantile(s, 0.99),
                 "late_max_us": 1e6 * s[-1], "late": self.late, "missed": self.missed}
 
 
-def _quantile(sorted_values: list[float], q: float) -> float:
+def quantile(sorted_values: Sequence[float], q: float) -> float:
     """Linear-interpolated quantile of sorted values (numpy's default method)."""
     pos = q * (len(sorted_values) - 1)
     k = int(pos)

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import math
 from array import array
+from typing import TypeVar
 
 TWO_PI = 2.0 * math.pi
+Num = TypeVar("Num", int, float)
 
 
-def sat(x: float, lo: float, hi: float) -> float:
-    """Clamp x to [lo, hi]."""
+def sat(x: Num, lo: Num, hi: Num) -> Num:
+    """x limited to [lo, hi] (floats, or the fixed-point twin's integers; not counted)."""
     return lo if x < lo else hi if x > hi else x
 
 

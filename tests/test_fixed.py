@@ -126,12 +126,13 @@ def test_the_fixed_step_has_no_float_in_its_hot_path(kind) -> None:
 
 
 def test_the_hot_path_code_has_no_float_literal() -> None:
+    from firmware_py import fxmath
     from firmware_py.fixed import lut, observers, q
 
     hot = [FixedCore.step, observers.FixedFriction.torque, observers.FixedIir.step,
            observers.FixedLpfDob.update, observers.FixedLpfDob._u, observers.FixedFlexKf.update,
            lut.CosLut.__call__, lut.ExpNegSqLut.__call__, lut.PowLut.__call__, lut._interp,
-           q.shr, q.clamp, q.acc_terms, *(getattr(q.Alu, n) for n in
+           q.shr, fxmath.sat, q.acc_terms, *(getattr(q.Alu, n) for n in
                                            ("sat32", "acc64", "add", "sub", "mulg", "mul"))]
     for fn in hot:
         codes = [fn.__code__]

@@ -6,12 +6,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
-from typing import Any
 
 from drive.cli import out_dir
+from drive.report import jsonable
 from firmware_py.config import load_config
 from hil.params import load_plant
 from hil.presets import PRESETS, preset
@@ -30,17 +29,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main)
 
 
-def _clean(v: Any) -> Any:
-    """JSON-safe: non-finite numbers become null."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items() if not str(k).startswith("_")}
-    if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
-    return v
-
-
 def main(args: argparse.Namespace) -> int:
     from drive.tools.analyze import analyze, plot
 
@@ -49,7 +37,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = chosen.controller_config() if chosen and not args.config else load_config(args.config)
     res = analyze(plant, cfg)
     written = plot(res, out_dir(args.out)) if args.out else []
-    data = _clean(res)
+    data = jsonable({k: v for k, v in res.items() if not k.startswith("_")})
     if args.json:
         print(json.dumps(data, indent=2))
     else:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from drive.report import dash
 from firmware_py.config import ControllerConfig, load_config
 from firmware_py.iso15066 import (
     NO_TRANSIENT,
@@ -56,25 +57,22 @@ def _config(args: argparse.Namespace) -> ControllerConfig:
     return cfg
 
 
-def _fmt(x: float | None, spec: str = ".3f") -> str:
-    return "-" if x is None else format(x, spec)
-
-
 def _table(rows: dict[str, RegionLimits], geom: LinkGeometry) -> str:
     head = ("region", "K N/mm", "m_H kg", "mu kg", "v_force m/s", "v_pressure m/s",
             "v_rel_max m/s", "E J", "zeta_eff", "peak x", "v_allowed m/s", "w_link rad/s")
     lines: list[tuple[str, ...]] = [head]
     for name, lim in rows.items():
-        first = (name, _fmt(lim.k / 1000, "g"), _fmt(lim.m_h, "g"), _fmt(lim.mu))
+        first = (name, dash(lim.k / 1000, "g"), dash(lim.m_h, "g"), dash(lim.mu, ".3f"))
         if not lim.transient_permitted:
             lines.append(first)
             continue
         mark = " (F)" if lim.binding == "force" else " (p)"
         damped = " (d)" if lim.v_allowed < lim.v_rel_max else ""
-        lines.append((*first, _fmt(lim.v_force), _fmt(lim.v_pressure),
-                      _fmt(lim.v_rel_max) + mark, _fmt(lim.energy), _fmt(lim.zeta_eff),
-                      _fmt(lim.peak_factor), _fmt(lim.v_allowed) + damped,
-                      _fmt(lim.v_allowed / geom.contact_radius)))
+        lines.append((*first, dash(lim.v_force, ".3f"), dash(lim.v_pressure, ".3f"),
+                      dash(lim.v_rel_max, ".3f") + mark, dash(lim.energy, ".3f"),
+                      dash(lim.zeta_eff, ".3f"),
+                      dash(lim.peak_factor, ".3f"), dash(lim.v_allowed, ".3f") + damped,
+                      dash(lim.v_allowed / geom.contact_radius, ".3f")))
     widths = [max(len(r[c]) for r in lines if c < len(r)) for c in range(len(head))]
     out = []
     for r in lines:

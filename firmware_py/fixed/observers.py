@@ -24,12 +24,12 @@ from firmware_py.fixed.q import (
     UNIT,
     Alu,
     acc_terms,
-    clamp,
     gain,
     shr,
     word,
 )
 from firmware_py.friction import FrictionFeedforward
+from firmware_py.fxmath import sat
 from firmware_py.observers.flex_kf import FRICTION_ERROR_BOUND, FlexKf
 from firmware_py.observers.iir import Iir
 from firmware_py.observers.lpf_dob import TAU_D_BOUND, LpfDob
@@ -144,7 +144,7 @@ class FixedLpfDob:
     def update(self, alu: Alu, s: FixedLpfDobState, inp: FixedInput) -> int:
         y = self.q.step(alu, s.zq, self._u(alu, inp))
         v = self.qs.step(alu, s.zd, alu.mulg(self.momentum, inp.omega_m))
-        return clamp(alu.sub(y, v), -self.bound, self.bound)
+        return sat(alu.sub(y, v), -self.bound, self.bound)
 
 
 @dataclass(slots=True)
@@ -196,7 +196,7 @@ class FixedFlexKf:
     def update(self, alu: Alu, s: FixedFlexKfState, inp: FixedInput) -> int:
         x, p, ext = s.x, s.p, KF_EXTRA
         u = (alu.sub(inp.tau_m, inp.tau_f), inp.tau_g,
-             clamp(alu.sub(alu.mulg(self.inv_ratio, x[0]), x[2]), -self.half_bl, self.half_bl))
+             sat(alu.sub(alu.mulg(self.inv_ratio, x[0]), x[2]), -self.half_bl, self.half_bl))
         for r in range(self.n):  # x- = Ad x + Bd u, kept with KF_EXTRA more bits
             p[r] = alu.acc64(acc_terms(alu, self.ad[r], x, ext)
                              + acc_terms(alu, self.bd[r], u, ext))
@@ -206,14 +206,14 @@ class FixedFlexKf:
         e1 = 0
         if use_l:  # as FlexKf: the last load angle, moved into the count's cell
             th = inp.theta_l
-            y = clamp(s.theta_l, th, alu.add(th, self.lsb_l)) if s.has_l else th
+            y = sat(s.theta_l, th, alu.add(th, self.lsb_l)) if s.has_l else th
             s.theta_l, s.has_l = y, True
             e1 = alu.sat32(shr((y << ext) - p[2], cut))
         for r in range(self.n):  # x = x- + K (y - C x-), rounded once into the 32-bit state
             km, kl = self.k_m[r], self.k_l[r]
             acc = p[r] + shr(km.c * e0, km.s) + (shr(kl.c * e1, kl.s) if use_l else 0)
             x[r] = alu.sat32(shr(alu.acc64(acc), ext))
-        x[4] = clamp(x[4], -self.bound, self.bound)
+        x[4] = sat(x[4], -self.bound, self.bound)
         if self.i_f >= 0:
-            x[self.i_f] = clamp(x[self.i_f], -self.fric_bound, self.fric_bound)
+            x[self.i_f] = sat(x[self.i_f], -self.fric_bound, self.fric_bound)
         return x[4]

@@ -117,11 +117,6 @@ def shr(v: int, s: int) -> int:
     return (v + (1 << (s - 1))) >> s if s > 0 else v
 
 
-def clamp(v: int, lo: int, hi: int) -> int:
-    """v limited to [lo, hi] (a control-law limit, not counted)."""
-    return lo if v < lo else hi if v > hi else v
-
-
 def to_word(v: float, frac: int, alu: Alu) -> int:
     """Boundary float -> word, rounded; beyond the format's range it saturates and counts."""
     w = round(v * (1 << frac))

@@ -31,12 +31,12 @@ from firmware_py.fixed.q import (
     UNIT,
     Alu,
     Gain,
-    clamp,
     gain,
     to_float,
     to_word,
     word,
 )
+from firmware_py.fxmath import sat
 from firmware_py.modes import (
     DISABLED,
     ENABLED,
@@ -312,7 +312,7 @@ class FixedCore:
         # reference shaping, then the ISO speed supervisor
         if x.mode == RUNNING and x.reaction == 0 and not (x.held_valid and
                                                           sp.position == x.held):
-            x.goal = clamp(sp.position, self.pos_min, self.pos_max)
+            x.goal = sat(sp.position, self.pos_min, self.pos_max)
             x.held_valid = False
         speed_limited = False
         if x.mode >= ENABLED and x.mode != FAULT:
@@ -322,12 +322,12 @@ class FixedCore:
             else:
                 acc = alu.sub(alu.mulg(self.w2, alu.sub(x.goal, x.ref_pos)),
                               alu.mulg(self.w2x, x.ref_vel))
-                acc = clamp(acc, -self.a_max, self.a_max)
+                acc = sat(acc, -self.a_max, self.a_max)
                 if (acc > 0 and x.ref_vel > 0) or (acc < 0 and x.ref_vel < 0):
                     abs_vel = -x.ref_vel if x.ref_vel < 0 else x.ref_vel
                     room = alu.mulg(self.inv_taper, self.v_max - abs_vel)
-                    acc = clamp(acc, -room, room)
-                vel = clamp(alu.add(x.ref_vel, alu.mulg(self.dt_vel, acc)), -self.v_max,
+                    acc = sat(acc, -room, room)
+                vel = sat(alu.add(x.ref_vel, alu.mulg(self.dt_vel, acc)), -self.v_max,
                             self.v_max)
                 ref_acc = alu.mulg(self.rate, vel - x.ref_vel)
                 x.ref_vel = vel
@@ -360,7 +360,7 @@ class FixedCore:
                     tau_load = alu.sat32(tau_load - alu.mulg(g.shaped, tau_d_hat) + tau_d_hat)
             iq_ref = alu.mulg(self.iq_gain, tau_load)
         lim = self.current_limit
-        iq_sat = clamp(iq_ref, -lim, lim)
+        iq_sat = sat(iq_ref, -lim, lim)
 
         x.ticks += 1
         cmd.iq_ref = iq_sat

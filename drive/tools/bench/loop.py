@@ -12,7 +12,6 @@ namespace, as tests/test_crossprocess.py makes); without them they are skipped w
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import statistics
@@ -27,8 +26,9 @@ from typing import Any
 from drive.bus import MULTICAST_CHANNEL
 from drive.errors import BusError
 from drive.loop import ControlLoop
+from drive.report import dash
 from drive.scenario import demo
-from drive.schedule import realtime_flags, split_cpus
+from drive.schedule import quantile, realtime_flags, split_cpus
 from drive.sim import run_in_process, unless_stopped
 from drive.tools.bench.step import OBSERVERS, profile_bus_load, recorded_feedback
 from firmware_py.config import ControllerConfig
@@ -40,8 +40,8 @@ from hil.plant import Plant, PlantInput
 
 def _dist_us(samples_ns: list[int]) -> dict[str, float]:
     s = sorted(samples_ns)
-    q = lambda p: s[min(len(s) - 1, round(p * (len(s) - 1)))] / 1e3  # noqa: E731
-    return {"median": q(0.5), "p99": q(0.99), "max": s[-1] / 1e3, "n": len(s)}
+    return {"median": quantile(s, 0.5) / 1e3, "p99": quantile(s, 0.99) / 1e3,
+            "max": s[-1] / 1e3, "n": len(s)}
 
 
 def step_timing() -> dict[str, dict[str, float]]:
@@ -266,8 +266,6 @@ def run_all(seconds: float = 60.0, rate_hz: int | None = None, repeats: int = 3,
 
 def format_table(out: dict[str, Any]) -> str:
     """The bench's table; an interrupted bench's sections so far."""
-    f = lambda v, s=".1f": "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) \
-        else format(v, s)  # noqa: E731
     lines = [f"INTERRUPTED {out['interrupted']}"] if "interrupted" in out else []
     lines.append(f"{'per tick (us)':<34}{'median':>9}{'p99':>9}{'max':>9}")
     for kind, d in out.get("step_us", {}).items():
@@ -283,9 +281,10 @@ def format_table(out: dict[str, Any]) -> str:
     if "lockstep_rtf" in out:
         r = out["lockstep_rtf"]
         lines.append(f"lockstep real-time factor (median of {r['repeats']}): demo in-process "
-                     f"{f(r['in_process'])}, across processes {f(r['cross_process'])}; "
+                     f"{dash(r['in_process'], '.1f')}, across processes "
+                     f"{dash(r['cross_process'], '.1f')}; "
                      f"campaign case {r['campaign_case']} in-process "
-                     f"{f(r['campaign_case_in_process'])}")
+                     f"{dash(r['campaign_case_in_process'], '.1f')}")
     for rate, d in out.get("realtime", {}).items():
         if d is None:
             lines.append(f"real time {rate} Hz: "

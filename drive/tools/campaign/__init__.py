@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from drive.errors import UsageError
-from drive.report import headless_pyplot
+from drive.report import dash, headless_pyplot
 from drive.scenario import Scenario, check_phases
 from drive.sim import run_signals
 from drive.tools.cluster import Progress, collect, connect, fan_out, finished
@@ -426,10 +426,6 @@ def summarise(rows: list[dict[str, Any]], wall_s: float, workers: str) -> dict[s
     }
 
 
-def _f(x: float | None, spec: str = ".0f") -> str:
-    return "-" if x is None else format(x, spec)
-
-
 def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
     """The Markdown report: the bars, then one table row per case with its PNG."""
     b = summary["bars"]
@@ -453,22 +449,22 @@ def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
         "F_T^2/(2K) is information only (it ranks like the force).", "",
         "| bar | holds | figure |", "|---|---|---|",
         f"| nominal speed, nominal plant, every phase: >= {BAR_MARGIN_PCT:g} % margin | "
-        f"{_yn(b['nominal_margin_ge_10pct'])} | min {_f(b['nominal_min_margin_pct'], '.1f')}"
+        f"{_yn(b['nominal_margin_ge_10pct'])} | min {dash(b['nominal_min_margin_pct'], '.1f')}"
         " % |",
         f"| nominal speed, mismatched plants: >= {BAR_MARGIN_PCT:g} % margin | "
         f"{_yn(b['mismatch_margin_ge_10pct'])} | min "
-        f"{_f(b['mismatch_min_margin_pct'], '.1f')} % |",
+        f"{dash(b['mismatch_min_margin_pct'], '.1f')} % |",
         f"| no collision flagged before contact | {_yn(b['no_false_trigger'])} | "
         f"{len(summary['false_triggers'])} false triggers |",
         f"| impact speed = live limit (margin x closed form) within {SPEED_TOL_PCT:g} % "
         f"(commanded above it) | "
-        f"{_yn(b['speed_limit_within_1pct'])} | max {_f(b['max_speed_err_pct'], '.2f')} % |",
+        f"{_yn(b['speed_limit_within_1pct'])} | max {dash(b['max_speed_err_pct'], '.2f')} % |",
         f"| detection < {DETECT_MAX_S:g} s | {_yn(b['detection_lt_0_5s'])} | max "
-        f"{_f(_ms(b['max_detect_s']))} ms |",
+        f"{dash(b['max_detect_s'], '.0f', 1e3)} ms |",
         f"| clamping: force after detection <= quasi-static | "
         f"{_yn(b['clamp_after_detect_ok'])} | |",
         f"| clamping: release <= {RELEASE_MAX_S:g} s | {_yn(b['clamp_release_le_0_5s'])} | "
-        f"max {_f(_ms(b['max_release_s']))} ms |", "",
+        f"max {dash(b['max_release_s'], '.0f', 1e3)} ms |", "",
         "| case | speed | v_cmd rad/s | v_impact / v_lim rad/s | peak N (margin %, binding) | "
         "after 0.5 s N (margin %) | energy margin % (info) | detect ms | "
         "after detection N (margin %) | release ms | result |",
@@ -477,16 +473,16 @@ def report_markdown(rows: list[dict[str, Any]], summary: dict[str, Any]) -> str:
     for r in rows:
         p, m = r["pass_rule"], r["margins_pct"]
         after = ("-" if r["contact"] != "device" or r.get("after_detect_n") is None else
-                 f"{r['after_detect_n']:.0f} ({_f(m.get('after_detect'))})")
-        rel = _f(_ms(r.get("release_s"))) if r["contact"] == "device" else "-"
+                 f"{r['after_detect_n']:.0f} ({dash(m.get('after_detect'), '.0f')})")
+        rel = dash(r.get("release_s"), ".0f", 1e3) if r["contact"] == "device" else "-"
         lines.append(
             f"| {_link(r)} | {r['speed_label']} | "
-            f"{r['commanded_rad_s']:.3f} | {_f(r.get('impact_speed_rad_s'), '.3f')} / "
-            f"{r['closed_form_rad_s']:.3f} | {p['peak_force']:.0f} ({_f(m['peak'])}, "
+            f"{r['commanded_rad_s']:.3f} | {dash(r.get('impact_speed_rad_s'), '.3f')} / "
+            f"{r['closed_form_rad_s']:.3f} | {p['peak_force']:.0f} ({dash(m['peak'], '.0f')}, "
             f"{p['peak_binding'] or '-'}) | "
-            f"{p['quasi_static_force']:.0f} ({_f(m['quasi_static'])}) | "
-            f"{_f(m['energy_info'])} | "
-            f"{_f(_ms(r.get('detect_s')))} | {after} | {rel} | "
+            f"{p['quasi_static_force']:.0f} ({dash(m['quasi_static'], '.0f')}) | "
+            f"{dash(m['energy_info'], '.0f')} | "
+            f"{dash(r.get('detect_s'), '.0f', 1e3)} | {after} | {rel} | "
             f"{'pass' if r['passed'] else 'FAIL'} |")
     fails = [r for r in rows if not r["passed"]]
     if fails:
@@ -502,10 +498,6 @@ def _link(r: dict[str, Any]) -> str:
 
 def _yn(ok: bool) -> str:
     return "yes" if ok else "**no**"
-
-
-def _ms(s: float | None) -> float | None:
-    return None if s is None else s * 1000.0
 
 
 def write_report(out: Path, rows: list[dict[str, Any]], summary: dict[str, Any]) -> Path:

@@ -30,7 +30,7 @@ from drive.bus import add_bus_arguments, bus_config, describe, open_bus, virtual
 from drive.cli import START_TIMEOUT_MOST_S, out_dir, seconds
 from drive.client import DriveClient
 from drive.errors import BusError, ConfigError, UsageError
-from drive.report import headless_pyplot
+from drive.report import headless_pyplot, jsonable
 from firmware_py.config import Cogging, ControllerConfig, Model, load_config
 from firmware_py.errors import JointsenseError
 from firmware_py.friction import (
@@ -739,7 +739,7 @@ def report(ctx: Context, results: dict[str, Any], truth: dict[str, float] | None
         out["wall_s"] = round(ctx.wall_s, 3)
         out["sim_s"] = round(ctx.sim_s, 3)
         out["files"] = ctx.files
-        print(json.dumps(json_safe(out), indent=2, allow_nan=False, default=_json_default))
+        print(json.dumps(jsonable(out), indent=2, allow_nan=False))
         return 0
     for line in text:
         print(line)
@@ -751,29 +751,6 @@ def report(ctx: Context, results: dict[str, Any], truth: dict[str, float] | None
     print(f"wall {ctx.wall_s:.1f} s for {ctx.sim_s:.1f} s of drive time; files: "
           + ", ".join(ctx.files.values()))
     return 0
-
-
-def _json_default(v: Any) -> Any:
-    if isinstance(v, np.generic):
-        return v.item()
-    raise TypeError(f"not JSON serialisable: {v!r}")
-
-
-def finite(x: float) -> float | None:
-    """JSON-safe number (inf/nan become null)."""
-    return float(x) if math.isfinite(x) else None
-
-
-def json_safe(v: Any) -> Any:
-    """``v`` with every non-finite float, at any depth, as null (a resonance that is not
-    there is nan)."""
-    if isinstance(v, dict):
-        return {k: json_safe(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [json_safe(x) for x in v]
-    if isinstance(v, float | np.floating):
-        return finite(float(v))
-    return v
 
 
 def plot(ctx: Context, name: str, draw: Callable[[Any], None]) -> None:

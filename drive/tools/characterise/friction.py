@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from drive.errors import ConfigError, UsageError
+from drive.report import finite
 from drive.tools.characterise import (
     ACCEL_SHARE,
     Context,
@@ -35,7 +36,6 @@ from drive.tools.characterise import (
     add_subcommand,
     check_plausible,
     context,
-    finite,
     fits,
     load_data,
     out_file,

@@ -23,7 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from drive.errors import UsageError
-from drive.report import jsonable
+from drive.report import dash, jsonable
+from drive.schedule import quantile
 from drive.tools.cluster import Progress, collect, connect, fan_out, finished
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import JointsenseError
@@ -167,11 +168,6 @@ def _run_dask(draws: list[dict[str, Any]], bases: list[ControllerConfig], addres
         client.close()
 
 
-def _pct(xs: list[float], q: float) -> float:
-    s = sorted(xs)
-    return s[min(len(s) - 1, max(0, round(q * (len(s) - 1))))]
-
-
 def summarise(rows: list[dict[str, Any]], seed: int, wall_s: float) -> dict[str, Any]:
     """Per parameter: median, p95 and worst |error|, refusals, within bar, silently wrong."""
     params: dict[str, Any] = {}
@@ -182,7 +178,8 @@ def summarise(rows: list[dict[str, Any]], seed: int, wall_s: float) -> dict[str,
         params[k] = {
             "bar_pct": bar, "scored": len(errs),
             "median_pct": statistics.median(errs) if errs else None,
-            "p95_pct": _pct(errs, 0.95) if errs else None, "worst_pct": max(errs, default=None),
+            "p95_pct": quantile(sorted(errs), 0.95) if errs else None,
+            "worst_pct": max(errs, default=None),
             "refused": sum(1 for r in rows if r["refused"] and r["error_pct"].get(k) is None),
             "within_bar_fraction": within / len(scored) if scored else None,
             "silently_wrong": sum(e > 2 * bar for e in errs)}
@@ -228,13 +225,11 @@ def format_table(res: dict[str, Any]) -> str:
               f"{'parameter':<10}{'bar %':>7}{'median %':>10}{'p95 %':>8}{'worst %':>9}"
               f"{'refused':>9}{'in bar':>8}{'silent':>8}"]
 
-    def f(v: float | None) -> str:
-        return "-" if v is None else f"{v:.2f}"
-
     for k, p in res["params"].items():
         frac = "-" if p["within_bar_fraction"] is None else f"{100 * p['within_bar_fraction']:.0f}%"
-        lines.append(f"{k:<10}{p['bar_pct']:>7g}{f(p['median_pct']):>10}{f(p['p95_pct']):>8}"
-                     f"{f(p['worst_pct']):>9}{p['refused']:>9}{frac:>8}{p['silently_wrong']:>8}")
+        med, p95, worst = (dash(p[q], ".2f") for q in ("median_pct", "p95_pct", "worst_pct"))
+        lines.append(f"{k:<10}{p['bar_pct']:>7g}{med:>10}{p95:>8}{worst:>9}{p['refused']:>9}"
+                     f"{frac:>8}{p['silently_wrong']:>8}")
     for r in res["refusals"]:
         lines.append(f"  plant {r['plant']} refused: {r['reason']}")
     for ss, e in res.get("end_to_end", {}).items():
