@@ -10,10 +10,12 @@ import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from drive.bus import add_bus_arguments, bus_argv, bus_config, describe
 from drive.cli import out_dir
 from drive.errors import BusError, UsageError
+from drive.loop import ControlLoop
 from drive.profiles import add_drive_arguments, drive_overrides
 from drive.report import Plotter, print_report, summarise, write_report
 from drive.scenario import arm_demo, demo
@@ -34,6 +36,8 @@ from hil.presets import ARM_PRESETS, PRESETS, arm_preset, preset
 from hil.server import HilDrive, HilGroup, arm_group
 
 REALTIME_TAIL_S = 0.2  # s the HIL outlasts the controller in real time
+# a run beside a HIL process: loop, wall s, missed, clock, watchdog trips, HIL timing
+ProcessRun = tuple[ControlLoop, float, int, str, int, dict | None]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -184,8 +188,9 @@ def hil_counts(hil: HilDrive | HilGroup) -> tuple[int, int]:
     return (sum(d.status.missed for d in drives), sum(d.status.watchdog_trips for d in drives))
 
 
-def finish(out: Path, loop, scenario, wall: float, missed: int, bus: str, clock: str,
-           trips: int, timing: dict | None = None, plotter: Plotter | None = None) -> int:
+def finish(out: Path, loop: ControlLoop, scenario: Any, wall: float, missed: int, bus: str,
+           clock: str, trips: int, timing: dict | None = None,
+           plotter: Plotter | None = None) -> int:
     """Write the report and the plots (one per axis), print the summary; the exit code."""
     report = summarise(loop, scenario, wall, missed, bus, clock, watchdog_trips=trips,
                        timing=timing)
@@ -211,8 +216,9 @@ def hil_command(config: dict, plant_file: Path, duration: float, realtime: bool,
 
 
 def run_with_hil_process(config: dict, plants: Sequence[PlantParams], system: SystemConfig,
-                         scenario, out: Path, realtime: bool, extra: list[str] | None = None,
-                         start: Callable[[], None] | None = None):
+                         scenario: Any, out: Path, realtime: bool,
+                         extra: list[str] | None = None,
+                         start: Callable[[], None] | None = None) -> ProcessRun:
     """Start ``jointsense hil`` as a separate process on the bus, then run the controller.
 
     The HIL process serves one plant on every node; a run the controller ended early (a
@@ -229,8 +235,9 @@ def run_with_hil_process(config: dict, plants: Sequence[PlantParams], system: Sy
         return _with_process(cmd, config, system, scenario, out, realtime, start)
 
 
-def _with_process(cmd: list[str], config: dict, system: SystemConfig, scenario, out: Path,
-                  realtime: bool, start: Callable[[], None] | None = None):
+def _with_process(cmd: list[str], config: dict, system: SystemConfig, scenario: Any,
+                  out: Path, realtime: bool,
+                  start: Callable[[], None] | None = None) -> ProcessRun:
     """Run the controller on the bus while the HIL process ``cmd`` serves it; ``start``
     runs once the controller is built (``realtime_split``)."""
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)

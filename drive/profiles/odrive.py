@@ -16,6 +16,7 @@ import sys
 from collections import deque
 
 import can
+from cantools.database.can import Database
 
 from drive.errors import ProtocolError
 from drive.profiles.base import Cyclic, DriveProfile, message
@@ -64,7 +65,7 @@ CMD = {"Get_Version": 0x00, "Heartbeat": 0x01, "Estop": 0x02, "Get_Error": 0x03,
        "Get_Bus_Voltage_Current": 0x17, "Clear_Errors": 0x18, "Get_Torques": 0x1C}
 
 
-def odrive_dbc(firmware: str):
+def odrive_dbc(firmware: str) -> Database:
     """The CAN Simple DBC of a firmware line."""
     if firmware not in FIRMWARES:
         raise ProtocolError(f"unknown ODrive firmware '{firmware}' (choose 0.5 or 0.6)")

@@ -20,12 +20,19 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drive.record import spilled_rows
+from drive.report import dash
 from drive.tools.cluster import Progress, fan_out, finished
+
+if TYPE_CHECKING:
+    from drive.scenario import Scenario
+    from firmware_py.config import ControllerConfig
+    from hil.params import PlantParams
 
 START_S = 0.3
 CASES: tuple[tuple[str, str], ...] = (
@@ -104,7 +111,8 @@ def run_case(kind: str, spec: str) -> dict[str, Any]:
     return rec
 
 
-def _run_watched(plant, cfg, sc, out, runner):
+def _run_watched(plant: PlantParams, cfg: ControllerConfig, sc: Scenario, out: Path,
+                 runner: Callable[..., Any]) -> tuple[Any, int, int]:
     """Run, counting the step inputs that differ from the drive's untampered feedback, and
     the tick at which the controller first counted an anomaly."""
     from drive.loop import ControlLoop
@@ -118,7 +126,7 @@ def _run_watched(plant, cfg, sc, out, runner):
 
     original_init = server.HilDrive.__init__
 
-    def remember(self, *a, **k):
+    def remember(self: server.HilDrive, *a: Any, **k: Any) -> None:
         original_init(self, *a, **k)
         state["hil"] = self
 
@@ -309,14 +317,11 @@ def markdown(result: dict[str, Any]) -> str:
                          " | | | | | | | |")
             continue
 
-        def ms(v):
-            return "-" if v is None else f"{1e3 * v:.1f}"
-
         lines.append(f"| {r['type']} | `{r['setting']}` | {r['where']} | "
-                     f"{'y' if r['detected'] else 'n'} | {ms(r.get('detect_s'))} | "
+                     f"{'y' if r['detected'] else 'n'} | {dash(r.get('detect_s'), '.1f', 1e3)} | "
                      f"{r.get('acted_on', '-')} | {'y' if r['crashed'] else 'n'} | "
                      f"{'complete' if r.get('records_complete') else 'INCOMPLETE'} | "
-                     f"{r.get('exit_code', '-')} | {ms(r.get('safe_state_s'))} | "
+                     f"{r.get('exit_code', '-')} | {dash(r.get('safe_state_s'), '.1f', 1e3)} | "
                      f"{(r.get('fault') or '')[:70]} | {'pass' if _passes(r) else 'MISS'} |")
     return "\n".join(lines) + "\n"
 
