@@ -220,7 +220,7 @@ def region_limits(region: BodyRegion | str, geom: LinkGeometry, zeta: float = 0.
         **common, f_transient=reg.f_transient, p_transient=reg.p_transient,
         v_force=v_force, v_pressure=v_pressure, v_rel_max=v, binding=binding,
         energy=0.5 * mu * v**2,  # seed 000 eq. 3.4, 3.5
-        energy_force=reg.f_transient**2 / (2.0 * reg.k),  # EQUATIONS.md section 5
+        energy_force=reg.f_transient**2 / (2.0 * reg.k),  # seed 000 eq. 3.4 with eq. 3.1
         reason=f"{binding} limit binds" + ("; contact damping binds" if factor > 1 else ""),
         zeta_eff=zeta_eff, peak_factor=factor, v_damped=v_damped,
         v_allowed=min(v, v_damped), clamped=clamped,
@@ -337,7 +337,7 @@ def evaluate_force_record(
         notes.append("record ends before contact start + 0.5 s: quasi-static phase not seen")
     qs_limit, qs_by = binding_limit(reg.f_quasi_static, reg.p_quasi_static, area_cm2)
     qs_ok = qs <= qs_limit
-    energy = peak**2 / (2.0 * reg.k)  # EQUATIONS.md section 5
+    energy = peak**2 / (2.0 * reg.k)  # seed 000 eq. 3.4 with eq. 3.1: E = F^2 / (2 K)
 
     peak_by: str | None = None
     if reg.transient_permitted:

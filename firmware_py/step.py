@@ -281,7 +281,8 @@ class Controller:
                 ref_acc = -x.ref_vel / self.dt
                 x.ref_vel = 0.0
             else:
-                # critically damped tracker with acceleration and speed saturation
+                # critically damped tracker with acceleration and speed saturation (a design
+                # choice, no seed's equation), its speed under the seed 000 eq. 3.1 limit
                 w = self.shaper_w
                 acc = w * w * (x.goal - x.ref_pos) - 2.0 * w * x.ref_vel
                 acc = sat(acc, -self.a_max, self.a_max)
@@ -367,6 +368,7 @@ class Controller:
             tau_des = tau_g
         else:
             _, c_d, k_d = self.soft_gains if x.reaction == 1 else self.gains
+            # seed 000 eq. 3.8 (type 2) as the link-torque demand of the seeds' torque loops
             tau_des = (k_d * (x.ref_pos - theta_l) + c_d * (x.ref_vel - omega_l)
                        + self.j_l * ref_acc + tau_g)
         tin.tau_des, tin.tau_meas, tin.tau_m = tau_des, tau_meas, tau_m

@@ -85,7 +85,7 @@ def test_neck() -> None:
     assert lim.energy_force == pytest.approx(0.9, rel=1e-9)  # 300^2 / 100000
 
 
-def test_equations_md_energy_example() -> None:
+def test_the_body_model_energy_example() -> None:
     # back/shoulders 420 N, 35 N/mm: E = 420^2 / (2 * 35000) = 2.52 J ("2.5 J")
     for geom in (ISO_BINDS, REFLECTED_40):
         lim = region_limits("back_shoulders", geom)

@@ -107,7 +107,8 @@ class LevantDifferentiator:
             s.v2 += h * d2
             s.v3 += h * d3
             return
-        # implicit Euler, channel by channel
+        # seed 000 eq. 2.21, implicit Euler, channel by channel: each update solves its own
+        # |sigma|^(1/3) (cubic, Newton) and |sigma|^(1/2) (quadratic) term exactly
         r = s.v1 + h * s.v2 - f
         a = -r if r < 0.0 else r
         c = self.c1
