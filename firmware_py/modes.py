@@ -23,7 +23,7 @@ def advance_mode(x: Any, sp: Any, drive_fault: bool, new_faults: int) -> bool:
         x.mode = FAULT
     elif not sp.enable:
         x.mode = DISABLED
-    elif x.mode in (DISABLED, FAULT):
+    elif x.mode == DISABLED or x.mode == FAULT:
         x.mode = ENABLED
         x.collision, x.reaction, x.reaction_ticks, x.enabled_ticks = False, 0, 0, 0
         return True

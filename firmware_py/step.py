@@ -236,7 +236,7 @@ class Controller:
                 (v - w_load) * sign(v) > self.stall_fraction * abs(v)
         x.theta_l_prev = theta_l
         was = x.collision
-        x.enabled_ticks = x.enabled_ticks + 1 if x.mode in (ENABLED, RUNNING) else 0
+        x.enabled_ticks = x.enabled_ticks + 1 if x.mode == ENABLED or x.mode == RUNNING else 0
         if x.enabled_ticks <= self.warmup_ticks:
             x.collision = False
         elif abs(tau_d_hat) > thr or stalled:
@@ -313,8 +313,9 @@ class Controller:
         iq_ref = 0.0
         tau_load = 0.0
         if self.torque_loop is not None:
-            iq_ref = x.tl_out / (ratio * self.kt) if x.mode in (ENABLED, RUNNING) else 0.0
-        elif x.mode in (ENABLED, RUNNING):
+            running = x.mode == ENABLED or x.mode == RUNNING
+            iq_ref = x.tl_out / (ratio * self.kt) if running else 0.0
+        elif x.mode == ENABLED or x.mode == RUNNING:
             j_d, c_d, k_d = self.soft_gains if x.reaction == 1 else self.gains
             e = x.ref_pos - theta_l
             de = x.ref_vel - omega_l
@@ -373,7 +374,7 @@ class Controller:
                        + self.j_l * ref_acc + tau_g)
         tin.tau_des, tin.tau_meas, tin.tau_m = tau_des, tau_meas, tau_m
         tin.omega_m, tin.tau_f = omega_m, tau_f
-        if x.mode in (ENABLED, RUNNING):
+        if x.mode == ENABLED or x.mode == RUNNING:
             if not x.tl_running:  # the loop starts at rest at the present measurement
                 self.torque_loop.reset(x.tl, tin)
                 x.tl_running = True

@@ -310,7 +310,7 @@ class ArmController:
             faults |= FAULT_OVERSPEED
         if advance_mode(x, sp, f0.drive_fault or f1.drive_fault, faults):
             x.p_ref, x.v_ref = p, (0.0, 0.0)
-        active = x.mode in (ENABLED, RUNNING)
+        active = x.mode == ENABLED or x.mode == RUNNING
 
         # collision on any joint: the observer's threshold, raised with the joint speed
         x.enabled_ticks = x.enabled_ticks + 1 if active else 0

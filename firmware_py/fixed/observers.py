@@ -151,6 +151,7 @@ class FixedLpfDob:
 class FixedFlexKfState:
     x: array = field(default_factory=lambda: array("i"))  # 32-bit states
     p: array = field(default_factory=lambda: array("q"))  # 64-bit prediction scratch
+    u: array = field(default_factory=lambda: array("q", [0, 0, 0]))  # the inputs' scratch
     theta_l: int = 0  # ANG_L, the load angle moved into the count's cell (FlexKf's)
     has_l: bool = False
 
@@ -194,9 +195,11 @@ class FixedFlexKf:
                                 has_l=inp.has_l)
 
     def update(self, alu: Alu, s: FixedFlexKfState, inp: FixedInput) -> int:
-        x, p, ext = s.x, s.p, KF_EXTRA
-        u = (alu.sub(inp.tau_m, inp.tau_f), inp.tau_g,
-             sat(alu.sub(alu.mulg(self.inv_ratio, x[0]), x[2]), -self.half_bl, self.half_bl))
+        x, p, u = s.x, s.p, s.u
+        ext = KF_EXTRA
+        u[0] = alu.sub(inp.tau_m, inp.tau_f)
+        u[1] = inp.tau_g
+        u[2] = sat(alu.sub(alu.mulg(self.inv_ratio, x[0]), x[2]), -self.half_bl, self.half_bl)
         for r in range(self.n):  # x- = Ad x + Bd u, kept with KF_EXTRA more bits
             p[r] = alu.acc64(acc_terms(alu, self.ad[r], x, ext)
                              + acc_terms(alu, self.bd[r], u, ext))

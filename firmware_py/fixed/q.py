@@ -164,6 +164,7 @@ def acc_terms(alu: Alu, gains: tuple[Gain, ...], xs, extra: int = 0) -> int:
     """sum_k gains[k] * xs[k] in a 64-bit accumulator, with ``extra`` more fraction bits than
     the output (each product rounded once to that)."""
     acc = 0
-    for g, x in zip(gains, xs, strict=True):
+    for k in range(len(gains)):
+        g, x = gains[k], xs[k]
         acc += shr(g.c * x, g.s - extra) if g.s >= extra else (g.c * x) << (extra - g.s)
     return alu.acc64(acc)

@@ -271,7 +271,7 @@ class FixedCore:
                                                          d if d > 0 else -d, UNIT.frac)
         x.theta_l_prev, x.theta_l_prev_valid = theta_l, True
         was = x.collision
-        x.enabled_ticks = x.enabled_ticks + 1 if x.mode in (ENABLED, RUNNING) else 0
+        x.enabled_ticks = x.enabled_ticks + 1 if x.mode == ENABLED or x.mode == RUNNING else 0
         abs_tau = -tau_d_hat if tau_d_hat < 0 else tau_d_hat
         over = abs_tau > thr
         if x.enabled_ticks <= self.warmup_ticks:
@@ -346,7 +346,7 @@ class FixedCore:
 
         # impedance law, seed 000 eq. 3.7 (type 1) and 3.8 (type 2)
         iq_ref = 0
-        if x.mode in (ENABLED, RUNNING):
+        if x.mode == ENABLED or x.mode == RUNNING:
             g = self.soft_gains if x.reaction == 1 else self.gains
             e = alu.sub(x.ref_pos, theta_l)
             de = alu.sub(x.ref_vel, omega_l)
@@ -379,10 +379,6 @@ class FixedCore:
         cmd.fault = x.fault
 
 
-def _finite(*vs: float) -> bool:
-    return all(math.isfinite(v) for v in vs)
-
-
 class FixedController:
     """The float interface of ``Controller`` around a ``FixedCore``: floats become words on
     the way in and words floats on the way out, nowhere else."""
@@ -401,8 +397,11 @@ class FixedController:
 
     def step(self, x: FixedState, fb: Feedback, sp: Setpoint, cmd: Command) -> None:
         """One tick: the same contract as ``Controller.step``."""
-        alu, f, s, c = self.alu, self._fb, self._sp, self._cmd
-        ok = _finite(fb.motor_angle, fb.motor_speed, fb.iq, sp.position)
+        alu, f = self.alu, self._fb
+        s, c = self._sp, self._cmd
+        isfinite = math.isfinite
+        ok = (isfinite(fb.motor_angle) and isfinite(fb.motor_speed) and isfinite(fb.iq)
+              and isfinite(sp.position))
         f.theta_m = to_word(fb.motor_angle, ANG_M.frac, alu) if ok else 0
         f.omega_m = to_word(fb.motor_speed, SPD_M.frac, alu) if ok else 0
         f.iq = to_word(fb.iq, CUR.frac, alu) if ok else 0

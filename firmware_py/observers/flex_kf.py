@@ -184,7 +184,8 @@ class FlexKf:
 
     def update(self, s: FlexKfState, inp: ObserverInput) -> float:
         # prediction x- = Ad x + Bd u, then correction x = x- + K (y - C x-)
-        x, p, n, ad, bd = s.x, s.p, self.n, self.ad, self.bd
+        x, p, n = s.x, s.p, self.n
+        ad, bd = self.ad, self.bd
         u0 = inp.tau_m - inp.tau_f
         u1 = inp.tau_g
         # backlash: the twist inside the play carries no torque (the plant's eq. 2.4 dead zone)
