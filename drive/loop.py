@@ -35,6 +35,7 @@ from drive.schedule import WARMUP_TICKS
 from firmware_py.config import ControllerConfig, SystemConfig
 from firmware_py.step import FAULT, Command, Feedback, JointGroup, Setpoint
 
+DRAIN_MOST_S = 0.5  # s the run's end waits, at most, for the bus to fall quiet
 ANSWER_MARGIN = 1.5  # real time: feedback older than a period less this x the answer time skips
 
 
@@ -561,10 +562,17 @@ class ControlLoop:
 
     def drain(self, linger: float = 0.0) -> None:
         """Take the frames still queued (the last tick's truth) without stepping, until none
-        has come for ``linger`` s (a HIL in another process may still be sending them)."""
+        has come for ``linger`` s (a HIL in another process may still be sending them), for
+        at most ``DRAIN_MOST_S`` in all: a bus that never falls quiet (a HIL ticking on, a
+        stranger's frames) does not hold up the run's end and its records."""
+        end = time.monotonic() + DRAIN_MOST_S
         while True:
+            left = end - time.monotonic()
+            if left <= 0.0:
+                self._take_truth()
+                return
             try:
-                msg = self.bus.recv(timeout=linger)
+                msg = self.bus.recv(timeout=min(linger, left))
             except can.CanOperationError:
                 self.stats.undecodable += 1
                 continue

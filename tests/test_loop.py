@@ -552,3 +552,29 @@ def test_the_csv_keeps_every_float_exactly_and_a_missing_value_empty(tmp_path_fa
         assert got[name] == ("" if math.isnan(v) else repr(v)), name
         if not math.isnan(v):
             assert float(got[name]) == v
+
+
+def test_the_end_of_a_run_does_not_wait_on_a_bus_that_never_falls_quiet(cfg, buses,
+                                                                       monkeypatch) -> None:
+    """A HIL that ticks on after the goodbye, or a stranger's frames every 20 ms, keep the
+    last drain's linger from ever expiring: it stops after DRAIN_MOST_S of the clock."""
+    import drive.loop as loop_mod
+
+    loop = ControlLoop(buses[0], cfg, hold(1.0, 10.0))
+    clock = {"t": 0.0}
+
+    def tick() -> float:
+        clock["t"] += 1e-3
+        return clock["t"]
+
+    frames = []
+
+    def chatter(timeout: float | None = None) -> can.Message:
+        frames.append(timeout)
+        return can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False)
+
+    monkeypatch.setattr(loop_mod.time, "monotonic", tick)
+    monkeypatch.setattr(loop.bus, "recv", chatter)
+    loop.drain(0.05)
+    assert 0 < len(frames) <= round(loop_mod.DRAIN_MOST_S / 1e-3)
+    assert all(0.0 < t <= 0.05 for t in frames)
