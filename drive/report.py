@@ -160,35 +160,36 @@ def print_report(report: dict[str, Any]) -> None:
         det = report["collision_detected_s"]
         lines += [
             f"drive           {_drive_line(report['drive'])}, observer {report['observer']}",
-            f"final position  {report['final_position_deg']:.4f} deg, error "
-            f"{report['final_position_error_deg']:+.4f} deg "
-            f"({report['final_position_error_pct_of_move']:.3f} % of the move)",
-            f"peak contact    {report['peak_contact_force_n']:.1f} N",
+            f"final position  {dash(report['final_position_deg'], '.4f')} deg, error "
+            f"{dash(report['final_position_error_deg'], '+.4f')} deg "
+            f"({dash(report['final_position_error_pct_of_move'], '.3f')} % of the move)",
+            f"peak contact    {dash(report['peak_contact_force_n'], '.1f')} N",
             f"collision       "
             f"{f'detected at {det:.3f} s' if det is not None else 'none detected'}",
         ]
     arm = report.get("arm")
     for name, a in report.get("axes", {}).items():
         det = a["collision_detected_s"]
-        move = "" if arm else (f", error {a['final_position_error_deg']:+.4f} deg "
-                               f"({a['final_position_error_pct_of_move']:.3f} % of the move)")
+        pct = dash(a["final_position_error_pct_of_move"], ".3f")
+        move = "" if arm else (f", error {dash(a['final_position_error_deg'], '+.4f')} deg "
+                               f"({pct} % of the move)")
         lines += [
             f"axis {name:<10} {_drive_line(a['drive'])}, observer {a['observer']}",
-            f"  position      {a['final_position_deg']:.4f} deg{move}",
-            f"  contact       peak {a['peak_contact_force_n']:.1f} N, collision "
+            f"  position      {dash(a['final_position_deg'], '.4f')} deg{move}",
+            f"  contact       peak {dash(a['peak_contact_force_n'], '.1f')} N, collision "
             f"{f'detected at {det:.3f} s' if det is not None else 'none detected'}",
         ]
     if arm:
         p, f = arm["end_effector_m"], arm["force_estimate_n"]
         err, sig = arm["error_to_reference_mm"], arm["sigma_min_m"]
         lines += [f"end effector    ({p[0]:.4f}, {p[1]:.4f}) m, "
-                  f"{'-' if err is None else f'{err:.2f}'} mm from its reference; force "
+                  f"{dash(err, '.2f')} mm from its reference; force "
                   f"estimate ({f[0]:+.2f}, {f[1]:+.2f}) N; smallest singular value of J "
-                  f"{'-' if sig is None else f'{sig:.3f}'} m"]
+                  f"{dash(sig, '.3f')} m"]
     lines += [
         f"ticks           {report['ticks']} ({report['missed_ticks']} missed)",
-        f"wall time       {report['wall_s']:.2f} s, real-time factor "
-        f"{report['realtime_factor'] or 0.0:.2f}",
+        f"wall time       {dash(report['wall_s'], '.2f')} s, real-time factor "
+        f"{dash(report['realtime_factor'], '.2f')}",
     ]
     rej = report["rejected"]
     if rej["frames"] or rej["undecodable"] or rej["drive_refused_commands"]:
@@ -196,9 +197,10 @@ def print_report(report: dict[str, Any]) -> None:
                      f"undecodable, {rej['drive_refused_commands']} reported by the drive")
     late = report.get("late_ticks")
     if late:
-        lines.append(f"tick timing     {late['on_time_pct']:.2f} % on time, late p50 "
-                     f"{late['late_p50_us']:.0f} us, p99 {late['late_p99_us']:.0f} us, max "
-                     f"{late['late_max_us']:.0f} us, {late['missed']} missed (HIL clock)")
+        lines.append(f"tick timing     {dash(late['on_time_pct'], '.2f')} % on time, late p50 "
+                     f"{dash(late['late_p50_us'], '.0f')} us, p99 "
+                     f"{dash(late['late_p99_us'], '.0f')} us, max "
+                     f"{dash(late['late_max_us'], '.0f')} us, {late['missed']} missed (HIL clock)")
     print("\n".join(lines))
 
 

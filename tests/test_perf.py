@@ -174,6 +174,13 @@ def test_report_carries_the_late_tick_statistics(plant, cfg, capsys) -> None:
     print_report(report)
     assert "tick timing" in capsys.readouterr().out
     assert summarise(r.loop, sc, r.wall_s, 0, "x", "lockstep")["late_ticks"] is None
+    # a real-time run that faulted within the HIL's warm-up timed no tick: its figures are
+    # null, and the summary shows them as "-" (it raised a TypeError, exit 1)
+    untimed = summarise(r.loop, sc, r.wall_s, 0, "x", "real time",
+                        timing=TickScheduler(1e-3).stats())
+    assert untimed["late_ticks"]["on_time_pct"] is None
+    print_report(untimed)
+    assert "tick timing     - % on time, late p50 - us" in capsys.readouterr().out
 
 
 def test_bench_step_runs_and_prints_every_figure(capsys) -> None:
