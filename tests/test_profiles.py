@@ -29,7 +29,7 @@ from drive.sim import run_in_process
 from firmware_py.config import ControllerConfig
 from firmware_py.step import Command
 from hil.params import PlantParams
-from hil.server import ENABLED, FAULT, HilDrive
+from hil.server import ENABLED, FAULT, FAULT_RANGE, HilDrive
 
 DBCS = ("jointsense.dbc", "odrive-0.5.dbc", "odrive-0.6.dbc", "mit.dbc")
 
@@ -251,6 +251,29 @@ def test_odrive_estop_latches_until_clear_errors() -> None:
             assert p.hil.u.torque_on
         finally:
             p.close()
+
+
+def test_odrive_set_limits_with_a_nan_or_negative_current_is_refused() -> None:
+    """A NaN limit made every torque pass the range check (abs(iq) > nan is false)."""
+    from drive.profiles.odrive import dbc_name
+    from drive.protocol import codec
+
+    p = Pair("odrive")
+    try:
+        _enabled_run(p)
+        emu = p.hil.emulation
+        limit = emu.current_limit
+        m = emu.db.get_message_by_name(dbc_name("Set_Limits", emu.fw))
+        for bad in (math.nan, -1.0, math.inf):
+            data = codec(m).encode({"Velocity_Limit": 10.0, "Current_Limit": bad})
+            p.hil.handle(can.Message(arbitration_id=emu.ids["Set_Limits"], data=data,
+                                     is_extended_id=False))
+        assert emu.current_limit == limit and p.hil.status.bad_frames == 3
+        p.tick(1.2 * limit)  # a set point beyond the limit is still refused and latched
+        p.tick(0.5)
+        assert p.hil.status.faults & FAULT_RANGE and not p.hil.u.torque_on
+    finally:
+        p.close()
 
 
 def test_odrive_errors_and_state_reach_the_host() -> None:

@@ -157,8 +157,11 @@ class ODriveDrive(Emulation):
         elif name == "Set_Controller_Mode":
             self.control_mode = int(sig["Control_Mode"])
         elif name == "Set_Limits":
-            self.current_limit = min(float(sig["Current_Limit"]),
-                                     hil.params.motor.current_limit)
+            limit = float(sig["Current_Limit"])
+            if not (math.isfinite(limit) and limit >= 0.0):  # nan would pass every torque
+                st.bad_frames += 1
+                return
+            self.current_limit = min(limit, hil.params.motor.current_limit)
         elif name == "Set_Input_Torque":
             iq = float(sig["Input_Torque"]) / self.kt
             if not math.isfinite(iq) or abs(iq) > self.current_limit:
