@@ -220,3 +220,15 @@ def describe(config: dict[str, Any] | None) -> str:
     if config is None:
         return "virtual (in-process)"
     return f"{config.get('interface')}:{config.get('channel', '')}"
+
+
+def receive(bus: can.BusABC, timeout: float) -> tuple[can.Message | None, int]:
+    """One frame within ``timeout`` (None: none came), and the datagrams the interface could
+    not unpack on the way (counted by the caller, never raised)."""
+    deadline = time.monotonic() + timeout
+    bad = 0
+    while True:
+        try:
+            return bus.recv(timeout=max(0.0, deadline - time.monotonic())), bad
+        except can.CanOperationError:
+            bad += 1

@@ -17,7 +17,7 @@ from typing import Any
 import can
 import cantools
 
-from drive.bus import LOCKSTEP_SPIN_S, set_spin
+from drive.bus import LOCKSTEP_SPIN_S, receive, set_spin
 from drive.errors import BusError, ConfigError, Terminated
 from drive.protocol import database, saturating_encoder, truth_ids
 from drive.schedule import WARMUP_TICKS, TickScheduler, collector_paused
@@ -50,18 +50,6 @@ class DriveStatus:
     heartbeat: int = 0
     started: bool = False  # a controller has said hello (lockstep start)
     fed: bool = False  # the watchdog was fed during this tick
-
-
-def receive(bus: can.BusABC, timeout: float) -> tuple[can.Message | None, int]:
-    """One frame within ``timeout`` (None: none came), and the datagrams the interface could
-    not unpack on the way (counted by the caller, never raised)."""
-    deadline = time.monotonic() + timeout
-    bad = 0
-    while True:
-        try:
-            return bus.recv(timeout=max(0.0, deadline - time.monotonic())), bad
-        except can.CanOperationError:
-            bad += 1
 
 
 class HilDrive:

@@ -28,6 +28,7 @@ class FreeRunningDrive(threading.Thread):
                                                                **drive)), node)
         self.hil.realtime = True
         self.stop = threading.Event()
+        self.ticked = threading.Condition()  # notified after every tick
 
     def run(self) -> None:
         t0 = time.perf_counter()
@@ -37,8 +38,10 @@ class FreeRunningDrive(threading.Thread):
             while (msg := self.bus.recv(timeout=0.0)) is not None:
                 self.hil.handle(msg)
             self.hil.advance()
+            with self.ticked:
+                self.ticked.notify_all()
             k += 1
-            time.sleep(max(0.0, t0 + k * 1e-3 - time.perf_counter()))
+            time.sleep(max(0.0, t0 + k * 1e-3 - time.perf_counter()))  # its 1 kHz clock
 
     def __enter__(self) -> FreeRunningDrive:
         self.start()
@@ -72,8 +75,8 @@ def test_probe_lists_every_drive_without_moving_it(capsys) -> None:
 def _ticks(d: FreeRunningDrive, n: int) -> None:
     """Wait until the free-running drive has ticked ``n`` more times."""
     until = d.hil.tick + n
-    while d.hil.tick < until:
-        time.sleep(1e-3)
+    with d.ticked:
+        assert d.ticked.wait_for(lambda: d.hil.tick >= until, timeout=10.0)
 
 
 @pytest.mark.parametrize("profile", ["odrive", "mit"])
@@ -168,3 +171,60 @@ def test_a_damaged_bus_log_names_where_it_broke(tmp_path, capsys) -> None:
     log.write_bytes(bytes(range(128, 256)))
     assert main(["drive", "monitor", "--log", str(log)]) == 2  # was a UnicodeDecodeError
     assert "not a frame" in capsys.readouterr().err
+
+
+class Garbled:
+    """A bus whose interface cannot unpack its first ``bad`` datagrams (a foreign sender on
+    the multicast port: python-can raises CanOperationError), then reads the drives' frames."""
+
+    def __init__(self, bus: can.BusABC, bad: int) -> None:
+        self.bus, self.bad = bus, bad
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.bad:
+            self.bad -= 1
+            raise can.CanOperationError("could not unpack received message")
+        return self.bus.recv(timeout)
+
+    def send(self, msg: can.Message) -> None:
+        self.bus.send(msg)
+
+    def shutdown(self) -> None:
+        self.bus.shutdown()
+
+
+def test_unreadable_datagrams_are_counted_by_probe_and_skipped_by_enable(monkeypatch,
+                                                                        capsys) -> None:
+    """They had ended probe and monitor in a traceback, and enable and estop (whose frames
+    were already out) in "cannot send on the bus"."""
+    import drive.cli.drive as drive_cli
+
+    ch = _channel()
+    monkeypatch.setattr(drive_cli, "open_bus",
+                        lambda config: Garbled(can.Bus(interface="virtual", channel=ch), 2))
+    with FreeRunningDrive(ch, "odrive", 3, watchdog=False) as d:
+        assert main(["drive", "probe", "-i", "virtual", "-c", ch, "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["unreadable_datagrams"] == 2 and out["nodes"][0]["node"] == 3
+        base = ["-i", "virtual", "-c", ch, "--drive", "odrive", "--node", "3"]
+        assert main(["drive", "enable", *base]) == 0
+        assert "node 3: enabled" in capsys.readouterr().out and d.hil.status.state == 1
+
+
+def test_a_monitor_stopped_by_sigterm_prints_what_it_saw_and_exits_143(monkeypatch,
+                                                                       capsys) -> None:
+    import drive.cli.drive as drive_cli
+    from drive.errors import Terminated
+
+    listen = drive_cli._listen
+
+    def stopped(bus: can.BusABC, view: object, duration: float) -> None:
+        listen(bus, view, 0.3)
+        raise Terminated()
+
+    monkeypatch.setattr(drive_cli, "_listen", stopped)
+    ch = _channel()
+    with FreeRunningDrive(ch, "jointsense", 2):
+        assert main(["drive", "monitor", "-i", "virtual", "-c", ch, "--json"]) == 143
+    out = json.loads(capsys.readouterr().out)
+    assert out["stopped"] == "SIGTERM" and [n["node"] for n in out["nodes"]] == [2]

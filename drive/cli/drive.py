@@ -16,7 +16,8 @@ from typing import Any
 
 import can
 
-from drive.bus import add_bus_arguments, bus_config, open_bus
+from drive import interrupt
+from drive.bus import add_bus_arguments, bus_config, open_bus, receive
 from drive.cli import START_TIMEOUT_MOST_S, seconds
 from drive.errors import BusError, UsageError
 from drive.profiles import (
@@ -72,7 +73,8 @@ def _bus(args: argparse.Namespace) -> can.BusABC:
 def _listen(bus: can.BusABC, view, duration: float) -> None:
     deadline = time.monotonic() + duration
     while (left := deadline - time.monotonic()) > 0:
-        msg = bus.recv(timeout=min(left, 0.1))
+        msg, bad = receive(bus, min(left, 0.1))
+        view.unreadable += bad
         if msg is not None:
             view.feed(msg)
 
@@ -94,14 +96,15 @@ def run_probe(args: argparse.Namespace) -> int:
     rows = view.rows()
     if args.json:
         print(json.dumps({"nodes": rows, "unknown_frames": view.unknown,
-                          "malformed_frames": view.malformed}, indent=2))
+                          "malformed_frames": view.malformed,
+                          "unreadable_datagrams": view.unreadable}, indent=2))
     else:
         from rich.console import Console
 
         Console().print(table(rows, "drives on the bus"))
         print(f"{len(rows)} drive(s); {view.unknown} frame(s) of no known drive, "
-              f"{view.malformed} malformed; MIT actuators send nothing unprompted and are not "
-              "listed")
+              f"{view.malformed} malformed, {view.unreadable} unreadable; MIT actuators send "
+              "nothing unprompted and are not listed")
     return 0
 
 
@@ -109,6 +112,8 @@ def run_monitor(args: argparse.Namespace) -> int:
     from drive.tools.inspect import BusView, table
 
     view = BusView(profile=args.drive)
+    stopped = ""
+    live_view = False
     if args.log is not None:
         if not args.log.is_file():
             raise UsageError(f"--log {args.log}: " + ("is a folder, not a bus log"
@@ -129,25 +134,27 @@ def run_monitor(args: argparse.Namespace) -> int:
                              f"log readers take ({exc})") from None
     else:
         listen_s = seconds(args.seconds, "--seconds", forever=True)
+        live_view = not args.json and math.isinf(listen_s)
         bus = _bus(args)
         try:
-            if args.json or not math.isinf(listen_s):
+            if not live_view:
                 _listen(bus, view, listen_s)
             else:
                 from rich.live import Live
 
                 with Live(table([]), refresh_per_second=5) as live:
-                    try:
-                        while True:
-                            _listen(bus, view, 0.2)
-                            live.update(table(view.rows(), "jointsense drive monitor"))
-                    except KeyboardInterrupt:
-                        pass
+                    while True:
+                        _listen(bus, view, 0.2)
+                        live.update(table(view.rows(), "jointsense drive monitor"))
+        except KeyboardInterrupt as exc:  # what was seen is still printed
+            stopped = interrupt.stop_name(exc)
         finally:
             bus.shutdown()
     if args.json:
         print(json.dumps({"nodes": view.rows(), "unknown_frames": view.unknown,
-                          "malformed_frames": view.malformed}, indent=2))
+                          "malformed_frames": view.malformed,
+                          "unreadable_datagrams": view.unreadable,
+                          **({"stopped": stopped} if stopped else {})}, indent=2))
     else:
         from rich.console import Console
 
@@ -155,7 +162,11 @@ def run_monitor(args: argparse.Namespace) -> int:
         if view.malformed:
             print(f"{view.malformed} malformed frame(s) skipped (an ID, length or time no CAN "
                   "bus carries)")
-    return 0
+        if view.unreadable:
+            print(f"{view.unreadable} datagram(s) the interface could not unpack, skipped")
+    if stopped == "SIGTERM" or (stopped and not live_view):
+        return 143 if stopped == "SIGTERM" else 130
+    return 0  # Ctrl-C is how a live view is closed
 
 
 def run_switch(args: argparse.Namespace) -> int:

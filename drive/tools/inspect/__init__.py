@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import can
 
+from drive.bus import receive
 from drive.profiles import make_profile
 from drive.profiles.base import DriveProfile
 from drive.profiles.odrive import heartbeat_layout
@@ -70,6 +71,7 @@ class BusView:
         self.unknown = 0  # frames no known drive explains
         self.truth = 0  # HIL truth frames seen
         self.malformed = 0  # frames no CAN bus carries (a log's garbage): counted, not read
+        self.unreadable = 0  # datagrams the interface could not unpack: counted, not read
         self._requested: set[int] = set()
         self._owner: dict[int, NodeView] = {}
 
@@ -172,7 +174,8 @@ def switch(bus: can.BusABC, profile: DriveProfile, request: str, timeout: float)
     deadline = time.monotonic() + timeout
     while profile.status.heartbeats == seen:
         left = deadline - time.monotonic()
-        msg = bus.recv(timeout=max(0.0, left)) if left > 0 else None
+        msg, bad = receive(bus, left) if left > 0 else (None, 0)
+        profile.rejected += bad
         if msg is None:
             raise DriveStateError(f"{profile.name} node {profile.node_id} sent no state report "
                                   f"within {timeout:g} s after {request} ({profile.waiting_for()})")
