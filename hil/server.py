@@ -18,7 +18,8 @@ import can
 import cantools
 
 from drive.bus import LOCKSTEP_SPIN_S, receive, set_spin
-from drive.errors import BusError, ConfigError, Terminated
+from drive.errors import BusError, ConfigError
+from drive.interrupt import stop_name
 from drive.protocol import database, saturating_encoder, truth_ids
 from drive.schedule import WARMUP_TICKS, TickScheduler, collector_paused
 from hil.drives import make_emulation
@@ -50,6 +51,10 @@ class DriveStatus:
     heartbeat: int = 0
     started: bool = False  # a controller has said hello (lockstep start)
     fed: bool = False  # the watchdog was fed during this tick
+
+
+class ControllerLost(BusError):
+    """A lockstep HIL's controller stopped answering (no set point for the lockstep timeout)."""
 
 
 class HilDrive:
@@ -426,10 +431,14 @@ def serve(hil: HilDrive | HilGroup, duration_s: float | None, realtime: bool = F
     group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
     sim = group.params.simulation
     n_ticks = None if duration_s is None else round(duration_s * sim.loop_hz)
-    if not group.wait_for_controller(start_timeout):
-        raise BusError(f"no controller on the bus within {start_timeout:g} s")
-    stopped = ""
-    with collector_paused():
+    stopped = lost = ""
+    with collector_paused():  # its collection before the first frame, not after the hello
+        try:
+            came = group.wait_for_controller(start_timeout)
+        except KeyboardInterrupt as exc:  # stopped before any controller: zero counters
+            came, stopped = True, stop_name(exc)
+        if not came:
+            raise BusError(f"no controller on the bus within {start_timeout:g} s")
         t0 = time.perf_counter()
         sched = TickScheduler(1.0 / sim.loop_hz, slip=True)  # the drive's clock
         sched.start()
@@ -441,7 +450,8 @@ def serve(hil: HilDrive | HilGroup, duration_s: float | None, realtime: bool = F
         spinning = None
         ticks = 0
         try:
-            for k in range(n_ticks) if n_ticks is not None else itertools.count():
+            for k in (() if stopped else range(n_ticks) if n_ticks is not None
+                      else itertools.count()):
                 ticks = k  # the ticks done before this one
                 lockstep = not idle and not (realtime and k >= warm)
                 if lockstep is not spinning:
@@ -467,9 +477,19 @@ def serve(hil: HilDrive | HilGroup, duration_s: float | None, realtime: bool = F
                 if k == warm - 1:
                     sched.start()
             else:
-                ticks = n_ticks or 0
+                ticks = 0 if stopped else n_ticks or 0
         except KeyboardInterrupt as exc:  # SIGINT or SIGTERM: the counters so far still count
-            stopped = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+            stopped = stop_name(exc)
+        except ControllerLost as exc:  # what a drive's watchdog does once its period passes
+            stopped, lost = "watchdog", str(exc)
+            for d in group.drives:
+                if d.status.state == ENABLED:
+                    d.status.watchdog_trips += 1
+                    if d.latching:
+                        d.fault(FAULT_WATCHDOG)
+                    else:
+                        d.disable()
+                    d.u.torque_on = False
         wall = time.perf_counter() - t0
     per = {d.node_id: _drive_stats(d) for d in group.drives}
     out: dict = {"ticks": ticks, "missed": sum(p["missed"] for p in per.values()),
@@ -492,6 +512,8 @@ def serve(hil: HilDrive | HilGroup, duration_s: float | None, realtime: bool = F
         out["wall_clock_ticks"] = wall_ticks  # after a session ended, until the next
     if stopped:
         out["stopped"] = stopped
+    if lost:
+        out["controller_lost"] = lost
     return out
 
 
@@ -533,8 +555,8 @@ def _lockstep_tick(group: HilGroup, timeout_s: float, resend_s: float,
                 break
             waited += resend_s
             if waited >= timeout_s:
-                raise BusError(f"no set point for {timeout_s:g} s at tick {group.tick}: the "
-                               "controller has stopped")
+                raise ControllerLost(f"no set point for {timeout_s:g} s at tick {group.tick}: "
+                                     "the controller has stopped")
             group.resend()
     else:
         while (msg := group.recv(0.0)) is not None:

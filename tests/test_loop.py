@@ -433,9 +433,12 @@ def test_hil_process_ends_when_no_controller_comes_or_it_stops(plant, buses) -> 
     hil = HilDrive(hil_bus, quick, 1)
     with pytest.raises(BusError, match="no controller on the bus"):
         serve(hil, 1.0, start_timeout=0.05)
-    ctl_bus.send(_control(1))
-    with pytest.raises(BusError, match=r"no set point for 0\.05 s at tick 0"):
-        serve(hil, 1.0, start_timeout=0.05, resend_s=0.01)
+    ctl_bus.send(_control(1))  # a controller that enables the stage, then is gone
+    out = serve(hil, 1.0, start_timeout=0.05, resend_s=0.01)
+    # as the drive's watchdog would: torque off and a latched fault; the figures are kept
+    assert out["stopped"] == "watchdog" and out["watchdog_trips"] == 1
+    assert out["controller_lost"].startswith("no set point for 0.05 s at tick 0")
+    assert hil.status.state == FAULT and not hil.u.torque_on and out["ticks"] == 0
 
 
 def test_a_hil_stopped_by_sigterm_still_reports_its_figures(plant, buses) -> None:
@@ -459,6 +462,19 @@ def test_a_hil_stopped_by_sigterm_still_reports_its_figures(plant, buses) -> Non
         ctl_bus.send(_setpoint(PROTO.setpoint(0.5, k)))
     out = serve(hil, 1.0, start_timeout=0.05)
     assert out["stopped"] == "SIGTERM" and out["commanded"] == 3 and out["missed"] == 0
+
+
+def test_a_hil_stopped_before_any_controller_came_reports_zero_counters(plant, buses,
+                                                                         monkeypatch) -> None:
+    """It printed only "interrupted": the README promises its counters on SIGINT/SIGTERM."""
+    from hil import server
+
+    def interrupted(self: server.HilGroup, timeout: float) -> bool:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(server.HilGroup, "wait_for_controller", interrupted)
+    out = server.serve(HilDrive(buses[1], plant, 1), 1.0, start_timeout=5.0)
+    assert out["stopped"] == "SIGINT" and out["ticks"] == 0 and out["commanded"] == 0
 
 
 def test_a_hil_without_a_duration_serves_until_it_is_stopped(plant, buses) -> None:

@@ -166,7 +166,10 @@ def _serve(args: argparse.Namespace, config: dict, hil: HilGroup) -> int:
     hil.set_realtime(args.realtime)
     stats = serve(hil, args.duration, realtime=args.realtime, start_timeout=args.start_timeout)
     stats["bus"] = describe(config)  # type: ignore[assignment]
-    print(json.dumps(stats), file=sys.stderr)
+    if "controller_lost" in stats:
+        print(f"jointsense hil: {stats['controller_lost']}; torque off, as the drive's "
+              "watchdog does", file=sys.stderr)
+    print(json.dumps(stats), file=sys.stderr)  # the last line: the run's figures
     return EXIT_CODES[stats["stopped"]] if "stopped" in stats else 0
 
 
