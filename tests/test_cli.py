@@ -248,3 +248,41 @@ def test_progress_off_a_terminal_is_a_line_at_every_tenth(capsys) -> None:
     lines = captured.err.splitlines()
     assert captured.out == "" and len(lines) == 10 and lines[-1] == "bench accuracy: runs: 23/23"
     assert all(line.startswith("bench accuracy: runs: ") for line in lines)
+
+
+@pytest.mark.parametrize("signum, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_while_the_report_is_written_waits_for_the_plot(signum, code, tmp_path,
+                                                                 monkeypatch, capsys) -> None:
+    """A Ctrl-C once the records were closed had cut the summary and the plot (report.json
+    said clean, exit 130, no plot.png): everything is out first, then the stop."""
+    import os
+    import signal
+
+    from drive.cli import demo as demo_cli
+    from drive.cli import main
+
+    printed = demo_cli.print_report
+
+    def signalled(report: dict) -> None:
+        os.kill(os.getpid(), getattr(signal, signum))
+        printed(report)
+
+    monkeypatch.setattr(demo_cli, "print_report", signalled)
+    assert main(["demo", "--out", str(tmp_path)]) == code
+    captured = capsys.readouterr()
+    assert "wrote " in captured.out and "result          clean run" in captured.out
+    assert f"stopped by {signum} once the records, the report and the plots" in captured.err
+    assert (tmp_path / "plot.png").stat().st_size > 0 and (tmp_path / "report.json").is_file()
+
+
+def test_a_ctrl_c_while_the_subcommands_are_imported_is_one_line(monkeypatch, capsys) -> None:
+    """build_parser imports every subcommand (about half a second): a Ctrl-C then was a
+    KeyboardInterrupt traceback."""
+    import drive.cli as cli
+
+    def interrupted() -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted)
+    assert cli.main(["demo"]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["jointsense: interrupted"]

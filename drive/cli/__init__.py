@@ -112,18 +112,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: every JointsenseError becomes one line on stderr and exit status 2."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Entry point: every JointsenseError becomes one line on stderr and exit status 2; a
+    Ctrl-C, also while the subcommands are imported, is one line and 130."""
+    command = "jointsense"
     try:
+        args = build_parser().parse_args(argv)
+        command = f"jointsense {args.command}"
         with interrupt.handled():  # SIGTERM unwinds like Ctrl-C, never inside a tick
             return int(args.func(args) or 0)
     except JointsenseError as exc:
-        print(f"jointsense {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
         name = "terminated" if isinstance(exc, Terminated) else "interrupted"
-        print(f"jointsense {args.command}: {name}", file=sys.stderr)
+        print(f"{command}: {name}", file=sys.stderr)
         return 143 if isinstance(exc, Terminated) else 130
     except BrokenPipeError:  # the reader went away (e.g. | head): not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

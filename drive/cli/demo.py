@@ -12,12 +12,13 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from drive import interrupt
 from drive.bus import add_bus_arguments, bus_argv, bus_config, describe
 from drive.cli import out_dir
 from drive.errors import BusError, UsageError
 from drive.loop import ControlLoop
 from drive.profiles import add_drive_arguments, drive_overrides
-from drive.report import Plotter, print_report, summarise, write_report
+from drive.report import EXIT_CODES, Plotter, print_report, summarise, write_report
 from drive.scenario import arm_demo, demo
 from drive.schedule import (
     add_realtime_arguments,
@@ -191,17 +192,27 @@ def hil_counts(hil: HilDrive | HilGroup) -> tuple[int, int]:
 def finish(out: Path, loop: ControlLoop, scenario: Any, wall: float, missed: int, bus: str,
            clock: str, trips: int, timing: dict | None = None,
            plotter: Plotter | None = None) -> int:
-    """Write the report and the plots (one per axis), print the summary; the exit code."""
-    report = summarise(loop, scenario, wall, missed, bus, clock, watchdog_trips=trips,
-                       timing=timing)
-    write_report(out, report)
-    jobs = [(out / "signals.csv", out / ("plot.png" if loop.n == 1 else f"plot_{a.name}.png"),
-             a.cfg.model.ratio, "" if loop.n == 1 else f"{a.name}_")
-            for a in loop.axes] if loop.stats.ticks else []
-    (plotter or Plotter(ahead=False)).plot(jobs)  # the plot stops the worker
-    plots = [job[1].name for job in jobs]
-    print_report(report)
-    print(f"wrote {out}/" + ", ".join(["signals.csv", "bus.log", "report.json", *plots]))
+    """Write the report and the plots (one per axis), print the summary; the exit code. A
+    Ctrl-C or SIGTERM meanwhile waits until all of it is out, then stops (exit 130 or 143)."""
+    try:
+        with interrupt.atomic():
+            report = summarise(loop, scenario, wall, missed, bus, clock, watchdog_trips=trips,
+                               timing=timing)
+            write_report(out, report)
+            jobs = [(out / "signals.csv",
+                     out / ("plot.png" if loop.n == 1 else f"plot_{a.name}.png"),
+                     a.cfg.model.ratio, "" if loop.n == 1 else f"{a.name}_")
+                    for a in loop.axes] if loop.stats.ticks else []
+            (plotter or Plotter(ahead=False)).plot(jobs)  # the plot stops the worker
+            plots = [job[1].name for job in jobs]
+            print_report(report)
+            print(f"wrote {out}/" + ", ".join(["signals.csv", "bus.log", "report.json",
+                                               *plots]), flush=True)
+    except KeyboardInterrupt as exc:
+        name = interrupt.stop_name(exc)
+        print(f"stopped by {name} once the records, the report and the plots were out",
+              file=sys.stderr)
+        return EXIT_CODES[name]
     return int(report["exit_code"])
 
 
