@@ -228,3 +228,25 @@ def test_a_monitor_stopped_by_sigterm_prints_what_it_saw_and_exits_143(monkeypat
         assert main(["drive", "monitor", "-i", "virtual", "-c", ch, "--json"]) == 143
     out = json.loads(capsys.readouterr().out)
     assert out["stopped"] == "SIGTERM" and [n["node"] for n in out["nodes"]] == [2]
+
+
+def test_a_strangers_heartbeat_shaped_frame_lists_no_drive() -> None:
+    """One random 8-byte frame on an ODrive heartbeat ID had been listed as an ODrive node;
+    a jointsense heartbeat must pass its CRC and an ODrive's carry a known axis state."""
+    from drive.protocol import NodeProtocol
+    from drive.tools.inspect import BusView
+
+    view = BusView()
+    for fid, data in (((46 << 5) | 0x01, bytes([7, 1, 2, 3, 200, 9, 9, 9])),  # state 200
+                      ((3 << 5) | 0x00, bytes(8))):  # jointsense node 3, checksum wrong
+        view.feed(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+    assert view.nodes == {} and view.unknown == 2
+    proto = NodeProtocol(3)
+    good = proto.seal("Heartbeat", proto.encode("Heartbeat", {
+        "State": 0, "FaultBits": 0, "BusVoltage": 24.0, "Temperature": 30,
+        "MissedCommands": 0, "Counter": 1, "Checksum": 0}))
+    view.feed(can.Message(arbitration_id=proto.ids["Heartbeat"], data=good,
+                          is_extended_id=False))
+    view.feed(can.Message(arbitration_id=(46 << 5) | 0x01, data=bytes([0, 0, 0, 0, 1, 0, 0, 0]),
+                          is_extended_id=False))
+    assert set(view.nodes) == {("jointsense", 3), ("odrive", 46)}

@@ -17,7 +17,8 @@ import can
 from drive.bus import receive
 from drive.profiles import make_profile
 from drive.profiles.base import DriveProfile
-from drive.profiles.odrive import heartbeat_layout
+from drive.profiles.odrive import AXIS_STATES, heartbeat_layout
+from drive.protocol import NodeProtocol
 from firmware_py.config import ControllerConfig
 
 JS_HEARTBEAT, JS_TELEMETRY, OD_HEARTBEAT, OD_TORQUES = 0x00, 0x05, 0x01, 0x1C
@@ -81,10 +82,12 @@ class BusView:
         if msg.is_remote_frame or msg.is_extended_id:
             return None
         found: DriveProfile | None = None
+        # a heartbeat that no drive of the profile sends (a stranger's frame) finds nothing
         if cmd == JS_HEARTBEAT and dlc == 8 and 1 <= node <= 31 and self.only in (
-                None, "jointsense"):
+                None, "jointsense") and NodeProtocol(node).verify("Heartbeat", msg.data):
             found = _profile("jointsense", node, self.cfg)
-        elif cmd == OD_HEARTBEAT and dlc == 8 and self.only in (None, "odrive"):
+        elif cmd == OD_HEARTBEAT and dlc == 8 and self.only in (None, "odrive") \
+                and msg.data[4] in AXIS_STATES:
             found = _profile("odrive", node, self.cfg,
                              firmware=heartbeat_layout(msg.data) or "auto")
         elif self.only == "mit" and fid == self.cfg.drive.host_id and dlc in (7, 8):
