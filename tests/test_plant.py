@@ -126,6 +126,35 @@ def test_integrator_is_stable_for_the_stiffest_contact() -> None:
     assert x.force_peak > 0.0
 
 
+def test_the_plant_adds_no_energy_bouncing_in_the_stiffest_contact() -> None:
+    """The plant's own integrator, not a matrix built here: an undamped, frictionless joint
+    bouncing on the stiffest device (skull, 150 N/mm) keeps its energy to within 1 % over
+    2 s (semi-implicit Euler; explicit Euler grows it by ten orders of magnitude)."""
+    p = replace(PlantParams(), {
+        "contact": {"kind": "device", "region": "skull_forehead", "surface_deg": 0.5,
+                    "zeta": 0.0, "start_s": 0.0},
+        "gearbox": {"c_s": 0.0, "backlash": 0.0,
+                    "friction": {"coulomb": 1e-9, "stiction": 2e-9, "viscous": 0.0}},
+        "link": {"gravity": 0.0}})
+    plant = Plant(p)
+    x = plant.initial_state()
+    ratio, lever = p.gearbox.ratio, p.contact.lever
+    x.w_l, x.w_m = 0.5, 0.5 * ratio
+
+    def energy() -> float:
+        twist = x.th_m / ratio - x.th_l
+        pen = max(0.0, lever * (x.th_l - math.radians(p.contact.surface_deg)))
+        return 0.5 * (p.motor.j_m * x.w_m**2 + p.link.j_l * x.w_l**2 + p.gearbox.k_s * twist**2
+                      + plant.k_h * pen**2)
+
+    e0, touched = energy(), False
+    for _ in range(2000):
+        plant.advance(x, PlantInput(iq_ref=0.0, torque_on=False))
+        touched |= x.contact
+        assert abs(energy() - e0) <= 0.01 * e0
+    assert touched
+
+
 def test_plant_file_rejects_unknown_keys_and_impossible_values(tmp_path) -> None:
     bad = tmp_path / "p.toml"
     bad.write_text("[motor]\nkt = 0.07\ntorque_konstant = 1\n")
