@@ -124,9 +124,6 @@ class Axis:
         self.stats = AxisStats()
         self.truth_ids = truth_ids(cfg.loop.node_id)
         self.k = -1  # unwrapped tick of this drive
-        # the HIL's truth tick less this loop's tick of the same drive tick (mod 256): a HIL
-        # serving session after session counts on, this loop counts from its first feedback
-        self.truth_offset = -1
         self.gap = 1  # drive ticks since this axis's last complete feedback
         self.ready = False  # this tick's feedback is complete
         self.hb_at_hello = 0
@@ -451,15 +448,9 @@ class ControlLoop:
             st.true_load_angle = values[truth.load_angle]
             if a is self.axes[0]:
                 self.stats.true_load_angle = st.true_load_angle
-        sig = self.signals
-        if sig is None:
-            return
-        if a.truth_offset < 0:  # the drive sends a tick's truth after its feedback, so the
-            if sig.pending_tick < 0:  # first one after the first row is that row's (one
-                return  # before it is a tick this loop did not step)
-            a.truth_offset = (int(values[truth.tick]) - sig.pending_tick) & 0xFF
-        sig.truth((int(values[truth.tick]) - a.truth_offset) & 0xFF, truth.cols,
-                  [values[i] for i in truth.signals], self._axis_index(a))
+        if self.signals is not None:
+            self.signals.truth(values[truth.tick], truth.cols,
+                               [values[i] for i in truth.signals], self._axis_index(a))
 
     def _axis_index(self, a: Axis) -> int:
         return 0 if self.n == 1 else self.axes.index(a)

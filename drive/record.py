@@ -136,11 +136,6 @@ class SignalRecorder:
                     self._attach(cols, values, axis)
             self._early.clear()
 
-    @property
-    def pending_tick(self) -> int:
-        """The 8-bit tick of the staged row that takes truth (-1: none yet)."""
-        return self._pending_tick
-
     def truth(self, tick8: int, cols: tuple[int, ...], values: Sequence[float],
               axis: int = 0) -> None:
         """Attach HIL truth of ``axis`` (``values`` of the ``TRUTH_COLS`` indexed by ``cols``)

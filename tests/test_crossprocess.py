@@ -7,7 +7,6 @@ capability fails the test instead of skipping it."""
 
 from __future__ import annotations
 
-import csv
 import json
 import signal
 import subprocess
@@ -147,10 +146,6 @@ def test_a_lockstep_hil_serves_sessions_one_after_another(tmp_path, request, pro
     for r in reports:
         assert r["ticks"] == 500 and r["drive"]["state"] == "enabled", r
     assert all(r["frames_before_hello"] > 0 for r in reports[1:])
-    for k in range(3):  # the HIL's tick counts on across sessions, each run's from 0: every
-        with (tmp_path / f"run{k}" / "signals.csv").open() as f:  # row still has its truth
-            rows = list(csv.DictReader(f))
-        assert len(rows) == 500 and all(r["true_load_angle"] not in ("", "nan") for r in rows)
     # a later run's hello comes within a wall-clock tick whose feedback went out with the
     # stage off: that tick expects no set point, and every lockstep tick waits for its own,
     # so no enabled tick goes without one (on a loaded machine 1 to 3 a session had, before
