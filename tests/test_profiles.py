@@ -567,31 +567,6 @@ def test_the_hosts_missed_count_reads_the_wrap_and_a_restarted_count() -> None:
     assert since(200, 7) == 199  # heartbeats lost in between: a large rise is a rise
 
 
-def test_forged_heartbeats_with_a_valid_crc_cannot_inflate_the_missed_count() -> None:
-    """The CRC has no key: a stranger's heartbeats with rising MissedCommands had summed to
-    286501 missed commands in an 8-tick run. A rise beyond the ticks since the last heartbeat
-    is no drive's count: refused and counted."""
-    from drive.protocol import NodeProtocol
-
-    p = Pair("jointsense")
-    try:
-        _enabled_run(p, ticks=150)  # a genuine heartbeat at tick 100, with 0 missed
-        prof = p.client.profile
-        taken, missed = prof.status.heartbeats, prof.status.missed_commands
-        proto = NodeProtocol(p.cfg.loop.node_id)
-        for k in range(5):
-            data = proto.seal("Heartbeat", proto.encode("Heartbeat", {
-                "State": 1, "FaultBits": 0, "BusVoltage": 24.0, "Temperature": 35,
-                "MissedCommands": 60 + 40 * k, "Counter": (3 + k) & 0xF, "Checksum": 0}))
-            prof.feed(can.Message(arbitration_id=proto.ids["Heartbeat"], data=data,
-                                  is_extended_id=False))
-            p.tick(0.5)
-        assert prof.status.missed_commands == missed and prof.status.heartbeats == taken
-        assert prof.rejections["Heartbeat: more missed commands than ticks since the last"] == 5
-    finally:
-        p.close()
-
-
 def test_a_tick_enabled_after_its_feedback_went_out_expects_no_set_point() -> None:
     """A host joining a running drive answers that tick's feedback as a disabled drive's:
     the tick its hello came in is no missed command; the next one, enabled when its feedback

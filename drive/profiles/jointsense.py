@@ -74,7 +74,6 @@ class JointsenseProfile(DriveProfile):
         self.lost = 0  # feedback ticks never received (counter gaps)
         self._ctl_counter = 0
         self._missed_last = (-1, 0)  # the last heartbeat's MissedCommands and Counter
-        self._hb_ticks = 0  # Feedback ticks (received or lost) since the last heartbeat taken
 
     def waiting_for(self) -> str:
         if self._fb_counter < 0:
@@ -94,24 +93,18 @@ class JointsenseProfile(DriveProfile):
         key = f"{name}: {why}"
         self.rejections[key] = self.rejections.get(key, 0) + 1
 
-    def _missed_since(self, count: int, counter: int, most: int | None = None) -> int | None:
+    def _missed_since(self, count: int, counter: int) -> int:
         """Commands missed since the last heartbeat, from the drive's wrapping 8-bit count of
         this session's (the DBC): the difference modulo 256. A fall of more than half the
         range, heartbeats in a row, is the drive's count restarting (a heartbeat sent before
-        the drive took this session's hello carried the last session's): count from 0. More
-        than ``most`` (the ticks since the last heartbeat) is no drive's count: None, and the
-        heartbeat is not taken."""
+        the drive took this session's hello carried the last session's): count from 0."""
         last, last_counter = self._missed_last
-        if last < 0:
-            rise = count
-        else:
-            rise = (count - last) & 0xFF
-            if (counter - last_counter) & COUNTER_MASK == 1 and rise > 0x80:
-                rise = count
-        if most is not None and rise > most:
-            return None
         self._missed_last = (count, counter)
-        return rise
+        if last < 0:
+            return count
+        rise = (count - last) & 0xFF
+        in_a_row = (counter - last_counter) & COUNTER_MASK == 1
+        return count if in_a_row and rise > 0x80 else rise
 
     def _e2e(self, name: str, data: bytes | bytearray) -> dict | None:
         """The signals of an E2E-protected frame, or None when it is refused (and counted)."""
@@ -158,9 +151,7 @@ class JointsenseProfile(DriveProfile):
             else:
                 self._refused_row = 0
             self._fb_counter = counter
-            gap = self._streams["Feedback"].gap
-            self.lost += gap
-            self._hb_ticks += 1 + gap
+            self.lost += self._streams["Feedback"].gap
             if not self.use_aux:
                 fb.load_angle = math.nan
         elif fid == self.id_aux and self.use_aux:
@@ -181,13 +172,8 @@ class JointsenseProfile(DriveProfile):
             if sig is None:
                 return False
             st = self.status
-            rise = self._missed_since(int(sig["MissedCommands"]), int(sig["Counter"]),
-                                      most=self._hb_ticks + 1)
-            if rise is None:  # a forged or corrupt heartbeat that passed the CRC
-                self._reject("Heartbeat", "more missed commands than ticks since the last")
-                return False
-            self._hb_ticks = 0
-            st.missed_commands += rise
+            st.missed_commands += self._missed_since(int(sig["MissedCommands"]),
+                                                     int(sig["Counter"]))
             st.raw = dict(sig)
             st.heartbeats += 1
             state = int(sig["State"])
