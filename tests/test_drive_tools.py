@@ -247,6 +247,7 @@ def test_a_strangers_heartbeat_shaped_frame_lists_no_drive() -> None:
         "MissedCommands": 0, "Counter": 1, "Checksum": 0}))
     view.feed(can.Message(arbitration_id=proto.ids["Heartbeat"], data=good,
                           is_extended_id=False))
-    view.feed(can.Message(arbitration_id=(46 << 5) | 0x01, data=bytes([0, 0, 0, 0, 1, 0, 0, 0]),
-                          is_extended_id=False))
-    assert set(view.nodes) == {("jointsense", 3), ("odrive", 46)}
+    for node, state in ((46, 1), (47, 11)):  # idle, and homing (every state the DBC names)
+        view.feed(can.Message(arbitration_id=(node << 5) | 0x01,
+                              data=bytes([0, 0, 0, 0, state, 0, 0, 0]), is_extended_id=False))
+    assert set(view.nodes) == {("jointsense", 3), ("odrive", 46), ("odrive", 47)}

@@ -20,6 +20,7 @@ from drive.profiles.odrive import (
     AXIS_ERRORS_05,
     AXIS_STATES,
     ODRIVE_ERRORS_06,
+    dbc_name,
     heartbeat_layout,
     odrive_dbc,
 )
@@ -164,6 +165,10 @@ def test_odrive_codes_match_odrive_enums() -> None:
     states = {e.name: e.value for e in enums.AxisState}
     for value, name in AXIS_STATES.items():
         assert states[name] == value
+    for fw in ("0.5", "0.6"):  # every state the DBC names (a probe lists a homing drive too)
+        sig = odrive_dbc(fw).get_message_by_name(dbc_name("Heartbeat", fw)).get_signal_by_name(
+            "Axis_State")
+        assert {int(v): str(n) for v, n in sig.choices.items()} == AXIS_STATES
     assert {e.name: e.value for e in enums.ControlMode}["TORQUE_CONTROL"] == 1
     assert {e.name: e.value for e in enums.InputMode}["PASSTHROUGH"] == 1
     assert max(e.value for e in enums.MotorError) >= 1 << 32  # why Motor_Error is 64 bits

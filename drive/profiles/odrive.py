@@ -58,7 +58,9 @@ ESTOP_ERROR = {"0.5": 0x4000, "0.6": 0x2000000}
 RANGE_ERROR = {"0.5": 0x200, "0.6": 0x20000}  # CONTROLLER_FAILED, REQUESTED_CURRENT_TOO_HIGH
 AXIS_STATES = {0: "UNDEFINED", 1: "IDLE", 2: "STARTUP_SEQUENCE", 3: "FULL_CALIBRATION_SEQUENCE",
                4: "MOTOR_CALIBRATION", 6: "ENCODER_INDEX_SEARCH",
-               7: "ENCODER_OFFSET_CALIBRATION", 8: "CLOSED_LOOP_CONTROL"}
+               7: "ENCODER_OFFSET_CALIBRATION", 8: "CLOSED_LOOP_CONTROL", 9: "LOCKIN_SPIN",
+               10: "ENCODER_DIR_FIND", 11: "HOMING", 12: "ENCODER_HALL_POLARITY_CALIBRATION",
+               13: "ENCODER_HALL_PHASE_CALIBRATION"}  # the DBCs' Axis_State values (a test)
 CMD = {"Get_Version": 0x00, "Heartbeat": 0x01, "Estop": 0x02, "Get_Error": 0x03,
        "Set_Axis_State": 0x07, "Get_Encoder_Estimates": 0x09, "Set_Controller_Mode": 0x0B,
        "Set_Input_Torque": 0x0E, "Set_Limits": 0x0F, "Get_Iq": 0x14,
