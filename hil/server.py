@@ -146,6 +146,24 @@ class HilDrive:
     def feed_watchdog(self) -> None:
         self.status.fed = True
 
+    def _expire(self) -> None:
+        """The command watchdog expires: counted, and a latched fault on a latching drive
+        (else it goes limp until fed)."""
+        self.status.watchdog_trips += 1
+        if self.latching:
+            self.fault(FAULT_WATCHDOG)
+
+    def trip_watchdog(self) -> None:
+        """The watchdog's expiry now (a lockstep controller that is gone: the period passes
+        on the wall clock, no tick does): torque off from this tick."""
+        self.status.countdown = 0
+        self._expire()
+        if self.u.torque_on:
+            self.u.torque_on = False
+            self.last_off_tick = self.tick
+            if self.torque_off_tick < 0:
+                self.torque_off_tick = self.tick
+
     def set_current(self, iq: float) -> None:
         """This tick's q-current set point (A); it also feeds the watchdog."""
         self.pending = iq
@@ -250,9 +268,7 @@ class HilDrive:
             st.countdown -= 1
             expired = st.countdown == 0
         if expired and st.state == ENABLED:
-            st.watchdog_trips += 1
-            if self.latching:
-                self.fault(FAULT_WATCHDOG)
+            self._expire()
         st.fed = False
         self.tick += 1
         u = self.u
@@ -420,9 +436,10 @@ def serve(hil: HilDrive | HilGroup, duration_s: float | None, realtime: bool = F
 
     Lockstep: tick k+1 starts only once the set point for tick k has arrived (feedback is
     re-sent every ``resend_s`` in case a datagram was lost; with no set point for
-    ``lockstep_timeout_s`` while a stage is enabled the controller is taken to be gone and
-    the run ends with a BusError). Once a session has enabled a stage, a tick with every stage
-    off and no set point within ``resend_s`` ends that session: the HIL ticks on the wall
+    ``lockstep_timeout_s`` while a stage is enabled the controller is taken to be gone: every
+    enabled drive's watchdog trips and the run ends, ``stopped`` "watchdog"). Once a session
+    has enabled a stage, a tick with every stage off and no set point within ``resend_s``
+    ends that session: the HIL ticks on the wall
     clock, as a powered drive with no host does, until a new controller has said hello to
     every drive, and is lockstep again from the next tick. Real time: after
     ``WARMUP_TICKS`` lockstep ticks, ticks follow the wall clock, and a late command is
@@ -484,12 +501,7 @@ def serve(hil: HilDrive | HilGroup, duration_s: float | None, realtime: bool = F
             stopped, lost = "watchdog", str(exc)
             for d in group.drives:
                 if d.status.state == ENABLED:
-                    d.status.watchdog_trips += 1
-                    if d.latching:
-                        d.fault(FAULT_WATCHDOG)
-                    else:
-                        d.disable()
-                    d.u.torque_on = False
+                    d.trip_watchdog()
         wall = time.perf_counter() - t0
     per = {d.node_id: _drive_stats(d) for d in group.drives}
     out: dict = {"ticks": ticks, "missed": sum(p["missed"] for p in per.values()),

@@ -439,6 +439,14 @@ def test_hil_process_ends_when_no_controller_comes_or_it_stops(plant, buses) -> 
     assert out["stopped"] == "watchdog" and out["watchdog_trips"] == 1
     assert out["controller_lost"].startswith("no set point for 0.05 s at tick 0")
     assert hil.status.state == FAULT and not hil.u.torque_on and out["ticks"] == 0
+    # one that answered three ticks first: torque off in the tick after its last set point
+    hil = HilDrive(hil_bus, quick, 1)
+    ctl_bus.send(_control(1))
+    for k in range(3):
+        ctl_bus.send(_setpoint(PROTO.setpoint(0.5, k)))
+    out = serve(hil, 1.0, start_timeout=0.05, resend_s=0.01)
+    assert out["stopped"] == "watchdog" and out["ticks"] == 3 and out["commanded"] == 3
+    assert out["torque_off_after_last_command_ms"] == 1.0 and hil.torque_off_tick == 3
 
 
 def test_a_hil_stopped_by_sigterm_still_reports_its_figures(plant, buses) -> None:
