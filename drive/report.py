@@ -6,6 +6,7 @@ import json
 import math
 import multiprocessing
 import os
+import sys
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -15,6 +16,7 @@ from drive.interrupt import plain_signals
 from drive.loop import ControlLoop
 from firmware_py.observers import resolved_kind
 
+PLOT_WAIT_S = 60.0  # s the run waits, at most, for its plots from the worker
 EXIT_CODES = {"clean": 0, "faulted": 3, "watchdog": 4, "SIGINT": 130, "SIGTERM": 143}
 
 
@@ -307,12 +309,19 @@ class Plotter:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def plot(self, jobs: Sequence[PlotJob]) -> None:
-        """Write every plot and stop the worker; returns once the plots are on disk."""
+    def plot(self, jobs: Sequence[PlotJob]) -> list[PlotJob]:
+        """Write every plot and stop the worker; returns the jobs drawn, once they are on
+        disk. A worker silent for ``PLOT_WAIT_S`` is stopped and its plots are not drawn (the
+        caller holds Ctrl-C meanwhile, so the wait is bounded)."""
         drawn = not jobs
         if self._conn is not None and jobs:
             try:
                 self._conn.send(list(jobs))
+                if not self._conn.poll(PLOT_WAIT_S):
+                    self.close()
+                    print(f"plots: none drawn, the plot worker gave no answer in {PLOT_WAIT_S:g} s",
+                          file=sys.stderr)
+                    return []
                 drawn = self._conn.recv() is True
             except (OSError, EOFError):  # the worker is gone
                 pass
@@ -320,6 +329,7 @@ class Plotter:
         if not drawn:
             for job in jobs:
                 plot_signals(*job)
+        return list(jobs)
 
     def close(self) -> None:
         """Stop the worker (safe to call twice)."""

@@ -88,6 +88,25 @@ def test_the_plots_are_drawn_here_when_the_worker_is_gone(plant, cfg, tmp_path) 
     assert (tmp_path / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_a_plot_worker_that_hangs_is_waited_for_a_bounded_time(plant, cfg, tmp_path,
+                                                                monkeypatch, capsys) -> None:
+    """The demo holds Ctrl-C while its plots are drawn: a worker that never answers must not
+    hold the run for ever."""
+    import os
+    import signal
+
+    from drive import report
+
+    monkeypatch.setattr(report, "PLOT_WAIT_S", 0.2)
+    run_in_process(plant, cfg, hold(0.2, 10.0), tmp_path)
+    job = (tmp_path / "signals.csv", tmp_path / "plot.png", cfg.model.ratio, "")
+    with report.Plotter(ahead=True) as p:
+        os.kill(p._proc.pid, signal.SIGSTOP)  # alive, and silent
+        assert p.plot([job]) == []
+    assert not (tmp_path / "plot.png").exists()
+    assert "the plot worker gave no answer in 0.2 s" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("argv", [["bench", "loop", "--seconds", "nan"],
                                   ["bench", "loop", "--seconds", "0"],
                                   ["bench", "loop", "--rate", "0"],

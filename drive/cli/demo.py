@@ -203,8 +203,7 @@ def finish(out: Path, loop: ControlLoop, scenario: Any, wall: float, missed: int
                      out / ("plot.png" if loop.n == 1 else f"plot_{a.name}.png"),
                      a.cfg.model.ratio, "" if loop.n == 1 else f"{a.name}_")
                     for a in loop.axes] if loop.stats.ticks else []
-            (plotter or Plotter(ahead=False)).plot(jobs)  # the plot stops the worker
-            plots = [job[1].name for job in jobs]
+            plots = [job[1].name for job in (plotter or Plotter(ahead=False)).plot(jobs)]
             print_report(report)
             print(f"wrote {out}/" + ", ".join(["signals.csv", "bus.log", "report.json",
                                                *plots]), flush=True)
