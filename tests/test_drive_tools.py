@@ -219,7 +219,10 @@ def test_a_monitor_stopped_by_sigterm_prints_what_it_saw_and_exits_143(monkeypat
     listen = drive_cli._listen
 
     def stopped(bus: can.BusABC, view: object, duration: float) -> None:
-        listen(bus, view, 0.3)
+        for _ in range(200):  # until the drive's first heartbeat is in (at most 10 s)
+            listen(bus, view, 0.05)
+            if view.nodes:
+                break
         raise Terminated()
 
     monkeypatch.setattr(drive_cli, "_listen", stopped)

@@ -269,11 +269,11 @@ def test_odrive_set_limits_with_a_nan_or_negative_current_is_refused() -> None:
         emu = p.hil.emulation
         limit = emu.current_limit
         m = emu.db.get_message_by_name(dbc_name("Set_Limits", emu.fw))
-        for bad in (math.nan, -1.0, math.inf):
+        for n, bad in enumerate((math.nan, -1.0, math.inf), 1):
             data = codec(m).encode({"Velocity_Limit": 10.0, "Current_Limit": bad})
             p.hil.handle(can.Message(arbitration_id=emu.ids["Set_Limits"], data=data,
                                      is_extended_id=False))
-        assert emu.current_limit == limit and p.hil.status.bad_frames == 3
+            assert emu.current_limit == limit and p.hil.status.bad_frames == n, bad
         p.tick(1.2 * limit)  # a set point beyond the limit is still refused and latched
         p.tick(0.5)
         assert p.hil.status.faults & FAULT_RANGE and not p.hil.u.torque_on

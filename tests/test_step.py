@@ -172,10 +172,11 @@ PURE_C = frozenset({"abs", "min", "max", "len", "round"})  # builtins a step may
 
 def hot_path_breaches(run: Callable[[], None]) -> list[str]:
     """What ``run`` (steps of a controller) does that a fixed-rate firmware step may not:
-    build an object (a container, a string, a closure, an instance), load a maker or a
-    clock by name, call a C function other than ``math``'s and PURE_C (a clock read, I/O),
-    or run Python code outside ``firmware_py``. A ``for`` over a range or a stored sequence
-    is the loop's counter and passes."""
+    build an object (a container, a string, a closure; an instance of a class whose code is
+    outside ``firmware_py``, such as a dataclass), load a maker or a clock by name, call a C
+    function other than ``math``'s and PURE_C (a clock read, I/O), or run Python code outside
+    ``firmware_py``. A ``for`` over a range or a stored sequence is the loop's counter and
+    passes; an instance of a class of ``firmware_py`` with its own ``__init__`` is not seen."""
     found: set[str] = set()
     ops: dict[Any, dict[int, dis.Instruction]] = {}
 
