@@ -566,20 +566,16 @@ class ControlLoop:
         at most ``DRAIN_MOST_S`` in all: a bus that never falls quiet (a HIL ticking on, a
         stranger's frames) does not hold up the run's end and its records."""
         end = time.monotonic() + DRAIN_MOST_S
-        while True:
-            left = end - time.monotonic()
-            if left <= 0.0:
-                self._take_truth()
-                return
+        while (left := end - time.monotonic()) > 0.0:
             try:
                 msg = self.bus.recv(timeout=min(linger, left))
             except can.CanOperationError:
                 self.stats.undecodable += 1
                 continue
             if msg is None:
-                self._take_truth()
-                return
+                break
             self.on_frame(msg)
+        self._take_truth()
 
     def close(self) -> None:
         """Flush and close every record (safe to call twice). A Ctrl-C or SIGTERM while they
