@@ -25,6 +25,7 @@ import can
 import cantools
 
 from drive import interrupt
+from drive.bus import receive
 from drive.client import DriveClient
 from drive.errors import BusError, ConfigError, ProtocolError
 from drive.guard import FeedbackGuard, GuardState
@@ -360,11 +361,8 @@ class ControlLoop:
     def _take_queued(self) -> None:
         """Log the frames queued before this session's hello (``before_hello``)."""
         while True:
-            try:
-                msg = self.bus.recv(timeout=0.0)
-            except can.CanOperationError:
-                self.stats.undecodable += 1
-                continue
+            msg, bad = receive(self.bus, 0.0)
+            self.stats.undecodable += bad
             if msg is None:
                 return
             self.stats.before_hello += 1
