@@ -165,7 +165,9 @@ def run_monitor(args: argparse.Namespace) -> int:
         if view.unreadable:
             print(f"{view.unreadable} datagram(s) the interface could not unpack, skipped")
     if stopped == "SIGTERM" or (stopped and not live_view):
-        return 143 if stopped == "SIGTERM" else 130
+        from drive.report import EXIT_CODES
+
+        return EXIT_CODES[stopped]
     return 0  # Ctrl-C is how a live view is closed
 
 
