@@ -29,12 +29,13 @@ from firmware_py.step import Controller
 from firmware_py.tomlconf import from_mapping, replace
 from hil.params import load_plant
 
-SUBS = ("gravity", "stiction", "friction", "inertia", "backlash", "cogging")
+SUBS = ("gravity", "stiction", "friction", "inertia", "backlash", "link", "cogging")
 FLAGS = {  # each subcommand's own float flags (the common ones are tested for every one)
     "gravity": ["--sweep", "--speed"], "stiction": ["--rate", "--angle"],
     "friction": ["--cruise", "--accel", "--verify"], "inertia": ["--speed", "--step",
                                                                  "--duration"],
-    "backlash": ["--torque", "--speed"], "cogging": ["--revs", "--speed"]}
+    "backlash": ["--torque", "--speed"], "link": ["--freq", "--accel", "--angle"],
+    "cogging": ["--revs", "--speed"]}
 CASES = [(s, f, v) for s in SUBS for f in ["--max-speed", "--max-current", "--start-timeout",
                                            *FLAGS[s]] for v in ("nan", "inf")]
 
@@ -168,6 +169,10 @@ GRAVITY = '{"sweep_deg": 75.0, "speed": 0.3, "cycles": %s}'
     ("stiction", '{"side": "motor", "reps": 1, "rate": 0.01, "angle_deg": 200.0}', "--angle"),
     ("inertia", '{"reps": 1, "speed": 0.3, "step": 5.0, "duration": 0.8}', "--step"),
     ("backlash", '{"cycles": 1, "torque": -0.1, "speed": 0.5}', "--torque"),
+    ("link", '{"reps": 2, "cycles": 8, "freq": NaN, "accel": 3.0, "angle_deg": 0.0}',
+     "--freq"),
+    ("link", '{"reps": 2, "cycles": 8, "freq": 3.0, "accel": 900.0, "angle_deg": 0.0}',
+     "--accel"),
     ("cogging", '{"revs": 1.0, "speed": 0.25, "bins": "8", "periods": 1}', "--bins"),
     ("chirp", '{"amplitude": Infinity, "f0": 0.5, "f1": 400.0, "duration": 8.0}',
      "--amplitude"),
@@ -412,6 +417,66 @@ def test_the_identified_angle_offset_is_written_and_takes_gravity_out(
     assert abs(rest["identified"]) < 0.05 and abs(rest["none"]) > 0.25, rest
 
 
+@pytest.mark.parametrize("link", [
+    {"mass": 1.2, "length": 0.7, "k_s": 6000.0},  # a long link on a soft gearbox
+    {"mass": 1.06, "length": 0.325, "k_s": 20500.0},  # a short light one on a stiff gearbox
+])
+def test_the_link_inertia_is_read_from_the_twist_not_the_rod(link: dict[str, float],
+                                                            tmp_path: Path) -> None:
+    """J_L is a percent of the inertia at the motor, so the torque steps cannot tell it; the
+    twist under a swing does. The config knows the gravity, K_s and play (the earlier steps)
+    but its rod (link_length 0.5 m) is 20 % or more off the plant's J_L."""
+    m, ln, k_s = link["mass"], link["length"], link["k_s"]
+    j_l = m * ln**2 / 3.0
+    plant = tmp_path / "plant.toml"
+    plant.write_text(f"[gearbox]\nk_s = {k_s!r}\n[link]\nmass = {m!r}\nlength = {ln!r}\n"
+                     f"com = {ln / 2!r}\nj_l = {j_l!r}\n")
+    base = tmp_path / "base.toml"
+    base.write_text(f"[model]\nk_s = {k_s!r}\nlink_mass = {m * ln / 2 / 0.25!r}\n")
+    cfg = load_config(base).model  # m l_c as the gravity step finds it, at link_com 0.25 m
+    rod = cfg.link_mass * cfg.link_length**2 / 3.0  # what the commissioning wrote before
+    assert abs(rod / j_l - 1.0) > 0.25
+    out = _run_sub_json(["characterise", "link", "--plant", str(plant), "--config", str(base),
+                         "--out", str(tmp_path / "l"), "--no-plot"])
+    assert out["results"]["j_l"] == pytest.approx(j_l, rel=0.03), out["results"]
+    assert out["results"]["segments"] == 3
+
+
+def _run_sub_json(argv: list[str]) -> dict:
+    from drive.tools.commission import _run_sub
+
+    return _run_sub([*argv, "--json"])
+
+
+def test_link_needs_the_load_encoder_and_commission_skips_it_without(
+        tmp_path: Path, no_rig: None, capsys: pytest.CaptureFixture[str]) -> None:
+    """Motor encoder only: characterise link refuses before any current, and commissioning
+    keeps the rod's J_L with a note, J at the motor as the inertia step found it."""
+    from drive.tools.commission import NO_LOAD_ENCODER, Commissioning, run_step
+
+    base = tmp_path / "base.toml"
+    base.write_text("[loop]\nuse_load_encoder = false\n")
+    assert main(["characterise", "link", "--config", str(base), "--out", str(tmp_path)]) == 2
+    assert "needs the load encoder" in _one_line(capsys)
+    c = Commissioning(out=tmp_path / "c", base=load_config(base))
+    before = dict(c.model["model"])
+    out = run_step(c, "link", load_plant(None))
+    assert out["results"]["notes"] == [NO_LOAD_ENCODER]
+    assert c.model["model"] == before
+
+
+def test_the_link_step_keeps_the_inertia_at_the_motor() -> None:
+    from drive.tools.commission import Commissioning, _apply
+
+    c = Commissioning(out=Path("unused"), base=ControllerConfig())
+    m = c.model["model"]
+    j = m["j_m"] + m["j_l"] / m["ratio"] ** 2
+    _apply(c, "link", {"results": {"j_l": 0.5 * m["j_l"], "j_l_std": 1e-3, "segments": 3}})
+    assert m["j_l"] == 0.5 * ControllerConfig().model.j_l
+    assert m["j_m"] + m["j_l"] / m["ratio"] ** 2 == pytest.approx(j, rel=1e-12)
+    assert c.stderr["model.j_l"] == pytest.approx(1e-3 / math.sqrt(3))
+
+
 def test_cogging_table_and_floors_in_the_config(tmp_path: Path) -> None:
     c = from_mapping(ControllerConfig, {"observer": {"kind": "hosm"},
                                         "collision": {"floors": {"hosm": 3.0}},
@@ -569,7 +634,7 @@ def test_replay_is_the_run_bit_for_bit() -> None:
 
 
 def _stored_steps(out: Path) -> None:
-    """Steps 1 to 6 as if already run on the default joint (their nominal values), so that a
+    """Steps 1 to 7 as if already run on the default joint (their nominal values), so that a
     rerun resumes at the floors."""
     import json
 
@@ -584,23 +649,31 @@ def _stored_steps(out: Path) -> None:
                      "stderr": {"coulomb": 1e-5, "viscous": 1e-7}},
         "stiction": {"stiction": fr.stiction, "stiction_std": 1e-4, "ramps": 4},
         "inertia": {"j": m.j_m + j_l / m.ratio ** 2, "j_std": 1e-6, "steps": 3},
-        "backlash": {"backlash": m.backlash, "k_s": m.k_s, "backlash_std": 1e-6}}
+        "backlash": {"backlash": m.backlash, "k_s": m.k_s, "backlash_std": 1e-6},
+        "link": {"j_l": j_l, "j_l_std": 1e-4, "segments": 3}}
     for step, r in results.items():
         (out / step).mkdir(parents=True)
         (out / step / "result.json").write_text(json.dumps({"results": r}))
 
 
-def test_a_clamped_output_stops_before_the_free_motion(tmp_path: Path) -> None:
-    """On a drive's bus the backlash step wants the output clamped and the floors want it
-    free: with --output-clamped the floors step refuses before it moves anything."""
+@pytest.mark.parametrize("step, motion", [("link", "swing"), ("floors", "free motion")])
+def test_a_clamped_output_stops_before_the_output_moves(tmp_path: Path, step: str,
+                                                        motion: str) -> None:
+    """On a drive's bus the backlash step wants the output clamped; the link swing and the
+    floors' free motion want it free: with --output-clamped each refuses before it moves
+    anything."""
+    import shutil
+
     from drive.tools.commission import Commissioning, StepRefused, commission
 
     _stored_steps(tmp_path)
+    if step == "link":
+        shutil.rmtree(tmp_path / "link")
     c = Commissioning(out=tmp_path, base=ControllerConfig(), bus={"interface": "virtual"},
                       output_clamped=True)
-    with pytest.raises(StepRefused, match="step floors: the free motion needs the output free"):
+    with pytest.raises(StepRefused, match=f"step {step}: the {motion} needs the output free"):
         commission(c)
-    assert not (tmp_path / "model.toml").exists() and not (tmp_path / "floors").exists()
+    assert not (tmp_path / "model.toml").exists() and not (tmp_path / step).exists()
 
 
 def test_floors_on_a_bus_are_the_in_process_floors(tmp_path: Path, netns) -> None:

@@ -1,12 +1,13 @@
-"""``jointsense characterise SUB``: gravity, stiction, friction, inertia, backlash and cogging runs,
-on the in-process HIL by default or on a named bus (``-i socketcan -c can0``)."""
+"""``jointsense characterise SUB``: gravity, stiction, friction, inertia, backlash, link,
+cogging and chirp runs, on the in-process HIL by default or on a named bus (``-i socketcan -c
+can0``)."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 
-SUBS = ("gravity", "stiction", "friction", "inertia", "backlash", "cogging", "chirp")
+SUBS = ("gravity", "stiction", "friction", "inertia", "backlash", "link", "cogging", "chirp")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

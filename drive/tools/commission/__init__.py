@@ -10,7 +10,9 @@ friction or inertia):
 4. ``stiction``: ramps from both directions near vertical, where gravity is small;
 5. ``inertia``: torque steps (J at the motor and damping);
 6. ``backlash``: output held, reversal torque scaled to the identified stiction;
-7. ``floors``: collision-detection floors from a free motion (``floors.calibrate_floors``).
+7. ``link``: the link's own inertia from the twist under a swing (load encoder only; without
+   one, ``model.j_l`` stays the uniform rod at ``link_length``);
+8. ``floors``: collision-detection floors from a free motion (``floors.calibrate_floors``).
 
 Each step's result goes to ``OUT/<step>/result.json``; a step with a result is not run again
 (resume), an interrupted step resumes from its CSV. A step that refuses (implausible result)
@@ -38,7 +40,8 @@ from firmware_py.errors import JointsenseError
 from firmware_py.tomlconf import as_dict, dumps, from_mapping
 from hil.params import PlantParams, load_plant
 
-STEPS = ("gravity", "cogging", "friction", "stiction", "inertia", "backlash", "floors")
+STEPS = ("gravity", "cogging", "friction", "stiction", "inertia", "backlash", "link",
+         "floors")
 # the backlash step's reversal torque: 3x the identified stiction (at least 0.1 N m at the
 # motor), then BACKLASH_ESCALATE times more while its flanks span too few motor counts (a gearbox
 # stiff at the motor), at most BACKLASH_CURRENT_SHARE of the current limit
@@ -46,6 +49,9 @@ BACKLASH_ESCALATE = 3.0
 BACKLASH_TRIES = 3
 BACKLASH_CURRENT_SHARE = 0.5
 COGGING_SNR = 5.0  # a harmonic below this many standard errors is noise, not cogging
+MOTION = {"link": "swing", "floors": "free motion"}  # the steps that move the output
+NO_LOAD_ENCODER = ("no load encoder: the twist cannot be seen, so model.j_l is the uniform rod "
+                   "at link_length")
 
 
 class StepRefused(JointsenseError):
@@ -197,6 +203,10 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
     elif step == "backlash":
         m["backlash"], m["k_s"] = r["backlash"], r["k_s"]
         c.stderr["model.backlash"] = r["backlash_std"]  # of the mean of the two directions
+    elif step == "link" and "j_l" in r:  # J at the motor stays the inertia step's
+        j = m["j_m"] + m["j_l"] / m["ratio"] ** 2
+        m["j_l"], m["j_m"] = r["j_l"], j - r["j_l"] / m["ratio"] ** 2
+        c.stderr["model.j_l"] = r["j_l_std"] / math.sqrt(max(r["segments"], 1))
 
 
 def _finite(text: str) -> float:
@@ -236,13 +246,13 @@ def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
     if out is None:
         t0 = time.perf_counter()
         try:
+            if step in ("link", "floors") and c.bus is not None and c.output_clamped:
+                raise StepRefused(f"the {MOTION[step]} needs the output free: "
+                                  "unclamp it and rerun without --output-clamped (the stored "
+                                  "steps are kept)")
             if step == "floors":
                 from drive.tools.commission.floors import calibrate_floors, floors_on_bus
 
-                if c.bus is not None and c.output_clamped:
-                    raise StepRefused("the free motion needs the output free: unclamp it and "
-                                      "rerun without --output-clamped (the stored steps are "
-                                      "kept)")
                 out_dir(stored.parent)  # before the free motion, not once it is measured
                 if c.bus is not None:
                     out = {"results": floors_on_bus(c.config(), c.bus, c.floors_s,
@@ -251,6 +261,8 @@ def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
                     out = {"results": calibrate_floors(c.config(), plant, seconds=c.floors_s)}
             elif step == "backlash":
                 out = _run_backlash(c)
+            elif step == "link" and not c.config().loop.use_load_encoder:
+                out = {"results": {"notes": [NO_LOAD_ENCODER]}}
             else:
                 out = _run_sub(_sub_argv(c, step))
         except JointsenseError as exc:
@@ -367,7 +379,7 @@ def identified(model: dict[str, Any]) -> dict[str, float]:
     """The commissioned values compared by the benchmark (motor side, N m, rad, kg m^2)."""
     m, fr, cog = model["model"], model["friction"], model.get("cogging", {})
     return {"coulomb": fr["coulomb"], "viscous": fr["viscous"], "stiction": fr["stiction"],
-            "inertia": m["j_m"] + m["j_l"] / m["ratio"] ** 2,
+            "inertia": m["j_m"] + m["j_l"] / m["ratio"] ** 2, "j_l": m["j_l"],
             "gravity": m["link_mass"] * m["gravity"] * m["link_com"],
             "backlash": m["backlash"], "k_s": m["k_s"],
             "cogging": float(cog.get("amplitude", 0.0))}
@@ -377,7 +389,7 @@ def truth_of(p: PlantParams) -> dict[str, float]:
     """The HIL plant's true values of ``identified``'s keys."""
     fr = p.gearbox.friction
     return {"coulomb": fr.coulomb, "viscous": fr.viscous, "stiction": fr.stiction,
-            "inertia": p.motor.j_m + p.link.j_l / p.gearbox.ratio**2,
+            "inertia": p.motor.j_m + p.link.j_l / p.gearbox.ratio**2, "j_l": p.link.j_l,
             "gravity": p.link.mass * p.link.gravity * p.link.com,
             "backlash": p.gearbox.backlash, "k_s": p.gearbox.k_s,
             "cogging": p.motor.cogging_amplitude}

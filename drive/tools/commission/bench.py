@@ -32,7 +32,8 @@ from firmware_py.tomlconf import replace
 from hil.params import PlantParams
 
 BAR_PCT = {"coulomb": 5.0, "viscous": 5.0, "stiction": 10.0, "inertia": 5.0, "gravity": 3.0,
-           "backlash": 10.0, "k_s": 10.0, "cogging": 10.0}
+           "backlash": 10.0, "k_s": 10.0, "cogging": 10.0,
+           "j_l": 10.0}  # j_l: ours (the issue bars none); it sets the impact estimate's scale
 COGGING_MIN_FRACTION = 0.02  # cogging below this fraction of Coulomb is not scored
 
 
@@ -103,7 +104,9 @@ def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
                                        phases=accuracy_phases)
     step_of = {"coulomb": "friction", "viscous": "friction", "stiction": "stiction",
                "inertia": "inertia", "gravity": "gravity", "backlash": "backlash",
-               "k_s": "backlash", "cogging": "cogging"}
+               "k_s": "backlash", "cogging": "cogging", "j_l": "link"}
+    if "j_l" not in c.results.get("link", {}).get("results", {}):
+        done.discard("link")  # no load encoder: j_l is the rod, not identified
     row["error_pct"] = {k: (100.0 * (ident[k] - v) / v if step_of[k] in done and v else None)
                         for k, v in truth.items()}
     if truth["cogging"] < COGGING_MIN_FRACTION * truth["coulomb"]:
