@@ -420,19 +420,24 @@ def test_the_identified_angle_offset_is_written_and_takes_gravity_out(
 @pytest.mark.parametrize("link", [
     {"mass": 1.2, "length": 0.7, "k_s": 6000.0},  # a long link on a soft gearbox
     {"mass": 1.06, "length": 0.325, "k_s": 20500.0},  # a short light one on a stiff gearbox
+    # geared 600:1, the swing's acceleration is small and the encoder's noise in it large:
+    # a least-squares slope on the measured acceleration read 5.8 % low
+    {"mass": 1.2, "length": 0.7, "k_s": 6000.0, "ratio": 600.0},
 ])
 def test_the_link_inertia_is_read_from_the_twist_not_the_rod(link: dict[str, float],
                                                             tmp_path: Path) -> None:
     """J_L is a percent of the inertia at the motor, so the torque steps cannot tell it; the
-    twist under a swing does. The config knows the gravity, K_s and play (the earlier steps)
-    but its rod (link_length 0.5 m) is 20 % or more off the plant's J_L."""
+    twist under a swing does. The config knows the gravity, K_s, play and ratio (the earlier
+    steps) but its rod (link_length 0.5 m) is 25 % or more off the plant's J_L."""
     m, ln, k_s = link["mass"], link["length"], link["k_s"]
     j_l = m * ln**2 / 3.0
+    ratio = link.get("ratio", 0.0)
     plant = tmp_path / "plant.toml"
-    plant.write_text(f"[gearbox]\nk_s = {k_s!r}\n[link]\nmass = {m!r}\nlength = {ln!r}\n"
-                     f"com = {ln / 2!r}\nj_l = {j_l!r}\n")
+    plant.write_text(f"[gearbox]\nk_s = {k_s!r}\nfixed_ratio = {ratio!r}\n[link]\n"
+                     f"mass = {m!r}\nlength = {ln!r}\ncom = {ln / 2!r}\nj_l = {j_l!r}\n")
     base = tmp_path / "base.toml"
-    base.write_text(f"[model]\nk_s = {k_s!r}\nlink_mass = {m * ln / 2 / 0.25!r}\n")
+    base.write_text(f"[model]\nk_s = {k_s!r}\nlink_mass = {m * ln / 2 / 0.25!r}\n"
+                    + (f"ratio = {ratio!r}\n" if ratio else ""))
     cfg = load_config(base).model  # m l_c as the gravity step finds it, at link_com 0.25 m
     rod = cfg.link_mass * cfg.link_length**2 / 3.0  # what the commissioning wrote before
     assert abs(rod / j_l - 1.0) > 0.25

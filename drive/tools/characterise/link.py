@@ -1,17 +1,19 @@
 """``jointsense characterise link``: the link's own inertia J_L from the gearbox twist.
 
-The speed loop swings the link about ``--angle`` (theta = A (1 - cos w t), ``--freq`` Hz, A
+The speed loop swings the link from ``--angle`` (theta = A (1 - cos w t), ``--freq`` Hz, A
 from ``--accel``) for ``--cycles`` periods per segment. The link side carries no friction
 (seed 000 eq. 2.2, 2.3): J_L theta_L'' = tau_s - tau_g, so with the load encoder the twist
 torque tau_s = K_s (theta_M / i - theta_L - b) (eq. 2.4, b the part inside the play), less
-the configured gravity, regressed on the link acceleration gives J_L, free of the motor's
-friction, cogging and inertia. K_s and the backlash are the configured ones (``characterise
-backlash``), so this runs after that step. The acceleration is the Savitzky-Golay second
-derivative of the load angle (scipy.signal.savgol_filter) over a tenth of a period. The
-motor-side J_M i^2 is about 100 times J_L, so the torque steps of ``characterise inertia``
-cannot tell J_L apart; the twist can. A segment whose fit does not explain its data (R^2 below
-0.9) is dropped with a note; a J_L that is not positive, or whose spread over the segments
-is above 10 % (standard error), is refused. Needs the load encoder (``loop.use_load_encoder``).
+the configured gravity, against the link acceleration gives J_L, free of the motor's
+friction, cogging and inertia. K_s and the play are the configured ones (``characterise
+backlash``), so this runs after that step. Both sides get one Savitzky-Golay low-pass over a
+tenth of a period (scipy.signal.savgol_filter); the acceleration is the filtered load angle's
+second difference. The slope uses the swing's reference acceleration as its instrument, so
+the encoder's noise in the measured acceleration does not bias it towards 0. The motor-side
+J_M i^2 is about 100 times J_L, so the torque steps of ``characterise inertia`` cannot tell
+J_L apart; the twist can. A segment whose fit does not explain its data (R^2 below 0.9) is
+dropped with a note. A J_L that is not positive, or whose standard error over the segments
+is above 10 %, is refused. Needs the load encoder (``loop.use_load_encoder``).
 """
 
 from __future__ import annotations
@@ -140,9 +142,12 @@ def fit_segment(model: Any, d: dict[str, np.ndarray], freq: float, dt: float
                                    d["motor_angle"][m] / model.ratio - th_l)
                       - nominal_gravity(model, th_l), win, 3)
     keep = slice(max(win, round(SETTLE_CYCLES / freq / dt)), th_l.size - win)
+    # the swing's reference acceleration is the instrument: the encoder's noise in the
+    # measured acceleration would bias a least-squares slope towards 0, not this one
+    ref = np.cos(2.0 * math.pi * freq * dt * np.arange(1, th_l.size + 1))[keep]
     acc, y = acc[keep], y[keep]
-    a0, y0 = acc - acc.mean(), y - y.mean()
-    j_l = float(a0 @ y0 / (a0 @ a0))
+    a0, y0, z0 = acc - acc.mean(), y - y.mean(), ref - ref.mean()
+    j_l = float(z0 @ y0 / (z0 @ a0))
     r2 = 1.0 - float(np.sum((y0 - j_l * a0) ** 2) / np.sum(y0**2))
     return j_l, r2, acc, y
 

@@ -395,6 +395,11 @@ def truth_of(p: PlantParams) -> dict[str, float]:
             "cogging": p.motor.cogging_amplitude}
 
 
+def link_measured(c: Commissioning) -> bool:
+    """Whether the link step measured J_L (without a load encoder it is the rod's)."""
+    return "j_l" in c.results.get("link", {}).get("results", {})
+
+
 def summarise(c: Commissioning, plant: PlantParams) -> dict[str, Any]:
     ident = identified(c.model)
     out: dict[str, Any] = {"identified": ident, "stderr": c.stderr,
@@ -408,7 +413,8 @@ def summarise(c: Commissioning, plant: PlantParams) -> dict[str, Any]:
         truth = truth_of(plant)
         out["truth"] = truth
         out["truth_gravity_offset_deg"] = math.degrees(plant.link.gravity_offset)
-        out["error_pct"] = {k: 100.0 * (ident[k] - v) / v if v else None
+        out["error_pct"] = {k: 100.0 * (ident[k] - v) / v
+                            if v and (k != "j_l" or link_measured(c)) else None
                             for k, v in truth.items()}
     return out
 

@@ -72,7 +72,13 @@ def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
                    keep: Path | None = None, accuracy_phases: int = 0) -> dict[str, Any]:
     """Commission one drawn plant; the errors in %, or the refusal's reason; with
     ``accuracy_phases``, the accuracy scenarios on the plant under its model.toml."""
-    from drive.tools.commission import Commissioning, commission, identified, truth_of
+    from drive.tools.commission import (
+        Commissioning,
+        commission,
+        identified,
+        link_measured,
+        truth_of,
+    )
     from firmware_py.tomlconf import from_mapping
 
     plant = from_mapping(PlantParams, tables, "")
@@ -105,7 +111,7 @@ def commission_one(index: int, tables: dict[str, Any], base: ControllerConfig,
     step_of = {"coulomb": "friction", "viscous": "friction", "stiction": "stiction",
                "inertia": "inertia", "gravity": "gravity", "backlash": "backlash",
                "k_s": "backlash", "cogging": "cogging", "j_l": "link"}
-    if "j_l" not in c.results.get("link", {}).get("results", {}):
+    if not link_measured(c):
         done.discard("link")  # no load encoder: j_l is the rod, not identified
     row["error_pct"] = {k: (100.0 * (ident[k] - v) / v if step_of[k] in done and v else None)
                         for k, v in truth.items()}
