@@ -48,7 +48,7 @@ from drive.tools.characterise import (
     speed_tick,
     stroke,
 )
-from firmware_py.fxmath import sat
+from firmware_py.config import Model
 
 FIT_R2 = 0.9  # a segment's fit below this explains too little of its twist torque
 REL_SE = 0.1  # the largest standard error of J_L over the segments, of its value
@@ -120,10 +120,10 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
 def twist_torque(k_s: float, backlash: float, twist: np.ndarray) -> np.ndarray:
     """K_s (twist - b), b the part of the twist inside the play (seed 000 eq. 2.4)."""
     h = 0.5 * backlash
-    return k_s * (twist - np.vectorize(sat, otypes=[float])(twist, -h, h))
+    return k_s * (twist - np.clip(twist, -h, h))
 
 
-def fit_segment(model: Any, d: dict[str, np.ndarray], freq: float, dt: float
+def fit_segment(model: Model, d: dict[str, np.ndarray], freq: float, dt: float
                 ) -> tuple[float, float, np.ndarray, np.ndarray]:
     """(J_L, R^2, link acceleration, twist torque less gravity) of one segment's swing."""
     from scipy.signal import savgol_filter

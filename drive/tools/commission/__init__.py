@@ -246,7 +246,7 @@ def run_step(c: Commissioning, step: str, plant: PlantParams) -> dict[str, Any]:
     if out is None:
         t0 = time.perf_counter()
         try:
-            if step in ("link", "floors") and c.bus is not None and c.output_clamped:
+            if step in MOTION and c.bus is not None and c.output_clamped:
                 raise StepRefused(f"the {MOTION[step]} needs the output free: "
                                   "unclamp it and rerun without --output-clamped (the stored "
                                   "steps are kept)")
