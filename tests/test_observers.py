@@ -530,13 +530,16 @@ def impact_run(observers: dict[str, object], use_load: dict[str, bool]) -> \
     return np.asarray(truth).reshape(n, -1), est
 
 
-def peak_error(truth: np.ndarray, est: np.ndarray) -> tuple[float, float]:
-    """(true peak, relative peak error) over the 60 ticks from the first touch."""
-    touched = np.nonzero(np.abs(truth).max(axis=1) > 0.05)[0]
-    k0 = int(touched[0])
-    true_peak = float(np.max(np.abs(truth[k0:k0 + 60])))
-    est_peak = float(np.max(np.abs(est[k0:k0 + 61])))
-    return true_peak, (est_peak - true_peak) / true_peak
+def impact_error(truth: np.ndarray, est: np.ndarray, ticks: int = 30) -> tuple[float, float]:
+    """(rms error against the tick-mean truth, impulse ratio over the first 10 ticks) from the
+    first touch. The estimate at tick k + 1 is the first computed from a state that has seen
+    tick k, so it is set against tick k's mean: the one sample a 1 kHz estimator can resolve
+    (docs/metrics.md)."""
+    tm = truth.mean(axis=1)
+    k0 = int(np.nonzero(np.abs(truth).max(axis=1) > 0.05)[0][0])
+    err = est[k0 + 1:k0 + 1 + ticks] - tm[k0:k0 + ticks]
+    impulse = float(est[k0 + 1:k0 + 11].sum() / tm[k0:k0 + 10].sum())
+    return float(np.sqrt(np.mean(err**2))), impulse
 
 
 def test_twist_aware_observer_beats_the_rigid_dob_on_a_free_hand_impact() -> None:
@@ -546,16 +549,32 @@ def test_twist_aware_observer_beats_the_rigid_dob_on_a_free_hand_impact() -> Non
                  "flex_kf no load encoder": make_observer(cfg_nl)}
     use_load = {"lpf_dob": False, "flex_kf": True, "flex_kf no load encoder": False}
     truth, est = impact_run(observers, use_load)
-    res = {name: peak_error(truth, e) for name, e in est.items()}
-    true_peak = res["lpf_dob"][0]
-    assert 10.0 < true_peak < 60.0  # a real hand impact happened
-    report = ", ".join(f"{k}: {100 * v[1]:+.1f} %" for k, v in res.items())
-    print(f"\nfree-hand impact, true peak {true_peak:.2f} N m; peak error {report}")
-    e_lpf, e_kf, e_nl = (abs(res[k][1]) for k in observers)
-    assert e_kf < 0.15, report
-    assert e_kf < 0.5 * e_lpf, report
-    # without the load encoder the twist is not observable at 1 kHz: no real gain
-    assert e_nl < e_lpf + 0.05, report
+    assert 10.0 < float(np.abs(truth).max()) < 60.0  # a real hand impact happened
+    res = {name: impact_error(truth, e) for name, e in est.items()}
+    report = ", ".join(f"{k}: rms {v[0]:.2f} N m, impulse x{v[1]:.2f}" for k, v in res.items())
+    print(f"\nfree-hand impact against the tick-mean truth: {report}")
+    (rms_lpf, _), (rms_kf, imp_kf), (rms_nl, _) = (res[k] for k in observers)
+    assert rms_kf < 0.5 * rms_lpf, report
+    assert abs(imp_kf - 1.0) < 0.1, report  # the contact's first 10 ms, within 10 %
+    # without the load encoder the twist is not observable at 1 kHz: the gain is the encoder's
+    assert rms_nl > 2.0 * rms_kf, report
+
+
+def test_the_load_encoders_count_pattern_at_a_steady_speed_is_no_disturbance() -> None:
+    """At 0.5 rad/s the load encoder's counts per tick repeat in a short pattern. Weighed as
+    white quantisation (0.29 counts rms) the filter reads it as a link acceleration of
+    +-2.5 N m; at LOAD_NOISE_COUNTS it must not. No contact yet and no friction: the true
+    disturbance is 0."""
+    cfg = cfg_with("flex_kf")
+    rms = {}
+    for name, counts in (("default", None), ("white", 1.0 / math.sqrt(12.0))):
+        truth, est = impact_run({name: FlexKf(cfg, load_noise=counts)}, {name: True})
+        k0 = int(np.nonzero(np.abs(truth).max(axis=1) > 0.05)[0][0])
+        steady = est[name][150:k0]  # the speed ramp ends at tick 100
+        assert steady.size > 100
+        rms[name] = float(np.sqrt(np.mean(steady**2)))
+    assert rms["default"] < 1.0, rms
+    assert rms["default"] < 0.6 * rms["white"], rms
 
 
 def test_every_configurable_kind_builds_and_steps() -> None:

@@ -9,8 +9,14 @@ State (seed 000 eq. 2.2 to 2.4 plus the disturbance as a random walk):
     b = sat(theta_M / i - theta_L, -beta / 2, beta / 2)
     tau_d' = n_d  (or tau_d'' = n_d with ``rate_state``),   tau_fe' = n_f
 
-Measured: the motor encoder and, when the load encoder is used, the load encoder; the noise of
-each is its quantisation, lsb^2 / 12. A resting encoder at a count edge is not that white
+Measured: the motor encoder and, when the load encoder is used, the load encoder. The motor
+encoder's noise is its quantisation, lsb^2 / 12. The load encoder is weighed at ``load_noise``
+counts rms (default ``LOAD_NOISE_COUNTS``): at a steady speed its counts per tick repeat in a
+pattern of a few ticks, an error correlated over the pattern that a filter trusting the white
+quantisation's 0.29 counts read as a link acceleration of +-1 to 3 N m. That ended a hand
+impact's 5 % edge early and lumped its impulse into one tick. 3.3 counts (128 times that
+variance) is the best trade of a scan over 1 to 512 times on 30 commissioned plants
+(docs/commissioning.md). A resting encoder at a count edge is not that white
 noise: it flickers between two counts, and the filter, which trusts the 19-bit load encoder,
 read a one-tick flicker as a link acceleration (a 3.6 N m swing of the estimate at rest, over
 the 4 N m threshold with 0.5 N m of model error). So the filter reads the load angle as the
@@ -74,6 +80,8 @@ RATE_LOAD_ENCODER = 2.0e4
 RATE_MOTOR_ONLY = 3.0e3
 FRICTION_RATE_S = 100.0  # friction_rate = this * stiction (N m/s at the motor)
 FRICTION_ERROR_BOUND = 0.1  # N m at the motor, bound of the friction-error state
+# load-encoder error the filter weighs (counts rms): 11 times the white quantisation's
+LOAD_NOISE_COUNTS = 3.3
 
 
 @dataclass(slots=True)
@@ -94,7 +102,8 @@ class FlexKf:
     def __init__(self, cfg: ControllerConfig, *, torque_rate: float | None = None,
                  motor_torque_noise: float = 2.0e-3, c_s: float = 0.0,
                  rate_state: bool = False, load_encoder: bool | None = None,
-                 backlash: float | None = None, friction_rate: float | None = None) -> None:
+                 backlash: float | None = None, friction_rate: float | None = None,
+                 load_noise: float | None = None) -> None:
         m = cfg.model
         i, jm, jl, ks = m.ratio, m.j_m, m.j_l, m.k_s
         self.ratio = i
@@ -104,6 +113,8 @@ class FlexKf:
             torque_rate = RATE_LOAD_ENCODER if self.use_load else RATE_MOTOR_ONLY
         if backlash is None:
             backlash = m.backlash
+        if load_noise is None:
+            load_noise = LOAD_NOISE_COUNTS
         if friction_rate is None:
             stiction = feedforward_from_config(cfg.friction).stiction  # the fitted one, if any
             friction_rate = FRICTION_RATE_S * stiction if self.use_load else 0.0
@@ -145,7 +156,7 @@ class FlexKf:
         qd = 0.5 * (qd + qd.T)  # symmetric, as a covariance is, to rounding
         lsb_m = 2.0 * math.pi / m.motor_cpr
         lsb_l = 2.0 * math.pi / m.load_cpr
-        rd = np.diag([lsb_m**2 / 12.0, lsb_l**2 / 12.0][: len(rows)])
+        rd = np.diag([lsb_m**2 / 12.0, (load_noise * lsb_l) ** 2][: len(rows)])
         from scipy import linalg  # design only; scipy.linalg alone, not scipy.signal
 
         try:
