@@ -546,6 +546,25 @@ def test_calibrated_floor_does_not_trigger_on_the_free_motion_it_came_from() -> 
     assert not run.loop.faulted and run.loop.stats.first_collision_tick < 0
 
 
+def test_a_free_motion_the_collision_reaction_changed_sets_no_floor() -> None:
+    """A floor below the joint's noise flags a collision in the free motion; the reaction then
+    changes the motion, and a floor from its residuals (16 N m on one drawn plant, where the
+    first flag came at 0.42 s, against 0.7 N m from the unchanged motion) is not the rule's:
+    refused. Without the reaction (the bench's judging) the motion is the free one and gives
+    the floor."""
+    from drive.tools.commission.floors import calibrate_floors
+    cfg = replace(ControllerConfig(), {"loop": {"use_load_encoder": False},
+                                       "observer": {"kind": "lpf_dob"},
+                                       "collision": {"threshold": 0.02, "hysteresis": 0.0,
+                                                     "floors": {"lpf_dob": 0.0}}})
+    with pytest.raises(ConfigError, match="flagged a collision"):
+        calibrate_floors(cfg, load_plant(), observers=("lpf_dob",), seconds=3.0)
+    own = calibrate_floors(cfg, load_plant(), observers=("lpf_dob",), seconds=3.0, react=False)
+    clean = replace(cfg, {"collision": {"threshold": 4.0, "hysteresis": 1.0}})
+    ref = calibrate_floors(clean, load_plant(), observers=("lpf_dob",), seconds=3.0)
+    assert own["lpf_dob"] == pytest.approx(ref["lpf_dob"], rel=1e-9)
+
+
 def _ci_plants() -> list[dict]:
     """Two seeded draws, forced to the hard cases: strong cogging; gravity above stiction."""
     import random

@@ -549,7 +549,7 @@ def on_plant(draw: dict[str, Any] | None, base: ControllerConfig, phases: int = 
         res: dict[str, dict[str, Any]] = {}
         false: dict[str, int] = {}
         for o in observers_for(ss, observers):
-            f = calibrate_floors(bench_config(o, ss, base=cfg_ss), plant, (o,))
+            f = calibrate_floors(bench_config(o, ss, base=cfg_ss), plant, (o,), react=False)
             fixed = {nm: job((nm, ss, o, draw, 0.0, short, f, cfg_ss))
                      for nm in ("free_move", "push", "push_type1")}
             per_phase = [_metrics_of({**fixed, **{nm: job((nm, ss, o, draw, j / phases, short,

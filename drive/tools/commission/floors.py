@@ -98,12 +98,18 @@ def floors_of_run(cfg: ControllerConfig, data: Any, scenario: Scenario,
     return floors
 
 
-def _motion_completed(loop: ControlLoop) -> None:
-    """A faulted or interrupted free motion sets no floor."""
+def _motion_completed(loop: ControlLoop, reacted: bool = True) -> None:
+    """A faulted or interrupted free motion sets no floor, nor one the collision reaction
+    changed: its residuals are not those of the free motion."""
     if loop.faulted:
         raise ConfigError(f"detection floor: the free motion faulted ({loop.faults[0].reason})")
     if loop.stopped:
         raise ConfigError(f"detection floor: the free motion was stopped ({loop.stopped})")
+    k = loop.stats.first_collision_tick
+    if reacted and k >= 0:
+        raise ConfigError(f"detection floor: the free motion flagged a collision at "
+                          f"{k * loop.dt:.3f} s and reacted; is the link's path clear, or are "
+                          f"collision.floors below this joint's noise?")
 
 
 def floors_on_bus(cfg: ControllerConfig, bus_config: dict[str, Any], seconds: float,
@@ -119,10 +125,14 @@ def floors_on_bus(cfg: ControllerConfig, bus_config: dict[str, Any], seconds: fl
 
 
 def calibrate_floors(cfg: ControllerConfig, plant: PlantParams,
-                     observers: Sequence[str] | None = None, seconds: float = 6.0
-                     ) -> dict[str, float]:
-    """``floors_of_run`` of the free motion run on the in-process HIL."""
+                     observers: Sequence[str] | None = None, seconds: float = 6.0,
+                     react: bool = True) -> dict[str, float]:
+    """``floors_of_run`` of the free motion run on the in-process HIL. ``react=False`` runs
+    it without the collision reaction, so an observer whose own floor is below its noise on
+    this joint still gets the floor its free motion gives (the bench's judging, not a
+    commissioning: there a flag refuses, as on a drive)."""
     scenario = free_motion(seconds)
-    res, data = run_signals(plant, cfg, scenario)
-    _motion_completed(res.loop)
+    run_cfg = cfg if react else replace(cfg, {"collision": {"reaction": "none"}})
+    res, data = run_signals(plant, run_cfg, scenario)
+    _motion_completed(res.loop, reacted=react)
     return floors_of_run(cfg, data, scenario, observers or ())
