@@ -54,9 +54,9 @@ friction and cogging error). A larger ``torque_rate`` follows an impact faster a
 Known limit: the free-hand contact is a step of the hand's damper force (C v r, about 21 N m
 at 0.25 m/s) that decays within about 1 ms, while the link's own inertia takes it up. At 1 kHz
 the encoders see only its impulse per tick, and the estimate follows the tick mean of the true
-torque (within about 1 N m on the benchmark), not the 10 kHz peak: the peak error is then set
-by where the spike falls within the tick (12 to 26 % over four sub-tick phases) and, through
-J_L alpha_L, by the nominal link inertia (10 % below the plant on the benchmark).
+torque, not the 10 kHz peak: against the tick mean its peak is 9 % off on average and 16 % at
+the worst of 8 sub-tick phases (``bench accuracy``), set by where the spike falls within the
+tick (docs/metrics.md, sampling bound) and, through J_L alpha_L, by the model's link inertia.
 """
 
 from __future__ import annotations
