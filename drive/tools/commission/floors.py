@@ -109,7 +109,7 @@ def _motion_completed(loop: ControlLoop, reacted: bool = True) -> None:
     if reacted and k >= 0:
         raise ConfigError(f"detection floor: the free motion flagged a collision at "
                           f"{k * loop.dt:.3f} s and reacted; is the link's path clear, or are "
-                          f"collision.floors below this joint's noise?")
+                          f"collision.threshold and floors below this joint's noise?")
 
 
 def floors_on_bus(cfg: ControllerConfig, bus_config: dict[str, Any], seconds: float,
