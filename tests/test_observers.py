@@ -530,13 +530,18 @@ def impact_run(observers: dict[str, object], use_load: dict[str, bool]) -> \
     return np.asarray(truth).reshape(n, -1), est
 
 
+def first_touch(truth: np.ndarray) -> int:
+    """The first tick whose 10 kHz truth carries contact."""
+    return int(np.nonzero(np.abs(truth).max(axis=1) > 0.05)[0][0])
+
+
 def impact_error(truth: np.ndarray, est: np.ndarray, ticks: int = 30) -> tuple[float, float]:
     """(rms error against the tick-mean truth, impulse ratio over the first 10 ticks) from the
     first touch. The estimate at tick k + 1 is the first computed from a state that has seen
     tick k, so it is set against tick k's mean: the one sample a 1 kHz estimator can resolve
     (docs/metrics.md)."""
     tm = truth.mean(axis=1)
-    k0 = int(np.nonzero(np.abs(truth).max(axis=1) > 0.05)[0][0])
+    k0 = first_touch(truth)
     err = est[k0 + 1:k0 + 1 + ticks] - tm[k0:k0 + ticks]
     impulse = float(est[k0 + 1:k0 + 11].sum() / tm[k0:k0 + 10].sum())
     return float(np.sqrt(np.mean(err**2))), impulse
@@ -569,7 +574,7 @@ def test_the_load_encoders_count_pattern_at_a_steady_speed_is_no_disturbance() -
     rms = {}
     for name, counts in (("default", None), ("white", 1.0 / math.sqrt(12.0))):
         truth, est = impact_run({name: FlexKf(cfg, load_noise=counts)}, {name: True})
-        k0 = int(np.nonzero(np.abs(truth).max(axis=1) > 0.05)[0][0])
+        k0 = first_touch(truth)
         steady = est[name][150:k0]  # the speed ramp ends at tick 100
         assert steady.size > 100
         rms[name] = float(np.sqrt(np.mean(steady**2)))

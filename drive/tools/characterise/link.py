@@ -110,11 +110,17 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     amp = plan["accel"] / (w * w)
     rig.phase = 1
     for j in range(round(plan["cycles"] / plan["freq"] / rig.dt)):
-        s = w * (j + 1) * rig.dt
+        s = swing_phase(plan["freq"], rig.dt, j)
         speed_tick(rig, pi, amp * w * math.sin(s), amp * w * w * math.cos(s))
     rig.phase = 2
     brake(rig, pi, 4.0)
     hold(rig, pi, 0.1)
+
+
+def swing_phase(freq: float, dt: float, j: Any) -> Any:
+    """The swing's phase w t at its tick j (a number or an array): the reference the speed
+    loop is given, and the fit's instrument."""
+    return 2.0 * math.pi * freq * dt * (j + 1)
 
 
 def twist_torque(k_s: float, backlash: float, twist: np.ndarray) -> np.ndarray:
@@ -144,7 +150,7 @@ def fit_segment(model: Model, d: dict[str, np.ndarray], freq: float, dt: float
     keep = slice(max(win, round(SETTLE_CYCLES / freq / dt)), th_l.size - win)
     # the swing's reference acceleration is the instrument: the encoder's noise in the
     # measured acceleration would bias a least-squares slope towards 0, not this one
-    ref = np.cos(2.0 * math.pi * freq * dt * np.arange(1, th_l.size + 1))[keep]
+    ref = np.cos(swing_phase(freq, dt, np.arange(th_l.size)))[keep]
     acc, y = acc[keep], y[keep]
     a0, y0, z0 = acc - acc.mean(), y - y.mean(), ref - ref.mean()
     j_l = float(z0 @ y0 / (z0 @ a0))
