@@ -16,7 +16,7 @@ from firmware_py import modes
 from firmware_py.config import ControllerConfig
 from firmware_py.errors import ConfigError
 from firmware_py.fixed import FixedController
-from firmware_py.fixed.lut import CosLut, ExpNegSqLut, PowLut
+from firmware_py.fixed.lut import CosLut, ExpNegSqLut
 from firmware_py.fixed.q import ANG_L, SPD_M, Alu, gain, shr, to_word
 from firmware_py.fixed.step import (
     FixedCommand,
@@ -26,7 +26,6 @@ from firmware_py.fixed.step import (
     FixedState,
 )
 from firmware_py.friction import exp_neg_sq
-from firmware_py.fxmath import PowTable
 from firmware_py.step import Command, Controller, Feedback, Setpoint, make_controller
 from firmware_py.tomlconf import replace
 
@@ -131,7 +130,7 @@ def test_the_hot_path_code_has_no_float_literal() -> None:
 
     hot = [FixedCore.step, observers.FixedFriction.torque, observers.FixedIir.step,
            observers.FixedLpfDob.update, observers.FixedLpfDob._u, observers.FixedFlexKf.update,
-           lut.CosLut.__call__, lut.ExpNegSqLut.__call__, lut.PowLut.__call__, lut._interp,
+           lut.CosLut.__call__, lut.ExpNegSqLut.__call__, lut._interp,
            q.shr, fxmath.sat, q.acc_terms, *(getattr(q.Alu, n) for n in
                                            ("sat32", "acc64", "add", "sub", "mulg", "mul"))]
     for fn in hot:
@@ -178,9 +177,6 @@ def test_tables_match_the_float_helpers() -> None:
     e = ExpNegSqLut(1 / 20.0, SPD_M.frac)
     assert max(abs(e(alu, to_word(w / 10, 19, alu)) / 2**30 - exp_neg_sq(w / 200))
                for w in range(0, 700)) < 1e-6
-    p, ref = PowLut(0.5, 100.0, 20, 20), PowTable(0.5, 100.0)
-    assert max(abs(p(alu, to_word(v / 100, 20, alu)) / 2**20 - ref(v / 100))
-               for v in range(-12000, 12000, 7)) < 1e-5
     assert alu.overflows == 0
 
 

@@ -1,4 +1,4 @@
-"""Integer lookup tables: cos, exp(-x^2) of the Stribeck curve, |x|^p of the HOSM observer.
+"""Integer lookup tables: cos, and exp(-x^2) of the Stribeck curve.
 
 Each table is built once from the float helper it replaces (``firmware_py.fxmath``,
 ``firmware_py.friction``) and read with one multiply, one shift and a linear interpolation.
@@ -59,30 +59,3 @@ class ExpNegSqLut:
     def __call__(self, alu: Alu, a: int) -> int:
         pos = alu.mulg(self._g, a)
         return 0 if pos >= self._end else _interp(self._t, pos)
-
-
-class PowLut:
-    """|x|^p sign(x) (0 < p < 1) for words with ``q_in`` fraction bits, result with ``q_out``:
-    the table of ``fxmath.PowTable``, uniform in |x|^(1/2), read through an integer square
-    root; beyond ``x_max`` it saturates."""
-
-    __slots__ = ("_g", "_last", "_t", "_x_max")
-
-    def __init__(self, p: float, x_max: float, q_in: int, q_out: int, n: int = 2048) -> None:
-        self._x_max = round(x_max * (1 << q_in))
-        scale = n / math.sqrt(x_max)
-        # position = sqrt(|x| word << 2 POS_FRAC) * 2^(-q_in / 2) * scale
-        self._g = gain(scale * 2.0 ** (-q_in / 2.0), 0, 0)
-        self._last = (n - 1) << POS_FRAC | _POS_MASK
-        self._t = array("i", (round(((k / scale) ** 2) ** p * (1 << q_out))
-                              for k in range(n + 1)))
-
-    def __call__(self, alu: Alu, x: int) -> int:
-        a = -x if x < 0 else x
-        if a > self._x_max:
-            a = self._x_max
-        pos = alu.mulg(self._g, math.isqrt(a << (2 * POS_FRAC)))
-        if pos > self._last:
-            pos = self._last
-        v = _interp(self._t, pos)
-        return -v if x < 0 else v
