@@ -8,7 +8,11 @@ end, so that a tick's command, records and counters are always all written or al
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import multiprocessing
+import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 
@@ -62,9 +66,19 @@ def handled() -> Iterator[None]:
             signal.signal(s, h)
 
 
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal a process gets when its parent dies
+
+
 def plain_signals() -> None:
     """For a forked worker (plots, a process pool): leave Ctrl-C to the parent and die of
     SIGTERM. The handlers it inherits would turn both into an exception in whatever it runs,
-    which a lockstep run takes as a stop request and carries on from."""
+    which a lockstep run takes as a stop request and carries on from. On Linux it also gets
+    SIGTERM when its parent dies, so a SIGKILLed parent leaves no worker behind (they would
+    wait on their task queue for ever)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    parent = multiprocessing.parent_process()
+    if sys.platform == "linux" and parent is not None:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+        if not parent.is_alive():  # it died before the prctl
+            os.kill(os.getpid(), signal.SIGTERM)

@@ -422,6 +422,53 @@ def test_an_interrupted_pool_stops_its_workers_and_starts_no_more_tasks() -> Non
     assert not any(f.done() and not f.cancelled() and f.exception() is None for f in futs)
 
 
+_HOLDING_POOL = """
+import os, threading
+from drive.tools.cluster import process_pool
+def hold(k):
+    os.write(1, f"{os.getpid()}\\n".encode())
+    threading.Event().wait()
+with process_pool(2) as pool:
+    futs = [pool.submit(hold, k) for k in range(2)]
+    threading.Event().wait()
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "pidfd_open"), reason="needs Linux pidfds")
+def test_a_killed_parent_leaves_no_pool_worker_behind() -> None:
+    """SIGKILL reaches no handler, so the pool cannot stop its workers: they used to wait on
+    their task queue for ever. They now die with their parent."""
+    import select
+    import signal
+    import subprocess
+    import sys
+
+    parent = subprocess.Popen([sys.executable, "-c", _HOLDING_POOL], stdout=subprocess.PIPE)
+    workers: list[int] = []
+    try:
+        out = parent.stdout
+        assert out is not None
+        while len(workers) < 2:  # each worker writes its pid once it holds a task
+            assert select.select([out], [], [], 30.0)[0], "the workers never started"
+            workers.append(int(out.readline()))
+        parent.kill()
+        parent.wait()
+        for pid in workers:
+            try:
+                fd = os.pidfd_open(pid)
+            except ProcessLookupError:
+                continue  # already gone
+            try:
+                assert select.select([fd], [], [], 20.0)[0], f"worker {pid} outlived its parent"
+            finally:
+                os.close(fd)
+    finally:
+        parent.kill()
+        for pid in workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+
 def test_a_campaign_that_misses_a_bar_exits_1(tmp_path, capsys) -> None:
     """Every case may hold the ISO limit and the campaign still fail: without the stall
     channel and at its speed margin, lpf_dob leaves the abdomen clamp under the 10 % margin.
