@@ -239,6 +239,7 @@ def test_a_plan_no_rig_could_run_is_refused_before_anything_moves(
     (["friction", "--speeds", "0.1", "9"], "--max-speed"),
     (["stiction", "-i", "socketcan", "-c", "nonexistent"], "cannot open bus"),
     (["inertia", "--resume", "/nonexistent/x.csv"], "no such file"),
+    (["gravity", "--resume", ""], "--resume '': no such file"),
     (["cogging", "--resume", "__RESUME__"], "cannot read"),
     (["cogging", "--resume", "__TEXT__"], "not a 'characterise cogging' CSV"),
 ])

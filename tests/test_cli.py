@@ -33,6 +33,12 @@ def _run(*args: str, cwd=None) -> subprocess.CompletedProcess:
     (("demo", "--out", "/proc/self"), "cannot write in output folder /proc/self"),
     (("drive", "monitor", "--log", "/nonexistent.log"), "--log /nonexistent.log: no such file"),
     (("hil", "-i", "virtual", "--nodes="), "--nodes : expected node IDs separated by commas"),
+    (("safety", "campaign", "--seed", "-1"), "--seed must be >= 0"),
+    (("bench", "accuracy", "--seed", "-1"), "--seed must be >= 0"),
+    (("bench", "commission", "--seed", "-1"), "--seed must be >= 0"),
+    (("safety", "campaign", "--scheduler", "nan"), "cannot reach the Dask scheduler at nan"),
+    (("bench", "commission", "--scheduler", " "), "needs the Dask scheduler's address"),
+    (("bench", "commission", "--keep", "/proc/self"), "cannot write in output folder /proc/self"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path) -> None:
     done = _run(*args, cwd=tmp_path)

@@ -36,6 +36,20 @@ def seconds(value: float, flag: str, most: float = MAX_SECONDS, forever: bool = 
     return value
 
 
+def seed(value: int, flag: str = "--seed") -> int:
+    """A seed flag: an integer >= 0 (numpy's generators take no other)."""
+    if value < 0:
+        raise UsageError(f"{flag} must be >= 0")
+    return value
+
+
+def scheduler(address: str | None) -> str | None:
+    """A ``--scheduler`` flag: None (the local pool) or an address that is not blank."""
+    if address is not None and not address.strip():
+        raise UsageError("--scheduler needs the Dask scheduler's address (tcp://host:8786)")
+    return address
+
+
 def out_dir(path: Path) -> Path:
     """Create the output folder and check that a file can be written in it (a clear error
     when it cannot be, before anything runs)."""

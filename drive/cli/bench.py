@@ -17,7 +17,7 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
-from drive.cli import out_dir, progress, reported_if_interrupted, seconds
+from drive.cli import out_dir, progress, reported_if_interrupted, scheduler, seconds, seed
 from drive.errors import UsageError
 from drive.report import jsonable
 from drive.scenario import check_phases
@@ -134,6 +134,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
         cls = profile_class(args.drive)
         sets += tuple(f"{s}@{args.drive}" for s in bench.SENSOR_SETS
                       if cls.has_load_encoder or not bench.SENSOR_SETS[s])
+    seed(args.seed)
     if args.out is not None:  # before the run: a path that cannot be is no reason to lose it
         out_dir(args.out)
     with reported_if_interrupted(lambda part: _print_accuracy(args, part, [])):
@@ -167,6 +168,10 @@ def run_commission(args: argparse.Namespace) -> int:
     if args.plants < 1 or (args.workers is not None and args.workers < 1):
         raise UsageError("--plants and --workers must be >= 1")
     check_phases(args.accuracy_phases, "--accuracy-phases", least=0)
+    seed(args.seed)
+    scheduler(args.scheduler)
+    if args.keep is not None:
+        out_dir(args.keep)
     show = functools.partial(_emit, args, table=cb.format_table)
     with reported_if_interrupted(show):
         res = cb.run(args.plants, args.seed, workers=args.workers, scheduler=args.scheduler,

@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from drive.cli import out_dir, progress, reported_if_interrupted
+from drive.cli import out_dir, progress, reported_if_interrupted, scheduler, seed
 from drive.cli.safety import add_action
 from drive.errors import UsageError
 from drive.tools.campaign import MONTE_CARLO, PHASES, build_cases, run_campaign
@@ -41,6 +41,8 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("--monte-carlo must be >= 0")
     if args.workers is not None and args.workers < 1:
         raise UsageError("--workers must be >= 1")
+    seed(args.seed)
+    scheduler(args.scheduler)
     base = load_config(args.config)
     if args.out is not None:
         out_dir(args.out)

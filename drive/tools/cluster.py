@@ -25,7 +25,7 @@ def connect(address: str) -> tuple[Any, Any]:
                          "'jointsense[cluster]')") from None
     try:
         return Client(address, timeout="5s"), as_completed
-    except (OSError, TimeoutError) as exc:
+    except (OSError, TimeoutError, ValueError) as exc:  # ValueError: not an address
         raise UsageError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
 
 

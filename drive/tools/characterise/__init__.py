@@ -535,8 +535,8 @@ def context(args: argparse.Namespace, sub: str) -> Context:
     if args.max_current is not None and not 0 < args.max_current <= cfg.limits.current:
         raise UsageError(f"--max-current must be in (0, {cfg.limits.current:g}] A (the "
                          "config's limits.current)")
-    if args.resume and not Path(args.resume).is_file():
-        raise ConfigError(f"{args.resume}: no such file")
+    if args.resume is not None and not Path(args.resume).is_file():
+        raise ConfigError(f"--resume {args.resume!r}: no such file")
     return Context(args, cfg, plant, bus_cfg, out_dir(args.out), sub)
 
 
