@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -126,6 +127,30 @@ def test_phase_sweep_moves_the_contact_within_a_tick(reduced: dict) -> None:
     assert all(2 <= d <= 3 for d in steps)  # a quarter tick (2.5 samples) apart
     # and the tick-mean truth the estimate is judged on changes with it
     assert max(det["free_hand_true_peak_tick_nm"]) - min(det["free_hand_true_peak_tick_nm"]) > 1
+
+
+@pytest.mark.parametrize("sset,kind", [(ss, o) for ss in bench.SENSOR_SETS
+                                         for o in bench.observers_for(ss, bench.OBSERVERS)])
+def test_every_observer_gets_its_nominal_floor(sset: str, kind: str) -> None:
+    """The benchmark's floors step sets every observer's floor on the nominal plant. hosm's
+    built-in 12 N m is below its free-motion residual with the load encoder (17 N m at the
+    reversal), so its reacting free motion flagged and ``bench accuracy`` refused to run."""
+    floor = bench._floor_job((sset, kind))
+    assert 0.0 < floor < 30.0
+
+
+def test_the_plots_use_the_benchmarks_floors_and_the_figures_are_written(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """``--out``'s plots calibrated every observer's floor again, on a reacting free motion:
+    hosm's flagged, and the figures of the finished runs were lost with exit 2."""
+    monkeypatch.setattr(bench, "_floor_job", lambda task: 20.0)
+    out = tmp_path / "acc"
+    argv = ["bench", "accuracy", "--observers", "hosm", "--short", "--phases", "1",
+            "--draws", "1", "--workers", "1", "--json", "--out", str(out)]
+    assert main(argv) == 0
+    assert json.loads((out / "bench.json").read_text())["floors"]["load_encoder"] == {
+        "hosm": 20.0}
+    assert (out / "bench_hosm.png").stat().st_size > 0
 
 
 def test_cli_rejects_unknown_observer(capsys: pytest.CaptureFixture[str]) -> None:

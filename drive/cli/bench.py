@@ -141,8 +141,12 @@ def run_accuracy(args: argparse.Namespace) -> int:
         result = bench.benchmark(observers, short=args.short, phases=args.phases,
                                  draws=args.draws, seed=args.seed, workers=args.workers,
                                  sensor_sets=sets, progress=progress("bench accuracy: runs"))
-    paths = bench.plot(args.out, observers) if args.out is not None else []
-    _print_accuracy(args, result, paths)
+    paths: list[Path] = []
+    try:  # the figures are printed and written even if a plot fails
+        if args.out is not None:
+            paths = bench.plot(args.out, result["floors"].get("load_encoder", {}))
+    finally:
+        _print_accuracy(args, result, paths)
     return 0
 
 

@@ -398,8 +398,12 @@ def observers_for(sensor_set: str, observers: tuple[str, ...]) -> tuple[str, ...
 
 
 def _floor_job(task: tuple[str, str]) -> float:
+    """One observer's floor on the nominal plant, from its free motion without the reaction
+    (as ``on_plant``): an observer whose built-in floor is below its noise would flag and
+    react, and the reacted motion's residuals are not the free motion's."""
     sset, kind = task
-    return calibrate_floors(bench_config(kind, sset), bench_plant(sset), (kind,))[kind]
+    return calibrate_floors(bench_config(kind, sset), bench_plant(sset), (kind,),
+                            react=False)[kind]
 
 
 def _metrics_of(runs: dict[str, dict[str, float]]) -> dict[str, float]:
@@ -658,16 +662,16 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def plot(out: Path, observers: tuple[str, ...] = OBSERVERS) -> list[Path]:
-    """One PNG per observer (load encoder, nominal plant, phase 0): estimated vs true tau_d
-    (raw and tick-mean) over the free-hand impact, the device impact and the push."""
+def plot(out: Path, floors: dict[str, float]) -> list[Path]:
+    """One PNG per observer of ``floors`` (the benchmark's load-encoder floors; nominal plant,
+    phase 0): estimated vs true tau_d (raw and tick-mean) over the free-hand impact, the
+    device impact and the push."""
     plt = headless_pyplot()
 
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     plant = bench_plant("load_encoder")
-    for name in observers:
-        floors = calibrate_floors(bench_config(name), plant, (name,))
+    for name in floors:
         cfg = bench_config(name, floors=floors)
         fig, axes = plt.subplots(1, 3, figsize=(15, 4))
         for ax, key in zip(axes, ("free_hand", "device", "push"), strict=True):
