@@ -129,14 +129,27 @@ def test_phase_sweep_moves_the_contact_within_a_tick(reduced: dict) -> None:
     assert max(det["free_hand_true_peak_tick_nm"]) - min(det["free_hand_true_peak_tick_nm"]) > 1
 
 
-@pytest.mark.parametrize("sset,kind", [(ss, o) for ss in bench.SENSOR_SETS
-                                         for o in bench.observers_for(ss, bench.OBSERVERS)])
+PAIRS = [(ss, o) for ss in bench.SENSOR_SETS for o in bench.observers_for(ss, bench.OBSERVERS)]
+
+
+@pytest.mark.parametrize("sset,kind", PAIRS)
 def test_every_observer_gets_its_nominal_floor(sset: str, kind: str) -> None:
     """The benchmark's floors step sets every observer's floor on the nominal plant. hosm's
-    built-in 12 N m is below its free-motion residual with the load encoder (17 N m at the
-    reversal), so its reacting free motion flagged and ``bench accuracy`` refused to run."""
+    built-in floor had been below its free-motion residual with the load encoder (17 N m at
+    a reversal), so its reacting free motion flagged and ``bench accuracy`` refused to run."""
     floor = bench._floor_job((sset, kind))
     assert 0.0 < floor < 30.0
+
+
+@pytest.mark.parametrize("sset,kind", PAIRS)
+def test_no_built_in_floor_flags_the_nominal_free_motion(sset: str, kind: str) -> None:
+    """An uncommissioned joint runs on the observers' built-in floors: none may flag the
+    commissioning rule's free motion of the nominal plant (``calibrate_floors`` refuses a
+    motion that flagged). hosm's 12 N m did with the load encoder, and in the demo it
+    flagged the hand 0.6 s before the hand was there."""
+    from drive.tools.commission.floors import calibrate_floors
+
+    calibrate_floors(bench.bench_config(kind, sset), bench.bench_plant(sset), (kind,))
 
 
 def test_the_plots_use_the_benchmarks_floors_and_the_figures_are_written(

@@ -332,8 +332,8 @@ def test_a_retract_that_a_false_trigger_sent_toward_the_body_turns_at_contact() 
     retract it starts heads for the device (434 N against the 260 N limit before the turn was
     added). The contact's estimate, over the threshold from the side the retract heads to for
     5 ticks, starts the retract again, away: the clamp stays within the limits, with margin.
-    The false trigger still fails the case."""
-    base = ControllerConfig()
+    The false trigger still fails the case. (hosm at 12 N m, its former built-in floor.)"""
+    base = replace(ControllerConfig(), {"collision": {"floors": {"hosm": 12.0}}})
     case = next(c for c in campaign.build_cases(base, regions=["lower_legs"],
                                                 contacts=("device",), observers=["hosm"])
                 if c.id == "lower_legs-device-hosm-nom-mc3")

@@ -486,9 +486,9 @@ def test_cogging_table_and_floors_in_the_config(tmp_path: Path) -> None:
     c = from_mapping(ControllerConfig, {"observer": {"kind": "hosm"},
                                         "collision": {"floors": {"hosm": 3.0}},
                                         "cogging": {"amplitude": 0.002, "periods": 84}})
-    assert Controller(c).threshold == 4.0  # max(threshold 4, floor 3): no longer hosm 12 N m
+    assert Controller(c).threshold == 4.0  # max(threshold 4, floor 3): no longer hosm 20 N m
     assert Controller(from_mapping(ControllerConfig, {"observer": {"kind": "hosm"}})
-                      ).threshold == 12.0
+                      ).threshold == 20.0
     th = np.linspace(0, 2 * math.pi, 7)
     assert np.allclose(ch.cogging_torque(c.cogging, th), 0.002 * np.sin(84 * th))
     tab = from_mapping(ControllerConfig, {"cogging": {"table": [0.0, 1e-3, 0.0, -1e-3]}})

@@ -235,7 +235,9 @@ def test_the_hot_path_builds_nothing_and_reads_no_clock(arithmetic, kind) -> Non
     from the detection. The first
     tick builds the observers' state from the first measurement, once, and is not audited."""
     cfg = replace(ControllerConfig(), {"observer": {"kind": kind},
-                                       "loop": {"arithmetic": arithmetic}})
+                                       "loop": {"arithmetic": arithmetic},
+                                       # hosm's own floor (20 N m) lets this hand pass
+                                       "collision": {"floors": {"hosm": 12.0}}})
     ctl = make_controller(cfg)
     x, cmd = ctl.initial_state(), Command()
     fbs, sps = _demo_inputs()

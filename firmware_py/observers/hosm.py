@@ -146,14 +146,17 @@ class Hosm:
     """HOSM disturbance observer on the rigid load-side model."""
 
     name = "hosm"
-    # in free motion its estimate exceeds the step's speed and acceleration terms by up to
-    # 8.8 N m (3 N m rms from the motor encoder's LSB through J d^2/dt^2, the inertia error times
-    # the acceleration, stiction at standstill): the floor is that plus one rms
-    detection_floor = 12.0  # N m, lowest collision threshold its noise allows
+    # N m, lowest collision threshold its noise allows: the commissioning rule's floor
+    # (drive.tools.commission.floors) on the nominal plant's free motion, rounded up; 19.9 N m
+    # when the position loop closes on the load encoder (the twist mode's ringing at the
+    # reversals), 15.7 N m on the motor encoder alone (`jointsense bench accuracy`)
+    FLOOR_WITH_LOAD_ENCODER, FLOOR_WITHOUT_LOAD_ENCODER = 20.0, 16.0
 
     def __init__(self, cfg: ControllerConfig) -> None:
         m = cfg.model
         ob = cfg.observer
+        self.detection_floor = (self.FLOOR_WITH_LOAD_ENCODER if cfg.loop.use_load_encoder
+                                else self.FLOOR_WITHOUT_LOAD_ENCODER)
         self.ratio = m.ratio
         self.j = m.j
         wo = 2.0 * math.pi * ob.bandwidth_hz
