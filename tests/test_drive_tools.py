@@ -254,3 +254,19 @@ def test_a_strangers_heartbeat_shaped_frame_lists_no_drive() -> None:
         view.feed(can.Message(arbitration_id=(node << 5) | 0x01,
                               data=bytes([0, 0, 0, 0, state, 0, 0, 0]), is_extended_id=False))
     assert set(view.nodes) == {("jointsense", 3), ("odrive", 46), ("odrive", 47)}
+
+
+def test_a_flood_of_requests_on_strangers_ids_is_counted_and_holds_no_memory() -> None:
+    """A remote frame marks its ID's next frame as an answer. Requests on 29-bit IDs (no drive
+    here uses one) had each been kept, so a flood of them on distinct IDs grew without bound;
+    they are now strangers' frames, counted."""
+    from drive.tools.inspect import BusView
+
+    view = BusView()
+    for fid in range(0x1000, 0x1000 + 5000):
+        view.feed(can.Message(arbitration_id=fid, is_extended_id=True, is_remote_frame=True))
+    for fid in range(5000):  # on 11-bit IDs: at most one mark per ID
+        view.feed(can.Message(arbitration_id=fid & 0x7FF, is_extended_id=False,
+                              is_remote_frame=True))
+    assert view.unknown == 5000 and view.nodes == {}
+    assert len(view._requested) <= 0x800

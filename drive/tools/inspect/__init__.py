@@ -115,7 +115,10 @@ class BusView:
             self.truth += 1  # the HIL's ground truth: test instrumentation, no drive
             return
         if msg.is_remote_frame:
-            self._requested.add(fid)  # a request: the next frame on fid is its answer
+            if msg.is_extended_id:  # no drive here requests on a 29-bit ID: a stranger's
+                self.unknown += 1
+            else:  # a request: the next frame on fid is its answer (at most 2048 IDs)
+                self._requested.add(fid)
             return
         answer = fid in self._requested
         self._requested.discard(fid)
