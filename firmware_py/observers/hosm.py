@@ -147,9 +147,9 @@ class Hosm:
 
     name = "hosm"
     # N m, lowest collision threshold its noise allows: the commissioning rule's floor
-    # (drive.tools.commission.floors) on the nominal plant's free motion, rounded up; 19.9 N m
-    # when the position loop closes on the load encoder (the twist mode's ringing at the
-    # reversals), 15.7 N m on the motor encoder alone (`jointsense bench accuracy`)
+    # (drive.tools.commission.floors) on the nominal plant's free motion, rounded up: 19.9 N m
+    # when the position loop closes on the load encoder, 15.7 N m on the motor encoder alone
+    # (`jointsense bench accuracy`, floors)
     FLOOR_WITH_LOAD_ENCODER, FLOOR_WITHOUT_LOAD_ENCODER = 20.0, 16.0
 
     def __init__(self, cfg: ControllerConfig) -> None:
