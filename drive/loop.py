@@ -240,6 +240,9 @@ class ControlLoop:
             ARM_COLS if arm else (), ARM_TRUTH_COLS if arm else (),
             csv=not scratch) if out_dir else None
         self.buslog = BusRecorder(out_dir / "bus.log") if out_dir and not scratch else None
+        # the records a run killed outright left in out_dir, which the recorders formatted
+        self.recovered = [r.recovered for r in (self.signals, self.buslog)
+                          if r is not None and r.recovered is not None]
         self._received: list[tuple[can.Message, float]] = []  # to log, (frame, time)
         self._stale_s = 0.0  # the period feedback is judged against (s); 0: not judged
         self._answer_s = 0.0  # running mean of complete feedback to set points sent (s)

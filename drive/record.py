@@ -5,15 +5,17 @@ frames packed headers, spilled in blocks to ``signals.bin`` and ``bus.bin`` besi
 files (a few microseconds a block, where formatting a block cost a tick's slack). ``close``,
 which the loop runs on every exit (Ctrl-C, SIGTERM, a fault), writes ``signals.csv`` and
 ``bus.log`` from them and removes them, so nothing stepped is lost; a process killed outright
-leaves them (``signals.bin``: float64 rows of the CSV header's width). Integer and flag columns
-are written as integers, the others with ``repr`` (exact round trip), NaN as an empty field."""
+leaves them (``signals.bin``: float64 rows of the CSV header's width), and the next recorder
+opened on the same path formats them first, into ``signals.killed-<time>.csv`` and
+``bus.killed-<time>.log`` (``<time>`` the spill's last write). Integer and flag columns are
+written as integers, the others with ``repr`` (exact round trip), NaN as an empty field."""
 
 from __future__ import annotations
 
-import contextlib
 import math
 import operator
 import struct
+import time
 from array import array
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -52,7 +54,9 @@ def columns(names: tuple[str, ...] = ("",), extra: tuple[str, ...] = ()) -> tupl
 
 
 def _header(csv_path: Path) -> list[str]:
-    return csv_path.read_text().split(_EOL, 1)[0].split(",")
+    """The column names: the CSV's first line, read alone."""
+    with open(csv_path, newline="") as f:
+        return f.readline().rstrip(_EOL).split(",")
 
 
 def spilled_rows(csv_path: Path) -> int:
@@ -75,6 +79,60 @@ def spilled_table(csv_path: Path) -> Any:
     return np.rec.fromarrays(rows.T, names=names)
 
 
+def _int_columns(names: Sequence[str]) -> frozenset[int]:
+    """The columns written as integers: ``INT_COLUMNS``, bare or behind an axis prefix."""
+    return frozenset(i for i, c in enumerate(names)
+                     if any(c == k or c.endswith("_" + k) for k in INT_COLUMNS))
+
+
+def _format_spill(spill_path: Path, n: int, ints: frozenset[int], f: IO[str]) -> None:
+    """Write every whole row of ``n`` doubles spilled at ``spill_path`` to ``f`` as CSV lines
+    (a torn last row, as a killed run can leave, is left out)."""
+    row = 8 * n
+    with open(spill_path, "rb") as spill:
+        while True:
+            raw = spill.read(FORMAT_ROWS * row)  # whole rows, but at a torn end
+            buf = array("d", raw[:len(raw) - len(raw) % row])
+            if not buf:
+                break
+            cols = [list(map(str, map(int, buf[i::n]))) if i in ints
+                    else list(map(repr, buf[i::n])) for i in range(n)]
+            # a NaN is an empty field ("nan" is no other float's repr, nor in one)
+            f.write(_EOL.join(map(",".join, zip(*cols, strict=True))).replace("nan", "")
+                    + _EOL)
+
+
+def _killed_path(spill: Path, suffix: str) -> Path:
+    """Where a killed run's records go: ``<stem>.killed-<time of the spill's last write>``,
+    never over an earlier one."""
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.localtime(spill.stat().st_mtime))
+    out, k = spill.with_name(f"{spill.stem}.killed-{stamp}{suffix}"), 1
+    while out.exists():
+        k += 1
+        out = spill.with_name(f"{spill.stem}.killed-{stamp}-{k}{suffix}")
+    return out
+
+
+def _recover_signals(path: Path) -> Path | None:
+    """A killed run's ``signals.bin`` beside ``path`` formatted under its own header, before a
+    new run writes over ``path``; without a readable header the spill is only renamed."""
+    spill = path.with_suffix(".bin")
+    if not spill.exists():
+        return None
+    out = _killed_path(spill, ".csv")
+    try:
+        names = _header(path)
+    except (OSError, UnicodeDecodeError):
+        names = []
+    if len(names) < 2:
+        return spill.rename(out.with_suffix(".bin"))
+    with open(out, "w", newline="") as f:
+        f.write(",".join(names) + _EOL)
+        _format_spill(spill, len(names), _int_columns(names), f)
+    spill.unlink()
+    return out
+
+
 class SignalRecorder:
     """signals.csv; the truth of a tick is filled in when its frames arrive.
 
@@ -88,6 +146,7 @@ class SignalRecorder:
                  csv: bool = True) -> None:
         self._csv = csv
         cols = columns(names, extra + extra_truth)
+        self.recovered = _recover_signals(path) if csv else None  # a killed run's rows
         self._spill_path = path.with_suffix(".bin")
         self._f: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
         self._f.write(",".join(cols) + _EOL)
@@ -95,11 +154,7 @@ class SignalRecorder:
         self._spill: IO[bytes] = open(self._spill_path, "wb")  # noqa: SIM115 - closed in close()
         self._n = len(cols)
         block = len(AXIS_COLS)
-        per_axis = [i for i, c in enumerate(AXIS_COLS) if c in INT_COLUMNS]
-        tail = range(2 + len(names) * block, self._n)
-        self._ints = frozenset([0, *(2 + j * block + i for j in range(len(names))
-                                     for i in per_axis),
-                                *(i for i in tail if cols[i] in INT_COLUMNS)])
+        self._ints = _int_columns(cols)
         self._truth_at = tuple(2 + (j + 1) * block - len(TRUTH_COLS) for j in range(len(names)))
         self._extra_truth = {c: self._n - len(extra_truth) + i for i, c in enumerate(extra_truth)}
         self._no_truth = array("d", [math.nan] * len(TRUTH_COLS))
@@ -177,19 +232,7 @@ class SignalRecorder:
         if not self._csv:
             self._f.close()
             return
-        n, ints = self._n, self._ints
-        with open(self._spill_path, "rb") as spill:
-            while True:
-                buf = array("d")
-                with contextlib.suppress(EOFError):  # the last, shorter chunk is kept
-                    buf.fromfile(spill, FORMAT_ROWS * n)
-                if not buf:
-                    break
-                cols = [list(map(str, map(int, buf[i::n]))) if i in ints
-                        else list(map(repr, buf[i::n])) for i in range(n)]
-                # a NaN is an empty field ("nan" is no other float's repr, nor in one)
-                self._f.write(_EOL.join(map(",".join, zip(*cols, strict=True)))
-                              .replace("nan", "") + _EOL)
+        _format_spill(self._spill_path, self._n, self._ints, self._f)
         self._f.close()
         self._spill_path.unlink()
 
@@ -205,6 +248,10 @@ class BusRecorder:
     def __init__(self, path: Path, block_bytes: int = 1 << 16) -> None:
         self._path = path
         self._spill_path = path.with_suffix(".bin")
+        self.recovered = None  # a killed run's frames, written as a log first
+        if self._spill_path.exists():
+            self.recovered = _killed_path(self._spill_path, path.suffix)
+            _write_log(self.recovered, self._spill_path)
         self._spill: IO[bytes] = open(self._spill_path, "wb")  # noqa: SIM115 - closed in close()
         self._buf = bytearray()
         self._block = block_bytes
@@ -225,28 +272,37 @@ class BusRecorder:
         self._spill.flush()
         self._buf.clear()
 
-    def _frames(self) -> Iterator[can.Message]:
-        raw = self._spill_path.read_bytes()
-        at, size = 0, _FRAME.size
-        while at + size <= len(raw):
-            t, fid, flags, n = _FRAME.unpack_from(raw, at)
-            at += size
-            yield can.Message(timestamp=t, arbitration_id=fid, data=raw[at:at + n],
-                              is_extended_id=bool(flags & _EXTENDED), is_rx=bool(flags & _RX),
-                              is_remote_frame=bool(flags & _REMOTE), is_fd=bool(flags & _FD),
-                              is_error_frame=bool(flags & _ERROR), dlc=n, channel="can0")
-            at += n
-
     def close(self) -> None:
         """Write the log from the spilled frames (safe to call twice)."""
         if self._spill.closed:
             return
         self._flush()
         self._spill.close()
-        logger = can.Logger(str(self._path))
-        try:
-            for msg in self._frames():
-                logger.on_message_received(msg)
-        finally:
-            logger.stop()
-        self._spill_path.unlink()
+        _write_log(self._path, self._spill_path)
+
+
+def _spilled_frames(raw: bytes) -> Iterator[can.Message]:
+    """The frames packed in a bus spill; a torn last frame is left out."""
+    at, size = 0, _FRAME.size
+    while at + size <= len(raw):
+        t, fid, flags, n = _FRAME.unpack_from(raw, at)
+        at += size
+        if at + n > len(raw):
+            return
+        yield can.Message(timestamp=t, arbitration_id=fid, data=raw[at:at + n],
+                          is_extended_id=bool(flags & _EXTENDED), is_rx=bool(flags & _RX),
+                          is_remote_frame=bool(flags & _REMOTE), is_fd=bool(flags & _FD),
+                          is_error_frame=bool(flags & _ERROR), dlc=n, channel="can0")
+        at += n
+
+
+def _write_log(path: Path, spill_path: Path) -> None:
+    """The python-can log at ``path`` from the frames spilled at ``spill_path``, then the spill
+    removed."""
+    logger = can.Logger(str(path))
+    try:
+        for msg in _spilled_frames(spill_path.read_bytes()):
+            logger.on_message_received(msg)
+    finally:
+        logger.stop()
+    spill_path.unlink()

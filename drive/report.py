@@ -57,6 +57,7 @@ def summarise(loop: ControlLoop, scenario: Any, wall_s: float, missed: int,
         "scenario": scenario.name,
         "bus": bus,
         "clock": clock,
+        "recovered": [p.name for p in loop.recovered],
     }
     axes = [_axis_summary(loop, a, cmd, scenario)
             for a, cmd in zip(loop.axes, loop.cmds, strict=True)]
@@ -197,6 +198,8 @@ def print_report(report: dict[str, Any]) -> None:
     if rej["frames"] or rej["undecodable"] or rej["drive_refused_commands"]:
         lines.append(f"refused frames  {rej['frames']} by the controller, {rej['undecodable']} "
                      f"undecodable, {rej['drive_refused_commands']} reported by the drive")
+    if report["recovered"]:
+        lines.append(f"recovered       a killed run's records: {', '.join(report['recovered'])}")
     late = report.get("late_ticks")
     if late:
         lines.append(f"tick timing     {dash(late['on_time_pct'], '.2f')} % on time, late p50 "

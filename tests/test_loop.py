@@ -15,13 +15,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drive import interrupt
+from drive import interrupt, record
 from drive.bus import virtual_pair
 from drive.cli import main
 from drive.errors import BusError
 from drive.loop import ControlLoop
 from drive.protocol import NodeProtocol
-from drive.record import COMMAND_COLS, BusRecorder
+from drive.record import COMMAND_COLS
 from drive.scenario import demo, hold
 from drive.schedule import WARMUP_TICKS
 from drive.sim import run_in_process, run_signals
@@ -373,13 +373,13 @@ def test_a_signal_while_the_records_are_written_waits_for_them(plant, cfg, tmp_p
     whole.mkdir()
     cut.mkdir()
     assert not run_in_process(plant, cfg, hold(0.3, 10.0), whole).loop.stopped
-    real = BusRecorder._frames
+    real = record._spilled_frames
 
-    def signalled(self):
+    def signalled(raw):
         os.kill(os.getpid(), signum)  # the handler runs at once, mid write-out
-        yield from real(self)
+        yield from real(raw)
 
-    monkeypatch.setattr(BusRecorder, "_frames", signalled)
+    monkeypatch.setattr(record, "_spilled_frames", signalled)
     with interrupt.handled():
         try:
             result = run_in_process(plant, cfg, hold(0.3, 10.0), cut)
@@ -389,6 +389,38 @@ def test_a_signal_while_the_records_are_written_waits_for_them(plant, cfg, tmp_p
     for f in ("signals.csv", "bus.log"):
         assert _digest(cut / f) == _digest(whole / f), f
     assert not list(cut.glob("*.bin"))
+
+
+def test_the_records_a_killed_run_left_are_formatted_by_the_next_run(plant, cfg, tmp_path,
+                                                                     capsys) -> None:
+    """SIGKILL leaves signals.bin and bus.bin unformatted, and the next run into the same
+    folder wrote over them. It now formats them first, beside its own records, and says so;
+    the rows are those a closed recorder writes, up to the last whole row spilled."""
+    whole, out = tmp_path / "whole", tmp_path / "out"
+    whole.mkdir()
+    out.mkdir()
+    run_in_process(plant, cfg, hold(0.3, 10.0), whole)
+    rows = (whole / "signals.csv").read_bytes().split(b"\r\n")
+    frames = list(can.LogReader(str(whole / "bus.log")))
+    killed = record.SignalRecorder(out / "signals.csv")  # writes the header, as a run does
+    table = np.genfromtxt(whole / "signals.csv", delimiter=",", skip_header=1)
+    (out / "signals.bin").write_bytes(table.astype("<f8").tobytes()[:-12])  # a torn last row
+    log = record.BusRecorder(out / "bus.log", block_bytes=1)
+    for msg in frames:
+        log(msg, msg.timestamp)
+    with open(out / "bus.bin", "ab") as f:
+        f.write(record._FRAME.pack(9.0, 0x21, 0, 8) + b"abc")  # a torn last frame
+    del killed, log  # killed: neither recorder is closed
+    assert main(["demo", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    got = sorted(p.name for p in out.glob("*.killed-*"))
+    assert len(got) == 2 and f"a killed run's records: {got[1]}, {got[0]}" in said
+    text = (out / got[1]).read_bytes().split(b"\r\n")
+    assert text[0] == rows[0] and text[1:-1] == rows[1:-2]  # all but the torn last row
+    back = list(can.LogReader(str(out / got[0])))
+    assert [(m.arbitration_id, bytes(m.data), m.timestamp) for m in back] == [
+        (m.arbitration_id, bytes(m.data), m.timestamp) for m in frames]
+    assert not list(out.glob("*.bin"))
 
 
 def test_scratch_signals_equal_the_csv_a_recorded_run_writes(plant, cfg, tmp_path) -> None:
