@@ -446,11 +446,14 @@ def test_a_killed_parent_leaves_no_pool_worker_behind() -> None:
     parent = subprocess.Popen([sys.executable, "-c", _HOLDING_POOL], stdout=subprocess.PIPE)
     workers: list[int] = []
     try:
-        out = parent.stdout
-        assert out is not None
-        while len(workers) < 2:  # each worker writes its pid once it holds a task
-            assert select.select([out], [], [], 30.0)[0], "the workers never started"
-            workers.append(int(out.readline()))
+        assert parent.stdout is not None
+        fd, said = parent.stdout.fileno(), b""
+        while said.count(b"\n") < 2:  # each worker writes its pid once it holds a task
+            assert select.select([fd], [], [], 30.0)[0], "the workers never started"
+            got = os.read(fd, 256)  # unbuffered: both pids can come in one read
+            assert got, "the parent ended"
+            said += got
+        workers = [int(w) for w in said.split()]
         parent.kill()
         parent.wait()
         for pid in workers:
