@@ -119,13 +119,13 @@ def _recover_signals(path: Path) -> Path | None:
     spill = path.with_suffix(".bin")
     if not spill.exists():
         return None
-    out = _killed_path(spill, ".csv")
     try:
         names = _header(path)
     except (OSError, UnicodeDecodeError):
         names = []
     if len(names) < 2:
-        return spill.rename(out.with_suffix(".bin"))
+        return spill.rename(_killed_path(spill, ".bin"))
+    out = _killed_path(spill, ".csv")
     with open(out, "w", newline="") as f:
         f.write(",".join(names) + _EOL)
         _format_spill(spill, len(names), _int_columns(names), f)

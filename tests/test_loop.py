@@ -634,3 +634,15 @@ def test_the_end_of_a_run_does_not_wait_on_a_bus_that_never_falls_quiet(cfg, bus
     loop.drain(0.05)
     assert 0 < len(frames) <= round(loop_mod.DRAIN_MOST_S / 1e-3)
     assert all(0.0 < t <= 0.05 for t in frames)
+
+
+def test_a_killed_runs_spill_without_a_header_is_kept_under_a_name_of_its_own(tmp_path) -> None:
+    """Without a readable header the spill is renamed, not formatted; a second one from the
+    same second must not replace the first (the name was checked for the CSV's suffix)."""
+    kept = []
+    for k in range(2):
+        (tmp_path / "signals.bin").write_bytes(bytes([k]) * 16)
+        os.utime(tmp_path / "signals.bin", (1e9, 1e9))
+        (tmp_path / "signals.csv").write_text("")
+        kept.append(record._recover_signals(tmp_path / "signals.csv"))
+    assert kept[0] != kept[1] and [p.read_bytes() for p in kept] == [b"\0" * 16, b"\1" * 16]
