@@ -8,6 +8,7 @@ from __future__ import annotations
 import concurrent.futures
 import json
 import math
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -386,6 +387,35 @@ def test_backlash_flanks_too_short_are_swept_again_harder(tmp_path: Path) -> Non
     assert abs(out["error_pct"]["backlash"]) < 20.0 and abs(out["error_pct"]["k_s"]) < 10.0
 
 
+def test_flanks_that_disagree_on_k_s_are_swept_again_harder(tmp_path: Path,
+                                                             monkeypatch) -> None:
+    """A first sweep whose four flank slopes give K_s a standard error above 10 % of it is
+    not one spring: commission sweeps again at 3 times the torque and notes why; K_s and its
+    standard error in model.toml are the second sweep's."""
+    from drive.tools.characterise import backlash
+    from drive.tools.commission import Commissioning, _apply, _run_backlash
+
+    fit, calls = backlash.fit_backlash, []
+
+    def first_disagrees(*args, **kwargs):
+        r = fit(*args, **kwargs)
+        calls.append(r["k_s_std"])
+        if len(calls) == 1:
+            r["k_s_std"] = 0.2 * r["k_s"]
+        return r
+
+    monkeypatch.setattr(backlash, "fit_backlash", first_disagrees)
+    c = Commissioning(out=tmp_path / "c", base=ControllerConfig(), no_plot=True)
+    out = _run_backlash(c)
+    notes = out["results"]["notes"]
+    assert len(calls) == 2 and len(notes) == 1, (calls, notes)
+    assert "disagree on K_s" in notes[0] and "swept again" in notes[0], notes
+    assert (tmp_path / "c" / "backlash" / "backlash.try1.csv").is_file()
+    _apply(c, "backlash", out)
+    assert c.stderr["model.k_s"] == calls[1] < 0.01 * out["results"]["k_s"]
+    assert abs(out["error_pct"]["k_s"]) < 10.0
+
+
 @pytest.mark.parametrize("load_encoder", [True, False])
 def test_the_identified_angle_offset_is_written_and_takes_gravity_out(
         tmp_path: Path, load_encoder: bool) -> None:
@@ -408,6 +438,8 @@ def test_the_identified_angle_offset_is_written_and_takes_gravity_out(
     (tmp_path / "model.toml").write_text(model_toml(c.model, {}))
     cfg = load_config(tmp_path / "model.toml")
     assert math.degrees(cfg.model.gravity_offset) == pytest.approx(8.0, abs=0.1)
+    se = math.degrees(c.stderr["model.gravity_offset"])  # the fit's, stated and true
+    assert 0.0 < se < 0.5 and abs(math.degrees(cfg.model.gravity_offset) - 8.0) <= 3.0 * se
     hold = Scenario("hold", 2.0, moves=((0.1, 80.0),))
     rest = {}
     for name, c in (("identified", cfg), ("none", replace(cfg, {"model": {"gravity_offset":
@@ -579,6 +611,30 @@ def _ci_plants() -> list[dict]:
     return [a, b]
 
 
+def _every_identified_value_has_its_uncertainty(path: Path) -> None:
+    """model.toml gives each identified value its standard error (the angles in rad) and
+    marks the keys it took from the base config or could not identify (the Stribeck speed of
+    a linear friction fit)."""
+    table, seen = "", set()
+    for line in path.read_text().splitlines():
+        if line.startswith("["):
+            table = line.split("]")[0][1:]
+        elif " = " in line:
+            key = f"{table}.{line.split(' = ')[0]}"
+            seen.add(key)
+            if key in ("model.gravity_offset", "cogging.phase"):
+                assert re.search(r"# \+- [0-9.e+-]+ rad$", line), line
+            elif key in ("model.link_com", "model.link_length", "model.gravity", "model.kt",
+                         "model.ratio", "friction.dead_zone"):
+                assert line.endswith("# given, not identified"), line
+            elif key in ("model.j_m", "model.j_l", "model.k_s", "model.backlash",
+                         "model.link_mass", "friction.coulomb", "friction.viscous",
+                         "friction.stiction", "friction.stribeck_speed", "cogging.amplitude"):
+                assert re.search(r"# \+- [0-9.e+-]+( \([0-9.e+-]+ %\))?$", line) or (
+                    key == "friction.stribeck_speed" and line.endswith("# not identified")), line
+    assert {"model.k_s", "model.gravity_offset", "model.backlash"} <= seen, seen
+
+
 def test_commission_a_seeded_small_draw(tmp_path: Path) -> None:
     plants = _ci_plants()
     base = ControllerConfig()
@@ -597,6 +653,8 @@ def test_commission_a_seeded_small_draw(tmp_path: Path) -> None:
         for k, bar in bench.BAR_PCT.items():
             e = r["error_pct"][k]
             assert e is not None and abs(e) <= bar, (r["plant"], k, e)
+    for plant in ("plant000", "plant001"):
+        _every_identified_value_has_its_uncertainty(tmp_path / plant / "model.toml")
     cfg = load_config(tmp_path / "plant000" / "model.toml")
     assert cfg.cogging.periods == 96 and set(cfg.collision.floors) == {
         "lpf_dob", "medob", "hosm", "flex_kf"}

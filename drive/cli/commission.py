@@ -51,11 +51,15 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2, allow_nan=False))
         return 0
     print(f"commissioned: {summary['files']['model']} (report {summary['files']['report']})")
+    se = summary["identified_stderr"]
     for k, v in summary["identified"].items():
         err = summary.get("error_pct", {}).get(k)
-        print(f"  {k:<10} {v:.6g}" + (f"   (HIL truth {err:+.2f} %)" if err is not None else ""))
+        print(f"  {k:<10} {v:.6g}" + (f" +- {se[k]:.2g}" if k in se else "")
+              + (f"   (HIL truth {err:+.2f} %)" if err is not None else ""))
     truth = summary.get("truth_gravity_offset_deg")
-    print(f"  {'offset':<10} {summary['gravity_offset_deg']:.4g} deg"
+    off_se = summary.get("gravity_offset_deg_stderr")
+    print(f"  {'offset':<10} {summary['gravity_offset_deg']:.4g}"
+          + (f" +- {off_se:.2g}" if off_se is not None else "") + " deg"
           + (f"   (HIL truth {truth:.4g} deg)" if truth is not None else ""))
     print("  floors: " + ", ".join(f"{k} {v:.3g} N m" for k, v in summary["floors"].items()))
     print(f"wall {summary['wall_s']['total']:.1f} s")

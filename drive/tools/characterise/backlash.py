@@ -44,12 +44,16 @@ SETTLE_S = 0.05  # s after each reversal left out of the fit, at most
 SETTLE_FRACTION = 0.2
 FOLLOW = 0.05  # of --torque: the measured current's largest mean distance from the command
 RESELECT = 2  # passes that select the flank samples by angle from the previous pass's line
+# the largest standard error of K_s over its four flanks, of the value: flanks that disagree
+# by some 20 % are not one spring (the commissioning's bar on K_s is 10 %)
+K_S_REL_SE = 0.1
 ZERO_STD_COUNTS = 2.0  # motor counts: the largest standard error that can read a gap as none
 
 
 class SparseFlanks(UsageError):
-    """Too few samples on a flank: a gearbox stiff at the motor (a low ratio, a harmonic drive)
-    crosses it within a few motor counts at this reversal torque."""
+    """Flanks too short to measure at this reversal torque: too few samples on one (a gearbox
+    stiff at the motor, a low ratio or a harmonic drive, crosses it within a few motor counts),
+    or four slopes that disagree on K_s."""
 
 
 def register(subs: argparse._SubParsersAction) -> None:
@@ -158,7 +162,10 @@ def fit_backlash(model: Any, d: dict[str, np.ndarray], torque: float, cog: Any =
             slopes.append(1.0 / a)
         gaps.append(at[0] - at[1])
     i = model.ratio
-    return {"backlash": float(np.mean(gaps) / i), "k_s": float(i * i / np.mean(slopes)),
+    k_s = float(i * i / np.mean(slopes))
+    # the standard error of the mean compliance over the four flanks, taken to K_s = i^2 / it
+    k_s_std = k_s * float(np.std(slopes, ddof=1) / math.sqrt(len(slopes)) / np.mean(slopes))
+    return {"backlash": float(np.mean(gaps) / i), "k_s": k_s, "k_s_std": k_s_std,
             "backlash_std": float(np.std(gaps) / i), "flank_r2_min": float(min(r2s)),
             "samples": int(ok.sum())}
 
@@ -187,6 +194,10 @@ def main(args: argparse.Namespace) -> int:
         check_plausible("backlash", res["backlash"], res["backlash_std"],  # the mean's se (n = 2)
                         lo=0.0, hi=0.05, rel_se=0.2)
     check_plausible("k_s", res["k_s"], lo=0.0, hi=1e7)
+    if not res["k_s_std"] <= K_S_REL_SE * res["k_s"]:
+        raise SparseFlanks(f"backlash: the four flanks disagree on K_s ({res['k_s']:.4g} N m/rad"
+                           f", standard error {res['k_s_std']:.2g}, above "
+                           f"{100 * K_S_REL_SE:.0f} %; raise --torque?)")
     res["backlash_arcmin"] = math.degrees(res["backlash"]) * 60.0
     res["unit"] = "backlash rad at the link, k_s N m/rad"
 
@@ -202,5 +213,6 @@ def main(args: argparse.Namespace) -> int:
     plot(ctx, "backlash", draw)
     g = ctx.plant.gearbox
     text = [f"backlash: {res['backlash']:.4g} rad ({res['backlash_arcmin']:.3g} arcmin) at the "
-            f"link, K_s {res['k_s']:.4g} N m/rad, from {res['samples']} moving samples"]
+            f"link, K_s {res['k_s']:.4g} +- {res['k_s_std']:.2g} N m/rad, from {res['samples']} "
+            "moving samples"]
     return report(ctx, res, {"backlash": g.backlash, "k_s": g.k_s}, text)

@@ -124,8 +124,10 @@ def fit_gravity(model: Any, cog: Any, data: dict[str, np.ndarray]) -> dict[str, 
     h = math.hypot(a, b)
     grad = np.array([a / h, b / h, 0.0, 0.0]) * i
     se_mgl = float(math.sqrt(max(grad @ cov @ grad, 0.0)))
+    grad = np.array([b, -a, 0.0, 0.0]) / (h * h)  # of the offset atan2(-b, a)
+    se_offset = float(math.sqrt(max(grad @ cov @ grad, 0.0)))
     tss = float(((tau - tau.mean()) ** 2).sum())
-    return {"mgl": i * h, "mgl_se": se_mgl, "offset": math.atan2(-b, a),
+    return {"mgl": i * h, "mgl_se": se_mgl, "offset": math.atan2(-b, a), "offset_se": se_offset,
             "sign": 1 if a >= 0 else -1, "friction_at_speed": 0.5 * (c_up - c_dn),
             "even_offset": 0.5 * (c_up + c_dn), "r2": 1.0 - float(resid @ resid) / tss
             if tss > 0 else 0.0, "rmse": float(np.sqrt(np.mean(resid**2))),
@@ -173,11 +175,13 @@ def main(args: argparse.Namespace) -> int:
                               "model.link_com (m) in --config")
         link_mass = g["mgl"] / (model.gravity * model.link_com)
         res = {"gravity_gain": g["mgl"], "gravity_gain_stderr": g["mgl_se"],
-               "offset_deg": math.degrees(g["offset"]), "sign": g["sign"],
+               "offset_deg": math.degrees(g["offset"]),
+               "offset_deg_stderr": math.degrees(g["offset_se"]), "sign": g["sign"],
                "link_mass": link_mass, **common}
         text = [f"gravity: m g l_c = {g['mgl']:.5g} +- {g['mgl_se']:.2g} N m at the link, "
-                f"offset {res['offset_deg']:.3f} deg (r2 {g['r2']:.4f}, {g['samples']} "
-                f"samples); link_mass {link_mass:.4g} kg at link_com {model.link_com:g} m"]
+                f"offset {res['offset_deg']:.3f} +- {res['offset_deg_stderr']:.2g} deg (r2 "
+                f"{g['r2']:.4f}, {g['samples']} samples); link_mass {link_mass:.4g} kg at "
+                f"link_com {model.link_com:g} m"]
 
     def draw(fig: Any) -> None:
         ax = fig.add_subplot(111)

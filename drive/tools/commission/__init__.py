@@ -174,6 +174,8 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
     if step == "gravity":
         m["link_mass"] = r["link_mass"]
         m["gravity_offset"] = math.radians(r["offset_deg"])
+        if "offset_deg_stderr" in r:  # else no gravity, and an offset that acts on nothing
+            c.stderr["model.gravity_offset"] = math.radians(r["offset_deg_stderr"])
         if m["gravity"] * m["link_com"] > 0:  # else no gravity, and no lever to carry it
             c.stderr["model.link_mass"] = r["gravity_gain_stderr"] / (m["gravity"]
                                                                        * m["link_com"])
@@ -184,6 +186,7 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
                                   "periods": int(r["cogging_periods"]),
                                   "phase": r["cogging_phase"], "table": []}
             c.stderr["cogging.amplitude"] = se
+            c.stderr["cogging.phase"] = se / r["cogging_amplitude"]  # rad, of the harmonic
     elif step == "friction":
         fr["file"] = ""
         for key in ("coulomb", "viscous"):
@@ -203,6 +206,8 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
     elif step == "backlash":
         m["backlash"], m["k_s"] = r["backlash"], r["k_s"]
         c.stderr["model.backlash"] = r["backlash_std"]  # of the mean of the two directions
+        if "k_s_std" in r:  # of the mean over the four flanks (a result stored before it had none)
+            c.stderr["model.k_s"] = r["k_s_std"]
     elif step == "link" and "j_l" in r:  # J at the motor stays the inertia step's
         j = m["j_m"] + m["j_l"] / m["ratio"] ** 2
         m["j_l"], m["j_m"] = r["j_l"], j - r["j_l"] / m["ratio"] ** 2
@@ -327,6 +332,11 @@ WRITTEN = {"model": ("j_m", "j_l", "k_s", "backlash", "link_mass", "link_com", "
            "friction": ("coulomb", "viscous", "stiction", "stribeck_speed", "dead_zone"),
            "cogging": ("amplitude", "periods", "phase", "table"),
            "loop": ("use_load_encoder",)}  # the sensor set the floors were calibrated with
+# written, not identified: the base config's lever, motor and gear, which the identified values
+# are expressed with (m g l_c as link_mass at link_com), and the feedforward's dead zone
+GIVEN = {"model": ("link_com", "link_length", "gravity", "kt", "ratio"),
+         "friction": ("dead_zone",)}
+ANGLES = ("model.gravity_offset", "cogging.phase")  # their error is no fraction of the value
 
 
 def _value(v: Any) -> str:
@@ -361,8 +371,14 @@ def model_toml(model: dict[str, Any], stderr: dict[str, float]) -> str:
             note = ""
             if k not in WRITTEN.get(table, ()):
                 note = "  # the base config's"
-            elif se is not None and isinstance(v, float) and v:
-                note = f"  # +- {se:.2g} ({100 * se / abs(v):.2g} %)"
+            elif k in GIVEN.get(table, ()):
+                note = "  # given, not identified"
+            elif se is not None and f"{table}.{k}" in ANGLES:
+                note = f"  # +- {se:.2g} rad"
+            elif se is not None and isinstance(v, float):
+                note = f"  # +- {se:.2g}" + (f" ({100 * se / abs(v):.2g} %)" if v else "")
+            elif isinstance(v, float):  # the base config's Stribeck speed under a linear fit,
+                note = "  # not identified"  # the offset of a link without gravity
             lines.append(f"{k} = {_value(v)}{note}")
     floors = model.get("collision", {}).get("floors", {})
     if floors:
@@ -385,6 +401,21 @@ def identified(model: dict[str, Any]) -> dict[str, float]:
             "cogging": float(cog.get("amplitude", 0.0))}
 
 
+# the model.toml key whose standard error is that of each of ``identified``'s keys
+STDERR_OF = {"coulomb": "friction.coulomb", "viscous": "friction.viscous",
+             "stiction": "friction.stiction", "inertia": "model.j_m", "j_l": "model.j_l",
+             "gravity": "model.link_mass", "backlash": "model.backlash", "k_s": "model.k_s",
+             "cogging": "cogging.amplitude"}
+
+
+def identified_stderr(model: dict[str, Any], stderr: dict[str, float]) -> dict[str, float]:
+    """The standard errors of ``identified``'s keys, where the steps gave one."""
+    m = model["model"]
+    scale = {"gravity": m["gravity"] * m["link_com"]}  # the inertia step's se is of J itself
+    return {k: stderr[s] * scale.get(k, 1.0) for k, s in STDERR_OF.items()
+            if stderr.get(s) is not None}
+
+
 def truth_of(p: PlantParams) -> dict[str, float]:
     """The HIL plant's true values of ``identified``'s keys."""
     fr = p.gearbox.friction
@@ -403,12 +434,15 @@ def link_measured(c: Commissioning) -> bool:
 def summarise(c: Commissioning, plant: PlantParams) -> dict[str, Any]:
     ident = identified(c.model)
     out: dict[str, Any] = {"identified": ident, "stderr": c.stderr,
+                           "identified_stderr": identified_stderr(c.model, c.stderr),
                            "floors": c.model["collision"].get("floors", {}),
                            "wall_s": {**c.wall, "total": sum(c.wall.values())},
                            "notes": {s: r["results"].get("notes", []) for s, r in c.results.items()
                                      if isinstance(r.get("results"), dict)
                                      and r["results"].get("notes")}}
     out["gravity_offset_deg"] = math.degrees(c.model["model"]["gravity_offset"])
+    if c.stderr.get("model.gravity_offset") is not None:
+        out["gravity_offset_deg_stderr"] = math.degrees(c.stderr["model.gravity_offset"])
     if c.bus is None:
         truth = truth_of(plant)
         out["truth"] = truth
@@ -423,14 +457,20 @@ def report_md(c: Commissioning, summary: dict[str, Any]) -> str:
     """The Markdown report: one section and PNG per step."""
     lines = ["# Commissioning report", "",
              f"Model: `{summary['files']['model']}` (load with `--config`).", "",
-             "| value | identified | std. error |", "|---|---|---|"]
+             "| value | identified | std. error | HIL truth error |", "|---|---|---|---|"]
+    se, err = summary["identified_stderr"], summary.get("error_pct", {})
     for k, v in summary["identified"].items():
-        lines.append(f"| {k} | {v:.6g} | |")
-    for key, se in c.stderr.items():
-        lines.append(f"| {key} (std. error) | | {se:.3g} |")
-    if "error_pct" in summary:
-        lines += ["", "HIL truth (error in %): " + ", ".join(
-            f"{k} {e:+.2f} %" for k, e in summary["error_pct"].items() if e is not None)]
+        e = err.get(k)
+        lines.append(f"| {k} | {v:.6g} | {f'{se[k]:.3g}' if k in se else ''} | "
+                     f"{f'{e:+.2f} %' if e is not None else ''} |")
+    off_se = summary.get("gravity_offset_deg_stderr")
+    lines.append(f"| gravity offset, deg | {summary['gravity_offset_deg']:.4g} | "
+                 f"{f'{off_se:.3g}' if off_se is not None else ''} | |")
+    shown = {*STDERR_OF.values(), "model.gravity_offset"}
+    for key, v in c.stderr.items():
+        if key not in shown:
+            table, name = key.split(".")
+            lines.append(f"| `{key}` | {c.model[table][name]:.6g} | {v:.3g} | |")
     for step in STEPS:
         r = c.results.get(step, {})
         lines += ["", f"## {step}", "", f"wall {c.wall.get(step, 0.0):.1f} s"]
