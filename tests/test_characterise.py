@@ -66,6 +66,27 @@ def test_friction_default_grid_recovers_plant_and_closes_the_loop(
     print(f"PI correction RMS {fc['pi_rms_a_without']:.4f} A -> {fc['pi_rms_a_with']:.4f} A")
     assert fc["reduction_pct"] > 50.0
     assert Path(out["files"]["plot"]).stat().st_size > 1000
+    r = out["results"]  # no mesh loss: none read, and no note
+    assert r["notes"] == [] and abs(r["load_loss"]) <= 3.0 * r["load_loss_stderr"], r
+
+
+def test_a_gearbox_mesh_loss_is_read_and_noted(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """A gearbox that loses 10 % of the torque it transmits driving and 15 % back-driven,
+    under a 2 kg link: the friction step's Coulomb is the strokes' mean, 19 % above the
+    plant's, and it had said nothing. It now reads the loss from how the friction grows with
+    the load within the plateaus (the odd part, so the gravity model's error stays out) and
+    notes it."""
+    plant, base = tmp_path / "plant.toml", tmp_path / "base.toml"
+    plant.write_text("[gearbox.friction]\nmesh_loss_forward = 0.1\nmesh_loss_backward = 0.15\n"
+                     "[link]\nmass = 2.0\nj_l = 0.17\n")
+    base.write_text("[model]\nlink_mass = 2.0\nj_l = 0.17\n")
+    out = run_json(capsys, ["characterise", "friction", "--plant", str(plant), "--config",
+                            str(base), "--out", str(tmp_path), "--json", "--no-plot",
+                            "--verify", "0"])
+    r = out["results"]
+    assert r["load_loss"] == pytest.approx(0.125, abs=0.02), r
+    assert len(r["notes"]) == 1 and "mesh loss" in r["notes"][0], r["notes"]
 
 
 @pytest.mark.parametrize("side", ["motor", "load"])

@@ -62,5 +62,7 @@ def main(args: argparse.Namespace) -> int:
           + (f" +- {off_se:.2g}" if off_se is not None else "") + " deg"
           + (f"   (HIL truth {truth:.4g} deg)" if truth is not None else ""))
     print("  floors: " + ", ".join(f"{k} {v:.3g} N m" for k, v in summary["floors"].items()))
+    for step, notes in summary["notes"].items():
+        print("\n".join(f"  note ({step}): {n}" for n in notes))
     print(f"wall {summary['wall_s']['total']:.1f} s")
     return 0

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,7 @@ from drive.tools.characterise import (
     context,
     fits,
     load_data,
+    nominal_gravity,
     out_file,
     plan_value,
     plot,
@@ -52,6 +54,10 @@ from drive.tools.characterise import (
 from firmware_py.friction import feedforward_from_config, write_results
 
 SETTLE_S = 0.2  # plateau settle time after the cruise starts (steady_plateaus settle_s)
+LOAD_SPAN = 0.2  # of a plateau's mean gravity torque: the spread that gives its load slope
+# a load dependence worth a note: this many standard errors, and this share of the Coulomb
+LOAD_T = 4.0
+LOAD_SHARE = 0.05
 DEFAULT_ACCEL = 8.0  # rad/s^2 at the link, where the current limit allows it
 
 
@@ -126,22 +132,54 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     stroke(rig, pi, d * end, v, accel, plan["cruise_s"])
 
 
-def plateaus(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None) -> fits.Plateaus:
-    """Steady plateaus of every stroke, concatenated."""
-    parts = []
+def _strokes(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None
+             ) -> Iterator[tuple[dict[str, np.ndarray], np.ndarray, fits.Plateaus]]:
+    """Per segment: its stroke samples, their torque less gravity and cogging, its plateaus."""
     for _, d in segments(data):
         m = d["phase"] == 1
         if m.sum() < 3:
             continue
-        parts.append(fits.steady_plateaus(d["t"][m], d["motor_speed"][m],
-                                          torque_motor(rig_model, {k: v[m] for k, v in
-                                                                   d.items()}, cog),
-                                          d["w_target"][m], d["motor_angle"][m],
-                                          settle_s=SETTLE_S))
+        dd = {k: v[m] for k, v in d.items()}
+        tau = torque_motor(rig_model, dd, cog)
+        yield dd, tau, fits.steady_plateaus(dd["t"], dd["motor_speed"], tau, dd["w_target"],
+                                            dd["motor_angle"], settle_s=SETTLE_S)
+
+
+def plateaus(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None) -> fits.Plateaus:
+    """Steady plateaus of every stroke, concatenated."""
+    parts = [pl for _, _, pl in _strokes(rig_model, data, cog)]
     if not parts:
         raise fits.FitError("no steady plateau in the recording")
     return fits.Plateaus(*(np.concatenate([getattr(p, f.name) for p in parts])
                            for f in dataclasses.fields(fits.Plateaus)))
+
+
+def load_dependence(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None
+                    ) -> tuple[float, float, float, int]:
+    """A friction that grows with the torque the gearbox transmits (a mesh loss): (mu, its
+    standard error, the mean transmitted torque |g| at the motor, plateaus used).
+
+    Within each plateau whose gravity varies by LOAD_SPAN of its mean, the slope b of the
+    torque on |g| = |m g l_c cos(theta_L + offset)| / i; a mesh loss adds mu |g| against the
+    motion, so b = mu sign(w) + e, where e is even in w (an error of the gravity model), and
+    mu is the odd part over the plateaus, its standard error from their spread."""
+    b, s, g_mean = [], [], []
+    for dd, tau, pl in _strokes(rig_model, data, cog):
+        for k in range(len(pl)):
+            sel = (dd["t"] >= pl.t_start[k]) & (dd["t"] <= pl.t_end[k])
+            g = np.abs(nominal_gravity(rig_model, dd["load_angle"][sel])) / rig_model.ratio
+            if g.size < 3 or not np.ptp(g) >= LOAD_SPAN * np.mean(g) > 0:
+                continue
+            b.append(np.polyfit(g, tau[sel], 1)[0])
+            s.append(math.copysign(1.0, pl.w_target[k]))
+            g_mean.append(float(np.mean(g)))
+    x = np.column_stack([s, np.ones(len(s))])
+    if len(b) < 4 or abs(x[:, 0].sum()) == len(b):  # both directions, and a spread to judge
+        return 0.0, math.inf, 0.0, len(b)
+    coef, *_ = np.linalg.lstsq(x, np.array(b), rcond=None)
+    resid = np.array(b) - x @ coef
+    se = fits._cov_stderr(x, float(resid @ resid), len(b))[1]
+    return float(coef[0]), float(se[0]), float(np.mean(g_mean)), len(b)
 
 
 def verify(ctx: Context, results: Path, speed: float, accel: float) -> dict[str, float]:
@@ -180,7 +218,8 @@ def main(args: argparse.Namespace) -> int:
     out = out_file(args.results or ctx.out / "friction.toml", "--results")
     path, plan = run_plan(ctx, plan, lambda p: 2 * len(p["speeds"]), run_segment, check_plan)
     model = ctx.cfg.model
-    pl = plateaus(model, load_data(path, "friction"), ctx.cfg.cogging)
+    data = load_data(path, "friction")
+    pl = plateaus(model, data, ctx.cfg.cogging)
     w, tau, even, dropped = fits.odd_part(pl)
     if w.size < 3:
         raise Implausible(f"friction: only {w.size} speeds have a plateau in both directions")
@@ -195,6 +234,14 @@ def main(args: argparse.Namespace) -> int:
     if chosen.params["viscous"] > 0:
         check_plausible("friction.viscous", chosen.params["viscous"], chosen.stderr["viscous"],
                         hi=1.0, rel_se=0.25)
+    mu, mu_se, g_mean, used = load_dependence(model, data, ctx.cfg.cogging)
+    share = mu * g_mean / chosen.params["coulomb"]
+    notes = []
+    if mu > LOAD_T * mu_se and share > LOAD_SHARE:
+        notes.append(f"friction grows with the torque the gearbox transmits: {100 * mu:.1f} "
+                     f"+- {100 * mu_se:.1f} % of it over {used} plateaus (a mesh loss, which "
+                     f"the feedforward does not model); the Coulomb written is the strokes' mean, "
+                     f"of which that loss is {100 * share:.0f} %")
     meta = {"source": f"jointsense characterise friction ({'HIL' if ctx.on_hil else 'drive'})",
             "note": "motor side; odd part; configured gravity m g l cos(theta_L) subtracted"}
     try:
@@ -208,7 +255,8 @@ def main(args: argparse.Namespace) -> int:
     results.update(model=chosen.model, plateaus=len(pl), speeds=int(w.size), side="motor",
                    even_offset=float(np.mean(even)), dropped_speeds=dropped,
                    stderr={k: finite(v) for k, v in chosen.stderr.items()}, fit=chosen.stats(),
-                   candidates={n: r.stats() for n, r in cands.items()})
+                   candidates={n: r.stats() for n, r in cands.items()},
+                   load_loss=finite(mu), load_loss_stderr=finite(mu_se), notes=notes)
     if args.verify > 0:
         results["feedforward_check"] = verify(ctx, out, args.verify, plan["accel"])
 
@@ -234,6 +282,7 @@ def main(args: argparse.Namespace) -> int:
             f"{w.size} speeds (r2 {chosen.r2:.4f}), motor side:"]
     if dropped:
         text.append(f"  dropped speeds (a plateau in one direction only): {dropped}")
+    text += [f"  note: {n}" for n in notes]
     text += [f"  {k} = {v:.6g} +- {chosen.stderr[k]:.2g}" for k, v in chosen.params.items()]
     if "feedforward_check" in results:
         fc = results["feedforward_check"]
