@@ -11,7 +11,9 @@ model selection; the even part is reported. Fits at the motor side (N m vs motor
 Coulomb + viscous, Stribeck (seed 002 eq. 16), quadratic (seed 003 eq. 3 without its spring
 term, which the odd part cannot hold); the model is chosen by ``fits.select_model`` (AIC
 within 2, fewest parameters). Implausible results (negative, a standard error above 10 %,
-R^2 below 0.98) stop with a one-line reason before anything is written.
+R^2 below 0.98) stop with a one-line reason before anything is written. A friction that grows
+with the transmitted torque, the load-dependent meshing loss that seed 000 section 3.4 found
+unnecessary, is measured (``load_dependence``) and noted, not modelled.
 """
 
 from __future__ import annotations
