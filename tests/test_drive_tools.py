@@ -259,7 +259,8 @@ def test_a_strangers_heartbeat_shaped_frame_lists_no_drive() -> None:
 def test_a_flood_of_requests_on_strangers_ids_is_counted_and_holds_no_memory() -> None:
     """A remote frame marks its ID's next frame as an answer. Requests on 29-bit IDs (no drive
     here uses one) had each been kept, so a flood of them on distinct IDs grew without bound;
-    they are now strangers' frames, counted."""
+    they are now strangers' frames, counted. Requests on 11-bit IDs are counted as requests
+    (they had been counted nowhere)."""
     from drive.tools.inspect import BusView
 
     view = BusView()
@@ -269,4 +270,5 @@ def test_a_flood_of_requests_on_strangers_ids_is_counted_and_holds_no_memory() -
         view.feed(can.Message(arbitration_id=fid & 0x7FF, is_extended_id=False,
                               is_remote_frame=True))
     assert view.unknown == 5000 and view.nodes == {}
+    assert view.requests + view.truth == 5000  # the HIL's truth IDs (0x700 up) are its own
     assert len(view._requested) <= 0x800

@@ -97,14 +97,15 @@ def run_probe(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"nodes": rows, "unknown_frames": view.unknown,
                           "malformed_frames": view.malformed,
-                          "unreadable_datagrams": view.unreadable}, indent=2))
+                          "unreadable_datagrams": view.unreadable,
+                          "remote_requests": view.requests}, indent=2))
     else:
         from rich.console import Console
 
         Console().print(table(rows, "drives on the bus"))
         print(f"{len(rows)} drive(s); {view.unknown} frame(s) of no known drive, "
-              f"{view.malformed} malformed, {view.unreadable} unreadable; MIT actuators send "
-              "nothing unprompted and are not listed")
+              f"{view.malformed} malformed, {view.unreadable} unreadable, {view.requests} "
+              "remote request(s); MIT actuators send nothing unprompted and are not listed")
     return 0
 
 
@@ -154,6 +155,7 @@ def run_monitor(args: argparse.Namespace) -> int:
         print(json.dumps({"nodes": view.rows(), "unknown_frames": view.unknown,
                           "malformed_frames": view.malformed,
                           "unreadable_datagrams": view.unreadable,
+                          "remote_requests": view.requests,
                           **({"stopped": stopped} if stopped else {})}, indent=2))
     else:
         from rich.console import Console
@@ -164,6 +166,9 @@ def run_monitor(args: argparse.Namespace) -> int:
                   "bus carries)")
         if view.unreadable:
             print(f"{view.unreadable} datagram(s) the interface could not unpack, skipped")
+        if view.requests:
+            print(f"{view.requests} remote request(s) on 11-bit IDs (each ID's next frame "
+                  "read as the answer)")
     if stopped == "SIGTERM" or (stopped and not live_view):
         from drive.report import EXIT_CODES
 

@@ -73,6 +73,7 @@ class BusView:
         self.truth = 0  # HIL truth frames seen
         self.malformed = 0  # frames no CAN bus carries (a log's garbage): counted, not read
         self.unreadable = 0  # datagrams the interface could not unpack: counted, not read
+        self.requests = 0  # remote frames on 11-bit IDs: each marks its ID's next frame
         self._requested: set[int] = set()
         self._owner: dict[int, NodeView] = {}
 
@@ -118,6 +119,7 @@ class BusView:
             if msg.is_extended_id:  # no drive here requests on a 29-bit ID: a stranger's
                 self.unknown += 1
             else:  # a request: the next frame on fid is its answer (at most 2048 IDs)
+                self.requests += 1
                 self._requested.add(fid)
             return
         answer = fid in self._requested
