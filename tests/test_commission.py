@@ -547,6 +547,12 @@ def test_model_toml_is_loadable_and_refuses_non_finite(tmp_path: Path) -> None:
     assert cfg.drive.profile == "odrive" and cfg.drive.watchdog_confirmed
     assert cfg.limits.current == 5.0 and "[observer]" not in path.read_text()  # defaults
     assert "+- 0.0001" in path.read_text()
+    # a step result stored by a version that gave K_s no standard error (a resumed folder):
+    # K_s is still an identified value, the Stribeck speed of the base config is not one
+    lines = model_toml(m, {"friction.coulomb": 1e-4, "model.k_s": None}).splitlines()
+    assert f"k_s = {m['model']['k_s']!r}  # identified; its step's stored result gives no " \
+           "standard error" in lines
+    assert f"stribeck_speed = {m['friction']['stribeck_speed']!r}  # not identified" in lines
     m["model"]["k_s"] = math.nan
     with pytest.raises(ConfigError):
         model_toml(m, {})

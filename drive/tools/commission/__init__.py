@@ -72,7 +72,7 @@ class Commissioning:
     floors_s: float = 4.5
     model: dict[str, Any] = field(default_factory=dict)  # the config being built, as a dict
     results: dict[str, dict[str, Any]] = field(default_factory=dict)
-    stderr: dict[str, float] = field(default_factory=dict)  # standard error per written key
+    stderr: dict[str, float | None] = field(default_factory=dict)  # standard error per written key
     wall: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -174,8 +174,9 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
     if step == "gravity":
         m["link_mass"] = r["link_mass"]
         m["gravity_offset"] = math.radians(r["offset_deg"])
-        if "offset_deg_stderr" in r:  # else no gravity, and an offset that acts on nothing
-            c.stderr["model.gravity_offset"] = math.radians(r["offset_deg_stderr"])
+        if r["link_mass"] > 0:  # else no gravity, and an offset that acts on nothing
+            se = r.get("offset_deg_stderr")  # None: stored by a version that gave none
+            c.stderr["model.gravity_offset"] = None if se is None else math.radians(se)
         if m["gravity"] * m["link_com"] > 0:  # else no gravity, and no lever to carry it
             c.stderr["model.link_mass"] = r["gravity_gain_stderr"] / (m["gravity"]
                                                                        * m["link_com"])
@@ -206,8 +207,7 @@ def _apply(c: Commissioning, step: str, out: dict[str, Any]) -> None:
     elif step == "backlash":
         m["backlash"], m["k_s"] = r["backlash"], r["k_s"]
         c.stderr["model.backlash"] = r["backlash_std"]  # of the mean of the two directions
-        if "k_s_std" in r:  # of the mean over the four flanks (a result stored before it had none)
-            c.stderr["model.k_s"] = r["k_s_std"]
+        c.stderr["model.k_s"] = r.get("k_s_std")  # of the mean over the four flanks
     elif step == "link" and "j_l" in r:  # J at the motor stays the inertia step's
         j = m["j_m"] + m["j_l"] / m["ratio"] ** 2
         m["j_l"], m["j_m"] = r["j_l"], j - r["j_l"] / m["ratio"] ** 2
@@ -351,7 +351,7 @@ def _value(v: Any) -> str:
     return json.dumps(v) if isinstance(v, str) else repr(v)
 
 
-def model_toml(model: dict[str, Any], stderr: dict[str, float]) -> str:
+def model_toml(model: dict[str, Any], stderr: dict[str, float | None]) -> str:
     """The identified keys (``WRITTEN``, each with its standard error as a comment), then every
     other key the base config set away from the defaults ([drive], limits, ...), and
     [collision.floors]: ``--config`` loads it as the whole commissioned controller."""
@@ -373,6 +373,8 @@ def model_toml(model: dict[str, Any], stderr: dict[str, float]) -> str:
                 note = "  # the base config's"
             elif k in GIVEN.get(table, ()):
                 note = "  # given, not identified"
+            elif f"{table}.{k}" in stderr and se is None:
+                note = "  # identified; its step's stored result gives no standard error"
             elif se is not None and f"{table}.{k}" in ANGLES:
                 note = f"  # +- {se:.2g} rad"
             elif se is not None and isinstance(v, float):
@@ -408,12 +410,13 @@ STDERR_OF = {"coulomb": "friction.coulomb", "viscous": "friction.viscous",
              "cogging": "cogging.amplitude"}
 
 
-def identified_stderr(model: dict[str, Any], stderr: dict[str, float]) -> dict[str, float]:
+def identified_stderr(model: dict[str, Any], stderr: dict[str, float | None]
+                      ) -> dict[str, float]:
     """The standard errors of ``identified``'s keys, where the steps gave one."""
     m = model["model"]
     scale = {"gravity": m["gravity"] * m["link_com"]}  # the inertia step's se is of J itself
-    return {k: stderr[s] * scale.get(k, 1.0) for k, s in STDERR_OF.items()
-            if stderr.get(s) is not None}
+    return {k: se * scale.get(k, 1.0) for k, s in STDERR_OF.items()
+            if (se := stderr.get(s)) is not None}
 
 
 def truth_of(p: PlantParams) -> dict[str, float]:
@@ -468,7 +471,7 @@ def report_md(c: Commissioning, summary: dict[str, Any]) -> str:
                  f"{f'{off_se:.3g}' if off_se is not None else ''} | |")
     shown = {*STDERR_OF.values(), "model.gravity_offset"}
     for key, v in c.stderr.items():
-        if key not in shown:
+        if key not in shown and v is not None:
             table, name = key.split(".")
             lines.append(f"| `{key}` | {c.model[table][name]:.6g} | {v:.3g} | |")
     for step in STEPS:
