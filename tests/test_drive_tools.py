@@ -211,6 +211,50 @@ def test_unreadable_datagrams_are_counted_by_probe_and_skipped_by_enable(monkeyp
         assert "node 3: enabled" in capsys.readouterr().out and d.hil.status.state == 1
 
 
+class StaleFirst:
+    """A bus on which, once the request is out, the first frame read is a state report the
+    drive sent before it took the request (on the bus already, or in its send queue)."""
+
+    def __init__(self, bus: can.BusABC, stale: can.Message) -> None:
+        self.bus, self.stale, self.sent = bus, stale, False
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.sent and self.stale is not None:
+            msg, self.stale = self.stale, None
+            return msg
+        return self.bus.recv(timeout)
+
+    def send(self, msg: can.Message) -> None:
+        self.bus.send(msg)
+        self.sent = True
+
+    def shutdown(self) -> None:
+        self.bus.shutdown()
+
+
+def test_a_state_report_from_before_the_request_is_not_its_answer(monkeypatch, capsys) -> None:
+    """`drive enable` had read the first heartbeat after its frames went out as the answer;
+    one the drive sent before it took them says "disabled", and enable failed ("disabled
+    after enable") on a drive that was enabled a tick later. It now reads the reports until
+    one shows the requested state, within --timeout."""
+    import drive.cli.drive as drive_cli
+
+    ch = _channel()
+    with FreeRunningDrive(ch, "odrive", 3, watchdog=False) as d:
+        with can.Bus(interface="virtual", channel=ch) as bus:
+            stale = None
+            while stale is None:  # the drive's own heartbeat, disabled (within 1 s)
+                msg = bus.recv(1.0)
+                assert msg is not None, "no heartbeat from the drive"
+                if msg.arbitration_id == (3 << 5 | 0x01):
+                    stale = msg
+        monkeypatch.setattr(drive_cli, "open_bus", lambda config: StaleFirst(
+            can.Bus(interface="virtual", channel=ch), stale))
+        base = ["-i", "virtual", "-c", ch, "--drive", "odrive", "--node", "3"]
+        assert main(["drive", "enable", *base]) == 0
+        assert "node 3: enabled" in capsys.readouterr().out and d.hil.status.state == 1
+
+
 def test_a_monitor_stopped_by_sigterm_prints_what_it_saw_and_exits_143(monkeypatch,
                                                                        capsys) -> None:
     import drive.cli.drive as drive_cli

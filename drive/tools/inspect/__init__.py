@@ -168,23 +168,37 @@ def possible(msg: can.Message) -> bool:
 
 
 def switch(bus: can.BusABC, profile: DriveProfile, request: str, timeout: float) -> str:
-    """Send ``request`` (enable, disable, clear_errors, estop) and read the drive's state back:
-    the first state report after the frames went out. Returns a one-line confirmation;
-    a drive that does not answer, or answers with another state, is a DriveStateError."""
+    """Send ``request`` (enable, disable, clear_errors, estop) and read the drive's state back
+    from its state reports until one shows the requested state, within ``timeout``: a report
+    the drive sent before it took the request (already on the bus, or in the drive's send
+    queue) says the old state, and a drive may take a few reports to switch. Returns a
+    one-line confirmation; a drive that does not answer, or still reports another state at
+    the timeout, is a DriveStateError."""
     from drive.errors import DriveStateError
 
     frames = getattr(profile, request)()
     if not frames:
         return f"{profile.name} node {profile.node_id}: nothing to send for {request}"
-    seen = profile.status.heartbeats  # the next report (heartbeat, or MIT reply) answers
+    seen = profile.status.heartbeats  # a later report (heartbeat, or MIT reply) answers
     for msg in frames:
         bus.send(msg)
     deadline = time.monotonic() + timeout
-    while profile.status.heartbeats == seen:
+    st = profile.status
+    while True:
+        if st.heartbeats != seen:
+            ok = {"enable": st.state == "enabled", "disable": st.state == "disabled",
+                  "estop": st.state != "enabled", "clear_errors": st.errors == 0}[request]
+            line = (f"{profile.name} node {profile.node_id}: {st.state}"
+                    + (f", errors {st.error_text or st.errors}" if st.errors else ""))
+            if ok:
+                return line
         left = deadline - time.monotonic()
         msg, bad = receive(bus, left) if left > 0 else (None, 0)
         profile.rejected += bad
         if msg is None:
+            if st.heartbeats != seen:
+                raise DriveStateError(f"{line} {timeout:g} s after "
+                                      f"{request.replace('_', '-')}")
             raise DriveStateError(f"{profile.name} node {profile.node_id} sent no state report "
                                   f"within {timeout:g} s after {request} ({profile.waiting_for()})")
         if msg.arbitration_id in profile.rx_ids:
@@ -192,14 +206,6 @@ def switch(bus: can.BusABC, profile: DriveProfile, request: str, timeout: float)
                 profile.feed(msg)
             except Exception:
                 profile.rejected += 1
-    st = profile.status
-    line = (f"{profile.name} node {profile.node_id}: {st.state}"
-            + (f", errors {st.error_text or st.errors}" if st.errors else ""))
-    ok = {"enable": st.state == "enabled", "disable": st.state == "disabled",
-          "estop": st.state != "enabled", "clear_errors": st.errors == 0}[request]
-    if not ok:
-        raise DriveStateError(f"{line} after {request.replace('_', '-')}")
-    return line
 
 
 def table(rows: list[dict], title: str = "") -> object:
