@@ -74,9 +74,9 @@ def test_a_gearbox_mesh_loss_is_read_and_noted(tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
     """A gearbox that loses 10 % of the torque it transmits driving and 15 % back-driven,
     under a 2 kg link: the friction step's Coulomb is the strokes' mean, 19 % above the
-    plant's, and it had said nothing. It now reads the loss from how the friction grows with
-    the load within the plateaus (the odd part, so the gravity model's error stays out) and
-    notes it."""
+    plant's, and the gravity step's gravity 2.5 % low, and neither had said anything. Both
+    now read the loss from how the friction grows with the load (its odd part, so the
+    gravity model's error stays out) and note it."""
     plant, base = tmp_path / "plant.toml", tmp_path / "base.toml"
     plant.write_text("[gearbox.friction]\nmesh_loss_forward = 0.1\nmesh_loss_backward = 0.15\n"
                      "[link]\nmass = 2.0\nj_l = 0.17\n")
@@ -87,6 +87,14 @@ def test_a_gearbox_mesh_loss_is_read_and_noted(tmp_path: Path,
     r = out["results"]
     assert r["load_loss"] == pytest.approx(0.125, abs=0.02), r
     assert len(r["notes"]) == 1 and "mesh loss" in r["notes"][0], r["notes"]
+    # the gravity sweep sees it too, and says that the gravity found carries half the
+    # difference of the two shares (here -2.5 %), which it cannot take out
+    out = run_json(capsys, ["characterise", "gravity", "--plant", str(plant), "--config",
+                            str(base), "--out", str(tmp_path), "--json", "--no-plot"])
+    r = out["results"]
+    assert r["load_loss"] == pytest.approx(0.125, abs=0.01), r
+    assert len(r["notes"]) == 1 and "scales the gravity found" in r["notes"][0], r["notes"]
+    assert -3.5 < out["error_pct"]["gravity_gain"] < -1.5, out["error_pct"]
 
 
 @pytest.mark.parametrize("side", ["motor", "load"])

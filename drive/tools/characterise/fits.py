@@ -29,6 +29,7 @@ from firmware_py.errors import JointsenseError
 from firmware_py.friction import FrictionParams
 
 AIC_MARGIN = 2.0  # models within this much of the lowest AIC count as equally supported
+LOAD_LOSS_T = 4.0  # standard errors that make a load-dependent friction (mesh loss) a note
 
 
 class FitError(JointsenseError):

@@ -57,9 +57,7 @@ from firmware_py.friction import feedforward_from_config, write_results
 
 SETTLE_S = 0.2  # plateau settle time after the cruise starts (steady_plateaus settle_s)
 LOAD_SPAN = 0.2  # of a plateau's mean gravity torque: the spread that gives its load slope
-# a load dependence worth a note: this many standard errors, and this share of the Coulomb
-LOAD_T = 4.0
-LOAD_SHARE = 0.05
+LOAD_SHARE = 0.05  # of the Coulomb: a load-dependent share worth a note (its bar)
 DEFAULT_ACCEL = 8.0  # rad/s^2 at the link, where the current limit allows it
 
 
@@ -239,7 +237,7 @@ def main(args: argparse.Namespace) -> int:
     mu, mu_se, g_mean, used = load_dependence(model, data, ctx.cfg.cogging)
     share = mu * g_mean / chosen.params["coulomb"]
     notes = []
-    if mu > LOAD_T * mu_se and share > LOAD_SHARE:
+    if mu > fits.LOAD_LOSS_T * mu_se and share > LOAD_SHARE:
         notes.append(f"friction grows with the torque the gearbox transmits: {100 * mu:.1f} "
                      f"+- {100 * mu_se:.1f} % of it over {used} plateaus (a mesh loss, which "
                      f"the feedforward does not model); the Coulomb written is the strokes' mean, "

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from drive.errors import UsageError
+from drive.report import finite
 from drive.tools.characterise import (
     Context,
     Implausible,
@@ -39,12 +40,13 @@ from drive.tools.characterise import (
     run_plan,
     stroke,
 )
-from drive.tools.characterise.fits import _cov_stderr, since_start
+from drive.tools.characterise.fits import LOAD_LOSS_T, _cov_stderr, since_start
 from firmware_py.config import MAX_GRAVITY_OFFSET
 
 NONE_SE = 3.0  # standard errors of m g l_c within which it is none
 NONE_FRICTION = 0.5  # of the sweep's friction at the link: the largest bound that reads as none
 SE_FRICTION = 0.01  # of the sweep's friction at the link: a standard error always accepted
+LOAD_LOSS_MIN = 0.01  # of the transmitted torque: a mesh loss worth a note (1 % of gravity)
 
 SETTLE_S = 0.3  # s of cruise left out after the cruise starts
 MIN_REVS = 16  # whole motor revolutions (both directions) for the fit on revolution means
@@ -99,6 +101,24 @@ def revolution_means(motor_angle: np.ndarray, up: np.ndarray, *signals: np.ndarr
     return (*means[1:], means[0])
 
 
+def load_loss(th: np.ndarray, tau: np.ndarray, up: np.ndarray, x: np.ndarray, offset: float,
+              h: float) -> tuple[float, float]:
+    """A friction that grows with the torque the gearbox transmits (a mesh loss), as a share
+    mu of it, and its standard error; the fit's own values are left as they are.
+
+    Such a loss adds mu |tau_g| against the motion: an odd part (2 [up] - 1) |cos(theta_L +
+    theta_0)| beside the fit's columns ``x``, fitted with them. Half the difference of its
+    driving and back-driven shares is even, a cos(theta_L) term within +-90 deg: it scales
+    the gravity found, by at most +-mu, and no sweep within that range tells it apart."""
+    if not h > 0:
+        return 0.0, math.inf
+    x2 = np.column_stack([x, (2.0 * up - 1.0) * np.abs(np.cos(th + offset))])
+    coef, *_ = np.linalg.lstsq(x2, tau, rcond=None)
+    resid = tau - x2 @ coef
+    se = _cov_stderr(x2, float(resid @ resid), tau.size)[1]
+    return float(coef[-1] / h), float(se[-1] / h)
+
+
 def fit_gravity(model: Any, cog: Any, data: dict[str, np.ndarray]) -> dict[str, Any]:
     """The fit of the module docstring on the cruising samples (after SETTLE_S)."""
     w, seg = data["w_target"], data["seg"]
@@ -127,7 +147,9 @@ def fit_gravity(model: Any, cog: Any, data: dict[str, np.ndarray]) -> dict[str, 
     grad = np.array([b, -a, 0.0, 0.0]) / (h * h)  # of the offset atan2(-b, a)
     se_offset = float(math.sqrt(max(grad @ cov @ grad, 0.0)))
     tss = float(((tau - tau.mean()) ** 2).sum())
+    loss, loss_se = load_loss(th, tau, up, x, math.atan2(-b, a), h)
     return {"mgl": i * h, "mgl_se": se_mgl, "offset": math.atan2(-b, a), "offset_se": se_offset,
+            "load_loss": loss, "load_loss_se": loss_se,
             "sign": 1 if a >= 0 else -1, "friction_at_speed": 0.5 * (c_up - c_dn),
             "even_offset": 0.5 * (c_up + c_dn), "r2": 1.0 - float(resid @ resid) / tss
             if tss > 0 else 0.0, "rmse": float(np.sqrt(np.mean(resid**2))),
@@ -177,7 +199,16 @@ def main(args: argparse.Namespace) -> int:
         res = {"gravity_gain": g["mgl"], "gravity_gain_stderr": g["mgl_se"],
                "offset_deg": math.degrees(g["offset"]),
                "offset_deg_stderr": math.degrees(g["offset_se"]), "sign": g["sign"],
-               "link_mass": link_mass, **common}
+               "link_mass": link_mass, "load_loss": finite(g["load_loss"]),
+               "load_loss_stderr": finite(g["load_loss_se"]), **common}
+        mu, mu_se = g["load_loss"], g["load_loss_se"]
+        if mu > LOAD_LOSS_T * mu_se and mu > LOAD_LOSS_MIN:
+            res["notes"] = [f"friction grows with the torque the gearbox transmits: "
+                            f"{100 * mu:.1f} +- {100 * mu_se:.1f} % of it (a mesh loss, which "
+                            "the controller does not model); half the difference of its "
+                            "driving and back-driven shares scales the gravity found, by up "
+                            f"to +-{100 * mu:.0f} %, and a sweep within +-90 deg cannot tell "
+                            "it from the link's mass"]
         text = [f"gravity: m g l_c = {g['mgl']:.5g} +- {g['mgl_se']:.2g} N m at the link, "
                 f"offset {res['offset_deg']:.3f} +- {res['offset_deg_stderr']:.2g} deg (r2 "
                 f"{g['r2']:.4f}, {g['samples']} samples); link_mass {link_mass:.4g} kg at "
