@@ -205,10 +205,11 @@ def main(args: argparse.Namespace) -> int:
         if mu > LOAD_LOSS_T * mu_se and mu > LOAD_LOSS_MIN:
             res["notes"] = [f"friction grows with the torque the gearbox transmits: "
                             f"{100 * mu:.1f} +- {100 * mu_se:.1f} % of it (a mesh loss, which "
-                            "the controller does not model); half the difference of its "
+                            "the controller does not model): half the difference of its "
                             "driving and back-driven shares scales the gravity found, by up "
-                            f"to +-{100 * mu:.0f} %, and a sweep within +-90 deg cannot tell "
-                            "it from the link's mass"]
+                            f"to +-{100 * mu:.0f} % (a sweep within +-90 deg cannot tell it "
+                            "from the link's mass), and the friction steps read its mean over "
+                            "the load as Coulomb friction"]
         text = [f"gravity: m g l_c = {g['mgl']:.5g} +- {g['mgl_se']:.2g} N m at the link, "
                 f"offset {res['offset_deg']:.3f} +- {res['offset_deg_stderr']:.2g} deg (r2 "
                 f"{g['r2']:.4f}, {g['samples']} samples); link_mass {link_mass:.4g} kg at "
