@@ -414,7 +414,7 @@ def identified_stderr(model: dict[str, Any], stderr: dict[str, float | None]
                       ) -> dict[str, float]:
     """The standard errors of ``identified``'s keys, where the steps gave one."""
     m = model["model"]
-    scale = {"gravity": m["gravity"] * m["link_com"]}  # the inertia step's se is of J itself
+    scale = {"gravity": m["gravity"] * m["link_com"]}  # m g l_c is link_mass at the lever
     return {k: se * scale.get(k, 1.0) for k, s in STDERR_OF.items()
             if (se := stderr.get(s)) is not None}
 
