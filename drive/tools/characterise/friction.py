@@ -132,8 +132,13 @@ def run_segment(rig: Rig, plan: dict[str, Any], k: int) -> None:
     stroke(rig, pi, d * end, v, accel, plan["cruise_s"])
 
 
+# a stroke segment's samples, their torque less gravity and cogging, its plateaus
+Stroke = tuple[dict[str, np.ndarray], np.ndarray, fits.Plateaus]
+Strokes = list[Stroke]
+
+
 def _strokes(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None
-             ) -> Iterator[tuple[dict[str, np.ndarray], np.ndarray, fits.Plateaus]]:
+             ) -> Iterator[Stroke]:
     """Per segment: its stroke samples, their torque less gravity and cogging, its plateaus."""
     for _, d in segments(data):
         m = d["phase"] == 1
@@ -145,17 +150,16 @@ def _strokes(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None
                                             dd["motor_angle"], settle_s=SETTLE_S)
 
 
-def plateaus(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None) -> fits.Plateaus:
-    """Steady plateaus of every stroke, concatenated."""
-    parts = [pl for _, _, pl in _strokes(rig_model, data, cog)]
+def plateaus(strokes: Strokes) -> fits.Plateaus:
+    """Steady plateaus of every stroke (``_strokes``), concatenated."""
+    parts = [pl for _, _, pl in strokes]
     if not parts:
         raise fits.FitError("no steady plateau in the recording")
     return fits.Plateaus(*(np.concatenate([getattr(p, f.name) for p in parts])
                            for f in dataclasses.fields(fits.Plateaus)))
 
 
-def load_dependence(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None
-                    ) -> tuple[float, float, float, int]:
+def load_dependence(rig_model: Any, strokes: Strokes) -> tuple[float, float, float, int]:
     """A friction that grows with the torque the gearbox transmits (a mesh loss): (mu, its
     standard error, the mean transmitted torque |g| at the motor, plateaus used).
 
@@ -164,7 +168,7 @@ def load_dependence(rig_model: Any, data: dict[str, np.ndarray], cog: Any = None
     motion, so b = mu sign(w) + e, where e is even in w (an error of the gravity model), and
     mu is the odd part over the plateaus, its standard error from their spread."""
     b, s, g_mean = [], [], []
-    for dd, tau, pl in _strokes(rig_model, data, cog):
+    for dd, tau, pl in strokes:
         for k in range(len(pl)):
             sel = (dd["t"] >= pl.t_start[k]) & (dd["t"] <= pl.t_end[k])
             g = np.abs(nominal_gravity(rig_model, dd["load_angle"][sel])) / rig_model.ratio
@@ -218,8 +222,8 @@ def main(args: argparse.Namespace) -> int:
     out = out_file(args.results or ctx.out / "friction.toml", "--results")
     path, plan = run_plan(ctx, plan, lambda p: 2 * len(p["speeds"]), run_segment, check_plan)
     model = ctx.cfg.model
-    data = load_data(path, "friction")
-    pl = plateaus(model, data, ctx.cfg.cogging)
+    strokes = list(_strokes(model, load_data(path, "friction"), ctx.cfg.cogging))
+    pl = plateaus(strokes)
     w, tau, even, dropped = fits.odd_part(pl)
     if w.size < 3:
         raise Implausible(f"friction: only {w.size} speeds have a plateau in both directions")
@@ -234,7 +238,7 @@ def main(args: argparse.Namespace) -> int:
     if chosen.params["viscous"] > 0:
         check_plausible("friction.viscous", chosen.params["viscous"], chosen.stderr["viscous"],
                         hi=1.0, rel_se=0.25)
-    mu, mu_se, g_mean, used = load_dependence(model, data, ctx.cfg.cogging)
+    mu, mu_se, g_mean, used = load_dependence(model, strokes)
     share = mu * g_mean / chosen.params["coulomb"]
     notes = []
     if mu > fits.LOAD_LOSS_T * mu_se and share > LOAD_SHARE:
