@@ -141,14 +141,14 @@ def fit_gravity(model: Any, cog: Any, data: dict[str, np.ndarray]) -> dict[str, 
     cov, se = _cov_stderr(x, float(resid @ resid), tau.size)
     a, b, c_up, c_dn = (float(v) for v in coef)
     i = model.ratio
-    h = math.hypot(a, b)
+    h, offset = math.hypot(a, b), math.atan2(-b, a)
     grad = np.array([a / h, b / h, 0.0, 0.0]) * i
     se_mgl = float(math.sqrt(max(grad @ cov @ grad, 0.0)))
     grad = np.array([b, -a, 0.0, 0.0]) / (h * h)  # of the offset atan2(-b, a)
     se_offset = float(math.sqrt(max(grad @ cov @ grad, 0.0)))
     tss = float(((tau - tau.mean()) ** 2).sum())
-    loss, loss_se = load_loss(th, tau, up, x, math.atan2(-b, a), h)
-    return {"mgl": i * h, "mgl_se": se_mgl, "offset": math.atan2(-b, a), "offset_se": se_offset,
+    loss, loss_se = load_loss(th, tau, up, x, offset, h)
+    return {"mgl": i * h, "mgl_se": se_mgl, "offset": offset, "offset_se": se_offset,
             "load_loss": loss, "load_loss_se": loss_se,
             "sign": 1 if a >= 0 else -1, "friction_at_speed": 0.5 * (c_up - c_dn),
             "even_offset": 0.5 * (c_up + c_dn), "r2": 1.0 - float(resid @ resid) / tss
