@@ -22,8 +22,11 @@ from drive.errors import ProtocolError
 DBC_NODE = 1
 TRUTH_MESSAGES = ("HilTruth", "HilTruthState")
 E2E_MESSAGES = ("Heartbeat", "DriveControl", "Setpoint", "Feedback", "FeedbackAux",
-                "SensorTorque")
+                "SensorTorque", "Sync")
+# the 1 kHz streams: their CRC also covers the tick's 32-bit freshness, which is not sent
+FRESH_MESSAGES = frozenset(("Setpoint", "Feedback", "FeedbackAux", "SensorTorque"))
 COUNTER_MASK = 0xF  # E2E counters are 4 bits (AUTOSAR E2E profile 1 layout)
+FRESH_MASK = 0xFFFFFFFF
 
 
 def dbc_path(name: str = "jointsense.dbc") -> str:
@@ -150,30 +153,47 @@ class NodeProtocol:
         except (ValueError, cantools.database.DecodeError) as exc:
             raise ProtocolError(f"cannot decode {name}: {exc}") from None
 
-    def seal(self, name: str, data: bytes | bytearray) -> bytes:
-        """``data`` with its last byte set to the E2E checksum (CRC-8 over the ID and the rest)."""
+    def seal(self, name: str, data: bytes | bytearray, fresh: int | None = None) -> bytes:
+        """``data`` with its last byte set to the E2E checksum (CRC-8 over the ID, for a
+        ``FRESH_MESSAGES`` frame its tick's ``fresh``ness, and the rest)."""
         out = bytearray(data)
-        out[-1] = self._crc(name, out)
+        out[-1] = self._crc(name, out, fresh)
         return bytes(out)
 
-    def verify(self, name: str, data: bytes | bytearray) -> bool:
+    def verify(self, name: str, data: bytes | bytearray, fresh: int | None = None) -> bool:
         """True when ``data`` has the message's length and a valid E2E checksum."""
-        return len(data) == self._frames[name][0] and data[-1] == self._crc(name, data)
+        return len(data) == self._frames[name][0] and data[-1] == self._crc(name, data, fresh)
 
-    def _crc(self, name: str, data: bytes | bytearray) -> int:
-        return crc8_j1850(data[:-1], self._frames[name][1])
+    def _crc(self, name: str, data: bytes | bytearray, fresh: int | None) -> int:
+        reg = self._frames[name][1]
+        if (fresh is None) == (name in FRESH_MESSAGES):
+            raise ProtocolError(f"{name}: its checksum " + (
+                "covers its tick's freshness" if fresh is None else "has no freshness"))
+        if fresh is not None:  # the implicit freshness (AUTOSAR SecOC's, without a MAC)
+            reg = crc8_j1850((fresh & FRESH_MASK).to_bytes(4, "big"), reg) ^ 0xFF
+        return crc8_j1850(data[:-1], reg)
 
-    def setpoint(self, iq_ref: float, counter: int) -> bytes:
-        """The Setpoint frame with its rolling counter and CRC (end-to-end protection)."""
+    def setpoint(self, iq_ref: float, fresh: int) -> bytes:
+        """The Setpoint answering the feedback of freshness ``fresh``: its low 4 bits as the
+        counter, all 32 in the CRC (end-to-end protection)."""
         return self.seal("Setpoint", self.encode("Setpoint", {
-            "IqRef": iq_ref, "Counter": counter & COUNTER_MASK, "Checksum": 0}))
+            "IqRef": iq_ref, "Counter": fresh & COUNTER_MASK, "Checksum": 0}), fresh)
 
-    def check_setpoint(self, data: bytes | bytearray) -> tuple[float, int] | None:
-        """(IqRef, Counter) of a Setpoint frame, or None when its length or CRC is wrong."""
-        if not self.verify("Setpoint", data):
+    def check_setpoint(self, data: bytes | bytearray, fresh: int) -> float | None:
+        """IqRef of a Setpoint for the tick of freshness ``fresh``, or None when its length,
+        counter or CRC is wrong for that tick."""
+        if not self.verify("Setpoint", data, fresh):
             return None
         sig = self.decode("Setpoint", data)
-        return float(sig["IqRef"]), int(sig["Counter"])
+        if int(sig["Counter"]) != fresh & COUNTER_MASK:
+            return None
+        return float(sig["IqRef"])
+
+    def counter(self, name: str, data: bytes | bytearray) -> int | None:
+        """The Counter a frame of ``name`` carries, unchecked; None when its length is wrong."""
+        if len(data) != self._frames[name][0]:
+            return None
+        return int(self.decode(name, data)["Counter"])
 
 
 @functools.cache

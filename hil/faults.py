@@ -261,9 +261,10 @@ class Injector:
 
 
 def forge_setpoint(hil: HilDrive, amps: float) -> list[bytes]:
-    """A third party's Setpoint for this tick with a valid checksum and the right counter."""
+    """A third party's Setpoint for this tick with a valid checksum and the right counter
+    (the freshness is no secret: every Sync frame carries it)."""
     em = hil.emulation
     proto = getattr(em, "proto", None)
     if proto is None:
         return []
-    return [proto.setpoint(amps, hil.tick)]
+    return [proto.setpoint(amps, em.fresh)]

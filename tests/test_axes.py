@@ -219,7 +219,8 @@ def test_bus_load_of_two_axes_against_a_hand_count() -> None:
     # 8-byte frames per axis and tick) would add 54 % on a HIL bus
     js = bus_load(profiles("jointsense", 2), 1000.0, hil_truth=True)
     assert js["hil_truth_pct"] == pytest.approx(54.0)
-    assert js["total_pct"] - js["hil_truth_pct"] == pytest.approx(73.97)
+    # 73.97 % before the 5-byte Sync at 10 Hz per axis: 47 + 40 + 73 // 4 = 105 bits each
+    assert js["total_pct"] - js["hil_truth_pct"] == pytest.approx(73.97 + 2 * 105 * 10 / 1e4)
     assert not bus_load(profiles("jointsense", 2), 2000.0)["fits"]
     assert [a["node"] for a in js["axes"]] == [1, 2]
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import math
+import random
 from dataclasses import replace
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from drive.client import DriveClient
 from drive.profiles import make_profile
 from drive.protocol import (
     E2E_MESSAGES,
+    FRESH_MESSAGES,
     NodeProtocol,
     crc8_j1850,
     crc8_register,
@@ -61,20 +63,48 @@ def test_seal_covers_the_frame_id() -> None:
     """The E2E checksum is over the node's frame ID and the payload: a frame sealed for node 1
     does not verify as node 2's."""
     data = NodeProtocol(1).setpoint(1.0, 3)
-    assert NodeProtocol(1).verify("Setpoint", data)
-    assert not NodeProtocol(2).verify("Setpoint", data)
+    assert NodeProtocol(1).verify("Setpoint", data, 3)
+    assert not NodeProtocol(2).verify("Setpoint", data, 3)
     fid = NodeProtocol(1).ids["Setpoint"]
-    assert data[-1] == crc8_j1850(bytes((fid & 0xFF, fid >> 8)) + data[:-1])
+    assert data[-1] == crc8_j1850(bytes((fid & 0xFF, fid >> 8)) + bytes(4 - 1) + b"\x03"
+                                  + data[:-1])
 
 
 def test_setpoint_end_to_end_protection_rejects_corruption() -> None:
     proto = NodeProtocol(1)
     data = bytearray(proto.setpoint(1.5, 10))
-    assert proto.check_setpoint(data) == (pytest.approx(1.5), 10)
+    assert proto.check_setpoint(data, 10) == pytest.approx(1.5)
     data[0] ^= 0x01
-    assert proto.check_setpoint(data) is None
+    assert proto.check_setpoint(data, 10) is None
     # the CRC covers the frame ID: node 2 does not accept node 1's frame
-    assert NodeProtocol(2).check_setpoint(proto.setpoint(1.5, 10)) is None
+    assert NodeProtocol(2).check_setpoint(proto.setpoint(1.5, 10), 10) is None
+
+
+@pytest.mark.parametrize("name", sorted(FRESH_MESSAGES))
+def test_a_frame_from_another_tick_with_the_same_counter_never_checks(name) -> None:
+    """The 1 kHz frames' CRC covers the tick's 32-bit freshness: a replay 16 k ticks old has
+    the counter of the tick it is replayed into, and fails the CRC. CRC-8 finds every
+    difference within 8 adjacent bits, so no replay under 256 ticks old passes whose carry
+    stays there, and of all others, about 1 in 128 to 256 (a collision)."""
+    proto = NodeProtocol(1)
+    msg = proto.message(name)
+    rng = random.Random(7)
+    passed = short = 0
+    for _ in range(4000):
+        t, age = rng.randrange(2**32), 16 * rng.randrange(1, 4096)
+        good = proto.seal(name, bytes(rng.randrange(256) for _ in range(msg.length)), t)
+        assert proto.verify(name, good, t)
+        diff = t ^ (t + age) & 0xFFFFFFFF
+        span = diff.bit_length() - (diff & -diff).bit_length() + 1
+        if proto.verify(name, good, t + age):
+            assert span > 8, (t, age)
+            passed += 1
+        short += span <= 8
+    assert short > 200 and passed <= 4000 / 64
+    for age in range(16, 256, 16):  # a replay of the last 256 ticks, from ticks with no carry
+        t = rng.randrange(2**24) << 8
+        good = proto.seal(name, bytes(msg.length), t)
+        assert not proto.verify(name, good, t + age)
 
 
 @pytest.mark.parametrize("name", E2E_MESSAGES)
@@ -82,9 +112,10 @@ def test_every_e2e_frame_detects_any_single_and_double_bit_error(name) -> None:
     proto = NodeProtocol(1)
     msg = proto.message(name)
     assert msg.signals[-1].name == "Checksum" and msg.signals[-1].start == 8 * msg.length - 8
-    assert any(s.name == "Counter" and s.length == 4 for s in msg.signals)
-    good = proto.seal(name, bytes(range(1, msg.length + 1)))
-    assert proto.verify(name, good) and not proto.verify(name, good[:-1])
+    assert name == "Sync" or any(s.name == "Counter" and s.length == 4 for s in msg.signals)
+    fresh = 0x12345678 if name in FRESH_MESSAGES else None
+    good = proto.seal(name, bytes(range(1, msg.length + 1)), fresh)
+    assert proto.verify(name, good, fresh) and not proto.verify(name, good[:-1], fresh)
     bits = 8 * msg.length
     for i in range(bits):
         for j in range(i, bits):
@@ -92,7 +123,7 @@ def test_every_e2e_frame_detects_any_single_and_double_bit_error(name) -> None:
             bad[i // 8] ^= 1 << (i % 8)
             if j != i:
                 bad[j // 8] ^= 1 << (j % 8)
-            assert not proto.verify(name, bad)
+            assert not proto.verify(name, bad, fresh)
 
 
 def test_node_addressing_keeps_axes_apart() -> None:
@@ -105,9 +136,11 @@ def test_node_addressing_keeps_axes_apart() -> None:
 
 
 def test_bus_load_of_one_axis_is_under_40_percent() -> None:
-    # 4-byte set point + 8-byte feedback + 7-byte aux at 1 kHz, telemetry 100 Hz, heartbeat 10 Hz
-    by_hand = (95 + 135 + 125) * 1000 + 135 * 100 + 135 * 10
+    # 4-byte set point + 8-byte feedback + 7-byte aux at 1 kHz, telemetry 100 Hz, heartbeat
+    # and 5-byte sync 10 Hz
+    by_hand = (95 + 135 + 125) * 1000 + 135 * 100 + (135 + 105) * 10
     assert frame_bits(8) == 135 and frame_bits(4) == 95 and frame_bits(7) == 125
+    assert frame_bits(5) == 105
     load = make_profile(ControllerConfig()).bus_load()
     assert load["total_pct"] == pytest.approx(100 * by_hand / 1e6)
     assert load["total_pct"] < 40.0
@@ -152,18 +185,23 @@ def test_frames_the_code_sends_decode_with_every_signal() -> None:
         client = DriveClient(ctl_bus, preset("puma").controller_config())  # needs the sensor
         sensed = PlantParams(torque_sensor=TorqueSensor(present=True))  # sends SensorTorque too
         hil_drive = HilDrive(hil_bus, sensed, 1)
-        client.send_control("enable")
-        client.send_setpoint(0.5)
-        client.send_telemetry(Command(tau_d_hat=3.0, collision=True))
-        hil_drive.publish()
         seen = set()
-        for bus in (ctl_bus, hil_bus):
+
+        def decode(bus: can.BusABC) -> None:
             while (msg := bus.recv(timeout=0.0)) is not None:
                 m = database().get_message_by_frame_id(msg.arbitration_id)
                 sig = m.decode(msg.data, decode_choices=False)
                 assert set(sig) == {s.name for s in m.signals}
                 assert all(math.isfinite(float(v)) for v in sig.values())
                 seen.add(m.name)
+                client.feed(msg)
+
+        hil_drive.publish()
+        decode(ctl_bus)
+        client.send_control("enable")
+        client.send_setpoint(0.5)  # answers the feedback just taken
+        client.send_telemetry(Command(tau_d_hat=3.0, collision=True))
+        decode(hil_bus)
         assert seen == {m.name for m in database().messages}
     finally:
         ctl_bus.shutdown()

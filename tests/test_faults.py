@@ -23,7 +23,7 @@ from drive.cli import main
 from drive.guard import FeedbackGuard, GuardState
 from drive.loop import ControlLoop
 from drive.profiles import for_profile, make_profile
-from drive.profiles.jointsense import E2EReceiver
+from drive.profiles.jointsense import E2EReceiver, JointsenseProfile
 from drive.protocol import NodeProtocol
 from drive.record import spilled_rows
 from drive.scenario import demo, hold
@@ -51,6 +51,75 @@ def test_e2e_receiver_takes_only_the_next_counter() -> None:
     assert r.check(6, b"d") == "ok" and r.gap == 0
     assert r.check(9, b"e") == "ok" and r.gap == 2  # two lost
     assert r.check(1, b"f") == "ok" and r.gap == 7  # wraps at 16
+
+
+def _drive_and_host(plant: PlantParams, ticks: int, tamper) -> JointsenseProfile:
+    """A drive publishing ``ticks`` ticks to a host profile; ``tamper(t, frames, history)``
+    gives what reaches the host at tick t (``history``: every tick's frames so far). The
+    host's feedback must be tick t's own whenever it completes one."""
+    ctl, bus = virtual_pair()
+    try:
+        hil, host = HilDrive(bus, plant, 1), make_profile(ControllerConfig())
+        history: list[list[can.Message]] = []
+        first = None
+        for t in range(ticks):
+            hil.publish()
+            frames = []
+            while (m := ctl.recv(timeout=0.0)) is not None:
+                if m.arbitration_id in host.rx_ids:
+                    frames.append(m)
+            history.append(frames)
+            real = next(PROTO.decode("Feedback", m.data) for m in frames
+                        if m.arbitration_id == PROTO.ids["Feedback"])
+            for m in tamper(t, frames, history):
+                if host.feed(m):
+                    assert host.fb.motor_angle == real["MotorAngle"], t
+                    first = t - host.fb.tick if first is None else first
+                    assert host.fb.tick == (t - first) & 0xFF, t  # on by the drive's ticks
+            hil.advance()
+        return host
+    finally:
+        ctl.shutdown()
+        bus.shutdown()
+
+
+@pytest.mark.parametrize("age", range(1, 41))
+def test_a_replayed_feedback_is_refused_at_every_age(plant, age) -> None:
+    """A feedback replayed ``age`` ticks late, just ahead of the tick's own frames, is never
+    taken. Ages 8 to 15 (+ 16 k) step a 4-bit counter 1 to 8 ahead: the CRC over the tick's
+    freshness refuses them, and the tick's own frames are taken after."""
+    def replay(t, frames, history):
+        old = [m for m in history[t - age] if m.arbitration_id in (PROTO.ids["Feedback"],
+               PROTO.ids["FeedbackAux"])] if t >= age else []
+        return [*old, *frames]
+
+    host = _drive_and_host(plant, 60, replay)
+    assert host.tick == 59 and not host.fault_reason and host.lost == 0
+    assert sum(host.rejections.values()) == 2 * (60 - age)
+
+
+def test_a_tick_whose_aux_was_refused_is_counted_and_the_next_keeps_its_own_tick(plant) -> None:
+    """A tick whose FeedbackAux is refused never completes; the next complete tick is stamped
+    with its own tick, not the one after the last complete tick."""
+    def corrupt(t, frames, history):
+        if t in (20, 33):
+            aux = next(m for m in frames if m.arbitration_id == PROTO.ids["FeedbackAux"])
+            aux.data = bytes(aux.data[:-1]) + bytes((aux.data[-1] ^ 1,))
+        return frames
+
+    host = _drive_and_host(plant, 50, corrupt)
+    assert host.tick == 49 and host.rejected == 2
+
+
+def test_host_frames_before_the_drives_sync_are_counted_not_taken(plant) -> None:
+    """The 1 kHz frames cannot be checked before the drive's Sync: a host that has seen none
+    counts them and takes nothing, then takes every tick from the first Sync on."""
+    def no_sync_before_50(t, frames, history):
+        return [m for m in frames if t >= 50 or m.arbitration_id != PROTO.ids["Sync"]]
+
+    host = _drive_and_host(plant, 60, no_sync_before_50)
+    assert host.before_sync == 2 * 50 and not host.rejected and host.lost == 0
+    assert host.tick == 50 % 16 + 9  # the first complete tick is its counter
 
 
 @contextlib.contextmanager

@@ -279,6 +279,27 @@ def test_a_replayed_or_older_set_point_is_refused_not_taken_as_late(plant, buses
     assert hil.status.late == 1 and hil.status.bad_frames == 3
 
 
+@pytest.mark.parametrize("age", (16, 32, 256, 4096))
+def test_a_set_point_replayed_into_a_tick_with_its_counter_is_refused(plant, buses,
+                                                                       age) -> None:
+    """A set point 16 k ticks old carries the counter of the tick it is replayed into; the
+    CRC over that tick's freshness refuses it, as it does when it comes as a late one."""
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, plant, 1)
+    ctl_bus.send(_control(1))
+    hil.poll(0.0)
+    for _ in range(age + 1):
+        hil.advance()
+    t = hil.tick
+    hil.handle(_setpoint(PROTO.setpoint(5.0, t - age)))  # ahead of the tick's own
+    assert hil.pending is None and hil.status.bad_frames == 1
+    hil.handle(_setpoint(PROTO.setpoint(1.0, t)))
+    assert hil.pending is not None and hil.status.bad_frames == 1
+    hil.advance()  # tick t + 1 ends without one: a replay of t + 1 - age is no late one
+    hil.handle(_setpoint(PROTO.setpoint(5.0, t + 1 - age)))
+    assert hil.status.late == 0 and hil.status.bad_frames == 2
+
+
 def test_a_controller_always_a_tick_late_trips_the_watchdog(plant, buses) -> None:
     """A late set point does not feed the watchdog: a controller whose every set point comes
     a tick late has the stage off 20 ms (the watchdog) after its last one in time."""

@@ -466,7 +466,7 @@ def test_a_reply_from_the_wrong_node_is_ignored() -> None:
 def test_bus_load_per_profile() -> None:
     loads = {name: make_profile(_cfg(name)).bus_load() for name in PROFILES}
     js = loads["jointsense"]
-    assert js["frames_per_tick"] == pytest.approx(3.0 + 0.1 + 0.01)  # with FeedbackAux
+    assert js["frames_per_tick"] == pytest.approx(3.0 + 0.1 + 0.02)  # with FeedbackAux, Sync
     assert loads["odrive"]["frames_per_tick"] == pytest.approx(3.01)
     assert loads["mit"]["frames_per_tick"] == pytest.approx(2.0)
     want = (frame_bits(4) + 2 * frame_bits(8)) * 1000 + frame_bits(8) * 10

@@ -1,5 +1,5 @@
 """The jointsense drive protocol (``dbc/jointsense.dbc``): E2E-protected set points at 1 kHz,
-feedback with the drive's tick, a 20 ms command watchdog in the drive."""
+feedback with the drive's tick and its freshness, a 20 ms command watchdog in the drive."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import can
 
 from drive.errors import ProtocolError
 from drive.profiles.base import Cyclic, DriveProfile, message
-from drive.protocol import COUNTER_MASK, NodeProtocol
+from drive.protocol import COUNTER_MASK, FRESH_MASK, FRESH_MESSAGES, NodeProtocol
 from firmware_py.config import ControllerConfig
 
 REQUESTS = {"none": 0, "enable": 1, "disable": 2, "clear_fault": 3}
@@ -21,26 +21,36 @@ FAULT_BITS = ("command watchdog", "bad checksum", "over-current", "over-temperat
 class E2EReceiver:
     """The receiving end of one counter + CRC stream: only the next counter is taken.
 
-    A repeated counter is a duplicate (same bytes) or a conflict (other bytes: a forged or
-    babbling frame); a counter up to 8 behind is a replay or a reordered frame; a counter 2 to
-    8 ahead is taken and ``gap`` says how many frames were lost."""
+    ``last`` is the count of the last frame taken (None: none yet), unwrapped from the 4-bit
+    counter; a stream of ``FRESH_MESSAGES`` starts from the drive's Sync, and its count is the
+    freshness the frame's CRC is checked against (``count``). A repeated counter is a
+    duplicate (same bytes) or a conflict (other bytes: a forged or babbling frame); a counter
+    up to 8 behind is a replay or a reordered frame; a counter 2 to 8 ahead is taken and
+    ``gap`` says how many frames were lost."""
 
     def __init__(self) -> None:
-        self.last = -1
+        self.last: int | None = None
         self.last_data = b""
         self.gap = 0
 
+    def count(self, counter: int) -> int:
+        """The count a frame with ``counter`` stands for: 0 to 8 ahead of the last one, or
+        1 to 7 behind it."""
+        assert self.last is not None
+        step = (counter - self.last) & COUNTER_MASK
+        return self.last + step - (16 if step > 8 else 0)
+
     def check(self, counter: int, data: bytes) -> str:
-        if self.last >= 0:
-            step = (counter - self.last) & COUNTER_MASK
-            if step == 0:
-                return "duplicate" if data == self.last_data else "conflict"
-            if step > 8:
-                return "stale (replayed or reordered)"
-            self.gap = step - 1
+        if self.last is None:
+            count, self.gap = counter, 0
         else:
-            self.gap = 0
-        self.last, self.last_data = counter, data
+            count = self.count(counter)
+            if count == self.last:
+                return "duplicate" if data == self.last_data else "conflict"
+            if count < self.last:
+                return "stale (replayed or reordered)"
+            self.gap = count - self.last - 1
+        self.last, self.last_data = count, data
         return "ok"
 
 
@@ -56,8 +66,9 @@ class JointsenseProfile(DriveProfile):
         self.proto = NodeProtocol(self.node_id)
         ids = self.proto.ids
         self.id_fb, self.id_aux, self.id_hb = ids["Feedback"], ids["FeedbackAux"], ids["Heartbeat"]
-        self.id_sensor = ids["SensorTorque"]
-        self._rx = frozenset((self.id_fb, self.id_aux, self.id_hb, self.id_sensor))
+        self.id_sensor, self.id_sync = ids["SensorTorque"], ids["Sync"]
+        self._rx = frozenset((self.id_fb, self.id_aux, self.id_hb, self.id_sensor,
+                              self.id_sync))
         self._tx = frozenset((ids["DriveControl"], ids["Setpoint"], ids["Telemetry"]))
         self._fb_counter = -1
         self._aux_counter = -2
@@ -67,7 +78,9 @@ class JointsenseProfile(DriveProfile):
         self.max_rejected = cfg.loop.e2e_max_rejected
         self._streams = {n: E2EReceiver() for n in ("Feedback", "FeedbackAux", "Heartbeat",
                                                      "SensorTorque")}
-        self._row = dict.fromkeys(self._streams, 0)
+        self._row = dict.fromkeys((*self._streams, "Sync"), 0)
+        self._answers = -1  # freshness of the last complete feedback (set points answer it)
+        self.before_sync = 0  # 1 kHz frames before the drive's first Sync: not checkable yet
         self.rejections: dict[str, int] = {}
         self.drive_rejections = 0  # feedbacks in which the drive said it refused a command
         self._refused_row = 0
@@ -76,6 +89,8 @@ class JointsenseProfile(DriveProfile):
         self._missed_last = (-1, 0)  # the last heartbeat's MissedCommands and Counter
 
     def waiting_for(self) -> str:
+        if self._streams["Feedback"].last is None and self.before_sync:
+            return "no Sync frame: Feedback without the drive's freshness"
         if self._fb_counter < 0:
             return "no Feedback frame"
         if self._fb_counter == self._done:
@@ -107,13 +122,23 @@ class JointsenseProfile(DriveProfile):
         return count if in_a_row and rise > 0x80 else rise
 
     def _e2e(self, name: str, data: bytes | bytearray) -> dict | None:
-        """The signals of an E2E-protected frame, or None when it is refused (and counted)."""
-        if not self.proto.verify(name, data):
-            self._reject(name, "length or checksum")
+        """The signals of an E2E-protected frame, or None when it is refused (and counted).
+        A 1 kHz frame is checked against the freshness its counter stands for: a replay
+        from another tick fails the CRC whatever its counter."""
+        stream, fresh = self._streams[name], None
+        if name in FRESH_MESSAGES:
+            counter = self.proto.counter(name, data)
+            if stream.last is None and counter is not None:
+                self.before_sync += 1
+                return None
+            fresh = None if counter is None else stream.count(counter)
+        if (fresh is None and name in FRESH_MESSAGES) or not self.proto.verify(name, data, fresh):
+            self._reject(name, "length or checksum" if fresh is None else
+                         "checksum for its tick's freshness (corrupt, or from another tick)")
             self._in_row(name)
             return None
         sig = self.proto.decode(name, data)
-        verdict = self._streams[name].check(int(sig["Counter"]), bytes(data))
+        verdict = stream.check(int(sig["Counter"]), bytes(data))
         if verdict == "conflict":
             self.fault_reason = (f"{name} of tick {int(sig['Counter'])} came twice with "
                                  "different content (a forged or babbling frame)")
@@ -167,6 +192,9 @@ class JointsenseProfile(DriveProfile):
                 return False
             self.fb.sensor_torque = float(sig["Torque"])
             self._sensor_counter = int(sig["Counter"])
+        elif fid == self.id_sync:
+            self._sync(msg.data)
+            return False
         elif fid == self.id_hb:
             sig = self._e2e("Heartbeat", msg.data)
             if sig is None:
@@ -188,12 +216,35 @@ class JointsenseProfile(DriveProfile):
                     and (not self.use_sensor or self._sensor_counter == counter))
         if complete and self._done != counter:
             self._done = counter
-            # an 8-bit tick for the loop, unwrapped from the 4-bit counter (same value mod 16)
-            gap = self._streams["Feedback"].gap
-            self.tick = counter if self.tick < 0 else (self.tick + 1 + gap) & 0xFF
+            answers = self._streams["Feedback"].last
+            assert answers is not None  # this tick's Feedback was taken
+            # an 8-bit tick for the loop: the counter, then on by the drive ticks since the
+            # last complete feedback (a tick whose FeedbackAux was refused never completed)
+            self.tick = counter if self.tick < 0 else (self.tick + answers - self._answers) & 0xFF
             self.fb.tick = self.tick
+            self._answers = answers
             return True
         return False
+
+    def _sync(self, data: bytes | bytearray) -> None:
+        """The drive's freshness, of the 1 kHz frames that follow: it starts those streams,
+        and must agree with them after (a stale or replayed Sync is refused)."""
+        if not self.proto.verify("Sync", data):
+            self._reject("Sync", "length or checksum")
+            self._in_row("Sync")
+            return
+        fresh = int(self.proto.decode("Sync", data)["Freshness"])
+        streams = [self._streams[n] for n in ("Feedback", "FeedbackAux", "SensorTorque")]
+        last = streams[0].last
+        if last is None:
+            for st in streams:
+                st.last = fresh - 1
+        elif not 0 <= (fresh - last) & FRESH_MASK <= 8:
+            self._reject("Sync", "disagrees with the feedback's freshness (stale or replayed, "
+                                 "or the drive restarted)")
+            self._in_row("Sync")
+            return
+        self._row["Sync"] = 0
 
     def _control(self, request: str) -> list[can.Message]:
         """One DriveControl frame; this session's first (but a stop) follows a ``none``, from
@@ -226,7 +277,9 @@ class JointsenseProfile(DriveProfile):
     def command(self, iq_ref: float) -> list[can.Message]:
         if not math.isfinite(iq_ref):
             raise ProtocolError("jointsense: non-finite current set point")
-        return [message(self.proto.ids["Setpoint"], self.proto.setpoint(iq_ref, self.fb.tick))]
+        if self._answers < 0:
+            raise ProtocolError("jointsense: a set point before any complete feedback")
+        return [message(self.proto.ids["Setpoint"], self.proto.setpoint(iq_ref, self._answers))]
 
     def speed_range(self) -> float:
         lo, hi = self.proto.signal_range("Feedback", "MotorSpeed")
@@ -258,7 +311,8 @@ class JointsenseProfile(DriveProfile):
             rows.append(Cyclic("SensorTorque", db.message("SensorTorque").length, 1.0))
         rows += [Cyclic("Telemetry", db.message("Telemetry").length,
                         1.0 / self.cfg.loop.telemetry_every),
-                 Cyclic("Heartbeat", db.message("Heartbeat").length, hz=10.0)]
+                 Cyclic("Heartbeat", db.message("Heartbeat").length, hz=10.0),
+                 Cyclic("Sync", db.message("Sync").length, hz=10.0)]
         return tuple(rows)
 
 

@@ -1,5 +1,5 @@
 """The jointsense drive (``dbc/jointsense.dbc``): E2E-checked set points, feedback every tick,
-a heartbeat every 100 ticks, and a latching command watchdog."""
+a heartbeat and a freshness sync every 100 ticks, and a latching command watchdog."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 
 import can
 
-from drive.protocol import COUNTER_MASK, NodeProtocol
+from drive.protocol import COUNTER_MASK, FRESH_MASK, NodeProtocol
 from hil.drives.base import Emulation
 from hil.server import ENABLED, FAULT, FAULT_CHECKSUM, FAULT_COUNTER, FAULT_RANGE
 
@@ -24,7 +24,8 @@ class JointsenseDrive(Emulation):
         self._id_ctrl, self._id_sp = ids["DriveControl"], ids["Setpoint"]
         self._id_fb, self._id_aux, self._id_hb = ids["Feedback"], ids["FeedbackAux"], ids[
             "Heartbeat"]
-        self._id_sensor = ids["SensorTorque"]
+        self._id_sensor, self._id_sync = ids["SensorTorque"], ids["Sync"]
+        self._sync_due = True  # a Sync leads every tick's frames until a set point is taken
         self._ctl_counter = -1  # the last DriveControl counter taken
         self._ctl_tick = -1  # the tick it was taken in
         self.tick0 = 0  # the tick the drive (re)started at: its counters count from there
@@ -32,10 +33,15 @@ class JointsenseDrive(Emulation):
         self._missed0 = 0  # status.missed when the host's session began (MissedCommands' zero)
         self._late_tick = -1  # the last tick whose set point came after it had ended
 
-    def _send(self, fid: int, name: str, signals: dict) -> None:
+    @property
+    def fresh(self) -> int:
+        """This tick's freshness: the ticks since the drive (re)started."""
+        return self.hil.tick - self.tick0
+
+    def _send(self, fid: int, name: str, signals: dict, fresh: int | None = None) -> None:
         signals["Checksum"] = 0
-        self.hil.send(fid, self.proto.seal(name, self.proto.encode_saturated(name, signals)),
-                      feedback=name != "Heartbeat")
+        self.hil.send(fid, self.proto.seal(name, self.proto.encode_saturated(name, signals),
+                                           fresh), feedback=fresh is not None)
 
     def fault_ids(self) -> dict:
         return {"feedback": [self._id_fb, self._id_aux, self._id_sensor], "setpoint": self._id_sp,
@@ -45,36 +51,42 @@ class JointsenseDrive(Emulation):
         """Feedback + FeedbackAux for ``tick``, sealed, with the link 2 deg off."""
         s, enc = self.hil.sensors, self.proto.encode_saturated
         shift = math.radians(2.0)
-        counter = (tick - self.tick0) & COUNTER_MASK
+        fresh = tick - self.tick0
+        counter = fresh & COUNTER_MASK
         fb = enc("Feedback", {"MotorAngle": s.motor_angle + shift * self.hil.plant.ratio,
                               "MotorSpeed": s.motor_speed, "Iq": s.iq, "Fault": 0,
                               "Rejected": 0, "Counter": counter, "Checksum": 0})
         aux = enc("FeedbackAux", {"LoadAngle": s.load_angle + shift,
                                   "PhaseCurrent": s.phase_current, "Counter": counter,
                                   "Checksum": 0})
-        return [(self._id_fb, self.proto.seal("Feedback", fb)),
-                (self._id_aux, self.proto.seal("FeedbackAux", aux))]
+        return [(self._id_fb, self.proto.seal("Feedback", fb, fresh)),
+                (self._id_aux, self.proto.seal("FeedbackAux", aux, fresh))]
 
     def reset(self) -> None:
         self.tick0 = self.hil.tick
+        self._sync_due = True
         self._ctl_counter = -1
         self.hil.status.heartbeat = 0
 
     def publish(self) -> bool:
         hil = self.hil
         s, st = hil.sensors, hil.status
-        counter = (hil.tick - self.tick0) & COUNTER_MASK
+        fresh = self.fresh
+        counter = fresh & COUNTER_MASK
+        if self._sync_due or hil.tick % 100 == 0:  # ahead of the frames it is the freshness of
+            self._send(self._id_sync, "Sync", {"Freshness": fresh & FRESH_MASK})
         self._send(self._id_fb, "Feedback", {
             "MotorAngle": s.motor_angle, "MotorSpeed": s.motor_speed, "Iq": s.iq,
             "Fault": 1 if st.state == FAULT else 0, "Rejected": 1 if self.rejected else 0,
-            "Counter": counter})
+            "Counter": counter}, fresh)
         self.rejected = False
         if hil.params.link.load_encoder:
             self._send(self._id_aux, "FeedbackAux", {
-                "LoadAngle": s.load_angle, "PhaseCurrent": s.phase_current, "Counter": counter})
+                "LoadAngle": s.load_angle, "PhaseCurrent": s.phase_current, "Counter": counter},
+                fresh)
         if hil.params.torque_sensor.present:
             self._send(self._id_sensor, "SensorTorque", {"Torque": s.sensor_torque,
-                                                         "Counter": counter})
+                                                         "Counter": counter}, fresh)
         if hil.tick % 100 == 0:
             st.heartbeat = (st.heartbeat + 1) & COUNTER_MASK
             self._send(self._id_hb, "Heartbeat", {
@@ -96,14 +108,11 @@ class JointsenseDrive(Emulation):
             st.faults |= bits
 
     def _late(self, counter: int) -> bool:
-        """The first set point for the last tick, which ended without one: it came late, as
-        a held-up controller's or bus's would, and is not a replay (that tick had none)."""
+        """A set point for the last tick, which ended without one: the first may have come
+        late, as a held-up controller's or bus's would (that tick had none, so it is no replay)."""
         hil, last = self.hil, self.hil.tick - 1
-        if (last < self.tick0 or counter != (last - self.tick0) & COUNTER_MASK
-                or hil.last_command_tick == last or self._late_tick == last):
-            return False
-        self._late_tick = last
-        return True
+        return (last >= self.tick0 and counter == (self.fresh - 1) & COUNTER_MASK
+                and hil.last_command_tick != last and self._late_tick != last)
 
     def _new_host(self) -> bool:
         """A ``none`` request outside the counter window opens a new host's session when the
@@ -126,6 +135,7 @@ class JointsenseDrive(Emulation):
             counter, req = int(sig["Counter"]), int(sig["Request"])
             if self._ctl_counter < 0:
                 self._missed0 = st.missed  # the first host's session
+                self._sync_due = True
             elif not 1 <= ((counter - self._ctl_counter) & COUNTER_MASK) <= 3:
                 if req == REQ_DISABLE:  # a stop is never refused (another host's estop)
                     hil.disable()
@@ -134,6 +144,7 @@ class JointsenseDrive(Emulation):
                     self._refuse(FAULT_COUNTER, control=True)  # a replayed or stale frame
                     return
                 self._missed0 = st.missed  # a new host's session counts from zero
+                self._sync_due = True
             self._ctl_counter, self._ctl_tick = counter, hil.tick
             # a lockstep HIL starts on the session's first request, not on its opening none
             st.started = st.started or req != REQ_NONE
@@ -146,17 +157,24 @@ class JointsenseDrive(Emulation):
             elif req == REQ_CLEAR:
                 hil.clear()
         elif fid == self._id_sp:
-            checked = self.proto.check_setpoint(msg.data)
-            if checked is None:
+            counter = self.proto.counter("Setpoint", msg.data)
+            if counter is None:
                 self._refuse(FAULT_CHECKSUM)
                 return
-            iq, counter = checked
-            if counter != ((hil.tick - self.tick0) & COUNTER_MASK):
-                if self._late(counter):
-                    st.late += 1  # dropped: its tick is latched and counted missed
-                    return
+            late = counter != self.fresh & COUNTER_MASK
+            if late and not self._late(counter):
                 self._refuse(FAULT_COUNTER)  # a stale, replayed or early set point
                 return
+            # the CRC covers the tick's whole freshness: a replay from another tick fails it
+            iq = self.proto.check_setpoint(msg.data, self.fresh - late)
+            if iq is None:
+                self._refuse(FAULT_CHECKSUM)
+                return
+            if late:
+                self._late_tick = hil.tick - 1
+                st.late += 1  # dropped: its tick is latched and counted missed
+                return
+            self._sync_due = False
             if abs(iq) > hil.params.motor.current_limit:
                 self._refuse()
                 hil.fault(FAULT_RANGE)  # refused and latched, never clamped into use

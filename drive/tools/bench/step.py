@@ -104,8 +104,8 @@ def codec_cost(repeats: int = 5, n: int = 5000) -> dict[str, float]:
     fb = proto.message("Feedback")
     data = proto.seal("Feedback", proto.encode("Feedback", {
         "MotorAngle": 1.0, "MotorSpeed": 2.0, "Iq": 0.5, "Fault": 0, "Rejected": 0,
-        "Counter": 3, "Checksum": 0}, strict=True))
-    enc, _ = _per_tick_us(lambda: [proto.setpoint(0.5, k & 0xFF) for k in range(n)], n, repeats)
+        "Counter": 3, "Checksum": 0}, strict=True), 3)
+    enc, _ = _per_tick_us(lambda: [proto.setpoint(0.5, k) for k in range(n)], n, repeats)
     dec, _ = _per_tick_us(lambda: [fb.decode(data, decode_choices=False) for _ in range(n)], n,
                           repeats)
     return {"setpoint_encode_us": enc, "feedback_decode_us": dec}
