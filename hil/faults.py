@@ -111,7 +111,7 @@ class Injector:
         self._swap: list[tuple[int, bytes]] = []
         self._stuck: dict[str, float] = {}
         self.tampered: set[int] = set()  # ticks whose feedback went out altered, late or forged
-        self.pristine: dict[int, bytes] = {}  # tick -> the Feedback frame as the drive made it
+        self.pristine: dict[tuple[int, int], bytes] = {}  # (tick, id) -> the frame as made
         self.forged_applied = 0  # third-party set points the drive took
         self.first_tick: int | None = None  # tick of the first injected act
         self.killed = ""  # "hil" or "controller" once a kill has happened
@@ -139,7 +139,7 @@ class Injector:
         """What actually goes on the bus for one frame the drive sends."""
         tick = hil.tick
         if feedback:
-            self.pristine.setdefault(tick, data)
+            self.pristine.setdefault((tick, fid), data)
             self._history.append((tick, fid, data))
         out: list[tuple[int, bytes]] = []
         while self._held and self._held[0][0] <= tick:

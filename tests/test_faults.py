@@ -316,6 +316,17 @@ def test_short_fault_matrix_passes() -> None:
     assert by_type["kill_controller"]["safe_state_s"] <= 0.020  # the drive's 20 ms watchdog
 
 
+def test_the_matrix_counts_old_feedback_the_step_took(monkeypatch) -> None:
+    """``acted_on`` compares each step's input with the frame the drive sent for that tick:
+    with the E2E check taken out, the 12-tick replay at rest is taken and counted."""
+    spec = next(s for k, s in bench_faults.CASES if k == "replay" and "value=12" in s)
+    assert bench_faults._passes(bench_faults.run_case("replay", spec))
+    monkeypatch.setattr(NodeProtocol, "verify",
+                        lambda self, name, data, fresh=None: len(data) == self._frames[name][0])
+    rec = bench_faults.run_case("replay", spec)
+    assert rec["acted_on"] > 0 and not bench_faults._passes(rec)
+
+
 def test_a_faulted_demo_exits_non_zero_with_its_report(tmp_path, capsys) -> None:
     plant = tmp_path / "plant.toml"
     plant.write_text('faults = [{kind = "jump", start_s = 0.3, value = 0.5}]\n')

@@ -43,6 +43,7 @@ CASES: tuple[tuple[str, str], ...] = (
     ("duplicate", "duplicate@0.3:0.2"),
     ("reorder", "reorder@0.3:0.01"),
     ("replay", "replay@0.3:0.2,value=5"),
+    ("replay", "replay@0.02:0.05,value=12"),  # at rest: no plausibility check sees it
     ("corrupt", "corrupt@0.3:0.2,rate=0.2"),
     ("dlc", "dlc@0.3:0.1"),
     ("forge", "forge@0.3"),
@@ -142,7 +143,10 @@ def _run_watched(plant: PlantParams, cfg: ControllerConfig, sc: Scenario, out: P
         for fid, fields in ((fb_id, (("MotorAngle", fb.motor_angle), ("Iq", fb.iq))),
                             (aux_id, (("LoadAngle", fb.load_angle),))):
             raw = hil.injector.pristine.get((self.k, fid))
-            if raw is None:
+            if raw is None:  # the drive sent no such frame for this tick: the input is not its
+                if fid == fb_id or hil.params.link.load_encoder:
+                    state["acted"] += 1
+                    return
                 continue
             true = proto.decode("Feedback" if fid == fb_id else "FeedbackAux", raw)
             if any(abs(float(true[n]) - v) > 1e-9 for n, v in fields):
