@@ -4,9 +4,9 @@ An ``Injection`` names a fault type, when it starts and how long it lasts; ``joi
 --inject TYPE@START[:DURATION][,value=V][,rate=R][,node=N]`` and the plant's ``[[faults]]``
 tables give them (``node``: only that drive of a multi-node HIL). ``Injector`` applies them
 to the frames the HIL sends, the frames it receives, its sensors and its drive state, and
-keeps the truth of what it did (which feedback it tampered with, which third-party commands
-reached the drive), so that a benchmark can count what was acted on. Every decision comes
-from the tick and a seeded generator: a run is repeatable.
+keeps the truth of what it did (every feedback frame as the drive made it, and the
+third-party set points the drive took), so that a benchmark can count what was acted on.
+Every decision comes from the tick and a seeded generator: a run is repeatable.
 """
 
 from __future__ import annotations
@@ -110,10 +110,8 @@ class Injector:
         self._history: deque[tuple[int, int, bytes]] = deque(maxlen=64)  # (tick, id, data)
         self._swap: list[tuple[int, bytes]] = []
         self._stuck: dict[str, float] = {}
-        self.tampered: set[int] = set()  # ticks whose feedback went out altered, late or forged
         self.pristine: dict[tuple[int, int], bytes] = {}  # (tick, id) -> the frame as made
         self.forged_applied = 0  # third-party set points the drive took
-        self.first_tick: int | None = None  # tick of the first injected act
         self.killed = ""  # "hil" or "controller" once a kill has happened
 
     def active(self, kind: str, tick: int) -> Injection | None:
@@ -125,10 +123,6 @@ class Injector:
             if t0 <= tick < t1:
                 return f
         return None
-
-    def _mark(self, tick: int) -> None:
-        if self.first_tick is None:
-            self.first_tick = tick
 
     def _hit(self, f: Injection) -> bool:
         return f.rate >= 1.0 or self.rng.random() < f.rate
@@ -147,34 +141,23 @@ class Injector:
             out.append((hid, hdata))
         if self.killed == "hil" or (f := self.active("kill_hil", tick)):
             self.killed = "hil"
-            self._mark(tick)
             return []
         if not feedback:
             return [*out, (fid, data)]
         if (f := self.active("burst", tick)) or ((f := self.active("drop", tick))
                                                   and self._hit(f)):
-            self._mark(tick)
-            self.tampered.add(tick)
             return out
         if (f := self.active("delay", tick)) and self._hit(f):
-            self._mark(tick)
-            self.tampered.add(tick)
             self._held.append((tick + round(f.size), fid, data))
             return out
         if (f := self.active("corrupt", tick)) and self._hit(f):
-            self._mark(tick)
-            self.tampered.add(tick)
             bad = bytearray(data)
             bit = self.rng.randrange(8 * len(bad))
             bad[bit // 8] ^= 1 << (bit % 8)
             return [*out, (fid, bytes(bad))]
         if (f := self.active("dlc", tick)) and self._hit(f):
-            self._mark(tick)
-            self.tampered.add(tick)
             return [*out, (fid, data[:self.rng.randrange(len(data))])]
         if (f := self.active("reorder", tick)) and self._hit(f):
-            self._mark(tick)
-            self.tampered.add(tick)
             self._swap.append((fid, data))
             return out  # sent after the next tick's frame
         out.append((fid, data))
@@ -182,12 +165,10 @@ class Injector:
             out.extend(self._swap)
             self._swap.clear()
         if (f := self.active("duplicate", tick)) and self._hit(f):
-            self._mark(tick)
             out.append((fid, data))
         if (f := self.active("replay", tick)) and self._hit(f):
             old = [h for h in self._history if h[0] == tick - round(f.size) and h[1] == fid]
             if old:
-                self._mark(tick)
                 out.append((fid, old[0][2]))
         return out
 
@@ -204,15 +185,12 @@ class Injector:
             frames += [message(0x000, bytes(8)) for _ in range(round(f.size))]
         if (f := self.active("forge", tick)) and self._hit(f):
             frames += [message(fid, data) for fid, data in forge(tick)]
-            self.tampered.add(tick)
         to_drive: list[can.Message] = []
         if (f := self.active("setpoint_forge", tick)) and self._hit(f):
             to_drive += [message(ids["setpoint"], data) for data in forge_setpoint(hil, f.size)]
         if (f := self.active("control_garbage", tick)) and self._hit(f):
             to_drive.append(message(ids["control"], bytes(self.rng.randrange(256)
                                                        for _ in range(2))))
-        if frames or to_drive:
-            self._mark(tick)
         for msg in frames + to_drive:
             hil.bus.send(msg)
         for msg in to_drive:
@@ -226,19 +204,15 @@ class Injector:
         tick = hil.tick
         for kind, attr in (("stuck_motor", "motor_angle"), ("stuck_load", "load_angle")):
             if self.active(kind, tick):
-                self._mark(tick)
                 self._stuck.setdefault(kind, getattr(s, attr))
                 setattr(s, attr, self._stuck[kind])
                 if kind == "stuck_motor":
                     s.motor_speed = 0.0
         if f := self.active("jump", tick):
-            self._mark(tick)
             s.motor_angle += f.size
         if f := self.active("current_saturation", tick):
-            self._mark(tick)
             s.iq = max(-f.size, min(f.size, s.iq))
         if f := self.active("current_offset", tick):
-            self._mark(tick)
             s.iq += f.size
 
     def drive(self, hil: HilDrive) -> bool:
@@ -248,13 +222,10 @@ class Injector:
         from hil.server import FAULT_OVERCURRENT
 
         if self.active("drive_fault", tick):
-            self._mark(tick)
             hil.fault(FAULT_OVERCURRENT)  # the drive's own fault
         if self.active("drive_reset", tick):
-            self._mark(tick)
             hil.reset()
         if self.killed == "controller" or self.active("kill_controller", tick):
-            self._mark(tick)
             self.killed = "controller"
             return False
         return True

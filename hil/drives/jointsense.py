@@ -108,8 +108,9 @@ class JointsenseDrive(Emulation):
             st.faults |= bits
 
     def _late(self, counter: int) -> bool:
-        """A set point for the last tick, which ended without one: the first may have come
-        late, as a held-up controller's or bus's would (that tick had none, so it is no replay)."""
+        """A set point with ``counter`` may be the last tick's, late as a held-up
+        controller's or bus's would be: that tick ended without one and none came late for
+        it, so it is no replay. Its CRC decides."""
         hil, last = self.hil, self.hil.tick - 1
         return (last >= self.tick0 and counter == (self.fresh - 1) & COUNTER_MASK
                 and hil.last_command_tick != last and self._late_tick != last)

@@ -1,10 +1,11 @@
 """``jointsense bench faults``: every injected fault type against the demo scenario.
 
 In-process cases run the lockstep demo with one ``hil.faults`` injection starting at
-``START_S`` (mid-move, so that sensor faults have motion to contradict) and read the truth the
-injector kept: which feedback it tampered with and which stranger's commands reached the
-drive. Cross-process cases (a killed HIL, a killed controller, a flood and a foreign datagram
-on the bus) run the two processes in real time in a network namespace made for them.
+``START_S`` (mid-move, so that sensor faults have motion to contradict; the 12-tick replay
+at rest) and read the truth the injector kept: every feedback frame as the drive made it and
+which stranger's commands reached the drive. Cross-process cases (a killed HIL, a killed
+controller, a flood and a foreign datagram on the bus) run the two processes in real time in
+a network namespace made for them.
 
 Per case: detected (a fault, or a refused/lost/foreign frame counted), detection time,
 ``acted_on`` (tampered feedback samples the step used plus stranger's set points the drive
