@@ -111,13 +111,14 @@ class NodeProtocol:
         return {v: k for k, v in self.ids.items()}
 
     @functools.cached_property
-    def _frames(self) -> dict[str, tuple[int, int, Codec]]:
-        """Per message: its length, the CRC register after its ID bytes, its codec."""
+    def _frames(self) -> dict[str, tuple[int, int, Codec, tuple[int, int] | None]]:
+        """Per message: its length, the CRC register after its ID bytes, its codec, and
+        (byte, shift) of its Counter (None: it has none)."""
         out = {}
         for msg in database().messages:
             fid = self.ids[msg.name]
             out[msg.name] = (msg.length, crc8_register(bytes((fid & 0xFF, fid >> 8))),
-                             codec(msg))
+                             codec(msg), _counter_at(msg))
         return out
 
     def encode(self, name: str, signals: dict[str, Any], strict: bool = False) -> bytes:
@@ -190,10 +191,23 @@ class NodeProtocol:
         return float(sig["IqRef"])
 
     def counter(self, name: str, data: bytes | bytearray) -> int | None:
-        """The Counter a frame of ``name`` carries, unchecked; None when its length is wrong."""
-        if len(data) != self._frames[name][0]:
-            return None
-        return int(self.decode(name, data)["Counter"])
+        """The Counter a frame of ``name`` carries, unchecked (read from its byte, not
+        decoded: the hot path checks the CRC first); None when its length is wrong."""
+        length, _, _, at = self._frames[name]
+        if at is None:
+            raise ProtocolError(f"{name} has no Counter")
+        return data[at[0]] >> at[1] & COUNTER_MASK if len(data) == length else None
+
+
+def _counter_at(msg: Message) -> tuple[int, int] | None:
+    """(byte, shift) of ``msg``'s 4-bit little-endian Counter, which sits within one byte;
+    None when it has none."""
+    if "Counter" not in [s.name for s in msg.signals]:
+        return None
+    sig = msg.get_signal_by_name("Counter")
+    if sig.length != 4 or sig.byte_order != "little_endian" or sig.start % 8 > 4:
+        raise ProtocolError(f"{msg.name}: its Counter is not 4 bits within one byte")
+    return sig.start // 8, sig.start % 8
 
 
 @functools.cache

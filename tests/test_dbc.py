@@ -80,6 +80,17 @@ def test_setpoint_end_to_end_protection_rejects_corruption() -> None:
     assert NodeProtocol(2).check_setpoint(proto.setpoint(1.5, 10), 10) is None
 
 
+@pytest.mark.parametrize("name", [n for n in E2E_MESSAGES if n != "Sync"])
+def test_the_counter_read_from_its_byte_is_the_decoded_one(name) -> None:
+    proto, rng = NodeProtocol(1), random.Random(3)
+    length = proto.message(name).length
+    for _ in range(500):
+        data = bytes(rng.randrange(256) for _ in range(length))
+        assert proto.counter(name, data) == int(proto.decode(name, data)["Counter"])
+    assert proto.counter(name, bytes(length - 1)) is None
+    assert proto.counter(name, bytes(length + 1)) is None
+
+
 @pytest.mark.parametrize("name", sorted(FRESH_MESSAGES))
 def test_a_frame_from_another_tick_with_the_same_counter_never_checks(name) -> None:
     """The 1 kHz frames' CRC covers the tick's 32-bit freshness: a replay 16 k ticks old has
