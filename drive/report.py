@@ -51,7 +51,7 @@ def summarise(loop: ControlLoop, scenario: Any, wall_s: float, missed: int,
         "watchdog_trips": watchdog_trips,
         "rejected": {"frames": sum(p.rejected for p in profs),
                      "by_reason": _sum_dicts(getattr(p, "rejections", {}) for p in profs),
-                     "before_sync": sum(getattr(p, "before_sync", 0) for p in profs),
+                     "before_sync": sum(p.before_sync for p in profs),
                      "undecodable": stats.undecodable, "foreign_ids": stats.foreign,
                      "drive_refused_commands": sum(getattr(p, "drive_rejections", 0)
                                                    for p in profs)},

@@ -123,6 +123,28 @@ def test_a_drive_that_never_answers_is_named_within_the_timeout(capsys) -> None:
     assert "odrive node 7 sent no state report within 0.5 s after enable" in err
 
 
+def test_monitor_counts_jointsense_feedback_it_cannot_check_without_a_sync(tmp_path,
+                                                                           capsys) -> None:
+    """A jointsense log read from its start has the drive's Sync; one without it (cut after
+    the Sync, or from before it) has feedback whose CRC covers a tick count the reader does
+    not know: counted, said, never read as the drive's state."""
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    log = tmp_path / "bus.log"
+    capsys.readouterr()
+    assert main(["drive", "monitor", "--log", str(log), "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)["nodes"][0]
+    assert row["before_sync"] == 0 and row["rejected"] == 0 and row["motor_angle_rad"] != 0.0
+    lines = log.read_text().splitlines(True)
+    log.write_text("".join(f for f in lines if " 027#" not in f))
+    assert main(["drive", "monitor", "--log", str(log), "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)["nodes"][0]
+    found = next(i for i, f in enumerate(lines) if " 020#" in f)  # by its first heartbeat
+    feedback = sum(" 023#" in f or " 024#" in f for f in lines[found:])
+    assert row["before_sync"] == feedback > 5000 and row["motor_angle_rad"] == 0.0
+    assert main(["drive", "monitor", "--log", str(log)]) == 0
+    assert f"{feedback} feedback frame(s) before the drive's first Sync" in capsys.readouterr().out
+
+
 def test_monitor_decodes_a_bus_log(tmp_path, capsys) -> None:
     assert main(["demo", "--drive", "odrive", "--out", str(tmp_path)]) == 0
     capsys.readouterr()

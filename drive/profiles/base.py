@@ -81,6 +81,7 @@ class DriveProfile(abc.ABC):
         self.status = DriveState()
         self.tick = -1  # tick of the last complete feedback
         self.rejected = 0  # frames on our IDs that could not be decoded
+        self.before_sync = 0  # frames that cannot be checked yet (jointsense: no Sync yet)
         self.check_rates = True  # judge cyclic rates on the wall clock (not in lockstep)
         self.fault_reason = ""  # a protocol-level fault the loop must act on
 

@@ -80,7 +80,6 @@ class JointsenseProfile(DriveProfile):
                                                      "SensorTorque")}
         self._row = dict.fromkeys((*self._streams, "Sync"), 0)
         self._answers = -1  # freshness of the last complete feedback (set points answer it)
-        self.before_sync = 0  # 1 kHz frames before the drive's first Sync: not checkable yet
         self.rejections: dict[str, int] = {}
         self.drive_rejections = 0  # feedbacks in which the drive said it refused a command
         self._refused_row = 0
