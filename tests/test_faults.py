@@ -122,6 +122,21 @@ def test_host_frames_before_the_drives_sync_are_counted_not_taken(plant) -> None
     assert host.tick == 50 % 16 + 9  # the first complete tick is its counter
 
 
+def test_a_forged_sync_before_the_drives_own_stops_the_host_and_nothing_is_taken(plant) -> None:
+    """A stranger's Sync with another count, ahead of the drive's first: every frame after
+    fails its CRC, the drive's own Sync disagrees, and three refused frames are a fault."""
+    data = PROTO.encode("Sync", {"Freshness": 1000, "Checksum": 0})
+    forged = _frame(PROTO.ids["Sync"], PROTO.seal("Sync", data))
+
+    def forge_first(t, frames, history):
+        return [forged, *frames] if t == 0 else frames
+
+    host = _drive_and_host(plant, 5, forge_first)
+    assert host.tick == -1 and host.fault_reason.startswith("3 ")
+    assert host.rejections["Sync: disagrees with the feedback's freshness (stale or replayed, "
+                           "or the drive restarted)"] >= 1
+
+
 @contextlib.contextmanager
 def _hil_end() -> Iterator[can.BusABC]:
     """The HIL's end of a fresh in-process bus pair, both ends shut down after."""
