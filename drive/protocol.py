@@ -23,8 +23,9 @@ DBC_NODE = 1
 TRUTH_MESSAGES = ("HilTruth", "HilTruthState")
 E2E_MESSAGES = ("Heartbeat", "DriveControl", "Setpoint", "Feedback", "FeedbackAux",
                 "SensorTorque", "Sync")
-# the 1 kHz streams: their CRC also covers the tick's 32-bit freshness, which is not sent
-FRESH_MESSAGES = frozenset(("Setpoint", "Feedback", "FeedbackAux", "SensorTorque"))
+# their CRC also covers the 32-bit freshness of the tick they are sent in, which is not sent
+FRESH_MESSAGES = frozenset(("Setpoint", "Feedback", "FeedbackAux", "SensorTorque",
+                            "Heartbeat"))
 COUNTER_MASK = 0xF  # E2E counters are 4 bits (AUTOSAR E2E profile 1 layout)
 FRESH_MASK = 0xFFFFFFFF
 

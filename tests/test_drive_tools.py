@@ -123,26 +123,24 @@ def test_a_drive_that_never_answers_is_named_within_the_timeout(capsys) -> None:
     assert "odrive node 7 sent no state report within 0.5 s after enable" in err
 
 
-def test_monitor_counts_jointsense_feedback_it_cannot_check_without_a_sync(tmp_path,
-                                                                           capsys) -> None:
-    """A jointsense log read from its start has the drive's Sync; one without it (cut after
-    the Sync, or from before it) has feedback whose CRC covers a tick count the reader does
-    not know: counted, said, never read as the drive's state."""
+def test_monitor_finds_a_jointsense_drive_by_its_sync(tmp_path, capsys) -> None:
+    """A jointsense drive's frames are checked against the tick count its Sync gives: a log
+    with its Sync frames lists it with its state; one without them lists no drive, and
+    counts every frame as of no known drive, never reading one as the drive's state."""
     assert main(["demo", "--out", str(tmp_path)]) == 0
     log = tmp_path / "bus.log"
     capsys.readouterr()
     assert main(["drive", "monitor", "--log", str(log), "--json"]) == 0
-    row = json.loads(capsys.readouterr().out)["nodes"][0]
-    assert row["before_sync"] == 0 and row["rejected"] == 0 and row["motor_angle_rad"] != 0.0
+    out = json.loads(capsys.readouterr().out)
+    row = out["nodes"][0]
+    assert row["profile"] == "jointsense" and row["rejected"] == 0
+    assert row["state"] == "enabled" and row["motor_angle_rad"] != 0.0  # its last heartbeat
     lines = log.read_text().splitlines(True)
     log.write_text("".join(f for f in lines if " 027#" not in f))
     assert main(["drive", "monitor", "--log", str(log), "--json"]) == 0
-    row = json.loads(capsys.readouterr().out)["nodes"][0]
-    found = next(i for i, f in enumerate(lines) if " 020#" in f)  # by its first heartbeat
-    feedback = sum(" 023#" in f or " 024#" in f for f in lines[found:])
-    assert row["before_sync"] == feedback > 5000 and row["motor_angle_rad"] == 0.0
-    assert main(["drive", "monitor", "--log", str(log)]) == 0
-    assert f"{feedback} feedback frame(s) before the drive's first Sync" in capsys.readouterr().out
+    cut = json.loads(capsys.readouterr().out)
+    assert cut["nodes"] == [] and cut["unknown_frames"] == row["frames"] + out[
+        "unknown_frames"] - sum(" 027#" in f for f in lines)
 
 
 def test_monitor_decodes_a_bus_log(tmp_path, capsys) -> None:
@@ -301,21 +299,18 @@ def test_a_monitor_stopped_by_sigterm_prints_what_it_saw_and_exits_143(monkeypat
 
 def test_a_strangers_heartbeat_shaped_frame_lists_no_drive() -> None:
     """One random 8-byte frame on an ODrive heartbeat ID had been listed as an ODrive node;
-    a jointsense heartbeat must pass its CRC and an ODrive's carry a known axis state."""
+    a jointsense Sync must pass its CRC and an ODrive heartbeat carry a known axis state."""
     from drive.protocol import NodeProtocol
     from drive.tools.inspect import BusView
 
     view = BusView()
     for fid, data in (((46 << 5) | 0x01, bytes([7, 1, 2, 3, 200, 9, 9, 9])),  # state 200
-                      ((3 << 5) | 0x00, bytes(8))):  # jointsense node 3, checksum wrong
+                      ((3 << 5) | 0x07, bytes(5))):  # a jointsense node 3 Sync, checksum wrong
         view.feed(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
     assert view.nodes == {} and view.unknown == 2
     proto = NodeProtocol(3)
-    good = proto.seal("Heartbeat", proto.encode("Heartbeat", {
-        "State": 0, "FaultBits": 0, "BusVoltage": 24.0, "Temperature": 30,
-        "MissedCommands": 0, "Counter": 1, "Checksum": 0}))
-    view.feed(can.Message(arbitration_id=proto.ids["Heartbeat"], data=good,
-                          is_extended_id=False))
+    good = proto.seal("Sync", proto.encode("Sync", {"Freshness": 7, "Checksum": 0}))
+    view.feed(can.Message(arbitration_id=proto.ids["Sync"], data=good, is_extended_id=False))
     for node, state in ((46, 1), (47, 11)):  # idle, and homing (every state the DBC names)
         view.feed(can.Message(arbitration_id=(node << 5) | 0x01,
                               data=bytes([0, 0, 0, 0, state, 0, 0, 0]), is_extended_id=False))

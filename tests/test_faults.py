@@ -118,8 +118,23 @@ def test_host_frames_before_the_drives_sync_are_counted_not_taken(plant) -> None
         return [m for m in frames if t >= 50 or m.arbitration_id != PROTO.ids["Sync"]]
 
     host = _drive_and_host(plant, 60, no_sync_before_50)
-    assert host.before_sync == 2 * 50 and not host.rejected and host.lost == 0
+    assert host.before_sync == 2 * 50 + 1 and not host.rejected and host.lost == 0  # + a heartbeat
     assert host.tick == 50 % 16 + 9  # the first complete tick is its counter
+
+
+def test_a_heartbeat_replayed_ten_reports_late_is_refused(plant) -> None:
+    """Ten heartbeats late, a 4-bit counter looks 6 ahead; the heartbeat's CRC covers the
+    freshness of its tick, so the replay is refused and the state it reports is not taken."""
+    hb = PROTO.ids["Heartbeat"]
+
+    def replay(t, frames, history):
+        if t == 1605:
+            return [*(m for m in history[600] if m.arbitration_id == hb), *frames]
+        return frames
+
+    host = _drive_and_host(plant, 1700, replay)
+    assert host.status.heartbeats == 17 and host.rejected == 1 and not host.fault_reason
+    assert host.status.missed_commands == 0
 
 
 def test_a_forged_sync_before_the_drives_own_stops_the_host_and_nothing_is_taken(plant) -> None:

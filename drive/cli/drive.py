@@ -169,9 +169,6 @@ def run_monitor(args: argparse.Namespace) -> int:
         if view.requests:
             print(f"{view.requests} remote request(s) on 11-bit IDs (each ID's next frame "
                   "read as the answer)")
-        if unsynced := sum(r["before_sync"] for r in view.rows()):
-            print(f"{unsynced} feedback frame(s) before the drive's first Sync, not read "
-                  "(their CRC covers the drive's tick count, which a Sync gives)")
     if stopped == "SIGTERM" or (stopped and not live_view):
         from drive.report import EXIT_CODES
 

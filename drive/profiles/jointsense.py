@@ -125,7 +125,19 @@ class JointsenseProfile(DriveProfile):
         A 1 kHz frame is checked against the freshness its counter stands for: a replay
         from another tick fails the CRC whatever its counter."""
         stream, fresh = self._streams[name], None
-        if name in FRESH_MESSAGES:
+        if name == "Heartbeat":  # of a tick at most 8 after the last Feedback taken
+            last = self._streams["Feedback"].last
+            if last is None:
+                self.before_sync += 1
+                return None
+            fresh = next((f for f in range(last, last + 9) if self.proto.verify(name, data, f)),
+                         None)
+            if fresh is None:
+                self._reject(name, "length, or checksum for a tick's freshness (corrupt, or "
+                             "from another tick)")
+                self._in_row(name)
+                return None
+        elif name in FRESH_MESSAGES:
             counter = self.proto.counter(name, data)
             if stream.last is None and counter is not None:
                 self.before_sync += 1

@@ -38,10 +38,11 @@ class JointsenseDrive(Emulation):
         """This tick's freshness: the ticks since the drive (re)started."""
         return self.hil.tick - self.tick0
 
-    def _send(self, fid: int, name: str, signals: dict, fresh: int | None = None) -> None:
+    def _send(self, fid: int, name: str, signals: dict, fresh: int | None = None,
+              feedback: bool = True) -> None:
         signals["Checksum"] = 0
         self.hil.send(fid, self.proto.seal(name, self.proto.encode_saturated(name, signals),
-                                           fresh), feedback=fresh is not None)
+                                           fresh), feedback=feedback)
 
     def fault_ids(self) -> dict:
         return {"feedback": [self._id_fb, self._id_aux, self._id_sensor], "setpoint": self._id_sp,
@@ -74,7 +75,7 @@ class JointsenseDrive(Emulation):
         fresh = self.fresh
         counter = fresh & COUNTER_MASK
         if self._sync_due or hil.tick % 100 == 0:  # ahead of the frames it is the freshness of
-            self._send(self._id_sync, "Sync", {"Freshness": fresh & FRESH_MASK})
+            self._send(self._id_sync, "Sync", {"Freshness": fresh & FRESH_MASK}, feedback=False)
         self._send(self._id_fb, "Feedback", {
             "MotorAngle": s.motor_angle, "MotorSpeed": s.motor_speed, "Iq": s.iq,
             "Fault": 1 if st.state == FAULT else 0, "Rejected": 1 if self.rejected else 0,
@@ -92,7 +93,8 @@ class JointsenseDrive(Emulation):
             self._send(self._id_hb, "Heartbeat", {
                 "State": st.state, "FaultBits": st.faults,
                 "BusVoltage": hil.params.drive.bus_voltage, "Temperature": 35,
-                "MissedCommands": (st.missed - self._missed0) & 0xFF, "Counter": st.heartbeat})
+                "MissedCommands": (st.missed - self._missed0) & 0xFF, "Counter": st.heartbeat},
+                fresh, feedback=False)
         return True
 
     def _refuse(self, bits: int = 0, control: bool = False) -> None:

@@ -1,8 +1,8 @@
 """What a user does first on a real bus: find the drives, watch them, switch them.
 
 ``BusView`` decodes a stream of frames (a live bus or a ``bus.log``) with the drive profiles'
-own code: nodes are recognised by their heartbeats (jointsense, ODrive), a jointsense drive's
-Sync or, for the MIT profile, by the replies on the host ID. Probing sends nothing that
+own code: nodes are recognised by their heartbeats (ODrive), their Sync (jointsense) or, for
+the MIT profile, by the replies on the host ID. Probing sends nothing that
 could move a joint.
 """
 
@@ -22,7 +22,7 @@ from drive.profiles.odrive import AXIS_STATES, heartbeat_layout
 from drive.protocol import NodeProtocol
 from firmware_py.config import ControllerConfig
 
-JS_HEARTBEAT, JS_TELEMETRY, JS_SYNC, OD_HEARTBEAT, OD_TORQUES = 0x00, 0x05, 0x07, 0x01, 0x1C
+JS_TELEMETRY, JS_SYNC, OD_HEARTBEAT, OD_TORQUES = 0x05, 0x07, 0x01, 0x1C
 TRUTH_BASE = 0x700  # HIL truth frames (drive.protocol.truth_ids)
 
 
@@ -52,8 +52,7 @@ class NodeView:
                 "state": st.state, "errors": st.errors, "error_text": st.error_text,
                 "motor_angle_rad": fb.motor_angle, "motor_speed_rad_s": fb.motor_speed,
                 "iq_a": fb.iq, "torque_estimate_nm": self.torque_estimate,
-                "frames": self.frames, "rates_hz": rates, "rejected": p.rejected,
-                "before_sync": p.before_sync}
+                "frames": self.frames, "rates_hz": rates, "rejected": p.rejected}
 
 
 def _profile(name: str, node: int, base: ControllerConfig, **drive) -> DriveProfile:
@@ -85,11 +84,10 @@ class BusView:
         if msg.is_remote_frame or msg.is_extended_id:
             return None
         found: DriveProfile | None = None
-        # a heartbeat that no drive of the profile sends (a stranger's frame) finds nothing;
-        # a jointsense drive's Sync (ahead of its first feedback) finds it too
-        js = {JS_HEARTBEAT: "Heartbeat", JS_SYNC: "Sync"}.get(cmd)
-        if js and 1 <= node <= 31 and self.only in (None, "jointsense") \
-                and NodeProtocol(node).verify(js, msg.data):
+        # a frame that no drive of the profile sends (a stranger's) finds nothing; a
+        # jointsense drive is found by its Sync (its heartbeat's CRC needs the Sync's count)
+        if cmd == JS_SYNC and 1 <= node <= 31 and self.only in (None, "jointsense") \
+                and NodeProtocol(node).verify("Sync", msg.data):
             found = _profile("jointsense", node, self.cfg)
         elif cmd == OD_HEARTBEAT and dlc == 8 and self.only in (None, "odrive") \
                 and msg.data[4] in AXIS_STATES:
