@@ -203,9 +203,9 @@ class NodeProtocol:
 def _counter_at(msg: Message) -> tuple[int, int] | None:
     """(byte, shift) of ``msg``'s 4-bit little-endian Counter, which sits within one byte;
     None when it has none."""
-    if "Counter" not in [s.name for s in msg.signals]:
+    sig = next((s for s in msg.signals if s.name == "Counter"), None)
+    if sig is None:
         return None
-    sig = msg.get_signal_by_name("Counter")
     if sig.length != 4 or sig.byte_order != "little_endian" or sig.start % 8 > 4:
         raise ProtocolError(f"{msg.name}: its Counter is not 4 bits within one byte")
     return sig.start // 8, sig.start % 8

@@ -9,7 +9,7 @@ import can
 
 from drive.errors import ProtocolError
 from drive.profiles.base import Cyclic, DriveProfile, message
-from drive.protocol import COUNTER_MASK, FRESH_MASK, FRESH_MESSAGES, NodeProtocol
+from drive.protocol import COUNTER_MASK, FRESH_MASK, NodeProtocol
 from firmware_py.config import ControllerConfig
 
 REQUESTS = {"none": 0, "enable": 1, "disable": 2, "clear_fault": 3}
@@ -103,9 +103,14 @@ class JointsenseProfile(DriveProfile):
         return f"Feedback {self._fb_counter} without its FeedbackAux"
 
     def _reject(self, name: str, why: str) -> None:
+        """Count a refused frame of ``name``; ``loop.e2e_max_rejected`` in a row are a fault."""
         self.rejected += 1
         key = f"{name}: {why}"
         self.rejections[key] = self.rejections.get(key, 0) + 1
+        self._row[name] += 1
+        if self._row[name] >= self.max_rejected and not self.fault_reason:
+            self.fault_reason = (f"{self._row[name]} {name} frames in a row refused "
+                                 f"({', '.join(k for k in self.rejections if k.startswith(name))})")
 
     def _missed_since(self, count: int, counter: int) -> int:
         """Commands missed since the last heartbeat, from the drive's wrapping 8-bit count of
@@ -121,33 +126,32 @@ class JointsenseProfile(DriveProfile):
         return count if in_a_row and rise > 0x80 else rise
 
     def _e2e(self, name: str, data: bytes | bytearray) -> dict | None:
-        """The signals of an E2E-protected frame, or None when it is refused (and counted).
-        A 1 kHz frame is checked against the freshness its counter stands for: a replay
-        from another tick fails the CRC whatever its counter."""
-        stream, fresh = self._streams[name], None
+        """The signals of a drive frame sealed with its tick's freshness (``FRESH_MESSAGES``),
+        or None when it is refused (and counted). A 1 kHz frame is checked against the
+        freshness its counter stands for, a heartbeat against the 9 ticks from the last
+        Feedback taken: a replay from another tick fails the CRC whatever its counter."""
+        stream = self._streams[name]
         if name == "Heartbeat":  # of a tick at most 8 after the last Feedback taken
             last = self._streams["Feedback"].last
             if last is None:
                 self.before_sync += 1
                 return None
-            fresh = next((f for f in range(last, last + 9) if self.proto.verify(name, data, f)),
-                         None)
-            if fresh is None:
+            if not any(self.proto.verify(name, data, f) for f in range(last, last + 9)):
                 self._reject(name, "length, or checksum for a tick's freshness (corrupt, or "
                              "from another tick)")
-                self._in_row(name)
                 return None
-        elif name in FRESH_MESSAGES:
+        else:
             counter = self.proto.counter(name, data)
             if stream.last is None and counter is not None:
                 self.before_sync += 1
                 return None
-            fresh = None if counter is None else stream.count(counter)
-        if (fresh is None and name in FRESH_MESSAGES) or not self.proto.verify(name, data, fresh):
-            self._reject(name, "length or checksum" if fresh is None else
-                         "checksum for its tick's freshness (corrupt, or from another tick)")
-            self._in_row(name)
-            return None
+            if counter is None:
+                self._reject(name, "length or checksum")
+                return None
+            if not self.proto.verify(name, data, stream.count(counter)):
+                self._reject(name, "checksum for its tick's freshness (corrupt, or from "
+                             "another tick)")
+                return None
         sig = self.proto.decode(name, data)
         verdict = stream.check(int(sig["Counter"]), bytes(data))
         if verdict == "conflict":
@@ -155,16 +159,9 @@ class JointsenseProfile(DriveProfile):
                                  "different content (a forged or babbling frame)")
         if verdict != "ok":
             self._reject(name, verdict)
-            self._in_row(name)
             return None
         self._row[name] = 0
         return sig
-
-    def _in_row(self, name: str) -> None:
-        self._row[name] += 1
-        if self._row[name] >= self.max_rejected and not self.fault_reason:
-            self.fault_reason = (f"{self._row[name]} {name} frames in a row refused "
-                                 f"({', '.join(k for k in self.rejections if k.startswith(name))})")
 
     def feed(self, msg: can.Message) -> bool:
         fid = msg.arbitration_id
@@ -242,7 +239,6 @@ class JointsenseProfile(DriveProfile):
         and must agree with them after (a stale or replayed Sync is refused)."""
         if not self.proto.verify("Sync", data):
             self._reject("Sync", "length or checksum")
-            self._in_row("Sync")
             return
         fresh = int(self.proto.decode("Sync", data)["Freshness"])
         streams = [self._streams[n] for n in ("Feedback", "FeedbackAux", "SensorTorque")]
@@ -253,7 +249,6 @@ class JointsenseProfile(DriveProfile):
         elif not 0 <= (fresh - last) & FRESH_MASK <= 8:
             self._reject("Sync", "disagrees with the feedback's freshness (stale or replayed, "
                                  "or the drive restarted)")
-            self._in_row("Sync")
             return
         self._row["Sync"] = 0
 
