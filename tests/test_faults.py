@@ -473,7 +473,7 @@ def test_random_frames_never_change_the_drives_command(msgs) -> None:
                 hil.handle(m)
             if name == "jointsense":  # only a sealed set point with the right counter moves it
                 assert hil.pending is None or any(
-                    PROTO.check_setpoint(m.data) is not None for m in msgs)
+                    PROTO.check_setpoint(m.data, hil.emulation.fresh) is not None for m in msgs)
             hil.advance()
             assert math.isfinite(hil.applied) and abs(hil.applied) <= p.motor.current_limit
 
