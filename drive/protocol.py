@@ -25,9 +25,11 @@ E2E_MESSAGES = ("Heartbeat", "DriveControl", "Setpoint", "Feedback", "FeedbackAu
                 "SensorTorque", "Sync")
 # their CRC also covers the 32-bit freshness of the tick they are sent in, which is not sent
 FRESH_MESSAGES = frozenset(("Setpoint", "Feedback", "FeedbackAux", "SensorTorque",
-                            "Heartbeat"))
+                            "Heartbeat", "DriveControl"))
 COUNTER_MASK = 0xF  # E2E counters are 4 bits (AUTOSAR E2E profile 1 layout)
 FRESH_MASK = 0xFFFFFFFF
+NO_FRESHNESS = FRESH_MASK  # what a DriveControl sealed before any Feedback stands for
+CONTROL_FRESH_MASK = 0xFFFFFF  # the bits of its freshness a DriveControl sends
 
 
 def dbc_path(name: str = "jointsense.dbc") -> str:
@@ -180,6 +182,32 @@ class NodeProtocol:
         counter, all 32 in the CRC (end-to-end protection)."""
         return self.seal("Setpoint", self.encode("Setpoint", {
             "IqRef": iq_ref, "Counter": fresh & COUNTER_MASK, "Checksum": 0}), fresh)
+
+    def control(self, request: int, counter: int, fresh: int | None,
+                watchdog_ms: int = 0) -> bytes:
+        """A sealed DriveControl: ``fresh`` is the freshness of the last Feedback the host
+        took (None: none yet); its low 24 bits are sent, so the drive can judge its age, and
+        all 32 are in the CRC."""
+        fresh = NO_FRESHNESS if fresh is None else fresh & FRESH_MASK
+        return self.seal("DriveControl", self.encode("DriveControl", {
+            "Request": request, "Mode": 0, "WatchdogMs": watchdog_ms, "Counter": counter,
+            "Freshness": fresh & CONTROL_FRESH_MASK, "Checksum": 0}, strict=True), fresh)
+
+    def check_control(self, data: bytes | bytearray,
+                      fresh: int) -> tuple[dict[str, Any], int | None] | None:
+        """The signals of a DriveControl received at freshness ``fresh``, and the count its
+        Freshness stands for (the latest with those low bits; None: sealed before any
+        feedback); None when its length or its CRC for that count is wrong (a frame from
+        2^24 or more ticks away differs in the high byte only, which CRC-8 always finds)."""
+        if len(data) != self._frames["DriveControl"][0]:
+            return None
+        sig = self.decode("DriveControl", data)
+        low = int(sig["Freshness"])
+        if low == NO_FRESHNESS & CONTROL_FRESH_MASK and self.verify("DriveControl", data,
+                                                                    NO_FRESHNESS):
+            return sig, None
+        seen = fresh - ((fresh - low) & CONTROL_FRESH_MASK)
+        return (sig, seen) if self.verify("DriveControl", data, seen & FRESH_MASK) else None
 
     def check_setpoint(self, data: bytes | bytearray, fresh: int) -> float | None:
         """IqRef of a Setpoint for the tick of freshness ``fresh``, or None when its length,

@@ -118,6 +118,25 @@ def test_a_frame_from_another_tick_with_the_same_counter_never_checks(name) -> N
         assert not proto.verify(name, good, t + age)
 
 
+def test_a_drive_control_reads_its_hosts_count_back_and_never_checks_an_epoch_away() -> None:
+    """A DriveControl sends the low 24 bits of its host's freshness and seals all 32: the
+    drive reads the full count back at any later tick, while one with the same low bits
+    from 2^24 k ticks away fails its CRC (they differ in the high byte alone). A frame
+    sealed before any feedback stands for no count, and a count whose low bits are all ones
+    is still read as a count."""
+    proto = NodeProtocol(1)
+    for count in (0, 5, 0x00FFFFF0, 0x00FFFFFF, 0x12345678):
+        data = proto.control(1, 3, count, 20)
+        for later in (0, 1, 20, 1000):
+            sig, seen = proto.check_control(data, count + later)
+            assert seen == count and int(sig["Request"]) == 1 and int(sig["WatchdogMs"]) == 20
+        for k in range(1, 256):
+            assert proto.check_control(data, (count + (k << 24)) & 0xFFFFFFFF) is None
+    sig, seen = proto.check_control(proto.control(0, 1, None), 0x0ABCDEF0)
+    assert seen is None and int(sig["Request"]) == 0
+    assert proto.check_control(proto.control(1, 3, 5)[:-1], 5) is None
+
+
 @pytest.mark.parametrize("name", E2E_MESSAGES)
 def test_every_e2e_frame_detects_any_single_and_double_bit_error(name) -> None:
     proto = NodeProtocol(1)

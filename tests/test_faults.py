@@ -187,61 +187,140 @@ def test_drive_refuses_an_out_of_range_setpoint_and_never_clamps_it(plant) -> No
 def test_drive_control_needs_checksum_and_next_counter(plant) -> None:
     with _hil_end() as bus:
         hil = HilDrive(bus, plant, 1)
-        for garbage in (b"\x01\x00", b"\x01\x00\x00\x00", bytes(4)):
+        for garbage in (b"\x01\x00", b"\x01\x00\x00\x00", bytes(7), bytes(8)):
             hil.handle(_frame(PROTO.ids["DriveControl"], garbage))
-        assert hil.status.state == 0 and hil.status.bad_frames == 3
+        assert hil.status.state == 0 and hil.status.bad_frames == 4
 
         def control(req: int, counter: int) -> can.Message:
-            data = PROTO.encode("DriveControl", {"Request": req, "Mode": 0, "WatchdogMs": 0,
-                                                 "Counter": counter, "Checksum": 0})
-            return _frame(PROTO.ids["DriveControl"], PROTO.seal("DriveControl", data))
+            return _frame(PROTO.ids["DriveControl"], PROTO.control(req, counter, 0))
 
         hil.handle(control(1, 4))
         assert hil.status.state == ENABLED
         hil.handle(control(2, 5))
         assert hil.status.state == 0
         hil.handle(control(1, 4))  # a replay of counter 4, the enable: refused
-        assert hil.status.state == 0 and hil.status.bad_frames == 4
+        assert hil.status.state == 0 and hil.status.bad_frames == 5
 
 
-def test_a_new_host_session_is_taken_and_a_stop_is_never_refused(plant) -> None:
+class _Hosts:
+    """Host profiles on one HIL drive, each handed the drive's frames of a tick by hand."""
+
+    def __init__(self, plant: PlantParams) -> None:
+        self.ctl_bus, hil_bus = virtual_pair()
+        self.hil = HilDrive(hil_bus, plant, 1)
+        self.sent: list[can.Message] = []
+
+    def host(self) -> JointsenseProfile:
+        p = make_profile(for_profile(ControllerConfig()))
+        assert isinstance(p, JointsenseProfile)
+        return p
+
+    def take(self, frames: list[can.Message]) -> None:
+        self.sent += frames
+        for m in frames:
+            self.hil.handle(m)
+
+    def fed(self, p: JointsenseProfile) -> JointsenseProfile:
+        """``p`` after the drive's Sync and this tick's feedback (as a stranger would forge
+        them: the host needs only their freshness here)."""
+        em = self.hil.emulation
+        sync = PROTO.seal("Sync", PROTO.encode("Sync", {"Freshness": em.fresh, "Checksum": 0}))
+        p.feed(_frame(PROTO.ids["Sync"], sync))
+        assert [p.feed(_frame(fid, data)) for fid, data in em.forge(self.hil.tick)][-1]
+        return p
+
+    def request(self, p: JointsenseProfile, name: str) -> None:
+        """``name`` from ``p``: what goes at once, then what it held for the next feedback."""
+        self.take(getattr(p, name)())
+        self.take(self.fed(p).due())
+
+    def close(self) -> None:
+        self.ctl_bus.shutdown()
+        self.hil.bus.shutdown()
+
+
+@pytest.fixture
+def hosts(plant) -> Iterator[_Hosts]:
+    h = _Hosts(plant)
+    yield h
+    h.close()
+
+
+def test_a_new_host_session_is_taken_and_a_stop_is_never_refused(hosts: _Hosts) -> None:
     """Each process is a new host whose control counter starts again (commission runs one
     per step; ``jointsense drive estop`` is one). The drive takes its opening ``none`` once
     the last session has ended (no torque, quiet for a watchdog period); within a session an
     out-of-window frame stays refused, but a disable, a stop, is carried out."""
-    ctl_bus, hil_bus = virtual_pair()
-    hil = HilDrive(hil_bus, plant, 1)
+    st = hosts.hil.status
+    first = hosts.host()
+    hosts.request(first, "enable")  # the opener, then the enable with the feedback's freshness
+    assert st.state == ENABLED and st.bad_frames == 0
+    hosts.request(hosts.host(), "enable")  # a second host while the first one runs: refused
+    assert st.bad_frames == 2
+    hosts.take(hosts.host().estop())  # a stop from another host is not
+    assert st.state == 0 and st.bad_frames == 2
+    hosts.hil.advance()
+    hosts.request(first, "enable")  # the first host's count goes on, with the next feedback
+    assert st.state == ENABLED and st.bad_frames == 2
+    hosts.take(first.disable())
+    for _ in range(st.watchdog_ticks - 1):
+        hosts.hil.advance()
+    hosts.request(hosts.host(), "enable")  # still within a watchdog period of the first host's last
+    assert st.state == 0 and st.bad_frames == 4
+    hosts.hil.advance()
+    stray = hosts.host()
+    stray.enable()  # its opener is lost: an enable without it is not a session
+    hosts.take(hosts.fed(stray).due())
+    assert st.state == 0 and st.bad_frames == 5
+    hosts.request(hosts.host(), "enable")
+    assert st.state == ENABLED and st.bad_frames == 5
+    assert st.refused_control == 5  # each one a control frame
 
-    def host(request: str) -> list[can.Message]:
-        return getattr(make_profile(for_profile(ControllerConfig())), request)()
 
-    def take(frames: list[can.Message]) -> None:
-        for m in frames:
-            hil.handle(m)
+def test_an_ended_sessions_hello_and_enable_replayed_to_an_idle_drive_are_not_acted_on(
+        hosts: _Hosts) -> None:
+    """The enable carries the freshness of the feedback its host had taken: replayed after
+    its session ended, the hello opens a session (it asks for nothing) and the enable is
+    refused as older than a watchdog period."""
+    st = hosts.hil.status
+    host = hosts.host()
+    hosts.request(host, "enable")
+    assert st.state == ENABLED
+    recorded = list(hosts.sent)  # a stranger's recording: the hello, then the enable
+    hosts.take(host.disable())
+    for _ in range(3 * st.watchdog_ticks):
+        hosts.hil.advance()
+    hosts.take(recorded)
+    assert st.state == 0 and st.refused_control == 1 and st.faults == 0
+    for _ in range(st.watchdog_ticks):  # the replayed hello's session ends as any other
+        hosts.hil.advance()
+    hosts.request(hosts.host(), "enable")  # and a real host gets on
+    assert st.state == ENABLED and st.refused_control == 1
 
-    first = make_profile(for_profile(ControllerConfig()))
-    take(first.enable())  # the opener, then enable
-    assert hil.status.state == ENABLED and hil.status.bad_frames == 0
-    take(host("enable"))  # a second host while the first one runs: refused
-    assert hil.status.bad_frames == 2
-    take(host("estop"))  # a stop from another host is not
-    assert hil.status.state == 0 and hil.status.bad_frames == 2
-    take(first.enable())  # the first host's count goes on
-    assert hil.status.state == ENABLED and hil.status.bad_frames == 2
-    take(first.disable())
-    for _ in range(hil.status.watchdog_ticks - 1):
-        hil.advance()
-    take(host("enable"))  # still within a watchdog period of the first host's last frame
-    assert hil.status.state == 0 and hil.status.bad_frames == 4
-    hil.advance()
-    stray = host("enable")[1:]  # an enable without its opener is not a session
-    take(stray)
-    assert hil.status.state == 0 and hil.status.bad_frames == 5
-    take(host("enable"))
-    assert hil.status.state == ENABLED and hil.status.bad_frames == 5
-    assert hil.status.refused_control == 5  # each one a control frame
-    ctl_bus.shutdown()
-    hil_bus.shutdown()
+
+def test_an_enable_replayed_within_its_session_is_refused_once_its_freshness_is_old(
+        hosts: _Hosts) -> None:
+    """13 to 15 frames on, a replay carries a counter the session's window takes; the drive
+    still refuses it, its freshness older than a watchdog period and than the session's last
+    request."""
+    st = hosts.hil.status
+    host = hosts.host()
+    hosts.request(host, "enable")
+    enable = hosts.sent[-1]
+    for _ in range(13):  # a request per tick (a disable each: a host stopping, say)
+        hosts.hil.advance()
+        hosts.take(hosts.fed(host).disable())
+    assert st.state == 0 and st.refused_control == 0
+    hosts.take([enable])  # its counter is 3 ahead of the last taken: inside the window
+    assert st.state == 0 and st.refused_control == 1
+
+
+def test_a_stop_drops_an_enable_held_for_a_feedback(hosts: _Hosts) -> None:
+    """A held enable never goes after a stop that came before its feedback."""
+    host = hosts.host()
+    hosts.take(host.enable())
+    hosts.take(host.disable())
+    assert hosts.fed(host).due() == [] and hosts.hil.status.state == 0
 
 
 def test_guard_rules() -> None:

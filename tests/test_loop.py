@@ -42,12 +42,11 @@ def buses():
 _CONTROL_COUNTER = itertools.count(1)
 
 
-def _control(request: int) -> can.Message:
-    """A DriveControl frame (1 enable, 2 disable, 3 clear fault), the next counter, sealed."""
-    data = PROTO.encode("DriveControl", {"Request": request, "Mode": 0, "WatchdogMs": 0,
-                                         "Counter": next(_CONTROL_COUNTER) & 0xF, "Checksum": 0})
+def _control(request: int, fresh: int = 0) -> can.Message:
+    """A DriveControl frame (1 enable, 2 disable, 3 clear fault), the next counter, sealed
+    with the drive's freshness ``fresh`` (0: a drive that has not ticked yet)."""
     return can.Message(arbitration_id=PROTO.ids["DriveControl"], is_extended_id=False,
-                       data=PROTO.seal("DriveControl", data))
+                       data=PROTO.control(request, next(_CONTROL_COUNTER) & 0xF, fresh))
 
 
 def _setpoint(data: bytes) -> can.Message:
@@ -147,10 +146,10 @@ def test_watchdog_latches_a_fault_until_an_explicit_clear(plant, buses) -> None:
         hil.advance()
         assert hil.status.state == FAULT and not hil.u.torque_on and hil.x.iq == pytest.approx(
             0.0, abs=5e-3)  # the current loop's decay, never the 1 A command
-    ctl_bus.send(_control(1))  # enabling does not lift it either
+    ctl_bus.send(_control(1, hil.emulation.fresh))  # enabling does not lift it either
     hil.poll(0.0)
     assert hil.status.state == FAULT
-    ctl_bus.send(_control(3))  # only an explicit clear does
+    ctl_bus.send(_control(3, hil.emulation.fresh))  # only an explicit clear does
     hil.poll(0.0)
     assert hil.status.state != FAULT and hil.status.faults == 0
 
@@ -162,7 +161,7 @@ def test_only_an_enabled_stage_counts_missed_commands(plant, buses) -> None:
         hil.poll(0.0)
         hil.advance()
     assert hil.status.missed == hil.status.uncommanded == 0
-    ctl_bus.send(_control(1))
+    ctl_bus.send(_control(1, hil.emulation.fresh))
     hil.poll(0.0)
     for _ in range(5):  # enabled, and no set point comes
         hil.publish()
@@ -599,7 +598,7 @@ def test_clear_fault_clears_latched_bits_in_any_state(plant, buses) -> None:
     bad[0] ^= 0x10
     hil.handle(_setpoint(bad))
     assert hil.status.faults & 0x2
-    hil.handle(_control(3))
+    hil.handle(_control(3, hil.emulation.fresh))
     assert hil.status.faults == 0 and hil.status.state == 1
 
 

@@ -572,21 +572,24 @@ def test_the_hosts_missed_count_reads_the_wrap_and_a_restarted_count() -> None:
     assert since(200, 7) == 199  # heartbeats lost in between: a large rise is a rise
 
 
-def test_a_tick_enabled_after_its_feedback_went_out_expects_no_set_point() -> None:
-    """A host joining a running drive answers that tick's feedback as a disabled drive's:
-    the tick its hello came in is no missed command; the next one, enabled when its feedback
-    went out, is."""
+def test_a_joining_hosts_enable_waits_for_a_feedback_and_goes_with_its_set_point() -> None:
+    """A host joining a running drive sends a ``none`` at once and holds its enable for the
+    freshness of the next feedback (``docs/faults.md``): the enable and that tick's set point
+    arrive together, so the tick is commanded, not missed; the next one without a set point
+    is missed."""
     p = Pair("jointsense")
     try:
-        p.hil.publish()  # the tick's feedback goes out with the stage off
+        p.hil.publish()  # the drive runs with its stage off; the host has no Sync yet
         p.send("send_control", "start")
-        p.send("send_control", "enable")  # the hello, within that tick
+        p.send("send_control", "enable")  # the hello: a none goes, the enable is held
         p.hil.advance()
         st = p.hil.status
-        assert st.state == ENABLED and st.missed == 0 and st.uncommanded == 0
+        assert st.state != ENABLED and st.missed == 0 and st.refused_control == 0
+        assert p.tick(0.5)  # the Sync and feedback: the enable goes ahead of the set point
+        assert st.state == ENABLED and st.commanded == 1 and st.missed == 0
         p.tick(None)
         assert st.missed == 1 and st.uncommanded == 1
         p.tick(0.5)
-        assert st.commanded == 1 and st.missed == 1
+        assert st.commanded == 2 and st.missed == 1
     finally:
         p.close()

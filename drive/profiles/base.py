@@ -129,6 +129,12 @@ class DriveProfile(abc.ABC):
     def estop(self) -> list[can.Message]:
         """Frames that stop the drive at once (latched)."""
 
+    def due(self) -> list[can.Message]:
+        """Control frames held until a feedback was complete (jointsense: an enable carries
+        the freshness of the feedback just taken); send them after ``feed`` returns True.
+        ``command`` sends them ahead of its set point."""
+        return []
+
     @abc.abstractmethod
     def command(self, iq_ref: float) -> list[can.Message]:
         """The set point of this tick (q-current in A at the motor) as frames."""

@@ -85,6 +85,7 @@ class JointsenseProfile(DriveProfile):
         self._refused_row = 0
         self.lost = 0  # feedback ticks never received (counter gaps)
         self._ctl_counter = 0
+        self._held: list[str] = []  # enable / clear_fault requests waiting for a feedback
         self._missed_last = (-1, 0)  # the last heartbeat's MissedCommands and Counter
 
     def waiting_for(self) -> str:
@@ -253,20 +254,29 @@ class JointsenseProfile(DriveProfile):
         self._row["Sync"] = 0
 
     def _control(self, request: str) -> list[can.Message]:
-        """One DriveControl frame; this session's first (but a stop) follows a ``none``, from
-        which the drive takes a new host's counter (``docs/faults.md``)."""
-        frames = []
-        if self._ctl_counter == 0 and request != "disable":
-            frames.append(self._control_frame("none"))
-        frames.append(self._control_frame(request))
-        return frames
+        """The DriveControl frames of ``request`` (``docs/faults.md``). A stop goes at once
+        and drops what is held. An enable or a clear is held until the next complete
+        feedback, whose freshness it carries (``due``); now a ``none`` goes, which opens the
+        session (the drive takes a new host's counter from it) or says the host is there."""
+        if request == "disable":
+            self._held.clear()
+            return [self._control_frame(request)]
+        if request not in self._held:
+            self._held.append(request)
+        return [self._control_frame("none")]
 
     def _control_frame(self, request: str) -> can.Message:
         self._ctl_counter = (self._ctl_counter + 1) & COUNTER_MASK
-        data = self.proto.encode("DriveControl", {
-            "Request": REQUESTS[request], "Mode": 0, "WatchdogMs": self.watchdog_ms,
-            "Counter": self._ctl_counter, "Checksum": 0}, strict=True)
-        return message(self.proto.ids["DriveControl"], self.proto.seal("DriveControl", data))
+        return message(self.proto.ids["DriveControl"], self.proto.control(
+            REQUESTS[request], self._ctl_counter, self._answers if self._answers >= 0 else None,
+            self.watchdog_ms))
+
+    def due(self) -> list[can.Message]:
+        if self._answers < 0:
+            return []
+        frames = [self._control_frame(r) for r in self._held]
+        self._held.clear()
+        return frames
 
     def enable(self) -> list[can.Message]:
         return self._control("enable")
@@ -285,7 +295,8 @@ class JointsenseProfile(DriveProfile):
             raise ProtocolError("jointsense: non-finite current set point")
         if self._answers < 0:
             raise ProtocolError("jointsense: a set point before any complete feedback")
-        return [message(self.proto.ids["Setpoint"], self.proto.setpoint(iq_ref, self._answers))]
+        return [*self.due(), message(self.proto.ids["Setpoint"],
+                                     self.proto.setpoint(iq_ref, self._answers))]
 
     def speed_range(self) -> float:
         lo, hi = self.proto.signal_range("Feedback", "MotorSpeed")

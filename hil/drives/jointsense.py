@@ -28,6 +28,7 @@ class JointsenseDrive(Emulation):
         self._sync_due = True  # a Sync leads every tick's frames until a set point is taken
         self._ctl_counter = -1  # the last DriveControl counter taken
         self._ctl_tick = -1  # the tick it was taken in
+        self._ctl_seen = -1  # the freshness of the session's last request whose age checked
         self.tick0 = 0  # the tick the drive (re)started at: its counters count from there
         self.rejected = False  # a command was refused since the last feedback
         self._missed0 = 0  # status.missed when the host's session began (MissedCommands' zero)
@@ -66,7 +67,7 @@ class JointsenseDrive(Emulation):
     def reset(self) -> None:
         self.tick0 = self.hil.tick
         self._sync_due = True
-        self._ctl_counter = -1
+        self._ctl_counter = self._ctl_seen = -1
         self.hil.status.heartbeat = 0
 
     def publish(self) -> bool:
@@ -117,6 +118,14 @@ class JointsenseDrive(Emulation):
         return (last >= self.tick0 and counter == (self.fresh - 1) & COUNTER_MASK
                 and hil.last_command_tick != last and self._late_tick != last)
 
+    def _fresh_enough(self, seen: int | None) -> int | None:
+        """``seen``, the count of the Feedback a DriveControl's host had taken, when it is of
+        a tick at most a watchdog period ago and no older than the last such request taken;
+        else None (a replay, or a frame sealed before any feedback)."""
+        if seen is None or self.fresh - seen > self.hil.status.watchdog_ticks:
+            return None
+        return seen if seen >= max(self._ctl_seen, 0) else None
+
     def _new_host(self) -> bool:
         """A ``none`` request outside the counter window opens a new host's session when the
         stage drives no torque and no host frame was taken for a watchdog period (the last
@@ -131,28 +140,34 @@ class JointsenseDrive(Emulation):
         if msg.is_extended_id or msg.is_remote_frame:
             return
         if fid == self._id_ctrl:
-            if not self.proto.verify("DriveControl", msg.data):
+            checked = self.proto.check_control(msg.data, self.fresh)
+            if checked is None:
                 self._refuse(FAULT_CHECKSUM, control=True)
                 return
-            sig = self.proto.decode("DriveControl", msg.data)
+            sig, seen = checked
+            seen = self._fresh_enough(seen)
             counter, req = int(sig["Counter"]), int(sig["Request"])
-            if self._ctl_counter < 0:
-                self._missed0 = st.missed  # the first host's session
-                self._sync_due = True
-            elif not 1 <= ((counter - self._ctl_counter) & COUNTER_MASK) <= 3:
+            opens = self._ctl_counter < 0  # the first host's session
+            if not opens and not 1 <= ((counter - self._ctl_counter) & COUNTER_MASK) <= 3:
                 if req == REQ_DISABLE:  # a stop is never refused (another host's estop)
                     hil.disable()
                     return
                 if req != REQ_NONE or not self._new_host():
                     self._refuse(FAULT_COUNTER, control=True)  # a replayed or stale frame
                     return
-                self._missed0 = st.missed  # a new host's session counts from zero
+                opens = True  # a new host's session counts from zero
+            if req in (REQ_ENABLE, REQ_CLEAR) and seen is None:
+                self._refuse(FAULT_COUNTER, control=True)  # replayed from another time
+                return
+            if opens:
+                self._missed0 = st.missed
                 self._sync_due = True
             self._ctl_counter, self._ctl_tick = counter, hil.tick
-            # a lockstep HIL starts on the session's first request, not on its opening none
-            st.started = st.started or req != REQ_NONE
-            if int(sig["WatchdogMs"]):
-                hil.set_watchdog_ms(int(sig["WatchdogMs"]))
+            st.started = True  # a lockstep HIL starts on the session's opening none
+            if seen is not None:
+                self._ctl_seen = seen
+                if int(sig["WatchdogMs"]):
+                    hil.set_watchdog_ms(int(sig["WatchdogMs"]))
             if req == REQ_ENABLE:
                 hil.enable()
             elif req == REQ_DISABLE:

@@ -314,14 +314,13 @@ class Rig:
         return self.now
 
     def start(self) -> Tick:
-        """Clear faults, enable the drive with its watchdog, return the first measurement."""
+        """Ask the drive to clear faults and enable with its watchdog, return the first
+        measurement. The requests go with the first set point (``DriveProfile.due``), so a
+        fault still latched is seen in the feedback after it (``step``)."""
         self.client.send_control("start")
         self.client.send_control("clear_errors")
         self.client.send_control("enable")
-        fb = self._feedback(self.start_timeout)
-        if fb.drive_fault:
-            raise BusError("the drive reports a fault after enable")
-        return self._measure(fb)
+        return self._measure(self._feedback(self.start_timeout))
 
     def step(self, iq: float, load_torque: float = 0.0) -> Tick:
         """Send ``iq`` (A) for this tick, check the limits, return the next tick's measurement.

@@ -173,7 +173,8 @@ def switch(bus: can.BusABC, profile: DriveProfile, request: str, timeout: float)
     """Send ``request`` (enable, disable, clear_errors, estop) and read the drive's state back
     from its state reports until one shows the requested state, within ``timeout``: a report
     the drive sent before it took the request (already on the bus, or in the drive's send
-    queue) says the old state, and a drive may take a few reports to switch. Returns a
+    queue) says the old state, and a drive may take a few reports to switch. A request the
+    profile holds for a feedback (``DriveProfile.due``) goes once one is complete. Returns a
     one-line confirmation; a drive that does not answer, or still reports another state at
     the timeout, is a DriveStateError."""
     from drive.errors import DriveStateError
@@ -205,9 +206,13 @@ def switch(bus: can.BusABC, profile: DriveProfile, request: str, timeout: float)
                                   f"within {timeout:g} s after {request} ({profile.waiting_for()})")
         if msg.arbitration_id in profile.rx_ids:
             try:
-                profile.feed(msg)
+                complete = profile.feed(msg)
             except Exception:
                 profile.rejected += 1
+                continue
+            if complete:
+                for out in profile.due():  # a request held for the drive's freshness
+                    bus.send(out)
 
 
 def table(rows: list[dict], title: str = "") -> object:
