@@ -315,6 +315,24 @@ def test_an_enable_replayed_within_its_session_is_refused_once_its_freshness_is_
     assert st.state == 0 and st.refused_control == 1
 
 
+def test_an_enable_from_before_a_drive_restart_is_refused_at_its_old_count(
+        hosts: _Hosts) -> None:
+    """A restart moves the drive's freshness on to its next 2^24 epoch: a session recorded
+    before it and replayed once the restarted drive has ticked as long never checks (the
+    counts differ in their high byte, which the enable's CRC covers)."""
+    st = hosts.hil.status
+    for _ in range(30):
+        hosts.hil.advance()
+    hosts.request(hosts.host(), "enable")
+    assert st.state == ENABLED
+    recorded = list(hosts.sent)
+    hosts.hil.reset()
+    for _ in range(30):  # the restarted drive's 30th tick, as the recording's was
+        hosts.hil.advance()
+    hosts.take(recorded)  # the hello opens a session; the enable fails its CRC
+    assert st.state != ENABLED and st.refused_control == 1 and st.bad_frames == 1
+
+
 def test_a_stop_drops_an_enable_held_for_a_feedback(hosts: _Hosts) -> None:
     """A held enable never goes after a stop that came before its feedback."""
     host = hosts.host()

@@ -30,14 +30,21 @@ class JointsenseDrive(Emulation):
         self._ctl_tick = -1  # the tick it was taken in
         self._ctl_seen = -1  # the freshness of the session's last request whose age checked
         self.tick0 = 0  # the tick the drive (re)started at: its counters count from there
+        # the freshness it (re)started from: a restart moves it on to the next multiple of
+        # 2^24 (AUTOSAR's trip counter, which a drive keeps in NVM), so no count repeats
+        self.epoch = 0
         self.rejected = False  # a command was refused since the last feedback
         self._missed0 = 0  # status.missed when the host's session began (MissedCommands' zero)
         self._late_tick = -1  # the last tick whose set point came after it had ended
 
     @property
     def fresh(self) -> int:
-        """This tick's freshness: the ticks since the drive (re)started."""
-        return self.hil.tick - self.tick0
+        """This tick's freshness: the epoch, plus the ticks since the drive (re)started."""
+        return self.at(self.hil.tick)
+
+    def at(self, tick: int) -> int:
+        """The freshness of ``tick`` (this start's)."""
+        return self.epoch + tick - self.tick0
 
     def _send(self, fid: int, name: str, signals: dict, fresh: int | None = None,
               feedback: bool = True) -> None:
@@ -53,7 +60,7 @@ class JointsenseDrive(Emulation):
         """Feedback + FeedbackAux for ``tick``, sealed, with the link 2 deg off."""
         s, enc = self.hil.sensors, self.proto.encode_saturated
         shift = math.radians(2.0)
-        fresh = tick - self.tick0
+        fresh = self.at(tick)
         counter = fresh & COUNTER_MASK
         fb = enc("Feedback", {"MotorAngle": s.motor_angle + shift * self.hil.plant.ratio,
                               "MotorSpeed": s.motor_speed, "Iq": s.iq, "Fault": 0,
@@ -65,6 +72,7 @@ class JointsenseDrive(Emulation):
                 (self._id_aux, self.proto.seal("FeedbackAux", aux, fresh))]
 
     def reset(self) -> None:
+        self.epoch = ((self.fresh >> 24) + 1) << 24
         self.tick0 = self.hil.tick
         self._sync_due = True
         self._ctl_counter = self._ctl_seen = -1
