@@ -253,8 +253,8 @@ class HilDrive:
         if st.state == ENABLED:  # a disabled stage expects no set point
             if self.pending is not None:
                 st.commanded += 1
-            # a tick enabled after its feedback went out (a hello within it) expects no set
-            # point: the host answered that feedback as a disabled drive's
+            # a tick enabled after its feedback went out (an enable with no set point, as
+            # `drive enable` sends) expects none: that feedback was a disabled drive's
             elif self.enabled_at_feedback:
                 st.missed += 1
                 st.uncommanded += 1
