@@ -79,7 +79,8 @@ class JointsenseProfile(DriveProfile):
         self._streams = {n: E2EReceiver() for n in ("Feedback", "FeedbackAux", "Heartbeat",
                                                      "SensorTorque")}
         self._row = dict.fromkeys((*self._streams, "Sync"), 0)
-        self._answers = -1  # freshness of the last complete feedback (set points answer it)
+        # freshness of the last complete feedback (set points answer it); None: none yet
+        self._answers: int | None = None
         self.rejections: dict[str, int] = {}
         self.drive_rejections = 0  # feedbacks in which the drive said it refused a command
         self._refused_row = 0
@@ -229,7 +230,8 @@ class JointsenseProfile(DriveProfile):
             assert answers is not None  # this tick's Feedback was taken
             # an 8-bit tick for the loop: the counter, then on by the drive ticks since the
             # last complete feedback (a tick whose FeedbackAux was refused never completed)
-            self.tick = counter if self.tick < 0 else (self.tick + answers - self._answers) & 0xFF
+            self.tick = (counter if self._answers is None
+                         else (self.tick + answers - self._answers) & 0xFF)
             self.fb.tick = self.tick
             self._answers = answers
             return True
@@ -268,11 +270,10 @@ class JointsenseProfile(DriveProfile):
     def _control_frame(self, request: str) -> can.Message:
         self._ctl_counter = (self._ctl_counter + 1) & COUNTER_MASK
         return message(self.proto.ids["DriveControl"], self.proto.control(
-            REQUESTS[request], self._ctl_counter, self._answers if self._answers >= 0 else None,
-            self.watchdog_ms))
+            REQUESTS[request], self._ctl_counter, self._answers, self.watchdog_ms))
 
     def due(self) -> list[can.Message]:
-        if self._answers < 0:
+        if self._answers is None:
             return []
         frames = [self._control_frame(r) for r in self._held]
         self._held.clear()
@@ -293,10 +294,10 @@ class JointsenseProfile(DriveProfile):
     def command(self, iq_ref: float) -> list[can.Message]:
         if not math.isfinite(iq_ref):
             raise ProtocolError("jointsense: non-finite current set point")
-        if self._answers < 0:
+        if self._answers is None:
             raise ProtocolError("jointsense: a set point before any complete feedback")
-        return [*self.due(), message(self.proto.ids["Setpoint"],
-                                     self.proto.setpoint(iq_ref, self._answers))]
+        sp = message(self.proto.ids["Setpoint"], self.proto.setpoint(iq_ref, self._answers))
+        return [*self.due(), sp] if self._held else [sp]
 
     def speed_range(self) -> float:
         lo, hi = self.proto.signal_range("Feedback", "MotorSpeed")
