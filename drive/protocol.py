@@ -183,6 +183,11 @@ class NodeProtocol:
         return self.seal("Setpoint", self.encode("Setpoint", {
             "IqRef": iq_ref, "Counter": fresh & COUNTER_MASK, "Checksum": 0}), fresh)
 
+    def sync(self, fresh: int) -> bytes:
+        """The sealed Sync frame carrying the freshness ``fresh``."""
+        return self.seal("Sync", self.encode("Sync", {"Freshness": fresh & FRESH_MASK,
+                                                      "Checksum": 0}))
+
     def control(self, request: int, counter: int, fresh: int | None,
                 watchdog_ms: int = 0) -> bytes:
         """A sealed DriveControl: ``fresh`` is the freshness of the last Feedback the host

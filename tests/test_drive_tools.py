@@ -309,7 +309,7 @@ def test_a_strangers_heartbeat_shaped_frame_lists_no_drive() -> None:
         view.feed(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
     assert view.nodes == {} and view.unknown == 2
     proto = NodeProtocol(3)
-    good = proto.seal("Sync", proto.encode("Sync", {"Freshness": 7, "Checksum": 0}))
+    good = proto.sync(7)
     view.feed(can.Message(arbitration_id=proto.ids["Sync"], data=good, is_extended_id=False))
     for node, state in ((46, 1), (47, 11)):  # idle, and homing (every state the DBC names)
         view.feed(can.Message(arbitration_id=(node << 5) | 0x01,

@@ -140,8 +140,7 @@ def test_a_heartbeat_replayed_ten_reports_late_is_refused(plant) -> None:
 def test_a_forged_sync_before_the_drives_own_stops_the_host_and_nothing_is_taken(plant) -> None:
     """A stranger's Sync with another count, ahead of the drive's first: every frame after
     fails its CRC, the drive's own Sync disagrees, and three refused frames are a fault."""
-    data = PROTO.encode("Sync", {"Freshness": 1000, "Checksum": 0})
-    forged = _frame(PROTO.ids["Sync"], PROTO.seal("Sync", data))
+    forged = _frame(PROTO.ids["Sync"], PROTO.sync(1000))
 
     def forge_first(t, frames, history):
         return [forged, *frames] if t == 0 else frames
@@ -224,8 +223,7 @@ class _Hosts:
         """``p`` after the drive's Sync and this tick's feedback (as a stranger would forge
         them: the host needs only their freshness here)."""
         em = self.hil.emulation
-        sync = PROTO.seal("Sync", PROTO.encode("Sync", {"Freshness": em.fresh, "Checksum": 0}))
-        p.feed(_frame(PROTO.ids["Sync"], sync))
+        p.feed(_frame(PROTO.ids["Sync"], PROTO.sync(em.fresh)))
         assert [p.feed(_frame(fid, data)) for fid, data in em.forge(self.hil.tick)][-1]
         return p
 

@@ -7,7 +7,7 @@ import math
 
 import can
 
-from drive.protocol import COUNTER_MASK, FRESH_MASK, NodeProtocol
+from drive.protocol import COUNTER_MASK, NodeProtocol
 from hil.drives.base import Emulation
 from hil.server import ENABLED, FAULT, FAULT_CHECKSUM, FAULT_COUNTER, FAULT_RANGE
 
@@ -84,7 +84,7 @@ class JointsenseDrive(Emulation):
         fresh = self.fresh
         counter = fresh & COUNTER_MASK
         if self._sync_due or hil.tick % 100 == 0:  # ahead of the frames it is the freshness of
-            self._send(self._id_sync, "Sync", {"Freshness": fresh & FRESH_MASK}, feedback=False)
+            self.hil.send(self._id_sync, self.proto.sync(fresh), feedback=False)
         self._send(self._id_fb, "Feedback", {
             "MotorAngle": s.motor_angle, "MotorSpeed": s.motor_speed, "Iq": s.iq,
             "Fault": 1 if st.state == FAULT else 0, "Rejected": 1 if self.rejected else 0,
