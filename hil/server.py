@@ -442,8 +442,9 @@ def serve(hil: HilDrive | HilGroup, duration_s: float | None, realtime: bool = F
     ends that session: the HIL ticks on the wall
     clock, as a powered drive with no host does, until a new controller has said hello to
     every drive, and is lockstep again from the next tick. Real time: after
-    ``WARMUP_TICKS`` lockstep ticks, ticks follow the wall clock, and a late command is
-    counted as missed while the last one is held. A lockstep tick polls for its set point
+    ``WARMUP_TICKS`` lockstep ticks, or from the first one that has a stage on and no set
+    point within ``resend_s`` (a host with no loop), ticks follow the wall clock, and a late
+    command is counted as missed while the last one is held. A lockstep tick polls for its set point
     before it sleeps (``drive.bus.set_spin``); a wall-clock tick does not."""
     group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
     sim = group.params.simulation
@@ -475,6 +476,12 @@ def serve(hil: HilDrive | HilGroup, duration_s: float | None, realtime: bool = F
                     set_spin(group.bus, LOCKSTEP_SPIN_S if lockstep else 0.0)
                     spinning = lockstep
                 group.publish()
+                if realtime and k < warm and group.expects_command and \
+                        not group.poll(resend_s):
+                    # a host that sends no set points (a one-shot ``jointsense drive``) has
+                    # no loop to warm up: the wall clock from this tick on, as a drive's
+                    warm = k
+                    sched.start()
                 if realtime and k >= warm:  # real time starts after the warm-up's lockstep ticks
                     _realtime_tick(group, sched, held)
                     continue

@@ -501,6 +501,25 @@ def test_hil_process_ends_when_no_controller_comes_or_it_stops(plant, buses) -> 
     assert out["torque_off_after_last_command_ms"] == 1.0 and hil.torque_off_tick == 3
 
 
+def test_a_real_time_hil_whose_host_only_enables_trips_its_watchdog_and_serves_on(
+        plant, buses) -> None:
+    """``jointsense drive enable`` alone sends no set point. A real-time HIL held its
+    warm-up's lockstep tick for one: the drive sat enabled, reported so, and after
+    ``lockstep_timeout_s`` the HIL process ended its run. It is a drive on the wall clock
+    from that tick: its watchdog trips within its period, and it serves on."""
+    from firmware_py.tomlconf import replace as override
+    from hil.server import serve
+
+    quick = override(plant, {"simulation": {"lockstep_timeout_s": 0.05}})
+    ctl_bus, hil_bus = buses
+    hil = HilDrive(hil_bus, quick, 1)
+    ctl_bus.send(_control(1))
+    out = serve(hil, 0.2, realtime=True, start_timeout=0.05, resend_s=0.01)
+    assert "stopped" not in out and out["ticks"] == 200 and out["commanded"] == 0
+    assert out["watchdog_trips"] == 1 and hil.status.state == FAULT and not hil.u.torque_on
+    assert 0 < hil.torque_off_tick <= hil.status.watchdog_ticks + 1
+
+
 def test_a_hil_stopped_by_sigterm_still_reports_its_figures(plant, buses) -> None:
     """The demo terminates the HIL process when the controller faulted: its counters and
     timing so far are still its output."""
