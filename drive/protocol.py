@@ -92,7 +92,10 @@ class NodeProtocol:
     def __post_init__(self) -> None:
         if not 1 <= self.node_id <= 31:
             raise ProtocolError(f"node id {self.node_id} is out of range 1..31")
-        self._frames  # noqa: B018 - every codec compiled now, not on the clock's first ticks
+        # every codec and saturating encoder compiled now, not on the clock's first ticks (the
+        # telemetry's encoder, 2 ms, had been built within a later host session's first ticks)
+        self._frames  # noqa: B018
+        self._saturating  # noqa: B018
 
     def message(self, name: str) -> Message:
         try:

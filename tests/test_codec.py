@@ -159,3 +159,24 @@ def test_the_saturating_encoder_is_cantools_on_the_values_clamped_to_the_dbc_ran
     got = _outcome(saturating_encoder(msg), dict(values))
     want = _outcome(lambda v: msg.encode(v, strict=False), clamped)
     assert got == want
+
+
+def test_a_built_protocol_compiles_nothing_when_it_encodes_or_decodes(monkeypatch) -> None:
+    """Compiling a message's encoders costs milliseconds (the saturating ones, 2 ms in all).
+    Built on the first telemetry frame (sent every tenth tick), they had fallen within a
+    later host session's first ten ticks and put its set points two ticks late. A
+    NodeProtocol builds them all up front."""
+    from drive import protocol
+
+    proto = protocol.NodeProtocol(3)
+
+    def compiled(*args: object) -> None:
+        raise AssertionError("an encoder was compiled after the protocol was built")
+
+    monkeypatch.setattr(protocol, "compile_message", compiled)
+    monkeypatch.setattr(protocol, "compile_saturating", compiled)
+    for msg in protocol.database().messages:
+        values = {s.name: s.minimum if s.minimum is not None else 0 for s in msg.signals}
+        data = proto.encode_saturated(msg.name, values)
+        assert proto.decode(msg.name, proto.encode(msg.name, values)) is not None
+        assert len(data) == msg.length
