@@ -253,9 +253,10 @@ def codec(msg: Message) -> Codec:
     return compile_message(msg)
 
 
+@functools.cache
 def saturating_encoder(msg: Message) -> Callable[[dict[str, Any]], bytes]:
     """A hot-path encoder of ``msg`` that clamps every value to its DBC range (measurements
-    saturate like a real sensor instead of wrapping or failing)."""
+    saturate like a real sensor instead of wrapping or failing), built once."""
     return compile_saturating(msg, codec(msg).encode_values)
 
 

@@ -444,8 +444,8 @@ def serve(hil: HilDrive | HilGroup, duration_s: float | None, realtime: bool = F
     every drive, and is lockstep again from the next tick. Real time: after
     ``WARMUP_TICKS`` lockstep ticks, or from the first one that has a stage on and no set
     point within ``resend_s`` (a host with no loop), ticks follow the wall clock, and a late
-    command is counted as missed while the last one is held. A lockstep tick polls for its set point
-    before it sleeps (``drive.bus.set_spin``); a wall-clock tick does not."""
+    command is counted as missed while the last one is held. A lockstep tick polls for its
+    set point before it sleeps (``drive.bus.set_spin``); a wall-clock tick does not."""
     group = hil if isinstance(hil, HilGroup) else HilGroup(hil.bus, [hil])
     sim = group.params.simulation
     n_ticks = None if duration_s is None else round(duration_s * sim.loop_hz)

@@ -168,6 +168,8 @@ def test_a_built_protocol_compiles_nothing_when_it_encodes_or_decodes(monkeypatc
     NodeProtocol builds them all up front."""
     from drive import protocol
 
+    protocol.codec.cache_clear()  # as in a new process: nothing compiled by earlier tests
+    protocol.saturating_encoder.cache_clear()
     proto = protocol.NodeProtocol(3)
 
     def compiled(*args: object) -> None:
