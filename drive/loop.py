@@ -495,6 +495,7 @@ class ControlLoop:
             tick = a.fb.tick
             if a.k < 0:
                 a.k, a.gap, a.t_fb = tick, 1, now
+                a.fb.gap = 1
                 continue
             step = (tick - a.k) & 0xFF
             if sched is not None:  # the host's clock: ticks from the time between replies
@@ -505,6 +506,7 @@ class ControlLoop:
                 lost = max(lost, step - 1)
             a.gap = step if step else 256
             a.k += a.gap
+            a.fb.gap = a.gap  # the step bridges the lost ticks
         self._waiting = self.n
         stats = self.stats
         stats.lost_ticks += lost

@@ -40,6 +40,9 @@ REACTIONS = ("none", "compliant", "float", "stop_hold", "retract")
 RETRACT = REACTIONS.index("retract")
 TURN_TICKS = 5  # ticks a retract heads into the estimate's push before it turns
 STALL_MIN_SPEED = 0.1  # rad/s of reference speed below which a stall is not judged
+# the longest gap in the feedback (drive ticks) the observers are advanced through (the
+# loop's default feedback timeout faults at 5)
+BRIDGE_TICKS = 32
 
 
 @dataclass(slots=True)
@@ -54,6 +57,7 @@ class Feedback:
     phase_current: float = 0.0  # A
     sensor_torque: float = math.nan  # N m, series torque sensor, nan without one
     drive_fault: bool = False
+    gap: int = 1  # drive ticks since the last feedback stepped (more than 1 after lost ticks)
 
 
 @dataclass(slots=True)
@@ -111,6 +115,7 @@ class ControllerState:
     enabled_ticks: int = 0  # ticks since enable; detection waits for the observer to settle
     obs: Any = None
     obs_ready: bool = False
+    last: ObserverInput | None = None  # the last tick's observer input (bridges lost ticks)
     phase: Any = None  # single-phase torque estimator state, when configured
     bl: Any = None  # backlash add-on state, when configured
     tl: Any = None  # torque-loop state, when configured
@@ -164,6 +169,7 @@ class Controller:
         # collision too (load encoder only): it shows a clamp within a tick of contact
         self.stall_fraction = cfg.collision.stall_fraction if stall_channel(cfg) else 0.0
         self._inp = ObserverInput()  # scratch, fully overwritten every tick before use
+        self._mid = ObserverInput()  # scratch: a lost tick's input, interpolated
         # the law is chosen once here: None is the sensorless impedance law below
         self.torque_loop = make_torque_loop(cfg)
         ctl = cfg.controller
@@ -203,13 +209,21 @@ class Controller:
         inp.tau_m, inp.theta_m, inp.omega_m = tau_m, theta_m, omega_m
         inp.theta_l = fb.load_angle if self.use_load_encoder else math.nan
         inp.tau_f, inp.tau_g = tau_f, tau_g
+        gap = fb.gap if fb.gap > 1 else 1
+        if gap > BRIDGE_TICKS:  # restarted at this measurement, detection waiting as at enable
+            x.obs_ready = False
+            x.enabled_ticks = 0
         if not x.obs_ready:
             x.obs = self.observer.init_state(inp)
             x.bl = self.backlash.init_state(inp) if self.backlash is not None else None
+            x.last = ObserverInput()
             x.obs_ready = True
+        elif gap > 1:
+            self._bridge(x, inp, gap)
         tau_d_hat = self.observer.update(x.obs, inp)
         if self.backlash is not None:  # seed 000 eq. 2.16 add-on
             tau_d_hat += self.backlash.update(x.bl, inp)
+        x.last.copy_from(inp)
 
         # state machine (firmware_py.modes): disabled -> enabled -> running; faults latch
         faults = FAULT_DRIVE if fb.drive_fault else 0
@@ -231,7 +245,7 @@ class Controller:
         stalled = False
         if self.stall_fraction > 0.0:
             v = x.ref_vel  # the link moves at less than (1 - fraction) of its reference speed
-            w_load = (theta_l - x.theta_l_prev) / self.dt  # nan on the first tick: no stall
+            w_load = (theta_l - x.theta_l_prev) / (gap * self.dt)  # nan on the first tick
             stalled = abs(v) > STALL_MIN_SPEED and \
                 (v - w_load) * sign(v) > self.stall_fraction * abs(v)
         x.theta_l_prev = theta_l
@@ -347,6 +361,17 @@ class Controller:
         cmd.saturated = iq_sat != iq_ref
         cmd.reaction = x.reaction
         cmd.fault = x.fault
+
+    def _bridge(self, x: ControllerState, inp: ObserverInput, gap: int) -> None:
+        """Lost ticks: the observers advance through the ``gap - 1`` ticks whose feedback
+        never came, on inputs interpolated between the last tick's and this one's, so that
+        ``gap`` ticks of motion are not read as one tick's acceleration (a false collision)."""
+        mid = self._mid
+        for j in range(1, gap):
+            mid.set_between(x.last, inp, j / gap, gap * self.dt, self.ratio)
+            self.observer.update(x.obs, mid)
+            if self.backlash is not None:
+                self.backlash.update(x.bl, mid)
 
     def _torque_law(self, x: ControllerState, fb: Feedback, theta_m: float, theta_l: float,
                     omega_l: float, omega_m: float, tau_m: float, tau_f: float, tau_g: float,

@@ -422,6 +422,39 @@ def test_injected_faults_fault_the_run_and_send_disable(spec, reason, tmp_path) 
     assert rows == res.loop.stats.ticks
 
 
+# 1 to 4 lost ticks (the 5 ms feedback timeout faults at 5), at 23 phases of the move and hold
+LOST = tuple((0.15 + 0.0771 * i, (1, 2, 3, 4)[i % 4]) for i in range(23))
+
+
+@pytest.mark.parametrize("kind, load, arithmetic, detects", [
+    ("lpf_dob", True, "float", True), ("lpf_dob", False, "fixed", True),
+    ("flex_kf", True, "float", True), ("flex_kf", True, "fixed", True),
+    ("flex_kf", False, "float", False), ("flex_kf", False, "fixed", False),
+    ("medob", True, "float", True), ("hosm", True, "float", False),
+    ("hosm", False, "float", False)])
+def test_lost_feedback_ticks_make_no_collision_and_miss_no_hand(kind, load, arithmetic,
+                                                                 detects) -> None:
+    """Dropped feedback frames mid-move: the step advances its observer through the lost
+    ticks, so n ticks of motion are not read as one tick's acceleration. No collision before
+    the hand, the hand detected where the observer detects it (flex_kf without the load
+    encoder and hosm hold thresholds above this hand), no fault, every lost tick counted."""
+    sc = replace(demo(), duration_s=2.2)
+    faults = tuple(parse(f"drop@{t:.4f}" + (f":{n / 1e3:.3f}" if n > 1 else ""))
+                   for t, n in LOST)
+    plant = replace(sc.plant_params(PlantParams()), faults=faults)
+    cfg = ControllerConfig()
+    cfg = replace(cfg, observer=replace(cfg.observer, kind=kind),
+                  loop=replace(cfg.loop, use_load_encoder=load, arithmetic=arithmetic))
+    res = run_in_process(plant, cfg, sc)
+    st = res.loop.stats
+    assert not res.loop.faulted and st.lost_ticks == sum(n for _, n in LOST)
+    hit = round(plant.contact.start_s * 1000) + 100  # the hand reaches the link at 2.0 s
+    if detects:
+        assert hit <= st.first_collision_tick <= hit + 20
+    else:
+        assert st.first_collision_tick < 0
+
+
 def test_feedback_loss_is_a_fault_within_5_ms() -> None:
     sc = demo()
     plant = replace(sc.plant_params(PlantParams()), faults=(parse("kill_hil@0.3"),))

@@ -10,10 +10,14 @@ from array import array
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from scipy import signal
 
 from firmware_py.config import ControllerConfig, ObserverKind
 from firmware_py.errors import ConfigError
+from firmware_py.fixed.observers import FixedInput
+from firmware_py.fixed.q import ANG_L, ANG_M, SPD_M, TQ_L, TQ_M, Alu, gain, to_word
 from firmware_py.observers import ObserverInput, make_observer
 from firmware_py.observers.backlash import BacklashTorque
 from firmware_py.observers.flex_kf import FlexKf
@@ -21,7 +25,7 @@ from firmware_py.observers.hosm import LevantDifferentiator, LevantState
 from firmware_py.observers.lpf_dob import LpfDob
 from firmware_py.observers.medob import Medob
 from firmware_py.observers.phase_current import PhaseCurrentTorque
-from firmware_py.step import Command, Controller, Feedback, Setpoint
+from firmware_py.step import BRIDGE_TICKS, Command, Controller, Feedback, Setpoint
 from hil.params import Contact, Friction, PlantParams
 from hil.plant import SIX_STEP_A, Plant, PlantInput, Sensors
 
@@ -648,3 +652,80 @@ def test_flex_kf_designs_for_a_direct_drive_with_a_tiny_rotor() -> None:
                                        "collision": {"threshold": 0.5, "hysteresis": 0.1}})
     obs = make_observer(cfg)
     assert all(math.isfinite(v) for row in obs.gain for v in row)
+
+
+def _kinematics(t: float, th0: float, w0: float, acc: float, twist: float,
+                ratio: float) -> ObserverInput:
+    """A lost tick's true input under a constant motor acceleration and a constant twist."""
+    th = th0 + w0 * t + 0.5 * acc * t * t
+    return ObserverInput(tau_m=0.3, theta_m=th, omega_m=w0 + acc * t,
+                         theta_l=th / ratio - twist, tau_f=0.01 * t, tau_g=2.0 + t)
+
+
+@given(th0=st.floats(-300.0, 300.0), w0=st.floats(-400.0, 400.0),
+       acc=st.floats(-2e4, 2e4), twist=st.floats(-0.01, 0.01), n=st.integers(2, 32))
+def test_a_lost_tick_is_rebuilt_exactly_under_a_constant_acceleration(th0, w0, acc, twist,
+                                                                      n) -> None:
+    """The bridged input: the angles on the Hermite curve through both ends' angles and
+    speeds, the speed and the estimates linear, the torque the later end's, float and fixed
+    (within a few words' lsb)."""
+    ratio, dt = 222.18, 1e-3
+    a = _kinematics(0.0, th0, w0, acc, twist, ratio)
+    b = _kinematics(n * dt, th0, w0, acc, twist, ratio)
+    b.tau_m = -1.7
+    fa, fb, fm = (FixedInput() for _ in range(3))
+    alu = Alu()
+    for f, v in ((fa, a), (fb, b)):
+        f.tau_m, f.theta_m = to_word(v.tau_m, TQ_M.frac, alu), to_word(v.theta_m, ANG_M.frac, alu)
+        f.omega_m = to_word(v.omega_m, SPD_M.frac, alu)
+        f.theta_l, f.has_l = to_word(v.theta_l, ANG_L.frac, alu), True
+        f.tau_f, f.tau_g = to_word(v.tau_f, TQ_M.frac, alu), to_word(v.tau_g, TQ_L.frac, alu)
+    tick_m, tick_l = gain(dt, SPD_M.frac, ANG_M.frac), gain(dt / ratio, SPD_M.frac, ANG_L.frac)
+    mid = ObserverInput()
+    for j in range(1, n):
+        true = _kinematics(j * dt, th0, w0, acc, twist, ratio)
+        mid.set_between(a, b, j / n, n * dt, ratio)
+        assert mid.tau_m == b.tau_m
+        for name, tol in (("theta_m", 1e-9), ("omega_m", 1e-9), ("theta_l", 1e-11),
+                          ("tau_f", 1e-12), ("tau_g", 1e-12)):
+            assert abs(getattr(mid, name) - getattr(true, name)) <= tol * (1 + abs(
+                getattr(true, name))), name
+        fm.set_between(alu, fa, fb, j, n, tick_m, tick_l)
+        assert fm.tau_m == fb.tau_m and fm.has_l
+        assert abs(fm.theta_m - true.theta_m * (1 << ANG_M.frac)) <= 4
+        assert abs(fm.omega_m - true.omega_m * (1 << SPD_M.frac)) <= 4
+        assert abs(fm.theta_l - true.theta_l * (1 << ANG_L.frac)) <= 64  # 0.24 nrad
+    assert alu.overflows == 0
+
+
+def test_a_gap_longer_than_the_bridge_restarts_the_observer_at_the_measurement() -> None:
+    """Up to BRIDGE_TICKS the observer advances one update per drive tick; a longer gap
+    (beyond any feedback timeout the loop allows to run on) restarts it at this
+    measurement, detection waiting its warm-up as after an enable: no tick's cost grows
+    with the gap beyond BRIDGE_TICKS updates."""
+    ctl = Controller(ControllerConfig())
+    calls = {"init": 0, "update": 0}
+    init, update = ctl.observer.init_state, ctl.observer.update
+
+    class Counted:
+        def init_state(self, inp):
+            calls["init"] += 1
+            return init(inp)
+
+        def update(self, s, inp):
+            calls["update"] += 1
+            return update(s, inp)
+
+    ctl.observer = Counted()  # type: ignore[assignment]
+    x, cmd, sp = ctl.initial_state(), Command(), Setpoint(position=0.5, enable=True, run=True)
+    fb = Feedback(motor_angle=1.0, iq=0.2, load_angle=1.0 / ctl.ratio)
+    for _ in range(200):
+        ctl.step(x, fb, sp, cmd)
+    assert x.enabled_ticks > ctl.warmup_ticks and calls == {"init": 1, "update": 200}
+    fb.gap = BRIDGE_TICKS
+    ctl.step(x, fb, sp, cmd)
+    assert calls == {"init": 1, "update": 200 + BRIDGE_TICKS}
+    fb.gap = BRIDGE_TICKS + 1
+    ctl.step(x, fb, sp, cmd)
+    assert calls == {"init": 2, "update": 201 + BRIDGE_TICKS}
+    assert x.enabled_ticks == 1 and not cmd.collision

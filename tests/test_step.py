@@ -231,8 +231,8 @@ def _demo_inputs() -> tuple[list[Feedback], list[Setpoint]]:
 def test_the_hot_path_builds_nothing_and_reads_no_clock(arithmetic, kind) -> None:
     """The demo's ticks (enable, move, hand impact, detection, reaction, release), each
     observer, float and fixed: nothing built, no clock, no I/O (``hot_path_breaches``) on
-    every 50th tick, every tick from the touch (2.0 s) to 0.1 s after it and 50 ticks
-    from the detection. The first
+    every 50th tick, every tick from the touch (2.0 s) to 0.1 s after it, 50 ticks from the
+    detection and every tick that bridges a lost one (one in 100 is dropped). The first
     tick builds the observers' state from the first measurement, once, and is not audited."""
     cfg = replace(ControllerConfig(), {"observer": {"kind": kind},
                                        "loop": {"arithmetic": arithmetic},
@@ -247,7 +247,12 @@ def test_the_hot_path_builds_nothing_and_reads_no_clock(arithmetic, kind) -> Non
     detected = -1
     for k in range(1, len(fbs)):
         fb, sp = fbs[k], sps[k]
-        if k % 50 == 0 or 2000 <= k < 2100 or 0 <= k - detected < 50:
+        if k % 100 == 74:  # lost: the next tick bridges it
+            continue
+        if k % 100 == 75:
+            fb = copy.copy(fb)
+            fb.gap = 2
+        if k % 50 == 0 or fb.gap > 1 or 2000 <= k < 2100 or 0 <= k - detected < 50:
             found.update(hot_path_breaches(lambda fb=fb, sp=sp: ctl.step(x, fb, sp, cmd)))
             audited += 1
             modes |= 1 << cmd.mode | (16 if cmd.collision else 0)

@@ -23,6 +23,7 @@ from firmware_py.fixed.q import (
     TQ_M,
     UNIT,
     Alu,
+    Gain,
     acc_terms,
     gain,
     shr,
@@ -51,6 +52,35 @@ class FixedInput:
     has_l: bool = False
     tau_f: int = 0  # TQ_M
     tau_g: int = 0  # TQ_L
+
+    def set_between(self, alu: Alu, a: FixedInput, b: FixedInput, j: int, n: int,
+                    tick_m: Gain, tick_l: Gain) -> None:
+        """Overwrite with lost tick ``j`` of the ``n`` from ``a`` to ``b``, as
+        ``ObserverInput.set_between``; ``tick_m`` and ``tick_l`` turn a motor speed into a
+        tick's travel at the motor and at the link. One integer division, for j / n."""
+        u = UNIT.frac
+        f = (j << u) // n
+        f2 = alu.mul(f, f, u)
+        f3 = alu.mul(f2, f, u)
+        h01, h10, h11 = 3 * f2 - 2 * f3, f3 - 2 * f2 + f, f3 - f2
+        wa, wb = a.omega_m, b.omega_m
+        self.tau_m = b.tau_m
+        self.theta_m = alu.sat32(a.theta_m + alu.mul(h01, b.theta_m - a.theta_m, u)
+                                 + alu.mul(h10, alu.mulg(tick_m, wa) * n, u)
+                                 + alu.mul(h11, alu.mulg(tick_m, wb) * n, u))
+        self.omega_m = alu.sat32(wa + alu.mul(f, wb - wa, u))
+        self.has_l = a.has_l and b.has_l
+        self.theta_l = alu.sat32(a.theta_l + alu.mul(h01, b.theta_l - a.theta_l, u)
+                                 + alu.mul(h10, alu.mulg(tick_l, wa) * n, u)
+                                 + alu.mul(h11, alu.mulg(tick_l, wb) * n, u)) if self.has_l else 0
+        self.tau_f = alu.sat32(a.tau_f + alu.mul(f, b.tau_f - a.tau_f, u))
+        self.tau_g = alu.sat32(a.tau_g + alu.mul(f, b.tau_g - a.tau_g, u))
+
+    def copy_from(self, b: FixedInput) -> None:
+        """Overwrite with ``b``, field by field."""
+        self.tau_m, self.theta_m, self.omega_m = b.tau_m, b.theta_m, b.omega_m
+        self.theta_l, self.has_l = b.theta_l, b.has_l
+        self.tau_f, self.tau_g = b.tau_f, b.tau_g
 
 
 class FixedFriction:

@@ -49,6 +49,7 @@ from firmware_py.modes import (
 )
 from firmware_py.observers import resolved_kind
 from firmware_py.step import (
+    BRIDGE_TICKS,
     RETRACT,
     STALL_MIN_SPEED,
     TAPER_S,
@@ -71,6 +72,7 @@ class FixedFeedback:
     theta_l: int = 0  # ANG_L, valid when has_l
     has_l: bool = False
     drive_fault: bool = False
+    gap: int = 1  # drive ticks since the last feedback stepped
 
 
 @dataclass(slots=True)
@@ -125,6 +127,7 @@ class FixedState:
     theta_l_prev_valid: bool = False
     obs: Any = None
     obs_ready: bool = False
+    last: FixedInput | None = None  # the last tick's observer input (bridges lost ticks)
 
 
 class _NoObserver:
@@ -217,6 +220,9 @@ class FixedCore:
         self.iq_gain = gain(1.0 / (c.ratio * c.kt), TQ_L.frac, CUR.frac)
         self.current_limit = word(cfg.limits.current, CUR)
         self._inp = FixedInput()
+        self._mid = FixedInput()
+        self.tick_m = gain(c.dt, SPD_M.frac, ANG_M.frac)  # a tick's travel at a speed
+        self.tick_l = gain(c.dt / c.ratio, SPD_M.frac, ANG_L.frac)
 
     def step(self, x: FixedState, fb: FixedFeedback, sp: FixedSetpoint, cmd: FixedCommand
              ) -> None:
@@ -238,10 +244,21 @@ class FixedCore:
         inp.tau_m, inp.theta_m, inp.omega_m = tau_m, theta_m, omega_m
         inp.theta_l, inp.has_l = fb.theta_l, self.use_load_encoder and fb.has_l
         inp.tau_f, inp.tau_g = tau_f, tau_g
+        gap = fb.gap if fb.gap > 1 else 1
+        if gap > BRIDGE_TICKS:  # as the float step
+            x.obs_ready = False
+            x.enabled_ticks = 0
         if not x.obs_ready:
             x.obs = self.observer.init_state(alu, inp)
+            x.last = FixedInput()
             x.obs_ready = True
+        elif gap > 1:  # lost ticks, as the float step's ``_bridge``
+            mid = self._mid
+            for j in range(1, gap):
+                mid.set_between(alu, x.last, inp, j, gap, self.tick_m, self.tick_l)
+                self.observer.update(alu, x.obs, mid)
         tau_d_hat = self.observer.update(alu, x.obs, inp)
+        x.last.copy_from(inp)
 
         faults = FAULT_DRIVE if fb.drive_fault else 0
         if theta_l < self.travel_min or theta_l > self.travel_max:
@@ -265,7 +282,7 @@ class FixedCore:
         v = x.ref_vel  # the link moves at less than (1 - fraction) of its reference speed:
         if self.stall_fraction and x.theta_l_prev_valid and (v > self.stall_min or
                                                               v < -self.stall_min):
-            d = alu.mulg(self.dt_pos, v)  # (v - w_L) sign(v) > f |v|, times the tick
+            d = alu.mulg(self.dt_pos, v) * gap  # (v - w_L) sign(v) > f |v|, times the gap
             lag = alu.sub(d, alu.sub(theta_l, x.theta_l_prev))
             stalled = (lag if v > 0 else -lag) > alu.mul(self.stall_fraction,
                                                          d if d > 0 else -d, UNIT.frac)
@@ -408,6 +425,7 @@ class FixedController:
         f.has_l = math.isfinite(fb.load_angle)
         f.theta_l = to_word(fb.load_angle, ANG_L.frac, alu) if f.has_l else 0
         f.drive_fault = fb.drive_fault or not ok  # a non-finite measurement: safe stop
+        f.gap = fb.gap
         s.position = to_word(sp.position, ANG_L.frac, alu) if ok else 0
         s.enable, s.run, s.clear_fault = sp.enable, sp.run, sp.clear_fault
         self.core.step(x, f, s, c)

@@ -25,6 +25,28 @@ class ObserverInput:
     tau_f: float = 0.0  # N m at the motor, friction estimate
     tau_g: float = 0.0  # N m at the link, gravity estimate
 
+    def set_between(self, a: ObserverInput, b: ObserverInput, f: float, span: float,
+                    ratio: float) -> None:
+        """Overwrite with a lost tick's input, the fraction ``f`` of the ``span`` s from the
+        input ``a`` to ``b``: the angles on the cubic Hermite curve through both ends'
+        angles and speeds (exact under a constant acceleration; the load's speed is the
+        motor's over ``ratio``), the speed and the estimates linear, the torque ``b``'s (the
+        drive held its set point, and b's current is the torque applied over the gap)."""
+        f2, f3 = f * f, f * f * f
+        h01, h10, h11 = 3.0 * f2 - 2.0 * f3, (f3 - 2.0 * f2 + f) * span, (f3 - f2) * span
+        wa, wb = a.omega_m, b.omega_m
+        self.tau_m = b.tau_m
+        self.theta_m = a.theta_m + h01 * (b.theta_m - a.theta_m) + h10 * wa + h11 * wb
+        self.omega_m = wa + f * (wb - wa)
+        self.theta_l = a.theta_l + h01 * (b.theta_l - a.theta_l) + (h10 * wa + h11 * wb) / ratio
+        self.tau_f = a.tau_f + f * (b.tau_f - a.tau_f)
+        self.tau_g = a.tau_g + f * (b.tau_g - a.tau_g)
+
+    def copy_from(self, b: ObserverInput) -> None:
+        """Overwrite with ``b``, field by field."""
+        self.tau_m, self.theta_m, self.omega_m = b.tau_m, b.theta_m, b.omega_m
+        self.theta_l, self.tau_f, self.tau_g = b.theta_l, b.tau_f, b.tau_g
+
 
 class DisturbanceObserver(Protocol):
     """The interface every observer implements."""
