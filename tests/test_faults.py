@@ -30,7 +30,7 @@ from drive.scenario import demo, hold
 from drive.sim import run_in_process
 from drive.tools.bench import faults as bench_faults
 from firmware_py.config import ControllerConfig
-from firmware_py.step import Feedback
+from firmware_py.step import Controller, Feedback
 from hil.faults import parse
 from hil.params import PlantParams
 from hil.server import ENABLED, FAULT, HilDrive
@@ -483,6 +483,17 @@ def test_the_matrix_counts_old_feedback_the_step_took(monkeypatch) -> None:
                         lambda self, name, data, fresh=None: len(data) == self._frames[name][0])
     rec = bench_faults.run_case("replay", spec)
     assert rec["acted_on"] > 0 and not bench_faults._passes(rec)
+
+
+def test_the_matrix_fails_a_lost_tick_read_as_a_collision(monkeypatch) -> None:
+    """``false_collision``: with the step's bridge of lost ticks taken out, the 2 ms drop
+    mid-move flags a collision long before the hand, and the case misses."""
+    spec = next(s for k, s in bench_faults.CASES if k == "drop" and s.endswith(":0.002"))
+    rec = bench_faults.run_case("drop", spec)
+    assert not rec["false_collision"] and bench_faults._passes(rec)
+    monkeypatch.setattr(Controller, "_bridge", lambda self, x, inp, gap: None)
+    rec = bench_faults.run_case("drop", spec)
+    assert rec["false_collision"] and not rec["faulted"] and not bench_faults._passes(rec)
 
 
 def test_a_faulted_demo_exits_non_zero_with_its_report(tmp_path, capsys) -> None:

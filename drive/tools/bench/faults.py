@@ -100,6 +100,8 @@ def run_case(kind: str, spec: str) -> dict[str, Any]:
         complete = rows == loop.stats.ticks and (out / "bus.log").stat().st_size > 0
     start = round(inj.start_s * plant.simulation.loop_hz)
     dt = 1.0 / plant.simulation.loop_hz
+    hit = round(plant.contact.start_s * plant.simulation.loop_hz)  # the hand's approach
+    col = loop.stats.first_collision_tick
     det_tick = min([t for t in (first_seen, loop.stats.fault_tick) if t >= 0], default=-1)
     off = hil.torque_off_tick
     rec.update(
@@ -107,6 +109,8 @@ def run_case(kind: str, spec: str) -> dict[str, Any]:
         detect_s=(det_tick - start) * dt if det_tick >= 0 else None,
         acted_on=acted + hil.injector.forged_applied,
         faulted=loop.faulted, fault=loop.faults[0].reason if loop.faults else "",
+        # a run the fault did not stop flagged a collision before the hand came: acted on
+        false_collision=not loop.faulted and 0 <= col < hit,
         records_complete=complete, exit_code=report["exit_code"],
         safe_state_s=(off - start) * dt if off >= 0 else None,
     )
@@ -294,11 +298,11 @@ def run_all(short: bool = False, workers: int | None = None, cross: bool = True,
 
 
 def _passes(r: dict) -> bool:
-    """The issue's bars: detected, nothing acted on, no crash, complete records, a non-zero
-    exit when faulted; torque off within the 20 ms watchdog after controller loss; faulted
-    with disable sent within 10 ms of feedback loss."""
+    """The issue's bars: detected, nothing acted on (no false collision either), no crash,
+    complete records, a non-zero exit when faulted; torque off within the 20 ms watchdog
+    after controller loss; faulted with disable sent within 10 ms of feedback loss."""
     ok = r["detected"] and not r["crashed"] and r.get("acted_on", 0) == 0 and r.get(
-        "records_complete", False)
+        "records_complete", False) and not r.get("false_collision", False)
     if r.get("faulted") or r.get("fault"):
         ok = ok and r.get("exit_code") not in (0, None)
     if r["type"] == "kill_controller":
@@ -313,18 +317,19 @@ def markdown(result: dict[str, Any]) -> str:
                                       if "interrupted" in result else []),
              f"Faults start at {result['start_s']} s of the demo "
              "(mid-move) in-process; cross-process cases run in real time in a namespace.", "",
-             "| type | setting | where | detected | detect ms | acted on | crashed | records "
-             "| exit | safe state ms | fault | pass |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| type | setting | where | detected | detect ms | acted on | false collision "
+             "| crashed | records | exit | safe state ms | fault | pass |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["faults"]:
         if "skipped" in r:
             lines.append(f"| {r['type']} | | {r['where']} | skipped: {r['skipped']} |"
-                         " | | | | | | | |")
+                         " | | | | | | | | |")
             continue
 
         lines.append(f"| {r['type']} | `{r['setting']}` | {r['where']} | "
                      f"{'y' if r['detected'] else 'n'} | {dash(r.get('detect_s'), '.1f', 1e3)} | "
-                     f"{r.get('acted_on', '-')} | {'y' if r['crashed'] else 'n'} | "
+                     f"{r.get('acted_on', '-')} | {'y' if r.get('false_collision') else 'n'} | "
+                     f"{'y' if r['crashed'] else 'n'} | "
                      f"{'complete' if r.get('records_complete') else 'INCOMPLETE'} | "
                      f"{r.get('exit_code', '-')} | {dash(r.get('safe_state_s'), '.1f', 1e3)} | "
                      f"{(r.get('fault') or '')[:70]} | {'pass' if _passes(r) else 'MISS'} |")
