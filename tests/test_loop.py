@@ -185,16 +185,18 @@ def test_real_time_feedback_a_period_old_is_skipped_not_answered(plant, cfg, bus
     loop._wall = lambda: time.time() + delay["s"]
     loop.hello()
     hil.poll(0.0)
-    answered = []
+    answered, gaps = [], []
     w = WARMUP_TICKS
     for k in range(w + 6):  # held up at tick 10 (warm-up: answered) and at w + 2 and w + 3
         delay["s"] = 1.5 * cfg.dt if k in (10, w + 2, w + 3) else 0.0
         hil.publish()
         answered.append(loop.service(0.0))
+        gaps.append(loop.fbs[0].gap)
         hil.poll(0.0)
         assert (hil.pending is not None) == answered[-1]  # a skipped tick sends nothing
         hil.advance()
     assert answered == [True] * (w + 2) + [False, False, True, True]
+    assert gaps[w + 4:] == [3, 1]  # the step after the skips bridges both
     assert loop.stats.stale == 2 and loop.stats.lost_ticks == 2 and not loop.faulted
     delay["s"] = -5.0  # a stamp on another clock than this host's is not judged
     hil.publish()
