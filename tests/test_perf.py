@@ -211,6 +211,7 @@ def test_bench_step_runs_and_prints_every_figure(capsys) -> None:
     assert main(["bench", "step", "--repeats", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out["step"]) >= {"lpf_dob", "medob", "hosm", "flex_kf"}
+    assert all(r["us_per_tick_bridging_4_lost"] > 0 for r in out["step"].values())
     assert 0 < out["codec"]["feedback_decode_us"] < out["budget_us_per_tick"]
     assert out["loop"]["realtime_factor_median"] > 0
     assert set(out["bus_load"]) == {"jointsense", "odrive", "mit"}

@@ -205,10 +205,11 @@ def run_step(args: argparse.Namespace) -> int:
         return 0
     print(f"medians over {args.repeats} runs of the 5000 recorded demo ticks; budget "
           f"{out['budget_us_per_tick']:.0f} us per tick at 1 kHz")
-    print(f"{'controller step':<24}{'us/tick':>10}{'worst run':>11}{'net bytes':>11}")
+    print(f"{'controller step':<24}{'us/tick':>10}{'worst run':>11}{'net bytes':>11}"
+          f"{'4 lost, us':>12}")
     for kind, r in out["step"].items():
         print(f"  observer {kind:<15}{r['us_per_tick']:>10.1f}{r['us_per_tick_worst_run']:>11.1f}"
-              f"{r['net_bytes_after_4500_steps']:>11.0f}")
+              f"{r['net_bytes_after_4500_steps']:>11.0f}{r['us_per_tick_bridging_4_lost']:>12.1f}")
     p, c, lo = out["plant"], out["codec"], out["loop"]
     print(f"{'HIL plant tick':<24}{p['us_per_tick']:>10.1f}{p['us_per_tick_worst_run']:>11.1f}"
           f"   ({p['internal_steps_per_tick']:.0f} internal steps)")

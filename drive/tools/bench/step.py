@@ -25,6 +25,7 @@ from hil.params import PlantParams
 from hil.plant import Plant, PlantInput
 
 OBSERVERS = ("none", "lpf_dob", "medob", "hosm", "flex_kf")
+BRIDGED_GAP = 5  # drive ticks: 4 lost, the most the default 5 ms feedback timeout runs on
 
 
 def recorded_feedback() -> tuple[list[Feedback], list[Setpoint]]:
@@ -63,11 +64,11 @@ def step_cost(kind: str, fbs: list[Feedback], sps: list[Setpoint],
     cmd = Command()
 
     def once() -> None:
-        x = ctl.initial_state()
-        for fb, sp in zip(fbs, sps, strict=True):
-            ctl.step(x, fb, sp, cmd)
+        _run(ctl, fbs, sps, cmd)
 
     median, worst = _per_tick_us(once, len(fbs), repeats)
+    gapped = [dataclasses.replace(fb, gap=BRIDGED_GAP) for fb in fbs]
+    bridged, _ = _per_tick_us(lambda: _run(ctl, gapped, sps, cmd), len(fbs), repeats)
     x = ctl.initial_state()
     for fb, sp in zip(fbs[:500], sps[:500], strict=True):
         ctl.step(x, fb, sp, cmd)
@@ -79,7 +80,13 @@ def step_cost(kind: str, fbs: list[Feedback], sps: list[Setpoint],
     tracemalloc.stop()
     grown = sum(s.size_diff for s in after.compare_to(before, "filename") if s.size_diff > 0)
     return {"us_per_tick": median, "us_per_tick_worst_run": worst,
-            "net_bytes_after_4500_steps": float(grown)}
+            "us_per_tick_bridging_4_lost": bridged, "net_bytes_after_4500_steps": float(grown)}
+
+
+def _run(ctl: Controller, fbs: list[Feedback], sps: list[Setpoint], cmd: Command) -> None:
+    x = ctl.initial_state()
+    for fb, sp in zip(fbs, sps, strict=True):
+        ctl.step(x, fb, sp, cmd)
 
 
 def plant_cost(repeats: int = 5, ticks: int = 2000) -> dict[str, float]:
