@@ -128,6 +128,7 @@ class Axis:
         self.gap = 1  # drive ticks since this axis's last complete feedback
         self.ready = False  # this tick's feedback is complete
         self.hb_at_hello = 0
+        self.errors_at_start = -1  # the drive's error word in its first report since hello
         self.iq_sent = 0.0
         self.t_fb = 0.0  # host clock: when the last feedback came
 
@@ -515,6 +516,10 @@ class ControlLoop:
         t = self.t
         for sp in self._targets:
             self.scenario.setpoint(t, sp)
+        for a in self.axes:
+            st = a.profile.status
+            if a.errors_at_start < 0 and st.heartbeats > a.hb_at_hello:
+                a.errors_at_start = st.errors  # latched before this run
         if not self.faults:
             for a in self.axes:
                 fb = a.fb

@@ -122,7 +122,8 @@ def _axis_summary(loop: ControlLoop, a: Any, cmd: Any, scenario: Any) -> dict[st
     return {
         "drive": {"profile": prof.name, "node": prof.node_id, "firmware": prof.status.firmware,
                   "state": prof.status.state, "errors": prof.status.errors,
-                  "error_text": prof.status.error_text, "rejected_frames": prof.rejected},
+                  "error_text": prof.status.error_text,
+                  "errors_before_run": max(a.errors_at_start, 0), "rejected_frames": prof.rejected},
         "observer": resolved_kind(a.cfg),
         "final_position_deg": math.degrees(final),
         "final_position_error_deg": math.degrees(err),
@@ -213,6 +214,10 @@ def print_report(report: dict[str, Any]) -> None:
 def _drive_line(d: dict[str, Any]) -> str:
     fw = f" {d['firmware']}" if d["firmware"] else ""
     errors = f", errors {d['error_text'] or d['errors']}" if d["errors"] else ""
+    old = d["errors"] & d.get("errors_before_run", 0)
+    if old:  # a drive keeps its errors until cleared: say which this run did not set
+        errors += (" (latched before this run)" if old == d["errors"] else
+                   " (some latched before this run)")
     return f"{d['profile']}{fw} node {d['node']}, {d['state']}{errors}"
 
 

@@ -687,3 +687,35 @@ def test_a_killed_runs_spill_without_a_header_is_kept_under_a_name_of_its_own(tm
         (tmp_path / "signals.csv").write_text("")
         kept.append(record._recover_signals(tmp_path / "signals.csv"))
     assert kept[0] != kept[1] and [p.read_bytes() for p in kept] == [b"\0" * 16, b"\1" * 16]
+
+
+@pytest.mark.parametrize("before, during, note", [
+    (0x20, 0, "errors counter jump (latched before this run)"),
+    (0x20, 0x2, "errors bad checksum, counter jump (some latched before this run)"),
+    (0x20, 0x20, "errors counter jump (latched before this run)"),
+    (0, 0x2, "errors bad checksum, observer")])
+def test_the_report_says_which_drive_errors_were_latched_before_the_run(
+        plant, cfg, capsys, before, during, note) -> None:
+    """A drive keeps its errors until cleared: a clean run on a drive that a refusal left
+    with "counter jump" says it found them, and a bit only the run set is not put on its
+    past."""
+    from drive.report import print_report, summarise
+
+    def latched(bus: can.BusABC) -> HilDrive:
+        d = HilDrive(bus, plant, cfg.loop.node_id)
+        d.status.faults = before
+        advance = d.advance
+
+        def then_during() -> None:
+            advance()
+            if d.tick == 300:
+                d.status.faults |= during
+
+        d.advance = then_during  # type: ignore[method-assign]
+        return d
+
+    sc = hold(0.5, 10.0)
+    res = run_in_process(plant, cfg, sc, hil=latched)
+    report = summarise(res.loop, sc, res.wall_s, 0, "virtual", "lockstep")
+    print_report(report)
+    assert report["result"] == "clean" and note in capsys.readouterr().out
