@@ -530,6 +530,9 @@ class ControlLoop:
                 if fb.drive_fault and not why:
                     st = prof.status
                     why = f"the drive reports a fault ({st.error_text or st.errors or 'fault bit'})"
+                    if stats.ticks == 0:  # in its first feedback: latched before this run
+                        why += (" from before this run: clear it with `jointsense drive "
+                                "clear-errors`")
                 if why:
                     self.fault(why, axis=a)
                     break

@@ -8,6 +8,7 @@ import math
 import os
 import signal
 import time
+from dataclasses import replace
 
 import can
 import numpy as np
@@ -25,6 +26,7 @@ from drive.record import COMMAND_COLS
 from drive.scenario import demo, hold
 from drive.schedule import WARMUP_TICKS
 from drive.sim import run_in_process, run_signals
+from hil.faults import parse
 from hil.server import FAULT, HilDrive
 
 PROTO = NodeProtocol(1)
@@ -719,3 +721,24 @@ def test_the_report_says_which_drive_errors_were_latched_before_the_run(
     report = summarise(res.loop, sc, res.wall_s, 0, "virtual", "lockstep")
     print_report(report)
     assert report["result"] == "clean" and note in capsys.readouterr().out
+
+
+def test_a_drive_found_in_fault_says_so_and_how_to_clear_it(plant, cfg) -> None:
+    """A drive left in fault (a lone ``drive enable`` trips its watchdog): the run faults on
+    its first feedback and says the fault came from before it; one that faults mid-run
+    does not."""
+    from hil.server import FAULT_WATCHDOG
+
+    def faulted(bus: can.BusABC) -> HilDrive:
+        d = HilDrive(bus, plant, cfg.loop.node_id)
+        d.fault(FAULT_WATCHDOG)
+        return d
+
+    res = run_in_process(plant, cfg, hold(0.3, 10.0), hil=faulted)
+    why = res.loop.faults[0].reason
+    assert why.startswith("the drive reports a fault") and res.loop.stats.fault_tick >= 0
+    assert why.endswith("from before this run: clear it with `jointsense drive clear-errors`")
+    sc = demo()
+    plant = replace(sc.plant_params(plant), faults=(parse("drive_fault@0.3"),))
+    res = run_in_process(plant, cfg, sc)
+    assert "from before this run" not in res.loop.faults[0].reason
