@@ -216,7 +216,7 @@ class Controller:
         if not x.obs_ready:
             x.obs = self.observer.init_state(inp)
             x.bl = self.backlash.init_state(inp) if self.backlash is not None else None
-            x.last = ObserverInput()
+            x.last = x.last or ObserverInput()
             x.obs_ready = True
         elif gap > 1:
             self._bridge(x, inp, gap)

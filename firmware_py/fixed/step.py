@@ -250,7 +250,7 @@ class FixedCore:
             x.enabled_ticks = 0
         if not x.obs_ready:
             x.obs = self.observer.init_state(alu, inp)
-            x.last = FixedInput()
+            x.last = x.last or FixedInput()
             x.obs_ready = True
         elif gap > 1:  # lost ticks, as the float step's ``_bridge``
             mid = self._mid
