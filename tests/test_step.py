@@ -16,6 +16,8 @@ from types import FrameType
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import firmware_py
 from firmware_py.config import ControllerConfig
@@ -280,3 +282,29 @@ def test_a_build_or_a_clock_in_the_step_is_caught() -> None:
                  "calls time.monotonic", "calls time.perf_counter_ns",
                  "runs __create_fn__.<locals>.__init__"):
         assert what in text, (what, found)
+
+
+@settings(max_examples=40, deadline=None)
+@given(arithmetic=st.sampled_from(("float", "fixed")),
+       kind=st.sampled_from(("lpf_dob", "flex_kf")),
+       gaps=st.lists(st.integers(1, 300), min_size=5, max_size=40))
+def test_any_gap_in_the_feedback_gives_a_finite_command_within_the_limit(arithmetic, kind,
+                                                                          gaps) -> None:
+    """The demo's feedback with any run of lost ticks (up to a wrapped tick counter and
+    beyond the bridge): the step never raises, and its command is finite and within the
+    current limit."""
+    cfg = replace(ControllerConfig(), {"observer": {"kind": kind},
+                                       "loop": {"arithmetic": arithmetic}})
+    ctl = make_controller(cfg)
+    x, cmd = ctl.initial_state(), Command()
+    fbs, sps = _demo_inputs()
+    k = 0
+    for g in gaps * 3:
+        k += g
+        if k >= len(fbs):
+            break
+        fb = copy.copy(fbs[k])
+        fb.gap = g
+        ctl.step(x, fb, sps[k], cmd)
+        assert math.isfinite(cmd.iq_ref) and abs(cmd.iq_ref) <= cfg.limits.current
+        assert math.isfinite(cmd.tau_d_hat)
