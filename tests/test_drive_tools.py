@@ -95,6 +95,8 @@ def test_enable_disable_estop_clear_read_back(profile, capsys) -> None:
             assert "fault, errors ESTOP_REQUESTED" in out
             assert main(["drive", "enable", *base]) == 2  # refused while latched
             assert "expected" not in capsys.readouterr().out
+            assert main(["drive", "disable", *base]) == 0  # in fault, the stage is off
+            assert "node 1: fault, errors ESTOP_REQUESTED" in capsys.readouterr().out
             assert main(["drive", "clear-errors", *base]) == 0
             assert "node 1: disabled" in capsys.readouterr().out
 

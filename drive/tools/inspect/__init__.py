@@ -189,7 +189,8 @@ def switch(bus: can.BusABC, profile: DriveProfile, request: str, timeout: float)
     st = profile.status
     while True:
         if st.heartbeats != seen:
-            ok = {"enable": st.state == "enabled", "disable": st.state == "disabled",
+            # a drive in fault has its stage off, which is what a disable asks for
+            ok = {"enable": st.state == "enabled", "disable": st.state in ("disabled", "fault"),
                   "estop": st.state != "enabled", "clear_errors": st.errors == 0}[request]
             line = (f"{profile.name} node {profile.node_id}: {st.state}"
                     + (f", errors {st.error_text or st.errors}" if st.errors else ""))
