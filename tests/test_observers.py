@@ -658,7 +658,7 @@ def _kinematics(t: float, th0: float, w0: float, acc: float, twist: float,
                 ratio: float) -> ObserverInput:
     """A lost tick's true input under a constant motor acceleration and a constant twist."""
     th = th0 + w0 * t + 0.5 * acc * t * t
-    return ObserverInput(tau_m=0.3, theta_m=th, omega_m=w0 + acc * t,
+    return ObserverInput(tau_m=0.3 - 50.0 * t, theta_m=th, omega_m=w0 + acc * t,
                          theta_l=th / ratio - twist, tau_f=0.01 * t, tau_g=2.0 + t)
 
 
@@ -667,12 +667,11 @@ def _kinematics(t: float, th0: float, w0: float, acc: float, twist: float,
 def test_a_lost_tick_is_rebuilt_exactly_under_a_constant_acceleration(th0, w0, acc, twist,
                                                                       n) -> None:
     """The bridged input: the angles on the Hermite curve through both ends' angles and
-    speeds, the speed and the estimates linear, the torque the later end's, float and fixed
-    (within a few words' lsb)."""
+    speeds, the speed, the torque and the estimates linear, float and fixed (within a few
+    words' lsb)."""
     ratio, dt = 222.18, 1e-3
     a = _kinematics(0.0, th0, w0, acc, twist, ratio)
     b = _kinematics(n * dt, th0, w0, acc, twist, ratio)
-    b.tau_m = -1.7
     fa, fb, fm = (FixedInput() for _ in range(3))
     alu = Alu()
     for f, v in ((fa, a), (fb, b)):
@@ -685,13 +684,12 @@ def test_a_lost_tick_is_rebuilt_exactly_under_a_constant_acceleration(th0, w0, a
     for j in range(1, n):
         true = _kinematics(j * dt, th0, w0, acc, twist, ratio)
         mid.set_between(a, b, j / n, n * dt, ratio)
-        assert mid.tau_m == b.tau_m
-        for name, tol in (("theta_m", 1e-9), ("omega_m", 1e-9), ("theta_l", 1e-11),
-                          ("tau_f", 1e-12), ("tau_g", 1e-12)):
+        for name, tol in (("tau_m", 1e-12), ("theta_m", 1e-9), ("omega_m", 1e-9),
+                          ("theta_l", 1e-11), ("tau_f", 1e-12), ("tau_g", 1e-12)):
             assert abs(getattr(mid, name) - getattr(true, name)) <= tol * (1 + abs(
                 getattr(true, name))), name
         fm.set_between(alu, fa, fb, j, n, tick_m, tick_l)
-        assert fm.tau_m == fb.tau_m and fm.has_l
+        assert fm.has_l and abs(fm.tau_m - true.tau_m * (1 << TQ_M.frac)) <= 4
         assert abs(fm.theta_m - true.theta_m * (1 << ANG_M.frac)) <= 4
         assert abs(fm.omega_m - true.omega_m * (1 << SPD_M.frac)) <= 4
         assert abs(fm.theta_l - true.theta_l * (1 << ANG_L.frac)) <= 64  # 0.24 nrad

@@ -64,7 +64,7 @@ class FixedInput:
         f3 = alu.mul(f2, f, u)
         h01, h10, h11 = 3 * f2 - 2 * f3, f3 - 2 * f2 + f, f3 - f2
         wa, wb = a.omega_m, b.omega_m
-        self.tau_m = b.tau_m
+        self.tau_m = alu.sat32(a.tau_m + alu.mul(f, b.tau_m - a.tau_m, u))
         self.theta_m = alu.sat32(a.theta_m + alu.mul(h01, b.theta_m - a.theta_m, u)
                                  + alu.mul(h10, alu.mulg(tick_m, wa) * n, u)
                                  + alu.mul(h11, alu.mulg(tick_m, wb) * n, u))

@@ -30,12 +30,14 @@ class ObserverInput:
         """Overwrite with a lost tick's input, the fraction ``f`` of the ``span`` s from the
         input ``a`` to ``b``: the angles on the cubic Hermite curve through both ends'
         angles and speeds (exact under a constant acceleration; the load's speed is the
-        motor's over ``ratio``), the speed and the estimates linear, the torque ``b``'s (the
-        drive held its set point, and b's current is the torque applied over the gap)."""
+        motor's over ``ratio``), the speed, the torque and the estimates linear. The drive
+        held its set point over the gap, but whether a tick's current shows the set point
+        of one or of two ticks before depends on when the drive takes it, so neither end's
+        torque is right for every drive."""
         f2, f3 = f * f, f * f * f
         h01, h10, h11 = 3.0 * f2 - 2.0 * f3, (f3 - 2.0 * f2 + f) * span, (f3 - f2) * span
         wa, wb = a.omega_m, b.omega_m
-        self.tau_m = b.tau_m
+        self.tau_m = a.tau_m + f * (b.tau_m - a.tau_m)
         self.theta_m = a.theta_m + h01 * (b.theta_m - a.theta_m) + h10 * wa + h11 * wb
         self.omega_m = wa + f * (wb - wa)
         self.theta_l = a.theta_l + h01 * (b.theta_l - a.theta_l) + (h10 * wa + h11 * wb) / ratio
