@@ -455,6 +455,68 @@ def test_lost_feedback_ticks_make_no_collision_and_miss_no_hand(kind, load, arit
         assert st.first_collision_tick < 0
 
 
+def _replayed_estimates(res, cfg: ControllerConfig, sc, skip: set[int]) -> dict[int, float]:
+    """tau_d hat of a fresh step fed the frames the drive made in ``res`` (the injector's
+    untampered copies), without the ticks in ``skip``, each later one with its gap."""
+    from firmware_py.step import Command, Setpoint, make_controller
+
+    pr = res.hil.injector.pristine
+    fid, aid = PROTO.ids["Feedback"], PROTO.ids["FeedbackAux"]
+    ticks = sorted(t for t, i in pr if i == fid)
+    ctl = make_controller(cfg)
+    x, cmd, sp = ctl.initial_state(), Command(), Setpoint()
+    out: dict[int, float] = {}
+    prev = None
+    for t in ticks:
+        if t - ticks[0] in skip:
+            continue
+        f = PROTO.decode("Feedback", pr[(t, fid)])
+        la = PROTO.decode("FeedbackAux", pr[(t, aid)])["LoadAngle"]
+        fb = Feedback(motor_angle=float(f["MotorAngle"]), motor_speed=float(f["MotorSpeed"]),
+                      iq=float(f["Iq"]), load_angle=float(la),
+                      gap=1 if prev is None else t - prev)
+        prev = t
+        sc.setpoint((t - ticks[0]) * cfg.dt, sp)
+        ctl.step(x, fb, sp, cmd)
+        out[t] = cmd.tau_d_hat
+    return out
+
+
+@pytest.mark.parametrize("index", range(3))
+def test_on_drawn_plants_a_bridged_tick_moves_the_estimate_by_less_than_the_threshold(
+        index) -> None:
+    """Three plants of the commissioning benchmark's draw (seed 11), closed-loop runs with 1
+    to 4 lost ticks at 23 phases, the drive holding its set point: a step that saw every
+    frame the drive made, and one that bridged the lost ticks, part by less than the
+    collision threshold, each observer, float and fixed, with and without the load
+    encoder (with the bridge taken out, by 3 to 126 times the threshold)."""
+    import random
+
+    from drive.tools.commission.bench import draw_plant
+    from firmware_py.tomlconf import from_mapping
+
+    rng = random.Random(11)
+    for _ in range(index + 1):
+        tables = draw_plant(rng)
+    base = from_mapping(PlantParams, tables, "")
+    sc = replace(demo(), duration_s=2.0)
+    faults = tuple(parse(f"drop@{t:.4f}" + (f":{n / 1e3:.3f}" if n > 1 else ""))
+                   for t, n in LOST)
+    lost = {round(t * 1000) + j for t, n in LOST for j in range(n)}
+    for kind, load, arithmetic in (("flex_kf", True, "float"), ("flex_kf", True, "fixed"),
+                                   ("medob", True, "float"), ("flex_kf", False, "float"),
+                                   ("lpf_dob", False, "float"), ("lpf_dob", True, "fixed")):
+        cfg = ControllerConfig()
+        cfg = replace(cfg, observer=replace(cfg.observer, kind=kind),
+                      loop=replace(cfg.loop, use_load_encoder=load, arithmetic=arithmetic))
+        res = run_in_process(replace(sc.plant_params(base), faults=faults), cfg, sc)
+        assert res.loop.stats.lost_ticks == len(lost)
+        every, bridged = (_replayed_estimates(res, cfg, sc, s) for s in (set(), lost))
+        threshold = Controller(cfg).threshold  # the fixed twin's is the same
+        worst = max(abs(bridged[k] - every[k]) for k in bridged)
+        assert worst < threshold, (kind, load, arithmetic, worst, threshold)
+
+
 def test_feedback_loss_is_a_fault_within_5_ms() -> None:
     sc = demo()
     plant = replace(sc.plant_params(PlantParams()), faults=(parse("kill_hil@0.3"),))
