@@ -125,7 +125,6 @@ class Axis:
         self.stats = AxisStats()
         self.truth_ids = truth_ids(cfg.loop.node_id)
         self.k = -1  # unwrapped tick of this drive
-        self.gap = 1  # drive ticks since this axis's last complete feedback
         self.ready = False  # this tick's feedback is complete
         self.hb_at_hello = 0
         self.errors_at_start = -1  # the drive's error word in its first report since hello
@@ -493,21 +492,22 @@ class ControlLoop:
         lost = 0
         for a in self.axes:
             a.ready = False
-            tick = a.fb.tick
+            st = a.profile.status
+            if a.errors_at_start < 0 and st.heartbeats > a.hb_at_hello:
+                a.errors_at_start = st.errors  # latched before this run
+            fb = a.fb
             if a.k < 0:
-                a.k, a.gap, a.t_fb = tick, 1, now
-                a.fb.gap = 1
+                a.k, a.t_fb, fb.gap = fb.tick, now, 1
                 continue
-            step = (tick - a.k) & 0xFF
+            step = (fb.tick - a.k) & 0xFF
             if sched is not None:  # the host's clock: ticks from the time between replies
                 step = max(1, round((now - a.t_fb) / self.dt))  # (the drive integrates on
                 a.t_fb = now  # its own clock)
             if step > 1:
                 a.stats.lost_ticks += step - 1
                 lost = max(lost, step - 1)
-            a.gap = step if step else 256
-            a.k += a.gap
-            a.fb.gap = a.gap  # the step bridges the lost ticks
+            fb.gap = step if step else 256  # drive ticks since the last feedback: the step
+            a.k += fb.gap  # bridges the lost ones
         self._waiting = self.n
         stats = self.stats
         stats.lost_ticks += lost
@@ -516,17 +516,13 @@ class ControlLoop:
         t = self.t
         for sp in self._targets:
             self.scenario.setpoint(t, sp)
-        for a in self.axes:
-            st = a.profile.status
-            if a.errors_at_start < 0 and st.heartbeats > a.hb_at_hello:
-                a.errors_at_start = st.errors  # latched before this run
         if not self.faults:
             for a in self.axes:
                 fb = a.fb
                 prof = a.profile
                 why = (a.drive_state()
                        or a.guard.check(a.guard_state, fb, a.iq_sent, a.reported_enabled(),
-                                        a.gap, sched is None))
+                                        fb.gap, sched is None))
                 if fb.drive_fault and not why:
                     st = prof.status
                     why = f"the drive reports a fault ({st.error_text or st.errors or 'fault bit'})"

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from firmware_py.config import ControllerConfig
@@ -115,7 +115,7 @@ class ControllerState:
     enabled_ticks: int = 0  # ticks since enable; detection waits for the observer to settle
     obs: Any = None
     obs_ready: bool = False
-    last: ObserverInput | None = None  # the last tick's observer input (bridges lost ticks)
+    last: ObserverInput = field(default_factory=ObserverInput)  # the last tick's input
     phase: Any = None  # single-phase torque estimator state, when configured
     bl: Any = None  # backlash add-on state, when configured
     tl: Any = None  # torque-loop state, when configured
@@ -216,7 +216,6 @@ class Controller:
         if not x.obs_ready:
             x.obs = self.observer.init_state(inp)
             x.bl = self.backlash.init_state(inp) if self.backlash is not None else None
-            x.last = x.last or ObserverInput()
             x.obs_ready = True
         elif gap > 1:
             self._bridge(x, inp, gap)

@@ -12,7 +12,7 @@ lpf_dob, flex_kf. A non-finite measurement at the boundary is a drive fault (a s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from firmware_py.config import ControllerConfig
@@ -127,7 +127,7 @@ class FixedState:
     theta_l_prev_valid: bool = False
     obs: Any = None
     obs_ready: bool = False
-    last: FixedInput | None = None  # the last tick's observer input (bridges lost ticks)
+    last: FixedInput = field(default_factory=FixedInput)  # the last tick's observer input
 
 
 class _NoObserver:
@@ -250,7 +250,6 @@ class FixedCore:
             x.enabled_ticks = 0
         if not x.obs_ready:
             x.obs = self.observer.init_state(alu, inp)
-            x.last = x.last or FixedInput()
             x.obs_ready = True
         elif gap > 1:  # lost ticks, as the float step's ``_bridge``
             mid = self._mid

@@ -63,10 +63,7 @@ def step_cost(kind: str, fbs: list[Feedback], sps: list[Setpoint],
     ctl = Controller(replace(ControllerConfig(), {"observer": {"kind": kind}}))
     cmd = Command()
 
-    def once() -> None:
-        _run(ctl, fbs, sps, cmd)
-
-    median, worst = _per_tick_us(once, len(fbs), repeats)
+    median, worst = _per_tick_us(lambda: _run(ctl, fbs, sps, cmd), len(fbs), repeats)
     gapped = [dataclasses.replace(fb, gap=BRIDGED_GAP) for fb in fbs]
     bridged, _ = _per_tick_us(lambda: _run(ctl, gapped, sps, cmd), len(fbs), repeats)
     x = ctl.initial_state()
