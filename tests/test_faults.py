@@ -424,6 +424,7 @@ def test_injected_faults_fault_the_run_and_send_disable(spec, reason, tmp_path) 
 
 # 1 to 4 lost ticks (the 5 ms feedback timeout faults at 5), at 23 phases of the move and hold
 LOST = tuple((0.15 + 0.0771 * i, (1, 2, 3, 4)[i % 4]) for i in range(23))
+DROPS = tuple(parse(f"drop@{t:.4f}" + (f":{n / 1e3:.3f}" if n > 1 else "")) for t, n in LOST)
 
 
 @pytest.mark.parametrize("kind, load, arithmetic, detects", [
@@ -439,9 +440,7 @@ def test_lost_feedback_ticks_make_no_collision_and_miss_no_hand(kind, load, arit
     the hand, the hand detected where the observer detects it (flex_kf without the load
     encoder and hosm hold thresholds above this hand), no fault, every lost tick counted."""
     sc = replace(demo(), duration_s=2.2)
-    faults = tuple(parse(f"drop@{t:.4f}" + (f":{n / 1e3:.3f}" if n > 1 else ""))
-                   for t, n in LOST)
-    plant = replace(sc.plant_params(PlantParams()), faults=faults)
+    plant = replace(sc.plant_params(PlantParams()), faults=DROPS)
     cfg = ControllerConfig()
     cfg = replace(cfg, observer=replace(cfg.observer, kind=kind),
                   loop=replace(cfg.loop, use_load_encoder=load, arithmetic=arithmetic))
@@ -500,8 +499,6 @@ def test_on_drawn_plants_a_bridged_tick_moves_the_estimate_by_less_than_the_thre
         tables = draw_plant(rng)
     base = from_mapping(PlantParams, tables, "")
     sc = replace(demo(), duration_s=2.0)
-    faults = tuple(parse(f"drop@{t:.4f}" + (f":{n / 1e3:.3f}" if n > 1 else ""))
-                   for t, n in LOST)
     lost = {round(t * 1000) + j for t, n in LOST for j in range(n)}
     for kind, load, arithmetic in (("flex_kf", True, "float"), ("flex_kf", True, "fixed"),
                                    ("medob", True, "float"), ("flex_kf", False, "float"),
@@ -509,7 +506,7 @@ def test_on_drawn_plants_a_bridged_tick_moves_the_estimate_by_less_than_the_thre
         cfg = ControllerConfig()
         cfg = replace(cfg, observer=replace(cfg.observer, kind=kind),
                       loop=replace(cfg.loop, use_load_encoder=load, arithmetic=arithmetic))
-        res = run_in_process(replace(sc.plant_params(base), faults=faults), cfg, sc)
+        res = run_in_process(replace(sc.plant_params(base), faults=DROPS), cfg, sc)
         assert res.loop.stats.lost_ticks == len(lost)
         every, bridged = (_replayed_estimates(res, cfg, sc, s) for s in (set(), lost))
         threshold = Controller(cfg).threshold  # the fixed twin's is the same
